@@ -1,0 +1,213 @@
+"""The ``lcv`` command: one entry point for every role.
+
+User errors (bad files, names, arguments) print one line ``lcv: error: ...`` and exit with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from lcv import measures, tasks
+from lcv.config import dumps_controller, dumps_P, load_controller
+from lcv.errors import LcvError, UserError
+from world.batch import ORDERS
+
+
+def _task_and_controller(args):
+    task = tasks.get(args.task)
+    controller = task.preset
+    if getattr(args, "params", None):
+        controller = load_controller(args.params, base=task.preset)
+    return task, controller
+
+
+def _print_json(data) -> None:
+    from tuner.episodes import to_builtin
+
+    print(json.dumps(to_builtin(data)))
+
+
+def _default_out(*parts) -> Path:
+    return Path("out") / "-".join(str(p) for p in parts)
+
+
+# --- lcv tasks ------------------------------------------------------------------------------------
+def describe_scalar(s) -> str:
+    x = " * ".join(s.of)
+    if s.scale != 1.0:
+        x = f"{s.scale:g} * {x}" if len(s.of) == 1 else f"{s.scale:g} * ({x})"
+    if s.power != 1.0:
+        x = f"({x})^{s.power:g}"
+    return f"{s.gain:g} * {x}" if s.gain != 1.0 else x
+
+
+def cmd_tasks(args) -> int:
+    if not args.show:
+        width = max(len(t.id) for t in tasks.REGISTRY.values())
+        for t in tasks.REGISTRY.values():
+            tuned = "cost" if t.cost else "no cost"
+            print(f"{t.id.ljust(width)}  N={t.n_robots:<3d} {tuned:7s}  {t.summary}")
+        print("\nlcv tasks show NAME   for measurements, P and cost")
+        return 0
+    t = tasks.get(args.show)
+    c = t.preset
+    print(f"{t.id}: {t.summary}")
+    print(f"  robots {t.n_robots}, dt {t.dt_s} s, {t.steps} steps, sensing {t.sensing.range_m} m "
+          f"(no neighbour: {t.sensing.nn_default_m} m)")
+    print(f"  speed: {c.speed_rule} to {c.max_speed_mps} m/s; v = {c.gain:g} * sum_j (P @ S)_j V_j")
+    if t.goal_tolerance_m is not None:
+        print(f"  a robot within {t.goal_tolerance_m} m of its goal stops")
+    print("  scalars (columns of P):")
+    for k, s in enumerate(c.scalars):
+        print(f"    {k}  {s.name:18s} = {describe_scalar(s):36s} {measures.describe(s.of[0])}")
+    print("  vectors (rows of P):")
+    for j, v in enumerate(c.vectors):
+        form = f"perp({v.of})" if v.perp else v.of
+        print(f"    {j}  {v.name:18s} = {form:36s} {measures.describe(v.of)}")
+    print(f"  cost: {t.cost_note or 'none (hand-tuned task)'}")
+    print("\n# the preset as the smallest params file (rows = vectors, columns = scalars):")
+    print(dumps_P(c.P), end="")
+    if args.full:
+        print("\n# the whole controller:")
+        print(dumps_controller(c), end="")
+    return 0
+
+
+# --- lcv run --------------------------------------------------------------------------------------
+def cmd_run(args) -> int:
+    from tuner.episodes import batch_episode, write_run
+
+    task, controller = _task_and_controller(args)
+    steps = args.steps
+    if steps is not None and steps < 1:
+        raise UserError(f"--steps must be at least 1, got {steps}")
+    if args.engine == "batch":
+        result = batch_episode(task, controller, order=args.order, seed=args.seed, steps=steps)
+    else:
+        from deploy.local import distributed_episode
+
+        result = distributed_episode(task, controller, order=args.order, seed=args.seed, steps=steps,
+                                     quiet=args.json)
+    out = Path(args.out) if args.out else _default_out(task.name, args.engine, args.order, f"s{args.seed}")
+    data = write_run(result, out)
+    if args.json:
+        _print_json(data)
+    else:
+        cost = "n/a (task has no cost)" if data["cost"] is None else f"{data['cost']:.3f}"
+        print(f"{task.id}: {args.engine} engine, {args.order} order, seed {args.seed}, "
+              f"{data['steps']} steps in {data['wall_s']:.2f} s")
+        print(f"  cost {cost}  {data['cost_terms'] or ''}")
+        for k, v in data["metrics"].items():
+            print(f"  {k:32s} {v}")
+        print(f"  wrote {out}/result.json and {data['picture']}")
+    return 0
+
+
+# --- lcv montecarlo -------------------------------------------------------------------------------
+def cmd_montecarlo(args) -> int:
+    from tuner.montecarlo import montecarlo
+    from tuner.pictures import histogram_png
+
+    task, controller = _task_and_controller(args)
+    summary, costs = montecarlo(task, controller, args.trials, args.low, args.high, seed=args.seed,
+                                order=args.order, threshold=args.threshold)
+    out = Path(args.out) if args.out else _default_out(task.name, "montecarlo", args.order, f"s{args.seed}")
+    out.mkdir(parents=True, exist_ok=True)
+    marks = {"hand-tuned": summary["preset_cost"]}
+    if args.mark is not None:
+        marks["marked"] = args.mark
+    title = (f"{task.id}: {args.trials} random P in [{args.low:g}, {args.high:g}] "
+             f"({args.order}); min {summary['min']:.1f}")
+    summary["picture"] = str(histogram_png(costs, out / "histogram.png", title, marks))
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"{task.id}: {args.trials} trials in {summary['wall_s']:.2f} s; min {summary['min']:.3f}, "
+              f"median {summary['median']:.3f}, {100 * summary['fraction_below_threshold']:.2f}% below "
+              f"{summary['threshold']:.3f}")
+        print(f"  wrote {out}/summary.json and {summary['picture']}")
+    return 0
+
+
+# --- parser ---------------------------------------------------------------------------------------
+def _add_common_run(p, steps=True):
+    p.add_argument("task", help="task name or id (see 'lcv tasks')")
+    p.add_argument("--params", metavar="FILE.toml", help="params file over the task's preset")
+    p.add_argument("--order", choices=ORDERS, default="sequential",
+                   help="update order within a tick (default: sequential, as the authors ran it)")
+    p.add_argument("--seed", type=int, default=0, help="spawn seed (default 0)")
+    if steps:
+        p.add_argument("--steps", type=int, help="ticks to run (default: the task's)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: out/<task>-...)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="lcv", description=(
+        "lcv-swarm: decentralised multi-robot control with v = sum_j (P @ S)_j V_j. "
+        "Each role (agent, world, tuner) is a subcommand."))
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("tasks", help="list tasks, or show one's measurements, P and cost")
+    p.add_argument("action", nargs="?", choices=["show"], help="show one task")
+    p.add_argument("show_id", nargs="?", metavar="TASK")
+    p.add_argument("--full", action="store_true", help="with 'show': print the whole controller TOML")
+    p.set_defaults(func=cmd_tasks)
+
+    p = sub.add_parser("run", help="run one episode and write its picture and metrics")
+    _add_common_run(p)
+    p.add_argument("--engine", choices=["batch", "distributed"], default="batch",
+                   help="batch: in-process, vectorised; distributed: one OS process per robot over Zenoh")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("montecarlo", help="score random parameter sets (the paper's histogram)")
+    _add_common_run(p, steps=False)
+    p.add_argument("--trials", type=int, default=10000, help="random parameter sets (default 10000)")
+    p.add_argument("--low", type=float, default=-1.0, help="lower bound of every entry (default -1)")
+    p.add_argument("--high", type=float, default=1.0, help="upper bound of every entry (default 1)")
+    p.add_argument("--threshold", type=float,
+                   help="report the fraction of trials below this cost (default: the preset's cost)")
+    p.add_argument("--mark", type=float, help="mark this cost on the histogram (e.g. a tuned result)")
+    p.set_defaults(func=cmd_montecarlo)
+
+    _register_roles(sub)
+    return ap
+
+
+#: Modules that add the process roles' subcommands (each has ``register(subparsers)``).
+ROLE_MODULES: tuple[str, ...] = ()
+
+
+def _register_roles(sub) -> None:
+    import importlib
+
+    for module in ROLE_MODULES:
+        importlib.import_module(module).register(sub)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "tasks":
+        if args.action == "show" and not args.show_id:
+            parser.error("lcv tasks show: name a task")
+        args.show = args.show_id if args.action == "show" else None
+    try:
+        return int(args.func(args) or 0)
+    except UserError as e:
+        print(f"lcv: error: {e}", file=sys.stderr)
+        return 2
+    except LcvError as e:
+        print(f"lcv: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("lcv: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,73 @@
+"""A conformance check every task passes (PettingZoo's ``parallel_api_test`` idea).
+
+``check(task)`` raises ConformanceError with what is wrong; it exercises the spawn, the preset,
+the zero-neighbour case, coincident robots, the cost and the metrics.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import LcvError
+from ..measures import LocalView
+from .base import Task, Trajectory
+
+
+class ConformanceError(LcvError):
+    pass
+
+
+def _require(ok: bool, task: Task, what: str) -> None:
+    if not ok:
+        raise ConformanceError(f"task '{task.id}': {what}")
+
+
+def lone_view(task: Task, i: int, pos: np.ndarray, vel: np.ndarray, others: np.ndarray) -> LocalView:
+    """A single-robot view of robot i at pos with the given other robots (K, 2) at rest."""
+    groups = task.group_of
+    K = len(others)
+    search = task.search
+    return LocalView(
+        pos=pos, vel=vel, group=np.asarray(groups[i]),
+        nb_pos=others.reshape(K, 2), nb_vel=np.zeros((K, 2)),
+        nb_group=np.resize(groups, K), nb_valid=np.ones(K, dtype=bool), sensing=task.sensing,
+        goal=None if task.goals is None else task.goals[i],
+        points=None if search is None else search.points,
+        counters=None if search is None else search.initial())
+
+
+def check(task: Task, seeds=(0, 1, 2)) -> None:
+    """Raise ConformanceError unless ``task`` satisfies the task contract."""
+    N = task.n_robots
+    _require(task.preset.P.shape == task.preset.shape, task, "preset P has the wrong shape")
+    _require(task.dt_s > 0 and task.steps > 0 and N >= 1, task, "dt, steps and robots must be positive")
+    _require(task.group_of.shape == (N,), task, "groups must have one entry per robot")
+    if task.goals is not None:
+        _require(task.goals.shape == (N, 2), task, "goals must be (N, 2)")
+    for seed in seeds:
+        pos, vel = task.spawn(np.random.default_rng(seed))
+        _require(pos.shape == (N, 2) and vel.shape == (N, 2), task, f"spawn(seed {seed}) must give (N, 2) arrays")
+        _require(len({tuple(p) for p in pos}) == N, task, f"spawn(seed {seed}) has coincident robots")
+        _require(bool(np.isfinite(pos).all() and np.isfinite(vel).all()), task, "spawn is not finite")
+        again, _ = task.spawn(np.random.default_rng(seed))
+        _require(np.array_equal(pos, again), task, "spawn is not deterministic in its seed")
+    pos, vel = task.spawn(np.random.default_rng(seeds[0]))
+    cases = {
+        "no neighbour": np.zeros((0, 2)),
+        "a coincident robot": pos[:1].copy(),
+        "a neighbour at the sensing range": pos[:1] + [task.sensing.range_m, 0.0],
+    }
+    for label, others in cases.items():
+        v = task.command(task.preset, lone_view(task, 0, pos[0], vel[0], others))
+        _require(v.shape == (2,) and bool(np.isfinite(v).all()), task, f"command with {label} is {v}")
+        _require(float(np.hypot(*v)) <= task.preset.max_speed_mps * (1 + 1e-12), task,
+                 f"command with {label} exceeds the speed limit")
+    counters = None if task.search is None else task.search.initial((1,))
+    if task.cost is not None:
+        terms = task.cost(task, pos[None], counters)
+        _require(bool(terms) and all(np.shape(t) == (1,) and np.isfinite(t).all() for t in terms.values()),
+                 task, "cost terms must be finite (L,) arrays")
+    traj = Trajectory(task=task, pos=np.stack([pos, pos + 0.1]), vel=np.stack([vel, vel]),
+                      counters=None if counters is None else np.repeat(counters, 2, axis=0))
+    metrics = task.metrics(traj)
+    _require(isinstance(metrics, dict) and bool(metrics), task, "metrics must be a non-empty dict")

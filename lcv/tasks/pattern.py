@@ -1,0 +1,66 @@
+"""Radial pattern formation (paper Sec. V-C): 100 robots form spokes radiating from the origin;
+hand-tuned, no cost."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..measures import Sensing, norm
+from .base import Task, Trajectory, integer_spawn, min_separation, pairwise, preset
+
+N_ROBOTS = 100
+#: Robots whose bearings from the origin differ by less than this belong to one spoke [rad].
+SPOKE_GAP_RAD = np.deg2rad(6.0)
+#: A spoke has at least this many robots.
+SPOKE_MIN_ROBOTS = 3
+
+
+def spawn(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct integer points of [-40, 40]^2, at rest."""
+    return integer_spawn(rng, N_ROBOTS, 40), np.zeros((N_ROBOTS, 2))
+
+
+def spokes(pos: np.ndarray) -> list[np.ndarray]:
+    """Group robots (N, 2) into spokes: runs of bearings about the origin separated by gaps of
+    more than SPOKE_GAP_RAD; returns the index arrays of runs with >= SPOKE_MIN_ROBOTS robots."""
+    ang = np.arctan2(pos[:, 1], pos[:, 0])
+    order = np.argsort(ang)
+    a = ang[order]
+    gaps = np.diff(np.concatenate([a, [a[0] + 2 * np.pi]]))
+    cuts = np.flatnonzero(gaps > SPOKE_GAP_RAD)
+    if len(cuts) == 0:
+        return [order] if len(order) >= SPOKE_MIN_ROBOTS else []
+    runs, start = [], cuts[-1] + 1
+    for c in cuts:
+        idx = np.arange(start, c + 1) % len(a) if start > c else np.arange(start, c + 1)
+        runs.append(order[idx])
+        start = c + 1
+    return [r for r in runs if len(r) >= SPOKE_MIN_ROBOTS]
+
+
+def metrics(traj: Trajectory) -> dict:
+    """Number of spokes, robots in spokes, spoke length (max radius) and radial spacing."""
+    final = traj.pos[-1]
+    found = spokes(final)
+    r = norm(final)
+    lengths = [float(r[s].max()) for s in found]
+    spacing = [float(np.median(np.diff(np.sort(r[s])))) for s in found]
+    return {
+        "spokes": len(found),
+        "robots_in_spokes_fraction": float(sum(len(s) for s in found) / len(final)),
+        "spoke_length_median_m": float(np.median(lengths)) if lengths else 0.0,
+        "radial_spacing_median_m": float(np.median(spacing)) if spacing else 0.0,
+        "radius_max_m": float(r.max()),
+        "nn_distance_median_m": float(np.median(pairwise(final).min(axis=-1))),
+        "min_separation_m": min_separation(traj.pos),
+    }
+
+
+TASK = Task(
+    id="pattern-v0",
+    summary="100 robots form radial spokes around the origin (hand-tuned)",
+    n_robots=N_ROBOTS, dt_s=0.05, steps=500,
+    sensing=Sensing(range_m=15.0, no_neighbour_distance_m=5000.0),
+    preset=preset(__file__, "pattern.toml"),
+    spawn=spawn, metrics=metrics, arena_m=50.0,
+)

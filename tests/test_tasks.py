@@ -1,0 +1,136 @@
+"""The five tasks: registry, conformance, golden figures, behaviour, engine equivalence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lcv import tasks
+from lcv.errors import UnknownNameError
+from lcv.tasks.conformance import check
+from world.batch import run, run_parallel, spawns
+
+from tests.helpers import plain_episode
+
+SEEDS = range(6)
+
+
+def test_registry_resolves_names_and_versions():
+    assert tasks.get("antipodal").id == "antipodal-v0"
+    assert tasks.get("antipodal-v0") is tasks.get("antipodal")
+    assert tasks.names() == ["flocking", "cohesion", "pattern", "antipodal", "foraging"]
+    with pytest.raises(UnknownNameError, match="did you mean 'antipodal'"):
+        tasks.get("antipodel")
+
+
+@pytest.mark.parametrize("name", tasks.names())
+def test_conformance(name):
+    check(tasks.get(name))
+
+
+@pytest.mark.parametrize("order, golden", [("sequential", 265.381), ("synchronous", 291.107)])
+def test_antipodal_golden_figure(order, golden):
+    T = tasks.get("antipodal")
+    r = run(T, T.preset, *spawns(T, [0]), order=order)
+    assert r.cost[0] == pytest.approx(golden, abs=1e-3)
+    assert r.cost_terms["not_at_goal"][0] + r.cost_terms["proximity"][0] == pytest.approx(r.cost[0])
+
+
+def test_robots_that_never_move_cost_about_400():
+    """The histogram's spike: 4 robots x 100 ticks away from goal, plus each robot's fixed
+    neighbour at 10 sqrt 2 m (20 / 200 per robot per tick)."""
+    T = tasks.get("antipodal")
+    r = run(T, T.preset, *spawns(T, [0]), P=np.zeros(T.preset.shape))
+    assert r.cost_terms["not_at_goal"][0] == 400.0
+    assert r.cost_terms["proximity"][0] == pytest.approx(100 * 4 * 20 / 200)
+
+
+def _episodes(name, order):
+    T = tasks.get(name)
+    for seed in SEEDS:
+        r = run(T, T.preset, *spawns(T, [seed]), order=order, record=True)
+        yield T.metrics(r.trajectory(T)), r
+
+
+# Thresholds were picked from measured values over seeds 0-5, both orders (see the issue note):
+# flocking local polarization >= 0.998, nn mean 2.9-4.6 m, min separation >= 0.149 m;
+# cohesion 3-4 clusters, inter/intra ratio 3.97-16; pattern 7-11 spokes, 78-94 % in spokes;
+# antipodal completes with >= 3.77 m separation; foraging visits >= 88.9 % of points.
+ORDERS = ["sequential", "synchronous"]
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_flocking_aligns_and_keeps_spacing(order):
+    for m, _ in _episodes("flocking", order):
+        assert m["local_polarization"] > 0.95
+        assert 2.0 < m["nn_distance_mean_m"] < 5.5
+        assert m["min_separation_m"] > 0.1
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_cohesion_gathers_groups_apart(order):
+    ms = [m for m, _ in _episodes("cohesion", order)]
+    for m in ms:
+        assert m["same_group_clusters"] <= 4
+        assert m["inter_intra_ratio"] > 3.5 > 1.0 > m["initial_inter_intra_ratio"]
+    assert np.median([m["same_group_clusters"] for m in ms]) <= 4
+    assert any(m["same_group_clusters"] == 3 for m in ms)
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_pattern_forms_spokes(order):
+    for m, _ in _episodes("pattern", order):
+        assert m["spokes"] >= 6
+        assert m["robots_in_spokes_fraction"] >= 0.75
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_antipodal_completes_without_contact(order):
+    m, _ = next(_episodes("antipodal", order))
+    assert m["completed"] and m["ticks_to_complete"] < 60
+    assert m["min_separation_m"] > 3.0
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_foraging_visits_most_points(order):
+    for m, r in _episodes("foraging", order):
+        assert m["visited_fraction"] >= 0.85
+        assert m["mean_idleness"] < 0.6 * 200  # far below never-visited points (200)
+
+
+EQUIV_STEPS = {"flocking": 25, "cohesion": 60, "pattern": 15, "antipodal": 100, "foraging": 100}
+
+
+@pytest.mark.parametrize("order", ORDERS)
+@pytest.mark.parametrize("name", tasks.names())
+def test_batch_engine_equals_plain_per_robot_law(name, order):
+    """Vectorised over 3 parameter sets x N robots vs a plain loop, robot by robot."""
+    T = tasks.get(name)
+    steps = EQUIV_STEPS[name]
+    rng = np.random.default_rng(7)
+    Ps = np.stack([T.preset.P, T.preset.P * 0.9, T.preset.P + rng.normal(0, 0.01, T.preset.shape)])
+    pos0, vel0 = spawns(T, [3, 3, 4])
+    res = run(T, T.preset, pos0, vel0, P=Ps, order=order, steps=steps, record=True)
+    for b in range(3):
+        ref = plain_episode(T, T.preset.with_P(Ps[b]), pos0[b], vel0[b], order, steps)
+        np.testing.assert_allclose(res.pos[:, b], ref, rtol=0, atol=1e-9)
+
+
+def test_threaded_batch_is_identical_to_one_call():
+    T = tasks.get("antipodal")
+    P = np.random.default_rng(0).uniform(-1, 1, (2400,) + T.preset.shape)
+    pos0, vel0 = spawns(T, [0] * 2400)
+    a = run(T, T.preset, pos0, vel0, P=P).cost
+    b = run_parallel(T, T.preset, pos0, vel0, P=P, workers=2, min_rows_per_worker=1000).cost
+    assert np.array_equal(a, b)
+
+
+def test_switch_at_tick_k_equals_old_then_new():
+    T = tasks.get("antipodal")
+    new = T.preset.P * 1.5
+    pos0, vel0 = spawns(T, [0])
+    switched = run(T, T.preset, pos0, vel0, switches={40: new}, record=True)
+    before = run(T, T.preset, pos0, vel0, steps=40, record=True)
+    after = run(T, T.preset, before.pos[-1], before.vel[-1], P=new, steps=60, record=True)
+    assert np.array_equal(switched.pos[:41], before.pos)
+    assert np.array_equal(switched.pos[40:], after.pos)

@@ -1,0 +1,104 @@
+"""Episodes and their results: one JSON shape for every engine.
+
+An engine turns (task, controller, order, seed) into a Trajectory and its cost; this module holds
+the batch engine's episode, the result record, and the writer of a run's output folder.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lcv.law import Controller
+from lcv.tasks.base import Task, Trajectory
+from world import batch
+
+
+@dataclass
+class EpisodeResult:
+    """One episode. cost: total (None for a task without a cost); cost_terms: term -> total."""
+
+    task: Task
+    controller: Controller
+    engine: str
+    order: str
+    seed: int
+    trajectory: Trajectory
+    cost: float | None
+    cost_terms: dict[str, float]
+    wall_s: float
+    extra: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "task": self.task.id, "engine": self.engine, "order": self.order, "seed": self.seed,
+            "steps": self.trajectory.steps, "cost": self.cost, "cost_terms": self.cost_terms,
+            "metrics": self.task.metrics(self.trajectory), "params_digest": digest(self.controller),
+            "P": self.controller.P.tolist(), "wall_s": round(self.wall_s, 4), **self.extra,
+        }
+
+
+def digest(c: Controller) -> str:
+    """A short stable digest of a controller (structure and P), to tell versions apart."""
+    h = hashlib.sha256()
+    h.update(repr((c.scalars, c.vectors, c.gain, c.speed_rule, c.max_speed_mps)).encode())
+    h.update(np.ascontiguousarray(c.P, dtype="<f8").tobytes())
+    return h.hexdigest()[:12]
+
+
+def to_builtin(x):
+    """numpy scalars and arrays to plain Python for JSON / msgpack."""
+    if isinstance(x, dict):
+        return {str(k): to_builtin(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_builtin(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+def batch_episode(task: Task, controller: Controller, order: str = "sequential", seed: int = 0,
+                  steps: int | None = None, switches: dict | None = None) -> EpisodeResult:
+    """One recorded episode in the batch engine."""
+    t0 = time.perf_counter()
+    pos0, vel0 = batch.spawns(task, [seed])
+    res = batch.run(task, controller, pos0, vel0, order=order, steps=steps, record=True,
+                    switches=switches)
+    return EpisodeResult(
+        task=task, controller=controller, engine="batch", order=order, seed=seed,
+        trajectory=res.trajectory(task),
+        cost=None if res.cost is None else float(res.cost[0]),
+        cost_terms={k: float(v[0]) for k, v in res.cost_terms.items()},
+        wall_s=time.perf_counter() - t0)
+
+
+def write_run(result: EpisodeResult, out: str | Path, switches=()) -> dict:
+    """Write result.json, trajectory.png and trajectory.npz into ``out``; return the JSON."""
+    from .pictures import trajectory_png
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = to_builtin(result.to_json())
+    title = f"{result.task.id} ({result.engine}, {result.order}, seed {result.seed})"
+    if result.cost is not None:
+        title += f": cost {result.cost:.3f}"
+    data["picture"] = str(trajectory_png(result.trajectory, out / "trajectory.png", title, switches))
+    np.savez_compressed(out / "trajectory.npz", pos=result.trajectory.pos, vel=result.trajectory.vel,
+                        **({} if result.trajectory.counters is None
+                           else {"counters": result.trajectory.counters}))
+    atomic_write(out / "result.json", json.dumps(data, indent=2) + "\n")
+    return data
+
+
+def atomic_write(path: Path, text: str) -> None:
+    """Write a file so that a reader never sees half of it."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)

@@ -1,0 +1,100 @@
+"""Pictures a person would rather look at than read: trajectories, cost histograms, convergence.
+
+matplotlib with the non-interactive Agg backend; every function writes one PNG and returns its path.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from lcv.tasks.base import Trajectory  # noqa: E402
+
+GROUP_COLOURS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"]
+
+
+def trajectory_png(traj: Trajectory, path: str | Path, title: str = "",
+                   switches: Sequence[int] = ()) -> Path:
+    """Robot paths (thin lines), spawns (hollow circles), final poses (dots with heading), goals
+    (x) and search points (black squares). ``switches``: ticks where parameters changed, marked
+    on every path."""
+    path = Path(path)
+    task = traj.task
+    fig, ax = plt.subplots(figsize=(6.4, 6.4), dpi=110)
+    groups = task.group_of
+    uniq = list(np.unique(groups))
+    for i in range(traj.pos.shape[1]):
+        colour = GROUP_COLOURS[uniq.index(groups[i]) % len(GROUP_COLOURS)] if len(uniq) > 1 \
+            else plt.cm.viridis(i / max(1, traj.pos.shape[1] - 1))
+        p = traj.pos[:, i]
+        ax.plot(p[:, 0], p[:, 1], "-", lw=0.7, color=colour, alpha=0.75)
+        ax.plot(*p[0], "o", mfc="none", mec=colour, ms=5)
+        ax.plot(*p[-1], "o", color=colour, ms=4)
+        for k in switches:
+            if 0 < k < len(p):
+                ax.plot(*p[k], "D", color="black", ms=3)
+    if task.goals is not None:
+        ax.plot(task.goals[:, 0], task.goals[:, 1], "kx", ms=8, label="goals")
+    if task.search is not None:
+        ax.plot(task.search.points[:, 0], task.search.points[:, 1], "ks", ms=3, label="search points")
+    lim = max(task.arena_m, float(np.abs(traj.pos).max()) * 1.05)
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.grid(True, lw=0.3)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title or f"{task.id}: {traj.steps} steps", fontsize=10)
+    if task.goals is not None or task.search is not None:
+        ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def histogram_png(costs: np.ndarray, path: str | Path, title: str = "",
+                  marks: dict[str, float] | None = None, bins: int = 80) -> Path:
+    """Histogram of episode costs with vertical markers (e.g. {"hand-tuned": 265.4})."""
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    ax.hist(costs, bins=bins, color="tab:gray", edgecolor="white", lw=0.3)
+    for (label, value), colour in zip((marks or {}).items(), ["tab:red", "tab:blue", "tab:green"]):
+        ax.axvline(value, color=colour, lw=1.5, ls="--")
+        ax.plot([value], [0], "*", color=colour, ms=14, clip_on=False, label=f"{label}: {value:.1f}")
+    if marks:
+        ax.legend(fontsize=8)
+    ax.set_xlabel("episode cost")
+    ax.set_ylabel("trials")
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def convergence_png(runs: dict[str, Sequence[float]], path: str | Path, title: str = "",
+                    marks: dict[str, float] | None = None) -> Path:
+    """Best cost so far against evaluation, one line per run (label -> costs in order)."""
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    for label, costs in runs.items():
+        best = np.minimum.accumulate(np.asarray(costs, dtype=float))
+        ax.plot(np.arange(1, len(best) + 1), best, lw=1.2, label=label)
+    for (label, value), colour in zip((marks or {}).items(), ["tab:red", "tab:blue", "tab:green"]):
+        ax.axhline(value, color=colour, lw=1.0, ls="--", label=f"{label}: {value:.1f}")
+    ax.set_xlabel("evaluation")
+    ax.set_ylabel("best cost so far")
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, lw=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -1,0 +1,194 @@
+"""The batch engine: holonomic kinematics ``x += v dt`` for B parameter sets x N robots at once.
+
+The same law and measurement code as the agent process, vectorised over the batch. Two update
+orders (EXPERIMENTS.md):
+
+- ``sequential`` (the authors'): within a tick robot 0 measures, computes and moves, then robot 1
+  measures the *new* position of robot 0, and so on.
+- ``synchronous``: every robot measures the same snapshot, then all move.
+
+Search-point counters are updated once per tick after all moves, then the cost terms are read.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Literal, Mapping
+
+import numpy as np
+
+from lcv.law import Controller
+from lcv.measures import LocalView
+from lcv.tasks.base import Task, Trajectory
+
+Order = Literal["sequential", "synchronous"]
+ORDERS = ("sequential", "synchronous")
+
+
+@dataclass
+class BatchResult:
+    """Outcome of a batch run over B rows.
+
+    cost (B,): total cost; cost_terms: term -> (B,) totals (empty for a task without a cost).
+    pos (T+1, B, N, 2), vel (T+1, B, N, 2), counters (T+1, B, M), tick_terms: term -> (T, B):
+    only when recorded.
+    """
+
+    cost: np.ndarray | None
+    cost_terms: dict[str, np.ndarray]
+    pos: np.ndarray | None = None
+    vel: np.ndarray | None = None
+    counters: np.ndarray | None = None
+    tick_terms: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def trajectory(self, task: Task, b: int = 0) -> Trajectory:
+        """The recorded episode of row b."""
+        if self.pos is None:
+            raise ValueError("run with record=True to get trajectories")
+        return Trajectory(task=task, pos=self.pos[:, b], vel=self.vel[:, b],
+                          counters=None if self.counters is None else self.counters[:, b],
+                          cost_terms={k: v[:, b] for k, v in self.tick_terms.items()})
+
+
+def spawns(task: Task, seeds) -> tuple[np.ndarray, np.ndarray]:
+    """Initial states for a list of seeds: pos (B, N, 2), vel (B, N, 2)."""
+    states = [task.spawn(np.random.default_rng(int(s))) for s in seeds]
+    return np.stack([p for p, _ in states]), np.stack([v for _, v in states])
+
+
+def update_levels(X: np.ndarray, order: str, range_m: float, step_m: float) -> list[np.ndarray]:
+    """The robots of one tick, as groups that can be evaluated together.
+
+    synchronous: one group, all robots measure the tick's snapshot.
+    sequential: robot j must see the new pose of every robot i < j that it could sense. A command
+    depends only on robots strictly within the sensing range (every measure is local), and a robot
+    moves at most ``step_m`` per tick, so i and j are independent within a tick when they start
+    at least range + step apart in every row. Level(j) = 1 + max level of the earlier robots it
+    depends on; evaluating level by level is exactly the one-by-one order, with fewer, larger
+    array operations. X (B, N, 2) [m].
+    """
+    N = X.shape[1]
+    if order == "synchronous" or N == 1:
+        return [np.arange(N)]
+    reach = range_m + step_m + 1e-9 * (1.0 + range_m)  # margin for round-off in the moves
+    i, j = np.triu_indices(N, k=1)
+    d = X[:, i] - X[:, j]  # (B, pairs, 2)
+    close = ((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) < reach * reach).any(axis=0)
+    depends = np.zeros((N, N), dtype=bool)
+    depends[j[close], i[close]] = True  # depends[later, earlier]
+    level = np.zeros(N, dtype=int)
+    for j in range(1, N):
+        earlier = level[:j][depends[j, :j]]
+        if earlier.size:
+            level[j] = earlier.max() + 1
+    return [np.flatnonzero(level == k) for k in range(level.max() + 1)]
+
+
+def _batched_P(P: np.ndarray, B: int, shape: tuple[int, int]) -> np.ndarray:
+    P = np.asarray(P, dtype=float)
+    if P.shape == shape:
+        return np.broadcast_to(P, (B,) + shape)
+    if P.shape != (B,) + shape:
+        raise ValueError(f"P has shape {P.shape}, expected {shape} or {(B,) + shape}")
+    return P
+
+
+def run(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
+        P: np.ndarray | None = None, order: Order = "sequential", steps: int | None = None,
+        record: bool = False, switches: Mapping[int, np.ndarray] | None = None) -> BatchResult:
+    """Run B episodes in lockstep.
+
+    pos0, vel0 (B, N, 2): initial states. P: None (the controller's), (m, n) shared, or (B, m, n)
+    one per row. switches: {tick k: P} replaces P from tick k on (a hot-swap, as in the world).
+    """
+    if order not in ORDERS:
+        raise ValueError(f"unknown order {order!r}; choose from {ORDERS}")
+    steps = task.steps if steps is None else steps
+    X = np.array(pos0, dtype=float)
+    Vel = np.array(vel0, dtype=float)
+    B, N, _ = X.shape
+    shape = controller.shape
+    Pb = _batched_P(controller.P if P is None else P, B, shape)
+    switches = {int(k): _batched_P(v, B, shape) for k, v in (switches or {}).items()}
+    groups = task.group_of
+    goals = task.goals
+    search = task.search
+    points = None if search is None else search.points
+    counters = None if search is None else search.initial((B,))
+    not_self = ~np.eye(N, dtype=bool)
+    totals = {}
+    rec_pos, rec_vel, rec_cnt = [X.copy()], [Vel.copy()], [None if counters is None else counters.copy()]
+    tick_terms: dict[str, list] = {}
+
+    step_m = controller.max_speed_mps * task.dt_s
+    for tick in range(steps):
+        if tick in switches:
+            Pb = switches[tick]
+        for J in update_levels(X, order, task.sensing.range_m, step_m):
+            view = LocalView(
+                pos=X[:, J], vel=Vel[:, J], group=groups[J], nb_pos=X[:, None], nb_vel=Vel[:, None],
+                nb_group=groups, nb_valid=not_self[J], sensing=task.sensing,
+                goal=None if goals is None else goals[J], points=points,
+                counters=None if counters is None else counters[:, None, :])
+            v = task.command(controller, view, Pb[:, None])
+            X[:, J] += v * task.dt_s
+            Vel[:, J] = v
+        if search is not None:
+            counters = search.update(counters, X)
+        if task.cost is not None:
+            for name, value in task.cost(task, X, counters).items():
+                totals[name] = totals.get(name, 0.0) + value
+                if record:
+                    tick_terms.setdefault(name, []).append(value)
+        if record:
+            rec_pos.append(X.copy())
+            rec_vel.append(np.array(Vel))
+            rec_cnt.append(None if counters is None else counters.copy())
+
+    cost = sum(totals.values()) if totals else None
+    result = BatchResult(cost=cost, cost_terms=totals)
+    if record:
+        result.pos, result.vel = np.stack(rec_pos), np.stack(rec_vel)
+        result.counters = None if counters is None else np.stack(rec_cnt)
+        result.tick_terms = {k: np.stack(v) for k, v in tick_terms.items()}
+    return result
+
+
+def default_workers() -> int:
+    """Threads for large batches: one per core (numpy releases the GIL inside large array ops)."""
+    return max(1, min(os.cpu_count() or 1, 8))
+
+
+def run_parallel(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
+                 P: np.ndarray | None = None, workers: int | None = None,
+                 min_rows_per_worker: int = 1000, **kw) -> BatchResult:
+    """``run`` with the rows split over threads; rows are independent, so results are identical
+    to one ``run`` call. Small batches run in the calling thread."""
+    B = pos0.shape[0]
+    workers = default_workers() if workers is None else workers
+    chunks = min(workers, max(1, B // min_rows_per_worker))
+    if chunks == 1:
+        return run(task, controller, pos0, vel0, P=P, **kw)
+    if P is not None and np.ndim(P) == 3:
+        Ps = np.array_split(P, chunks)
+    else:
+        Ps = [P] * chunks
+    parts = list(zip(np.array_split(pos0, chunks), np.array_split(vel0, chunks), Ps))
+    with ThreadPoolExecutor(max_workers=chunks) as pool:
+        results = list(pool.map(lambda a: run(task, controller, a[0], a[1], P=a[2], **kw), parts))
+    return _concat(results)
+
+
+def _concat(results: list[BatchResult]) -> BatchResult:
+    cat0 = lambda xs: None if xs[0] is None else np.concatenate(xs, axis=0)  # noqa: E731
+    cat1 = lambda xs: None if xs[0] is None else np.concatenate(xs, axis=1)  # noqa: E731
+    first = results[0]
+    return BatchResult(
+        cost=cat0([r.cost for r in results]),
+        cost_terms={k: np.concatenate([r.cost_terms[k] for r in results]) for k in first.cost_terms},
+        pos=cat1([r.pos for r in results]), vel=cat1([r.vel for r in results]),
+        counters=cat1([r.counters for r in results]),
+        tick_terms={k: np.concatenate([r.tick_terms[k] for r in results], axis=1)
+                    for k in first.tick_terms})
