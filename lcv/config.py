@@ -201,3 +201,15 @@ def dumps_controller(c: Controller, meta: dict | None = None) -> str:
     if meta:
         lines += ["", "[meta]"] + [f"{k} = {_toml_value(v)}" for k, v in meta.items()]
     return "\n".join(lines) + "\n"
+
+
+def controller_to_dict(c: Controller) -> dict:
+    """A complete params table for ``c`` (plain Python), as ``controller_from_dict`` reads it."""
+    scalars = []
+    for s in c.scalars:
+        d = {"name": s.name, "of": list(s.of) if len(s.of) > 1 else s.of[0]}
+        d.update({k: float(getattr(s, k)) for k in ("gain", "scale", "power") if getattr(s, k) != 1.0})
+        scalars.append(d)
+    vectors = [{"name": v.name, "of": v.of, **({"perp": True} if v.perp else {})} for v in c.vectors]
+    return {"gain": float(c.gain), "speed_rule": c.speed_rule, "max_speed_mps": float(c.max_speed_mps),
+            "scalars": scalars, "vectors": vectors, "P": c.P.tolist()}

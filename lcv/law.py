@@ -7,6 +7,7 @@ transform ``gain * (scale * x) ** power``), its vectors (each a measurement, opt
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -100,6 +101,13 @@ class Controller:
         """Same measurements, gain and speed rule (P may differ)."""
         return (self.scalars, self.vectors, self.gain, self.speed_rule, self.max_speed_mps) == (
             other.scalars, other.vectors, other.gain, other.speed_rule, other.max_speed_mps)
+
+    def digest(self) -> str:
+        """A short stable digest of structure and P, to tell parameter versions apart."""
+        h = hashlib.sha256(repr((self.scalars, self.vectors, float(self.gain), self.speed_rule,
+                                 float(self.max_speed_mps))).encode())
+        h.update(np.ascontiguousarray(self.P, dtype="<f8").tobytes())
+        return h.hexdigest()[:12]
 
     def __eq__(self, other) -> bool:
         return (isinstance(other, Controller) and self.structure_equals(other)

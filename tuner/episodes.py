@@ -6,7 +6,6 @@ the batch engine's episode, the result record, and the writer of a run's output 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -15,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from lcv.law import Controller
+from lcv.wire import to_builtin  # noqa: F401  (re-exported for callers)
 from lcv.tasks.base import Task, Trajectory
 from world import batch
 
@@ -38,30 +38,9 @@ class EpisodeResult:
         return {
             "task": self.task.id, "engine": self.engine, "order": self.order, "seed": self.seed,
             "steps": self.trajectory.steps, "cost": self.cost, "cost_terms": self.cost_terms,
-            "metrics": self.task.metrics(self.trajectory), "params_digest": digest(self.controller),
+            "metrics": self.task.metrics(self.trajectory), "params_digest": self.controller.digest(),
             "P": self.controller.P.tolist(), "wall_s": round(self.wall_s, 4), **self.extra,
         }
-
-
-def digest(c: Controller) -> str:
-    """A short stable digest of a controller (structure and P), to tell versions apart."""
-    h = hashlib.sha256()
-    h.update(repr((c.scalars, c.vectors, c.gain, c.speed_rule, c.max_speed_mps)).encode())
-    h.update(np.ascontiguousarray(c.P, dtype="<f8").tobytes())
-    return h.hexdigest()[:12]
-
-
-def to_builtin(x):
-    """numpy scalars and arrays to plain Python for JSON / msgpack."""
-    if isinstance(x, dict):
-        return {str(k): to_builtin(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [to_builtin(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
 
 
 def batch_episode(task: Task, controller: Controller, order: str = "sequential", seed: int = 0,

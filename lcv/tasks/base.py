@@ -11,8 +11,6 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from scipy.sparse.csgraph import connected_components
-
 from ..config import load_controller
 from ..law import Controller, velocity
 from ..measures import LocalView, Sensing, norm
@@ -149,6 +147,8 @@ def nearest_sensed(pos: np.ndarray, range_m: float, none_m: float) -> np.ndarray
 
 def components(pos: np.ndarray, link_m: float) -> int:
     """Number of connected components of robots (N, 2) linked when strictly closer than link_m."""
+    from scipy.sparse.csgraph import connected_components  # lazy: 0.2 s import, metrics only
+
     if len(pos) == 0:
         return 0
     adj = pairwise(pos) < link_m

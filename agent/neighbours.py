@@ -1,0 +1,86 @@
+"""The agent's view of the world: latest-only neighbour table and LocalView builders.
+
+Neighbour poses arrive on zenoh callback threads and are written into a dict (latest-only); the
+control loop reads a consistent copy. Entries older than ``stale_s`` are dropped; the law itself
+applies the strict sensing-range rule.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from lcv.measures import LocalView
+from lcv.tasks.base import Task
+from lcv.wire import Pose
+
+
+@dataclass(frozen=True)
+class Roster:
+    """The robots of an episode in update order: ids (N,), their groups (N,) and goals (N, 2)."""
+
+    ids: tuple[str, ...]
+    task: Task
+
+    def index(self, rid: str) -> int:
+        return self.ids.index(rid)
+
+
+class NeighbourTable:
+    """Latest pose of every other robot heard from, with its arrival time (monotonic seconds)."""
+
+    def __init__(self, own_id: str, stale_s: float):
+        self.own_id = own_id
+        self.stale_s = stale_s
+        self._latest: dict[str, tuple[Pose, float]] = {}
+        self._lock = threading.Lock()
+
+    def update(self, pose: Pose, now: float) -> None:
+        """Called from a callback thread: a dict write, nothing else."""
+        if pose.id != self.own_id:
+            with self._lock:
+                self._latest[pose.id] = (pose, now)
+
+    def fresh(self, now: float) -> dict[str, Pose]:
+        """Poses younger than stale_s; older entries are dropped."""
+        with self._lock:
+            stale = [k for k, (_, t) in self._latest.items() if now - t > self.stale_s]
+            for k in stale:
+                del self._latest[k]
+            return {k: p for k, (p, _) in self._latest.items()}
+
+    def __len__(self) -> int:
+        return len(self._latest)
+
+
+def snapshot_view(task: Task, roster: Roster, i: int, pos: np.ndarray, vel: np.ndarray,
+                  counters: np.ndarray | None) -> LocalView:
+    """Robot i's view of a lockstep snapshot pos, vel (N, 2): every other robot is a candidate,
+    in roster order (so nearest-neighbour ties resolve as in the batch engine)."""
+    groups = task.group_of
+    valid = np.ones(len(roster.ids), dtype=bool)
+    valid[i] = False
+    return LocalView(pos=pos[i], vel=vel[i], group=groups[i], nb_pos=pos, nb_vel=vel, nb_group=groups,
+                     nb_valid=valid, sensing=task.sensing,
+                     goal=None if task.goals is None else task.goals[i],
+                     points=None if task.search is None else task.search.points, counters=counters)
+
+
+def table_view(task: Task, roster: Roster, i: int, own: Pose, neighbours: dict[str, Pose],
+               counters: np.ndarray | None) -> LocalView:
+    """Robot i's view in real time from its own pose and the fresh neighbour poses (roster order;
+    robots outside the roster are ignored)."""
+    known = [(roster.index(k), p) for k, p in neighbours.items() if k in roster.ids and k != own.id]
+    known.sort(key=lambda kp: kp[0])
+    nb_pos = np.array([p.pos for _, p in known], dtype=float).reshape(-1, 2)
+    nb_vel = np.array([p.vel for _, p in known], dtype=float).reshape(-1, 2)
+    groups = task.group_of
+    if counters is None and task.search is not None:
+        counters = task.search.initial()
+    return LocalView(pos=np.array(own.pos), vel=np.array(own.vel), group=groups[i], nb_pos=nb_pos,
+                     nb_vel=nb_vel, nb_group=np.array([groups[j] for j, _ in known], dtype=int),
+                     nb_valid=np.ones(len(known), dtype=bool), sensing=task.sensing,
+                     goal=None if task.goals is None else task.goals[i],
+                     points=None if task.search is None else task.search.points, counters=counters)

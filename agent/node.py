@@ -1,0 +1,334 @@
+"""The robot process: one robot, its own Zenoh session, the law, hot-swap and safety.
+
+Single-threaded by design: zenoh callbacks only queue messages or write latest-only dicts, and
+the main loop does everything else, so a control step is atomic with respect to parameter
+updates. Two ways to run, chosen by the world's episode announcement:
+
+- lockstep: answer each ``Tick`` addressed to this robot with the command for that tick;
+- real time: every control period, read the latest own pose (from the world or mocap) and the
+  fresh neighbour poses, compute, send. Stale own pose, e-stop or no episode -> zero velocity.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from lcv import tasks, wire
+from lcv.config import controller_from_dict
+from lcv.errors import ConfigError, LcvError, WireError
+from lcv.keys import Keys, cell_of, cells_within
+from lcv.law import Controller
+from lcv.tasks.base import Task
+from transport.session import Bus, StopFlag, instance_id
+
+from .neighbours import NeighbourTable, Roster, snapshot_view, table_view
+from .params import ParamsState, SafetyLimits, targets
+
+log = logging.getLogger("lcv.agent")
+POSE_EVENT = ("", b"")  # inbox item meaning "a new own pose arrived"
+
+
+class VelocityOutput(Protocol):
+    """Where a robot's command goes: the wire (default), a robot driver, or both."""
+
+    def send(self, cmd: wire.Command) -> None: ...
+
+
+class WireOutput:
+    """Publish commands on ``robot/<id>/cmd_vel`` (reliable in lockstep, latest-only in real time)."""
+
+    def __init__(self, bus: Bus, keys: Keys, rid: str):
+        self.bus, self.key = bus, keys.cmd_vel(rid)
+
+    def send(self, cmd: wire.Command) -> None:
+        self.bus.put(self.key, wire.encode(cmd), reliable=not cmd.realtime)
+
+
+@dataclass(frozen=True)
+class AgentOptions:
+    """stale_s: own pose / neighbour age beyond which they are not used [s].
+    rate_hz: real-time control rate (None: the episode's). parent_pid: exit when that process
+    is gone (local launches)."""
+
+    stale_s: float = 0.5
+    rate_hz: float | None = None
+    limits: SafetyLimits = SafetyLimits()
+    parent_pid: int | None = None
+
+
+class Agent:
+    def __init__(self, bus: Bus, swarm: str, rid: str, task: Task, controller: Controller,
+                 options: AgentOptions = AgentOptions(), outputs: list[VelocityOutput] | None = None):
+        self.bus, self.keys, self.id, self.task = bus, Keys(swarm), rid, task
+        self.options = options
+        self.params = ParamsState(controller=controller, limits=options.limits)
+        self.outputs = outputs if outputs is not None else [WireOutput(bus, self.keys, rid)]
+        self.instance = instance_id()
+        self.inbox: queue.Queue = queue.Queue()
+        self.own_pose: tuple[wire.Pose, float] | None = None  # latest from world/<id>/pose
+        self.env: wire.Env | None = None
+        self.table = NeighbourTable(rid, options.stale_s)
+        self.episode: wire.Episode | None = None
+        self.roster: Roster | None = None
+        self.estopped = False
+        self._cells: dict[tuple[int, int], object] = {}
+        self._pose_key: str | None = None
+        self._warned: set[str] = set()
+        self.steps = 0
+        self.missed_deadlines = 0
+        self._zero_reason = ""
+
+    # --- wiring ---------------------------------------------------------------------------------
+    def start(self) -> None:
+        k = self.keys
+        for key in (k.episode, k.tick, k.robot_tick(self.id), k.params, k.robot_params(self.id), k.estop):
+            self.bus.subscribe_queue(key, self.inbox)
+        self.bus.subscribe(k.world_pose(self.id), self._on_own_pose)
+        self.bus.subscribe(k.env, self._on_env)
+        self.bus.token(k.alive("robot", self.id, self.instance))
+        self._ask_for_current_params()
+        log.info("robot %s up (instance %s), task %s", self.id, self.instance, self.task.id)
+
+    def _warn_once(self, what: str, msg: str) -> None:
+        if what not in self._warned:
+            self._warned.add(what)
+            log.warning(msg)
+
+    # callbacks: decode and hand over, nothing else -------------------------------------------------
+    def _on_own_pose(self, key: str, payload: bytes) -> None:
+        try:
+            self.own_pose = (wire.decode(payload, key, wire.Pose), time.monotonic())
+        except WireError as e:
+            self._warn_once(key, f"dropped a bad message: {e}")
+            return
+        self.inbox.put(POSE_EVENT)  # wakes the loop: pose-driven control
+
+    def _on_env(self, key: str, payload: bytes) -> None:
+        try:
+            self.env = wire.decode(payload, key, wire.Env)
+        except WireError as e:
+            self._warn_once(key, f"dropped a bad message: {e}")
+
+    def _on_neighbour(self, key: str, payload: bytes) -> None:
+        try:
+            self.table.update(wire.decode(payload, key, wire.Pose), time.monotonic())
+        except WireError as e:
+            self._warn_once(key, f"dropped a bad message: {e}")
+
+    # --- main loop --------------------------------------------------------------------------------
+    def run(self, stop: StopFlag) -> int:
+        """Until stopped. Real-time control runs on each new own pose (pose-driven, the default)
+        or on a fixed-rate timer (``rate_hz``); without fresh poses, a watchdog sends zero."""
+        next_step = time.monotonic()
+        next_check = 0.0
+        last_stamp = None
+        while not stop.is_set():
+            now = time.monotonic()
+            realtime = self.episode is not None and self.episode.realtime
+            timer = realtime and self.options.rate_hz is not None
+            timeout = max(0.0, next_step - now) if timer else min(0.2, self.options.stale_s)
+            try:
+                item = self.inbox.get(timeout=timeout)
+            except queue.Empty:
+                item = None
+            if item is not None and item is not POSE_EVENT:
+                self._handle(*item)
+            now = time.monotonic()
+            realtime = self.episode is not None and self.episode.realtime
+            if realtime:
+                stamp = self.own_pose[0].stamp if self.own_pose else None
+                if timer and now >= next_step:
+                    period = 1.0 / self.options.rate_hz
+                    if now - next_step > period:
+                        self.missed_deadlines += 1
+                        next_step = now
+                    next_step += period
+                    self._realtime_step()
+                elif not timer and (stamp != last_stamp or item is None):
+                    last_stamp = stamp
+                    self._realtime_step()  # new pose, or the watchdog (no pose for a while)
+            if now >= next_check:
+                next_check = now + 0.5
+                if self.options.parent_pid and os.getppid() != self.options.parent_pid:
+                    log.warning("launcher %d is gone: stopping", self.options.parent_pid)
+                    break
+        self._send_zero("stopping")
+        return 0
+
+    def _handle(self, key: str, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, key)
+        except WireError as e:
+            self._warn_once(key, f"dropped a bad message: {e}")
+            return
+        handler = {wire.Tick: self._on_tick, wire.Episode: self._on_episode,
+                   wire.ParamsUpdate: self._on_params, wire.Estop: self._on_estop}.get(type(msg))
+        if handler is None:
+            self._warn_once(key + type(msg).__name__, f"{key}: ignored an unexpected {msg.TYPE} message")
+            return
+        handler(msg)
+
+    # --- episodes ---------------------------------------------------------------------------------
+    def _on_episode(self, ep: wire.Episode) -> None:
+        if self.id not in ep.ids:
+            return
+        error = None
+        try:
+            if tasks.get(ep.task).id != self.task.id:
+                raise ConfigError(f"episode is for task {ep.task}, this robot runs {self.task.id}")
+            if ep.controller is not None:
+                c = controller_from_dict(ep.controller, base=self.task.preset, where=f"episode {ep.episode}")
+                self.params.limits.check(c)
+                self.params.set(c, ep.version)
+            self.episode, self.roster = ep, Roster(ids=ep.ids, task=self.task)
+        except LcvError as e:
+            error = str(e)
+            log.warning("rejected episode %s: %s", ep.episode, e)
+        self.bus.put(self.keys.ready(self.id), wire.encode(wire.Ready(
+            id=self.id, episode=ep.episode, version=self.params.version, instance=self.instance,
+            error=error)))
+        if error is None and ep.realtime:
+            self._follow_cells()
+
+    def _on_tick(self, t: wire.Tick) -> None:
+        if self.episode is None or t.episode != self.episode.episode:
+            self._warn_once("tick-episode", f"ignored a tick of unknown episode {t.episode}")
+            return
+        if t.robots is not None and self.id not in t.robots:
+            return
+        self._apply_due(t.tick)
+        i = self.roster.index(self.id)
+        if t.pos.shape != (len(self.roster.ids), 2):
+            self._warn_once("tick-shape", f"tick {t.tick}: snapshot has shape {t.pos.shape}, "
+                                          f"expected ({len(self.roster.ids)}, 2)")
+            return
+        view = snapshot_view(self.task, self.roster, i, t.pos, t.vel, t.counters)
+        v = self._command(view)
+        self._send(v, tick=t.tick)
+
+    # --- real time --------------------------------------------------------------------------------
+    def _realtime_step(self) -> None:
+        now = time.monotonic()
+        own = self.own_pose
+        if own is None or now - own[1] > self.options.stale_s:
+            self._send_zero("own pose is stale" if own else "no pose yet")
+            return
+        pose = own[0]
+        self._apply_due(int(pose.stamp))
+        self._follow_cells()
+        self.bus.put(self._pose_key, wire.encode(pose), reliable=False)
+        if self.estopped:
+            self._send_zero("e-stop")
+            return
+        i = self.roster.index(self.id)
+        counters = None if self.env is None else self.env.counters
+        view = table_view(self.task, self.roster, i, pose, self.table.fresh(now), counters)
+        self._send(self._command(view), tick=int(pose.stamp))
+
+    def _follow_cells(self, force: bool = False) -> None:
+        """Subscribe to the spatial cells within sensing range (cell side = sensing range, so
+        3 x 3 cells), and publish our own pose on our cell's key."""
+        if self.own_pose is None:
+            return
+        x, y = self.own_pose[0].pos
+        R = self.task.sensing.range_m
+        here = cell_of(x, y, R)
+        key = self.keys.robot_pose(self.id, here)
+        if key != self._pose_key:
+            if self._pose_key is not None:
+                self.bus.forget_publisher(self._pose_key)
+            self._pose_key = key
+        wanted = set(cells_within(x, y, R, R))
+        for cell in list(self._cells):
+            if cell not in wanted:
+                self.bus.unsubscribe(self._cells.pop(cell))
+        for cell in wanted - set(self._cells):
+            self._cells[cell] = self.bus.subscribe(self.keys.cell_poses(cell), self._on_neighbour)
+
+    # --- the law and its output -------------------------------------------------------------------
+    def _command(self, view) -> np.ndarray:
+        if self.estopped:
+            return np.zeros(2)
+        v = self.task.command(self.params.controller, view)
+        if not np.isfinite(v).all():  # never happens by construction; never send it if it does
+            self._warn_once("nan", "the law gave a non-finite velocity: sending zero")
+            return np.zeros(2)
+        return v
+
+    def _send(self, v: np.ndarray, tick: int) -> None:
+        cmd = wire.Command(id=self.id, episode=self.episode.episode if self.episode else "", tick=tick,
+                           vel=(float(v[0]), float(v[1])), version=self.params.version,
+                           stamp=time.time(), realtime=bool(self.episode and self.episode.realtime))
+        for out in self.outputs:
+            out.send(cmd)
+        self.steps += 1
+
+    def _send_zero(self, why: str) -> None:
+        if self.episode is not None and self.episode.realtime:
+            if why != self._zero_reason:
+                log.info("sending zero velocity: %s", why)
+            self._zero_reason = why
+            self._send(np.zeros(2), tick=int(self.own_pose[0].stamp) if self.own_pose else -1)
+
+    # --- parameters and e-stop --------------------------------------------------------------------
+    def _on_estop(self, e: wire.Estop) -> None:
+        if e.engaged != self.estopped:
+            log.warning("e-stop %s: %s", "ENGAGED" if e.engaged else "released", e.reason)
+        self.estopped = e.engaged
+        if e.engaged:
+            self._send_zero("e-stop")
+
+    def _on_params(self, u: wire.ParamsUpdate) -> None:
+        if not targets(u, self.id, int(self.task.group_of[self._index()])):
+            return
+        try:
+            c = self.params.validate(u)
+        except LcvError as e:
+            log.warning("rejected parameter update v%d: %s", u.version, e)
+            self._ack(u.version, "rejected", reason=str(e))
+            return
+        self.params.accept(u, c)
+        if u.at_tick is None and u.at_time is None:
+            self._apply_due(None)
+        else:
+            self._ack(u.version, "scheduled", tick=u.at_tick)
+
+    def _apply_due(self, tick: int | None) -> None:
+        """Apply pending updates whose moment has come; called only between control steps."""
+        for version in self.params.due(tick, time.time()):
+            log.info("now running parameters v%d (%s)", version, self.params.controller.digest())
+            self._ack(version, "applied", tick=tick)
+
+    def _ack(self, version: int, state: str, reason: str | None = None, tick: int | None = None) -> None:
+        self.bus.put(self.keys.ack(self.id), wire.encode(wire.Ack(
+            id=self.id, version=version, state=state, reason=reason,
+            running=self.params.version, digest=self.params.controller.digest(), tick=tick)))
+
+    def _index(self) -> int:
+        ids = self.roster.ids if self.roster else ()
+        return ids.index(self.id) if self.id in ids else 0
+
+    def _ask_for_current_params(self) -> None:
+        """A late joiner or a restarted robot asks for the parameters in force before it moves."""
+        try:
+            replies = self.bus.query(self.keys.params_state, timeout_s=1.0)
+        except Exception as e:  # zenoh errors on a closed or unreachable network
+            log.info("no parameter state available (%s): running v%d", e, self.params.version)
+            return
+        for key, payload, err in replies:
+            if payload is None:
+                continue
+            try:
+                state = wire.decode(payload, key, wire.ParamsState)
+            except WireError as e:
+                self._warn_once(key, f"dropped a bad message: {e}")
+                continue
+            for u in state.updates:
+                self._on_params(u)

@@ -1,0 +1,59 @@
+"""Batch engine figures (not part of the pass/fail suite).
+
+    python3 bench/bench_batch.py [--repeat 3]
+
+Prints wall times of: the 10,000-trial antipodal Monte Carlo (engine only, and the whole
+``lcv montecarlo`` command including start-up and the histogram), and each task's preset episode
+in both orders (the 100-robot pattern task, 500 steps, sequential, is the issue's figure).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from lcv import tasks
+from tuner.montecarlo import montecarlo
+from world.batch import run, spawns
+
+
+def best_of(fn, repeat):
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times), float(np.median(times))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args(argv)
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"python {platform.python_version()}, numpy {np.__version__}")
+    T = tasks.get("antipodal")
+    b, m = best_of(lambda: montecarlo(T, T.preset, 10000, -1.0, 1.0, order="sequential"), args.repeat)
+    print(f"montecarlo antipodal 10000 trials, sequential, engine: best {b:.3f} s, median {m:.3f} s")
+    cmd = [sys.executable, "-m", "deploy.cli", "montecarlo", "antipodal", "--trials", "10000",
+           "--low", "-1", "--high", "1", "--order", "sequential", "--out", "/tmp/lcv-bench-mc"]
+    b, m = best_of(lambda: subprocess.run(cmd, check=True, capture_output=True), args.repeat)
+    print(f"lcv montecarlo antipodal --trials 10000 (whole command): best {b:.3f} s, median {m:.3f} s")
+    for name in tasks.names():
+        task = tasks.get(name)
+        for order in ("sequential", "synchronous"):
+            pos0, vel0 = spawns(task, [0])
+            b, m = best_of(lambda: run(task, task.preset, pos0, vel0, order=order), args.repeat)
+            print(f"{task.id:13s} N={task.n_robots:3d} {task.steps:5d} steps {order:11s}: "
+                  f"best {b:.3f} s, median {m:.3f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,325 @@
+"""Launch a swarm on this machine: one world process and one process per robot.
+
+Processes are spawned (never forked), each in its own process group; on exit or Ctrl-C every one
+is sent SIGTERM, then SIGKILL after a grace period. Agents also stop by themselves when the
+launcher disappears. Children's logs go to ``<out>/logs/``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from lcv import tasks, wire
+from lcv.config import controller_to_dict, load_controller
+from lcv.errors import EpisodeError, UserError
+from lcv.keys import Keys, check_name
+from lcv.law import Controller
+from lcv.tasks.base import Task, Trajectory
+from transport.session import DEFAULT_ENDPOINT, Bus, ZenohOptions, free_endpoint
+from world.cli import robot_ids
+
+GRACE_S = 3.0
+
+
+def pick_endpoint() -> str:
+    """The default endpoint if its port is free, else any free port on 127.0.0.1."""
+    import socket
+
+    host, port = DEFAULT_ENDPOINT.split("/")[1].rsplit(":", 1)
+    with socket.socket() as s:
+        try:
+            s.bind((host, int(port)))
+            return DEFAULT_ENDPOINT
+        except OSError:
+            return free_endpoint(host)
+
+
+class LocalSwarm:
+    """A world and its agents as processes on this machine (a context manager)."""
+
+    def __init__(self, task: Task, swarm: str | None = None, ids: tuple[str, ...] | None = None,
+                 params: str | None = None, realtime: bool = False, world_args: tuple = (),
+                 agent_args: tuple = (), log_dir: Path | None = None, endpoint: str | None = None,
+                 say=print, verbose: bool = False):
+        self.task = task
+        self.swarm = check_name(swarm or f"s{uuid.uuid4().hex[:8]}", "swarm")
+        self.keys = Keys(self.swarm)
+        self.ids = ids or robot_ids(task.n_robots)
+        self.params, self.realtime = params, realtime
+        self.world_args, self.agent_args = tuple(world_args), tuple(agent_args)
+        self.endpoint = endpoint or pick_endpoint()
+        self.log_dir = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(prefix="lcv-logs-"))
+        self.say, self.verbose = say, verbose
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.bus: Bus | None = None
+        self._alive: dict[str, set[str]] = {}
+
+    # --- processes --------------------------------------------------------------------------------
+    def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        log = open(self.log_dir / f"{name}.log", "ab")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen([sys.executable, "-m", *argv], stdin=subprocess.DEVNULL,
+                                stdout=log, stderr=log, start_new_session=True, env=env)
+        log.close()
+        self.procs[name] = proc
+        return proc
+
+    def world_argv(self) -> list[str]:
+        argv = ["world", "--swarm", self.swarm, "--task", self.task.id, "--ids", ",".join(self.ids),
+                "--listen", self.endpoint, *self.world_args]
+        if self.realtime:
+            argv.append("--realtime")
+        return argv + (["-v"] if self.verbose else [])
+
+    def agent_argv(self, rid: str) -> list[str]:
+        argv = ["agent", "--swarm", self.swarm, "--id", rid, "--task", self.task.id,
+                "--connect", self.endpoint, "--parent-pid", str(os.getpid()), *self.agent_args]
+        if self.params:
+            argv += ["--params", str(self.params)]
+        return argv + (["-v"] if self.verbose else [])
+
+    def start_agent(self, rid: str) -> subprocess.Popen:
+        """Start (or restart) the agent process of robot ``rid``."""
+        old = self.procs.get(rid)
+        if old is not None and old.poll() is None:
+            raise UserError(f"robot {rid} is already running (pid {old.pid})")
+        return self._spawn(rid, self.agent_argv(rid))
+
+    def kill(self, name: str, sig=signal.SIGKILL) -> None:
+        """Send a signal to one process's group (tests use this to kill a robot)."""
+        proc = self.procs[name]
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            pass
+
+    def start(self, timeout_s: float = 60.0) -> "LocalSwarm":
+        t0 = time.monotonic()
+        self.say(f"swarm {self.swarm}: world on {self.endpoint}, {len(self.ids)} robots "
+                 f"({self.task.id}); logs in {self.log_dir}")
+        self._spawn("world", self.world_argv())
+        self.bus = self._connect(deadline=t0 + timeout_s)
+        self.bus.watch_alive(self.keys.all_alive(), self._on_alive)
+        for rid in self.ids:
+            self.start_agent(rid)
+        self.wait_alive(["world", *self.ids], deadline=t0 + timeout_s)
+        self.say(f"swarm {self.swarm}: all {len(self.ids)} robots up in {time.monotonic() - t0:.1f} s")
+        return self
+
+    def _connect(self, deadline: float) -> Bus:
+        """Open a client session to the world's router (retrying while it starts)."""
+        opts = ZenohOptions(mode="client", connect=(self.endpoint,))
+        while True:
+            self._check_world()
+            try:
+                return Bus(opts)
+            except Exception as e:  # zenoh raises ZError until the router listens
+                if time.monotonic() > deadline:
+                    raise EpisodeError(f"cannot reach the world at {self.endpoint}: {e}") from None
+                time.sleep(0.1)
+
+    def _check_world(self) -> None:
+        w = self.procs.get("world")
+        if w is not None and w.poll() is not None:
+            tail = (self.log_dir / "world.log").read_text(errors="replace").strip().splitlines()[-3:]
+            raise EpisodeError(f"the world process exited with code {w.returncode}: " + " | ".join(tail))
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        parsed = self.keys.parse_alive(key)
+        if parsed:
+            _, rid, inst = parsed
+            s = self._alive.setdefault(rid, set())
+            (s.add if alive else s.discard)(inst)
+
+    def is_alive(self, rid: str) -> bool:
+        return bool(self._alive.get(rid))
+
+    def wait_alive(self, names, deadline: float) -> None:
+        names = list(names)
+        last = -1
+        while True:
+            up = sum(self.is_alive(n) for n in names)
+            if up != last and len(names) > 8:
+                self.say(f"  {up}/{len(names)} processes up", end="\r" if up < len(names) else "\n")
+                last = up
+            if up == len(names):
+                return
+            self._check_world()
+            for n in names:
+                p = self.procs.get(n)
+                if p is not None and p.poll() is not None:
+                    raise EpisodeError(f"process {n} exited with code {p.returncode} while starting; "
+                                       f"see {self.log_dir / (n + '.log')}")
+            if time.monotonic() > deadline:
+                missing = [n for n in names if not self.is_alive(n)]
+                raise EpisodeError(f"not up in time: {', '.join(missing[:10])}")
+            time.sleep(0.05)
+
+    def stop(self) -> None:
+        """SIGTERM every process group, then SIGKILL what is left after the grace period."""
+        if self.bus is not None:
+            try:
+                self.bus.close()
+            finally:
+                self.bus = None
+        for name in self.procs:
+            self.kill(name, signal.SIGTERM)
+        deadline = time.monotonic() + GRACE_S
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for name, proc in self.procs.items():
+            if proc.poll() is None:
+                self.kill(name, signal.SIGKILL)
+                proc.wait(timeout=5)
+
+    def __enter__(self):
+        try:
+            return self.start()
+        except BaseException:
+            self.stop()
+            raise
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    # --- lockstep episodes ------------------------------------------------------------------------
+    def run_episode(self, order: str = "sequential", seed: int = 0, steps: int | None = None,
+                    controller: Controller | None = None, switches=(), timeout_s: float = 600.0) -> wire.RunReply:
+        """Ask the world to run one lockstep episode through the robot processes."""
+        req = wire.RunRequest(task=self.task.id, order=order, seed=seed, steps=steps,
+                              controller=None if controller is None else controller_to_dict(controller),
+                              timeout_s=timeout_s,
+                              switches=tuple((int(k), controller_to_dict(c)) for k, c in switches))
+        replies = self.bus.query(self.keys.run, wire.encode(req), timeout_s=timeout_s)
+        for key, payload, err in replies:
+            if payload is None:
+                raise EpisodeError(f"the world answered with an error: {err}")
+            return wire.decode(payload, key, wire.RunReply)
+        self._check_world()
+        raise EpisodeError(f"the world did not answer the episode request within {timeout_s:g} s")
+
+
+def reply_to_result(task: Task, controller: Controller, reply: wire.RunReply, order: str, seed: int):
+    """A RunReply as the tuner's EpisodeResult (the batch engine's JSON shape)."""
+    from tuner.episodes import EpisodeResult
+
+    if not reply.ok:
+        raise EpisodeError(f"episode failed: {reply.error}")
+    traj = Trajectory(task=task, pos=np.array(reply.pos), vel=np.array(reply.vel),
+                      counters=None if reply.counters is None else np.array(reply.counters),
+                      cost_terms={k: np.array(v) for k, v in reply.terms.items()})
+    terms = {k: float(np.sum(v)) for k, v in reply.terms.items()}
+    return EpisodeResult(task=task, controller=controller, engine="distributed", order=order, seed=seed,
+                         trajectory=traj, cost=sum(terms.values()) if terms else None, cost_terms=terms,
+                         wall_s=reply.wall_s, extra={"versions": [list(v) for v in reply.versions]})
+
+
+def distributed_episode(task: Task, controller: Controller, order: str = "sequential", seed: int = 0,
+                        steps: int | None = None, quiet: bool = False, log_dir: Path | None = None):
+    """One lockstep episode through a freshly launched local swarm."""
+    say = (lambda *a, **k: None) if quiet else (lambda *a, **k: print(*a, file=sys.stderr, **k))
+    with LocalSwarm(task, say=say, log_dir=log_dir) as swarm:
+        say(f"swarm {swarm.swarm}: running one {order} lockstep episode...")
+        reply = swarm.run_episode(order=order, seed=seed, steps=steps, controller=controller)
+    return reply_to_result(task, controller, reply, order, seed)
+
+
+# --- lcv up --------------------------------------------------------------------------------------
+def cmd_up(args) -> int:
+    from tuner.episodes import write_run
+
+    task = tasks.get(args.task)
+    if args.robots is not None and args.robots != task.n_robots:
+        raise UserError(f"task {task.id} is defined for {task.n_robots} robots; --robots {args.robots} "
+                        f"is not supported by it")
+    controller = load_controller(args.params, base=task.preset) if args.params else task.preset
+    swarm_name = args.swarm or f"{task.name}-{uuid.uuid4().hex[:6]}"
+    out = Path(args.out) if args.out else Path("out") / f"up-{swarm_name}"
+    world_args = ["--seed", str(args.seed)]
+    if args.realtime:
+        world_args += ["--out", str(out)] + (["--duration", str(args.duration)] if args.duration else [])
+        if args.rate:
+            world_args += ["--rate", str(args.rate)]
+    swarm = LocalSwarm(task, swarm=swarm_name, params=args.params, realtime=args.realtime,
+                       world_args=world_args, log_dir=out / "logs", verbose=args.verbose)
+    with swarm:
+        print(f"swarm name: {swarm.swarm}  (e.g. lcv echo --swarm {swarm.swarm} --connect {swarm.endpoint})")
+        if not args.realtime:
+            print(f"running one {args.order} lockstep episode of {task.id} through {len(swarm.ids)} robot processes...")
+            reply = swarm.run_episode(order=args.order, seed=args.seed, controller=controller)
+            result = reply_to_result(task, controller, reply, args.order, args.seed)
+            data = write_run(result, out)
+        else:
+            data = _wait_realtime(swarm, args, out)
+    _print_summary(data, out)
+    return 0
+
+
+def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
+    """Wait for the real-time world to finish (duration or Ctrl-C), then draw the picture."""
+    from tuner.pictures import trajectory_png
+
+    world = swarm.procs["world"]
+    until = "Ctrl-C" if not args.duration else f"{args.duration:g} s"
+    print(f"real time at {args.rate or 1.0 / swarm.task.dt_s:g} Hz until {until}...")
+    try:
+        while world.poll() is None:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        print("\nstopping: asking the world to write its recording...")
+        swarm.kill("world", signal.SIGTERM)
+        world.wait(timeout=10)
+    result_file = out / "result.json"
+    if not result_file.exists():
+        raise EpisodeError(f"the world wrote no result; see {swarm.log_dir / 'world.log'}")
+    data = json.loads(result_file.read_text())
+    rec = np.load(out / "recording.npz")
+    traj = Trajectory(task=swarm.task, pos=rec["pos"], vel=rec["vel"],
+                      counters=rec["counters"] if "counters" in rec else None)
+    switches = sorted({int(v[0]) for v in rec["versions"] if v[2] > 0}) if len(rec["versions"]) else []
+    data["picture"] = str(trajectory_png(traj, out / "trajectory.png",
+                                         f"{swarm.task.id} real time ({data['steps']} ticks)", switches))
+    result_file.write_text(json.dumps(data, indent=2) + "\n")
+    return data
+
+
+def _print_summary(data: dict, out: Path) -> None:
+    cost = "n/a" if data.get("cost") is None else f"{data['cost']:.3f}"
+    print(f"{data['task']}: {data['engine']} ({data['order']}), {data['steps']} ticks, cost {cost}")
+    for k, v in data.get("metrics", {}).items():
+        print(f"  {k:32s} {v}")
+    if "missed_deadline_fraction" in data:
+        print(f"  {'missed_deadline_fraction':32s} {data['missed_deadline_fraction']:.4f}")
+    print(f"wrote {out}/result.json and {data['picture']}")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("up", help="launch the world and one process per robot on this machine")
+    p.add_argument("task", help="task name or id")
+    p.add_argument("--robots", type=int, help="number of robots (default: the task's)")
+    p.add_argument("--realtime", action="store_true",
+                   help="real time (poses streamed at a fixed rate) instead of one lockstep episode")
+    p.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")
+    p.add_argument("--rate", type=float, metavar="HZ", help="real time: world rate (default 1/dt)")
+    p.add_argument("--order", choices=["sequential", "synchronous"], default="sequential",
+                   help="lockstep update order (default sequential)")
+    p.add_argument("--params", metavar="FILE.toml", help="params file over the task's preset")
+    p.add_argument("--seed", type=int, default=0, help="spawn seed (default 0)")
+    p.add_argument("--swarm", help="swarm name (default: a fresh unique one, printed)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default out/up-<swarm>)")
+    p.add_argument("-v", "--verbose", action="store_true", help="verbose child logs")
+    p.set_defaults(func=cmd_up)

@@ -1,0 +1,158 @@
+"""Every Zenoh key expression of lcv-swarm, built and parsed in one place.
+
+All keys live under ``lcv/<swarm>/`` so that runs never cross-talk:
+
+    robot/<id>/pose/<cx>/<cy>   a robot's own pose broadcast, addressed by its spatial cell
+    robot/<id>/cmd_vel          the robot's commanded velocity
+    robot/<id>/ready            the robot has loaded an episode (lockstep)
+    robot/<id>/ack              answer to a parameter update
+    robot/<id>/params           parameter update for one robot
+    world/<id>/pose             what the world (or mocap) says robot <id>'s pose is
+    world/<id>/tick             a lockstep tick addressed to one robot
+    world/tick                  a lockstep tick addressed to every robot
+    world/episode               episode announcement (world -> robots)
+    world/run                   queryable: run one lockstep episode (tuner -> world)
+    world/env                   environment state (search-point counters), real time
+    params                      parameter update for the whole swarm
+    estop                       emergency stop (reliable)
+    alive/<role>/<id>/<instance> liveliness tokens (role: robot | world)
+
+Names (swarm, robot ids) are validated: letters, digits, '_' and '-' only.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+from .errors import ConfigError
+
+ROOT = "lcv"
+NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+def check_name(name: str, what: str) -> str:
+    """Return ``name`` if it is a valid key chunk, else a ConfigError saying what and why."""
+    if not isinstance(name, str) or not NAME_RE.match(name):
+        raise ConfigError(f"{what} {name!r} is not a valid name: use 1-64 letters, digits, '_' or '-'")
+    return name
+
+
+def cell_of(x: float, y: float, cell_m: float) -> tuple[int, int]:
+    """The spatial cell of a position [m] for cells of side ``cell_m``."""
+    return math.floor(x / cell_m), math.floor(y / cell_m)
+
+
+def cells_within(x: float, y: float, radius_m: float, cell_m: float) -> list[tuple[int, int]]:
+    """Every cell that intersects the disc of ``radius_m`` around (x, y) (a square cover)."""
+    x0, y0 = cell_of(x - radius_m, y - radius_m, cell_m)
+    x1, y1 = cell_of(x + radius_m, y + radius_m, cell_m)
+    return [(cx, cy) for cx in range(x0, x1 + 1) for cy in range(y0, y1 + 1)]
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key builder for one swarm."""
+
+    swarm: str
+
+    def __post_init__(self):
+        check_name(self.swarm, "swarm")
+
+    @property
+    def prefix(self) -> str:
+        return f"{ROOT}/{self.swarm}"
+
+    def _robot(self, rid: str, leaf: str) -> str:
+        return f"{self.prefix}/robot/{check_name(rid, 'robot id')}/{leaf}"
+
+    def robot_pose(self, rid: str, cell: tuple[int, int]) -> str:
+        return self._robot(rid, f"pose/{cell[0]}/{cell[1]}")
+
+    def cell_poses(self, cell: tuple[int, int]) -> str:
+        """Subscription: every robot pose in one cell."""
+        return f"{self.prefix}/robot/*/pose/{cell[0]}/{cell[1]}"
+
+    def all_robot_poses(self) -> str:
+        return f"{self.prefix}/robot/*/pose/**"
+
+    def cmd_vel(self, rid: str) -> str:
+        return self._robot(rid, "cmd_vel")
+
+    def all_cmd_vel(self) -> str:
+        return f"{self.prefix}/robot/*/cmd_vel"
+
+    def ready(self, rid: str) -> str:
+        return self._robot(rid, "ready")
+
+    def all_ready(self) -> str:
+        return f"{self.prefix}/robot/*/ready"
+
+    def ack(self, rid: str) -> str:
+        return self._robot(rid, "ack")
+
+    def all_acks(self) -> str:
+        return f"{self.prefix}/robot/*/ack"
+
+    def robot_params(self, rid: str) -> str:
+        return self._robot(rid, "params")
+
+    def world_pose(self, rid: str) -> str:
+        return f"{self.prefix}/world/{check_name(rid, 'robot id')}/pose"
+
+    def robot_tick(self, rid: str) -> str:
+        return f"{self.prefix}/world/{check_name(rid, 'robot id')}/tick"
+
+    @property
+    def tick(self) -> str:
+        return f"{self.prefix}/world/tick"
+
+    @property
+    def episode(self) -> str:
+        return f"{self.prefix}/world/episode"
+
+    @property
+    def run(self) -> str:
+        return f"{self.prefix}/world/run"
+
+    @property
+    def env(self) -> str:
+        return f"{self.prefix}/world/env"
+
+    @property
+    def params(self) -> str:
+        return f"{self.prefix}/params"
+
+    @property
+    def params_state(self) -> str:
+        """Queryable: the parameters in force now (for late joiners)."""
+        return f"{self.prefix}/params/state"
+
+    @property
+    def estop(self) -> str:
+        return f"{self.prefix}/estop"
+
+    def alive(self, role: str, rid: str, instance: str) -> str:
+        return f"{self.prefix}/alive/{role}/{check_name(rid, 'id')}/{check_name(instance, 'instance')}"
+
+    def all_alive(self, role: str = "*") -> str:
+        return f"{self.prefix}/alive/{role}/**"
+
+    @property
+    def everything(self) -> str:
+        return f"{self.prefix}/**"
+
+    def parse_alive(self, key: str) -> tuple[str, str, str] | None:
+        """(role, id, instance) of a liveliness key of this swarm, or None."""
+        parts = key.split("/")
+        if len(parts) == 6 and parts[:3] == [ROOT, self.swarm, "alive"]:
+            return parts[3], parts[4], parts[5]
+        return None
+
+    def parse_robot(self, key: str) -> tuple[str, str] | None:
+        """(robot id, leaf) of a ``robot/<id>/...`` key of this swarm, or None."""
+        parts = key.split("/")
+        if len(parts) >= 5 and parts[:3] == [ROOT, self.swarm, "robot"]:
+            return parts[3], parts[4]
+        return None

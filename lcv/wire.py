@@ -1,0 +1,330 @@
+"""Every message of lcv-swarm: frozen dataclasses, encoded with msgpack, schema-versioned.
+
+A payload is a msgpack map ``{"schema": SCHEMA, "type": <name>, <fields>...}``. Arrays travel as
+``{"shape": [...], "f8": <little-endian float64 bytes>}`` so they round-trip exactly. Units are SI,
+the frame is the world frame. ``decode`` checks the schema, the type and every field, and raises
+``WireError`` naming the key and the field; nothing else in the code base touches raw bytes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import MISSING, dataclass, fields
+from typing import Any, Callable
+
+import msgpack
+import numpy as np
+
+from .errors import WireError
+
+SCHEMA = 1
+MAX_ARRAY_ELEMENTS = 10_000_000
+
+
+# --- field converters: raise ValueError / TypeError with a short reason ----------------------------
+def _str(x) -> str:
+    if not isinstance(x, str):
+        raise TypeError(f"expected a string, got {type(x).__name__}")
+    return x
+
+
+def _int(x) -> int:
+    if isinstance(x, bool) or not isinstance(x, int):
+        raise TypeError(f"expected an integer, got {type(x).__name__}")
+    return x
+
+
+def _float(x) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        raise TypeError(f"expected a number, got {type(x).__name__}")
+    if not math.isfinite(x):
+        raise ValueError(f"{x} is not finite")
+    return float(x)
+
+
+def _bool(x) -> bool:
+    if not isinstance(x, bool):
+        raise TypeError(f"expected true/false, got {type(x).__name__}")
+    return x
+
+
+def _vec2(x) -> tuple[float, float]:
+    if not isinstance(x, (list, tuple)) or len(x) != 2:
+        raise ValueError("expected [x, y]")
+    return (_float(x[0]), _float(x[1]))
+
+
+def _array(x) -> np.ndarray:
+    if not isinstance(x, dict) or set(x) != {"shape", "f8"}:
+        raise TypeError("expected an array {shape, f8}")
+    shape = tuple(_int(s) for s in x["shape"])
+    if any(s < 0 for s in shape) or math.prod(shape) > MAX_ARRAY_ELEMENTS:
+        raise ValueError(f"bad array shape {shape}")
+    data = x["f8"]
+    if not isinstance(data, bytes) or len(data) != 8 * math.prod(shape):
+        raise ValueError(f"array data does not match shape {shape}")
+    arr = np.frombuffer(data, dtype="<f8").reshape(shape)
+    if not np.isfinite(arr).all():
+        raise ValueError("array has a non-finite value")
+    return arr
+
+
+def _dict(x) -> dict:
+    if not isinstance(x, dict) or not all(isinstance(k, str) for k in x):
+        raise TypeError("expected a map with string keys")
+    return x
+
+
+def _optional(conv: Callable) -> Callable:
+    def convert(x):
+        return None if x is None else conv(x)
+    convert.__name__ = f"optional_{conv.__name__}"
+    return convert
+
+
+def _tuple_of(conv: Callable) -> Callable:
+    def convert(x):
+        if not isinstance(x, (list, tuple)):
+            raise TypeError("expected a list")
+        return tuple(conv(v) for v in x)
+    return convert
+
+
+def _enc(x):
+    if hasattr(x, "TYPE"):  # a nested message
+        return {"schema": SCHEMA, "type": x.TYPE, **{f.name: _enc(getattr(x, f.name)) for f in fields(x)}}
+    if isinstance(x, np.ndarray):
+        return {"shape": list(x.shape), "f8": np.ascontiguousarray(x, dtype="<f8").tobytes()}
+    if isinstance(x, tuple):
+        return [_enc(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+MESSAGES: dict[str, type] = {}
+CONVERTERS: dict[type, dict[str, Callable]] = {}
+
+
+def message(name: str, **converters: Callable):
+    """Register a dataclass as a wire message with a converter per field."""
+    def register(cls):
+        cls = dataclass(frozen=True)(cls)
+        missing = {f.name for f in fields(cls)} ^ set(converters)
+        if missing:
+            raise TypeError(f"message {name}: converters and fields differ: {missing}")
+        cls.TYPE = name
+        MESSAGES[name] = cls
+        CONVERTERS[cls] = converters
+        return cls
+    return register
+
+
+# --- the messages --------------------------------------------------------------------------------
+@message("pose", id=_str, stamp=_float, pos=_vec2, vel=_vec2, group=_int)
+class Pose:
+    """A robot's pose. stamp: tick (lockstep) or seconds (real time). pos [m], vel [m/s]."""
+    id: str
+    stamp: float
+    pos: tuple[float, float]
+    vel: tuple[float, float]
+    group: int = 0
+
+
+@message("command", id=_str, episode=_str, tick=_int, vel=_vec2, version=_int, stamp=_float,
+         realtime=_bool)
+class Command:
+    """A robot's commanded velocity [m/s; world frame] for ``tick`` of ``episode`` (lockstep: the
+    tick asked for; real time: the world tick of the pose it used, -1 if none), computed with
+    parameter version ``version`` at wall time ``stamp`` [s]."""
+    id: str
+    episode: str
+    tick: int
+    vel: tuple[float, float]
+    version: int
+    stamp: float
+    realtime: bool = False
+
+
+@message("episode", episode=_str, task=_str, order=_str, steps=_int, ids=_tuple_of(_str),
+         controller=_optional(_dict), version=_int, realtime=_bool, rate_hz=_float)
+class Episode:
+    """An episode announced by the world. ids: robots in update order. controller: a params
+    table (see lcv.config) to run, or None for each agent's own."""
+    episode: str
+    task: str
+    order: str
+    steps: int
+    ids: tuple[str, ...]
+    controller: dict | None
+    version: int
+    realtime: bool
+    rate_hz: float
+
+
+@message("ready", id=_str, episode=_str, version=_int, instance=_str, error=_optional(_str))
+class Ready:
+    """A robot has loaded an episode (or could not: ``error``)."""
+    id: str
+    episode: str
+    version: int
+    instance: str
+    error: str | None = None
+
+
+@message("tick", episode=_str, tick=_int, robots=_optional(_tuple_of(_str)), pos=_array, vel=_array,
+         counters=_optional(_array))
+class Tick:
+    """Lockstep tick: the robots asked to answer (None: all) and the snapshot they sense.
+    pos, vel (N, 2) in the episode's id order; counters (M,) search-point counters or None."""
+    episode: str
+    tick: int
+    robots: tuple[str, ...] | None
+    pos: np.ndarray
+    vel: np.ndarray
+    counters: np.ndarray | None
+
+
+@message("run", task=_str, order=_str, seed=_int, steps=_optional(_int), controller=_optional(_dict),
+         timeout_s=_float, switches=_tuple_of(_tuple_of(lambda x: x)))
+class RunRequest:
+    """Ask the world to run one lockstep episode. switches: ((tick, params table), ...)."""
+    task: str
+    order: str
+    seed: int
+    steps: int | None
+    controller: dict | None
+    timeout_s: float
+    switches: tuple = ()
+
+
+@message("run_reply", ok=_bool, error=_optional(_str), robot=_optional(_str), pos=_optional(_array),
+         vel=_optional(_array), counters=_optional(_array), terms=_dict, wall_s=_float,
+         versions=_tuple_of(_tuple_of(_int)))
+class RunReply:
+    """Result of a RunRequest. pos, vel (T+1, N, 2); counters (T+1, M); terms: name -> per-tick
+    list. On failure: ok False, error says what, robot names the robot at fault.
+    versions: ((tick, parameter version), ...) as applied."""
+    ok: bool
+    error: str | None
+    robot: str | None
+    pos: np.ndarray | None
+    vel: np.ndarray | None
+    counters: np.ndarray | None
+    terms: dict
+    wall_s: float
+    versions: tuple = ()
+
+
+@message("env", stamp=_float, counters=_optional(_array))
+class Env:
+    """Environment state in real time: search-point counters (M,)."""
+    stamp: float
+    counters: np.ndarray | None
+
+
+@message("params", version=_int, controller=_dict, robots=_optional(_tuple_of(_str)),
+         group=_optional(_int), at_tick=_optional(_int), at_time=_optional(_float))
+class ParamsUpdate:
+    """A parameter update: a params table (P alone, or a whole controller), its target (all when
+    robots and group are None) and when to apply it (at once when at_tick and at_time are None;
+    at_time is wall-clock seconds since the epoch)."""
+    version: int
+    controller: dict
+    robots: tuple[str, ...] | None = None
+    group: int | None = None
+    at_tick: int | None = None
+    at_time: float | None = None
+
+
+ACK_STATES = ("applied", "scheduled", "rejected")
+
+
+def _ack_state(x) -> str:
+    if x not in ACK_STATES:
+        raise ValueError(f"expected one of {ACK_STATES}")
+    return x
+
+
+@message("ack", id=_str, version=_int, state=_ack_state, reason=_optional(_str), running=_int,
+         digest=_str, tick=_optional(_int))
+class Ack:
+    """A robot's answer to parameter update ``version``: applied (at ``tick`` in lockstep),
+    scheduled (for ``tick``), or rejected with ``reason`` (it keeps what it had). ``running``
+    and ``digest``: the version and controller digest in force after the answer."""
+    id: str
+    version: int
+    state: str
+    reason: str | None
+    running: int
+    digest: str
+    tick: int | None = None
+
+
+def _update(x) -> "ParamsUpdate":
+    if not isinstance(x, dict):
+        raise TypeError("expected a params message")
+    return decode(msgpack.packb(x, use_bin_type=True), "params/state", ParamsUpdate)
+
+
+@message("params_state", updates=_tuple_of(_update))
+class ParamsState:
+    """The parameter updates in force, oldest first (the answer to a late joiner)."""
+    updates: tuple = ()
+
+
+@message("estop", engaged=_bool, reason=_str)
+class Estop:
+    """Emergency stop: every robot commands zero velocity while engaged."""
+    engaged: bool
+    reason: str
+
+
+def encode(msg) -> bytes:
+    """Encode a registered message."""
+    body = {"schema": SCHEMA, "type": msg.TYPE}
+    for f in fields(msg):
+        body[f.name] = _enc(getattr(msg, f.name))
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def decode(payload: bytes, key: str = "?", expect: type | tuple[type, ...] | None = None) -> Any:
+    """Decode a payload; WireError naming the key and the field on any problem."""
+    try:
+        body = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as e:  # msgpack raises several unrelated types
+        raise WireError(f"{key}: not a msgpack message ({type(e).__name__})") from None
+    if not isinstance(body, dict):
+        raise WireError(f"{key}: expected a map, got {type(body).__name__}")
+    if body.get("schema") != SCHEMA:
+        raise WireError(f"{key}: schema {body.get('schema')!r}, this build speaks {SCHEMA}")
+    cls = MESSAGES.get(body.get("type"))
+    if cls is None:
+        raise WireError(f"{key}: unknown message type {body.get('type')!r}")
+    if expect is not None and not issubclass(cls, expect):
+        names = [c.TYPE for c in (expect if isinstance(expect, tuple) else (expect,))]
+        raise WireError(f"{key}: expected {'/'.join(names)}, got {cls.TYPE}")
+    values = {}
+    for f in fields(cls):
+        if f.name not in body:
+            if f.default is MISSING:
+                raise WireError(f"{key}: {cls.TYPE} is missing field '{f.name}'")
+            continue
+        try:
+            values[f.name] = CONVERTERS[cls][f.name](body[f.name])
+        except (TypeError, ValueError) as e:
+            raise WireError(f"{key}: {cls.TYPE} field '{f.name}': {e}") from None
+    return cls(**values)
+
+
+def to_builtin(x):
+    """numpy scalars and arrays to plain Python, for JSON files and logs."""
+    if isinstance(x, dict):
+        return {str(k): to_builtin(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_builtin(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x

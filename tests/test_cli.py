@@ -1,0 +1,89 @@
+"""The lcv command: results as JSON, pictures on disk, one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.helpers import run_cli
+
+
+@pytest.mark.parametrize("order, golden", [("sequential", 265.381), ("synchronous", 291.107)])
+def test_run_antipodal_json(tmp_path, order, golden):
+    r = run_cli("run", "antipodal", "--engine", "batch", "--order", order, "--json", "--out", tmp_path)
+    assert r.returncode == 0, r.stderr
+    data = json.loads(r.stdout)
+    assert data["cost"] == pytest.approx(golden, abs=1e-3)
+    assert set(data["cost_terms"]) == {"not_at_goal", "proximity"}
+    assert data["order"] == order and data["engine"] == "batch" and data["seed"] == 0
+    assert data["metrics"]["completed"] is True
+    assert (tmp_path / "trajectory.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "result.json").read_text())["cost"] == data["cost"]
+
+
+def test_tasks_show_prints_a_params_file_that_reproduces_the_preset(tmp_path):
+    r = run_cli("tasks", "show", "antipodal")
+    assert r.returncode == 0, r.stderr
+    line = next(l for l in r.stdout.splitlines() if l.startswith("P = "))
+    assert line == "P = [[-0.01, 0.0, 0.8], [0.0, 0.05, 0.0], [0.0, -0.1, -0.1], [0.0, 0.1, 0.0]]"
+    params = tmp_path / "p.toml"
+    params.write_text(line + "\n")
+    r = run_cli("run", "antipodal", "--params", params, "--json", "--out", tmp_path / "o")
+    assert json.loads(r.stdout)["cost"] == pytest.approx(265.381, abs=1e-3)
+    listing = run_cli("tasks")
+    for name in ("flocking", "cohesion", "pattern", "antipodal", "foraging"):
+        assert name in listing.stdout
+
+
+def test_montecarlo_json_and_histogram(tmp_path):
+    r = run_cli("montecarlo", "antipodal", "--trials", 500, "--low", -1, "--high", 1, "--seed", 3,
+                "--mark", 253.4, "--json", "--out", tmp_path)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["trials"] == 500 and d["seed"] == 3
+    assert d["min"] <= d["percentiles"]["25"] <= d["median"] <= d["percentiles"]["75"] <= d["max"]
+    assert 0.0 <= d["fraction_below_threshold"] <= 1.0
+    assert d["preset_cost"] == pytest.approx(265.381, abs=1e-3)
+    assert (tmp_path / "histogram.png").stat().st_size > 10_000
+
+
+def test_run_other_tasks_write_metrics(tmp_path):
+    r = run_cli("run", "cohesion", "--steps", 50, "--json", "--out", tmp_path)
+    d = json.loads(r.stdout)
+    assert d["cost"] is None and d["steps"] == 50 and "same_group_clusters" in d["metrics"]
+
+
+BAD = {
+    "malformed.toml": ("P = [[1, 2", "invalid TOML"),
+    "shape.toml": ("P = [[1, 2], [3, 4]]", "has shape 2x2, expected 4 x 3"),
+    "nan.toml": ("P = [[nan, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]]", "P[0][0]: nan is not a finite number"),
+    "measure.toml": ('scalars = [{ name = "d", of = "goal_distanse" }]\nP = [[1], [1], [1], [1]]',
+                     "unknown scalar measurement 'goal_distanse' (did you mean 'goal_distance'?)"),
+    "typo.toml": ("max_sped_mps = 3.0", "unknown key 'max_sped_mps' (did you mean 'max_speed_mps'?)"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD))
+def test_bad_params_file_is_one_line_exit_2(tmp_path, name):
+    text, fragment = BAD[name]
+    f = tmp_path / name
+    f.write_text(text + "\n")
+    r = run_cli("run", "antipodal", "--params", f, "--out", tmp_path / "o")
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert str(f) in r.stderr and fragment in r.stderr
+    assert not (tmp_path / "o").exists()  # nothing half-written
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (("run", "antipodel"), "unknown task 'antipodel' (did you mean 'antipodal'?)"),
+    (("montecarlo", "flocking", "--trials", 10), "has no cost"),
+    (("montecarlo", "antipodal", "--low", 1, "--high", -1), "must be below"),
+    (("run", "antipodal", "--steps", 0), "--steps must be at least 1"),
+])
+def test_bad_arguments_are_one_line_exit_2(tmp_path, args, fragment):
+    r = run_cli(*args, "--out", tmp_path)
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr and fragment in r.stderr

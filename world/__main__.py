@@ -1,0 +1,5 @@
+import sys
+
+from world.cli import main
+
+sys.exit(main())

@@ -1,0 +1,158 @@
+"""``lcv world``: the world process (Zenoh router, simulator clock, recorder)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from lcv import tasks, wire
+from lcv.wire import to_builtin
+from lcv.errors import UserError, WireError
+from lcv.keys import Keys, check_name
+from lcv.tasks.base import Trajectory
+from transport.session import (Bus, StopFlag, add_zenoh_arguments, instance_id, options_from_args,
+                               setup_logging)
+
+from .batch import spawns
+from .ledger import ParamsLedger
+from .lockstep import LockstepWorld
+from .realtime import RealtimeWorld, SimKinematics
+
+log = logging.getLogger("lcv.world")
+
+
+def robot_ids(n: int) -> tuple[str, ...]:
+    """The default robot ids of a local swarm: r0, r1, ..."""
+    return tuple(f"r{i}" for i in range(n))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--swarm", required=True, help="swarm name (keys live under lcv/<swarm>/)")
+    p.add_argument("--task", required=True, help="task name or id")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--robots", type=int, help="number of robots, ids r0..r{N-1} (default: the task's)")
+    g.add_argument("--ids", help="comma-separated robot ids, in update order")
+    p.add_argument("--realtime", action="store_true",
+                   help="stream poses at a fixed rate instead of serving lockstep episodes")
+    p.add_argument("--rate", type=float, metavar="HZ", help="real-time rate (default 1/dt of the task)")
+    p.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")
+    p.add_argument("--seed", type=int, default=0, help="real time: spawn seed (default 0)")
+    p.add_argument("--out", metavar="DIR", help="real time: write recording.npz and result.json here")
+    p.add_argument("--cmd-timeout", type=float, default=0.5, metavar="S",
+                   help="real time: a command older than this is replaced by zero (default 0.5 s)")
+    p.add_argument("--tick-timeout", type=float, default=2.0, metavar="S",
+                   help="lockstep: a robot silent this long fails the episode (default 2 s)")
+    p.add_argument("-v", "--verbose", action="store_true")
+    add_zenoh_arguments(p, mode="router")
+
+
+def ids_from_args(args, task) -> tuple[str, ...]:
+    if args.ids:
+        ids = tuple(x.strip() for x in args.ids.split(",") if x.strip())
+        for rid in ids:
+            check_name(rid, "robot id")
+        if len(set(ids)) != len(ids):
+            raise UserError("--ids: robot ids must be distinct")
+    else:
+        ids = robot_ids(args.robots if args.robots is not None else task.n_robots)
+    if len(ids) != task.n_robots:
+        raise UserError(f"task {task.id} is defined for {task.n_robots} robots, got {len(ids)}")
+    return ids
+
+
+def serve_lockstep(bus: Bus, args, task, ids, stop: StopFlag) -> int:
+    world = LockstepWorld(bus, args.swarm, task, ids, tick_timeout_s=args.tick_timeout)
+    requests: queue.Queue = queue.Queue()
+    keys = Keys(args.swarm)
+    bus.serve(keys.run, requests)
+    log.info("world serving lockstep episodes of %s for %s", task.id, ", ".join(ids))
+    while not stop.is_set():
+        try:
+            query = requests.get(timeout=0.2)
+        except queue.Empty:
+            continue
+        try:
+            try:
+                req = wire.decode(query.payload.to_bytes() if query.payload else b"", keys.run, wire.RunRequest)
+            except WireError as e:
+                reply = wire.RunReply(ok=False, error=str(e), robot=None, pos=None, vel=None,
+                                      counters=None, terms={}, wall_s=0.0)
+            else:
+                reply = world.run(req)
+            query.reply(keys.run, wire.encode(reply))
+        finally:
+            query.drop()
+    return 0
+
+
+def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
+    rate = args.rate or 1.0 / task.dt_s
+    pos0, vel0 = (a[0] for a in spawns(task, [args.seed]))
+    world = RealtimeWorld(bus, args.swarm, task, ids, SimKinematics(pos0, vel0), rate_hz=rate,
+                          cmd_timeout_s=args.cmd_timeout)
+    log.info("world streaming %s at %.1f Hz for %s", task.id, rate, ", ".join(ids))
+    rec = world.run(stop, args.duration)
+    if args.out:
+        write_realtime(Path(args.out), task, ids, args.seed, rate, rec)
+    return 0
+
+
+def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
+    """recording.npz (pos, vel, counters, versions) and result.json (cost, metrics, health)."""
+    out.mkdir(parents=True, exist_ok=True)
+    pos, vel = np.stack(rec.pos), np.stack(rec.vel)
+    counters = np.stack(rec.counters) if rec.counters else None
+    versions = np.array(rec.versions, dtype=np.int64).reshape(-1, 3)
+    np.savez_compressed(out / "recording.npz", pos=pos, vel=vel, versions=versions,
+                        **({} if counters is None else {"counters": counters}))
+    traj = Trajectory(task=task, pos=pos, vel=vel, counters=counters,
+                      cost_terms={k: np.array(v) for k, v in rec.terms.items()})
+    terms = {k: float(np.sum(v)) for k, v in rec.terms.items()}
+    ticks = len(rec.pos) - 1
+    result = {
+        "task": task.id, "engine": "realtime", "order": "realtime", "seed": seed, "steps": ticks,
+        "rate_hz": rate, "ids": list(ids), "cost": sum(terms.values()) if terms else None,
+        "cost_terms": terms, "metrics": task.metrics(traj) if ticks else {},
+        "wall_s": round(rec.wall_s, 3), "world_overruns": rec.overruns,
+        "late_commands": dict(zip(ids, rec.late.tolist())),
+        "stale_ticks": dict(zip(ids, rec.stale.tolist())),
+        "missed_deadline_fraction": float(rec.late.sum() / max(1, ticks * len(ids))),
+        "versions": [list(map(int, v)) for v in versions],
+    }
+    (out / "result.json").write_text(json.dumps(to_builtin(result), indent=2) + "\n")
+    return result
+
+
+def run(args) -> int:
+    check_name(args.swarm, "swarm")
+    task = tasks.get(args.task)
+    ids = ids_from_args(args, task)
+    setup_logging("world", args.verbose)
+    stop = StopFlag().install()
+    with Bus(options_from_args(args)) as bus:
+        bus.token(Keys(args.swarm).alive("world", "world", instance_id()))
+        ledger = ParamsLedger(bus, args.swarm)
+        try:
+            if args.realtime:
+                return run_realtime(bus, args, task, ids, stop)
+            return serve_lockstep(bus, args, task, ids, stop)
+        finally:
+            ledger.close()
+
+
+def register(sub) -> None:
+    p = sub.add_parser("world", help="run the world process (router, simulator, recorder)")
+    add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def main(argv=None) -> int:
+    from deploy.cli import main as lcv_main
+
+    return lcv_main(["world", *(sys.argv[1:] if argv is None else argv)])

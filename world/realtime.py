@@ -1,0 +1,182 @@
+"""Real-time episodes: the world streams poses at a fixed rate, robots run on their own.
+
+Each tick (period 1/rate): apply each robot's latest command (held between updates; zero when it
+is older than ``cmd_timeout_s`` or while the e-stop is engaged), advance the pose source, publish
+every robot's pose on ``world/<id>/pose`` (stamp = tick) and the environment, record.
+
+The pose source is pluggable: ``SimKinematics`` integrates the commands (simulation); a motion
+capture bridge would read poses instead and forward commands to robot drivers.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from lcv import wire
+from lcv.errors import WireError
+from lcv.keys import Keys
+from lcv.tasks.base import Task
+from transport.session import Bus, StopFlag
+
+log = logging.getLogger("lcv.world")
+
+
+class PoseSource(Protocol):
+    """Where poses come from. step(commands (N, 2) [m/s], dt [s]) -> (pos (N, 2), vel (N, 2))."""
+
+    def step(self, commands: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class SimKinematics:
+    """Holonomic kinematics x += v dt; the velocity is the command applied."""
+
+    def __init__(self, pos: np.ndarray, vel: np.ndarray):
+        self.pos, self.vel = pos.astype(float).copy(), vel.astype(float).copy()
+
+    def step(self, commands: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        self.pos = self.pos + commands * dt
+        self.vel = commands.copy()
+        return self.pos, self.vel
+
+
+@dataclass
+class RealtimeRecord:
+    """What a real-time run recorded. pos, vel (T+1, N, 2); counters (T+1, M) or None;
+    terms: name -> per-tick values; versions: (tick, robot index, version) at each change;
+    late: commands older than one tick when applied, per robot; stale: ticks a robot was held
+    at zero for a stale command; wall_s; ticks."""
+
+    pos: list = field(default_factory=list)
+    vel: list = field(default_factory=list)
+    counters: list = field(default_factory=list)
+    terms: dict = field(default_factory=dict)
+    versions: list = field(default_factory=list)
+    late: np.ndarray | None = None
+    stale: np.ndarray | None = None
+    overruns: int = 0
+    wall_s: float = 0.0
+
+
+class RealtimeWorld:
+    def __init__(self, bus: Bus, swarm: str, task: Task, ids: tuple[str, ...], source: PoseSource,
+                 rate_hz: float, cmd_timeout_s: float = 0.5):
+        self.bus, self.keys, self.task, self.ids = bus, Keys(swarm), task, tuple(ids)
+        self.source, self.rate_hz, self.cmd_timeout_s = source, rate_hz, cmd_timeout_s
+        self.index = {rid: i for i, rid in enumerate(self.ids)}
+        self._latest: dict[str, tuple[wire.Command, float]] = {}
+        self._lock = threading.Lock()
+        self._warned: set[str] = set()
+        self.estop = False
+        self.episode = uuid.uuid4().hex[:12]
+        bus.subscribe(self.keys.all_cmd_vel(), self._on_command)
+        bus.subscribe(self.keys.estop, self._on_estop)
+
+    def _warn_once(self, key: str, msg: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            log.warning(msg)
+
+    def _on_command(self, key: str, payload: bytes) -> None:
+        try:
+            cmd = wire.decode(payload, key, wire.Command)
+        except WireError as e:
+            self._warn_once(key, f"dropped a bad message: {e}")
+            return
+        if cmd.id in self.index and cmd.realtime and cmd.episode == self.episode:
+            with self._lock:
+                self._latest[cmd.id] = (cmd, time.monotonic())
+
+    def _on_estop(self, key: str, payload: bytes) -> None:
+        try:
+            e = wire.decode(payload, key, wire.Estop)
+        except WireError as err:
+            self._warn_once(key, f"dropped a bad message: {err}")
+            return
+        if e.engaged != self.estop:
+            log.warning("e-stop %s: %s", "ENGAGED" if e.engaged else "released", e.reason)
+        self.estop = e.engaged
+
+    def announce(self) -> None:
+        self.bus.put(self.keys.episode, wire.encode(wire.Episode(
+            episode=self.episode, task=self.task.id, order="realtime", steps=-1, ids=self.ids,
+            controller=None, version=0, realtime=True, rate_hz=self.rate_hz)))
+
+    def run(self, stop: StopFlag, duration_s: float | None, progress=None) -> RealtimeRecord:
+        task, N, dt = self.task, len(self.ids), 1.0 / self.rate_hz
+        pos, vel = self.source.step(np.zeros((N, 2)), 0.0)
+        search = task.search
+        counters = None if search is None else search.initial()
+        rec = RealtimeRecord(late=np.zeros(N, int), stale=np.zeros(N, int))
+        rec.pos.append(pos.copy())
+        rec.vel.append(vel.copy())
+        if counters is not None:
+            rec.counters.append(counters.copy())
+        running = [-1] * N
+        t0 = time.monotonic()
+        next_tick, next_announce, tick = t0, t0, 0
+        self._publish(pos, vel, tick, counters)
+        while not stop.is_set():
+            now = time.monotonic()
+            if duration_s is not None and now - t0 >= duration_s:
+                break
+            if now >= next_announce:
+                self.announce()
+                next_announce = now + 1.0
+            if now < next_tick:
+                stop.wait(next_tick - now)
+                continue
+            if now - next_tick > dt:
+                rec.overruns += 1
+                next_tick = now
+            next_tick += dt
+            tick += 1
+            commands = np.zeros((N, 2))
+            with self._lock:
+                latest = dict(self._latest)
+            for rid, (cmd, received) in latest.items():
+                i = self.index[rid]
+                if now - received > self.cmd_timeout_s:
+                    rec.stale[i] += 1
+                    continue
+                if cmd.tick < tick - 1:  # the command for the previous pose missed its period
+                    rec.late[i] += 1
+                commands[i] = cmd.vel
+                if cmd.version != running[i]:
+                    running[i] = cmd.version
+                    rec.versions.append((cmd.tick, i, cmd.version))
+            for rid in self.ids:
+                if rid not in latest:
+                    rec.stale[self.index[rid]] += 1
+            if self.estop:
+                commands[:] = 0.0
+            pos, vel = self.source.step(commands, dt)
+            if search is not None:
+                counters = search.update(counters[None], pos[None])[0]
+                rec.counters.append(counters.copy())
+            if task.cost is not None:
+                for name, value in task.cost(task, pos[None], None if counters is None else counters[None]).items():
+                    rec.terms.setdefault(name, []).append(float(value[0]))
+            rec.pos.append(pos.copy())
+            rec.vel.append(vel.copy())
+            self._publish(pos, vel, tick, counters)
+            if progress is not None:
+                progress(tick, now - t0)
+        rec.wall_s = time.monotonic() - t0
+        return rec
+
+    def _publish(self, pos, vel, tick, counters) -> None:
+        groups = self.task.group_of
+        for i, rid in enumerate(self.ids):
+            self.bus.put(self.keys.world_pose(rid), wire.encode(wire.Pose(
+                id=rid, stamp=float(tick), pos=(float(pos[i, 0]), float(pos[i, 1])),
+                vel=(float(vel[i, 0]), float(vel[i, 1])), group=int(groups[i]))), reliable=False)
+        if counters is not None:
+            self.bus.put(self.keys.env, wire.encode(wire.Env(stamp=float(tick), counters=counters)),
+                         reliable=False)
