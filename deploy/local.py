@@ -37,6 +37,7 @@ def pick_endpoint() -> str:
 
     host, port = DEFAULT_ENDPOINT.split("/")[1].rsplit(":", 1)
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a TIME_WAIT port is free to a listener
         try:
             s.bind((host, int(port)))
             return DEFAULT_ENDPOINT

@@ -55,3 +55,17 @@ def plain_episode(task: Task, controller, pos0, vel0, order: str, steps: int):
             counters = search.update(counters, X)
         out.append(X.copy())
     return np.stack(out)
+
+
+def quiet(*args, **kwargs):
+    """A ``say`` that prints nothing (swarm launches in tests)."""
+
+
+def batch_positions(task, order: str, seed: int, steps: int, controller=None, switches=None):
+    """pos (T+1, N, 2) of one batch-engine episode."""
+    from world.batch import run, spawns
+
+    controller = controller or task.preset
+    r = run(task, controller, *spawns(task, [seed]), order=order, steps=steps, record=True,
+            switches=switches)
+    return r.pos[:, 0]
