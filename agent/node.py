@@ -69,9 +69,11 @@ class Agent:
         self.bus, self.keys, self.id, self.task = bus, Keys(swarm), rid, task
         self.options = options
         self.params = ParamsState(controller=controller, limits=options.limits)
+        self.launch_controller = controller  # from --params (or the task preset)
         self.outputs = outputs if outputs is not None else [WireOutput(bus, self.keys, rid)]
         self.instance = instance_id()
         self.inbox: queue.Queue = queue.Queue()
+        self.queries: queue.Queue = queue.Queue()  # robot/<id>/state queries, answered in the loop
         self.own_pose: tuple[wire.Pose, float] | None = None  # latest from world/<id>/pose
         self.env: wire.Env | None = None
         self.table = NeighbourTable(rid, options.stale_s)
@@ -84,12 +86,14 @@ class Agent:
         self.steps = 0
         self.missed_deadlines = 0
         self._zero_reason = ""
+        self.heard: set[str] = set()  # robots whose pose this robot has received
 
     # --- wiring ---------------------------------------------------------------------------------
     def start(self) -> None:
         k = self.keys
         for key in (k.episode, k.tick, k.robot_tick(self.id), k.params, k.robot_params(self.id), k.estop):
             self.bus.subscribe_queue(key, self.inbox)
+        self.bus.serve(k.state(self.id), self.queries)
         self.bus.subscribe(k.world_pose(self.id), self._on_own_pose)
         self.bus.subscribe(k.env, self._on_env)
         self.bus.token(k.alive("robot", self.id, self.instance))
@@ -140,6 +144,7 @@ class Agent:
                 item = None
             if item is not None and item is not POSE_EVENT:
                 self._handle(*item)
+            self._answer_queries()
             now = time.monotonic()
             realtime = self.episode is not None and self.episode.realtime
             if realtime:
@@ -162,6 +167,23 @@ class Agent:
         self._send_zero("stopping")
         return 0
 
+    def status(self) -> wire.Status:
+        return wire.Status(id=self.id, instance=self.instance, task=self.task.id,
+                           group=int(self.task.group_of[self._index()]), version=self.params.version,
+                           digest=self.params.controller.digest(),
+                           episode=self.episode.episode if self.episode else None, estopped=self.estopped)
+
+    def _answer_queries(self) -> None:
+        while True:
+            try:
+                q = self.queries.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                q.reply(self.keys.state(self.id), wire.encode(self.status()))
+            finally:
+                q.drop()
+
     def _handle(self, key: str, payload: bytes) -> None:
         try:
             msg = wire.decode(payload, key)
@@ -183,8 +205,9 @@ class Agent:
         try:
             if tasks.get(ep.task).id != self.task.id:
                 raise ConfigError(f"episode is for task {ep.task}, this robot runs {self.task.id}")
-            if ep.controller is not None:
-                c = controller_from_dict(ep.controller, base=self.task.preset, where=f"episode {ep.episode}")
+            if not ep.realtime:  # a lockstep episode starts from a known state: its own, or launch's
+                c = self.launch_controller if ep.controller is None else controller_from_dict(
+                    ep.controller, base=self.task.preset, where=f"episode {ep.episode}")
                 self.params.limits.check(c)
                 self.params.set(c, ep.version)
             self.episode, self.roster = ep, Roster(ids=ep.ids, task=self.task)
@@ -229,7 +252,11 @@ class Agent:
             return
         i = self.roster.index(self.id)
         counters = None if self.env is None else self.env.counters
-        view = table_view(self.task, self.roster, i, pose, self.table.fresh(now), counters)
+        neighbours = self.table.fresh(now)
+        for rid in neighbours.keys() - self.heard:
+            self.heard.add(rid)
+            log.info("heard neighbour %s", rid)
+        view = table_view(self.task, self.roster, i, pose, neighbours, counters)
         self._send(self._command(view), tick=int(pose.stamp))
 
     def _follow_cells(self, force: bool = False) -> None:

@@ -179,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: Modules that add the process roles' subcommands (each has ``register(subparsers)``).
-ROLE_MODULES: tuple[str, ...] = ("agent.cli", "world.cli", "deploy.local", "deploy.tools")
+ROLE_MODULES: tuple[str, ...] = ("agent.cli", "world.cli", "deploy.local", "deploy.params", "deploy.tools")
 
 
 def _register_roles(sub) -> None:

@@ -7,6 +7,7 @@ All keys live under ``lcv/<swarm>/`` so that runs never cross-talk:
     robot/<id>/ready            the robot has loaded an episode (lockstep)
     robot/<id>/ack              answer to a parameter update
     robot/<id>/params           parameter update for one robot
+    robot/<id>/state            queryable: the version and digest robot <id> runs now
     world/<id>/pose             what the world (or mocap) says robot <id>'s pose is
     world/<id>/tick             a lockstep tick addressed to one robot
     world/tick                  a lockstep tick addressed to every robot
@@ -94,6 +95,13 @@ class Keys:
 
     def all_acks(self) -> str:
         return f"{self.prefix}/robot/*/ack"
+
+    def state(self, rid: str) -> str:
+        """Queryable: what robot <id> runs now."""
+        return self._robot(rid, "state")
+
+    def all_states(self) -> str:
+        return f"{self.prefix}/robot/*/state"
 
     def robot_params(self, rid: str) -> str:
         return self._robot(rid, "params")

@@ -150,7 +150,8 @@ class Command:
          controller=_optional(_dict), version=_int, realtime=_bool, rate_hz=_float)
 class Episode:
     """An episode announced by the world. ids: robots in update order. controller: a params
-    table (see lcv.config) to run, or None for each agent's own."""
+    table (see lcv.config) to run, or None for each agent's launch parameters (lockstep); real
+    time keeps whatever each robot runs."""
     episode: str
     task: str
     order: str
@@ -271,6 +272,20 @@ def _update(x) -> "ParamsUpdate":
 class ParamsState:
     """The parameter updates in force, oldest first (the answer to a late joiner)."""
     updates: tuple = ()
+
+
+@message("status", id=_str, instance=_str, task=_str, group=_int, version=_int, digest=_str,
+         episode=_optional(_str), estopped=_bool)
+class Status:
+    """What a robot runs now (the answer to ``robot/<id>/state``)."""
+    id: str
+    instance: str
+    task: str
+    group: int
+    version: int
+    digest: str
+    episode: str | None
+    estopped: bool
 
 
 @message("estop", engaged=_bool, reason=_str)

@@ -44,6 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")
     p.add_argument("--seed", type=int, default=0, help="real time: spawn seed (default 0)")
     p.add_argument("--out", metavar="DIR", help="real time: write recording.npz and result.json here")
+    p.add_argument("--wait", type=float, default=30.0, metavar="S",
+                   help="real time: wait this long for every robot before starting (default 30 s)")
     p.add_argument("--cmd-timeout", type=float, default=0.5, metavar="S",
                    help="real time: a command older than this is replaced by zero (default 0.5 s)")
     p.add_argument("--tick-timeout", type=float, default=2.0, metavar="S",
@@ -66,11 +68,17 @@ def ids_from_args(args, task) -> tuple[str, ...]:
     return ids
 
 
+def announce_ready(bus: Bus, swarm: str) -> None:
+    """Declare the world's liveliness token: last, once everything it serves is declared."""
+    bus.token(Keys(swarm).alive("world", "world", instance_id()))
+
+
 def serve_lockstep(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     world = LockstepWorld(bus, args.swarm, task, ids, tick_timeout_s=args.tick_timeout)
     requests: queue.Queue = queue.Queue()
     keys = Keys(args.swarm)
     bus.serve(keys.run, requests)
+    announce_ready(bus, args.swarm)
     log.info("world serving lockstep episodes of %s for %s", task.id, ", ".join(ids))
     while not stop.is_set():
         try:
@@ -96,6 +104,8 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     pos0, vel0 = (a[0] for a in spawns(task, [args.seed]))
     world = RealtimeWorld(bus, args.swarm, task, ids, SimKinematics(pos0, vel0), rate_hz=rate,
                           cmd_timeout_s=args.cmd_timeout)
+    announce_ready(bus, args.swarm)
+    world.wait_for_robots(stop, args.wait)
     log.info("world streaming %s at %.1f Hz for %s", task.id, rate, ", ".join(ids))
     rec = world.run(stop, args.duration)
     if args.out:
@@ -136,7 +146,6 @@ def run(args) -> int:
     setup_logging("world", args.verbose)
     stop = StopFlag().install()
     with Bus(options_from_args(args)) as bus:
-        bus.token(Keys(args.swarm).alive("world", "world", instance_id()))
         ledger = ParamsLedger(bus, args.swarm)
         try:
             if args.realtime:

@@ -75,8 +75,33 @@ class RealtimeWorld:
         self._warned: set[str] = set()
         self.estop = False
         self.episode = uuid.uuid4().hex[:12]
+        self.ready: set[str] = set()
         bus.subscribe(self.keys.all_cmd_vel(), self._on_command)
         bus.subscribe(self.keys.estop, self._on_estop)
+        bus.subscribe(self.keys.all_ready(), self._on_ready)
+
+    def _on_ready(self, key: str, payload: bytes) -> None:
+        try:
+            r = wire.decode(payload, key, wire.Ready)
+        except WireError as e:
+            self._warn_once(key, f"dropped a bad message: {e}")
+            return
+        if r.episode == self.episode and r.error is None:
+            self.ready.add(r.id)
+
+    def wait_for_robots(self, stop: StopFlag, timeout_s: float) -> list[str]:
+        """Announce the episode until every robot is ready (or timeout); the ids still missing.
+        Robots that join later are welcome: real time does not need everyone."""
+        deadline = time.monotonic() + timeout_s
+        while not stop.is_set() and time.monotonic() < deadline:
+            self.announce()
+            if self.ready >= set(self.ids):
+                return []
+            stop.wait(0.3)
+        missing = [r for r in self.ids if r not in self.ready]
+        if missing:
+            log.warning("starting without %s (not ready after %.0f s)", ", ".join(missing), timeout_s)
+        return missing
 
     def _warn_once(self, key: str, msg: str) -> None:
         if key not in self._warned:

@@ -1,0 +1,131 @@
+"""Distributed figures (not part of the test suite).
+
+    python3 bench/bench_distributed.py [--seconds 5] [--realtime-seconds 60] [--sizes 4 15 40 100]
+
+1. Lockstep steps per second with one process per robot, N = 4, 15, 40, 100 (the antipodal,
+   cohesion, flocking and pattern tasks), synchronous and sequential, beside a bare zenoh-python
+   lockstep loop (one tick broadcast, N 64-byte replies, no law) measured in the same run.
+2. Real time: 100 agent processes (pattern task) with the world at 10 Hz for 60 s: the fraction of
+   missed control deadlines and the resident memory per agent process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import zenoh
+
+from deploy.local import LocalSwarm
+from lcv import tasks
+from transport.session import ZenohOptions, free_endpoint
+
+TASK_OF_SIZE = {4: "antipodal", 15: "cohesion", 40: "flocking", 100: "pattern"}
+HERE = Path(__file__).resolve().parent
+
+
+def bare_loop(n: int, seconds: float) -> float:
+    """Ticks per second of the bare loop with n client processes."""
+    endpoint = free_endpoint()
+    replies: queue.Queue = queue.Queue()
+    with zenoh.open(ZenohOptions(mode="router", listen=(endpoint,)).config()) as s:
+        alive = set()
+        tok = s.liveliness().declare_subscriber("bare/alive/*", lambda smp: alive.add(str(smp.key_expr)),
+                                                history=True)
+        sub = s.declare_subscriber("bare/reply/*", lambda smp: replies.put(1))
+        pub = s.declare_publisher("bare/tick", congestion_control=zenoh.CongestionControl.BLOCK)
+        env = dict(os.environ, PYTHONPATH=str(HERE.parent))
+        procs = [subprocess.Popen([sys.executable, str(HERE / "bare_client.py"), endpoint, f"c{i}"],
+                                  start_new_session=True, env=env) for i in range(n)]
+        try:
+            deadline = time.monotonic() + 60
+            while len(alive) < n and time.monotonic() < deadline:
+                time.sleep(0.05)
+            time.sleep(0.5)
+            ticks, t0 = 0, time.monotonic()
+            while time.monotonic() - t0 < seconds:
+                pub.put(ticks.to_bytes(8, "little") + bytes(56 + 32 * n))  # a snapshot-sized payload
+                for _ in range(n):
+                    replies.get(timeout=5)
+                ticks += 1
+            rate = ticks / (time.monotonic() - t0)
+        finally:
+            for p in procs:
+                os.killpg(p.pid, signal.SIGTERM)
+            for p in procs:
+                p.wait(timeout=10)
+            pub.undeclare()
+            sub.undeclare()
+            tok.undeclare()
+    return rate
+
+
+def lockstep(n: int, seconds: float) -> dict:
+    task = tasks.get(TASK_OF_SIZE[n])
+    out = {}
+    with LocalSwarm(task, say=lambda *a, **k: None) as swarm:
+        for order in ("synchronous", "sequential"):
+            swarm.run_episode(order=order, steps=3)  # warm up
+            steps = 20
+            while True:
+                reply = swarm.run_episode(order=order, steps=steps)
+                if reply.wall_s > seconds or steps >= 20000:
+                    break
+                steps = int(steps * max(2.0, 1.2 * seconds / max(reply.wall_s, 1e-3)))
+            out[order] = steps / reply.wall_s
+    return out
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def realtime(seconds: float) -> dict:
+    task = tasks.get("pattern")
+    out_dir = Path(tempfile.mkdtemp(prefix="lcv-bench-rt-"))
+    with LocalSwarm(task, realtime=True, say=lambda *a, **k: None,
+                    world_args=("--rate", "10", "--duration", str(seconds), "--out", str(out_dir))) as swarm:
+        time.sleep(min(10.0, seconds / 2))
+        rss = [rss_mb(p.pid) for name, p in swarm.procs.items() if name != "world"]
+        world_rss = rss_mb(swarm.procs["world"].pid)
+        swarm.procs["world"].wait(timeout=seconds + 120)
+    data = json.loads((out_dir / "result.json").read_text())
+    return {"ticks": data["steps"], "missed_deadline_fraction": data["missed_deadline_fraction"],
+            "world_overruns": data["world_overruns"], "agent_rss_mb_median": sorted(rss)[len(rss) // 2],
+            "agent_rss_mb_max": max(rss), "world_rss_mb": world_rss,
+            "stale_ticks_total": sum(data["stale_ticks"].values())}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=5.0, help="measuring time per lockstep figure")
+    ap.add_argument("--realtime-seconds", type=float, default=60.0)
+    ap.add_argument("--sizes", type=int, nargs="*", default=[4, 15, 40, 100])
+    ap.add_argument("--skip-realtime", action="store_true")
+    args = ap.parse_args(argv)
+    print(f"machine: {os.cpu_count()} cores")
+    for n in args.sizes:
+        bare = bare_loop(n, args.seconds)
+        ours = lockstep(n, args.seconds)
+        print(f"N={n:3d} ({TASK_OF_SIZE[n]:9s}) bare loop {bare:7.1f} ticks/s | lcv synchronous "
+              f"{ours['synchronous']:7.1f} steps/s ({100 * ours['synchronous'] / bare:5.1f} % of bare) | "
+              f"sequential {ours['sequential']:7.1f} steps/s", flush=True)
+    if not args.skip_realtime:
+        r = realtime(args.realtime_seconds)
+        print(f"real time, 100 agents at 10 Hz for {args.realtime_seconds:g} s: {r}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,93 @@
+"""Two "robot hosts" in network namespaces (created and removed here, ip netns + veth), joined to
+a world in a third: agents find the world and each other for one real-time episode."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+
+import pytest
+
+NS = {"world": None, "h1": None, "h2": None}
+
+
+def sh(*cmd, check=True):
+    return subprocess.run(list(cmd), check=check, capture_output=True, text=True)
+
+
+@pytest.fixture
+def hosts():
+    if os.geteuid() != 0:
+        pytest.skip("needs root for ip netns")
+    tag = uuid.uuid4().hex[:5]
+    names = {k: f"lcv{tag}{k}" for k in NS}
+    try:
+        for n in names.values():
+            sh("ip", "netns", "add", n)
+            sh("ip", "-n", n, "link", "set", "lo", "up")
+        addr = {}
+        for i, h in enumerate(("h1", "h2"), start=1):
+            a, b = f"v{tag}w{i}", f"v{tag}h{i}"
+            sh("ip", "link", "add", a, "netns", names["world"], "type", "veth", "peer", "name", b,
+               "netns", names[h])
+            sh("ip", "-n", names["world"], "addr", "add", f"10.213.{i}.1/24", "dev", a)
+            sh("ip", "-n", names[h], "addr", "add", f"10.213.{i}.2/24", "dev", b)
+            sh("ip", "-n", names["world"], "link", "set", a, "up")
+            sh("ip", "-n", names[h], "link", "set", b, "up")
+            addr[h] = f"10.213.{i}.1"
+        yield names, addr
+    finally:
+        for n in names.values():
+            sh("ip", "netns", "del", n, check=False)
+
+
+def spawn(ns, argv, log):
+    return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", *argv],
+                            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                            start_new_session=True)
+
+
+def stop(procs):
+    for p in procs:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGTERM)
+    deadline = time.monotonic() + 5
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=5)
+
+
+def test_agents_on_two_hosts_find_the_world_and_each_other(hosts, tmp_path):
+    names, addr = hosts
+    swarm = f"net{uuid.uuid4().hex[:6]}"
+    out = tmp_path / "rt"
+    logs = {k: open(tmp_path / f"{k}.log", "wb") for k in ("world", "r0", "r1", "r2", "r3")}
+    procs = []
+    try:
+        procs.append(spawn(names["world"], [
+            "world", "--swarm", swarm, "--task", "antipodal", "--realtime", "--duration", "9",
+            "--out", str(out), "--listen", f"tcp/{addr['h1']}:7447", "--listen", f"tcp/{addr['h2']}:7447",
+            "-v"], logs["world"]))
+        time.sleep(1.0)
+        for rid, host in (("r0", "h1"), ("r1", "h1"), ("r2", "h2"), ("r3", "h2")):
+            procs.append(spawn(names[host], [
+                "agent", "--swarm", swarm, "--id", rid, "--task", "antipodal",
+                "--connect", f"tcp/{addr[host]}:7447", "-v"], logs[rid]))
+        procs[0].wait(timeout=40)
+    finally:
+        stop(procs)
+        for f in logs.values():
+            f.close()
+    data = json.loads((out / "result.json").read_text())
+    assert data["metrics"]["completed"], data
+    r0 = (tmp_path / "r0.log").read_text()
+    # r0 (host 1) hears r2 and r3 (host 2) through the world's router: they start 14.1 m apart
+    assert "heard neighbour r2" in r0 and "heard neighbour r3" in r0, r0[-2000:]
