@@ -179,7 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: Modules that add the process roles' subcommands (each has ``register(subparsers)``).
-ROLE_MODULES: tuple[str, ...] = ("agent.cli", "world.cli", "deploy.local", "deploy.params", "deploy.tools")
+ROLE_MODULES: tuple[str, ...] = ("agent.cli", "world.cli", "deploy.local", "deploy.params", "deploy.tools",
+                                   "tuner.cli")
 
 
 def _register_roles(sub) -> None:

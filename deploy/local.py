@@ -26,6 +26,7 @@ from lcv.keys import Keys, check_name
 from lcv.law import Controller
 from lcv.tasks.base import Task, Trajectory
 from transport.session import DEFAULT_ENDPOINT, Bus, ZenohOptions, free_endpoint
+from tuner.episodes import result_from_reply
 from world.cli import robot_ids
 
 GRACE_S = 3.0
@@ -214,21 +215,6 @@ class LocalSwarm:
         raise EpisodeError(f"the world did not answer the episode request within {timeout_s:g} s")
 
 
-def reply_to_result(task: Task, controller: Controller, reply: wire.RunReply, order: str, seed: int):
-    """A RunReply as the tuner's EpisodeResult (the batch engine's JSON shape)."""
-    from tuner.episodes import EpisodeResult
-
-    if not reply.ok:
-        raise EpisodeError(f"episode failed: {reply.error}")
-    traj = Trajectory(task=task, pos=np.array(reply.pos), vel=np.array(reply.vel),
-                      counters=None if reply.counters is None else np.array(reply.counters),
-                      cost_terms={k: np.array(v) for k, v in reply.terms.items()})
-    terms = {k: float(np.sum(v)) for k, v in reply.terms.items()}
-    return EpisodeResult(task=task, controller=controller, engine="distributed", order=order, seed=seed,
-                         trajectory=traj, cost=sum(terms.values()) if terms else None, cost_terms=terms,
-                         wall_s=reply.wall_s, extra={"versions": [list(v) for v in reply.versions]})
-
-
 def distributed_episode(task: Task, controller: Controller, order: str = "sequential", seed: int = 0,
                         steps: int | None = None, quiet: bool = False, log_dir: Path | None = None):
     """One lockstep episode through a freshly launched local swarm."""
@@ -236,7 +222,7 @@ def distributed_episode(task: Task, controller: Controller, order: str = "sequen
     with LocalSwarm(task, say=say, log_dir=log_dir) as swarm:
         say(f"swarm {swarm.swarm}: running one {order} lockstep episode...")
         reply = swarm.run_episode(order=order, seed=seed, steps=steps, controller=controller)
-    return reply_to_result(task, controller, reply, order, seed)
+    return result_from_reply(task, controller, reply, order, seed)
 
 
 # --- lcv up --------------------------------------------------------------------------------------
@@ -262,7 +248,7 @@ def cmd_up(args) -> int:
         if not args.realtime:
             print(f"running one {args.order} lockstep episode of {task.id} through {len(swarm.ids)} robot processes...")
             reply = swarm.run_episode(order=args.order, seed=args.seed, controller=controller)
-            result = reply_to_result(task, controller, reply, args.order, args.seed)
+            result = result_from_reply(task, controller, reply, args.order, args.seed)
             data = write_run(result, out)
         else:
             data = _wait_realtime(swarm, args, out)

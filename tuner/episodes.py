@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lcv import wire
+from lcv.errors import EpisodeError
 from lcv.law import Controller
 from lcv.wire import to_builtin  # noqa: F401  (re-exported for callers)
 from lcv.tasks.base import Task, Trajectory
@@ -81,3 +83,16 @@ def atomic_write(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     tmp.replace(path)
+
+
+def result_from_reply(task: Task, controller: Controller, reply: wire.RunReply, order: str, seed: int):
+    """A RunReply as the tuner's EpisodeResult (the batch engine's JSON shape)."""
+    if not reply.ok:
+        raise EpisodeError(f"episode failed: {reply.error}")
+    traj = Trajectory(task=task, pos=np.array(reply.pos), vel=np.array(reply.vel),
+                      counters=None if reply.counters is None else np.array(reply.counters),
+                      cost_terms={k: np.array(v) for k, v in reply.terms.items()})
+    terms = {k: float(np.sum(v)) for k, v in reply.terms.items()}
+    return EpisodeResult(task=task, controller=controller, engine="distributed", order=order, seed=seed,
+                         trajectory=traj, cost=sum(terms.values()) if terms else None, cost_terms=terms,
+                         wall_s=reply.wall_s, extra={"versions": [list(v) for v in reply.versions]})

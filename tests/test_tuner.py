@@ -1,0 +1,156 @@
+"""The tuner: ask/tell optimizers, durable resumable trial logs, reports, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from lcv import tasks
+from tests.helpers import quiet, run_cli
+from tuner.evaluate import BatchEvaluator, DistributedEvaluator
+from tuner.space import full_space, space_from_file
+from tuner.tune import read_trials
+
+
+def test_tune_json_and_best_params_reproduce_with_lcv_run(tmp_path):
+    out = tmp_path / "t"
+    r = run_cli("tune", "antipodal", "--calls", 14, "--initial", 6, "--bounds", -0.8, 0.8, "--seed", 3,
+                "--out", out, "--json", "--report-mc-trials", 200, timeout=300)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["evaluations"] == 14 and s["task"] == "antipodal-v0"
+    trials = read_trials(out / "trials.jsonl")
+    assert len(trials) == 14 and s["best_cost"] == min(t["cost"] for t in trials)
+    for t in trials:
+        assert set(t["x"]) == {f"P[{v},{c}]" for v in ("to_goal", "to_goal_perp", "to_nearest", "to_nearest_perp")
+                               for c in ("goal_distance", "proximity", "bias")}
+        assert all(-0.8 <= v <= 0.8 for v in t["x"].values())
+    again = run_cli("run", "antipodal", "--params", s["best_params"], "--json", "--out", tmp_path / "run")
+    assert json.loads(again.stdout)["cost"] == pytest.approx(s["best_cost"], rel=1e-12)
+    for pic in s["report"].values():
+        assert os.path.getsize(pic) > 10_000
+
+
+@pytest.mark.parametrize("optimizer", ["random", "cmaes", "bo"])
+def test_every_optimizer_spends_the_budget_inside_the_bounds(optimizer, tmp_path):
+    from tuner.tune import tune
+
+    T = tasks.get("antipodal")
+    space = full_space(T.preset, -0.5, 0.5)
+    s = tune(T, space, optimizer, BatchEvaluator(T, T.preset, "sequential", [0]), tmp_path, calls=17,
+             initial=5, seed=1, order="sequential", show_progress=False)
+    trials = read_trials(tmp_path / "trials.jsonl")
+    assert s["evaluations"] == len(trials) == 17
+    xs = np.array([[t["x"][n] for n in space.names] for t in trials])
+    assert (xs >= -0.5).all() and (xs <= 0.5).all()
+    assert len({tuple(x) for x in xs}) == 17  # no point evaluated twice
+
+
+def test_a_killed_tune_resumes_with_every_evaluation_exactly_once(tmp_path):
+    out = tmp_path / "t"
+    cmd = [sys.executable, "-m", "deploy.cli", "tune", "antipodal", "--calls", 40, "--initial", 5,
+           "--seed", 2, "--out", out, "--json", "--no-report"]
+    proc = subprocess.Popen(list(map(str, cmd)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if len(read_trials(out / "trials.jsonl")) >= 15:
+                break
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    before = read_trials(out / "trials.jsonl")
+    assert 15 <= len(before) < 40, "the tune finished before it could be killed"
+    r = run_cli("tune", "--resume", out, "--json", "--no-report", timeout=300)
+    assert r.returncode == 0, r.stderr
+    after = read_trials(out / "trials.jsonl")
+    assert [t["trial"] for t in after] == list(range(40))
+    assert after[:len(before)] == before  # nothing rewritten
+    xs = {tuple(t["x"].values()) for t in after}
+    assert len(xs) == 40  # no evaluation repeated
+    assert json.loads(r.stdout)["evaluations"] == 40
+
+
+def test_torn_last_line_is_ignored_on_resume(tmp_path):
+    from tuner.tune import tune
+
+    T = tasks.get("antipodal")
+    space = full_space(T.preset, -1, 1)
+    ev = BatchEvaluator(T, T.preset, "sequential", [0])
+    tune(T, space, "random", ev, tmp_path, calls=5, initial=1, seed=0, order="sequential", show_progress=False)
+    with open(tmp_path / "trials.jsonl", "a") as f:
+        f.write('{"trial": 5, "x": {"P[to_go')  # killed mid-write
+    assert len(read_trials(tmp_path / "trials.jsonl")) == 5
+
+
+def test_distributed_evaluation_keeps_the_processes_up_and_matches_batch(tmp_path):
+    from deploy.local import LocalSwarm
+
+    T = tasks.get("antipodal")
+    rng = np.random.default_rng(5)
+    Ps = np.stack([T.preset.P, T.preset.P + rng.normal(0, 0.05, T.preset.shape), rng.uniform(-0.5, 0.5, T.preset.shape)])
+    batch = BatchEvaluator(T, T.preset, "sequential", [0]).evaluate(Ps)
+    with LocalSwarm(T, say=quiet, log_dir=tmp_path / "logs") as swarm:
+        pids = {n: p.pid for n, p in swarm.procs.items()}
+        dist = DistributedEvaluator(swarm, T.preset, "sequential", [0]).evaluate(Ps)
+        assert {n: p.pid for n, p in swarm.procs.items()} == pids
+        assert all(p.poll() is None for p in swarm.procs.values())
+    for b, d in zip(batch, dist):
+        assert d.cost == pytest.approx(b.cost, abs=1e-6)
+
+
+def test_bounds_file_tunes_only_the_listed_entries(tmp_path):
+    T = tasks.get("antipodal")
+    f = tmp_path / "b.toml"
+    f.write_text('[bounds]\n"P[to_goal,bias]" = [0.0, 1.5]\n"P[to_nearest_perp,proximity]" = [-1, 1]\n')
+    space = space_from_file(T.preset, f)
+    assert space.names == ("P[to_goal,bias]", "P[to_nearest_perp,proximity]")
+    P = space.to_P([1.2, -0.3])
+    expected = T.preset.P.copy()
+    expected[0, 2], expected[3, 1] = 1.2, -0.3
+    assert np.array_equal(P, expected)
+    f.write_text('[bounds]\n"P[to_gaol,bias]" = [0.0, 1.5]\n')
+    with pytest.raises(Exception, match="did you mean 'P\\[to_goal,bias\\]'"):
+        space_from_file(T.preset, f)
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (("antipodal", "--bounds", 1, -1), "low (1) must be below high (-1)"),
+    (("antipodal", "--bounds", 0.5, 0.5), "must be below"),
+    (("antipodal", "--calls", 5, "--initial", 10), "below the initial design"),
+    (("antipodal", "--optimizer", "cmaess"), "unknown optimizer 'cmaess' (did you mean 'cmaes'?)"),
+    (("flocking",), "has no cost"),
+    (("antipodal", "--episodes", 3), "fixed spawn"),
+])
+def test_bad_tune_arguments_are_one_line_exit_2(args, fragment, tmp_path):
+    r = run_cli("tune", *args, "--out", tmp_path / "t")
+    assert r.returncode == 2, r.stderr
+    assert fragment in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_report_over_several_tunes(tmp_path):
+    from tuner.report import report
+    from tuner.tune import tune
+
+    T = tasks.get("antipodal")
+    space = full_space(T.preset, -1, 1)
+    ev = BatchEvaluator(T, T.preset, "sequential", [0])
+    for opt in ("random", "cmaes"):
+        tune(T, space, opt, ev, tmp_path / opt, calls=12, initial=3, seed=0, order="sequential",
+             show_progress=False)
+    rep = report([tmp_path / "random", tmp_path / "cmaes"], tmp_path / "rep", mc_trials=300)
+    assert len(rep["runs"]) == 2 and rep["montecarlo"]["trials"] == 300
+    assert rep["best_cost"] == min(r["best_cost"] for r in rep["runs"])
+    assert all(os.path.getsize(p) > 10_000 for p in rep["pictures"].values())

@@ -1,0 +1,141 @@
+"""``lcv tune`` and ``lcv report``."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from lcv import tasks
+from lcv.config import load_controller
+from lcv.errors import UserError
+from lcv.wire import to_builtin
+
+from . import optimizers
+from .space import full_space, space_from_file
+
+
+def _print(data) -> None:
+    print(json.dumps(to_builtin(data)))
+
+
+def episode_seeds(task, episodes: int, base: int) -> list[int]:
+    if episodes < 1:
+        raise UserError(f"--episodes must be at least 1, got {episodes}")
+    if task.fixed_spawn and episodes > 1:
+        raise UserError(f"task {task.id} has a fixed spawn: --episodes {episodes} would repeat one episode")
+    return list(range(base, base + episodes))
+
+
+def cmd_tune(args) -> int:
+    from .evaluate import BatchEvaluator, DistributedEvaluator
+    from .report import report
+    from .tune import tune
+
+    out = Path(args.resume or args.out or f"out/tune-{args.task}-{args.optimizer}-s{args.seed}")
+    if args.resume:
+        conf_file = out / "tune.json"
+        if not conf_file.exists():
+            raise UserError(f"{out}: nothing to resume (no tune.json)")
+        conf = json.loads(conf_file.read_text())
+        # a resumed tune takes its settings from the folder
+        args.task, args.optimizer, args.seed = conf["task"], conf["optimizer"], conf["seed"]
+        args.order, args.initial, args.engine = conf["order"], conf["initial"], conf["engine"]
+        args.bo_profile = conf["bo_profile"]
+        args.calls = args.calls or conf["calls"]
+        seeds = conf["episode_seeds"]
+    task = tasks.get(args.task)
+    if task.cost is None:
+        raise UserError(f"task '{task.id}' has no cost to tune (tasks with a cost: "
+                        f"{', '.join(t.name for t in tasks.REGISTRY.values() if t.cost)})")
+    if args.optimizer not in optimizers.OPTIMIZERS:
+        raise optimizers.unknown("optimizer", args.optimizer, optimizers.OPTIMIZERS)
+    args.calls = args.calls or 30
+    optimizers.check_budget(args.optimizer, args.calls, args.initial)
+    base = load_controller(args.params, base=task.preset) if args.params else task.preset
+    if args.resume:
+        from .space import Space
+        import numpy as np
+
+        dims = conf["dimensions"]
+        every = {f"P[{v},{s}]": (r, c) for r, v in enumerate(base.vector_names) for c, s in enumerate(base.scalar_names)}
+        space = Space(base=base, names=tuple(dims), low=np.array([v[0] for v in dims.values()]),
+                      high=np.array([v[1] for v in dims.values()]), index=np.array([every[n] for n in dims]))
+    else:
+        space = space_from_file(base, args.bounds_file) if args.bounds_file else full_space(base, *args.bounds)
+        seeds = episode_seeds(task, args.episodes, args.episode_seed)
+    swarm = None
+    try:
+        if args.engine == "distributed":
+            from deploy.local import LocalSwarm
+
+            swarm = LocalSwarm(task, say=lambda *a, **k: print(*a, file=sys.stderr, **k)).start()
+            evaluator = DistributedEvaluator(swarm, base, args.order, seeds)
+        else:
+            evaluator = BatchEvaluator(task, base, args.order, seeds)
+        summary = tune(task, space, args.optimizer, evaluator, out, calls=args.calls, initial=args.initial,
+                       seed=args.seed, order=args.order, bo_profile=args.bo_profile, resume=bool(args.resume),
+                       show_progress=not args.json)
+    finally:
+        if swarm is not None:
+            swarm.stop()
+    if not args.no_report:
+        rep = report([out], out / "report", mc_trials=args.report_mc_trials)
+        summary["report"] = rep["pictures"]
+    if args.json:
+        _print(summary)
+    else:
+        print(f"{task.id}: {summary['optimizer']} best {summary['best_cost']:.3f} after "
+              f"{summary['evaluations']} evaluations (optimizer {summary['optimizer_s']:.1f} s, "
+              f"episodes {summary['episode_s']:.1f} s)")
+        print(f"  best params: {summary['best_params']}  (lcv run {task.name} --params {summary['best_params']})")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .report import report
+
+    out = Path(args.out) if args.out else Path(args.dirs[0]) / "report"
+    rep = report([Path(d) for d in args.dirs], out, mc_trials=args.mc_trials, mc_low=args.mc_low,
+                 mc_high=args.mc_high)
+    if args.json:
+        _print(rep)
+    else:
+        print("\n".join(rep["text"]))
+        print(f"wrote {out}/report.json, " + ", ".join(rep["pictures"].values()))
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("tune", help="tune P by Bayesian optimization (or random search, CMA-ES)")
+    p.add_argument("task", nargs="?", help="task name or id (with a cost: antipodal, foraging)")
+    p.add_argument("--optimizer", default="bo", help="bo (default), random or cmaes")
+    p.add_argument("--calls", type=int, help="evaluations in all (default 30)")
+    p.add_argument("--initial", type=int, default=10, help="BO's random initial design (default 10)")
+    p.add_argument("--bounds", type=float, nargs=2, metavar=("LOW", "HIGH"), default=(-1.0, 1.0),
+                   help="bounds of every entry of P (default -1 1)")
+    p.add_argument("--bounds-file", metavar="FILE.toml", help="per-entry bounds; only those entries are tuned")
+    p.add_argument("--seed", type=int, default=0, help="optimizer seed (default 0)")
+    p.add_argument("--engine", choices=["batch", "distributed"], default="batch")
+    p.add_argument("--order", choices=["sequential", "synchronous"], default="sequential")
+    p.add_argument("--episodes", type=int, default=1,
+                   help="spawns per evaluation, the same for every candidate (default 1)")
+    p.add_argument("--episode-seed", type=int, default=0, help="first spawn seed (default 0)")
+    p.add_argument("--params", metavar="FILE.toml", help="base controller (untuned entries, structure)")
+    p.add_argument("--bo-profile", default="fast", choices=sorted(optimizers.BO_PROFILES),
+                   help="scikit-optimize acquisition settings (default fast)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default out/tune-<task>-<optimizer>-s<seed>)")
+    p.add_argument("--resume", metavar="DIR", help="continue the tune in DIR")
+    p.add_argument("--no-report", action="store_true", help="skip the report at the end")
+    p.add_argument("--report-mc-trials", type=int, default=2000, help="Monte Carlo trials in the report")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_tune)
+
+    r = sub.add_parser("report", help="convergence, Monte Carlo histogram and best trajectory of tunes")
+    r.add_argument("dirs", nargs="+", metavar="DIR", help="tune folders (same task)")
+    r.add_argument("--out", metavar="DIR", help="where to write (default DIR/report)")
+    r.add_argument("--mc-trials", type=int, default=10000, help="Monte Carlo baseline trials (0: none)")
+    r.add_argument("--mc-low", type=float, default=-1.0)
+    r.add_argument("--mc-high", type=float, default=1.0)
+    r.add_argument("--json", action="store_true")
+    r.set_defaults(func=cmd_report)

@@ -1,0 +1,135 @@
+"""Black-box optimizers on one ask/tell interface: Bayesian optimization (scikit-optimize), random
+search, CMA-ES (the ``cma`` package).
+
+``ask(n)`` returns n points (d,) inside the space's bounds; ``tell(xs, ys)`` reports their costs.
+``batch`` is the number of points an optimizer wants per ask (CMA-ES: its population).
+``replay(xs, ys)`` rebuilds the state from a trial log without asking again (resume).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from lcv.errors import UserError, unknown
+
+from .space import Space
+
+#: scikit-optimize settings. "default": the library's own acquisition optimisation (L-BFGS from
+#: 5 restarts over 10,000 sampled points) with EI; "fast": EI maximised over 2,000 sampled points
+#: and 2 restarts (see bench/bench_tuner.py for the measured overhead and quality of each).
+BO_PROFILES = {
+    "default": {"acq_optimizer": "lbfgs", "acq_optimizer_kwargs": {"n_points": 10000, "n_restarts_optimizer": 5}},
+    "fast": {"acq_optimizer": "lbfgs", "acq_optimizer_kwargs": {"n_points": 2000, "n_restarts_optimizer": 2}},
+}
+OPTIMIZERS = ("bo", "random", "cmaes")
+
+
+class BayesOpt:
+    """GP (Matern 5/2) + expected improvement, scikit-optimize's ask/tell Optimizer."""
+
+    name = "bo"
+
+    def __init__(self, space: Space, seed: int, initial: int, profile: str = "fast"):
+        from skopt import Optimizer
+        from skopt.space import Real
+
+        if profile not in BO_PROFILES:
+            raise unknown("BO profile", profile, BO_PROFILES)
+        dims = [Real(float(lo), float(hi), name=n) for n, lo, hi in zip(space.names, space.low, space.high)]
+        self.opt = Optimizer(dims, base_estimator="GP", acq_func="EI", n_initial_points=initial,
+                             initial_point_generator="random", random_state=seed, **BO_PROFILES[profile])
+        self.batch = 1
+
+    def ask(self, n: int) -> list[np.ndarray]:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # sklearn's convergence chatter on the GP's kernel fit
+            pts = [self.opt.ask()] if n == 1 else self.opt.ask(n_points=n)
+        return [np.array(p, dtype=float) for p in pts]
+
+    def tell(self, xs, ys) -> None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self.opt.tell([[float(v) for v in x] for x in xs], [float(y) for y in ys])
+
+    def replay(self, xs, ys) -> None:
+        if xs:
+            self.tell(xs, ys)
+
+
+class RandomSearch:
+    """Uniform random points inside the bounds."""
+
+    name = "random"
+
+    def __init__(self, space: Space, seed: int, batch: int = 10):
+        self.space, self.rng, self.batch = space, np.random.default_rng(seed), batch
+
+    def ask(self, n: int) -> list[np.ndarray]:
+        return [self.rng.uniform(self.space.low, self.space.high) for _ in range(n)]
+
+    def tell(self, xs, ys) -> None:
+        pass
+
+    def replay(self, xs, ys) -> None:
+        self.ask(len(xs))  # keep the random stream where an uninterrupted run would be
+
+
+class CMAES:
+    """CMA-ES with box bounds, started at the box centre with a step of a quarter of its width."""
+
+    name = "cmaes"
+
+    def __init__(self, space: Space, seed: int):
+        import cma
+
+        self.space = space
+        x0 = (space.low + space.high) / 2
+        sigma0 = float(np.mean(space.high - space.low)) / 4
+        self.es = cma.CMAEvolutionStrategy(x0, sigma0, {
+            "bounds": [list(space.low), list(space.high)], "seed": seed + 1, "verbose": -9})
+        self.batch = self.es.popsize
+        self._asked: list[np.ndarray] = []  # the rest of the current generation, not yet handed out
+        self._gen_x: list[np.ndarray] = []  # evaluated members of the current generation
+        self._gen_y: list[float] = []
+
+    def ask(self, n: int) -> list[np.ndarray]:
+        if not self._asked:
+            self._asked = [np.clip(x, self.space.low, self.space.high) for x in self.es.ask()]
+        out, self._asked = self._asked[:n], self._asked[n:]
+        return out
+
+    def tell(self, xs, ys) -> None:
+        """Collects a generation; CMA-ES updates once all its members are told."""
+        self._gen_x += [np.asarray(x) for x in xs]
+        self._gen_y += [float(y) for y in ys]
+        if len(self._gen_x) >= self.batch:
+            self.es.tell(self._gen_x[:self.batch], self._gen_y[:self.batch])
+            self._gen_x, self._gen_y = [], []
+
+    def replay(self, xs, ys) -> None:
+        for i in range(0, len(xs), self.batch):
+            chunk_x, chunk_y = xs[i:i + self.batch], ys[i:i + self.batch]
+            self.ask(len(chunk_x))
+            self.tell(chunk_x, chunk_y)
+
+
+def make(name: str, space: Space, seed: int, initial: int, bo_profile: str = "fast"):
+    if name not in OPTIMIZERS:
+        raise unknown("optimizer", name, OPTIMIZERS)
+    if name == "bo":
+        return BayesOpt(space, seed, initial, bo_profile)
+    if name == "random":
+        return RandomSearch(space, seed)
+    return CMAES(space, seed)
+
+
+def check_budget(name: str, calls: int, initial: int) -> None:
+    if calls < 1:
+        raise UserError(f"--calls must be at least 1, got {calls}")
+    if name == "bo" and calls < initial:
+        raise UserError(f"--calls {calls} is below the initial design (--initial {initial}): "
+                        f"Bayesian optimization would never use its model")
+    if initial < 1:
+        raise UserError(f"--initial must be at least 1, got {initial}")

@@ -1,0 +1,100 @@
+"""``lcv report DIR [DIR ...]``: pictures and a summary of one or several tunes.
+
+- convergence.png: best cost so far against evaluation, one line per tune (optimizer, seed);
+- histogram.png: a Monte Carlo baseline of random P (the paper's figure) with the tuned costs marked;
+- best_trajectory.png: an episode of the best P;
+- report.json / report.txt: the figures.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from lcv import tasks
+from lcv.config import load_controller
+from lcv.errors import UserError
+from lcv.wire import to_builtin
+
+from .episodes import batch_episode
+from .montecarlo import montecarlo
+from .pictures import convergence_png, histogram_png, trajectory_png
+from .tune import TRIALS, read_trials
+
+
+def load_run(d: Path) -> dict:
+    conf_path = d / "tune.json"
+    if not conf_path.exists():
+        raise UserError(f"{d}: not a tune folder (no tune.json)")
+    conf = json.loads(conf_path.read_text())
+    trials = read_trials(d / TRIALS)
+    if not trials:
+        raise UserError(f"{d}: the tune has no trials yet")
+    return {"dir": d, "conf": conf, "costs": [t["cost"] for t in trials],
+            "best": min(trials, key=lambda t: t["cost"])}
+
+
+def report(dirs: list[Path], out: Path, mc_trials: int = 2000, mc_low: float = -1.0, mc_high: float = 1.0) -> dict:
+    runs = [load_run(Path(d)) for d in dirs]
+    task_ids = {r["conf"]["task"] for r in runs}
+    if len(task_ids) != 1:
+        raise UserError(f"the tunes are of different tasks: {', '.join(sorted(task_ids))}")
+    task = tasks.get(task_ids.pop())
+    out.mkdir(parents=True, exist_ok=True)
+    labels = {}
+    for r in runs:
+        label = f"{r['conf']['optimizer']} seed {r['conf']['seed']}"
+        while label in labels:
+            label += "'"
+        labels[label] = r
+    overall = min(runs, key=lambda r: r["best"]["cost"])
+    order = overall["conf"]["order"]
+    base = load_controller(overall["dir"] / "best.toml", base=task.preset)
+    preset_ep = batch_episode(task, task.preset, order=order, seed=overall["conf"]["episode_seeds"][0])
+    marks = {"hand-tuned": preset_ep.cost} if preset_ep.cost is not None else {}
+    pictures = {"convergence": str(convergence_png({k: r["costs"] for k, r in labels.items()},
+                                                   out / "convergence.png", f"{task.id}: best cost so far", marks))}
+    best_ep = batch_episode(task, base, order=order, seed=overall["conf"]["episode_seeds"][0])
+    pictures["best_trajectory"] = str(trajectory_png(best_ep.trajectory, out / "best_trajectory.png",
+                                                     f"{task.id}: best tuned P, cost {best_ep.cost:.3f}"))
+    summary = {"task": task.id, "runs": [{"dir": str(r["dir"]), "optimizer": r["conf"]["optimizer"],
+                                          "seed": r["conf"]["seed"], "evaluations": len(r["costs"]),
+                                          "best_cost": r["best"]["cost"]} for r in runs],
+               "best_cost": overall["best"]["cost"], "best_dir": str(overall["dir"]),
+               "hand_tuned_cost": preset_ep.cost}
+    if mc_trials > 0:
+        mc, costs = montecarlo(task, task.preset, mc_trials, mc_low, mc_high, order=order,
+                               seed=overall["conf"]["episode_seeds"][0])
+        marks = dict(marks, tuned=overall["best"]["cost"])
+        pictures["histogram"] = str(histogram_png(
+            costs, out / "histogram.png", f"{task.id}: {mc_trials} random P in [{mc_low:g}, {mc_high:g}]", marks))
+        summary["montecarlo"] = {k: mc[k] for k in ("trials", "low", "high", "min", "median", "percentiles")}
+        summary["tuned_beats_all_random"] = bool(overall["best"]["cost"] < mc["min"])
+    summary["pictures"] = pictures
+    (out / "report.json").write_text(json.dumps(to_builtin(summary), indent=2) + "\n")
+    lines = [f"{task.id}: {len(runs)} tune(s); best {summary['best_cost']:.3f} ({summary['best_dir']}); "
+             f"hand-tuned {preset_ep.cost:.3f}"]
+    for r in summary["runs"]:
+        lines.append(f"  {r['optimizer']:7s} seed {r['seed']:<4d} {r['evaluations']:4d} evaluations  best {r['best_cost']:.3f}")
+    if "montecarlo" in summary:
+        m = summary["montecarlo"]
+        lines.append(f"  Monte Carlo {m['trials']} in [{m['low']:g}, {m['high']:g}]: min {m['min']:.3f}, "
+                     f"median {m['median']:.3f}")
+    (out / "report.txt").write_text("\n".join(lines) + "\n")
+    summary["text"] = lines
+    return summary
+
+
+def held_out(task, controllers: dict, seeds, order: str) -> dict:
+    """Mean and spread of each controller's cost on the given spawns (batch engine)."""
+    from world import batch
+
+    pos0, vel0 = batch.spawns(task, seeds)
+    out = {}
+    for name, c in controllers.items():
+        costs = batch.run(task, c, pos0, vel0, order=order).cost
+        out[name] = {"mean": float(np.mean(costs)), "std": float(np.std(costs)),
+                     "min": float(np.min(costs)), "max": float(np.max(costs)), "costs": costs.tolist()}
+    return out

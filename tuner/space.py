@@ -1,0 +1,100 @@
+"""The search space of a tune: P's entries, named ``P[vector,scalar]``, each with bounds.
+
+Flat vectors are in row-major order of P (vector by vector), never MATLAB's column-major order;
+every dimension carries its name, so logs and reports never depend on the order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lcv.config import check_keys, read_toml
+from lcv.errors import ConfigError, UserError, did_you_mean
+from lcv.law import Controller
+
+
+def dim_name(vector: str, scalar: str) -> str:
+    return f"P[{vector},{scalar}]"
+
+
+@dataclass(frozen=True)
+class Space:
+    """Tuned entries of P with bounds; the others stay at the base controller's values.
+
+    names (d,), low (d,), high (d,); index (d, 2): (row, column) of each dimension in P.
+    """
+
+    base: Controller
+    names: tuple[str, ...]
+    low: np.ndarray
+    high: np.ndarray
+    index: np.ndarray
+
+    @property
+    def dims(self) -> int:
+        return len(self.names)
+
+    def to_P(self, x) -> np.ndarray:
+        """A P (m, n) from a point x (d,)."""
+        P = np.array(self.base.P, dtype=float)
+        P[self.index[:, 0], self.index[:, 1]] = np.asarray(x, dtype=float)
+        return P
+
+    def to_Ps(self, xs) -> np.ndarray:
+        """(K, m, n) from K points."""
+        return np.stack([self.to_P(x) for x in xs])
+
+    def from_P(self, P) -> np.ndarray:
+        return np.asarray(P, dtype=float)[self.index[:, 0], self.index[:, 1]]
+
+    def contains(self, x) -> bool:
+        x = np.asarray(x, dtype=float)
+        return bool(((x >= self.low - 1e-12) & (x <= self.high + 1e-12)).all())
+
+
+def full_space(base: Controller, low: float, high: float) -> Space:
+    """Every entry of P, all with the same bounds."""
+    if not (np.isfinite(low) and np.isfinite(high)):
+        raise UserError("bounds must be finite numbers")
+    if not low < high:
+        raise UserError(f"--bounds: low ({low:g}) must be below high ({high:g})")
+    m, n = base.shape
+    rows, cols = np.meshgrid(np.arange(m), np.arange(n), indexing="ij")
+    index = np.stack([rows.ravel(), cols.ravel()], axis=1)
+    names = tuple(dim_name(base.vector_names[r], base.scalar_names[c]) for r, c in index)
+    return Space(base=base, names=names, low=np.full(len(names), float(low)),
+                 high=np.full(len(names), float(high)), index=index)
+
+
+def space_from_file(base: Controller, path: str) -> Space:
+    """Per-entry bounds from TOML::
+
+        [bounds]                      # only the listed entries are tuned
+        "P[to_goal,bias]" = [0.0, 1.5]
+        "P[to_nearest,proximity]" = [-1.0, 0.0]
+    """
+    d = read_toml(path)
+    check_keys(d, ("bounds",), path)
+    table = d.get("bounds")
+    if not isinstance(table, dict) or not table:
+        raise ConfigError(f"{path}: needs a [bounds] table of \"P[vector,scalar]\" = [low, high]")
+    every = {dim_name(v, s): (r, c) for r, v in enumerate(base.vector_names)
+             for c, s in enumerate(base.scalar_names)}
+    names, low, high, index = [], [], [], []
+    for name, pair in table.items():
+        if name not in every:
+            raise ConfigError(f"{path}: bounds: unknown entry '{name}'{did_you_mean(name, every)}")
+        if (not isinstance(pair, list) or len(pair) != 2
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pair)):
+            raise ConfigError(f"{path}: bounds.\"{name}\": must be [low, high]")
+        lo, hi = float(pair[0]), float(pair[1])
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise ConfigError(f"{path}: bounds.\"{name}\": low ({lo:g}) must be below high ({hi:g})")
+        names.append(name)
+        low.append(lo)
+        high.append(hi)
+        index.append(every[name])
+    return Space(base=base, names=tuple(names), low=np.array(low), high=np.array(high),
+                 index=np.array(index, dtype=int))

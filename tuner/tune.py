@@ -1,0 +1,159 @@
+"""A tune: ask, evaluate, log, tell, until the budget is spent; resumable from its trial log.
+
+Files in the output folder:
+
+- ``tune.json``: the settings (task, optimizer, bounds, seeds, engine, order, budget); a resume
+  checks them, so a resumed tune is the same tune.
+- ``trials.jsonl``: one JSON line per evaluation, appended and fsync'ed *before* the optimizer is
+  told, so a killed tune loses at most the evaluations in flight and never repeats one.
+- ``best.toml``: the best controller so far, a params file ``lcv run`` / ``lcv up`` accept as is.
+- ``summary.json``: best cost, timing split (optimizer vs episodes), where things are.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lcv.config import dumps_controller
+from lcv.errors import UserError
+from lcv.tasks.base import Task
+from lcv.wire import to_builtin
+
+from . import optimizers
+from .evaluate import Evaluator
+from .space import Space
+
+TRIALS = "trials.jsonl"
+
+
+@dataclass
+class TuneState:
+    trials: list[dict] = field(default_factory=list)
+    optimizer_s: float = 0.0
+    episode_s: float = 0.0
+
+    @property
+    def best(self) -> dict | None:
+        return min(self.trials, key=lambda t: t["cost"]) if self.trials else None
+
+
+def read_trials(path: Path) -> list[dict]:
+    """Trials from a log; a torn last line (killed mid-write) is ignored, any other bad line is
+    an error naming the line."""
+    if not path.exists():
+        return []
+    lines = path.read_text(encoding="utf-8").splitlines()
+    out = []
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i == len(lines):
+                break
+            raise UserError(f"{path}:{i}: not a JSON line; the trial log is damaged") from None
+    return out
+
+
+def _append(path: Path, record: dict) -> None:
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(json.dumps(to_builtin(record)) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def progress_bar(done: int, total: int, best: float | None, elapsed: float) -> None:
+    width = 30
+    fill = int(width * done / max(total, 1))
+    best_s = "-" if best is None else f"{best:.3f}"
+    sys.stderr.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {done}/{total}  best {best_s}  {elapsed:.1f} s")
+    if done >= total:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
+
+
+def settings(task: Task, space: Space, optimizer: str, evaluator: Evaluator, order: str, calls: int,
+             initial: int, seed: int, bo_profile: str) -> dict:
+    return {"task": task.id, "optimizer": optimizer, "bo_profile": bo_profile, "engine": evaluator.engine,
+            "order": order, "calls": calls, "initial": initial, "seed": seed,
+            "episode_seeds": list(evaluator.seeds),
+            "dimensions": {n: [float(lo), float(hi)] for n, lo, hi in zip(space.names, space.low, space.high)}}
+
+
+def tune(task: Task, space: Space, optimizer: str, evaluator: Evaluator, out: Path, calls: int,
+         initial: int, seed: int, order: str, bo_profile: str = "fast", resume: bool = False,
+         show_progress: bool = True) -> dict:
+    """Run (or resume) a tune; returns the summary dict (also written to summary.json)."""
+    if task.cost is None:
+        raise UserError(f"task '{task.id}' has no cost to tune")
+    optimizers.check_budget(optimizer, calls, initial)
+    out.mkdir(parents=True, exist_ok=True)
+    conf = settings(task, space, optimizer, evaluator, order, calls, initial, seed, bo_profile)
+    conf_path, trials_path = out / "tune.json", out / TRIALS
+    if resume:
+        if not conf_path.exists():
+            raise UserError(f"{out}: nothing to resume (no tune.json)")
+        old = json.loads(conf_path.read_text())
+        diff = [k for k in conf if k != "calls" and old.get(k) != conf[k]]
+        if diff:
+            raise UserError(f"{out}: --resume with other settings ({', '.join(diff)}) than the tune there")
+    elif trials_path.exists() and read_trials(trials_path):
+        raise UserError(f"{out} already holds a tune: use --resume, or another --out")
+    conf_path.write_text(json.dumps(conf, indent=2) + "\n")
+
+    state = TuneState(trials=read_trials(trials_path))
+    opt = optimizers.make(optimizer, space, seed, initial, bo_profile)
+    t0 = time.perf_counter()
+    if state.trials:
+        xs = [np.array([t["x"][n] for n in space.names]) for t in state.trials]
+        opt.replay(xs, [t["cost"] for t in state.trials])
+        state.optimizer_s += time.perf_counter() - t0
+    wall0 = time.perf_counter()
+    while len(state.trials) < calls:
+        n = min(opt.batch, calls - len(state.trials))
+        t = time.perf_counter()
+        xs = opt.ask(n)
+        state.optimizer_s += time.perf_counter() - t
+        t = time.perf_counter()
+        evals = evaluator.evaluate(space.to_Ps(xs))
+        state.episode_s += time.perf_counter() - t
+        for x, ev in zip(xs, evals):
+            record = {"trial": len(state.trials), "x": dict(zip(space.names, map(float, x))),
+                      "P": space.to_P(x).tolist(), "cost": ev.cost, "cost_std": ev.cost_std,
+                      "episode_costs": ev.costs, "cost_terms": ev.terms, "metrics": ev.metrics,
+                      "seeds": list(evaluator.seeds), "engine": evaluator.engine, "order": order,
+                      "optimizer": optimizer, "eval_s": round(ev.eval_s, 4), "time": time.time()}
+            _append(trials_path, record)  # durable before the optimizer hears of it
+            state.trials.append(record)
+        t = time.perf_counter()
+        opt.tell(xs, [ev.cost for ev in evals])
+        state.optimizer_s += time.perf_counter() - t
+        if show_progress:
+            progress_bar(len(state.trials), calls, state.best["cost"], time.perf_counter() - wall0)
+    return finish(task, space, out, state, conf)
+
+
+def finish(task: Task, space: Space, out: Path, state: TuneState, conf: dict) -> dict:
+    best = state.best
+    controller = space.base.with_P(best["P"])
+    best_path = out / "best.toml"
+    best_path.write_text(dumps_controller(controller, meta={
+        "task": task.id, "cost": best["cost"], "trial": best["trial"], "optimizer": conf["optimizer"],
+        "seed": conf["seed"], "episode_seeds": conf["episode_seeds"], "order": conf["order"]}))
+    summary = {
+        "task": task.id, "optimizer": conf["optimizer"], "engine": conf["engine"], "order": conf["order"],
+        "seed": conf["seed"], "evaluations": len(state.trials), "best_cost": best["cost"],
+        "best_cost_std": best["cost_std"], "best_trial": best["trial"], "best_params": str(best_path),
+        "best_P": best["P"], "optimizer_s": round(state.optimizer_s, 3), "episode_s": round(state.episode_s, 3),
+        "episode_seeds": conf["episode_seeds"], "trials": str(out / TRIALS),
+    }
+    (out / "summary.json").write_text(json.dumps(to_builtin(summary), indent=2) + "\n")
+    return summary
