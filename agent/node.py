@@ -33,6 +33,7 @@ from .params import ParamsState, SafetyLimits, targets
 
 log = logging.getLogger("lcv.agent")
 POSE_EVENT = ("", b"")  # inbox item meaning "a new own pose arrived"
+CELLS_PER_RANGE = 2  # spatial cell side = sensing range / 2
 
 
 class VelocityOutput(Protocol):
@@ -117,12 +118,6 @@ class Agent:
     def _on_env(self, key: str, payload: bytes) -> None:
         try:
             self.env = wire.decode(payload, key, wire.Env)
-        except WireError as e:
-            self._warn_once(key, f"dropped a bad message: {e}")
-
-    def _on_neighbour(self, key: str, payload: bytes) -> None:
-        try:
-            self.table.update(wire.decode(payload, key, wire.Pose), time.monotonic())
         except WireError as e:
             self._warn_once(key, f"dropped a bad message: {e}")
 
@@ -252,6 +247,7 @@ class Agent:
             return
         i = self.roster.index(self.id)
         counters = None if self.env is None else self.env.counters
+        self._pull_neighbours(now)
         neighbours = self.table.fresh(now)
         for rid in neighbours.keys() - self.heard:
             self.heard.add(rid)
@@ -259,25 +255,37 @@ class Agent:
         view = table_view(self.task, self.roster, i, pose, neighbours, counters)
         self._send(self._command(view), tick=int(pose.stamp))
 
-    def _follow_cells(self, force: bool = False) -> None:
-        """Subscribe to the spatial cells within sensing range (cell side = sensing range, so
-        3 x 3 cells), and publish our own pose on our cell's key."""
+    def _follow_cells(self) -> None:
+        """Subscribe to the spatial cells a neighbour in sensing range can be in, and publish our
+        own pose on our cell's key. Cells of side R / CELLS_PER_RANGE: finer cells deliver fewer
+        poses from beyond the range (about 1.6x the disc's area at 2 per range, 2.9x at 1) for
+        more, cheaper subscriptions."""
         if self.own_pose is None:
             return
         x, y = self.own_pose[0].pos
         R = self.task.sensing.range_m
-        here = cell_of(x, y, R)
+        cell_m = R / CELLS_PER_RANGE
+        here = cell_of(x, y, cell_m)
         key = self.keys.robot_pose(self.id, here)
         if key != self._pose_key:
             if self._pose_key is not None:
                 self.bus.forget_publisher(self._pose_key)
             self._pose_key = key
-        wanted = set(cells_within(x, y, R, R))
+        wanted = set(cells_within(x, y, R, cell_m))
         for cell in list(self._cells):
             if cell not in wanted:
                 self.bus.unsubscribe(self._cells.pop(cell))
         for cell in wanted - set(self._cells):
-            self._cells[cell] = self.bus.subscribe(self.keys.cell_poses(cell), self._on_neighbour)
+            self._cells[cell] = self.bus.subscribe_pull(self.keys.cell_poses(cell))
+
+    def _pull_neighbours(self, now: float) -> None:
+        """Move the neighbour poses waiting in the cell subscriptions into the table."""
+        for sub in self._cells.values():
+            for key, payload in self.bus.drain(sub):
+                try:
+                    self.table.update(wire.decode(payload, key, wire.Pose), now)
+                except WireError as e:
+                    self._warn_once(key, f"dropped a bad message: {e}")
 
     # --- the law and its output -------------------------------------------------------------------
     def _command(self, view) -> np.ndarray:

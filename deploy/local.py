@@ -20,12 +20,13 @@ from pathlib import Path
 import numpy as np
 
 from lcv import tasks, wire
-from lcv.config import controller_to_dict, load_controller
+from lcv.config import controller_from_dict, controller_to_dict, load_controller
 from lcv.errors import EpisodeError, UserError
 from lcv.keys import Keys, check_name
 from lcv.law import Controller
 from lcv.tasks.base import Task, Trajectory
 from transport.session import DEFAULT_ENDPOINT, Bus, ZenohOptions, free_endpoint
+from deploy.schedule import load_schedule
 from tuner.episodes import result_from_reply
 from world.cli import robot_ids
 
@@ -234,6 +235,9 @@ def cmd_up(args) -> int:
         raise UserError(f"task {task.id} is defined for {task.n_robots} robots; --robots {args.robots} "
                         f"is not supported by it")
     controller = load_controller(args.params, base=task.preset) if args.params else task.preset
+    rate = args.rate or 1.0 / task.dt_s
+    schedule = load_schedule(args.schedule, 1.0 / rate if args.realtime else task.dt_s) if args.schedule else []
+    switches = [(s.tick, controller_from_dict(s.table, base=controller, where=s.source)) for s in schedule]
     swarm_name = args.swarm or f"{task.name}-{uuid.uuid4().hex[:6]}"
     out = Path(args.out) if args.out else Path("out") / f"up-{swarm_name}"
     world_args = ["--seed", str(args.seed)]
@@ -247,13 +251,27 @@ def cmd_up(args) -> int:
         print(f"swarm name: {swarm.swarm}  (e.g. lcv echo --swarm {swarm.swarm} --connect {swarm.endpoint})")
         if not args.realtime:
             print(f"running one {args.order} lockstep episode of {task.id} through {len(swarm.ids)} robot processes...")
-            reply = swarm.run_episode(order=args.order, seed=args.seed, controller=controller)
+            reply = swarm.run_episode(order=args.order, seed=args.seed, controller=controller,
+                                      switches=switches)
             result = result_from_reply(task, controller, reply, args.order, args.seed)
-            data = write_run(result, out)
+            data = write_run(result, out, switches=[k for k, _ in switches])
         else:
+            _send_schedule(swarm, schedule)
             data = _wait_realtime(swarm, args, out)
     _print_summary(data, out)
     return 0
+
+
+def _send_schedule(swarm: LocalSwarm, schedule) -> None:
+    """Hand every switch to the robots up front, each to apply at its world tick."""
+    from deploy.params import send_update
+
+    for s in schedule:
+        r = send_update(swarm.bus, swarm.swarm, s.table, at_tick=s.tick, until="accepted", timeout_s=10)
+        if r["rejected"] or r["silent"]:
+            raise EpisodeError(f"schedule switch at tick {s.tick} ({s.source}): rejected by "
+                               f"{r['rejected'] or ''} silent {r['silent'] or ''}")
+        print(f"  scheduled v{r['version']} at tick {s.tick}: {s.source}")
 
 
 def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
@@ -306,6 +324,7 @@ def register(sub) -> None:
                    help="lockstep update order (default sequential)")
     p.add_argument("--params", metavar="FILE.toml", help="params file over the task's preset")
     p.add_argument("--seed", type=int, default=0, help="spawn seed (default 0)")
+    p.add_argument("--schedule", metavar="FILE.toml", help="timed parameter switches (see deploy/schedule.py)")
     p.add_argument("--swarm", help="swarm name (default: a fresh unique one, printed)")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/up-<swarm>)")
     p.add_argument("-v", "--verbose", action="store_true", help="verbose child logs")

@@ -49,8 +49,10 @@ def ledger_version(bus: Bus, keys: Keys) -> int:
 
 def send_update(bus: Bus, swarm: str, table: dict, robots: tuple[str, ...] | None = None,
                 group: int | None = None, at_tick: int | None = None, at_time: float | None = None,
-                wait: bool = True, timeout_s: float = 10.0, states: dict | None = None) -> dict:
-    """Publish an update and (with ``wait``) collect every targeted robot's answer.
+                wait: bool = True, timeout_s: float = 10.0, states: dict | None = None,
+                until: str = "applied") -> dict:
+    """Publish an update and (with ``wait``) collect every targeted robot's answer, until each
+    one applied it (``until="applied"``) or at least accepted it (``until="accepted"``).
 
     Returns {"version", "targets", "applied": {id: tick}, "scheduled": {id: tick},
     "rejected": {id: reason}, "silent": [ids], "latency_s": {id: seconds}}.
@@ -96,6 +98,8 @@ def send_update(bus: Bus, swarm: str, table: dict, robots: tuple[str, ...] | Non
                 pending.discard(ack.id)
             elif ack.state == "scheduled":
                 result["scheduled"][ack.id] = ack.tick
+                if until == "accepted":
+                    pending.discard(ack.id)
             else:
                 result["applied"][ack.id] = ack.tick
                 result["latency_s"][ack.id] = round(at - sent, 4)

@@ -46,10 +46,18 @@ def cell_of(x: float, y: float, cell_m: float) -> tuple[int, int]:
 
 
 def cells_within(x: float, y: float, radius_m: float, cell_m: float) -> list[tuple[int, int]]:
-    """Every cell that intersects the disc of ``radius_m`` around (x, y) (a square cover)."""
+    """Every cell that comes closer than ``radius_m`` to (x, y): the cells a disc of that radius
+    touches (its square cover without the corners that lie wholly outside)."""
     x0, y0 = cell_of(x - radius_m, y - radius_m, cell_m)
     x1, y1 = cell_of(x + radius_m, y + radius_m, cell_m)
-    return [(cx, cy) for cx in range(x0, x1 + 1) for cy in range(y0, y1 + 1)]
+    out = []
+    for cx in range(x0, x1 + 1):
+        dx = max(cx * cell_m - x, 0.0, x - (cx + 1) * cell_m)
+        for cy in range(y0, y1 + 1):
+            dy = max(cy * cell_m - y, 0.0, y - (cy + 1) * cell_m)
+            if dx * dx + dy * dy < radius_m * radius_m:
+                out.append((cx, cy))
+    return out
 
 
 @dataclass(frozen=True)

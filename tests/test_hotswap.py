@@ -141,3 +141,30 @@ def test_restarted_robot_comes_back_on_the_current_version(realtime_swarm):
     states = robot_states(bus, swarm.keys)
     assert states["r1"].version == res["version"]
     assert states["r1"].digest == states["r0"].digest == TASK.preset.with_P(NEW_P).digest()
+
+
+def test_up_with_a_schedule_switches_at_the_tick_and_matches_batch(tmp_path):
+    sched = tmp_path / "s.toml"
+    sched.write_text(f"[[switch]]\nat_tick = 30\nP = {NEW_P}\n")
+    r = run_cli("up", "antipodal", "--schedule", sched, "--out", tmp_path / "o", timeout=120)
+    assert r.returncode == 0, r.stderr
+    d = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert sorted((t, i) for t, i, v in d["versions"] if t > 0) == [(30, i) for i in range(4)]
+    from world.batch import run, spawns
+
+    expected = run(TASK, TASK.preset, *spawns(TASK, [0]), switches={30: np.array(NEW_P)}).cost[0]
+    assert d["cost"] == pytest.approx(expected, abs=1e-9)
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("[[switch]]\nat_s = 1\nat_tick = 3\nP = [[0]]", "exactly one of at_s or at_tick"),
+    ("[[switch]]\nat_tick = -1\nP = [[0]]", "whole number >= 0"),
+    ("[[switch]]\nat_tick = 1", "no params"),
+    ("[[swich]]\nat_tick = 1", "unknown key 'swich' (did you mean 'switch'?)"),
+    ("[[switch]]\nat_tick = 1\nparams = \"missing.toml\"", "cannot read"),
+])
+def test_bad_schedule_is_one_line_exit_2(tmp_path, text, fragment):
+    sched = tmp_path / "s.toml"
+    sched.write_text(text + "\n")
+    r = run_cli("up", "antipodal", "--schedule", sched, "--out", tmp_path / "o")
+    assert r.returncode == 2 and fragment in r.stderr and "Traceback" not in r.stderr

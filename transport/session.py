@@ -132,6 +132,25 @@ class Bus:
         self._handles.append(sub)
         return sub
 
+    def subscribe_pull(self, keyexpr: str, capacity: int = 256):
+        """A latest-only stream subscriber: samples wait in a zenoh ring channel (the oldest are
+        dropped when it is full, never blocking zenoh) until ``drain`` pulls them; no Python
+        callback or thread hand-off per message."""
+        sub = self.session.declare_subscriber(keyexpr, zenoh.handlers.RingChannel(capacity))
+        self._handles.append(sub)
+        return sub
+
+    @staticmethod
+    def drain(sub, limit: int = 10_000) -> list[tuple[str, bytes]]:
+        """Every (key, payload) waiting in a pull subscriber, oldest first."""
+        out = []
+        for _ in range(limit):
+            sample = sub.try_recv()
+            if sample is None:
+                break
+            out.append((str(sample.key_expr), sample.payload.to_bytes()))
+        return out
+
     def subscribe_queue(self, keyexpr: str, q: "queue.Queue") -> object:
         """Deliver (key, payload) tuples into a queue."""
         return self.subscribe(keyexpr, lambda k, p: q.put((k, p)))

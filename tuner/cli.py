@@ -41,7 +41,7 @@ def cmd_tune(args) -> int:
         # a resumed tune takes its settings from the folder
         args.task, args.optimizer, args.seed = conf["task"], conf["optimizer"], conf["seed"]
         args.order, args.initial, args.engine = conf["order"], conf["initial"], conf["engine"]
-        args.bo_profile = conf["bo_profile"]
+        args.bo_profile, args.warm_start = conf["bo_profile"], conf["warm_start"]
         args.calls = args.calls or conf["calls"]
         seeds = conf["episode_seeds"]
     task = tasks.get(args.task)
@@ -75,7 +75,7 @@ def cmd_tune(args) -> int:
             evaluator = BatchEvaluator(task, base, args.order, seeds)
         summary = tune(task, space, args.optimizer, evaluator, out, calls=args.calls, initial=args.initial,
                        seed=args.seed, order=args.order, bo_profile=args.bo_profile, resume=bool(args.resume),
-                       show_progress=not args.json)
+                       show_progress=not args.json, warm_start=args.warm_start)
     finally:
         if swarm is not None:
             swarm.stop()
@@ -122,6 +122,8 @@ def register(sub) -> None:
                    help="spawns per evaluation, the same for every candidate (default 1)")
     p.add_argument("--episode-seed", type=int, default=0, help="first spawn seed (default 0)")
     p.add_argument("--params", metavar="FILE.toml", help="base controller (untuned entries, structure)")
+    p.add_argument("--warm-start", action="store_true",
+                   help="evaluate the base controller's P first (the hand-tuned preset unless --params)")
     p.add_argument("--bo-profile", default="fast", choices=sorted(optimizers.BO_PROFILES),
                    help="scikit-optimize acquisition settings (default fast)")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/tune-<task>-<optimizer>-s<seed>)")

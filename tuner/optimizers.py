@@ -4,6 +4,7 @@ search, CMA-ES (the ``cma`` package).
 ``ask(n)`` returns n points (d,) inside the space's bounds; ``tell(xs, ys)`` reports their costs.
 ``batch`` is the number of points an optimizer wants per ask (CMA-ES: its population).
 ``replay(xs, ys)`` rebuilds the state from a trial log without asking again (resume).
+A warm start ``x0`` (e.g. the hand-tuned P) is the first point asked; CMA-ES also centres on it.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ class BayesOpt:
 
     name = "bo"
 
-    def __init__(self, space: Space, seed: int, initial: int, profile: str = "fast"):
+    def __init__(self, space: Space, seed: int, initial: int, profile: str = "fast", x0=None):
         from skopt import Optimizer
         from skopt.space import Real
 
@@ -41,21 +42,36 @@ class BayesOpt:
         self.opt = Optimizer(dims, base_estimator="GP", acq_func="EI", n_initial_points=initial,
                              initial_point_generator="random", random_state=seed, **BO_PROFILES[profile])
         self.batch = 1
+        self._x0 = None if x0 is None else np.asarray(x0, dtype=float)
 
     def ask(self, n: int) -> list[np.ndarray]:
+        if self._x0 is not None:
+            x0, self._x0 = self._x0, None
+            return [x0] + (self.ask(n - 1) if n > 1 else [])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # sklearn's convergence chatter on the GP's kernel fit
             pts = [self.opt.ask()] if n == 1 else self.opt.ask(n_points=n)
         return [np.array(p, dtype=float) for p in pts]
 
     def tell(self, xs, ys) -> None:
+        """The GP models log(min(cost, 1000)): episode costs span 250 to 10^5 (near-collisions),
+        which a GP fits badly raw; the transform is monotone, so the argmin is unchanged."""
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            self.opt.tell([[float(v) for v in x] for x in xs], [float(y) for y in ys])
+            self.opt.tell([[float(v) for v in x] for x in xs], [model_target(y) for y in ys])
 
     def replay(self, xs, ys) -> None:
         if xs:
+            self._x0 = None
             self.tell(xs, ys)
+
+
+def model_target(cost: float) -> float:
+    return float(np.log(max(min(float(cost), COST_CAP), 1e-9)))
+
+
+#: Costs above this are all "very bad" to the GP (see BayesOpt.tell).
+COST_CAP = 1000.0
 
 
 class RandomSearch:
@@ -63,11 +79,14 @@ class RandomSearch:
 
     name = "random"
 
-    def __init__(self, space: Space, seed: int, batch: int = 10):
+    def __init__(self, space: Space, seed: int, batch: int = 10, x0=None):
         self.space, self.rng, self.batch = space, np.random.default_rng(seed), batch
+        self._x0 = x0
 
     def ask(self, n: int) -> list[np.ndarray]:
-        return [self.rng.uniform(self.space.low, self.space.high) for _ in range(n)]
+        first = [] if self._x0 is None else [np.asarray(self._x0, dtype=float)]
+        self._x0 = None
+        return first + [self.rng.uniform(self.space.low, self.space.high) for _ in range(n - len(first))]
 
     def tell(self, xs, ys) -> None:
         pass
@@ -81,11 +100,11 @@ class CMAES:
 
     name = "cmaes"
 
-    def __init__(self, space: Space, seed: int):
+    def __init__(self, space: Space, seed: int, x0=None):
         import cma
 
         self.space = space
-        x0 = (space.low + space.high) / 2
+        x0 = (space.low + space.high) / 2 if x0 is None else np.asarray(x0, dtype=float)
         sigma0 = float(np.mean(space.high - space.low)) / 4
         self.es = cma.CMAEvolutionStrategy(x0, sigma0, {
             "bounds": [list(space.low), list(space.high)], "seed": seed + 1, "verbose": -9})
@@ -115,14 +134,16 @@ class CMAES:
             self.tell(chunk_x, chunk_y)
 
 
-def make(name: str, space: Space, seed: int, initial: int, bo_profile: str = "fast"):
+def make(name: str, space: Space, seed: int, initial: int, bo_profile: str = "fast", x0=None):
     if name not in OPTIMIZERS:
         raise unknown("optimizer", name, OPTIMIZERS)
+    if x0 is not None and not space.contains(x0):
+        raise UserError("--warm-start: the base controller's P lies outside the bounds; widen them")
     if name == "bo":
-        return BayesOpt(space, seed, initial, bo_profile)
+        return BayesOpt(space, seed, initial, bo_profile, x0)
     if name == "random":
-        return RandomSearch(space, seed)
-    return CMAES(space, seed)
+        return RandomSearch(space, seed, x0=x0)
+    return CMAES(space, seed, x0)
 
 
 def check_budget(name: str, calls: int, initial: int) -> None:

@@ -51,7 +51,9 @@ def trajectory_png(traj: Trajectory, path: str | Path, title: str = "",
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(title or f"{task.id}: {traj.steps} steps", fontsize=10)
-    if task.goals is not None or task.search is not None:
+    if any(0 < k <= traj.steps for k in switches):
+        ax.plot([], [], "D", color="black", ms=3, label="parameter switch")
+    if task.goals is not None or task.search is not None or len(switches):
         ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path)

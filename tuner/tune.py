@@ -81,8 +81,9 @@ def progress_bar(done: int, total: int, best: float | None, elapsed: float) -> N
 
 
 def settings(task: Task, space: Space, optimizer: str, evaluator: Evaluator, order: str, calls: int,
-             initial: int, seed: int, bo_profile: str) -> dict:
-    return {"task": task.id, "optimizer": optimizer, "bo_profile": bo_profile, "engine": evaluator.engine,
+             initial: int, seed: int, bo_profile: str, warm_start: bool) -> dict:
+    return {"task": task.id, "optimizer": optimizer, "bo_profile": bo_profile, "warm_start": warm_start,
+            "engine": evaluator.engine,
             "order": order, "calls": calls, "initial": initial, "seed": seed,
             "episode_seeds": list(evaluator.seeds),
             "dimensions": {n: [float(lo), float(hi)] for n, lo, hi in zip(space.names, space.low, space.high)}}
@@ -90,13 +91,13 @@ def settings(task: Task, space: Space, optimizer: str, evaluator: Evaluator, ord
 
 def tune(task: Task, space: Space, optimizer: str, evaluator: Evaluator, out: Path, calls: int,
          initial: int, seed: int, order: str, bo_profile: str = "fast", resume: bool = False,
-         show_progress: bool = True) -> dict:
+         show_progress: bool = True, warm_start: bool = False) -> dict:
     """Run (or resume) a tune; returns the summary dict (also written to summary.json)."""
     if task.cost is None:
         raise UserError(f"task '{task.id}' has no cost to tune")
     optimizers.check_budget(optimizer, calls, initial)
     out.mkdir(parents=True, exist_ok=True)
-    conf = settings(task, space, optimizer, evaluator, order, calls, initial, seed, bo_profile)
+    conf = settings(task, space, optimizer, evaluator, order, calls, initial, seed, bo_profile, warm_start)
     conf_path, trials_path = out / "tune.json", out / TRIALS
     if resume:
         if not conf_path.exists():
@@ -110,7 +111,8 @@ def tune(task: Task, space: Space, optimizer: str, evaluator: Evaluator, out: Pa
     conf_path.write_text(json.dumps(conf, indent=2) + "\n")
 
     state = TuneState(trials=read_trials(trials_path))
-    opt = optimizers.make(optimizer, space, seed, initial, bo_profile)
+    opt = optimizers.make(optimizer, space, seed, initial, bo_profile,
+                          x0=space.from_P(space.base.P) if warm_start else None)
     t0 = time.perf_counter()
     if state.trials:
         xs = [np.array([t["x"][n] for n in space.names]) for t in state.trials]
