@@ -5,8 +5,9 @@ the main loop does everything else, so a control step is atomic with respect to 
 updates. Two ways to run, chosen by the world's episode announcement:
 
 - lockstep: answer each ``Tick`` addressed to this robot with the command for that tick;
-- real time: every control period, read the latest own pose (from the world or mocap) and the
-  fresh neighbour poses, compute, send. Stale own pose, e-stop or no episode -> zero velocity.
+- real time: on each new own pose (from the world or mocap; or on a fixed-rate timer with
+  ``rate_hz``), read the fresh neighbour poses, compute, send. A stale own pose or the e-stop
+  gives zero velocity; a watchdog sends zero when poses stop coming.
 """
 
 from __future__ import annotations
@@ -22,11 +23,11 @@ import numpy as np
 
 from lcv import tasks, wire
 from lcv.config import controller_from_dict
-from lcv.errors import ConfigError, LcvError, WireError
+from lcv.errors import ConfigError, LcvError
 from lcv.keys import Keys, cell_of, cells_within
 from lcv.law import Controller
 from lcv.tasks.base import Task
-from transport.session import Bus, StopFlag, instance_id
+from transport.session import Bus, StopFlag, WarnOnce, decode_or_warn, instance_id
 
 from .neighbours import NeighbourTable, Roster, snapshot_view, table_view
 from .params import ParamsState, SafetyLimits, targets
@@ -55,8 +56,8 @@ class WireOutput:
 @dataclass(frozen=True)
 class AgentOptions:
     """stale_s: own pose / neighbour age beyond which they are not used [s].
-    rate_hz: real-time control rate (None: the episode's). parent_pid: exit when that process
-    is gone (local launches)."""
+    rate_hz: real-time control on a fixed-rate timer (None: on each new own pose).
+    parent_pid: exit when that process is gone (local launches)."""
 
     stale_s: float = 0.5
     rate_hz: float | None = None
@@ -83,9 +84,9 @@ class Agent:
         self.estopped = False
         self._cells: dict[tuple[int, int], object] = {}
         self._pose_key: str | None = None
-        self._warned: set[str] = set()
-        self.steps = 0
-        self.missed_deadlines = 0
+        self._warn_once = WarnOnce(log)
+        self.commands_sent = 0
+        self.missed_deadlines = 0  # timer mode: periods that started late
         self._zero_reason = ""
         self.heard: set[str] = set()  # robots whose pose this robot has received
 
@@ -101,25 +102,17 @@ class Agent:
         self._ask_for_current_params()
         log.info("robot %s up (instance %s), task %s", self.id, self.instance, self.task.id)
 
-    def _warn_once(self, what: str, msg: str) -> None:
-        if what not in self._warned:
-            self._warned.add(what)
-            log.warning(msg)
-
     # callbacks: decode and hand over, nothing else -------------------------------------------------
     def _on_own_pose(self, key: str, payload: bytes) -> None:
-        try:
-            self.own_pose = (wire.decode(payload, key, wire.Pose), time.monotonic())
-        except WireError as e:
-            self._warn_once(key, f"dropped a bad message: {e}")
-            return
-        self.inbox.put(POSE_EVENT)  # wakes the loop: pose-driven control
+        pose = decode_or_warn(payload, key, wire.Pose, self._warn_once)
+        if pose is not None:
+            self.own_pose = (pose, time.monotonic())
+            self.inbox.put(POSE_EVENT)  # wakes the loop: pose-driven control
 
     def _on_env(self, key: str, payload: bytes) -> None:
-        try:
-            self.env = wire.decode(payload, key, wire.Env)
-        except WireError as e:
-            self._warn_once(key, f"dropped a bad message: {e}")
+        env = decode_or_warn(payload, key, wire.Env, self._warn_once)
+        if env is not None:
+            self.env = env
 
     # --- main loop --------------------------------------------------------------------------------
     def run(self, stop: StopFlag) -> int:
@@ -160,11 +153,12 @@ class Agent:
                     log.warning("launcher %d is gone: stopping", self.options.parent_pid)
                     break
         self._send_zero("stopping")
+        log.info("stopped after %d commands (%d late timer periods)", self.commands_sent, self.missed_deadlines)
         return 0
 
     def status(self) -> wire.Status:
         return wire.Status(id=self.id, instance=self.instance, task=self.task.id,
-                           group=int(self.task.group_of[self._index()]), version=self.params.version,
+                           group=self._group(), version=self.params.version,
                            digest=self.params.controller.digest(),
                            episode=self.episode.episode if self.episode else None, estopped=self.estopped)
 
@@ -180,10 +174,8 @@ class Agent:
                 q.drop()
 
     def _handle(self, key: str, payload: bytes) -> None:
-        try:
-            msg = wire.decode(payload, key)
-        except WireError as e:
-            self._warn_once(key, f"dropped a bad message: {e}")
+        msg = decode_or_warn(payload, key, None, self._warn_once)
+        if msg is None:
             return
         handler = {wire.Tick: self._on_tick, wire.Episode: self._on_episode,
                    wire.ParamsUpdate: self._on_params, wire.Estop: self._on_estop}.get(type(msg))
@@ -254,6 +246,7 @@ class Agent:
             log.info("heard neighbour %s", rid)
         view = table_view(self.task, self.roster, i, pose, neighbours, counters)
         self._send(self._command(view), tick=int(pose.stamp))
+        self._zero_reason = ""  # moving again: log the next reason to stop
 
     def _follow_cells(self) -> None:
         """Subscribe to the spatial cells a neighbour in sensing range can be in, and publish our
@@ -282,10 +275,9 @@ class Agent:
         """Move the neighbour poses waiting in the cell subscriptions into the table."""
         for sub in self._cells.values():
             for key, payload in self.bus.drain(sub):
-                try:
-                    self.table.update(wire.decode(payload, key, wire.Pose), now)
-                except WireError as e:
-                    self._warn_once(key, f"dropped a bad message: {e}")
+                pose = decode_or_warn(payload, key, wire.Pose, self._warn_once)
+                if pose is not None:
+                    self.table.update(pose, now)
 
     # --- the law and its output -------------------------------------------------------------------
     def _command(self, view) -> np.ndarray:
@@ -303,7 +295,7 @@ class Agent:
                            stamp=time.time(), realtime=bool(self.episode and self.episode.realtime))
         for out in self.outputs:
             out.send(cmd)
-        self.steps += 1
+        self.commands_sent += 1
 
     def _send_zero(self, why: str) -> None:
         if self.episode is not None and self.episode.realtime:
@@ -321,7 +313,7 @@ class Agent:
             self._send_zero("e-stop")
 
     def _on_params(self, u: wire.ParamsUpdate) -> None:
-        if not targets(u, self.id, int(self.task.group_of[self._index()])):
+        if not targets(u, self.id, self._group()):
             return
         try:
             c = self.params.validate(u)
@@ -346,9 +338,11 @@ class Agent:
             id=self.id, version=version, state=state, reason=reason,
             running=self.params.version, digest=self.params.controller.digest(), tick=tick)))
 
-    def _index(self) -> int:
-        ids = self.roster.ids if self.roster else ()
-        return ids.index(self.id) if self.id in ids else 0
+    def _group(self) -> int:
+        """This robot's group in the current episode (-1 before the first episode)."""
+        if self.roster is None:
+            return -1
+        return int(self.task.group_of[self.roster.index(self.id)])
 
     def _ask_for_current_params(self) -> None:
         """A late joiner or a restarted robot asks for the parameters in force before it moves."""
@@ -360,10 +354,6 @@ class Agent:
         for key, payload, err in replies:
             if payload is None:
                 continue
-            try:
-                state = wire.decode(payload, key, wire.ParamsState)
-            except WireError as e:
-                self._warn_once(key, f"dropped a bad message: {e}")
-                continue
-            for u in state.updates:
+            state = decode_or_warn(payload, key, wire.ParamsState, self._warn_once)
+            for u in state.updates if state is not None else ():
                 self._on_params(u)

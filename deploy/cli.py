@@ -180,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: Modules that add the process roles' subcommands (each has ``register(subparsers)``).
 ROLE_MODULES: tuple[str, ...] = ("agent.cli", "world.cli", "deploy.local", "deploy.params", "deploy.tools",
-                                   "tuner.cli")
+                                   "tuner.cli", "tuner.experiments")
 
 
 def _register_roles(sub) -> None:

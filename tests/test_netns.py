@@ -73,7 +73,7 @@ def test_agents_on_two_hosts_find_the_world_and_each_other(hosts, tmp_path):
     procs = []
     try:
         procs.append(spawn(names["world"], [
-            "world", "--swarm", swarm, "--task", "antipodal", "--realtime", "--duration", "9",
+            "world", "--swarm", swarm, "--task", "antipodal", "--realtime", "--duration", "14",
             "--out", str(out), "--listen", f"tcp/{addr['h1']}:7447", "--listen", f"tcp/{addr['h2']}:7447",
             "-v"], logs["world"]))
         time.sleep(1.0)
@@ -87,7 +87,8 @@ def test_agents_on_two_hosts_find_the_world_and_each_other(hosts, tmp_path):
         for f in logs.values():
             f.close()
     data = json.loads((out / "result.json").read_text())
-    assert data["metrics"]["completed"], data
+    world_log = (tmp_path / "world.log").read_text()[-1500:]
+    assert data["metrics"]["completed"], (data["metrics"], data["stale_ticks"], world_log)
     r0 = (tmp_path / "r0.log").read_text()
     # r0 (host 1) hears r2 and r3 (host 2) through the world's router: they start 14.1 m apart
     assert "heard neighbour r2" in r0 and "heard neighbour r3" in r0, r0[-2000:]

@@ -21,7 +21,8 @@ from typing import Callable
 
 import zenoh
 
-from lcv.errors import UserError
+from lcv import wire
+from lcv.errors import UserError, WireError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 MODES = ("router", "peer", "client")
@@ -247,3 +248,24 @@ def setup_logging(name: str, verbose: bool) -> None:
     """One-line log records on stderr, tagged with the process role (``agent[r3]``, ``world``)."""
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, stream=sys.stderr,
                         format=f"%(asctime)s {name} %(levelname)s %(message)s", datefmt="%H:%M:%S")
+
+
+class WarnOnce:
+    """Log a warning the first time a key (or other topic) misbehaves, then stay quiet about it."""
+
+    def __init__(self, logger: logging.Logger):
+        self.log, self._seen = logger, set()
+
+    def __call__(self, topic: str, message: str) -> None:
+        if topic not in self._seen:
+            self._seen.add(topic)
+            self.log.warning(message)
+
+
+def decode_or_warn(payload: bytes, key: str, expect, warn: WarnOnce):
+    """The decoded message, or None after warning once for this key (bad input is dropped)."""
+    try:
+        return wire.decode(payload, key, expect)
+    except WireError as e:
+        warn(key, f"dropped a bad message: {e}")
+        return None

@@ -12,9 +12,8 @@ import queue
 import threading
 
 from lcv import wire
-from lcv.errors import WireError
 from lcv.keys import Keys
-from transport.session import Bus
+from transport.session import Bus, WarnOnce, decode_or_warn
 
 log = logging.getLogger("lcv.world")
 
@@ -24,6 +23,7 @@ class ParamsLedger:
         self.bus, self.keys = bus, Keys(swarm)
         self.updates: list[wire.ParamsUpdate] = []
         self._lock = threading.Lock()
+        self._warn_once = WarnOnce(log)
         self.queries: queue.Queue = queue.Queue()
         bus.subscribe(self.keys.params, self._on_update)
         bus.subscribe(f"{self.keys.prefix}/robot/*/params", self._on_update)
@@ -32,10 +32,8 @@ class ParamsLedger:
         self._thread.start()
 
     def _on_update(self, key: str, payload: bytes) -> None:
-        try:
-            u = wire.decode(payload, key, wire.ParamsUpdate)
-        except WireError as e:
-            log.warning("dropped a bad message: %s", e)
+        u = decode_or_warn(payload, key, wire.ParamsUpdate, self._warn_once)
+        if u is None:
             return
         with self._lock:
             self.updates = [x for x in self.updates if x.version != u.version or x.robots != u.robots]

@@ -20,10 +20,10 @@ import numpy as np
 
 from lcv import wire
 from lcv.config import controller_from_dict, controller_to_dict
-from lcv.errors import LcvError, WireError
+from lcv.errors import LcvError
 from lcv.keys import Keys
 from lcv.tasks.base import Task
-from transport.session import Bus
+from transport.session import Bus, WarnOnce, decode_or_warn
 
 from .batch import spawns, update_levels
 
@@ -48,7 +48,7 @@ class LockstepWorld:
         self.index = {rid: i for i, rid in enumerate(self.ids)}
         self.alive: dict[str, set[str]] = {rid: set() for rid in self.ids}
         self.inbox: queue.Queue = queue.Queue()
-        self._warned: set[str] = set()
+        self._warn_once = WarnOnce(log)
         self.version = 0
         self._last_version = [-1] * len(self.ids)  # parameter version of each robot's last command
         bus.subscribe(self.keys.all_cmd_vel(), lambda k, p: self.inbox.put(("msg", k, p)))
@@ -92,12 +92,9 @@ class LockstepWorld:
                 if not b and a in waiting_for | set(self.ids) and not self.alive[a]:
                     raise RobotFailure(a, f"robot {a} died during {what} (liveliness token lost)")
                 continue
-            try:
-                return wire.decode(b, a, (wire.Command, wire.Ready, wire.Ack))
-            except WireError as e:
-                if a not in self._warned:
-                    self._warned.add(a)
-                    log.warning("dropped a bad message: %s", e)
+            msg = decode_or_warn(b, a, (wire.Command, wire.Ready, wire.Ack), self._warn_once)
+            if msg is not None:
+                return msg
 
     # --- one episode ------------------------------------------------------------------------------
     def run(self, req: wire.RunRequest) -> wire.RunReply:

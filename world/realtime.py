@@ -20,10 +20,9 @@ from typing import Protocol
 import numpy as np
 
 from lcv import wire
-from lcv.errors import WireError
 from lcv.keys import Keys
 from lcv.tasks.base import Task
-from transport.session import Bus, StopFlag
+from transport.session import Bus, StopFlag, WarnOnce, decode_or_warn
 
 log = logging.getLogger("lcv.world")
 
@@ -72,7 +71,7 @@ class RealtimeWorld:
         self.index = {rid: i for i, rid in enumerate(self.ids)}
         self._latest: dict[str, tuple[wire.Command, float]] = {}
         self._lock = threading.Lock()
-        self._warned: set[str] = set()
+        self._warn_once = WarnOnce(log)
         self.estop = False
         self.episode = uuid.uuid4().hex[:12]
         self.ready: set[str] = set()
@@ -81,12 +80,8 @@ class RealtimeWorld:
         bus.subscribe(self.keys.all_ready(), self._on_ready)
 
     def _on_ready(self, key: str, payload: bytes) -> None:
-        try:
-            r = wire.decode(payload, key, wire.Ready)
-        except WireError as e:
-            self._warn_once(key, f"dropped a bad message: {e}")
-            return
-        if r.episode == self.episode and r.error is None:
+        r = decode_or_warn(payload, key, wire.Ready, self._warn_once)
+        if r is not None and r.episode == self.episode and r.error is None:
             self.ready.add(r.id)
 
     def wait_for_robots(self, stop: StopFlag, timeout_s: float) -> list[str]:
@@ -103,26 +98,15 @@ class RealtimeWorld:
             log.warning("starting without %s (not ready after %.0f s)", ", ".join(missing), timeout_s)
         return missing
 
-    def _warn_once(self, key: str, msg: str) -> None:
-        if key not in self._warned:
-            self._warned.add(key)
-            log.warning(msg)
-
     def _on_command(self, key: str, payload: bytes) -> None:
-        try:
-            cmd = wire.decode(payload, key, wire.Command)
-        except WireError as e:
-            self._warn_once(key, f"dropped a bad message: {e}")
-            return
-        if cmd.id in self.index and cmd.realtime and cmd.episode == self.episode:
+        cmd = decode_or_warn(payload, key, wire.Command, self._warn_once)
+        if cmd is not None and cmd.id in self.index and cmd.realtime and cmd.episode == self.episode:
             with self._lock:
                 self._latest[cmd.id] = (cmd, time.monotonic())
 
     def _on_estop(self, key: str, payload: bytes) -> None:
-        try:
-            e = wire.decode(payload, key, wire.Estop)
-        except WireError as err:
-            self._warn_once(key, f"dropped a bad message: {err}")
+        e = decode_or_warn(payload, key, wire.Estop, self._warn_once)
+        if e is None:
             return
         if e.engaged != self.estop:
             log.warning("e-stop %s: %s", "ENGAGED" if e.engaged else "released", e.reason)

@@ -1,0 +1,62 @@
+"""Tuner figures (not part of the test suite).
+
+    python3 bench/bench_tuner.py [--calls 100] [--seeds 0 1 2] [--skip-distributed]
+
+Wall time of a 100-evaluation antipodal BO tune split into optimizer time (scikit-optimize's ask
+and tell) and episode time, for the batch and the distributed engine, and the two BO profiles
+(``default``: L-BFGS over 10,000 points from 5 restarts; ``fast``: 2,000 points, 2 restarts),
+with the best cost each reaches (quality must not drop with the overhead).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from lcv import tasks
+from tuner.evaluate import BatchEvaluator, DistributedEvaluator
+from tuner.space import full_space
+from tuner.tune import tune
+
+
+def one(task, evaluator, profile, calls, seed):
+    space = full_space(task.preset, -0.8, 0.8)
+    out = Path(tempfile.mkdtemp(prefix="lcv-bench-tune-"))
+    t0 = time.perf_counter()
+    s = tune(task, space, "bo", evaluator, out, calls=calls, initial=10, seed=seed, order="sequential",
+             bo_profile=profile, show_progress=False)
+    return time.perf_counter() - t0, s
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--calls", type=int, default=100)
+    ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
+    ap.add_argument("--skip-distributed", action="store_true")
+    args = ap.parse_args(argv)
+    print(f"machine: {os.cpu_count()} cores")
+    task = tasks.get("antipodal")
+    batch = BatchEvaluator(task, task.preset, "sequential", [0])
+    for profile in ("default", "fast"):
+        for seed in args.seeds:
+            wall, s = one(task, batch, profile, args.calls, seed)
+            print(f"batch       BO {profile:7s} seed {seed}: {args.calls} evaluations in {wall:6.1f} s "
+                  f"(optimizer {s['optimizer_s']:6.1f} s, episodes {s['episode_s']:5.2f} s), best {s['best_cost']:.3f}",
+                  flush=True)
+    if not args.skip_distributed:
+        from deploy.local import LocalSwarm
+
+        with LocalSwarm(task, say=lambda *a, **k: None) as swarm:
+            dist = DistributedEvaluator(swarm, task.preset, "sequential", [0])
+            wall, s = one(task, dist, "fast", args.calls, args.seeds[0])
+        print(f"distributed BO fast    seed {args.seeds[0]}: {args.calls} evaluations in {wall:6.1f} s "
+              f"(optimizer {s['optimizer_s']:6.1f} s, episodes {s['episode_s']:5.2f} s), best {s['best_cost']:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
