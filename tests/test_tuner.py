@@ -154,3 +154,37 @@ def test_report_over_several_tunes(tmp_path):
     assert len(rep["runs"]) == 2 and rep["montecarlo"]["trials"] == 300
     assert rep["best_cost"] == min(r["best_cost"] for r in rep["runs"])
     assert all(os.path.getsize(p) > 10_000 for p in rep["pictures"].values())
+
+
+def test_cli_tune_with_the_distributed_engine(tmp_path):
+    out = tmp_path / "t"
+    r = run_cli("tune", "antipodal", "--engine", "distributed", "--optimizer", "random", "--calls", 3,
+                "--out", out, "--json", "--no-report", timeout=300)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert s["engine"] == "distributed" and s["evaluations"] == 3
+    trials = read_trials(out / "trials.jsonl")
+    T = tasks.get("antipodal")
+    batch = BatchEvaluator(T, T.preset, "sequential", [0]).evaluate(np.array([t["P"] for t in trials]))
+    for t, b in zip(trials, batch):
+        assert t["engine"] == "distributed" and t["cost"] == pytest.approx(b.cost, abs=1e-6)
+
+
+def test_foraging_bo_beats_the_hand_tuned_P_on_held_out_spawns(tmp_path):
+    """The authors' BO scored each candidate on one random spawn and did not beat the hand-tuned P;
+    scored on 5 fixed spawns (common random numbers) and warm-started, it does on 20 fresh ones."""
+    from lcv.config import load_controller
+    from tuner.experiments import EXAMPLES
+    from tuner.report import held_out
+    from tuner.tune import tune
+
+    T = tasks.get("foraging")
+    space = space_from_file(T.preset, EXAMPLES / "foraging-bounds.toml")
+    assert space.dims == 20
+    ev = BatchEvaluator(T, T.preset, "sequential", range(5))
+    tune(T, space, "bo", ev, tmp_path, calls=60, initial=10, seed=0, order="sequential",
+         show_progress=False, warm_start=True)
+    tuned = load_controller(tmp_path / "best.toml", base=T.preset)
+    fresh = list(range(1000, 1020))
+    cmp = held_out(T, {"hand": T.preset, "tuned": tuned}, fresh, "sequential")
+    assert cmp["tuned"]["mean"] < cmp["hand"]["mean"], cmp

@@ -124,8 +124,8 @@ def register(sub) -> None:
     p.add_argument("--params", metavar="FILE.toml", help="base controller (untuned entries, structure)")
     p.add_argument("--warm-start", action="store_true",
                    help="evaluate the base controller's P first (the hand-tuned preset unless --params)")
-    p.add_argument("--bo-profile", default="fast", choices=sorted(optimizers.BO_PROFILES),
-                   help="scikit-optimize acquisition settings (default fast)")
+    p.add_argument("--bo-profile", default=optimizers.DEFAULT_BO_PROFILE, choices=sorted(optimizers.BO_PROFILES),
+                   help=f"scikit-optimize settings (default {optimizers.DEFAULT_BO_PROFILE}; see tuner/optimizers.py)")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/tune-<task>-<optimizer>-s<seed>)")
     p.add_argument("--resume", metavar="DIR", help="continue the tune in DIR")
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")

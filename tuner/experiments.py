@@ -18,15 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from lcv import tasks
-from lcv.config import load_controller
 from lcv.wire import to_builtin
-
-from .evaluate import BatchEvaluator
-from .montecarlo import montecarlo
-from .report import held_out, report
-from .space import full_space, space_from_file
-from .tune import tune
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
@@ -36,6 +28,14 @@ def _say(msg: str) -> None:
 
 
 def antipodal(out: Path, seeds=range(5), budgets=(30, 100), initial: int = 10) -> dict:
+    from lcv import tasks
+
+    from .evaluate import BatchEvaluator
+    from .montecarlo import montecarlo
+    from .report import report
+    from .space import full_space
+    from .tune import tune
+
     task = tasks.get("antipodal")
     space = full_space(task.preset, -0.8, 0.8)
     ev = BatchEvaluator(task, task.preset, "sequential", [0])
@@ -67,6 +67,14 @@ def antipodal(out: Path, seeds=range(5), budgets=(30, 100), initial: int = 10) -
 
 
 def foraging(out: Path, seeds=range(3), calls: int = 60, episodes: int = 5, held_out_n: int = 20) -> dict:
+    from lcv import tasks
+    from lcv.config import load_controller
+
+    from .evaluate import BatchEvaluator
+    from .report import held_out, report
+    from .space import space_from_file
+    from .tune import tune
+
     task = tasks.get("foraging")
     space = space_from_file(task.preset, EXAMPLES / "foraging-bounds.toml")
     tune_seeds = list(range(episodes))

@@ -17,13 +17,19 @@ from lcv.errors import UserError, unknown
 
 from .space import Space
 
-#: scikit-optimize settings. "default": the library's own acquisition optimisation (L-BFGS from
-#: 5 restarts over 10,000 sampled points) with EI; "fast": EI maximised over 2,000 sampled points
-#: and 2 restarts (see bench/bench_tuner.py for the measured overhead and quality of each).
+#: scikit-optimize settings (bench/bench_tuner.py measures overhead and quality of each):
+#: "default": the library's own: GP kernel fit from 3 starts, EI maximised by L-BFGS from 5
+#:   restarts over 10,000 sampled points;
+#: "fast": the same with 2,000 points and 2 L-BFGS restarts;
+#: "lean": one kernel fit, EI maximised over 10,000 sampled points (no L-BFGS).
 BO_PROFILES = {
-    "default": {"acq_optimizer": "lbfgs", "acq_optimizer_kwargs": {"n_points": 10000, "n_restarts_optimizer": 5}},
-    "fast": {"acq_optimizer": "lbfgs", "acq_optimizer_kwargs": {"n_points": 2000, "n_restarts_optimizer": 2}},
+    "default": {"gp_restarts": 2, "acq_optimizer": "lbfgs",
+                "acq_optimizer_kwargs": {"n_points": 10000, "n_restarts_optimizer": 5}},
+    "fast": {"gp_restarts": 2, "acq_optimizer": "lbfgs",
+             "acq_optimizer_kwargs": {"n_points": 2000, "n_restarts_optimizer": 2}},
+    "lean": {"gp_restarts": 0, "acq_optimizer": "sampling", "acq_optimizer_kwargs": {"n_points": 10000}},
 }
+DEFAULT_BO_PROFILE = "lean"
 OPTIMIZERS = ("bo", "random", "cmaes")
 
 
@@ -32,17 +38,24 @@ class BayesOpt:
 
     name = "bo"
 
-    def __init__(self, space: Space, seed: int, initial: int, profile: str = "fast", x0=None):
+    def __init__(self, space: Space, seed: int, initial: int, profile: str = DEFAULT_BO_PROFILE,
+                 x0=None, cost_cap: float = float("inf")):
         from skopt import Optimizer
         from skopt.space import Real
+        from skopt.space import Space as SkSpace
+        from skopt.utils import cook_estimator
 
         if profile not in BO_PROFILES:
             raise unknown("BO profile", profile, BO_PROFILES)
+        settings = dict(BO_PROFILES[profile])
         dims = [Real(float(lo), float(hi), name=n) for n, lo, hi in zip(space.names, space.low, space.high)]
-        self.opt = Optimizer(dims, base_estimator="GP", acq_func="EI", n_initial_points=initial,
-                             initial_point_generator="random", random_state=seed, **BO_PROFILES[profile])
+        gp = cook_estimator("GP", space=SkSpace(dims), random_state=seed,
+                            n_restarts_optimizer=settings.pop("gp_restarts"))  # Matern 5/2, ARD
+        self.opt = Optimizer(dims, base_estimator=gp, acq_func="EI", n_initial_points=initial,
+                             initial_point_generator="random", random_state=seed, **settings)
         self.batch = 1
         self._x0 = None if x0 is None else np.asarray(x0, dtype=float)
+        self.cost_cap = cost_cap
 
     def ask(self, n: int) -> list[np.ndarray]:
         if self._x0 is not None:
@@ -54,24 +67,18 @@ class BayesOpt:
         return [np.array(p, dtype=float) for p in pts]
 
     def tell(self, xs, ys) -> None:
-        """The GP models log(min(cost, 1000)): episode costs span 250 to 10^5 (near-collisions),
-        which a GP fits badly raw; the transform is monotone, so the argmin is unchanged."""
+        """The GP models log(min(cost, cost_cap)): the antipodal costs span 250 to 10^8
+        (near-collisions), which a GP fits badly raw; the transform is monotone below the cap,
+        so the argmin is unchanged."""
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            self.opt.tell([[float(v) for v in x] for x in xs], [model_target(y) for y in ys])
+            self.opt.tell([[float(v) for v in x] for x in xs],
+                          [float(np.log(max(min(float(y), self.cost_cap), 1e-12))) for y in ys])
 
     def replay(self, xs, ys) -> None:
         if xs:
             self._x0 = None
             self.tell(xs, ys)
-
-
-def model_target(cost: float) -> float:
-    return float(np.log(max(min(float(cost), COST_CAP), 1e-9)))
-
-
-#: Costs above this are all "very bad" to the GP (see BayesOpt.tell).
-COST_CAP = 1000.0
 
 
 class RandomSearch:
@@ -134,13 +141,20 @@ class CMAES:
             self.tell(chunk_x, chunk_y)
 
 
-def make(name: str, space: Space, seed: int, initial: int, bo_profile: str = "fast", x0=None):
+#: The GP's cost cap is this many times the base controller's cost ("much worse than the
+#: hand-tuned P is simply bad"; about 800 for the antipodal swap, 2.3 times the never-move cost).
+COST_CAP_FACTOR = 3.0
+
+
+def make(name: str, space: Space, seed: int, initial: int, bo_profile: str = DEFAULT_BO_PROFILE, x0=None,
+         reference_cost: float | None = None):
     if name not in OPTIMIZERS:
         raise unknown("optimizer", name, OPTIMIZERS)
     if x0 is not None and not space.contains(x0):
         raise UserError("--warm-start: the base controller's P lies outside the bounds; widen them")
     if name == "bo":
-        return BayesOpt(space, seed, initial, bo_profile, x0)
+        cap = COST_CAP_FACTOR * reference_cost if reference_cost else float("inf")
+        return BayesOpt(space, seed, initial, bo_profile, x0, cost_cap=cap)
     if name == "random":
         return RandomSearch(space, seed, x0=x0)
     return CMAES(space, seed, x0)

@@ -63,16 +63,22 @@ def trajectory_png(traj: Trajectory, path: str | Path, title: str = "",
 
 def histogram_png(costs: np.ndarray, path: str | Path, title: str = "",
                   marks: dict[str, float] | None = None, bins: int = 80) -> Path:
-    """Histogram of episode costs with vertical markers (e.g. {"hand-tuned": 265.4})."""
+    """Histogram of episode costs with vertical markers (e.g. {"hand-tuned": 265.4}). The axis
+    ends at three times the median or the 99th percentile, whichever is lower (near-collisions
+    reach 10^8); the trials beyond are counted in the axis label."""
     path = Path(path)
+    costs = np.asarray(costs, dtype=float)
+    lo = float(min(costs.min(), *(marks or {}).values())) if marks else float(costs.min())
+    hi = float(min(np.percentile(costs, 99), 3 * np.median(costs)))
+    beyond = int((costs > hi).sum())
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
-    ax.hist(costs, bins=bins, color="tab:gray", edgecolor="white", lw=0.3)
+    ax.hist(costs[costs <= hi], bins=bins, range=(lo, hi), color="tab:gray", edgecolor="white", lw=0.3)
     for (label, value), colour in zip((marks or {}).items(), ["tab:red", "tab:blue", "tab:green"]):
         ax.axvline(value, color=colour, lw=1.5, ls="--")
         ax.plot([value], [0], "*", color=colour, ms=14, clip_on=False, label=f"{label}: {value:.1f}")
     if marks:
         ax.legend(fontsize=8)
-    ax.set_xlabel("episode cost")
+    ax.set_xlabel("episode cost" + (f"  ({beyond} trials above {hi:.0f} not shown)" if beyond else ""))
     ax.set_ylabel("trials")
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
@@ -83,14 +89,27 @@ def histogram_png(costs: np.ndarray, path: str | Path, title: str = "",
 
 def convergence_png(runs: dict[str, Sequence[float]], path: str | Path, title: str = "",
                     marks: dict[str, float] | None = None) -> Path:
-    """Best cost so far against evaluation, one line per run (label -> costs in order)."""
+    """Best cost so far against evaluation, one line per run (label -> costs in order); runs of
+    one optimizer (the label's first word) share a colour. The axis starts where most runs have
+    left the first wild guesses behind."""
     path = Path(path)
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    colours: dict[str, str] = {}
+    palette = ["tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink"]
+    bests = {}
     for label, costs in runs.items():
         best = np.minimum.accumulate(np.asarray(costs, dtype=float))
-        ax.plot(np.arange(1, len(best) + 1), best, lw=1.2, label=label)
+        bests[label] = best
+        family = label.split()[0]
+        colour = colours.setdefault(family, palette[len(colours) % len(palette)])
+        ax.plot(np.arange(1, len(best) + 1), best, lw=1.0, color=colour, alpha=0.8,
+                label=family if list(colours).count(family) and family not in [l.get_label() for l in ax.lines] else None)
     for (label, value), colour in zip((marks or {}).items(), ["tab:red", "tab:blue", "tab:green"]):
         ax.axhline(value, color=colour, lw=1.0, ls="--", label=f"{label}: {value:.1f}")
+    low = min(b.min() for b in bests.values())
+    top = np.median([b[min(len(b) - 1, 4)] for b in bests.values()])
+    top = max(top, *(marks or {}).values()) if marks else top
+    ax.set_ylim(low - 0.05 * (top - low) - 1e-9, top + 0.1 * (top - low) + 1e-9)
     ax.set_xlabel("evaluation")
     ax.set_ylabel("best cost so far")
     ax.set_title(title, fontsize=10)

@@ -8,6 +8,8 @@ Files in the output folder:
   told, so a killed tune loses at most the evaluations in flight and never repeats one.
 - ``best.toml``: the best controller so far, a params file ``lcv run`` / ``lcv up`` accept as is.
 - ``summary.json``: best cost, timing split (optimizer vs episodes), where things are.
+
+BO also scores the base controller once (not a trial): its cost sets the GP's cost cap.
 """
 
 from __future__ import annotations
@@ -90,7 +92,7 @@ def settings(task: Task, space: Space, optimizer: str, evaluator: Evaluator, ord
 
 
 def tune(task: Task, space: Space, optimizer: str, evaluator: Evaluator, out: Path, calls: int,
-         initial: int, seed: int, order: str, bo_profile: str = "fast", resume: bool = False,
+         initial: int, seed: int, order: str, bo_profile: str = optimizers.DEFAULT_BO_PROFILE, resume: bool = False,
          show_progress: bool = True, warm_start: bool = False) -> dict:
     """Run (or resume) a tune; returns the summary dict (also written to summary.json)."""
     if task.cost is None:
@@ -111,8 +113,11 @@ def tune(task: Task, space: Space, optimizer: str, evaluator: Evaluator, out: Pa
     conf_path.write_text(json.dumps(conf, indent=2) + "\n")
 
     state = TuneState(trials=read_trials(trials_path))
+    t = time.perf_counter()
+    reference = evaluator.evaluate(space.base.P[None])[0].cost if optimizer == "bo" else None
+    state.episode_s += time.perf_counter() - t
     opt = optimizers.make(optimizer, space, seed, initial, bo_profile,
-                          x0=space.from_P(space.base.P) if warm_start else None)
+                          x0=space.from_P(space.base.P) if warm_start else None, reference_cost=reference)
     t0 = time.perf_counter()
     if state.trials:
         xs = [np.array([t["x"][n] for n in space.names]) for t in state.trials]

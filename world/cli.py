@@ -92,7 +92,12 @@ def serve_lockstep(bus: Bus, args, task, ids, stop: StopFlag) -> int:
                 reply = wire.RunReply(ok=False, error=str(e), robot=None, pos=None, vel=None,
                                       counters=None, terms={}, wall_s=0.0)
             else:
-                reply = world.run(req)
+                try:
+                    reply = world.run(req)
+                except Exception as e:  # a bug must fail this episode, not the world
+                    log.exception("episode crashed")
+                    reply = wire.RunReply(ok=False, error=f"internal error in the world: {type(e).__name__}: {e}",
+                                          robot=None, pos=None, vel=None, counters=None, terms={}, wall_s=0.0)
             query.reply(keys.run, wire.encode(reply))
         finally:
             query.drop()

@@ -67,13 +67,6 @@ class LockstepWorld:
     def missing(self) -> list[str]:
         return [rid for rid in self.ids if not self.alive[rid]]
 
-    def wait_for_robots(self, timeout_s: float) -> list[str]:
-        """Wait until every robot's liveliness token is present; the ids still missing."""
-        deadline = time.monotonic() + timeout_s
-        while self.missing() and time.monotonic() < deadline:
-            time.sleep(0.02)
-        return self.missing()
-
     # --- messages ---------------------------------------------------------------------------------
     def _next(self, deadline: float, waiting_for: set[str], what: str):
         """The next decoded robot message, or RobotFailure if a robot we wait for died or the
@@ -170,7 +163,10 @@ class LockstepWorld:
         running = [-1] * N
         versions: list[tuple[int, int, int]] = []
         step_m = controller.max_speed_mps * task.dt_s
+        give_up = time.monotonic() + req.timeout_s
         for tick in range(steps):
+            if time.monotonic() > give_up:  # the requester has stopped waiting for the answer
+                raise LcvError(f"episode exceeded its time budget of {req.timeout_s:g} s at tick {tick}")
             for J in update_levels(X[None], req.order, task.sensing.range_m, step_m):
                 robots = None if len(J) == N else tuple(ids[j] for j in J)
                 tick_msg = wire.encode(wire.Tick(episode=episode, tick=tick, robots=robots, pos=X, vel=V,

@@ -139,10 +139,17 @@ def pairwise(pos: np.ndarray) -> np.ndarray:
 
 
 def nearest_sensed(pos: np.ndarray, range_m: float, none_m: float) -> np.ndarray:
-    """(L, N) distance of each robot to its nearest robot strictly within range; none_m if none."""
-    d = pairwise(pos)
-    d = np.where(d < range_m, d, np.inf).min(axis=-1)
-    return np.where(np.isfinite(d), d, none_m)
+    """(L, N) distance of each robot to its nearest robot strictly within range; none_m if none.
+    Each pair's distance is computed once (the cost of every tick of a batch of 10^4 episodes)."""
+    n = pos.shape[-2]
+    i, j = np.triu_indices(n, k=1)
+    d = norm(pos[..., i, :] - pos[..., j, :])  # (L, pairs)
+    d = np.where(d < range_m, d, np.inf)
+    full = np.full(pos.shape[:-1] + (n,), np.inf)  # (L, N, N)
+    full[..., i, j] = d
+    full[..., j, i] = d
+    near = full.min(axis=-1)
+    return np.where(np.isfinite(near), near, none_m)
 
 
 def components(pos: np.ndarray, link_m: float) -> int:
