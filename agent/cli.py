@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 from lcv import tasks
+from lcv.errors import exit_code
 from lcv.config import load_controller
 from lcv.keys import check_name
 from transport.session import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
@@ -53,6 +53,7 @@ def register(sub) -> None:
 
 
 def main(argv=None) -> int:
-    from deploy.cli import main as lcv_main
-
-    return lcv_main(["agent", *(sys.argv[1:] if argv is None else argv)])
+    """``python -m agent``: the same as ``lcv agent``."""
+    p = argparse.ArgumentParser(prog="python -m agent", description="lcv-swarm agent process")
+    add_arguments(p)
+    return exit_code(run, p.parse_args(argv))

@@ -51,9 +51,6 @@ class NeighbourTable:
                 del self._latest[k]
             return {k: p for k, (p, _) in self._latest.items()}
 
-    def __len__(self) -> int:
-        return len(self._latest)
-
 
 def snapshot_view(task: Task, roster: Roster, i: int, pos: np.ndarray, vel: np.ndarray,
                   counters: np.ndarray | None) -> LocalView:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from lcv import measures, tasks
 from lcv.config import dumps_controller, dumps_P, load_controller
-from lcv.errors import LcvError, UserError
+from lcv.errors import UserError, exit_code
 from world.batch import ORDERS
 
 
@@ -180,7 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: Modules that add the process roles' subcommands (each has ``register(subparsers)``).
 ROLE_MODULES: tuple[str, ...] = ("agent.cli", "world.cli", "deploy.local", "deploy.params", "deploy.tools",
-                                   "tuner.cli", "tuner.experiments")
+                                   "deploy.tune_cli", "tuner.experiments")
 
 
 def _register_roles(sub) -> None:
@@ -197,18 +197,7 @@ def main(argv=None) -> int:
         if args.action == "show" and not args.show_id:
             parser.error("lcv tasks show: name a task")
         args.show = args.show_id if args.action == "show" else None
-    try:
-        return int(args.func(args) or 0)
-    except UserError as e:
-        print(f"lcv: error: {e}", file=sys.stderr)
-        return 2
-    except LcvError as e:
-        print(f"lcv: {type(e).__name__}: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("lcv: interrupted", file=sys.stderr)
-        return 130
-
+    return exit_code(args.func, args)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -45,3 +45,21 @@ def unknown(kind: str, name: str, choices: Iterable[str], where: str = "") -> Un
     """Build the standard 'unknown <kind>' error with a suggestion."""
     prefix = f"{where}: " if where else ""
     return UnknownNameError(f"{prefix}unknown {kind} '{name}'{did_you_mean(name, choices)}")
+
+
+def exit_code(func, args, prog: str = "lcv") -> int:
+    """Run a command function; user errors are one line on stderr and exit code 2, other
+    deliberate errors exit code 1, Ctrl-C 130. Never a traceback for user error."""
+    import sys
+
+    try:
+        return int(func(args) or 0)
+    except UserError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except LcvError as e:
+        print(f"{prog}: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130

@@ -83,9 +83,6 @@ class Keys:
         """Subscription: every robot pose in one cell."""
         return f"{self.prefix}/robot/*/pose/{cell[0]}/{cell[1]}"
 
-    def all_robot_poses(self) -> str:
-        return f"{self.prefix}/robot/*/pose/**"
-
     def cmd_vel(self, rid: str) -> str:
         return self._robot(rid, "cmd_vel")
 
@@ -164,11 +161,4 @@ class Keys:
         parts = key.split("/")
         if len(parts) == 6 and parts[:3] == [ROOT, self.swarm, "alive"]:
             return parts[3], parts[4], parts[5]
-        return None
-
-    def parse_robot(self, key: str) -> tuple[str, str] | None:
-        """(robot id, leaf) of a ``robot/<id>/...`` key of this swarm, or None."""
-        parts = key.split("/")
-        if len(parts) >= 5 and parts[:3] == [ROOT, self.swarm, "robot"]:
-            return parts[3], parts[4]
         return None

@@ -219,11 +219,9 @@ class StopFlag:
     """Set by SIGINT / SIGTERM; main loops poll ``stop.is_set()`` or wait on it."""
 
     event: threading.Event = field(default_factory=threading.Event)
-    signal_name: str | None = None
 
     def install(self) -> "StopFlag":
         def handler(signum, frame):
-            self.signal_name = signal.Signals(signum).name
             self.event.set()
         signal.signal(signal.SIGTERM, handler)
         signal.signal(signal.SIGINT, handler)

@@ -80,18 +80,23 @@ def space_from_file(base: Controller, path: str) -> Space:
     table = d.get("bounds")
     if not isinstance(table, dict) or not table:
         raise ConfigError(f"{path}: needs a [bounds] table of \"P[vector,scalar]\" = [low, high]")
+    return space_from_bounds(base, table, f"{path}: bounds")
+
+
+def space_from_bounds(base: Controller, bounds: dict, where: str = "bounds") -> Space:
+    """A space from {"P[vector,scalar]": [low, high], ...} (a bounds file, or a tune's tune.json)."""
     every = {dim_name(v, s): (r, c) for r, v in enumerate(base.vector_names)
              for c, s in enumerate(base.scalar_names)}
     names, low, high, index = [], [], [], []
-    for name, pair in table.items():
+    for name, pair in bounds.items():
         if name not in every:
-            raise ConfigError(f"{path}: bounds: unknown entry '{name}'{did_you_mean(name, every)}")
-        if (not isinstance(pair, list) or len(pair) != 2
+            raise ConfigError(f"{where}: unknown entry '{name}'{did_you_mean(name, every)}")
+        if (not isinstance(pair, (list, tuple)) or len(pair) != 2
                 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pair)):
-            raise ConfigError(f"{path}: bounds.\"{name}\": must be [low, high]")
+            raise ConfigError(f"{where}.\"{name}\": must be [low, high]")
         lo, hi = float(pair[0]), float(pair[1])
         if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
-            raise ConfigError(f"{path}: bounds.\"{name}\": low ({lo:g}) must be below high ({hi:g})")
+            raise ConfigError(f"{where}.\"{name}\": low ({lo:g}) must be below high ({hi:g})")
         names.append(name)
         low.append(lo)
         high.append(hi)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lcv.config import dumps_controller
+from lcv.config import controller_to_dict, dumps_controller
 from lcv.errors import UserError
 from lcv.tasks.base import Task
 from lcv.wire import to_builtin
@@ -87,7 +87,7 @@ def settings(task: Task, space: Space, optimizer: str, evaluator: Evaluator, ord
     return {"task": task.id, "optimizer": optimizer, "bo_profile": bo_profile, "warm_start": warm_start,
             "engine": evaluator.engine,
             "order": order, "calls": calls, "initial": initial, "seed": seed,
-            "episode_seeds": list(evaluator.seeds),
+            "episode_seeds": list(evaluator.seeds), "base_controller": controller_to_dict(space.base),
             "dimensions": {n: [float(lo), float(hi)] for n, lo, hi in zip(space.names, space.low, space.high)}}
 
 

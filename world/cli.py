@@ -6,14 +6,13 @@ import argparse
 import json
 import logging
 import queue
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from lcv import tasks, wire
 from lcv.wire import to_builtin
-from lcv.errors import UserError, WireError
+from lcv.errors import UserError, WireError, exit_code
 from lcv.keys import Keys, check_name
 from lcv.tasks.base import Trajectory
 from transport.session import (Bus, StopFlag, add_zenoh_arguments, instance_id, options_from_args,
@@ -167,6 +166,7 @@ def register(sub) -> None:
 
 
 def main(argv=None) -> int:
-    from deploy.cli import main as lcv_main
-
-    return lcv_main(["world", *(sys.argv[1:] if argv is None else argv)])
+    """``python -m world``: the same as ``lcv world``."""
+    p = argparse.ArgumentParser(prog="python -m world", description="lcv-swarm world process")
+    add_arguments(p)
+    return exit_code(run, p.parse_args(argv))

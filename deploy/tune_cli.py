@@ -1,4 +1,5 @@
-"""``lcv tune`` and ``lcv report``."""
+"""``lcv tune`` and ``lcv report`` (here, at the top of the dependency chain, because a
+distributed tune launches a swarm)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,10 @@ from lcv.config import load_controller
 from lcv.errors import UserError
 from lcv.wire import to_builtin
 
-from . import optimizers
-from .space import full_space, space_from_file
+from deploy.local import LocalSwarm
+from lcv.config import controller_from_dict
+from tuner import optimizers
+from tuner.space import full_space, space_from_bounds, space_from_file
 
 
 def _print(data) -> None:
@@ -28,9 +31,9 @@ def episode_seeds(task, episodes: int, base: int) -> list[int]:
 
 
 def cmd_tune(args) -> int:
-    from .evaluate import BatchEvaluator, DistributedEvaluator
-    from .report import report
-    from .tune import tune
+    from tuner.evaluate import BatchEvaluator, DistributedEvaluator
+    from tuner.report import report
+    from tuner.tune import tune
 
     out = Path(args.resume or args.out or f"out/tune-{args.task}-{args.optimizer}-s{args.seed}")
     if args.resume:
@@ -52,23 +55,16 @@ def cmd_tune(args) -> int:
         raise optimizers.unknown("optimizer", args.optimizer, optimizers.OPTIMIZERS)
     args.calls = args.calls or 30
     optimizers.check_budget(args.optimizer, args.calls, args.initial)
-    base = load_controller(args.params, base=task.preset) if args.params else task.preset
     if args.resume:
-        from .space import Space
-        import numpy as np
-
-        dims = conf["dimensions"]
-        every = {f"P[{v},{s}]": (r, c) for r, v in enumerate(base.vector_names) for c, s in enumerate(base.scalar_names)}
-        space = Space(base=base, names=tuple(dims), low=np.array([v[0] for v in dims.values()]),
-                      high=np.array([v[1] for v in dims.values()]), index=np.array([every[n] for n in dims]))
+        base = controller_from_dict(conf["base_controller"], where=f"{out}/tune.json: base_controller")
+        space = space_from_bounds(base, conf["dimensions"], f"{out}/tune.json: dimensions")
     else:
+        base = load_controller(args.params, base=task.preset) if args.params else task.preset
         space = space_from_file(base, args.bounds_file) if args.bounds_file else full_space(base, *args.bounds)
         seeds = episode_seeds(task, args.episodes, args.episode_seed)
     swarm = None
     try:
         if args.engine == "distributed":
-            from deploy.local import LocalSwarm
-
             swarm = LocalSwarm(task, say=lambda *a, **k: print(*a, file=sys.stderr, **k)).start()
             evaluator = DistributedEvaluator(swarm, base, args.order, seeds)
         else:
@@ -93,7 +89,7 @@ def cmd_tune(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from .report import report
+    from tuner.report import report
 
     out = Path(args.out) if args.out else Path(args.dirs[0]) / "report"
     rep = report([Path(d) for d in args.dirs], out, mc_trials=args.mc_trials, mc_low=args.mc_low,
