@@ -74,8 +74,14 @@ def update_levels(X: np.ndarray, order: str, range_m: float, step_m: float) -> l
         return [np.arange(N)]
     reach = range_m + step_m + 1e-9 * (1.0 + range_m)  # margin for round-off in the moves
     i, j = np.triu_indices(N, k=1)
-    d = X[:, i] - X[:, j]  # (B, pairs, 2)
-    close = ((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) < reach * reach).any(axis=0)
+
+    def close_in(rows: slice) -> np.ndarray:
+        d = X[rows, i] - X[rows, j]  # (rows, pairs, 2)
+        return ((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) < reach * reach).any(axis=0)
+
+    close = close_in(slice(0, 64))  # the union over rows: often complete after a few rows
+    if not close.all() and X.shape[0] > 64:
+        close |= close_in(slice(64, None))
     depends = np.zeros((N, N), dtype=bool)
     depends[j[close], i[close]] = True  # depends[later, earlier]
     level = np.zeros(N, dtype=int)
