@@ -6,13 +6,13 @@ User errors (bad files, names, arguments) print one line ``lcv: error: ...`` and
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 from lcv import measures, tasks
 from lcv.config import dumps_controller, dumps_P, load_controller
 from lcv.errors import UserError, exit_code
+from lcv.wire import json_text, write_json
 from world.batch import ORDERS
 
 
@@ -22,12 +22,6 @@ def _task_and_controller(args):
     if getattr(args, "params", None):
         controller = load_controller(args.params, base=task.preset)
     return task, controller
-
-
-def _print_json(data) -> None:
-    from tuner.episodes import to_builtin
-
-    print(json.dumps(to_builtin(data)))
 
 
 def _default_out(*parts) -> Path:
@@ -94,7 +88,7 @@ def cmd_run(args) -> int:
     out = Path(args.out) if args.out else _default_out(task.name, args.engine, args.order, f"s{args.seed}")
     data = write_run(result, out)
     if args.json:
-        _print_json(data)
+        print(json_text(data))
     else:
         cost = "n/a (task has no cost)" if data["cost"] is None else f"{data['cost']:.3f}"
         print(f"{task.id}: {args.engine} engine, {args.order} order, seed {args.seed}, "
@@ -122,9 +116,9 @@ def cmd_montecarlo(args) -> int:
     title = (f"{task.id}: {args.trials} random P in [{args.low:g}, {args.high:g}] "
              f"({args.order}); min {summary['min']:.1f}")
     summary["picture"] = str(histogram_png(costs, out / "histogram.png", title, marks))
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(out / "summary.json", summary)
     if args.json:
-        _print_json(summary)
+        print(json_text(summary))
     else:
         print(f"{task.id}: {args.trials} trials in {summary['wall_s']:.2f} s; min {summary['min']:.3f}, "
               f"median {summary['median']:.3f}, {100 * summary['fraction_below_threshold']:.2f}% below "

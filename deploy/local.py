@@ -24,6 +24,7 @@ from lcv.config import controller_from_dict, controller_to_dict, load_controller
 from lcv.errors import EpisodeError, UserError
 from lcv.keys import Keys, check_name
 from lcv.law import Controller
+from lcv.wire import write_json
 from lcv.tasks.base import Task, Trajectory
 from transport.session import DEFAULT_ENDPOINT, Bus, ZenohOptions, free_endpoint
 from deploy.schedule import load_schedule
@@ -298,7 +299,7 @@ def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
     switches = sorted({int(v[0]) for v in rec["versions"] if v[2] > 0}) if len(rec["versions"]) else []
     data["picture"] = str(trajectory_png(traj, out / "trajectory.png",
                                          f"{swarm.task.id} real time ({data['steps']} ticks)", switches))
-    result_file.write_text(json.dumps(data, indent=2) + "\n")
+    write_json(result_file, data)
     return data
 
 

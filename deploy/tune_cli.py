@@ -10,16 +10,12 @@ from pathlib import Path
 from lcv import tasks
 from lcv.config import load_controller
 from lcv.errors import UserError
-from lcv.wire import to_builtin
+from lcv.wire import json_text
 
 from deploy.local import LocalSwarm
 from lcv.config import controller_from_dict
 from tuner import optimizers
 from tuner.space import full_space, space_from_bounds, space_from_file
-
-
-def _print(data) -> None:
-    print(json.dumps(to_builtin(data)))
 
 
 def episode_seeds(task, episodes: int, base: int) -> list[int]:
@@ -79,7 +75,7 @@ def cmd_tune(args) -> int:
         rep = report([out], out / "report", mc_trials=args.report_mc_trials)
         summary["report"] = rep["pictures"]
     if args.json:
-        _print(summary)
+        print(json_text(summary))
     else:
         print(f"{task.id}: {summary['optimizer']} best {summary['best_cost']:.3f} after "
               f"{summary['evaluations']} evaluations (optimizer {summary['optimizer_s']:.1f} s, "
@@ -95,7 +91,7 @@ def cmd_report(args) -> int:
     rep = report([Path(d) for d in args.dirs], out, mc_trials=args.mc_trials, mc_low=args.mc_low,
                  mc_high=args.mc_high)
     if args.json:
-        _print(rep)
+        print(json_text(rep))
     else:
         print("\n".join(rep["text"]))
         print(f"wrote {out}/report.json, " + ", ".join(rep["pictures"].values()))

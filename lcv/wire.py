@@ -8,8 +8,10 @@ the frame is the world frame. ``decode`` checks the schema, the type and every f
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import MISSING, dataclass, fields
+from pathlib import Path
 from typing import Any, Callable
 
 import msgpack
@@ -92,7 +94,7 @@ def _tuple_of(conv: Callable) -> Callable:
 
 def _enc(x):
     if hasattr(x, "TYPE"):  # a nested message
-        return {"schema": SCHEMA, "type": x.TYPE, **{f.name: _enc(getattr(x, f.name)) for f in fields(x)}}
+        return {"schema": SCHEMA, "type": x.TYPE, **{f.name: _enc(getattr(x, f.name)) for f in FIELDS[type(x)]}}
     if isinstance(x, np.ndarray):
         return {"shape": list(x.shape), "f8": np.ascontiguousarray(x, dtype="<f8").tobytes()}
     if isinstance(x, tuple):
@@ -104,6 +106,7 @@ def _enc(x):
 
 MESSAGES: dict[str, type] = {}
 CONVERTERS: dict[type, dict[str, Callable]] = {}
+FIELDS: dict[type, tuple] = {}  # dataclasses.fields of each message, computed once
 
 
 def message(name: str, **converters: Callable):
@@ -116,6 +119,7 @@ def message(name: str, **converters: Callable):
         cls.TYPE = name
         MESSAGES[name] = cls
         CONVERTERS[cls] = converters
+        FIELDS[cls] = fields(cls)
         return cls
     return register
 
@@ -298,7 +302,7 @@ class Estop:
 def encode(msg) -> bytes:
     """Encode a registered message."""
     body = {"schema": SCHEMA, "type": msg.TYPE}
-    for f in fields(msg):
+    for f in FIELDS[type(msg)]:
         body[f.name] = _enc(getattr(msg, f.name))
     return msgpack.packb(body, use_bin_type=True)
 
@@ -320,13 +324,14 @@ def decode(payload: bytes, key: str = "?", expect: type | tuple[type, ...] | Non
         names = [c.TYPE for c in (expect if isinstance(expect, tuple) else (expect,))]
         raise WireError(f"{key}: expected {'/'.join(names)}, got {cls.TYPE}")
     values = {}
-    for f in fields(cls):
+    converters = CONVERTERS[cls]
+    for f in FIELDS[cls]:
         if f.name not in body:
             if f.default is MISSING:
                 raise WireError(f"{key}: {cls.TYPE} is missing field '{f.name}'")
             continue
         try:
-            values[f.name] = CONVERTERS[cls][f.name](body[f.name])
+            values[f.name] = converters[f.name](body[f.name])
         except (TypeError, ValueError) as e:
             raise WireError(f"{key}: {cls.TYPE} field '{f.name}': {e}") from None
     return cls(**values)
@@ -343,3 +348,22 @@ def to_builtin(x):
     if isinstance(x, np.generic):
         return x.item()
     return x
+
+
+def json_text(data, indent: int | None = None) -> str:
+    """JSON of plain or numpy data (one line by default)."""
+    return json.dumps(to_builtin(data), indent=indent)
+
+
+def write_text_atomic(path, text: str) -> None:
+    """Write a file so that a reader, or a crash, never leaves half of it: write beside, then
+    rename over."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)
+
+
+def write_json(path, data) -> None:
+    """A result file (indented JSON), written atomically."""
+    write_text_atomic(path, json_text(data, indent=2) + "\n")

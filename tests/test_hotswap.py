@@ -129,16 +129,18 @@ def test_restarted_robot_comes_back_on_the_current_version(realtime_swarm):
     swarm, bus, out = realtime_swarm
     res = send_update(bus, swarm.swarm, {"P": NEW_P}, timeout_s=5)
     assert sorted(res["applied"]) == list(swarm.ids)
+    old_instance = robot_states(bus, swarm.keys)["r1"].instance
     swarm.kill("r1")
     swarm.procs["r1"].wait(timeout=5)
     swarm.start_agent("r1")
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
         states = robot_states(bus, swarm.keys)
-        if "r1" in states and states["r1"].instance != res.get("old") and states["r1"].episode:
+        if "r1" in states and states["r1"].instance != old_instance and states["r1"].episode:
             break
         time.sleep(0.1)
     states = robot_states(bus, swarm.keys)
+    assert states["r1"].instance != old_instance  # the answer comes from the restarted process
     assert states["r1"].version == res["version"]
     assert states["r1"].digest == states["r0"].digest == TASK.preset.with_P(NEW_P).digest()
 

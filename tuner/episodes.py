@@ -6,7 +6,6 @@ the batch engine's episode, the result record, and the writer of a run's output 
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,8 +15,8 @@ import numpy as np
 from lcv import wire
 from lcv.errors import EpisodeError
 from lcv.law import Controller
-from lcv.wire import to_builtin  # noqa: F401  (re-exported for callers)
-from lcv.tasks.base import Task, Trajectory
+from lcv.tasks.base import Task, Trajectory, total_cost
+from lcv.wire import to_builtin, write_json
 from world import batch
 
 
@@ -74,15 +73,8 @@ def write_run(result: EpisodeResult, out: str | Path, switches=()) -> dict:
     np.savez_compressed(out / "trajectory.npz", pos=result.trajectory.pos, vel=result.trajectory.vel,
                         **({} if result.trajectory.counters is None
                            else {"counters": result.trajectory.counters}))
-    atomic_write(out / "result.json", json.dumps(data, indent=2) + "\n")
+    write_json(out / "result.json", data)
     return data
-
-
-def atomic_write(path: Path, text: str) -> None:
-    """Write a file so that a reader never sees half of it."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
 
 
 def result_from_reply(task: Task, controller: Controller, reply: wire.RunReply, order: str, seed: int):
@@ -94,5 +86,5 @@ def result_from_reply(task: Task, controller: Controller, reply: wire.RunReply, 
                       cost_terms={k: np.array(v) for k, v in reply.terms.items()})
     terms = {k: float(np.sum(v)) for k, v in reply.terms.items()}
     return EpisodeResult(task=task, controller=controller, engine="distributed", order=order, seed=seed,
-                         trajectory=traj, cost=sum(terms.values()) if terms else None, cost_terms=terms,
+                         trajectory=traj, cost=total_cost(terms), cost_terms=terms,
                          wall_s=reply.wall_s, extra={"versions": [list(v) for v in reply.versions]})

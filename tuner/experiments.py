@@ -13,12 +13,11 @@ the pictures OUT/report/.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
 
-from lcv.wire import to_builtin
+from lcv.wire import json_text, write_json
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
@@ -111,8 +110,8 @@ def cmd_experiment(args) -> int:
     t0 = time.perf_counter()
     summary = antipodal(out) if args.name == "antipodal" else foraging(out)
     summary["wall_s"] = round(time.perf_counter() - t0, 1)
-    (out / "experiment.json").write_text(json.dumps(to_builtin(summary), indent=2) + "\n")
-    print(json.dumps(to_builtin(summary), indent=2))
+    write_json(out / "experiment.json", summary)
+    print(json_text(summary, indent=2))
     return 0
 
 

@@ -16,7 +16,7 @@ import numpy as np
 from lcv import tasks
 from lcv.config import load_controller
 from lcv.errors import UserError
-from lcv.wire import to_builtin
+from lcv.wire import write_json, write_text_atomic
 
 from .episodes import batch_episode
 from .montecarlo import montecarlo
@@ -73,7 +73,7 @@ def report(dirs: list[Path], out: Path, mc_trials: int = 2000, mc_low: float = -
         summary["montecarlo"] = {k: mc[k] for k in ("trials", "low", "high", "min", "median", "percentiles")}
         summary["tuned_beats_all_random"] = bool(overall["best"]["cost"] < mc["min"])
     summary["pictures"] = pictures
-    (out / "report.json").write_text(json.dumps(to_builtin(summary), indent=2) + "\n")
+    write_json(out / "report.json", summary)
     lines = [f"{task.id}: {len(runs)} tune(s); best {summary['best_cost']:.3f} ({summary['best_dir']}); "
              f"hand-tuned {preset_ep.cost:.3f}"]
     for r in summary["runs"]:
@@ -82,7 +82,7 @@ def report(dirs: list[Path], out: Path, mc_trials: int = 2000, mc_low: float = -
         m = summary["montecarlo"]
         lines.append(f"  Monte Carlo {m['trials']} in [{m['low']:g}, {m['high']:g}]: min {m['min']:.3f}, "
                      f"median {m['median']:.3f}")
-    (out / "report.txt").write_text("\n".join(lines) + "\n")
+    write_text_atomic(out / "report.txt", "\n".join(lines) + "\n")
     summary["text"] = lines
     return summary
 

@@ -26,7 +26,7 @@ import numpy as np
 from lcv.config import controller_to_dict, dumps_controller
 from lcv.errors import UserError
 from lcv.tasks.base import Task
-from lcv.wire import to_builtin
+from lcv.wire import json_text, write_json, write_text_atomic
 
 from . import optimizers
 from .evaluate import Evaluator
@@ -67,7 +67,7 @@ def read_trials(path: Path) -> list[dict]:
 
 def _append(path: Path, record: dict) -> None:
     with open(path, "a", encoding="utf-8") as f:
-        f.write(json.dumps(to_builtin(record)) + "\n")
+        f.write(json_text(record) + "\n")
         f.flush()
         os.fsync(f.fileno())
 
@@ -110,7 +110,7 @@ def tune(task: Task, space: Space, optimizer: str, evaluator: Evaluator, out: Pa
             raise UserError(f"{out}: --resume with other settings ({', '.join(diff)}) than the tune there")
     elif trials_path.exists() and read_trials(trials_path):
         raise UserError(f"{out} already holds a tune: use --resume, or another --out")
-    conf_path.write_text(json.dumps(conf, indent=2) + "\n")
+    write_json(conf_path, conf)
 
     state = TuneState(trials=read_trials(trials_path))
     t = time.perf_counter()
@@ -152,7 +152,7 @@ def finish(task: Task, space: Space, out: Path, state: TuneState, conf: dict) ->
     best = state.best
     controller = space.base.with_P(best["P"])
     best_path = out / "best.toml"
-    best_path.write_text(dumps_controller(controller, meta={
+    write_text_atomic(best_path, dumps_controller(controller, meta={
         "task": task.id, "cost": best["cost"], "trial": best["trial"], "optimizer": conf["optimizer"],
         "seed": conf["seed"], "episode_seeds": conf["episode_seeds"], "order": conf["order"]}))
     summary = {
@@ -162,5 +162,5 @@ def finish(task: Task, space: Space, out: Path, state: TuneState, conf: dict) ->
         "best_P": best["P"], "optimizer_s": round(state.optimizer_s, 3), "episode_s": round(state.episode_s, 3),
         "episode_seeds": conf["episode_seeds"], "trials": str(out / TRIALS),
     }
-    (out / "summary.json").write_text(json.dumps(to_builtin(summary), indent=2) + "\n")
+    write_json(out / "summary.json", summary)
     return summary

@@ -21,7 +21,7 @@ import numpy as np
 
 from lcv.law import Controller
 from lcv.measures import LocalView
-from lcv.tasks.base import Task, Trajectory
+from lcv.tasks.base import Task, Trajectory, total_cost
 
 Order = Literal["sequential", "synchronous"]
 ORDERS = ("sequential", "synchronous")
@@ -153,8 +153,7 @@ def run(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
             rec_vel.append(np.array(Vel))
             rec_cnt.append(None if counters is None else counters.copy())
 
-    cost = sum(totals.values()) if totals else None
-    result = BatchResult(cost=cost, cost_terms=totals)
+    result = BatchResult(cost=total_cost(totals), cost_terms=totals)
     if record:
         result.pos, result.vel = np.stack(rec_pos), np.stack(rec_vel)
         result.counters = None if counters is None else np.stack(rec_cnt)

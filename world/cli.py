@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import queue
 from pathlib import Path
@@ -11,10 +10,10 @@ from pathlib import Path
 import numpy as np
 
 from lcv import tasks, wire
-from lcv.wire import to_builtin
+from lcv.wire import write_json
 from lcv.errors import UserError, WireError, exit_code
 from lcv.keys import Keys, check_name
-from lcv.tasks.base import Trajectory
+from lcv.tasks.base import Trajectory, total_cost
 from transport.session import (Bus, StopFlag, add_zenoh_arguments, instance_id, options_from_args,
                                setup_logging)
 
@@ -131,7 +130,7 @@ def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
     ticks = len(rec.pos) - 1
     result = {
         "task": task.id, "engine": "realtime", "order": "realtime", "seed": seed, "steps": ticks,
-        "rate_hz": rate, "ids": list(ids), "cost": sum(terms.values()) if terms else None,
+        "rate_hz": rate, "ids": list(ids), "cost": total_cost(terms),
         "cost_terms": terms, "metrics": task.metrics(traj) if ticks else {},
         "wall_s": round(rec.wall_s, 3), "world_overruns": rec.overruns,
         "late_commands": dict(zip(ids, rec.late.tolist())),
@@ -139,7 +138,7 @@ def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
         "missed_deadline_fraction": float(rec.late.sum() / max(1, ticks * len(ids))),
         "versions": [list(map(int, v)) for v in versions],
     }
-    (out / "result.json").write_text(json.dumps(to_builtin(result), indent=2) + "\n")
+    write_json(out / "result.json", result)
     return result
 
 

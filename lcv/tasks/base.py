@@ -117,6 +117,11 @@ class Task:
         return v
 
 
+def total_cost(terms: dict):
+    """An episode's cost: the sum of its cost terms (None for a task without a cost)."""
+    return sum(terms.values()) if terms else None
+
+
 def preset(module_file: str, name: str) -> Controller:
     """Load a preset controller from the TOML file ``name`` beside a task module."""
     return load_controller(Path(module_file).with_name(name))
