@@ -4,7 +4,7 @@
 
 Wall time of a 100-evaluation antipodal BO tune split into optimizer time (scikit-optimize's ask
 and tell) and episode time, for the batch and the distributed engine, and the two BO profiles
-(``default``, ``fast``, ``lean``: see tuner/optimizers.py),
+(``default``, ``fast``, ``lean``, ``local``: see tuner/optimizers.py),
 with the best cost each reaches (quality must not drop with the overhead).
 """
 
@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     print(f"machine: {os.cpu_count()} cores")
     task = tasks.get("antipodal")
     batch = BatchEvaluator(task, task.preset, "sequential", [0])
-    for profile in ("default", "fast", "lean"):
+    for profile in ("default", "fast", "lean", "local"):
         for seed in args.seeds:
             wall, s = one(task, batch, profile, args.calls, seed)
             print(f"batch       BO {profile:7s} seed {seed}: {args.calls} evaluations in {wall:6.1f} s "
@@ -52,8 +52,8 @@ def main(argv=None) -> int:
 
         with LocalSwarm(task, say=lambda *a, **k: None) as swarm:
             dist = DistributedEvaluator(swarm, task.preset, "sequential", [0])
-            wall, s = one(task, dist, "lean", args.calls, args.seeds[0])
-        print(f"distributed BO lean    seed {args.seeds[0]}: {args.calls} evaluations in {wall:6.1f} s "
+            wall, s = one(task, dist, "local", args.calls, args.seeds[0])
+        print(f"distributed BO local   seed {args.seeds[0]}: {args.calls} evaluations in {wall:6.1f} s "
               f"(optimizer {s['optimizer_s']:6.1f} s, episodes {s['episode_s']:5.2f} s), best {s['best_cost']:.3f}")
     return 0
 

@@ -164,10 +164,12 @@ def measure(c: Controller, view: LocalView) -> tuple[np.ndarray, np.ndarray]:
     """The measurements of a view: S (L, n) and V (L, m, 2)."""
     m = Measurements(view)
     lead = view.pos.shape[:-1]
-    S = np.empty(lead + (len(c.scalars),))
+    # Stored measurement-major, so that each S[..., k] and V[..., j, :] is one contiguous block.
+    # (np.moveaxis does the same as these transposes, 20x slower for one robot)
+    S = np.empty((len(c.scalars),) + lead).transpose(tuple(range(1, len(lead) + 1)) + (0,))
     for k, s in enumerate(c.scalars):
         S[..., k] = s.evaluate(m)
-    V = np.empty(lead + (len(c.vectors), 2))
+    V = np.empty((len(c.vectors), 2) + lead).transpose(tuple(range(2, len(lead) + 2)) + (0, 1))
     for j, v in enumerate(c.vectors):
         V[..., j, :] = v.evaluate(m)
     return S, V
@@ -181,6 +183,19 @@ def limit_speed(v: np.ndarray, rule: str, max_speed_mps: float) -> np.ndarray:
     return v * (max_speed_mps / np.maximum(speed, max_speed_mps))[..., None]
 
 
+def weighted_sum(w: np.ndarray, x: np.ndarray, axis: int) -> np.ndarray:
+    """sum_k w_k x_k along ``axis`` (broadcasting), accumulated left to right in a fixed order.
+
+    Not einsum/matmul: their summation order depends on memory layout and batch size, and a
+    row's result must be bitwise the same in the agent (one robot) and in any batch.
+    """
+    rest = (slice(None),) * (-axis - 1)  # axis < 0: index it from the end, as views
+    total = w[(..., 0) + rest] * x[(..., 0) + rest]
+    for i in range(1, np.shape(w)[axis]):
+        total += w[(..., i) + rest] * x[(..., i) + rest]
+    return total
+
+
 def velocity(c: Controller, view: LocalView, P: np.ndarray | None = None) -> np.ndarray:
     """Commanded velocity (L, 2) [m/s; world frame] for a view with leading shape L.
 
@@ -189,8 +204,8 @@ def velocity(c: Controller, view: LocalView, P: np.ndarray | None = None) -> np.
     """
     S, V = measure(c, view)
     P = c.P if P is None else P
-    coeff = np.einsum("...mn,...n->...m", P, S)  # (L, m)
-    v = np.einsum("...m,...md->...d", coeff, V)  # (L, 2)
+    coeff = weighted_sum(P, S[..., None, :], axis=-1)  # (L, m) = P @ S
+    v = weighted_sum(coeff[..., None], V, axis=-2)  # (L, 2) = sum_j coeff_j V_j
     if c.gain != 1.0:
         v = c.gain * v
     v = limit_speed(v, c.speed_rule, c.max_speed_mps)

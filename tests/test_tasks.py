@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+import signal
+
 import numpy as np
 import pytest
 
 from lcv import tasks
 from lcv.errors import UnknownNameError
 from lcv.tasks.conformance import check
-from world.batch import run, run_parallel, spawns
+from world.batch import run, run_parallel, spawns, worker_pool
 
 from tests.helpers import plain_episode
 
@@ -116,13 +120,30 @@ def test_batch_engine_equals_plain_per_robot_law(name, order):
         np.testing.assert_allclose(res.pos[:, b], ref, rtol=0, atol=1e-9)
 
 
-def test_threaded_batch_is_identical_to_one_call():
+def test_parallel_batch_is_identical_to_one_call():
     T = tasks.get("antipodal")
     P = np.random.default_rng(0).uniform(-1, 1, (2400,) + T.preset.shape)
     pos0, vel0 = spawns(T, [0] * 2400)
     a = run(T, T.preset, pos0, vel0, P=P).cost
     b = run_parallel(T, T.preset, pos0, vel0, P=P, workers=2, min_rows_per_worker=1000).cost
     assert np.array_equal(a, b)
+
+
+def test_parallel_batch_survives_a_killed_worker():
+    T = tasks.get("antipodal")
+    P = np.random.default_rng(1).uniform(-1, 1, (2000,) + T.preset.shape)
+    pos0, vel0 = spawns(T, [0] * 2000)
+    a = run(T, T.preset, pos0, vel0, P=P).cost
+    worker_pool(2).submit(int).result(timeout=60)  # workers up
+    victims = multiprocessing.active_children()
+    assert victims
+    for proc in victims:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.join(timeout=10)
+    b = run_parallel(T, T.preset, pos0, vel0, P=P, workers=2, min_rows_per_worker=1000).cost
+    assert np.array_equal(a, b)
+    c = run_parallel(T, T.preset, pos0, vel0, P=P, workers=2, min_rows_per_worker=1000).cost
+    assert np.array_equal(a, c)  # and the pool works again afterwards
 
 
 def test_switch_at_tick_k_equals_old_then_new():

@@ -188,3 +188,30 @@ def test_foraging_bo_beats_the_hand_tuned_P_on_held_out_spawns(tmp_path):
     fresh = list(range(1000, 1020))
     cmp = held_out(T, {"hand": T.preset, "tuned": tuned}, fresh, "sequential")
     assert cmp["tuned"]["mean"] < cmp["hand"]["mean"], cmp
+
+
+def test_local_candidates_refine_where_uniform_sampling_does_not():
+    """On a 6-d bowl (minimum 1), EI over uniform points (the "lean" profile) keeps exploring
+    (1.02-1.06 after 40 calls, seeds 0-2); with perturbations of the best points ("local") BO
+    homes in (1.002-1.004). Pure optimizer logic, no episodes."""
+    from tuner.optimizers import BayesOpt
+    from tuner.space import Space
+
+    d = 6
+    centre = np.linspace(-0.5, 0.5, d)
+    space = Space(base=tasks.get("antipodal").preset, names=tuple(f"x{i}" for i in range(d)),
+                  low=np.full(d, -1.0), high=np.full(d, 1.0),
+                  index=np.array([(i // 3, i % 3) for i in range(d)]))
+
+    def best_after(profile, seed, calls=40):
+        opt, best = BayesOpt(space, seed, initial=10, profile=profile), np.inf
+        for _ in range(calls):
+            x = opt.ask(1)
+            y = float(np.sum((x[0] - centre) ** 2)) + 1.0
+            opt.tell(x, [y])
+            best = min(best, y)
+        return best
+
+    local = [best_after("local", s) for s in range(3)]
+    lean = [best_after("lean", s) for s in range(3)]
+    assert max(local) < min(lean), (local, lean)

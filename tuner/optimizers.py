@@ -21,15 +21,23 @@ from .space import Space
 #: "default": the library's own: GP kernel fit from 3 starts, EI maximised by L-BFGS from 5
 #:   restarts over 10,000 sampled points;
 #: "fast": the same with 2,000 points and 2 L-BFGS restarts;
-#: "lean": one kernel fit, EI maximised over 10,000 sampled points (no L-BFGS).
+#: "lean": one kernel fit, EI maximised over 10,000 sampled points (no L-BFGS);
+#: "local": one kernel fit, EI maximised over 2,000 uniform points and 2,000 perturbations of the
+#:   best points so far (see ``BayesOpt._ask_local``).
 BO_PROFILES = {
     "default": {"gp_restarts": 2, "acq_optimizer": "lbfgs",
                 "acq_optimizer_kwargs": {"n_points": 10000, "n_restarts_optimizer": 5}},
     "fast": {"gp_restarts": 2, "acq_optimizer": "lbfgs",
              "acq_optimizer_kwargs": {"n_points": 2000, "n_restarts_optimizer": 2}},
     "lean": {"gp_restarts": 0, "acq_optimizer": "sampling", "acq_optimizer_kwargs": {"n_points": 10000}},
+    "local": {"gp_restarts": 0, "acq_optimizer": "sampling", "acq_optimizer_kwargs": {"n_points": 1},
+              "local_candidates": 2000},
 }
-DEFAULT_BO_PROFILE = "lean"
+DEFAULT_BO_PROFILE = "local"
+#: Local candidates: Gaussian steps of these sizes (fractions of each bound's width) from each
+#: of the best few points, in a random subset of about 20 coordinates (all, in 20 dimensions or fewer).
+LOCAL_STEPS = (0.02, 0.05, 0.1, 0.2)
+LOCAL_CENTRES = 5
 OPTIMIZERS = ("bo", "random", "cmaes")
 
 
@@ -48,6 +56,8 @@ class BayesOpt:
         if profile not in BO_PROFILES:
             raise unknown("BO profile", profile, BO_PROFILES)
         settings = dict(BO_PROFILES[profile])
+        self.local_candidates = settings.pop("local_candidates", 0)
+        self._rng = np.random.default_rng([seed, 1])
         dims = [Real(float(lo), float(hi), name=n) for n, lo, hi in zip(space.names, space.low, space.high)]
         gp = cook_estimator("GP", space=SkSpace(dims), random_state=seed,
                             n_restarts_optimizer=settings.pop("gp_restarts"))  # Matern 5/2, ARD
@@ -61,10 +71,38 @@ class BayesOpt:
         if self._x0 is not None:
             x0, self._x0 = self._x0, None
             return [x0] + (self.ask(n - 1) if n > 1 else [])
+        if self.local_candidates and self.opt.models and self.opt._n_initial_points <= 0:
+            return self._ask_local(n)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # sklearn's convergence chatter on the GP's kernel fit
             pts = [self.opt.ask()] if n == 1 else self.opt.ask(n_points=n)
         return [np.array(p, dtype=float) for p in pts]
+
+    def _ask_local(self, n: int) -> list[np.ndarray]:
+        """The n candidates of highest expected improvement under the latest GP, among uniform
+        points and perturbations of the best points so far (in the GP's [0, 1]^d coordinates).
+        Uniform points alone almost never land near the incumbent in 12-20 dimensions, so EI
+        maximised over them explores and hardly ever refines; L-BFGS from them (the "default"
+        profile) refines, at 5x the cost."""
+        from skopt.acquisition import _gaussian_acquisition
+
+        o, rng, k = self.opt, self._rng, self.local_candidates
+        X = o.space.transform(o.Xi)  # (t, d)
+        d = X.shape[1]
+        centres = X[np.argsort(o.yi)[:LOCAL_CENTRES]]
+        per = max(1, k // (len(centres) * len(LOCAL_STEPS)))
+        local = []
+        for c in centres:
+            for step in LOCAL_STEPS:
+                moved = rng.uniform(size=(per, d)) < min(1.0, 20.0 / d)
+                local.append(np.clip(c + moved * rng.normal(0.0, step, (per, d)), 0.0, 1.0))
+        cands = np.vstack([rng.uniform(size=(k, d))] + local)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            neg_ei = _gaussian_acquisition(cands, o.models[-1], y_opt=np.min(o.yi), acq_func="EI",
+                                           acq_func_kwargs=o.acq_func_kwargs)
+        best = cands[np.argsort(neg_ei)[:n]]
+        return [np.array(p, dtype=float) for p in o.space.inverse_transform(best)]
 
     def tell(self, xs, ys) -> None:
         """The GP models log(min(cost, cost_cap)): the antipodal costs span 250 to 10^8

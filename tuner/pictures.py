@@ -1,6 +1,7 @@
 """Pictures a person would rather look at than read: trajectories, cost histograms, convergence.
 
-matplotlib with the non-interactive Agg backend; every function writes one PNG and returns its path.
+matplotlib's object API (Figure, no pyplot: 0.15 s less start-up and no global figure state);
+every function writes one PNG and returns its path.
 """
 
 from __future__ import annotations
@@ -8,13 +9,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
-import matplotlib
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from lcv.tasks.base import Trajectory  # noqa: E402
+from lcv.tasks.base import Trajectory
 
 GROUP_COLOURS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"]
 
@@ -26,12 +25,13 @@ def trajectory_png(traj: Trajectory, path: str | Path, title: str = "",
     on every path."""
     path = Path(path)
     task = traj.task
-    fig, ax = plt.subplots(figsize=(6.4, 6.4), dpi=110)
+    fig = Figure(figsize=(6.4, 6.4), dpi=110)
+    ax = fig.subplots()
     groups = task.group_of
     uniq = list(np.unique(groups))
     for i in range(traj.pos.shape[1]):
         colour = GROUP_COLOURS[uniq.index(groups[i]) % len(GROUP_COLOURS)] if len(uniq) > 1 \
-            else plt.cm.viridis(i / max(1, traj.pos.shape[1] - 1))
+            else colormaps["viridis"](i / max(1, traj.pos.shape[1] - 1))
         p = traj.pos[:, i]
         ax.plot(p[:, 0], p[:, 1], "-", lw=0.7, color=colour, alpha=0.75)
         ax.plot(*p[0], "o", mfc="none", mec=colour, ms=5)
@@ -57,7 +57,6 @@ def trajectory_png(traj: Trajectory, path: str | Path, title: str = "",
         ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
     return path
 
 
@@ -71,7 +70,8 @@ def histogram_png(costs: np.ndarray, path: str | Path, title: str = "",
     lo = float(min(costs.min(), *(marks or {}).values())) if marks else float(costs.min())
     hi = float(min(np.percentile(costs, 99), 3 * np.median(costs)))
     beyond = int((costs > hi).sum())
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    fig = Figure(figsize=(7, 4), dpi=110)
+    ax = fig.subplots()
     ax.hist(costs[costs <= hi], bins=bins, range=(lo, hi), color="tab:gray", edgecolor="white", lw=0.3)
     for (label, value), colour in zip((marks or {}).items(), ["tab:red", "tab:blue", "tab:green"]):
         ax.axvline(value, color=colour, lw=1.5, ls="--")
@@ -83,7 +83,6 @@ def histogram_png(costs: np.ndarray, path: str | Path, title: str = "",
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
     return path
 
 
@@ -93,7 +92,8 @@ def convergence_png(runs: dict[str, Sequence[float]], path: str | Path, title: s
     one optimizer (the label's first word) share a colour. The axis starts where most runs have
     left the first wild guesses behind."""
     path = Path(path)
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    fig = Figure(figsize=(7, 4), dpi=110)
+    ax = fig.subplots()
     colours: dict[str, str] = {}
     palette = ["tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink"]
     bests = {}
@@ -117,5 +117,4 @@ def convergence_png(runs: dict[str, Sequence[float]], path: str | Path, title: s
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
     return path

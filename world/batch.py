@@ -12,8 +12,12 @@ Search-point counters are updated once per tick after all moves, then the cost t
 
 from __future__ import annotations
 
+import logging
+import multiprocessing
 import os
-from concurrent.futures import ThreadPoolExecutor
+import threading
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import Literal, Mapping
 
@@ -25,6 +29,7 @@ from lcv.tasks.base import Task, Trajectory, total_cost
 
 Order = Literal["sequential", "synchronous"]
 ORDERS = ("sequential", "synchronous")
+log = logging.getLogger("lcv.batch")
 
 
 @dataclass
@@ -112,12 +117,14 @@ def run(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
     if order not in ORDERS:
         raise ValueError(f"unknown order {order!r}; choose from {ORDERS}")
     steps = task.steps if steps is None else steps
-    X = np.array(pos0, dtype=float)
-    Vel = np.array(vel0, dtype=float)
+    # Rows fastest in memory (Fortran order): every array op then runs long inner loops over the
+    # batch instead of loops of length 2 over (x, y); results are bitwise the same either way.
+    X = np.array(pos0, dtype=float, order="F")
+    Vel = np.array(vel0, dtype=float, order="F")
     B, N, _ = X.shape
     shape = controller.shape
-    Pb = _batched_P(controller.P if P is None else P, B, shape)
-    switches = {int(k): _batched_P(v, B, shape) for k, v in (switches or {}).items()}
+    Pb = np.asfortranarray(_batched_P(controller.P if P is None else P, B, shape))
+    switches = {int(k): np.asfortranarray(_batched_P(v, B, shape)) for k, v in (switches or {}).items()}
     groups = task.group_of
     goals = task.goals
     search = task.search
@@ -162,27 +169,60 @@ def run(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
 
 
 def default_workers() -> int:
-    """Threads for large batches: one per core (numpy releases the GIL inside large array ops)."""
+    """Processes for large batches: one per core."""
     return max(1, min(os.cpu_count() or 1, 8))
+
+
+_POOL: ProcessPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def worker_pool(workers: int) -> ProcessPoolExecutor:
+    """Spawned worker processes for batch rows, started once and reused (``workers`` - 1 of them:
+    the caller computes one share itself). Processes, not threads: an engine step is many short
+    numpy calls, and handing the GIL between threads costs more here than the calls save."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL._broken or _POOL._max_workers < workers - 1:
+            if _POOL is not None:
+                _POOL.shutdown(cancel_futures=True)
+            _POOL = ProcessPoolExecutor(max(1, workers - 1), mp_context=multiprocessing.get_context("spawn"))
+        return _POOL
+
+
+def shutdown_workers() -> None:
+    """Stop the worker processes (they are also stopped at interpreter exit)."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is not None:
+            _POOL.shutdown(cancel_futures=True)
+            _POOL = None
 
 
 def run_parallel(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
                  P: np.ndarray | None = None, workers: int | None = None,
                  min_rows_per_worker: int = 1000, **kw) -> BatchResult:
-    """``run`` with the rows split over threads; rows are independent, so results are identical
-    to one ``run`` call. Small batches run in the calling thread."""
+    """``run`` with the rows split over worker processes; rows are independent, so the result is
+    bitwise that of one ``run`` call. Small batches run in the calling process; a chunk whose
+    worker died is rerun here, with a warning. Workers are spawned, so a script calling this
+    needs the usual ``if __name__ == "__main__":`` guard."""
     B = pos0.shape[0]
     workers = default_workers() if workers is None else workers
     chunks = min(workers, max(1, B // min_rows_per_worker))
     if chunks == 1:
         return run(task, controller, pos0, vel0, P=P, **kw)
-    if P is not None and np.ndim(P) == 3:
-        Ps = np.array_split(P, chunks)
-    else:
-        Ps = [P] * chunks
+    Ps = np.array_split(P, chunks) if P is not None and np.ndim(P) == 3 else [P] * chunks
     parts = list(zip(np.array_split(pos0, chunks), np.array_split(vel0, chunks), Ps))
-    with ThreadPoolExecutor(max_workers=chunks) as pool:
-        results = list(pool.map(lambda a: run(task, controller, a[0], a[1], P=a[2], **kw), parts))
+    pool = worker_pool(chunks)
+    futures = [pool.submit(run, task, controller, a, v, P=p, **kw) for a, v, p in parts[1:]]
+    results = [run(task, controller, *parts[0][:2], P=parts[0][2], **kw)]
+    for (a, v, p), fut in zip(parts[1:], futures):
+        try:
+            results.append(fut.result())
+        except BrokenProcessPool:
+            log.warning("a batch worker process died; rerunning its %d rows here", len(a))
+            shutdown_workers()
+            results.append(run(task, controller, a, v, P=p, **kw))
     return _concat(results)
 
 

@@ -6,11 +6,13 @@ the world process uses ``L = (1,)``.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
 from ..config import load_controller
 from ..law import Controller, velocity
 from ..measures import LocalView, Sensing, norm
@@ -147,14 +149,23 @@ def nearest_sensed(pos: np.ndarray, range_m: float, none_m: float) -> np.ndarray
     """(L, N) distance of each robot to its nearest robot strictly within range; none_m if none.
     Each pair's distance is computed once (the cost of every tick of a batch of 10^4 episodes)."""
     n = pos.shape[-2]
-    i, j = np.triu_indices(n, k=1)
-    d = norm(pos[..., i, :] - pos[..., j, :])  # (L, pairs)
+    if n < 2:
+        return np.full(pos.shape[:-1], float(none_m))
+    i, j, pairs_of = _pair_tables(n)
+    dx = pos[..., i, 0] - pos[..., j, 0]
+    dy = pos[..., i, 1] - pos[..., j, 1]
+    d = np.sqrt(dx * dx + dy * dy)  # (L, pairs), the same formula as measures.norm
     d = np.where(d < range_m, d, np.inf)
-    full = np.full(pos.shape[:-1] + (n,), np.inf)  # (L, N, N)
-    full[..., i, j] = d
-    full[..., j, i] = d
-    near = full.min(axis=-1)
+    near = d[..., pairs_of].min(axis=-1)  # (L, N): over the N-1 pairs each robot is in
     return np.where(np.isfinite(near), near, none_m)
+
+
+@functools.lru_cache(maxsize=None)
+def _pair_tables(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robot pairs i < j of n robots, and (n, n-1): the pairs each robot belongs to."""
+    i, j = np.triu_indices(n, k=1)
+    pairs_of = np.stack([np.flatnonzero((i == r) | (j == r)) for r in range(n)])
+    return i, j, pairs_of
 
 
 def components(pos: np.ndarray, link_m: float) -> int:
