@@ -8,7 +8,7 @@ applies the strict sensing-range rule.
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -19,13 +19,21 @@ from lcv.wire import Pose
 
 @dataclass(frozen=True)
 class Roster:
-    """The robots of an episode in update order: ids (N,), their groups (N,) and goals (N, 2)."""
+    """The robots of an episode in update order: ids (N,) of the task's robots."""
 
     ids: tuple[str, ...]
     task: Task
+    _index: dict = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        object.__setattr__(self, "_index", {rid: i for i, rid in enumerate(self.ids)})
 
     def index(self, rid: str) -> int:
-        return self.ids.index(rid)
+        """Position of ``rid`` in the update order; KeyError if not in the episode."""
+        return self._index[rid]
+
+    def get(self, rid: str) -> int | None:
+        return self._index.get(rid)
 
 
 class NeighbourTable:
@@ -69,8 +77,8 @@ def table_view(task: Task, roster: Roster, i: int, own: Pose, neighbours: dict[s
                counters: np.ndarray | None) -> LocalView:
     """Robot i's view in real time from its own pose and the fresh neighbour poses (roster order;
     robots outside the roster are ignored)."""
-    known = [(roster.index(k), p) for k, p in neighbours.items() if k in roster.ids and k != own.id]
-    known.sort(key=lambda kp: kp[0])
+    known = sorted((j, p) for k, p in neighbours.items()
+                   if k != own.id and (j := roster.get(k)) is not None)
     nb_pos = np.array([p.pos for _, p in known], dtype=float).reshape(-1, 2)
     nb_vel = np.array([p.vel for _, p in known], dtype=float).reshape(-1, 2)
     groups = task.group_of

@@ -13,6 +13,7 @@ updates. Two ways to run, chosen by the world's episode announcement:
 from __future__ import annotations
 
 import logging
+import math
 import os
 import queue
 import time
@@ -35,6 +36,7 @@ from .params import ParamsState, SafetyLimits, targets
 log = logging.getLogger("lcv.agent")
 POSE_EVENT = ("", b"")  # inbox item meaning "a new own pose arrived"
 CELLS_PER_RANGE = 2  # spatial cell side = sensing range / 2
+CELL_MARGIN = 0.25  # recompute the subscribed cells after moving this fraction of a cell
 
 
 class VelocityOutput(Protocol):
@@ -84,6 +86,7 @@ class Agent:
         self.estopped = False
         self._cells: dict[tuple[int, int], object] = {}
         self._pose_key: str | None = None
+        self._cells_at: tuple[float, float] | None = None  # where the cell set was last computed
         self._warn_once = WarnOnce(log)
         self.commands_sent = 0
         self.missed_deadlines = 0  # timer mode: periods that started late
@@ -252,19 +255,23 @@ class Agent:
         """Subscribe to the spatial cells a neighbour in sensing range can be in, and publish our
         own pose on our cell's key. Cells of side R / CELLS_PER_RANGE: finer cells deliver fewer
         poses from beyond the range (about 1.6x the disc's area at 2 per range, 2.9x at 1) for
-        more, cheaper subscriptions."""
+        more, cheaper subscriptions. The cell set is recomputed only after moving CELL_MARGIN of
+        a cell: it covers the range disc grown by that margin, so it always covers the disc."""
         if self.own_pose is None:
             return
         x, y = self.own_pose[0].pos
         R = self.task.sensing.range_m
         cell_m = R / CELLS_PER_RANGE
-        here = cell_of(x, y, cell_m)
-        key = self.keys.robot_pose(self.id, here)
+        key = self.keys.robot_pose(self.id, cell_of(x, y, cell_m))
         if key != self._pose_key:
             if self._pose_key is not None:
                 self.bus.forget_publisher(self._pose_key)
             self._pose_key = key
-        wanted = set(cells_within(x, y, R, cell_m))
+        margin = CELL_MARGIN * cell_m
+        if self._cells_at is not None and math.dist(self._cells_at, (x, y)) < margin:
+            return
+        self._cells_at = (x, y)
+        wanted = set(cells_within(x, y, R + margin, cell_m))
         for cell in list(self._cells):
             if cell not in wanted:
                 self.bus.unsubscribe(self._cells.pop(cell))

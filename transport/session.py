@@ -112,7 +112,7 @@ class Bus:
                 cc = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
                 prio = zenoh.Priority.INTERACTIVE_HIGH if reliable else zenoh.Priority.DATA
                 pub = self.session.declare_publisher(key, congestion_control=cc, priority=prio,
-                                                     express=not reliable)
+                                                     express=False)
                 self._publishers[key] = pub
             return pub
 

@@ -63,9 +63,14 @@ class BayesOpt:
                             n_restarts_optimizer=settings.pop("gp_restarts"))  # Matern 5/2, ARD
         self.opt = Optimizer(dims, base_estimator=gp, acq_func="EI", n_initial_points=initial,
                              initial_point_generator="random", random_state=seed, **settings)
-        self.batch = 1
         self._x0 = None if x0 is None else np.asarray(x0, dtype=float)
         self.cost_cap = cost_cap
+
+    @property
+    def batch(self) -> int:
+        """The rest of the initial design in one ask (one vectorised batch run), then one point
+        at a time: each later point needs the GP fitted on every cost before it."""
+        return max(1, self.opt._n_initial_points)
 
     def ask(self, n: int) -> list[np.ndarray]:
         if self._x0 is not None:

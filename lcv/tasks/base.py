@@ -105,9 +105,9 @@ class Task:
     def name(self) -> str:
         return self.id.rsplit("-v", 1)[0]
 
-    @property
+    @functools.cached_property
     def group_of(self) -> np.ndarray:
-        """(N,) group id of each robot (all 0 for single-group tasks)."""
+        """(N,) group id of each robot (all 0 for single-group tasks). Shared: do not modify."""
         return self.groups if self.groups is not None else np.zeros(self.n_robots, dtype=int)
 
     def command(self, controller: Controller, view: LocalView, P: np.ndarray | None = None) -> np.ndarray:
