@@ -184,9 +184,13 @@ class CMAES:
             self.tell(chunk_x, chunk_y)
 
 
-#: The GP's cost cap is this many times the base controller's cost ("much worse than the
-#: hand-tuned P is simply bad"; about 800 for the antipodal swap, 2.3 times the never-move cost).
-COST_CAP_FACTOR = 3.0
+#: The GP's cost cap is this many times the base controller's cost: a candidate half as bad again
+#: as the hand-tuned P is simply bad, and modelling how bad spends the GP on the worst region.
+#: For the antipodal swap the cap (398) lies just below the plateau of robots that never reach
+#: their goals (400-440), which the GP then sees as flat instead of a slope to descend.
+#: Antipodal, 30 evaluations, seeds 0-19: 9/20 tunes below the hand-tuned cost (cap factor 3:
+#: 5/20; 1.2: 8/20); at 100 evaluations, seeds 0-4: 5/5 below it, 2/5 below the Monte Carlo's best.
+COST_CAP_FACTOR = 1.5
 
 
 def make(name: str, space: Space, seed: int, initial: int, bo_profile: str = DEFAULT_BO_PROFILE, x0=None,
