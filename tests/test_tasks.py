@@ -5,6 +5,10 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -144,6 +148,43 @@ def test_parallel_batch_survives_a_killed_worker():
     assert np.array_equal(a, b)
     c = run_parallel(T, T.preset, pos0, vel0, P=P, workers=2, min_rows_per_worker=1000).cost
     assert np.array_equal(a, c)  # and the pool works again afterwards
+
+
+def test_batch_workers_exit_when_their_parent_is_killed(tmp_path):
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import multiprocessing, time\n"
+        "from world.batch import worker_pool\n"
+        "if __name__ == '__main__':\n"
+        "    worker_pool(2).submit(int).result(timeout=60)\n"
+        "    print(*[p.pid for p in multiprocessing.active_children()], flush=True)\n"
+        "    time.sleep(120)\n")
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                              start_new_session=True, cwd=Path(__file__).resolve().parents[1])
+    workers = []
+    try:
+        workers = [int(w) for w in parent.stdout.readline().split()]
+        assert workers
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(timeout=10)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and any(_alive(w) for w in workers):
+            time.sleep(0.1)
+        assert not any(_alive(w) for w in workers), "orphaned batch workers still running"
+    finally:
+        for pid in [parent.pid] + workers:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        parent.stdout.close()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat").read_text() if Path(f"/proc/{pid}/stat").exists() else ""
+    return ") Z " not in stat  # a zombie has exited
 
 
 def test_switch_at_tick_k_equals_old_then_new():

@@ -16,6 +16,7 @@ import logging
 import multiprocessing
 import os
 import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
@@ -186,8 +187,20 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
         if _POOL is None or _POOL._broken or _POOL._max_workers < workers - 1:
             if _POOL is not None:
                 _POOL.shutdown(cancel_futures=True)
-            _POOL = ProcessPoolExecutor(max(1, workers - 1), mp_context=multiprocessing.get_context("spawn"))
+            _POOL = ProcessPoolExecutor(max(1, workers - 1), mp_context=multiprocessing.get_context("spawn"),
+                                        initializer=_exit_with_parent, initargs=(os.getpid(),))
         return _POOL
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    """In each worker: exit once the process that started the pool is gone, even when it was
+    SIGKILLed (an orphaned worker would otherwise wait on its queue forever)."""
+    def watch():
+        while os.getppid() == parent_pid:
+            time.sleep(0.5)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def shutdown_workers() -> None:
