@@ -3,9 +3,9 @@
     python3 bench/bench_tuner.py [--calls 100] [--seeds 0 1 2] [--skip-distributed]
 
 Wall time of a 100-evaluation antipodal BO tune split into optimizer time (scikit-optimize's ask
-and tell) and episode time, for the batch and the distributed engine, and the two BO profiles
-(``default``, ``fast``, ``lean``, ``local``: see tuner/optimizers.py),
-with the best cost each reaches (quality must not drop with the overhead).
+and tell) and episode time, for the batch engine with every BO profile (tuner/optimizers.py) and
+the distributed engine with the default one, with the best cost each reaches (quality must not
+drop with the overhead).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from lcv import tasks
+from tuner import optimizers
 from tuner.evaluate import BatchEvaluator, DistributedEvaluator
 from tuner.space import full_space
 from tuner.tune import tune
@@ -41,7 +42,7 @@ def main(argv=None) -> int:
     print(f"machine: {os.cpu_count()} cores")
     task = tasks.get("antipodal")
     batch = BatchEvaluator(task, task.preset, "sequential", [0])
-    for profile in ("default", "fast", "lean", "local"):
+    for profile in optimizers.BO_PROFILES:
         for seed in args.seeds:
             wall, s = one(task, batch, profile, args.calls, seed)
             print(f"batch       BO {profile:7s} seed {seed}: {args.calls} evaluations in {wall:6.1f} s "
@@ -52,8 +53,8 @@ def main(argv=None) -> int:
 
         with LocalSwarm(task, say=lambda *a, **k: None) as swarm:
             dist = DistributedEvaluator(swarm, task.preset, "sequential", [0])
-            wall, s = one(task, dist, "local", args.calls, args.seeds[0])
-        print(f"distributed BO local   seed {args.seeds[0]}: {args.calls} evaluations in {wall:6.1f} s "
+            wall, s = one(task, dist, optimizers.DEFAULT_BO_PROFILE, args.calls, args.seeds[0])
+        print(f"distributed BO {optimizers.DEFAULT_BO_PROFILE:7s} seed {args.seeds[0]}: {args.calls} evaluations in {wall:6.1f} s "
               f"(optimizer {s['optimizer_s']:6.1f} s, episodes {s['episode_s']:5.2f} s), best {s['best_cost']:.3f}")
     return 0
 

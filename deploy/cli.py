@@ -193,5 +193,6 @@ def main(argv=None) -> int:
         args.show = args.show_id if args.action == "show" else None
     return exit_code(args.func, args)
 
+
 if __name__ == "__main__":
     sys.exit(main())

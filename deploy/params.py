@@ -8,29 +8,28 @@ target (all robots, ``--robots``, or ``--group``) and a moment (at once, ``--at-
 from __future__ import annotations
 
 import json
+import logging
 import queue
 import sys
 import time
 
 from lcv import wire
 from lcv.config import read_toml
-from lcv.errors import EpisodeError, UserError, WireError
+from lcv.errors import EpisodeError, UserError
 from lcv.keys import Keys, check_name
-from transport.session import Bus, add_zenoh_arguments, options_from_args
+from transport.session import Bus, WarnOnce, add_zenoh_arguments, decode_or_warn, options_from_args
+
+log = logging.getLogger("lcv.params")
+_warn_once = WarnOnce(log)  # a bad answer is logged once per key, then dropped
 
 
 def robot_states(bus: Bus, keys: Keys, timeout_s: float = 2.0) -> dict[str, wire.Status]:
     """What every live robot runs now, by id."""
     out = {}
     for key, payload, err in bus.query(keys.all_states(), timeout_s=timeout_s):
-        if payload is None:
-            continue
-        try:
-            st = wire.decode(payload, key, wire.Status)
-        except WireError as e:
-            print(f"lcv: ignored a bad status: {e}", file=sys.stderr)
-            continue
-        out[st.id] = st
+        st = None if payload is None else decode_or_warn(payload, key, wire.Status, _warn_once)
+        if st is not None:
+            out[st.id] = st
     return out
 
 
@@ -38,11 +37,8 @@ def ledger_version(bus: Bus, keys: Keys) -> int:
     """The newest version the world's ledger has seen (0 if none, or no world)."""
     best = 0
     for key, payload, err in bus.query(keys.params_state, timeout_s=2.0):
-        if payload is not None:
-            try:
-                state = wire.decode(payload, key, wire.ParamsState)
-            except WireError:
-                continue
+        state = None if payload is None else decode_or_warn(payload, key, wire.ParamsState, _warn_once)
+        if state is not None:
             best = max([best, *(u.version for u in state.updates)])
     return best
 
@@ -87,11 +83,8 @@ def send_update(bus: Bus, swarm: str, table: dict, robots: tuple[str, ...] | Non
                 key, payload, at = acks.get(timeout=max(0.0, deadline - time.monotonic()))
             except queue.Empty:
                 break
-            try:
-                ack = wire.decode(payload, key, wire.Ack)
-            except WireError:
-                continue
-            if ack.version != version or ack.id not in pending:
+            ack = decode_or_warn(payload, key, wire.Ack, _warn_once)
+            if ack is None or ack.version != version or ack.id not in pending:
                 continue
             if ack.state == "rejected":
                 result["rejected"][ack.id] = ack.reason
@@ -129,9 +122,7 @@ def cmd_set(args) -> int:
             print(f"  {rid}: REJECTED: {reason}")
         for rid in r["silent"]:
             print(f"  {rid}: no answer within {args.timeout:g} s")
-    if not args.wait:
-        return 0
-    return 0 if not r["rejected"] and not r["silent"] else 1
+    return 0 if not args.wait or not (r["rejected"] or r["silent"]) else 1
 
 
 def cmd_get(args) -> int:

@@ -7,13 +7,11 @@ import json
 import sys
 from pathlib import Path
 
-from lcv import tasks
-from lcv.config import load_controller
-from lcv.errors import UserError
-from lcv.wire import json_text
-
 from deploy.local import LocalSwarm
-from lcv.config import controller_from_dict
+from lcv import tasks
+from lcv.config import controller_from_dict, load_controller
+from lcv.errors import UserError, unknown
+from lcv.wire import json_text
 from tuner import optimizers
 from tuner.space import full_space, space_from_bounds, space_from_file
 
@@ -48,7 +46,7 @@ def cmd_tune(args) -> int:
         raise UserError(f"task '{task.id}' has no cost to tune (tasks with a cost: "
                         f"{', '.join(t.name for t in tasks.REGISTRY.values() if t.cost)})")
     if args.optimizer not in optimizers.OPTIMIZERS:
-        raise optimizers.unknown("optimizer", args.optimizer, optimizers.OPTIMIZERS)
+        raise unknown("optimizer", args.optimizer, optimizers.OPTIMIZERS)
     args.calls = args.calls or 30
     optimizers.check_budget(args.optimizer, args.calls, args.initial)
     if args.resume:

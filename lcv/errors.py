@@ -5,6 +5,7 @@ exits with code 2."""
 from __future__ import annotations
 
 import difflib
+import sys
 from typing import Iterable
 
 
@@ -50,8 +51,6 @@ def unknown(kind: str, name: str, choices: Iterable[str], where: str = "") -> Un
 def exit_code(func, args, prog: str = "lcv") -> int:
     """Run a command function; user errors are one line on stderr and exit code 2, other
     deliberate errors exit code 1, Ctrl-C 130. Never a traceback for user error."""
-    import sys
-
     try:
         return int(func(args) or 0)
     except UserError as e:

@@ -160,10 +160,9 @@ def validate(c: Controller) -> None:
     object.__setattr__(c, "P", as_matrix(c.P, c.shape))
 
 
-def measure(c: Controller, view: LocalView) -> tuple[np.ndarray, np.ndarray]:
-    """The measurements of a view: S (L, n) and V (L, m, 2)."""
-    m = Measurements(view)
-    lead = view.pos.shape[:-1]
+def measure(c: Controller, m: Measurements) -> tuple[np.ndarray, np.ndarray]:
+    """The controller's measurements of a view: S (L, n) and V (L, m, 2)."""
+    lead = m.v.pos.shape[:-1]
     # Stored measurement-major, so that each S[..., k] and V[..., j, :] is one contiguous block.
     # (np.moveaxis does the same as these transposes, 20x slower for one robot)
     S = np.empty((len(c.scalars),) + lead).transpose(tuple(range(1, len(lead) + 1)) + (0,))
@@ -196,13 +195,15 @@ def weighted_sum(w: np.ndarray, x: np.ndarray, axis: int) -> np.ndarray:
     return total
 
 
-def velocity(c: Controller, view: LocalView, P: np.ndarray | None = None) -> np.ndarray:
+def velocity(c: Controller, view: LocalView, P: np.ndarray | None = None,
+             m: Measurements | None = None) -> np.ndarray:
     """Commanded velocity (L, 2) [m/s; world frame] for a view with leading shape L.
 
     P: None for the controller's own, or an array (..., m, n) broadcasting against L (the batch
-    engine passes one P per parameter set).
+    engine passes one P per parameter set). m: the view's Measurements, when the caller needs
+    more of them (they are computed once).
     """
-    S, V = measure(c, view)
+    S, V = measure(c, Measurements(view) if m is None else m)
     P = c.P if P is None else P
     coeff = weighted_sum(P, S[..., None, :], axis=-1)  # (L, m) = P @ S
     v = weighted_sum(coeff[..., None], V, axis=-2)  # (L, 2) = sum_j coeff_j V_j

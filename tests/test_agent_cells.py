@@ -14,11 +14,9 @@ class CellBus:
 
     def __init__(self):
         self.subscribed: set[str] = set()
-        self.subscribe_calls = 0
 
     def subscribe_pull(self, keyexpr):
         self.subscribed.add(keyexpr)
-        self.subscribe_calls += 1
         return keyexpr
 
     def unsubscribe(self, handle):

@@ -35,14 +35,15 @@ def test_lockstep_update_at_tick_k_equals_old_then_new(tmp_path):
             assert sorted(changes) == [(40, i) for i in range(4)]
 
 
-def _world_tick(bus, swarm) -> int:
+def _world_pose(bus, swarm, rid: str) -> wire.Pose:
+    """The next pose the world publishes for robot rid (within 5 s)."""
     got = []
-    sub = bus.subscribe(swarm.keys.world_pose("r0"), lambda k, p: got.append(wire.decode(p, k, wire.Pose).stamp))
+    sub = bus.subscribe(swarm.keys.world_pose(rid), lambda k, p: got.append(wire.decode(p, k, wire.Pose)))
     deadline = time.monotonic() + 5
     while not got and time.monotonic() < deadline:
         time.sleep(0.02)
     bus.unsubscribe(sub)
-    return int(got[-1])
+    return got[-1]
 
 
 @pytest.fixture
@@ -73,7 +74,7 @@ def test_params_set_wait_switches_every_robot_within_two_periods(realtime_swarm,
     period = TASK.dt_s  # the world runs at 1 / dt = 10 Hz; agents are pose-driven
     assert max(res["latency_s"].values()) < 2 * period, res["latency_s"]
     # --at-tick: every robot switches on the same world tick
-    k = _world_tick(bus, swarm) + 15
+    k = int(_world_pose(bus, swarm, "r0").stamp) + 15
     res2 = send_update(bus, swarm.swarm, {"P": TASK.preset.P.tolist()}, at_tick=k, timeout_s=10)
     assert sorted(res2["applied"]) == list(swarm.ids)
     assert set(res2["applied"].values()) == {k}
@@ -101,19 +102,9 @@ def test_bad_update_is_rejected_by_every_robot_and_they_keep_moving(realtime_swa
     assert all(fragment in reason for reason in res["rejected"].values()), res["rejected"]
     after = robot_states(bus, swarm.keys)
     assert {r: s.digest for r, s in after.items()} == {r: s.digest for r, s in before.items()}
-    p0 = _pose(bus, swarm, "r0")
+    p0 = _world_pose(bus, swarm, "r0").pos
     time.sleep(0.6)
-    assert np.linalg.norm(np.subtract(_pose(bus, swarm, "r0"), p0)) > 0.5  # still driving to its goal
-
-
-def _pose(bus, swarm, rid):
-    got = []
-    sub = bus.subscribe(swarm.keys.world_pose(rid), lambda k, p: got.append(wire.decode(p, k, wire.Pose).pos))
-    deadline = time.monotonic() + 5
-    while not got and time.monotonic() < deadline:
-        time.sleep(0.02)
-    bus.unsubscribe(sub)
-    return got[-1]
+    assert np.linalg.norm(np.subtract(_world_pose(bus, swarm, "r0").pos, p0)) > 0.5  # still driving to its goal
 
 
 def test_cli_wait_exits_non_zero_with_rejections(realtime_swarm, tmp_path):

@@ -30,7 +30,6 @@ def antipodal(out: Path, seeds=range(5), budgets=(30, 100), initial: int = 10) -
     from lcv import tasks
 
     from .evaluate import BatchEvaluator
-    from .montecarlo import montecarlo
     from .report import report
     from .space import full_space
     from .tune import tune
@@ -38,7 +37,6 @@ def antipodal(out: Path, seeds=range(5), budgets=(30, 100), initial: int = 10) -
     task = tasks.get("antipodal")
     space = full_space(task.preset, -0.8, 0.8)
     ev = BatchEvaluator(task, task.preset, "sequential", [0])
-    mc, _ = montecarlo(task, task.preset, 10000, -1.0, 1.0, seed=0, order="sequential")
     runs: dict[str, list[float]] = {}
     dirs = []
     plan = [(f"bo{b}", "bo", b, False) for b in budgets] + [(f"bo{b}-warm", "bo", b, True) for b in budgets]
@@ -52,16 +50,17 @@ def antipodal(out: Path, seeds=range(5), budgets=(30, 100), initial: int = 10) -
             runs.setdefault(label, []).append(r["best_cost"])
             dirs.append(d)
             _say(f"  {label:12s} seed {s}: best {r['best_cost']:.3f} ({time.perf_counter() - t0:.1f} s)")
-    hand = 265.3811424194854
+    # The report scores the hand-tuned P and runs the 10,000-trial Monte Carlo in [-1, 1].
+    rep = report([d for d in dirs if d.name.startswith(f"bo{max(budgets)}-s")]
+                 + [d for d in dirs if d.name.startswith(("random", "cmaes"))],
+                 out / "report", mc_trials=10000)
+    hand, mc = rep["hand_tuned_cost"], rep["montecarlo"]
     summary = {"task": task.id, "hand_tuned": hand, "montecarlo_10000_min": mc["min"],
-               "montecarlo_10000_median": mc["median"], "runs": {}}
+               "montecarlo_10000_median": mc["median"], "runs": {}, "report": rep["pictures"]}
     for label, best in runs.items():
         summary["runs"][label] = {"best": best, "median": sorted(best)[len(best) // 2],
                                   "seeds_below_hand_tuned": sum(b < hand - 1e-9 for b in best),
                                   "seeds_below_montecarlo_min": sum(b < mc["min"] for b in best)}
-    summary["report"] = report([d for d in dirs if d.name.startswith(f"bo{max(budgets)}-s")]
-                               + [d for d in dirs if d.name.startswith(("random", "cmaes"))],
-                               out / "report", mc_trials=10000)["pictures"]
     return summary
 
 

@@ -30,6 +30,7 @@ BO_PROFILES = {
     "fast": {"gp_restarts": 2, "acq_optimizer": "lbfgs",
              "acq_optimizer_kwargs": {"n_points": 2000, "n_restarts_optimizer": 2}},
     "lean": {"gp_restarts": 0, "acq_optimizer": "sampling", "acq_optimizer_kwargs": {"n_points": 10000}},
+    # n_points 1: scikit-optimize's own search after each tell is not used by this profile
     "local": {"gp_restarts": 0, "acq_optimizer": "sampling", "acq_optimizer_kwargs": {"n_points": 1},
               "local_candidates": 2000},
 }
@@ -63,6 +64,7 @@ class BayesOpt:
                             n_restarts_optimizer=settings.pop("gp_restarts"))  # Matern 5/2, ARD
         self.opt = Optimizer(dims, base_estimator=gp, acq_func="EI", n_initial_points=initial,
                              initial_point_generator="random", random_state=seed, **settings)
+        self.initial = initial
         self._x0 = None if x0 is None else np.asarray(x0, dtype=float)
         self.cost_cap = cost_cap
 
@@ -70,13 +72,13 @@ class BayesOpt:
     def batch(self) -> int:
         """The rest of the initial design in one ask (one vectorised batch run), then one point
         at a time: each later point needs the GP fitted on every cost before it."""
-        return max(1, self.opt._n_initial_points)
+        return max(1, self.initial - len(self.opt.Xi))
 
     def ask(self, n: int) -> list[np.ndarray]:
         if self._x0 is not None:
             x0, self._x0 = self._x0, None
             return [x0] + (self.ask(n - 1) if n > 1 else [])
-        if self.local_candidates and self.opt.models and self.opt._n_initial_points <= 0:
+        if self.local_candidates and self.opt.models and len(self.opt.Xi) >= self.initial:
             return self._ask_local(n)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # sklearn's convergence chatter on the GP's kernel fit

@@ -67,7 +67,7 @@ def histogram_png(costs: np.ndarray, path: str | Path, title: str = "",
     reach 10^8); the trials beyond are counted in the axis label."""
     path = Path(path)
     costs = np.asarray(costs, dtype=float)
-    lo = float(min(costs.min(), *(marks or {}).values())) if marks else float(costs.min())
+    lo = float(min([costs.min(), *(marks or {}).values()]))
     hi = float(min(np.percentile(costs, 99), 3 * np.median(costs)))
     beyond = int((costs > hi).sum())
     fig = Figure(figsize=(7, 4), dpi=110)
@@ -94,16 +94,17 @@ def convergence_png(runs: dict[str, Sequence[float]], path: str | Path, title: s
     path = Path(path)
     fig = Figure(figsize=(7, 4), dpi=110)
     ax = fig.subplots()
-    colours: dict[str, str] = {}
+    colours: dict[str, str] = {}  # optimizer -> colour; the first line of each gets the legend entry
     palette = ["tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink"]
     bests = {}
     for label, costs in runs.items():
         best = np.minimum.accumulate(np.asarray(costs, dtype=float))
         bests[label] = best
         family = label.split()[0]
+        first = family not in colours
         colour = colours.setdefault(family, palette[len(colours) % len(palette)])
         ax.plot(np.arange(1, len(best) + 1), best, lw=1.0, color=colour, alpha=0.8,
-                label=family if list(colours).count(family) and family not in [l.get_label() for l in ax.lines] else None)
+                label=family if first else None)
     for (label, value), colour in zip((marks or {}).items(), ["tab:red", "tab:blue", "tab:green"]):
         ax.axhline(value, color=colour, lw=1.0, ls="--", label=f"{label}: {value:.1f}")
     low = min(b.min() for b in bests.values())

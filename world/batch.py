@@ -175,6 +175,7 @@ def default_workers() -> int:
 
 
 _POOL: ProcessPoolExecutor | None = None
+_POOL_SIZE = 0
 _POOL_LOCK = threading.Lock()
 
 
@@ -182,13 +183,15 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
     """Spawned worker processes for batch rows, started once and reused (``workers`` - 1 of them:
     the caller computes one share itself). Processes, not threads: an engine step is many short
     numpy calls, and handing the GIL between threads costs more here than the calls save."""
-    global _POOL
+    global _POOL, _POOL_SIZE
+    size = max(1, workers - 1)
     with _POOL_LOCK:
-        if _POOL is None or _POOL._broken or _POOL._max_workers < workers - 1:
+        if _POOL is None or _POOL_SIZE < size:
             if _POOL is not None:
                 _POOL.shutdown(cancel_futures=True)
-            _POOL = ProcessPoolExecutor(max(1, workers - 1), mp_context=multiprocessing.get_context("spawn"),
+            _POOL = ProcessPoolExecutor(size, mp_context=multiprocessing.get_context("spawn"),
                                         initializer=_exit_with_parent, initargs=(os.getpid(),))
+            _POOL_SIZE = size
         return _POOL
 
 
@@ -216,27 +219,38 @@ def run_parallel(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.
                  P: np.ndarray | None = None, workers: int | None = None,
                  min_rows_per_worker: int = 1000, **kw) -> BatchResult:
     """``run`` with the rows split over worker processes; rows are independent, so the result is
-    bitwise that of one ``run`` call. Small batches run in the calling process; a chunk whose
-    worker died is rerun here, with a warning. Workers are spawned, so a script calling this
-    needs the usual ``if __name__ == "__main__":`` guard."""
+    bitwise that of one ``run`` call. Small batches run in the calling process. If the workers
+    died (killed, out of memory), their rows are rerun here with a warning, and the next call
+    starts new ones. Workers are spawned, so a script calling this needs the usual
+    ``if __name__ == "__main__":`` guard."""
     B = pos0.shape[0]
     workers = default_workers() if workers is None else workers
     chunks = min(workers, max(1, B // min_rows_per_worker))
     if chunks == 1:
         return run(task, controller, pos0, vel0, P=P, **kw)
     Ps = np.array_split(P, chunks) if P is not None and np.ndim(P) == 3 else [P] * chunks
-    parts = list(zip(np.array_split(pos0, chunks), np.array_split(vel0, chunks), Ps))
-    pool = worker_pool(chunks)
-    futures = [pool.submit(run, task, controller, a, v, P=p, **kw) for a, v, p in parts[1:]]
-    results = [run(task, controller, *parts[0][:2], P=parts[0][2], **kw)]
-    for (a, v, p), fut in zip(parts[1:], futures):
-        try:
-            results.append(fut.result())
-        except BrokenProcessPool:
-            log.warning("a batch worker process died; rerunning its %d rows here", len(a))
+    (pos_here, vel_here, P_here), *theirs = zip(np.array_split(pos0, chunks), np.array_split(vel0, chunks), Ps)
+    try:
+        futures = [worker_pool(chunks).submit(run, task, controller, a, v, P=p, **kw) for a, v, p in theirs]
+    except BrokenProcessPool:  # the pool lost its workers while idle
+        futures = [None] * len(theirs)
+    results = [run(task, controller, pos_here, vel_here, P=P_here, **kw)]
+    for (a, v, p), fut in zip(theirs, futures):
+        result = _from_worker(fut)
+        if result is None:
+            log.warning("batch worker processes died; rerunning %d rows here", len(a))
             shutdown_workers()
-            results.append(run(task, controller, a, v, P=p, **kw))
+            result = run(task, controller, a, v, P=p, **kw)
+        results.append(result)
     return _concat(results)
+
+
+def _from_worker(fut) -> BatchResult | None:
+    """A worker's result; None if there is no future or its workers died."""
+    try:
+        return None if fut is None else fut.result()
+    except BrokenProcessPool:
+        return None
 
 
 def _concat(results: list[BatchResult]) -> BatchResult:

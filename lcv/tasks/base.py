@@ -15,7 +15,7 @@ import numpy as np
 
 from ..config import load_controller
 from ..law import Controller, velocity
-from ..measures import LocalView, Sensing, norm
+from ..measures import LocalView, Measurements, Sensing, norm
 
 
 @dataclass(frozen=True)
@@ -111,10 +111,12 @@ class Task:
         return self.groups if self.groups is not None else np.zeros(self.n_robots, dtype=int)
 
     def command(self, controller: Controller, view: LocalView, P: np.ndarray | None = None) -> np.ndarray:
-        """Commanded velocity (L, 2) [m/s]: the law, then the goal stop rule."""
-        v = velocity(controller, view, P)
+        """Commanded velocity (L, 2) [m/s]: the law, then the goal stop rule (on the same goal
+        distance the law measured)."""
+        m = Measurements(view)
+        v = velocity(controller, view, P, m)
         if self.goal_tolerance_m is not None and view.goal is not None:
-            arrived = norm(view.goal - view.pos) <= self.goal_tolerance_m
+            arrived = m.scalar("goal_distance") <= self.goal_tolerance_m
             v = np.where(arrived[..., None], 0.0, v)
         return v
 
