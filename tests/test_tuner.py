@@ -190,18 +190,23 @@ def test_foraging_bo_beats_the_hand_tuned_P_on_held_out_spawns(tmp_path):
     assert cmp["tuned"]["mean"] < cmp["hand"]["mean"], cmp
 
 
+def _bowl_space(d: int):
+    from tuner.space import Space
+
+    return Space(base=tasks.get("antipodal").preset, names=tuple(f"x{i}" for i in range(d)),
+                 low=np.full(d, -1.0), high=np.full(d, 1.0),
+                 index=np.array([(i // 3, i % 3) for i in range(d)]))
+
+
 def test_local_candidates_refine_where_uniform_sampling_does_not():
     """On a 6-d bowl (minimum 1), EI over uniform points (the "lean" profile) keeps exploring
     (1.02-1.06 after 40 calls, seeds 0-2); with perturbations of the best points ("local") BO
-    homes in (1.002-1.004). Pure optimizer logic, no episodes."""
+    homes in (1.002-1.006). Pure optimizer logic, no episodes."""
     from tuner.optimizers import BayesOpt
-    from tuner.space import Space
 
     d = 6
     centre = np.linspace(-0.5, 0.5, d)
-    space = Space(base=tasks.get("antipodal").preset, names=tuple(f"x{i}" for i in range(d)),
-                  low=np.full(d, -1.0), high=np.full(d, 1.0),
-                  index=np.array([(i // 3, i % 3) for i in range(d)]))
+    space = _bowl_space(d)
 
     def best_after(profile, seed, calls=40):
         opt, best = BayesOpt(space, seed, initial=10, profile=profile), np.inf
@@ -215,3 +220,27 @@ def test_local_candidates_refine_where_uniform_sampling_does_not():
     local = [best_after("local", s) for s in range(3)]
     lean = [best_after("lean", s) for s in range(3)]
     assert max(local) < min(lean), (local, lean)
+
+
+def test_a_resumed_bo_asks_the_points_the_uninterrupted_one_would_have():
+    """After the initial design, BO's next point depends only on the points told (replayed from
+    trials.jsonl on --resume), not on how many asks the process made before. Pure logic."""
+    from tuner.optimizers import BayesOpt
+
+    space = _bowl_space(4)
+
+    def f(x):
+        return float(np.sum((x - 0.3) ** 2)) + 1.0
+
+    whole, xs, ys = BayesOpt(space, 3, initial=5), [], []
+    for _ in range(14):
+        x = whole.ask(1)
+        xs += x
+        ys += [f(x[0])]
+        whole.tell(x, ys[-1:])
+    resumed = BayesOpt(space, 3, initial=5)
+    resumed.replay(xs[:9], ys[:9])
+    for i in range(9, 14):
+        x = resumed.ask(1)
+        np.testing.assert_array_equal(x[0], xs[i])
+        resumed.tell(x, [f(x[0])])
