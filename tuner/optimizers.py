@@ -192,8 +192,8 @@ class CMAES:
 #: as the hand-tuned P is simply bad, and modelling how bad spends the GP on the worst region.
 #: For the antipodal swap the cap (398) lies just below the plateau of robots that never reach
 #: their goals (400-440), which the GP then sees as flat instead of a slope to descend.
-#: Antipodal, 30 evaluations, seeds 0-19: 9/20 tunes below the hand-tuned cost (cap factor 3:
-#: 5/20; 1.2: 8/20); at 100 evaluations, seeds 0-19: 20/20 below it (see README for the latest).
+#: Antipodal, 30 evaluations, seeds 0-19: 8/20 tunes below the hand-tuned cost (measured before the
+#: per-ask random stream: 9/20; cap factor 3: 5/20; 1.2: 8/20); at 100 evaluations, seeds 0-19: 19/20 below it, 6/20 below the Monte Carlo's best.
 COST_CAP_FACTOR = 1.5
 
 
