@@ -5,7 +5,10 @@
 1. Lockstep steps per second with one process per robot, N = 4, 15, 40, 100 (the antipodal,
    cohesion, flocking and pattern tasks), synchronous and sequential, beside a bare zenoh-python
    lockstep loop (one tick broadcast, N 64-byte replies, no law) measured in the same run.
-2. Real time: 100 agent processes (pattern task) with the world at 10 Hz for 60 s: the fraction of
+2. Where the CPU of a lockstep step goes (N=4, synchronous): milliseconds of CPU per step for
+   the world and per agent, split into the process's main thread, its other Python threads (zenoh's
+   callback dispatch) and zenoh's own threads (rx, tx, ...), from /proc/<pid>/task/*/stat.
+3. Real time: 100 agent processes (pattern task) with the world at 10 Hz for 60 s: the fraction of
    missed control deadlines and the resident memory per agent process.
 """
 
@@ -32,8 +35,8 @@ TASK_OF_SIZE = {4: "antipodal", 15: "cohesion", 40: "flocking", 100: "pattern"}
 HERE = Path(__file__).resolve().parent
 
 
-def bare_loop(n: int, seconds: float) -> float:
-    """Ticks per second of the bare loop with n client processes."""
+def bare_loop(n: int, seconds: float) -> tuple[float, float]:
+    """(ticks per second, ms of CPU per tick per client) of the bare loop with n client processes."""
     endpoint = free_endpoint()
     replies: queue.Queue = queue.Queue()
     with zenoh.open(ZenohOptions(mode="router", listen=(endpoint,)).config()) as s:
@@ -50,6 +53,7 @@ def bare_loop(n: int, seconds: float) -> float:
             while len(alive) < n and time.monotonic() < deadline:
                 time.sleep(0.05)
             time.sleep(0.5)
+            cpu0 = sum(sum(thread_cpu_s(p.pid).values()) for p in procs)
             ticks, t0 = 0, time.monotonic()
             while time.monotonic() - t0 < seconds:
                 pub.put(ticks.to_bytes(8, "little") + bytes(56 + 32 * n))  # a snapshot-sized payload
@@ -57,6 +61,7 @@ def bare_loop(n: int, seconds: float) -> float:
                     replies.get(timeout=5)
                 ticks += 1
             rate = ticks / (time.monotonic() - t0)
+            client_ms = 1e3 * (sum(sum(thread_cpu_s(p.pid).values()) for p in procs) - cpu0) / max(ticks, 1) / n
         finally:
             for p in procs:
                 os.killpg(p.pid, signal.SIGTERM)
@@ -65,7 +70,7 @@ def bare_loop(n: int, seconds: float) -> float:
             pub.undeclare()
             sub.undeclare()
             tok.undeclare()
-    return rate
+    return rate, client_ms
 
 
 def lockstep(n: int, seconds: float) -> dict:
@@ -82,6 +87,42 @@ def lockstep(n: int, seconds: float) -> dict:
                 steps = int(steps * max(2.0, 1.2 * seconds / max(reply.wall_s, 1e-3)))
             out[order] = steps / reply.wall_s
     return out
+
+
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds (user + system) of each thread of a process, by role: "main" (the Python main
+    thread), "python" (other Python threads), or zenoh's thread name without its number."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        except FileNotFoundError:  # the thread ended meanwhile
+            continue
+        name = stat[stat.index("(") + 1:stat.rindex(")")]
+        fields = stat.rsplit(")", 1)[1].split()
+        role = ("main" if tid == str(pid) else "python") if name.startswith("python") else name.rstrip("0123456789-")
+        out[role] = out.get(role, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def cpu_split(n: int = 4, steps: int = 5000) -> tuple[float, dict[str, dict[str, float]]]:
+    """(steps/s, {"world"|"agent": {role: ms of CPU per step}}), agents averaged."""
+    task = tasks.get(TASK_OF_SIZE[n])
+    with LocalSwarm(task, say=lambda *a, **k: None) as swarm:
+        swarm.run_episode(order="synchronous", steps=3)
+        pids = {name: p.pid for name, p in swarm.procs.items()}
+        before = {name: thread_cpu_s(pid) for name, pid in pids.items()}
+        reply = swarm.run_episode(order="synchronous", steps=steps)
+        after = {name: thread_cpu_s(pid) for name, pid in pids.items()}
+    split: dict[str, dict[str, float]] = {"world": {}, "agent": {}}
+    for name in pids:
+        who = "world" if name == "world" else "agent"
+        share = 1 if who == "world" else len(pids) - 1
+        for role, t in after[name].items():
+            ms = 1e3 * (t - before[name].get(role, 0.0)) / steps / share
+            split[who][role] = split[who].get(role, 0.0) + ms
+    return steps / reply.wall_s, split
 
 
 def rss_mb(pid: int) -> float:
@@ -116,11 +157,17 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     print(f"machine: {os.cpu_count()} cores")
     for n in args.sizes:
-        bare = bare_loop(n, args.seconds)
+        bare, client_ms = bare_loop(n, args.seconds)
         ours = lockstep(n, args.seconds)
-        print(f"N={n:3d} ({TASK_OF_SIZE[n]:9s}) bare loop {bare:7.1f} ticks/s | lcv synchronous "
+        print(f"N={n:3d} ({TASK_OF_SIZE[n]:9s}) bare loop {bare:7.1f} ticks/s ({client_ms:.3f} ms CPU per "
+              f"tick per client) | lcv synchronous "
               f"{ours['synchronous']:7.1f} steps/s ({100 * ours['synchronous'] / bare:5.1f} % of bare) | "
               f"sequential {ours['sequential']:7.1f} steps/s", flush=True)
+    rate, split = cpu_split()
+    for who, roles in split.items():
+        parts = ", ".join(f"{role} {ms:.3f}" for role, ms in sorted(roles.items(), key=lambda kv: -kv[1]) if ms >= 0.005)
+        print(f"CPU per lockstep step, N=4 synchronous ({rate:.0f} steps/s), {who}"
+              f"{' (each)' if who == 'agent' else ''}: {sum(roles.values()):.3f} ms = {parts}", flush=True)
     if not args.skip_realtime:
         r = realtime(args.realtime_seconds)
         print(f"real time, 100 agents at 10 Hz for {args.realtime_seconds:g} s: {r}")
