@@ -166,8 +166,8 @@ def test_cli_tune_with_the_distributed_engine(tmp_path):
     trials = read_trials(out / "trials.jsonl")
     T = tasks.get("antipodal")
     batch = BatchEvaluator(T, T.preset, "sequential", [0]).evaluate(np.array([t["P"] for t in trials]))
-    for t, b in zip(trials, batch):
-        assert t["engine"] == "distributed" and t["cost"] == pytest.approx(b.cost, abs=1e-6)
+    for t, b in zip(trials, batch):  # bitwise: a tune takes the same path on either engine
+        assert t["engine"] == "distributed" and t["cost"] == b.cost, (t["cost"], b.cost)
 
 
 def test_foraging_bo_beats_the_hand_tuned_P_on_held_out_spawns(tmp_path):

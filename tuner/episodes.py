@@ -15,7 +15,7 @@ import numpy as np
 from lcv import wire
 from lcv.errors import EpisodeError
 from lcv.law import Controller
-from lcv.tasks.base import Task, Trajectory, total_cost
+from lcv.tasks.base import Task, Trajectory, sum_over_ticks, total_cost
 from lcv.wire import to_builtin, write_json
 from world import batch
 
@@ -84,7 +84,7 @@ def result_from_reply(task: Task, controller: Controller, reply: wire.RunReply, 
     traj = Trajectory(task=task, pos=np.array(reply.pos), vel=np.array(reply.vel),
                       counters=None if reply.counters is None else np.array(reply.counters),
                       cost_terms={k: np.array(v) for k, v in reply.terms.items()})
-    terms = {k: float(np.sum(v)) for k, v in reply.terms.items()}
+    terms = {k: sum_over_ticks(v) for k, v in reply.terms.items()}
     return EpisodeResult(task=task, controller=controller, engine="distributed", order=order, seed=seed,
                          trajectory=traj, cost=total_cost(terms), cost_terms=terms,
                          wall_s=reply.wall_s, extra={"versions": [list(v) for v in reply.versions]})

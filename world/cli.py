@@ -13,7 +13,7 @@ from lcv import tasks, wire
 from lcv.wire import write_json
 from lcv.errors import UserError, WireError, exit_code
 from lcv.keys import Keys, check_name
-from lcv.tasks.base import Trajectory, total_cost
+from lcv.tasks.base import Trajectory, sum_over_ticks, total_cost
 from transport.session import (Bus, StopFlag, add_zenoh_arguments, instance_id, options_from_args,
                                setup_logging)
 
@@ -126,7 +126,7 @@ def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
                         **({} if counters is None else {"counters": counters}))
     traj = Trajectory(task=task, pos=pos, vel=vel, counters=counters,
                       cost_terms={k: np.array(v) for k, v in rec.terms.items()})
-    terms = {k: float(np.sum(v)) for k, v in rec.terms.items()}
+    terms = {k: sum_over_ticks(v) for k, v in rec.terms.items()}
     ticks = len(rec.pos) - 1
     result = {
         "task": task.id, "engine": "realtime", "order": "realtime", "seed": seed, "steps": ticks,

@@ -121,6 +121,15 @@ class Task:
         return v
 
 
+def sum_over_ticks(values) -> float:
+    """A cost term's episode total from its per-tick values, added left to right as the batch
+    engine accumulates them (not numpy's pairwise sum), so both engines agree bitwise."""
+    total = 0.0
+    for v in values:
+        total += float(v)
+    return total
+
+
 def total_cost(terms: dict):
     """An episode's cost: the sum of its cost terms (None for a task without a cost)."""
     return sum(terms.values()) if terms else None
