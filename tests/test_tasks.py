@@ -179,12 +179,11 @@ def test_batch_workers_exit_when_their_parent_is_killed(tmp_path):
 
 
 def _alive(pid: int) -> bool:
+    """Running: /proc has it and it is not a zombie (exited, not yet reaped)."""
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        return ") Z " not in Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
         return False
-    stat = Path(f"/proc/{pid}/stat").read_text() if Path(f"/proc/{pid}/stat").exists() else ""
-    return ") Z " not in stat  # a zombie has exited
 
 
 def test_switch_at_tick_k_equals_old_then_new():

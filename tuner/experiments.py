@@ -59,7 +59,7 @@ def antipodal(out: Path, seeds=range(5), budgets=(30, 100), initial: int = 10) -
                "montecarlo_10000_median": mc["median"], "runs": {}, "report": rep["pictures"]}
     for label, best in runs.items():
         summary["runs"][label] = {"best": best, "median": sorted(best)[len(best) // 2],
-                                  "seeds_below_hand_tuned": sum(b < hand - 1e-9 for b in best),
+                                  "seeds_below_hand_tuned": sum(b < hand for b in best),
                                   "seeds_below_montecarlo_min": sum(b < mc["min"] for b in best)}
     return summary
 

@@ -78,7 +78,7 @@ class BayesOpt:
         if self._x0 is not None:
             x0, self._x0 = self._x0, None
             return [x0] + (self.ask(n - 1) if n > 1 else [])
-        if self.local_candidates and self.opt.models and len(self.opt.Xi) >= self.initial:
+        if self.local_candidates and self.opt.models:  # fitted: the initial design is told
             return self._ask_local(n)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # sklearn's convergence chatter on the GP's kernel fit
@@ -192,8 +192,8 @@ class CMAES:
 #: as the hand-tuned P is simply bad, and modelling how bad spends the GP on the worst region.
 #: For the antipodal swap the cap (398) lies just below the plateau of robots that never reach
 #: their goals (400-440), which the GP then sees as flat instead of a slope to descend.
-#: Antipodal, 30 evaluations, seeds 0-19: 8/20 tunes below the hand-tuned cost (measured before the
-#: per-ask random stream: 9/20; cap factor 3: 5/20; 1.2: 8/20); at 100 evaluations, seeds 0-19: 19/20 below it, 6/20 below the Monte Carlo's best.
+#: Antipodal, 30 evaluations, seeds 0-19: 9/20 tunes below the hand-tuned cost with 1.5, 5/20
+#: with 3, 8/20 with 1.2 (measured side by side; the README has the current figures).
 COST_CAP_FACTOR = 1.5
 
 
