@@ -140,6 +140,13 @@ def test_bad_tune_arguments_are_one_line_exit_2(args, fragment, tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
+
+def test_experiment_with_no_seeds_is_one_line_exit_2(tmp_path):
+    r = run_cli("experiment", "antipodal", "--seeds", 0, "--out", tmp_path / "e")
+    assert r.returncode == 2, r.stderr
+    assert "--seeds must be at least 1, got 0" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "e" / "experiment.json").exists()
+
 def test_report_over_several_tunes(tmp_path):
     from tuner.report import report
     from tuner.tune import tune
@@ -190,6 +197,20 @@ def test_foraging_bo_beats_the_hand_tuned_P_on_held_out_spawns(tmp_path):
     assert cmp["tuned"]["mean"] < cmp["hand"]["mean"], cmp
 
 
+
+def test_warm_started_bo_improves_on_the_hand_tuned_antipodal_P_within_the_authors_budget(tmp_path):
+    """30 evaluations in [-0.8, 0.8], started from the hand-tuned P (265.381): the local
+    candidates find a cheaper P (seeds 0-19 all do; seed 0: about 251.6)."""
+    from tuner.tune import tune
+
+    T = tasks.get("antipodal")
+    ev = BatchEvaluator(T, T.preset, "sequential", [0])
+    s = tune(T, full_space(T.preset, -0.8, 0.8), "bo", ev, tmp_path, calls=30, initial=10, seed=0,
+             order="sequential", show_progress=False, warm_start=True)
+    trials = read_trials(tmp_path / "trials.jsonl")
+    assert trials[0]["P"] == T.preset.P.tolist() and trials[0]["cost"] == pytest.approx(265.381, abs=5e-4)
+    assert len(trials) == 30 and s["best_cost"] < 255.0, s["best_cost"]
+
 def _bowl_space(d: int):
     from tuner.space import Space
 
@@ -222,9 +243,11 @@ def test_local_candidates_refine_where_uniform_sampling_does_not():
     assert max(local) < min(lean), (local, lean)
 
 
-def test_a_resumed_bo_asks_the_points_the_uninterrupted_one_would_have():
+@pytest.mark.parametrize("calls", [None, 14])
+def test_a_resumed_bo_asks_the_points_the_uninterrupted_one_would_have(calls):
     """After the initial design, BO's next point depends only on the points told (replayed from
-    trials.jsonl on --resume), not on how many asks the process made before. Pure logic."""
+    trials.jsonl on --resume), not on how many asks the process made before; so does the
+    refinement's step (calls=14: refining from point 8 on). Pure logic."""
     from tuner.optimizers import BayesOpt
 
     space = _bowl_space(4)
@@ -232,15 +255,46 @@ def test_a_resumed_bo_asks_the_points_the_uninterrupted_one_would_have():
     def f(x):
         return float(np.sum((x - 0.3) ** 2)) + 1.0
 
-    whole, xs, ys = BayesOpt(space, 3, initial=5), [], []
+    whole, xs, ys = BayesOpt(space, 3, initial=5, calls=calls), [], []
     for _ in range(14):
         x = whole.ask(1)
         xs += x
         ys += [f(x[0])]
         whole.tell(x, ys[-1:])
-    resumed = BayesOpt(space, 3, initial=5)
+    resumed = BayesOpt(space, 3, initial=5, calls=calls)
     resumed.replay(xs[:9], ys[:9])
     for i in range(9, 14):
         x = resumed.ask(1)
         np.testing.assert_array_equal(x[0], xs[i])
         resumed.tell(x, [f(x[0])])
+
+
+def test_late_in_the_budget_bo_refines_the_best_point():
+    """From 60 % of the budget on, once the best point is no worse than the base controller, BO
+    asks small Gaussian steps from the best point (first 0.005 of the width, then by the 1/5
+    success rule) and stops fitting the GP; while no point is that good it keeps using the GP.
+    Pure logic."""
+    from tuner.optimizers import REFINE_STEP0, BayesOpt
+
+    space = _bowl_space(6)
+    width = space.high - space.low
+
+    def f(x):
+        return float(np.sum((x - 0.2) ** 2)) + 1.0
+
+    def run(reference_cost):
+        opt, moves = BayesOpt(space, 0, initial=5, calls=20, reference_cost=reference_cost), []
+        for i in range(20):
+            x = opt.ask(1)[0]
+            if i >= 12:
+                best = np.array(opt.opt.Xi[int(np.argmin(opt.opt.yi))])
+                moves.append(np.abs(x - best).max() / width.max())
+            opt.tell([x], [f(x)])
+        return opt, moves
+
+    opt, moves = run(reference_cost=None)
+    assert opt.refine_after == 12
+    assert len(opt.opt.models) == 7  # fitted after points 5..11, not after
+    assert moves[0] < 5 * REFINE_STEP0, moves  # one step of 0.005 per coordinate, not a GP proposal
+    never, _ = run(reference_cost=0.999)  # the bowl's minimum is 1: no point is that good
+    assert len(never.opt.models) == 16  # the GP is fitted after every point from the 5th

@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+from lcv.errors import UserError
 from lcv.wire import json_text, write_json
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -103,11 +104,14 @@ def foraging(out: Path, seeds=range(3), calls: int = 60, episodes: int = 5, held
 
 
 def cmd_experiment(args) -> int:
+    if args.seeds is not None and args.seeds < 1:
+        raise UserError(f"--seeds must be at least 1, got {args.seeds}")
     out = Path(args.out or f"out/experiment-{args.name}")
     out.mkdir(parents=True, exist_ok=True)
     _say(f"experiment {args.name} -> {out}")
     t0 = time.perf_counter()
-    summary = antipodal(out) if args.name == "antipodal" else foraging(out)
+    run = antipodal if args.name == "antipodal" else foraging
+    summary = run(out) if args.seeds is None else run(out, seeds=range(args.seeds))
     summary["wall_s"] = round(time.perf_counter() - t0, 1)
     write_json(out / "experiment.json", summary)
     print(json_text(summary, indent=2))
@@ -118,4 +122,6 @@ def register(sub) -> None:
     p = sub.add_parser("experiment", help="redo the paper's tuning experiments (minutes; see README)")
     p.add_argument("name", choices=["antipodal", "foraging"])
     p.add_argument("--out", metavar="DIR", help="output folder (default out/experiment-<name>)")
+    p.add_argument("--seeds", type=int, metavar="N",
+                   help="optimizer seeds 0..N-1 for every tune (default 5 for antipodal, 3 for foraging)")
     p.set_defaults(func=cmd_experiment)

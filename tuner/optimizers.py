@@ -23,7 +23,8 @@ from .space import Space
 #: "fast": the same with 2,000 points and 2 L-BFGS restarts;
 #: "lean": one kernel fit, EI maximised over 10,000 sampled points (no L-BFGS);
 #: "local": one kernel fit, EI maximised over 2,000 uniform points and 2,000 perturbations of the
-#:   best points so far (see ``BayesOpt._ask_local``).
+#:   best points so far (see ``BayesOpt._ask_local``); from 60 % of the budget on, local
+#:   refinement of the best point instead of the GP (see ``BayesOpt._ask_refine``).
 BO_PROFILES = {
     "default": {"gp_restarts": 2, "acq_optimizer": "lbfgs",
                 "acq_optimizer_kwargs": {"n_points": 10000, "n_restarts_optimizer": 5}},
@@ -32,13 +33,18 @@ BO_PROFILES = {
     "lean": {"gp_restarts": 0, "acq_optimizer": "sampling", "acq_optimizer_kwargs": {"n_points": 10000}},
     # n_points 1: scikit-optimize's own search after each tell is not used by this profile
     "local": {"gp_restarts": 0, "acq_optimizer": "sampling", "acq_optimizer_kwargs": {"n_points": 1},
-              "local_candidates": 2000},
+              "local_candidates": 2000, "refine_from": 0.6},
 }
 DEFAULT_BO_PROFILE = "local"
 #: Local candidates: Gaussian steps of these sizes (fractions of each bound's width) from each
 #: of the best few points, in a random subset of about 20 coordinates (all, in 20 dimensions or fewer).
 LOCAL_STEPS = (0.02, 0.05, 0.1, 0.2)
 LOCAL_CENTRES = 5
+#: Refinement, a (1+1)-ES around the best point: Gaussian steps in every coordinate, the first of
+#: this size (fraction of each bound's width), x1.5 after a better point, x1.5^-1/4 after a worse
+#: one (the 1/5 success rule), kept within REFINE_STEP_LIMITS.
+REFINE_STEP0 = 0.005
+REFINE_STEP_LIMITS = (1e-4, 0.2)
 OPTIMIZERS = ("bo", "random", "cmaes")
 
 
@@ -48,7 +54,7 @@ class BayesOpt:
     name = "bo"
 
     def __init__(self, space: Space, seed: int, initial: int, profile: str = DEFAULT_BO_PROFILE,
-                 x0=None, cost_cap: float = float("inf")):
+                 x0=None, reference_cost: float | None = None, calls: int | None = None):
         from skopt import Optimizer
         from skopt.space import Real
         from skopt.space import Space as SkSpace
@@ -58,6 +64,10 @@ class BayesOpt:
             raise unknown("BO profile", profile, BO_PROFILES)
         settings = dict(BO_PROFILES[profile])
         self.local_candidates = settings.pop("local_candidates", 0)
+        refine_from = settings.pop("refine_from", None)
+        #: refinement may start once this many points are told (None: never; needs the budget)
+        self.refine_after = (max(initial, round(refine_from * calls))
+                             if refine_from is not None and calls is not None else None)
         self.seed = seed
         dims = [Real(float(lo), float(hi), name=n) for n, lo, hi in zip(space.names, space.low, space.high)]
         gp = cook_estimator("GP", space=SkSpace(dims), random_state=seed,
@@ -66,7 +76,10 @@ class BayesOpt:
                              initial_point_generator="random", random_state=seed, **settings)
         self.initial = initial
         self._x0 = None if x0 is None else np.asarray(x0, dtype=float)
-        self.cost_cap = cost_cap
+        #: the GP sees costs capped here (see ``tell``); refinement needs a P at least as good
+        #: as the base controller (log cost at most this)
+        self.cost_cap = COST_CAP_FACTOR * reference_cost if reference_cost else float("inf")
+        self.refine_below = float(np.log(reference_cost)) if reference_cost else float("inf")
 
     @property
     def batch(self) -> int:
@@ -78,6 +91,9 @@ class BayesOpt:
         if self._x0 is not None:
             x0, self._x0 = self._x0, None
             return [x0] + (self.ask(n - 1) if n > 1 else [])
+        start = self._refine_start(self.opt.yi)
+        if start is not None:
+            return self._ask_refine(n, start)
         if self.local_candidates and self.opt.models:  # fitted: the initial design is told
             return self._ask_local(n)
         with warnings.catch_warnings():
@@ -113,14 +129,50 @@ class BayesOpt:
         best = cands[np.argsort(neg_ei)[:n]]
         return [np.array(p, dtype=float) for p in o.space.inverse_transform(best)]
 
+    def _refine_start(self, y: list[float]) -> int | None:
+        """How many points were told when refinement began, given the GP's values y (None: not
+        yet): at ``refine_after`` or later, once the best point is no worse than the base
+        controller. Before that the tune is still looking for a basin worth refining: started
+        cold, refining from 60 % of 30 evaluations left 6 of 20 antipodal tunes below the
+        hand-tuned cost instead of 8."""
+        if self.refine_after is None or len(y) < self.refine_after:
+            return None
+        best = min(y[:self.refine_after])
+        for t in range(self.refine_after, len(y) + 1):
+            if best <= self.refine_below:
+                return t
+            if t < len(y):
+                best = min(best, y[t])
+        return None
+
+    def _ask_refine(self, n: int, start: int) -> list[np.ndarray]:
+        """n Gaussian steps from the best point so far, of the size the 1/5 success rule gives
+        over the points told since ``start`` (in the GP's [0, 1]^d coordinates). The GP's length
+        scales span the whole box (0.4-100 on the antipodal swap after 100 evaluations) while the
+        cost around a good P changes over steps of 0.5-5 % of it (bench/landscape_antipodal.py),
+        so late in a tune EI keeps proposing points 0.1-0.25 away, which cost more. Step and
+        random stream depend only on the points told: a resumed tune asks what the uninterrupted
+        one would have."""
+        o = self.opt
+        y = o.yi
+        best, step = min(y[:start]), REFINE_STEP0
+        for v in y[start:]:
+            best, factor = (v, 1.5) if v < best else (best, 1.5 ** -0.25)
+            step = float(np.clip(step * factor, *REFINE_STEP_LIMITS))
+        rng = np.random.default_rng([self.seed, 2, len(o.Xi)])
+        X = o.space.transform(o.Xi)
+        x = np.clip(X[int(np.argmin(y))] + rng.normal(0.0, step, (n, X.shape[1])), 0.0, 1.0)
+        return [np.array(p, dtype=float) for p in o.space.inverse_transform(x)]
+
     def tell(self, xs, ys) -> None:
         """The GP models log(min(cost, cost_cap)): the antipodal costs span 250 to 10^8
         (near-collisions), which a GP fits badly raw; the transform is monotone below the cap,
-        so the argmin is unchanged."""
+        so the argmin is unchanged. Once every later ask refines, the GP is no longer fitted."""
+        logs = [float(np.log(max(min(float(y), self.cost_cap), 1e-12))) for y in ys]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            self.opt.tell([[float(v) for v in x] for x in xs],
-                          [float(np.log(max(min(float(y), self.cost_cap), 1e-12))) for y in ys])
+            self.opt.tell([[float(v) for v in x] for x in xs], logs,
+                          fit=self._refine_start(self.opt.yi + logs) is None)
 
     def replay(self, xs, ys) -> None:
         if xs:
@@ -198,14 +250,14 @@ COST_CAP_FACTOR = 1.5
 
 
 def make(name: str, space: Space, seed: int, initial: int, bo_profile: str = DEFAULT_BO_PROFILE, x0=None,
-         reference_cost: float | None = None):
+         reference_cost: float | None = None, calls: int | None = None):
+    """An optimizer by name; ``calls`` (the budget) lets BO's "local" profile start refining."""
     if name not in OPTIMIZERS:
         raise unknown("optimizer", name, OPTIMIZERS)
     if x0 is not None and not space.contains(x0):
         raise UserError("--warm-start: the base controller's P lies outside the bounds; widen them")
     if name == "bo":
-        cap = COST_CAP_FACTOR * reference_cost if reference_cost else float("inf")
-        return BayesOpt(space, seed, initial, bo_profile, x0, cost_cap=cap)
+        return BayesOpt(space, seed, initial, bo_profile, x0, reference_cost=reference_cost, calls=calls)
     if name == "random":
         return RandomSearch(space, seed, x0=x0)
     return CMAES(space, seed, x0)

@@ -117,7 +117,8 @@ def tune(task: Task, space: Space, optimizer: str, evaluator: Evaluator, out: Pa
     reference = evaluator.evaluate(space.base.P[None])[0].cost if optimizer == "bo" else None
     state.episode_s += time.perf_counter() - t
     opt = optimizers.make(optimizer, space, seed, initial, bo_profile,
-                          x0=space.from_P(space.base.P) if warm_start else None, reference_cost=reference)
+                          x0=space.from_P(space.base.P) if warm_start else None, reference_cost=reference,
+                          calls=calls)
     t0 = time.perf_counter()
     if state.trials:
         xs = [np.array([t["x"][n] for n in space.names]) for t in state.trials]
