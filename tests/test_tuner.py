@@ -140,12 +140,12 @@ def test_bad_tune_arguments_are_one_line_exit_2(args, fragment, tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
-
 def test_experiment_with_no_seeds_is_one_line_exit_2(tmp_path):
     r = run_cli("experiment", "antipodal", "--seeds", 0, "--out", tmp_path / "e")
     assert r.returncode == 2, r.stderr
     assert "--seeds must be at least 1, got 0" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "e" / "experiment.json").exists()
+
 
 def test_report_over_several_tunes(tmp_path):
     from tuner.report import report
@@ -197,10 +197,10 @@ def test_foraging_bo_beats_the_hand_tuned_P_on_held_out_spawns(tmp_path):
     assert cmp["tuned"]["mean"] < cmp["hand"]["mean"], cmp
 
 
-
 def test_warm_started_bo_improves_on_the_hand_tuned_antipodal_P_within_the_authors_budget(tmp_path):
-    """30 evaluations in [-0.8, 0.8], started from the hand-tuned P (265.381): the local
-    candidates find a cheaper P (seeds 0-19 all do; seed 0: about 251.6)."""
+    """30 evaluations in [-0.8, 0.8], started from the hand-tuned P (265.381): BO with the local
+    candidates, then refinement from evaluation 18, finds a cheaper P (seeds 0-19 all do; seed 0:
+    248.8)."""
     from tuner.tune import tune
 
     T = tasks.get("antipodal")
@@ -210,6 +210,7 @@ def test_warm_started_bo_improves_on_the_hand_tuned_antipodal_P_within_the_autho
     trials = read_trials(tmp_path / "trials.jsonl")
     assert trials[0]["P"] == T.preset.P.tolist() and trials[0]["cost"] == pytest.approx(265.381, abs=5e-4)
     assert len(trials) == 30 and s["best_cost"] < 255.0, s["best_cost"]
+
 
 def _bowl_space(d: int):
     from tuner.space import Space
@@ -283,18 +284,18 @@ def test_late_in_the_budget_bo_refines_the_best_point():
         return float(np.sum((x - 0.2) ** 2)) + 1.0
 
     def run(reference_cost):
-        opt, moves = BayesOpt(space, 0, initial=5, calls=20, reference_cost=reference_cost), []
+        """The optimizer after 20 points, and how far its 13th ask lay from the best point."""
+        opt = BayesOpt(space, 0, initial=5, calls=20, reference_cost=reference_cost)
         for i in range(20):
             x = opt.ask(1)[0]
-            if i >= 12:
-                best = np.array(opt.opt.Xi[int(np.argmin(opt.opt.yi))])
-                moves.append(np.abs(x - best).max() / width.max())
+            if i == 12:
+                move = np.abs(x - np.array(opt.opt.Xi[int(np.argmin(opt.opt.yi))])).max() / width.max()
             opt.tell([x], [f(x)])
-        return opt, moves
+        return opt, move
 
-    opt, moves = run(reference_cost=None)
+    opt, move = run(reference_cost=None)
     assert opt.refine_after == 12
     assert len(opt.opt.models) == 7  # fitted after points 5..11, not after
-    assert moves[0] < 5 * REFINE_STEP0, moves  # one step of 0.005 per coordinate, not a GP proposal
+    assert move < 5 * REFINE_STEP0, move  # one step of 0.005 per coordinate, not a GP proposal
     never, _ = run(reference_cost=0.999)  # the bowl's minimum is 1: no point is that good
     assert len(never.opt.models) == 16  # the GP is fitted after every point from the 5th
