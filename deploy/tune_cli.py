@@ -114,8 +114,7 @@ def register(sub) -> None:
     p.add_argument("--params", metavar="FILE.toml", help="base controller (untuned entries, structure)")
     p.add_argument("--warm-start", action="store_true",
                    help="evaluate the base controller's P first (the hand-tuned preset unless --params); "
-                        "BO then refines from a good basin: antipodal, 100 evaluations, 16/20 tunes below "
-                        "the 10,000-trial Monte Carlo's best, 5/20 cold (README)")
+                        "BO then refines from a good basin: better tunes, see README (Tuning)")
     p.add_argument("--bo-profile", default=optimizers.DEFAULT_BO_PROFILE, choices=sorted(optimizers.BO_PROFILES),
                    help=f"scikit-optimize settings (default {optimizers.DEFAULT_BO_PROFILE}; see tuner/optimizers.py)")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/tune-<task>-<optimizer>-s<seed>)")

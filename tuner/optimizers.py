@@ -79,7 +79,7 @@ class BayesOpt:
         #: the GP sees costs capped here (see ``tell``); refinement needs a P at least as good
         #: as the base controller (log cost at most this)
         self.cost_cap = COST_CAP_FACTOR * reference_cost if reference_cost else float("inf")
-        self.refine_below = float(np.log(reference_cost)) if reference_cost else float("inf")
+        self.refine_below = self._gp_value(reference_cost) if reference_cost else float("inf")
 
     @property
     def batch(self) -> int:
@@ -137,13 +137,8 @@ class BayesOpt:
         hand-tuned cost instead of 8."""
         if self.refine_after is None or len(y) < self.refine_after:
             return None
-        best = min(y[:self.refine_after])
-        for t in range(self.refine_after, len(y) + 1):
-            if best <= self.refine_below:
-                return t
-            if t < len(y):
-                best = min(best, y[t])
-        return None
+        first_good = next((i for i, v in enumerate(y) if v <= self.refine_below), None)
+        return None if first_good is None else max(self.refine_after, first_good + 1)
 
     def _ask_refine(self, n: int, start: int) -> list[np.ndarray]:
         """n Gaussian steps from the best point so far, of the size the 1/5 success rule gives
@@ -168,11 +163,15 @@ class BayesOpt:
         """The GP models log(min(cost, cost_cap)): the antipodal costs span 250 to 10^8
         (near-collisions), which a GP fits badly raw; the transform is monotone below the cap,
         so the argmin is unchanged. Once every later ask refines, the GP is no longer fitted."""
-        logs = [float(np.log(max(min(float(y), self.cost_cap), 1e-12))) for y in ys]
+        logs = [self._gp_value(y) for y in ys]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self.opt.tell([[float(v) for v in x] for x in xs], logs,
                           fit=self._refine_start(self.opt.yi + logs) is None)
+
+    def _gp_value(self, cost: float) -> float:
+        """What the GP models for a cost: log(min(cost, cost_cap))."""
+        return float(np.log(max(min(float(cost), self.cost_cap), 1e-12)))
 
     def replay(self, xs, ys) -> None:
         if xs:
