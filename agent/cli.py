@@ -6,7 +6,6 @@ import argparse
 
 from lcv import tasks
 from lcv.errors import exit_code
-from lcv.config import load_controller
 from lcv.keys import check_name
 from transport.session import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
 
@@ -18,6 +17,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--swarm", required=True, help="swarm name (keys live under lcv/<swarm>/)")
     p.add_argument("--id", required=True, dest="rid", help="this robot's id (letters, digits, _ -)")
     p.add_argument("--task", required=True, help="task name or id (see 'lcv tasks')")
+    tasks.add_scenario_arguments(p)
     p.add_argument("--params", metavar="FILE.toml", help="params file over the task's preset")
     p.add_argument("--stale", type=float, default=0.5, metavar="S",
                    help="own pose / neighbour age beyond which they are not used (default 0.5 s)")
@@ -34,8 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     check_name(args.swarm, "swarm")
     check_name(args.rid, "robot id")
-    task = tasks.get(args.task)
-    controller = load_controller(args.params, base=task.preset) if args.params else task.preset
+    task = tasks.task_from_args(args)
+    controller = tasks.load_task_controller(task, args.params)
     setup_logging(f"agent[{args.rid}]", args.verbose)
     stop = StopFlag().install()
     options = AgentOptions(stale_s=args.stale, rate_hz=args.rate, parent_pid=args.parent_pid,

@@ -61,31 +61,22 @@ class NeighbourTable:
 
 
 def snapshot_view(task: Task, roster: Roster, i: int, pos: np.ndarray, vel: np.ndarray,
-                  counters: np.ndarray | None) -> LocalView:
+                  env: dict[str, np.ndarray] | None) -> LocalView:
     """Robot i's view of a lockstep snapshot pos, vel (N, 2): every other robot is a candidate,
     in roster order (so nearest-neighbour ties resolve as in the batch engine)."""
-    groups = task.group_of
-    valid = np.ones(len(roster.ids), dtype=bool)
+    N = len(roster.ids)
+    valid = np.ones(N, dtype=bool)
     valid[i] = False
-    return LocalView(pos=pos[i], vel=vel[i], group=groups[i], nb_pos=pos, nb_vel=vel, nb_group=groups,
-                     nb_valid=valid, sensing=task.sensing,
-                     goal=None if task.goals is None else task.goals[i],
-                     points=None if task.search is None else task.search.points, counters=counters)
+    return task.view(i, pos[i], vel[i], np.arange(N), pos, vel, valid, env)
 
 
 def table_view(task: Task, roster: Roster, i: int, own: Pose, neighbours: dict[str, Pose],
-               counters: np.ndarray | None) -> LocalView:
+               env: dict[str, np.ndarray] | None) -> LocalView:
     """Robot i's view in real time from its own pose and the fresh neighbour poses (roster order;
     robots outside the roster are ignored)."""
     known = sorted((j, p) for k, p in neighbours.items()
                    if k != own.id and (j := roster.get(k)) is not None)
     nb_pos = np.array([p.pos for _, p in known], dtype=float).reshape(-1, 2)
     nb_vel = np.array([p.vel for _, p in known], dtype=float).reshape(-1, 2)
-    groups = task.group_of
-    if counters is None and task.search is not None:
-        counters = task.search.initial()
-    return LocalView(pos=np.array(own.pos), vel=np.array(own.vel), group=groups[i], nb_pos=nb_pos,
-                     nb_vel=nb_vel, nb_group=np.array([groups[j] for j, _ in known], dtype=int),
-                     nb_valid=np.ones(len(known), dtype=bool), sensing=task.sensing,
-                     goal=None if task.goals is None else task.goals[i],
-                     points=None if task.search is None else task.search.points, counters=counters)
+    return task.view(i, np.array(own.pos), np.array(own.vel), np.array([j for j, _ in known], dtype=int),
+                     nb_pos, nb_vel, np.ones(len(known), dtype=bool), env)

@@ -114,8 +114,22 @@ class Agent:
 
     def _on_env(self, key: str, payload: bytes) -> None:
         env = decode_or_warn(payload, key, wire.Env, self._warn_once)
-        if env is not None:
-            self.env = env
+        if env is None:
+            return
+        bad = self._env_mismatch(env.arrays)
+        if bad:
+            self._warn_once(key + "shape", f"{key}: dropped an environment message: {bad}")
+            return
+        self.env = env
+
+    def _env_mismatch(self, arrays: dict) -> str | None:
+        """Why environment arrays do not fit this task (names and shapes), or None."""
+        environment = self.task.environment
+        want = {} if environment is None else {k: v.shape for k, v in environment.initial().items()}
+        got = {k: v.shape for k, v in arrays.items()}
+        if got != want:
+            return f"environment arrays {got}, this task's are {want}"
+        return None
 
     # --- main loop --------------------------------------------------------------------------------
     def run(self, stop: StopFlag) -> int:
@@ -193,11 +207,16 @@ class Agent:
             return
         error = None
         try:
-            if tasks.get(ep.task).id != self.task.id:
+            if tasks.definition(ep.task).id != self.task.id:
                 raise ConfigError(f"episode is for task {ep.task}, this robot runs {self.task.id}")
+            mine = self.task.scenario.to_json()
+            if ep.scenario != mine:
+                diff = sorted(k for k in set(mine) | set(ep.scenario) if ep.scenario.get(k) != mine.get(k))
+                raise ConfigError(f"episode's scenario differs from this robot's in {', '.join(diff)}")
             if not ep.realtime:  # a lockstep episode starts from a known state: its own, or launch's
                 c = self.launch_controller if ep.controller is None else controller_from_dict(
                     ep.controller, base=self.task.preset, where=f"episode {ep.episode}")
+                self.task.check_controller(c, f"episode {ep.episode}")
                 self.params.limits.check(c)
                 self.params.set(c, ep.version)
             self.episode, self.roster = ep, Roster(ids=ep.ids, task=self.task)
@@ -222,7 +241,11 @@ class Agent:
             self._warn_once("tick-shape", f"tick {t.tick}: snapshot has shape {t.pos.shape}, "
                                           f"expected ({len(self.roster.ids)}, 2)")
             return
-        view = snapshot_view(self.task, self.roster, i, t.pos, t.vel, t.counters)
+        bad = self._env_mismatch(t.env)
+        if bad:
+            self._warn_once("tick-env", f"tick {t.tick}: {bad}")
+            return
+        view = snapshot_view(self.task, self.roster, i, t.pos, t.vel, t.env or None)
         v = self._command(view)
         self._send(v, tick=t.tick)
 
@@ -241,13 +264,13 @@ class Agent:
             self._send_zero("e-stop")
             return
         i = self.roster.index(self.id)
-        counters = None if self.env is None else self.env.counters
+        env = None if self.env is None else self.env.arrays
         self._pull_neighbours(now)
         neighbours = self.table.fresh(now)
         for rid in neighbours.keys() - self.heard:
             self.heard.add(rid)
             log.info("heard neighbour %s", rid)
-        view = table_view(self.task, self.roster, i, pose, neighbours, counters)
+        view = table_view(self.task, self.roster, i, pose, neighbours, env)
         self._send(self._command(view), tick=int(pose.stamp))
         self._zero_reason = ""  # moving again: log the next reason to stop
 
@@ -323,7 +346,7 @@ class Agent:
         if not targets(u, self.id, self._group()):
             return
         try:
-            c = self.params.validate(u)
+            c = self.params.validate(u, self.task)
         except LcvError as e:
             log.warning("rejected parameter update v%d: %s", u.version, e)
             self._ack(u.version, "rejected", reason=str(e))

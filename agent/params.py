@@ -54,11 +54,13 @@ class ParamsState:
     limits: SafetyLimits = SafetyLimits()
     pending: list[tuple[ParamsUpdate, Controller]] = field(default_factory=list)
 
-    def validate(self, update: ParamsUpdate) -> Controller:
+    def validate(self, update: ParamsUpdate, task=None) -> Controller:
         """The controller an update would give, or ConfigError saying why it is rejected."""
         if update.version <= self.version:
             raise ConfigError(f"version {update.version} is not newer than the running {self.version}")
         c = controller_from_dict(update.controller, base=self.controller, where=f"update v{update.version}")
+        if task is not None:
+            task.check_controller(c, f"update v{update.version}")
         self.limits.check(c)
         return c
 

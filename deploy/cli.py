@@ -10,18 +10,15 @@ import sys
 from pathlib import Path
 
 from lcv import measures, tasks
-from lcv.config import dumps_controller, dumps_P, load_controller
+from lcv.config import dumps_controller, dumps_P
 from lcv.errors import UserError, exit_code
 from lcv.wire import json_text, write_json
 from world.batch import ORDERS
 
 
 def _task_and_controller(args):
-    task = tasks.get(args.task)
-    controller = task.preset
-    if getattr(args, "params", None):
-        controller = load_controller(args.params, base=task.preset)
-    return task, controller
+    task = tasks.task_from_args(args)
+    return task, tasks.load_task_controller(task, getattr(args, "params", None))
 
 
 def _default_out(*parts) -> Path:
@@ -38,22 +35,33 @@ def describe_scalar(s) -> str:
     return f"{s.gain:g} * {x}" if s.gain != 1.0 else x
 
 
+def _value_text(v) -> str:
+    return ("true" if v else "false") if isinstance(v, bool) else f"{v:g}" if isinstance(v, float) else str(v)
+
+
 def cmd_tasks(args) -> int:
+    defs = tasks.definitions()
     if not args.show:
-        width = max(len(t.id) for t in tasks.REGISTRY.values())
-        for t in tasks.REGISTRY.values():
+        width = max(len(d.id) for d in defs)
+        for d in defs:
+            t = d.default
             tuned = "cost" if t.cost else "no cost"
-            print(f"{t.id.ljust(width)}  N={t.n_robots:<3d} {tuned:7s}  {t.summary}")
-        print("\nlcv tasks show NAME   for measurements, P and cost")
+            print(f"{d.id.ljust(width)}  N={t.n_robots:<3d} {tuned:7s}  {d.summary}")
+        print("\nlcv tasks show NAME   for its scenario parameters, measurements, P and cost")
         return 0
-    t = tasks.get(args.show)
+    t = tasks.task_from_args(args, args.show)
+    d = tasks.definition(args.show)
     c = t.preset
     print(f"{t.id}: {t.summary}")
-    print(f"  robots {t.n_robots}, dt {t.dt_s} s, {t.steps} steps, sensing {t.sensing.range_m} m "
-          f"(no neighbour: {t.sensing.nn_default_m} m)")
-    print(f"  speed: {c.speed_rule} to {c.max_speed_mps} m/s; v = {c.gain:g} * sum_j (P @ S)_j V_j")
+    print(f"  robots {t.n_robots}, dt {t.dt_s:g} s, {t.steps} steps, sensing {t.sensing.range_m:g} m "
+          f"(no neighbour: {t.sensing.nn_default_m:g} m)")
+    print(f"  speed: {c.speed_rule} to {c.max_speed_mps:g} m/s; v = {c.gain:g} * sum_j (P @ S)_j V_j")
     if t.goal_tolerance_m is not None:
-        print(f"  a robot within {t.goal_tolerance_m} m of its goal stops")
+        print(f"  a robot within {t.goal_tolerance_m:g} m of its goal stops")
+    print("  scenario parameters (--robots N, --set NAME=VALUE, --scenario FILE.toml):")
+    for p in d.params:
+        derived = " (derived: " + (p.default.__doc__ or "from other values") + ")" if callable(p.default) else ""
+        print(f"    {p.name:18s} = {_value_text(t.scenario[p.name]):10s} {p.doc}{derived}")
     print("  scalars (columns of P):")
     for k, s in enumerate(c.scalars):
         print(f"    {k}  {s.name:18s} = {describe_scalar(s):36s} {measures.describe(s.of[0])}")
@@ -130,6 +138,7 @@ def cmd_montecarlo(args) -> int:
 # --- parser ---------------------------------------------------------------------------------------
 def _add_common_run(p, steps=True):
     p.add_argument("task", help="task name or id (see 'lcv tasks')")
+    tasks.add_scenario_arguments(p)
     p.add_argument("--params", metavar="FILE.toml", help="params file over the task's preset")
     p.add_argument("--order", choices=ORDERS, default="sequential",
                    help="update order within a tick (default: sequential, as the authors ran it)")
@@ -144,12 +153,16 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="lcv", description=(
         "lcv-swarm: decentralised multi-robot control with v = sum_j (P @ S)_j V_j. "
         "Each role (agent, world, tuner) is a subcommand."))
+    ap.add_argument("--task-module", action="append", default=[], metavar="MODULE",
+                    help="import MODULE, which registers tasks of its own (repeatable; also "
+                         f"${tasks.MODULES_ENV}, comma-separated)")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("tasks", help="list tasks, or show one's measurements, P and cost")
     p.add_argument("action", nargs="?", choices=["show"], help="show one task")
     p.add_argument("show_id", nargs="?", metavar="TASK")
     p.add_argument("--full", action="store_true", help="with 'show': print the whole controller TOML")
+    tasks.add_scenario_arguments(p)
     p.set_defaults(func=cmd_tasks)
 
     p = sub.add_parser("run", help="run one episode and write its picture and metrics")
@@ -187,6 +200,10 @@ def _register_roles(sub) -> None:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.task_module:
+        code = exit_code(lambda a: tasks.load_modules(a.task_module), args)
+        if code:
+            return code
     if args.command == "tasks":
         if args.action == "show" and not args.show_id:
             parser.error("lcv tasks show: name a task")

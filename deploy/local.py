@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from lcv import tasks, wire
-from lcv.config import controller_from_dict, controller_to_dict, load_controller
+from lcv.config import controller_from_dict, controller_to_dict
 from lcv.errors import EpisodeError, UserError
 from lcv.keys import Keys, check_name
 from lcv.law import Controller
@@ -80,15 +80,15 @@ class LocalSwarm:
         return proc
 
     def world_argv(self) -> list[str]:
-        argv = ["world", "--swarm", self.swarm, "--task", self.task.id, "--ids", ",".join(self.ids),
-                "--listen", self.endpoint, *self.world_args]
+        argv = ["world", "--swarm", self.swarm, "--task", self.task.id, *self.task.scenario.argv(),
+                "--ids", ",".join(self.ids), "--listen", self.endpoint, *self.world_args]
         if self.realtime:
             argv.append("--realtime")
         return argv + (["-v"] if self.verbose else [])
 
     def agent_argv(self, rid: str) -> list[str]:
         argv = ["agent", "--swarm", self.swarm, "--id", rid, "--task", self.task.id,
-                "--connect", self.endpoint, "--parent-pid", str(os.getpid()), *self.agent_args]
+                *self.task.scenario.argv(), "--connect", self.endpoint, "--parent-pid", str(os.getpid()), *self.agent_args]
         if self.params:
             argv += ["--params", str(self.params)]
         return argv + (["-v"] if self.verbose else [])
@@ -231,14 +231,12 @@ def distributed_episode(task: Task, controller: Controller, order: str = "sequen
 def cmd_up(args) -> int:
     from tuner.episodes import write_run
 
-    task = tasks.get(args.task)
-    if args.robots is not None and args.robots != task.n_robots:
-        raise UserError(f"task {task.id} is defined for {task.n_robots} robots; --robots {args.robots} "
-                        f"is not supported by it")
-    controller = load_controller(args.params, base=task.preset) if args.params else task.preset
+    task = tasks.task_from_args(args)
+    controller = tasks.load_task_controller(task, args.params)
     rate = args.rate or 1.0 / task.dt_s
     schedule = load_schedule(args.schedule, 1.0 / rate if args.realtime else task.dt_s) if args.schedule else []
-    switches = [(s.tick, controller_from_dict(s.table, base=controller, where=s.source)) for s in schedule]
+    switches = [(s.tick, task.check_controller(controller_from_dict(s.table, base=controller, where=s.source),
+                                               s.source)) for s in schedule]
     swarm_name = args.swarm or f"{task.name}-{uuid.uuid4().hex[:6]}"
     out = Path(args.out) if args.out else Path("out") / f"up-{swarm_name}"
     world_args = ["--seed", str(args.seed)]
@@ -295,7 +293,7 @@ def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
     data = json.loads(result_file.read_text())
     rec = np.load(out / "recording.npz")
     traj = Trajectory(task=swarm.task, pos=rec["pos"], vel=rec["vel"],
-                      counters=rec["counters"] if "counters" in rec else None)
+                      env={k[4:]: rec[k] for k in rec.files if k.startswith("env_")})
     switches = sorted({int(v[0]) for v in rec["versions"] if v[2] > 0}) if len(rec["versions"]) else []
     data["picture"] = str(trajectory_png(traj, out / "trajectory.png",
                                          f"{swarm.task.id} real time ({data['steps']} ticks)", switches))
@@ -316,7 +314,7 @@ def _print_summary(data: dict, out: Path) -> None:
 def register(sub) -> None:
     p = sub.add_parser("up", help="launch the world and one process per robot on this machine")
     p.add_argument("task", help="task name or id")
-    p.add_argument("--robots", type=int, help="number of robots (default: the task's)")
+    tasks.add_scenario_arguments(p)
     p.add_argument("--realtime", action="store_true",
                    help="real time (poses streamed at a fixed rate) instead of one lockstep episode")
     p.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from deploy.local import LocalSwarm
 from lcv import tasks
-from lcv.config import controller_from_dict, load_controller
+from lcv.config import controller_from_dict
 from lcv.errors import UserError, unknown
 from lcv.wire import json_text
 from tuner import optimizers
@@ -41,10 +41,10 @@ def cmd_tune(args) -> int:
         args.bo_profile, args.warm_start = conf["bo_profile"], conf["warm_start"]
         args.calls = args.calls or conf["calls"]
         seeds = conf["episode_seeds"]
-    task = tasks.get(args.task)
+    task = tasks.make(args.task, conf.get("scenario")) if args.resume else tasks.task_from_args(args)
     if task.cost is None:
         raise UserError(f"task '{task.id}' has no cost to tune (tasks with a cost: "
-                        f"{', '.join(t.name for t in tasks.REGISTRY.values() if t.cost)})")
+                        f"{', '.join(t.name for t in tasks.definitions() if t.default.cost)})")
     if args.optimizer not in optimizers.OPTIMIZERS:
         raise unknown("optimizer", args.optimizer, optimizers.OPTIMIZERS)
     args.calls = args.calls or 30
@@ -53,7 +53,7 @@ def cmd_tune(args) -> int:
         base = controller_from_dict(conf["base_controller"], where=f"{out}/tune.json: base_controller")
         space = space_from_bounds(base, conf["dimensions"], f"{out}/tune.json: dimensions")
     else:
-        base = load_controller(args.params, base=task.preset) if args.params else task.preset
+        base = tasks.load_task_controller(task, args.params)
         space = space_from_file(base, args.bounds_file) if args.bounds_file else full_space(base, *args.bounds)
         seeds = episode_seeds(task, args.episodes, args.episode_seed)
     swarm = None
@@ -100,6 +100,7 @@ def register(sub) -> None:
     p = sub.add_parser("tune", help="tune P by Bayesian optimization (or random search, CMA-ES)")
     p.add_argument("task", nargs="?", help="task name or id (with a cost: antipodal, foraging)")
     p.add_argument("--optimizer", default="bo", help="bo (default), random or cmaes")
+    tasks.add_scenario_arguments(p)
     p.add_argument("--calls", type=int, help="evaluations in all (default 30)")
     p.add_argument("--initial", type=int, default=10, help="BO's random initial design (default 10)")
     p.add_argument("--bounds", type=float, nargs=2, metavar=("LOW", "HIGH"), default=(-1.0, 1.0),

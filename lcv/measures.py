@@ -258,18 +258,25 @@ ScalarFn = Callable[[Measurements], np.ndarray]
 VectorFn = Callable[[Measurements], np.ndarray]
 SCALARS: dict[str, ScalarFn] = {}
 VECTORS: dict[str, VectorFn] = {}
+#: What a measurement needs from its task beyond robots ('goal', 'search_points'); checked when a
+#: controller is loaded for a task (Task.check_controller).
+NEEDS: dict[str, str] = {}
 
 
-def _scalar(name: str):
+def _scalar(name: str, needs: str | None = None):
     def register(fn: ScalarFn) -> ScalarFn:
         SCALARS[name] = fn
+        if needs:
+            NEEDS[name] = needs
         return fn
     return register
 
 
-def _vector(name: str):
+def _vector(name: str, needs: str | None = None):
     def register(fn: VectorFn) -> VectorFn:
         VECTORS[name] = fn
+        if needs:
+            NEEDS[name] = needs
         return fn
     return register
 
@@ -317,7 +324,7 @@ def _origin_distance(m: Measurements) -> np.ndarray:
     return norm(m.v.pos)
 
 
-@_scalar("goal_distance")
+@_scalar("goal_distance", needs="goal")
 def _goal_distance(m: Measurements) -> np.ndarray:
     """Distance to the robot's goal [m]."""
     return norm(m._goal - m.v.pos)
@@ -352,7 +359,7 @@ def _nn_bearing_gap(m: Measurements) -> np.ndarray:
     return np.where(m.has_nb, wrapped, 0.0)
 
 
-@_scalar("closest_point_counter")
+@_scalar("closest_point_counter", needs="search_points")
 def _closest_point_counter(m: Measurements) -> np.ndarray:
     """Counter of the closest sensed search point; 0 if none."""
     return m.closest_point[1]
@@ -388,7 +395,7 @@ def _origin_unit(m: Measurements) -> np.ndarray:
     return unit(-m.v.pos)
 
 
-@_vector("goal_unit")
+@_vector("goal_unit", needs="goal")
 def _goal_unit(m: Measurements) -> np.ndarray:
     """Unit vector to the robot's goal; zero at the goal."""
     return unit(m._goal - m.v.pos)
@@ -416,7 +423,7 @@ def _neighbour_velocity_unit(m: Measurements) -> np.ndarray:
     return unit((m.v.nb_vel * m.sensed[..., None]).sum(axis=-2))
 
 
-@_vector("weighted_points_unit")
+@_vector("weighted_points_unit", needs="search_points")
 def _weighted_points_unit(m: Measurements) -> np.ndarray:
     """Unit vector to the counter-weighted centroid of sensed search points (the weighted sum of
     the vectors to them); zero if none is sensed or the weighted sum vanishes."""
@@ -424,7 +431,7 @@ def _weighted_points_unit(m: Measurements) -> np.ndarray:
     return unit((m.point_rel * w[..., None]).sum(axis=-2))
 
 
-@_vector("closest_point_unit")
+@_vector("closest_point_unit", needs="search_points")
 def _closest_point_unit(m: Measurements) -> np.ndarray:
     """Unit vector to the closest sensed search point; zero if none."""
     return unit(m.closest_point[0])

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import MISSING, dataclass, fields
+import os
+import tempfile
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -19,7 +21,7 @@ import numpy as np
 
 from .errors import WireError
 
-SCHEMA = 1
+SCHEMA = 2  # 2: environments as named arrays, scenarios in episodes
 MAX_ARRAY_ELEMENTS = 10_000_000
 
 
@@ -71,6 +73,26 @@ def _array(x) -> np.ndarray:
     return arr
 
 
+def _arrays(x) -> dict[str, np.ndarray]:
+    if not isinstance(x, dict) or not all(isinstance(k, str) for k in x):
+        raise TypeError("expected a map of named arrays")
+    return {k: _array(v) for k, v in x.items()}
+
+
+def _scalar_value(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        raise ValueError(f"{x} is not finite")
+    if not isinstance(x, (bool, int, float, str)):
+        raise TypeError(f"expected a number, string or bool, got {type(x).__name__}")
+    return x
+
+
+def _values(x) -> dict:
+    if not isinstance(x, dict) or not all(isinstance(k, str) for k in x):
+        raise TypeError("expected a map with string keys")
+    return {k: _scalar_value(v) for k, v in x.items()}
+
+
 def _dict(x) -> dict:
     if not isinstance(x, dict) or not all(isinstance(k, str) for k in x):
         raise TypeError("expected a map with string keys")
@@ -99,6 +121,8 @@ def _enc(x):
         return {"shape": list(x.shape), "f8": np.ascontiguousarray(x, dtype="<f8").tobytes()}
     if isinstance(x, tuple):
         return [_enc(v) for v in x]
+    if isinstance(x, dict):
+        return {k: _enc(v) for k, v in x.items()}
     if isinstance(x, np.generic):
         return x.item()
     return x
@@ -151,11 +175,12 @@ class Command:
 
 
 @message("episode", episode=_str, task=_str, order=_str, steps=_int, ids=_tuple_of(_str),
-         controller=_optional(_dict), version=_int, realtime=_bool, rate_hz=_float)
+         controller=_optional(_dict), version=_int, realtime=_bool, rate_hz=_float, scenario=_values)
 class Episode:
     """An episode announced by the world. ids: robots in update order. controller: a params
     table (see lcv.config) to run, or None for each agent's launch parameters (lockstep); real
-    time keeps whatever each robot runs."""
+    time keeps whatever each robot runs. scenario: the task's parameter values (a robot built
+    with other values refuses the episode)."""
     episode: str
     task: str
     order: str
@@ -165,6 +190,7 @@ class Episode:
     version: int
     realtime: bool
     rate_hz: float
+    scenario: dict = field(default_factory=dict)
 
 
 @message("ready", id=_str, episode=_str, version=_int, instance=_str, error=_optional(_str))
@@ -178,16 +204,17 @@ class Ready:
 
 
 @message("tick", episode=_str, tick=_int, robots=_optional(_tuple_of(_str)), pos=_array, vel=_array,
-         counters=_optional(_array))
+         env=_arrays)
 class Tick:
     """Lockstep tick: the robots asked to answer (None: all) and the snapshot they sense.
-    pos, vel (N, 2) in the episode's id order; counters (M,) search-point counters or None."""
+    pos, vel (N, 2) in the episode's id order; env: the task's environment state as named
+    arrays (e.g. search-point ``counters`` (M,)), empty without an environment."""
     episode: str
     tick: int
     robots: tuple[str, ...] | None
     pos: np.ndarray
     vel: np.ndarray
-    counters: np.ndarray | None
+    env: dict = field(default_factory=dict)
 
 
 @message("run", task=_str, order=_str, seed=_int, steps=_optional(_int), controller=_optional(_dict),
@@ -204,28 +231,34 @@ class RunRequest:
 
 
 @message("run_reply", ok=_bool, error=_optional(_str), robot=_optional(_str), pos=_optional(_array),
-         vel=_optional(_array), counters=_optional(_array), terms=_dict, wall_s=_float,
-         versions=_tuple_of(_tuple_of(_int)))
+         vel=_optional(_array), env=_arrays, terms=_dict, wall_s=_float,
+         versions=_tuple_of(_tuple_of(_int)), clamped=_tuple_of(_int))
 class RunReply:
-    """Result of a RunRequest. pos, vel (T+1, N, 2); counters (T+1, M); terms: name -> per-tick
-    list. On failure: ok False, error says what, robot names the robot at fault.
-    versions: ((tick, parameter version), ...) as applied."""
+    """Result of a RunRequest. pos, vel (T+1, N, 2); env: name -> (T+1, ...) environment state;
+    terms: name -> per-tick list. On failure: ok False, error says what, robot names the robot
+    at fault. versions: ((tick, robot index, parameter version), ...) as applied.
+    clamped: per robot, commands the world slowed to the task's top speed."""
     ok: bool
     error: str | None
     robot: str | None
     pos: np.ndarray | None
     vel: np.ndarray | None
-    counters: np.ndarray | None
+    env: dict
     terms: dict
     wall_s: float
     versions: tuple = ()
+    clamped: tuple = ()
+
+    @classmethod
+    def failed(cls, error: str, robot: str | None = None, wall_s: float = 0.0) -> "RunReply":
+        return cls(ok=False, error=error, robot=robot, pos=None, vel=None, env={}, terms={}, wall_s=wall_s)
 
 
-@message("env", stamp=_float, counters=_optional(_array))
+@message("env", stamp=_float, arrays=_arrays)
 class Env:
-    """Environment state in real time: search-point counters (M,)."""
+    """The task's environment state in real time, as named arrays (e.g. ``counters`` (M,))."""
     stamp: float
-    counters: np.ndarray | None
+    arrays: dict
 
 
 @message("params", version=_int, controller=_dict, robots=_optional(_tuple_of(_str)),
@@ -327,7 +360,7 @@ def decode(payload: bytes, key: str = "?", expect: type | tuple[type, ...] | Non
     converters = CONVERTERS[cls]
     for f in FIELDS[cls]:
         if f.name not in body:
-            if f.default is MISSING:
+            if f.default is MISSING and f.default_factory is MISSING:
                 raise WireError(f"{key}: {cls.TYPE} is missing field '{f.name}'")
             continue
         try:
@@ -356,12 +389,19 @@ def json_text(data, indent: int | None = None) -> str:
 
 
 def write_text_atomic(path, text: str) -> None:
-    """Write a file so that a reader, or a crash, never leaves half of it: write beside, then
-    rename over."""
+    """Write a file so that a reader, a crash or a second writer never sees half of it: write a
+    uniquely named file beside it, fsync, then rename over."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def write_json(path, data) -> None:

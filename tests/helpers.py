@@ -8,7 +8,6 @@ import sys
 
 import numpy as np
 
-from lcv.measures import LocalView
 from lcv.tasks.base import Task
 
 # Never scout the real network from tests; every zenoh config in tests pins 127.0.0.1.
@@ -24,24 +23,19 @@ def run_cli(*args, timeout=120, **kw) -> subprocess.CompletedProcess:
 def plain_episode(task: Task, controller, pos0, vel0, order: str, steps: int):
     """A plain per-robot evaluation of the law: each robot sees only the *other* robots
     (K = N - 1, leading shape ()), one robot at a time. Independent of the batch engine's
-    masking and broadcasting. Returns pos (T+1, N, 2)."""
+    masking, broadcasting and tick code. Returns pos (T+1, N, 2)."""
     X, V = pos0.astype(float).copy(), vel0.astype(float).copy()
     N = len(X)
-    g = task.group_of
-    search = task.search
-    counters = None if search is None else search.initial()
+    env = None if task.environment is None else task.environment.initial()
     out = [X.copy()]
     for _ in range(steps):
         snapshot_X, snapshot_V = X.copy(), V.copy()
         newV = V.copy()
         for i in range(N):
             src_X, src_V = (X, V) if order == "sequential" else (snapshot_X, snapshot_V)
-            others = [j for j in range(N) if j != i]
-            view = LocalView(pos=src_X[i].copy(), vel=src_V[i].copy(), group=np.asarray(g[i]),
-                             nb_pos=src_X[others], nb_vel=src_V[others], nb_group=g[others],
-                             nb_valid=np.ones(N - 1, dtype=bool), sensing=task.sensing,
-                             goal=None if task.goals is None else task.goals[i],
-                             points=None if search is None else search.points, counters=counters)
+            others = np.array([j for j in range(N) if j != i], dtype=int)
+            view = task.view(i, src_X[i].copy(), src_V[i].copy(), others, src_X[others], src_V[others],
+                             np.ones(N - 1, dtype=bool), env)
             v = task.command(controller, view)
             if order == "sequential":
                 X[i] = X[i] + v * task.dt_s
@@ -51,8 +45,8 @@ def plain_episode(task: Task, controller, pos0, vel0, order: str, steps: int):
         if order == "synchronous":
             X = X + newV * task.dt_s
             V = newV
-        if search is not None:
-            counters = search.update(counters, X)
+        if env is not None:
+            env = task.environment.update(env, X)
         out.append(X.copy())
     return np.stack(out)
 

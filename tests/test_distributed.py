@@ -16,7 +16,7 @@ from tests.helpers import batch_positions, quiet, run_cli
 from transport.session import Bus, ZenohOptions
 
 # Lockstep steps per task for the equivalence test (every task, both orders, one swarm each).
-STEPS = {"antipodal": 100, "foraging": 60, "cohesion": 40, "flocking": 15, "pattern": 6}
+STEPS = {"antipodal": 100, "foraging": 60, "cohesion": 40, "flocking": 15, "pattern": 6, "antipodal-lab": 200}
 
 
 @pytest.mark.parametrize("name", tasks.names())

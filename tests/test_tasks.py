@@ -26,7 +26,7 @@ SEEDS = range(6)
 def test_registry_resolves_names_and_versions():
     assert tasks.get("antipodal").id == "antipodal-v0"
     assert tasks.get("antipodal-v0") is tasks.get("antipodal")
-    assert tasks.names() == ["flocking", "cohesion", "pattern", "antipodal", "foraging"]
+    assert tasks.names() == ["flocking", "cohesion", "pattern", "antipodal", "foraging", "antipodal-lab"]
     with pytest.raises(UnknownNameError, match="did you mean 'antipodal'"):
         tasks.get("antipodel")
 
@@ -106,7 +106,8 @@ def test_foraging_visits_most_points(order):
         assert m["mean_idleness"] < 0.6 * 200  # far below never-visited points (200)
 
 
-EQUIV_STEPS = {"flocking": 25, "cohesion": 60, "pattern": 15, "antipodal": 100, "foraging": 100}
+EQUIV_STEPS = {"flocking": 25, "cohesion": 60, "pattern": 15, "antipodal": 100, "foraging": 100,
+               "antipodal-lab": 200}
 
 
 @pytest.mark.parametrize("order", ORDERS)

@@ -37,7 +37,7 @@ class EpisodeResult:
 
     def to_json(self) -> dict:
         return {
-            "task": self.task.id, "engine": self.engine, "order": self.order, "seed": self.seed,
+            "task": self.task.id, "scenario": self.task.scenario.to_json(), "engine": self.engine, "order": self.order, "seed": self.seed,
             "steps": self.trajectory.steps, "cost": self.cost, "cost_terms": self.cost_terms,
             "metrics": self.task.metrics(self.trajectory), "params_digest": self.controller.digest(),
             "P": self.controller.P.tolist(), "wall_s": round(self.wall_s, 4), **self.extra,
@@ -71,8 +71,7 @@ def write_run(result: EpisodeResult, out: str | Path, switches=()) -> dict:
         title += f": cost {result.cost:.3f}"
     data["picture"] = str(trajectory_png(result.trajectory, out / "trajectory.png", title, switches))
     np.savez_compressed(out / "trajectory.npz", pos=result.trajectory.pos, vel=result.trajectory.vel,
-                        **({} if result.trajectory.counters is None
-                           else {"counters": result.trajectory.counters}))
+                        **{f"env_{k}": v for k, v in result.trajectory.env.items()})
     write_json(out / "result.json", data)
     return data
 
@@ -82,9 +81,10 @@ def result_from_reply(task: Task, controller: Controller, reply: wire.RunReply, 
     if not reply.ok:
         raise EpisodeError(f"episode failed: {reply.error}")
     traj = Trajectory(task=task, pos=np.array(reply.pos), vel=np.array(reply.vel),
-                      counters=None if reply.counters is None else np.array(reply.counters),
+                      env={k: np.array(v) for k, v in reply.env.items()},
                       cost_terms={k: np.array(v) for k, v in reply.terms.items()})
     terms = {k: sum_over_ticks(v) for k, v in reply.terms.items()}
     return EpisodeResult(task=task, controller=controller, engine="distributed", order=order, seed=seed,
                          trajectory=traj, cost=total_cost(terms), cost_terms=terms,
-                         wall_s=reply.wall_s, extra={"versions": [list(v) for v in reply.versions]})
+                         wall_s=reply.wall_s, extra={"versions": [list(v) for v in reply.versions],
+                                                     "speed_clamped": list(reply.clamped)})

@@ -20,7 +20,8 @@ from pathlib import Path
 from lcv.errors import UserError
 from lcv.wire import json_text, write_json
 
-EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+#: Per-entry bounds of the foraging controller, shipped beside the task (in the wheel too).
+FORAGING_BOUNDS = Path(__file__).resolve().parent.parent / "lcv" / "tasks" / "foraging-bounds.toml"
 
 
 def _say(msg: str) -> None:
@@ -52,7 +53,7 @@ def antipodal(out: Path, seeds=range(5), budgets=(30, 100), initial: int = 10) -
             dirs.append(d)
             _say(f"  {label:12s} seed {s}: best {r['best_cost']:.3f} ({time.perf_counter() - t0:.1f} s)")
     # The report scores the hand-tuned P and runs the 10,000-trial Monte Carlo in [-1, 1].
-    rep = report([d for d in dirs if d.name.startswith(f"bo{max(budgets)}-s")]
+    rep = report([d for d in dirs if d.name.startswith(f"bo{max(budgets)}-")]
                  + [d for d in dirs if d.name.startswith(("random", "cmaes"))],
                  out / "report", mc_trials=10000)
     hand, mc = rep["hand_tuned_cost"], rep["montecarlo"]
@@ -75,7 +76,7 @@ def foraging(out: Path, seeds=range(3), calls: int = 60, episodes: int = 5, held
     from .tune import tune
 
     task = tasks.get("foraging")
-    space = space_from_file(task.preset, EXAMPLES / "foraging-bounds.toml")
+    space = space_from_file(task.preset, FORAGING_BOUNDS)
     tune_seeds = list(range(episodes))
     ev = BatchEvaluator(task, task.preset, "sequential", tune_seeds)
     dirs, results = [], []
@@ -103,6 +104,24 @@ def foraging(out: Path, seeds=range(3), calls: int = 60, episodes: int = 5, held
     return summary
 
 
+def summary_text(summary: dict) -> str:
+    """The experiment's outcome for a person: one line per run (antipodal) or controller (foraging)."""
+    lines = [f"{summary['task']}:"]
+    if "runs" in summary:
+        lines.append(f"  hand-tuned {summary['hand_tuned']:.3f}; Monte Carlo (10,000) best "
+                     f"{summary['montecarlo_10000_min']:.3f}, median {summary['montecarlo_10000_median']:.3f}")
+        for label, r in summary["runs"].items():
+            best = ", ".join(f"{b:.1f}" for b in r["best"])
+            n = len(r["best"])
+            lines.append(f"  {label:12s} best per seed {best}; median {r['median']:.1f}; below hand-tuned "
+                         f"{r['seeds_below_hand_tuned']}/{n}, below the Monte Carlo's best "
+                         f"{r['seeds_below_montecarlo_min']}/{n}")
+    else:
+        for label, r in summary["held_out"].items():
+            lines.append(f"  {label:12s} held-out mean {r['mean']:,.0f} (std {r['std']:,.0f})")
+    return "\n".join(lines)
+
+
 def cmd_experiment(args) -> int:
     if args.seeds is not None and args.seeds < 1:
         raise UserError(f"--seeds must be at least 1, got {args.seeds}")
@@ -110,11 +129,22 @@ def cmd_experiment(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     _say(f"experiment {args.name} -> {out}")
     t0 = time.perf_counter()
+    if args.calls is not None and args.name != "foraging":
+        raise UserError("--calls is for the foraging experiment; antipodal runs the paper's budgets (30, 100)")
+    if args.calls is not None and args.calls < 12:
+        raise UserError(f"--calls must be at least 12 (BO's initial design is 10), got {args.calls}")
     run = antipodal if args.name == "antipodal" else foraging
-    summary = run(out) if args.seeds is None else run(out, seeds=range(args.seeds))
+    kw = {} if args.seeds is None else {"seeds": range(args.seeds)}
+    if args.calls is not None:
+        kw["calls"] = args.calls
+    summary = run(out, **kw)
     summary["wall_s"] = round(time.perf_counter() - t0, 1)
     write_json(out / "experiment.json", summary)
-    print(json_text(summary, indent=2))
+    if args.json:
+        print(json_text(summary, indent=2))
+    else:
+        print(summary_text(summary))
+        print(f"wrote {out / 'experiment.json'} and the report in {out / 'report'}")
     return 0
 
 
@@ -124,4 +154,7 @@ def register(sub) -> None:
     p.add_argument("--out", metavar="DIR", help="output folder (default out/experiment-<name>)")
     p.add_argument("--seeds", type=int, metavar="N",
                    help="optimizer seeds 0..N-1 for every tune (default 5 for antipodal, 3 for foraging)")
+    p.add_argument("--calls", type=int, metavar="N",
+                   help="foraging: evaluations per tune (default 60); antipodal runs its fixed budgets")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_experiment)

@@ -41,8 +41,9 @@ def trajectory_png(traj: Trajectory, path: str | Path, title: str = "",
                 ax.plot(*p[k], "D", color="black", ms=3)
     if task.goals is not None:
         ax.plot(task.goals[:, 0], task.goals[:, 1], "kx", ms=8, label="goals")
-    if task.search is not None:
-        ax.plot(task.search.points[:, 0], task.search.points[:, 1], "ks", ms=3, label="search points")
+    points = getattr(task.environment, "points", None)
+    if points is not None:
+        ax.plot(points[:, 0], points[:, 1], "ks", ms=3, label="search points")
     lim = max(task.arena_m, float(np.abs(traj.pos).max()) * 1.05)
     ax.set_xlim(-lim, lim)
     ax.set_ylim(-lim, lim)
@@ -51,10 +52,14 @@ def trajectory_png(traj: Trajectory, path: str | Path, title: str = "",
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(title or f"{task.id}: {traj.steps} steps", fontsize=10)
-    if any(0 < k <= traj.steps for k in switches):
-        ax.plot([], [], "D", color="black", ms=3, label="parameter switch")
-    if task.goals is not None or task.search is not None or len(switches):
-        ax.legend(loc="upper right", fontsize=8)
+    ax.plot([], [], "o", mfc="none", mec="grey", ms=5, label="start")
+    ax.plot([], [], "o", color="grey", ms=4, label="end")
+    if len(uniq) > 1:
+        for k, g in enumerate(uniq):
+            ax.plot([], [], "-", color=GROUP_COLOURS[k % len(GROUP_COLOURS)], label=f"group {g}")
+    for n, k in enumerate(k for k in switches if 0 < k <= traj.steps):
+        ax.plot([], [], "D", color="black", ms=3, label=f"parameter switch {n + 1} (tick {k})")
+    ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
     fig.tight_layout()
     fig.savefig(path)
     return path

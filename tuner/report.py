@@ -41,7 +41,10 @@ def report(dirs: list[Path], out: Path, mc_trials: int = 2000, mc_low: float = -
     task_ids = {r["conf"]["task"] for r in runs}
     if len(task_ids) != 1:
         raise UserError(f"the tunes are of different tasks: {', '.join(sorted(task_ids))}")
-    task = tasks.get(task_ids.pop())
+    scenarios = {json.dumps(r["conf"].get("scenario", {}), sort_keys=True) for r in runs}
+    if len(scenarios) != 1:
+        raise UserError("the tunes are of different scenarios: " + "; ".join(sorted(scenarios)))
+    task = tasks.make(task_ids.pop(), runs[0]["conf"].get("scenario"))
     out.mkdir(parents=True, exist_ok=True)
     labels = {}
     for r in runs:

@@ -88,7 +88,8 @@ def settings(task: Task, space: Space, optimizer: str, evaluator: Evaluator, ord
             "engine": evaluator.engine,
             "order": order, "calls": calls, "initial": initial, "seed": seed,
             "episode_seeds": list(evaluator.seeds), "base_controller": controller_to_dict(space.base),
-            "dimensions": {n: [float(lo), float(hi)] for n, lo, hi in zip(space.names, space.low, space.high)}}
+            "dimensions": {n: [float(lo), float(hi)] for n, lo, hi in zip(space.names, space.low, space.high)},
+            **({"scenario": dict(task.scenario.explicit)} if task.scenario.explicit else {})}
 
 
 def tune(task: Task, space: Space, optimizer: str, evaluator: Evaluator, out: Path, calls: int,

@@ -7,7 +7,9 @@ orders (EXPERIMENTS.md):
   measures the *new* position of robot 0, and so on.
 - ``synchronous``: every robot measures the same snapshot, then all move.
 
-Search-point counters are updated once per tick after all moves, then the cost terms are read.
+What a tick does (moves, environment, cost, recording) is ``world.tick``, shared with the
+lockstep and real-time worlds; the environment (search-point counters) is updated once per tick
+after all moves, then the cost terms are read.
 """
 
 from __future__ import annotations
@@ -19,14 +21,15 @@ import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal, Mapping
 
 import numpy as np
 
 from lcv.law import Controller
-from lcv.measures import LocalView
 from lcv.tasks.base import Task, Trajectory, total_cost
+
+from .tick import WorldState, run_levels
 
 Order = Literal["sequential", "synchronous"]
 ORDERS = ("sequential", "synchronous")
@@ -38,24 +41,28 @@ class BatchResult:
     """Outcome of a batch run over B rows.
 
     cost (B,): total cost; cost_terms: term -> (B,) totals (empty for a task without a cost).
-    pos (T+1, B, N, 2), vel (T+1, B, N, 2), counters (T+1, B, M), tick_terms: term -> (T, B):
-    only when recorded.
+    state: the final WorldState; with record=True it holds every tick (``state.trajectory(b)``).
     """
 
     cost: np.ndarray | None
     cost_terms: dict[str, np.ndarray]
-    pos: np.ndarray | None = None
-    vel: np.ndarray | None = None
-    counters: np.ndarray | None = None
-    tick_terms: dict[str, np.ndarray] = field(default_factory=dict)
+    state: WorldState | None = None
 
     def trajectory(self, task: Task, b: int = 0) -> Trajectory:
         """The recorded episode of row b."""
-        if self.pos is None:
+        if self.state is None or not self.state.record:
             raise ValueError("run with record=True to get trajectories")
-        return Trajectory(task=task, pos=self.pos[:, b], vel=self.vel[:, b],
-                          counters=None if self.counters is None else self.counters[:, b],
-                          cost_terms={k: v[:, b] for k, v in self.tick_terms.items()})
+        return self.state.trajectory(b)
+
+    @property
+    def pos(self) -> np.ndarray:
+        """(T+1, B, N, 2) recorded positions [m] (record=True only)."""
+        return self.state.recorded()["pos"]
+
+    @property
+    def vel(self) -> np.ndarray:
+        """(T+1, B, N, 2) recorded velocities [m/s] (record=True only)."""
+        return self.state.recorded()["vel"]
 
 
 def spawns(task: Task, seeds) -> tuple[np.ndarray, np.ndarray]:
@@ -118,54 +125,16 @@ def run(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
     if order not in ORDERS:
         raise ValueError(f"unknown order {order!r}; choose from {ORDERS}")
     steps = task.steps if steps is None else steps
-    # Rows fastest in memory (Fortran order): every array op then runs long inner loops over the
-    # batch instead of loops of length 2 over (x, y); results are bitwise the same either way.
-    X = np.array(pos0, dtype=float, order="F")
-    Vel = np.array(vel0, dtype=float, order="F")
-    B, N, _ = X.shape
+    state = WorldState(task, pos0, vel0, record=record)
+    B = state.pos.shape[0]
     shape = controller.shape
     Pb = np.asfortranarray(_batched_P(controller.P if P is None else P, B, shape))
     switches = {int(k): np.asfortranarray(_batched_P(v, B, shape)) for k, v in (switches or {}).items()}
-    groups = task.group_of
-    goals = task.goals
-    search = task.search
-    points = None if search is None else search.points
-    counters = None if search is None else search.initial((B,))
-    not_self = ~np.eye(N, dtype=bool)
-    totals = {}
-    rec_pos, rec_vel, rec_cnt = [X.copy()], [Vel.copy()], [None if counters is None else counters.copy()]
-    tick_terms: dict[str, list] = {}
-
-    step_m = controller.max_speed_mps * task.dt_s
     for tick in range(steps):
         if tick in switches:
             Pb = switches[tick]
-        for J in update_levels(X, order, task.sensing.range_m, step_m):
-            view = LocalView(
-                pos=X[:, J], vel=Vel[:, J], group=groups[J], nb_pos=X[:, None], nb_vel=Vel[:, None],
-                nb_group=groups, nb_valid=not_self[J], sensing=task.sensing,
-                goal=None if goals is None else goals[J], points=points,
-                counters=None if counters is None else counters[:, None, :])
-            v = task.command(controller, view, Pb[:, None])
-            X[:, J] += v * task.dt_s
-            Vel[:, J] = v
-        if search is not None:
-            counters = search.update(counters, X)
-        if task.cost is not None:
-            for name, value in task.cost(task, X, counters).items():
-                totals[name] = totals.get(name, 0.0) + value
-                if record:
-                    tick_terms.setdefault(name, []).append(value)
-        if record:
-            rec_pos.append(X.copy())
-            rec_vel.append(np.array(Vel))
-            rec_cnt.append(None if counters is None else counters.copy())
-
-    result = BatchResult(cost=total_cost(totals), cost_terms=totals)
-    if record:
-        result.pos, result.vel = np.stack(rec_pos), np.stack(rec_vel)
-        result.counters = None if counters is None else np.stack(rec_cnt)
-        result.tick_terms = {k: np.stack(v) for k, v in tick_terms.items()}
+        run_levels(state, order, lambda J: task.command(controller, state.view(J), Pb[:, None]))
+    result = BatchResult(cost=total_cost(state.totals), cost_terms=state.totals, state=state if record else None)
     return result
 
 
@@ -254,13 +223,9 @@ def _from_worker(fut) -> BatchResult | None:
 
 
 def _concat(results: list[BatchResult]) -> BatchResult:
-    cat0 = lambda xs: None if xs[0] is None else np.concatenate(xs, axis=0)  # noqa: E731
-    cat1 = lambda xs: None if xs[0] is None else np.concatenate(xs, axis=1)  # noqa: E731
+    """Rows of several runs as one result (recorded states are not joined: run_parallel is for
+    costs; record in one ``run``)."""
     first = results[0]
     return BatchResult(
-        cost=cat0([r.cost for r in results]),
-        cost_terms={k: np.concatenate([r.cost_terms[k] for r in results]) for k in first.cost_terms},
-        pos=cat1([r.pos for r in results]), vel=cat1([r.vel for r in results]),
-        counters=cat1([r.counters for r in results]),
-        tick_terms={k: np.concatenate([r.tick_terms[k] for r in results], axis=1)
-                    for k in first.tick_terms})
+        cost=None if first.cost is None else np.concatenate([r.cost for r in results]),
+        cost_terms={k: np.concatenate([r.cost_terms[k] for r in results]) for k in first.cost_terms})

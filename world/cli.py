@@ -13,14 +13,15 @@ from lcv import tasks, wire
 from lcv.wire import write_json
 from lcv.errors import UserError, WireError, exit_code
 from lcv.keys import Keys, check_name
-from lcv.tasks.base import Trajectory, sum_over_ticks, total_cost
+from lcv.tasks.base import sum_over_ticks, total_cost
 from transport.session import (Bus, StopFlag, add_zenoh_arguments, instance_id, options_from_args,
                                setup_logging)
 
 from .batch import spawns
 from .ledger import ParamsLedger
 from .lockstep import LockstepWorld
-from .realtime import RealtimeWorld, SimKinematics
+from .realtime import RealtimeWorld
+from .tick import WorldState
 
 log = logging.getLogger("lcv.world")
 
@@ -33,9 +34,8 @@ def robot_ids(n: int) -> tuple[str, ...]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--swarm", required=True, help="swarm name (keys live under lcv/<swarm>/)")
     p.add_argument("--task", required=True, help="task name or id")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--robots", type=int, help="number of robots, ids r0..r{N-1} (default: the task's)")
-    g.add_argument("--ids", help="comma-separated robot ids, in update order")
+    p.add_argument("--ids", help="comma-separated robot ids, in update order (default r0..r{N-1})")
+    tasks.add_scenario_arguments(p)
     p.add_argument("--realtime", action="store_true",
                    help="stream poses at a fixed rate instead of serving lockstep episodes")
     p.add_argument("--rate", type=float, metavar="HZ", help="real-time rate (default 1/dt of the task)")
@@ -60,9 +60,10 @@ def ids_from_args(args, task) -> tuple[str, ...]:
         if len(set(ids)) != len(ids):
             raise UserError("--ids: robot ids must be distinct")
     else:
-        ids = robot_ids(args.robots if args.robots is not None else task.n_robots)
+        ids = robot_ids(task.n_robots)
     if len(ids) != task.n_robots:
-        raise UserError(f"task {task.id} is defined for {task.n_robots} robots, got {len(ids)}")
+        raise UserError(f"--ids names {len(ids)} robots; the scenario has robots = {task.n_robots} "
+                        f"(set --robots {len(ids)})")
     return ids
 
 
@@ -87,15 +88,13 @@ def serve_lockstep(bus: Bus, args, task, ids, stop: StopFlag) -> int:
             try:
                 req = wire.decode(query.payload.to_bytes() if query.payload else b"", keys.run, wire.RunRequest)
             except WireError as e:
-                reply = wire.RunReply(ok=False, error=str(e), robot=None, pos=None, vel=None,
-                                      counters=None, terms={}, wall_s=0.0)
+                reply = wire.RunReply.failed(str(e))
             else:
                 try:
                     reply = world.run(req)
                 except Exception as e:  # a bug must fail this episode, not the world
                     log.exception("episode crashed")
-                    reply = wire.RunReply(ok=False, error=f"internal error in the world: {type(e).__name__}: {e}",
-                                          robot=None, pos=None, vel=None, counters=None, terms={}, wall_s=0.0)
+                    reply = wire.RunReply.failed(f"internal error in the world: {type(e).__name__}: {e}")
             query.reply(keys.run, wire.encode(reply))
         finally:
             query.drop()
@@ -104,9 +103,8 @@ def serve_lockstep(bus: Bus, args, task, ids, stop: StopFlag) -> int:
 
 def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     rate = args.rate or 1.0 / task.dt_s
-    pos0, vel0 = (a[0] for a in spawns(task, [args.seed]))
-    world = RealtimeWorld(bus, args.swarm, task, ids, SimKinematics(pos0, vel0), rate_hz=rate,
-                          cmd_timeout_s=args.cmd_timeout)
+    state = WorldState(task, *spawns(task, [args.seed]), record=True)
+    world = RealtimeWorld(bus, args.swarm, task, ids, state, rate_hz=rate, cmd_timeout_s=args.cmd_timeout)
     announce_ready(bus, args.swarm)
     world.wait_for_robots(stop, args.wait)
     log.info("world streaming %s at %.1f Hz for %s", task.id, rate, ", ".join(ids))
@@ -117,24 +115,23 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
 
 
 def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
-    """recording.npz (pos, vel, counters, versions) and result.json (cost, metrics, health)."""
+    """recording.npz (pos, vel, env_<name>, versions) and result.json (cost, metrics, health)."""
     out.mkdir(parents=True, exist_ok=True)
-    pos, vel = np.stack(rec.pos), np.stack(rec.vel)
-    counters = np.stack(rec.counters) if rec.counters else None
+    traj = rec.state.trajectory()
     versions = np.array(rec.versions, dtype=np.int64).reshape(-1, 3)
-    np.savez_compressed(out / "recording.npz", pos=pos, vel=vel, versions=versions,
-                        **({} if counters is None else {"counters": counters}))
-    traj = Trajectory(task=task, pos=pos, vel=vel, counters=counters,
-                      cost_terms={k: np.array(v) for k, v in rec.terms.items()})
-    terms = {k: sum_over_ticks(v) for k, v in rec.terms.items()}
-    ticks = len(rec.pos) - 1
+    np.savez_compressed(out / "recording.npz", pos=traj.pos, vel=traj.vel, versions=versions,
+                        **{f"env_{k}": v for k, v in traj.env.items()})
+    terms = {k: sum_over_ticks(v) for k, v in traj.cost_terms.items()}
+    ticks = traj.steps
+    clamped = rec.state.clamped[0]
     result = {
-        "task": task.id, "engine": "realtime", "order": "realtime", "seed": seed, "steps": ticks,
-        "rate_hz": rate, "ids": list(ids), "cost": total_cost(terms),
+        "task": task.id, "scenario": task.scenario.to_json(), "engine": "realtime", "order": "realtime",
+        "seed": seed, "steps": ticks, "rate_hz": rate, "ids": list(ids), "cost": total_cost(terms),
         "cost_terms": terms, "metrics": task.metrics(traj) if ticks else {},
         "wall_s": round(rec.wall_s, 3), "world_overruns": rec.overruns,
         "late_commands": dict(zip(ids, rec.late.tolist())),
         "stale_ticks": dict(zip(ids, rec.stale.tolist())),
+        "speed_clamped_ticks": dict(zip(ids, clamped.tolist())),
         "missed_deadline_fraction": float(rec.late.sum() / max(1, ticks * len(ids))),
         "versions": [list(map(int, v)) for v in versions],
     }
@@ -144,7 +141,7 @@ def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
 
 def run(args) -> int:
     check_name(args.swarm, "swarm")
-    task = tasks.get(args.task)
+    task = tasks.task_from_args(args)
     ids = ids_from_args(args, task)
     setup_logging("world", args.verbose)
     stop = StopFlag().install()

@@ -25,7 +25,8 @@ from lcv.keys import Keys
 from lcv.tasks.base import Task
 from transport.session import Bus, WarnOnce, decode_or_warn
 
-from .batch import spawns, update_levels
+from .batch import spawns
+from .tick import WorldState, run_levels
 
 log = logging.getLogger("lcv.world")
 
@@ -93,16 +94,18 @@ class LockstepWorld:
     def run(self, req: wire.RunRequest) -> wire.RunReply:
         t0 = time.perf_counter()
         try:
-            pos, vel, counters, terms, versions = self._run(req)
+            pos, vel, env, terms, versions, clamped = self._run(req)
         except RobotFailure as f:
             log.warning("episode failed: %s", f)
-            return wire.RunReply(ok=False, error=str(f), robot=f.robot, pos=None, vel=None,
-                                 counters=None, terms={}, wall_s=time.perf_counter() - t0)
+            return wire.RunReply.failed(str(f), f.robot, time.perf_counter() - t0)
         except LcvError as e:
-            return wire.RunReply(ok=False, error=str(e), robot=None, pos=None, vel=None,
-                                 counters=None, terms={}, wall_s=time.perf_counter() - t0)
-        return wire.RunReply(ok=True, error=None, robot=None, pos=pos, vel=vel, counters=counters,
-                             terms=terms, wall_s=time.perf_counter() - t0, versions=versions)
+            return wire.RunReply.failed(str(e), None, time.perf_counter() - t0)
+        for j in np.flatnonzero(clamped):
+            log.warning("robot %s: %d commands above the top speed %g m/s were slowed to it",
+                        self.ids[j], clamped[j], self.task.max_speed_mps)
+        return wire.RunReply(ok=True, error=None, robot=None, pos=pos, vel=vel, env=env,
+                             terms=terms, wall_s=time.perf_counter() - t0, versions=versions,
+                             clamped=tuple(int(c) for c in clamped))
 
     def _run(self, req: wire.RunRequest):
         task = self.task
@@ -112,8 +115,10 @@ class LockstepWorld:
             raise LcvError(f"unknown order {req.order!r}")
         controller = (controller_from_dict(req.controller, base=task.preset, where="run request")
                       if req.controller is not None else task.preset)
-        switches = [(int(k), controller_from_dict(d, base=controller, where=f"switch at tick {k}"))
-                    for k, d in req.switches]
+        task.check_controller(controller, "run request")
+        switches = [(int(k), task.check_controller(
+            controller_from_dict(d, base=controller, where=f"switch at tick {k}"), f"switch at tick {k}"))
+            for k, d in req.switches]
         dead = self.missing()
         if dead:
             raise RobotFailure(dead[0], f"robot {dead[0]} is not alive (no liveliness token)")
@@ -122,7 +127,8 @@ class LockstepWorld:
         steps = task.steps if req.steps is None else req.steps
         self.bus.put(self.keys.episode, wire.encode(wire.Episode(
             episode=episode, task=task.id, order=req.order, steps=steps, ids=self.ids,
-            controller=req.controller, version=self.version, realtime=False, rate_hz=1.0 / task.dt_s)))
+            controller=req.controller, version=self.version, realtime=False, rate_hz=1.0 / task.dt_s,
+            scenario=task.scenario.to_json())))
         self._await_ready(episode)
         for k, c in switches:
             self.version += 1
@@ -153,46 +159,36 @@ class LockstepWorld:
                 waiting.discard(msg.id)
 
     def _ticks(self, req: wire.RunRequest, episode: str, controller, steps: int):
-        task, ids, N = self.task, self.ids, len(self.ids)
-        X, V = (a[0].copy() for a in spawns(task, [req.seed]))
-        search = task.search
-        counters = None if search is None else search.initial()
-        rec_pos, rec_vel = [X.copy()], [V.copy()]
-        rec_cnt = [] if counters is None else [counters.copy()]
-        terms: dict[str, list[float]] = {}
+        ids, N = self.ids, len(self.ids)
+        state = WorldState(self.task, *spawns(self.task, [req.seed]), record=True)
         running = [-1] * N
         versions: list[tuple[int, int, int]] = []
-        step_m = controller.max_speed_mps * task.dt_s
         give_up = time.monotonic() + req.timeout_s
         for tick in range(steps):
             if time.monotonic() > give_up:  # the requester has stopped waiting for the answer
                 raise LcvError(f"episode exceeded its time budget of {req.timeout_s:g} s at tick {tick}")
-            for J in update_levels(X[None], req.order, task.sensing.range_m, step_m):
+
+            def command(J, tick=tick):
                 robots = None if len(J) == N else tuple(ids[j] for j in J)
-                tick_msg = wire.encode(wire.Tick(episode=episode, tick=tick, robots=robots, pos=X, vel=V,
-                                                 counters=counters))
+                tick_msg = wire.encode(wire.Tick(episode=episode, tick=tick, robots=robots, pos=state.pos[0],
+                                                 vel=state.vel[0], env={k: v[0] for k, v in state.env.items()}))
                 if robots is None:
                     self.bus.put(self.keys.tick, tick_msg)
                 else:
                     for rid in robots:
                         self.bus.put(self.keys.robot_tick(rid), tick_msg)
                 v = self._collect(episode, tick, J)
-                X[J] += v * task.dt_s
-                V[J] = v
                 for j in J:
                     if self._last_version[j] != running[j]:
                         running[j] = self._last_version[j]
                         versions.append((tick, int(j), running[j]))
-            if search is not None:
-                counters = search.update(counters[None], X[None])[0]
-                rec_cnt.append(counters.copy())
-            if task.cost is not None:
-                for name, value in task.cost(task, X[None], None if counters is None else counters[None]).items():
-                    terms.setdefault(name, []).append(float(value[0]))
-            rec_pos.append(X.copy())
-            rec_vel.append(V.copy())
-        return (np.stack(rec_pos), np.stack(rec_vel), np.stack(rec_cnt) if rec_cnt else None,
-                terms, tuple(versions))
+                return v[None]
+
+            run_levels(state, req.order, command)
+        rec = state.recorded()
+        return (rec["pos"][:, 0], rec["vel"][:, 0], {k: v[:, 0] for k, v in rec["env"].items()},
+                {k: [float(x) for x in v[:, 0]] for k, v in rec["terms"].items()}, tuple(versions),
+                state.clamped[0])
 
     def _collect(self, episode: str, tick: int, J: np.ndarray) -> np.ndarray:
         """Commands (len(J), 2) of robots J for this tick, in J's order."""

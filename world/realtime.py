@@ -1,11 +1,12 @@
 """Real-time episodes: the world streams poses at a fixed rate, robots run on their own.
 
 Each tick (period 1/rate): apply each robot's latest command (held between updates; zero when it
-is older than ``cmd_timeout_s`` or while the e-stop is engaged), advance the pose source, publish
-every robot's pose on ``world/<id>/pose`` (stamp = tick) and the environment, record.
+is older than ``cmd_timeout_s`` or while the e-stop is engaged), advance the pose source, end the
+tick (``world.tick``: environment, cost, record), publish every robot's pose on
+``world/<id>/pose`` (stamp = tick) and the environment.
 
-The pose source is pluggable: ``SimKinematics`` integrates the commands (simulation); a motion
-capture bridge would read poses instead and forward commands to robot drivers.
+The pose source is pluggable: ``SimKinematics`` integrates the commands with the world's own
+``move`` (simulation); a motion-capture source ``observe``s measured poses instead.
 """
 
 from __future__ import annotations
@@ -24,38 +25,32 @@ from lcv.keys import Keys
 from lcv.tasks.base import Task
 from transport.session import Bus, StopFlag, WarnOnce, decode_or_warn
 
+from .tick import WorldState
+
 log = logging.getLogger("lcv.world")
 
 
 class PoseSource(Protocol):
-    """Where poses come from. step(commands (N, 2) [m/s], dt [s]) -> (pos (N, 2), vel (N, 2))."""
+    """Where poses come from. step(state, commands (N, 2) [m/s], dt [s]) moves or observes the
+    robots of ``state`` (a WorldState with L = 1) for one tick."""
 
-    def step(self, commands: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]: ...
+    def step(self, state: WorldState, commands: np.ndarray, dt: float) -> None: ...
 
 
 class SimKinematics:
-    """Holonomic kinematics x += v dt; the velocity is the command applied."""
+    """Holonomic kinematics x += v dt (the world's own ``move``, top speed enforced)."""
 
-    def __init__(self, pos: np.ndarray, vel: np.ndarray):
-        self.pos, self.vel = pos.astype(float).copy(), vel.astype(float).copy()
-
-    def step(self, commands: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        self.pos = self.pos + commands * dt
-        self.vel = commands.copy()
-        return self.pos, self.vel
+    def step(self, state: WorldState, commands: np.ndarray, dt: float) -> None:
+        state.move(np.arange(commands.shape[0]), commands[None])
 
 
 @dataclass
 class RealtimeRecord:
-    """What a real-time run recorded. pos, vel (T+1, N, 2); counters (T+1, M) or None;
-    terms: name -> per-tick values; versions: (tick, robot index, version) at each change;
-    late: commands older than one tick when applied, per robot; stale: ticks a robot was held
-    at zero for a stale command; wall_s; ticks."""
+    """What a real-time run recorded beyond the WorldState: versions: (tick, robot index,
+    version) at each change; late: commands older than one tick when applied, per robot;
+    stale: ticks a robot was held at zero for a stale command; overruns; wall_s."""
 
-    pos: list = field(default_factory=list)
-    vel: list = field(default_factory=list)
-    counters: list = field(default_factory=list)
-    terms: dict = field(default_factory=dict)
+    state: WorldState
     versions: list = field(default_factory=list)
     late: np.ndarray | None = None
     stale: np.ndarray | None = None
@@ -64,10 +59,11 @@ class RealtimeRecord:
 
 
 class RealtimeWorld:
-    def __init__(self, bus: Bus, swarm: str, task: Task, ids: tuple[str, ...], source: PoseSource,
-                 rate_hz: float, cmd_timeout_s: float = 0.5):
+    def __init__(self, bus: Bus, swarm: str, task: Task, ids: tuple[str, ...], state: WorldState,
+                 rate_hz: float, source: PoseSource | None = None, cmd_timeout_s: float = 0.5):
         self.bus, self.keys, self.task, self.ids = bus, Keys(swarm), task, tuple(ids)
-        self.source, self.rate_hz, self.cmd_timeout_s = source, rate_hz, cmd_timeout_s
+        self.state, self.rate_hz, self.cmd_timeout_s = state, rate_hz, cmd_timeout_s
+        self.source = source or SimKinematics()
         self.index = {rid: i for i, rid in enumerate(self.ids)}
         self._latest: dict[str, tuple[wire.Command, float]] = {}
         self._lock = threading.Lock()
@@ -115,22 +111,17 @@ class RealtimeWorld:
     def announce(self) -> None:
         self.bus.put(self.keys.episode, wire.encode(wire.Episode(
             episode=self.episode, task=self.task.id, order="realtime", steps=-1, ids=self.ids,
-            controller=None, version=0, realtime=True, rate_hz=self.rate_hz)))
+            controller=None, version=0, realtime=True, rate_hz=self.rate_hz,
+            scenario=self.task.scenario.to_json())))
 
     def run(self, stop: StopFlag, duration_s: float | None, progress=None) -> RealtimeRecord:
-        task, N, dt = self.task, len(self.ids), 1.0 / self.rate_hz
-        pos, vel = self.source.step(np.zeros((N, 2)), 0.0)
-        search = task.search
-        counters = None if search is None else search.initial()
-        rec = RealtimeRecord(late=np.zeros(N, int), stale=np.zeros(N, int))
-        rec.pos.append(pos.copy())
-        rec.vel.append(vel.copy())
-        if counters is not None:
-            rec.counters.append(counters.copy())
+        N, dt = len(self.ids), 1.0 / self.rate_hz
+        state = self.state
+        rec = RealtimeRecord(state=state, late=np.zeros(N, int), stale=np.zeros(N, int))
         running = [-1] * N
         t0 = time.monotonic()
         next_tick, next_announce, tick = t0, t0, 0
-        self._publish(pos, vel, tick, counters)
+        self._publish(tick)
         while not stop.is_set():
             now = time.monotonic()
             if duration_s is not None and now - t0 >= duration_s:
@@ -165,27 +156,21 @@ class RealtimeWorld:
                     rec.stale[self.index[rid]] += 1
             if self.estop:
                 commands[:] = 0.0
-            pos, vel = self.source.step(commands, dt)
-            if search is not None:
-                counters = search.update(counters[None], pos[None])[0]
-                rec.counters.append(counters.copy())
-            if task.cost is not None:
-                for name, value in task.cost(task, pos[None], None if counters is None else counters[None]).items():
-                    rec.terms.setdefault(name, []).append(float(value[0]))
-            rec.pos.append(pos.copy())
-            rec.vel.append(vel.copy())
-            self._publish(pos, vel, tick, counters)
+            self.source.step(state, commands, dt)
+            state.end_tick()
+            self._publish(tick)
             if progress is not None:
                 progress(tick, now - t0)
         rec.wall_s = time.monotonic() - t0
         return rec
 
-    def _publish(self, pos, vel, tick, counters) -> None:
+    def _publish(self, tick: int) -> None:
         groups = self.task.group_of
+        pos, vel = self.state.pos[0], self.state.vel[0]
         for i, rid in enumerate(self.ids):
             self.bus.put(self.keys.world_pose(rid), wire.encode(wire.Pose(
                 id=rid, stamp=float(tick), pos=(float(pos[i, 0]), float(pos[i, 1])),
                 vel=(float(vel[i, 0]), float(vel[i, 1])), group=int(groups[i]))), reliable=False)
-        if counters is not None:
-            self.bus.put(self.keys.env, wire.encode(wire.Env(stamp=float(tick), counters=counters)),
-                         reliable=False)
+        if self.state.env:
+            self.bus.put(self.keys.env, wire.encode(wire.Env(
+                stamp=float(tick), arrays={k: v[0] for k, v in self.state.env.items()})), reliable=False)

@@ -7,20 +7,45 @@ the world process uses ``L = (1,)``.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable, Mapping, Protocol
 
 import numpy as np
 
 from ..config import load_controller
+from ..errors import ConfigError
 from ..law import Controller, velocity
-from ..measures import LocalView, Measurements, Sensing, norm
+from ..measures import NEEDS, LocalView, Measurements, Sensing, norm
+from ..scenario import Param, Scenario, resolve
+
+
+class Environment(Protocol):
+    """State the world keeps beside the robots, declared by a task (search points are one kind).
+
+    The state is a dict of named arrays with leading batch dimensions ``L``; on the wire it
+    travels as those named arrays. ``view_fields`` turns it into the LocalView fields the
+    measurements read.
+    """
+
+    def initial(self, lead: tuple[int, ...] = ()) -> dict[str, np.ndarray]:
+        """The state at the start, arrays (L, ...)."""
+        ...
+
+    def update(self, state: dict[str, np.ndarray], pos: np.ndarray) -> dict[str, np.ndarray]:
+        """The state after one tick, given robot positions (L, N, 2) after the moves."""
+        ...
+
+    def view_fields(self, state: dict[str, np.ndarray] | None, robot_axis: bool) -> dict[str, Any]:
+        """LocalView keyword fields from a state (None: the initial state). robot_axis: the view
+        has a robot axis after the state's leading dimensions (the batch engine)."""
+        ...
 
 
 @dataclass(frozen=True)
 class SearchPoints:
-    """Search points with idleness counters (foraging).
+    """Search points with idleness counters (foraging). State: ``counters`` (L, M).
 
     Each tick, after the robots moved: every counter rises by 1 up to ``cap``; then a counter whose
     point has a robot strictly closer than ``visit_radius_m`` is reset to ``reset_to``.
@@ -32,19 +57,21 @@ class SearchPoints:
     reset_to: float = 1.0
     visit_radius_m: float = 2.0
 
-    def initial(self, lead: tuple[int, ...] = ()) -> np.ndarray:
-        """Counters (L, M) at the start."""
-        return np.full(lead + (len(self.points),), self.start)
+    def initial(self, lead: tuple[int, ...] = ()) -> dict[str, np.ndarray]:
+        return {"counters": np.full(lead + (len(self.points),), self.start)}
 
     def visited(self, pos: np.ndarray) -> np.ndarray:
         """(L, M) bool: a robot of pos (L, N, 2) is within the visit radius of the point."""
         d = norm(pos[..., None, :, :] - self.points[:, None, :])  # (L, M, N)
         return (d < self.visit_radius_m).any(axis=-1)
 
-    def update(self, counters: np.ndarray, pos: np.ndarray) -> np.ndarray:
-        """Counters (L, M) after one tick, given robot positions (L, N, 2) after the moves."""
-        c = np.minimum(counters + 1.0, self.cap)
-        return np.where(self.visited(pos), self.reset_to, c)
+    def update(self, state: dict[str, np.ndarray], pos: np.ndarray) -> dict[str, np.ndarray]:
+        c = np.minimum(state["counters"] + 1.0, self.cap)
+        return {"counters": np.where(self.visited(pos), self.reset_to, c)}
+
+    def view_fields(self, state: dict[str, np.ndarray] | None, robot_axis: bool) -> dict[str, Any]:
+        counters = (self.initial() if state is None else state)["counters"]
+        return {"points": self.points, "counters": counters[..., None, :] if robot_axis else counters}
 
 
 @dataclass
@@ -52,13 +79,14 @@ class Trajectory:
     """One recorded episode (a single parameter set).
 
     pos (T+1, N, 2) [m], vel (T+1, N, 2) [m/s]: state after each tick, index 0 = spawn.
-    counters (T+1, M) or None. cost_terms: name -> (T,) per-tick values.
+    env: name -> (T+1, ...) environment state after each tick (empty without an environment).
+    cost_terms: name -> (T,) per-tick values.
     """
 
     task: "Task"
     pos: np.ndarray
     vel: np.ndarray
-    counters: np.ndarray | None
+    env: dict[str, np.ndarray] = field(default_factory=dict)
     cost_terms: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
@@ -66,21 +94,25 @@ class Trajectory:
         return self.pos.shape[0] - 1
 
 
-SpawnFn = Callable[[np.random.Generator], tuple[np.ndarray, np.ndarray]]
-CostFn = Callable[["Task", np.ndarray, "np.ndarray | None"], dict[str, np.ndarray]]
+SpawnFn = Callable[["Task", np.random.Generator], tuple[np.ndarray, np.ndarray]]
+CostFn = Callable[["Task", np.ndarray, "dict[str, np.ndarray] | None"], dict[str, np.ndarray]]
 MetricsFn = Callable[[Trajectory], dict]
 
 
 @dataclass(frozen=True)
 class Task:
-    """A task, declared in one place.
+    """A task with the values of one scenario, declared in one place.
 
-    spawn(rng) -> (pos (N, 2) [m], vel (N, 2) [m/s]).
+    spawn_rule(task, rng) -> (pos (N, 2) [m], vel (N, 2) [m/s]).
     groups (N,) ints. goals (N, 2) or None; a robot within goal_tolerance_m of its goal stops.
-    cost(task, pos (L, N, 2), counters (L, M) | None) -> {term: (L,)} for one tick, read after the
-    tick's moves; None for a task without a cost (hand-tuned only).
+    environment: the state beside the robots (search points...) or None.
+    cost(task, pos (L, N, 2), env state {name: (L, ...)} | None) -> {term: (L,)} for one tick,
+    read after the tick's moves; None for a task without a cost (hand-tuned only).
     metrics(trajectory) -> {name: float | int | bool | None}.
-    arena_m: half-width of the square shown in pictures [m].
+    max_speed_mps: the robots' top speed; the world never integrates a faster command.
+    arena_m: half-width of the square arena [m] (pictures; the geofence).
+    robot_radius_m: the robots' radius [m] (0: points); two robots closer than two radii touch.
+    scenario: the parameter values this task was built with.
     """
 
     id: str
@@ -90,13 +122,16 @@ class Task:
     steps: int
     sensing: Sensing
     preset: Controller
-    spawn: SpawnFn
+    spawn_rule: SpawnFn
     metrics: MetricsFn
     arena_m: float
+    max_speed_mps: float
+    scenario: Scenario
+    robot_radius_m: float = 0.0
     groups: np.ndarray | None = None
     goals: np.ndarray | None = None
     goal_tolerance_m: float | None = None
-    search: SearchPoints | None = None
+    environment: Environment | None = None
     cost: CostFn | None = None
     cost_note: str = ""
     fixed_spawn: bool = False
@@ -110,6 +145,44 @@ class Task:
         """(N,) group id of each robot (all 0 for single-group tasks). Shared: do not modify."""
         return self.groups if self.groups is not None else np.zeros(self.n_robots, dtype=int)
 
+    @property
+    def provides(self) -> frozenset[str]:
+        """What this task gives the measurements: 'goal', 'search_points'."""
+        out = set()
+        if self.goals is not None:
+            out.add("goal")
+        if isinstance(self.environment, SearchPoints):
+            out.add("search_points")
+        return frozenset(out)
+
+    def spawn(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Initial pos (N, 2) [m] and vel (N, 2) [m/s] for one seed's generator."""
+        return self.spawn_rule(self, rng)
+
+    def check_controller(self, c: Controller, where: str) -> Controller:
+        """``c`` if this task provides every measurement it uses; else a ConfigError naming
+        ``where``, the measurement and what the task lacks."""
+        for kind, specs in (("scalars", c.scalars), ("vectors", c.vectors)):
+            for i, spec in enumerate(specs):
+                for of in (spec.of if kind == "scalars" else (spec.of,)):
+                    need = NEEDS.get(of)
+                    if need is not None and need not in self.provides:
+                        raise ConfigError(f"{where}: {kind}[{i}] '{spec.name}' measures '{of}', which needs "
+                                          f"{NEED_TEXT[need]}; task {self.id} has none")
+        return c
+
+    def view(self, robots, pos: np.ndarray, vel: np.ndarray, nb_robots, nb_pos: np.ndarray,
+             nb_vel: np.ndarray, nb_valid: np.ndarray, env: dict[str, np.ndarray] | None = None,
+             robot_axis: bool = False) -> LocalView:
+        """The one builder of what robots sense: robots (index or (J,) indices) at pos, vel;
+        candidate neighbours nb_robots (K,) indices at nb_pos, nb_vel, nb_valid (may include
+        self, masked out by nb_valid); env: the environment state (None: initial)."""
+        g = self.group_of
+        fields = {} if self.environment is None else self.environment.view_fields(env, robot_axis)
+        return LocalView(pos=pos, vel=vel, group=np.asarray(g[robots]), nb_pos=nb_pos, nb_vel=nb_vel,
+                         nb_group=g[nb_robots], nb_valid=nb_valid, sensing=self.sensing,
+                         goal=None if self.goals is None else self.goals[robots], **fields)
+
     def command(self, controller: Controller, view: LocalView, P: np.ndarray | None = None) -> np.ndarray:
         """Commanded velocity (L, 2) [m/s]: the law, then the goal stop rule (on the same goal
         distance the law measured)."""
@@ -119,6 +192,93 @@ class Task:
             arrived = m.scalar("goal_distance") <= self.goal_tolerance_m
             v = np.where(arrived[..., None], 0.0, v)
         return v
+
+
+NEED_TEXT = {"goal": "a goal per robot", "search_points": "search points"}
+
+
+@dataclass(frozen=True)
+class TaskDef:
+    """A task's definition: its named parameters (with the paper's values as defaults) and the
+    function that builds a Task from one Scenario. Registered under a versioned id."""
+
+    id: str
+    summary: str
+    params: tuple[Param, ...]
+    build: Callable[["TaskDef", Scenario], Task]
+
+    @property
+    def name(self) -> str:
+        return self.id.rsplit("-v", 1)[0]
+
+    def make(self, settings: Mapping[str, Any] | None = None, where: Mapping[str, str] | None = None) -> Task:
+        """The task for these settings (name -> value or text); defaults for the rest."""
+        if not settings:
+            return self.default
+        return self.build(self, resolve(self.params, settings, where or {}, self.id))
+
+    @functools.cached_property
+    def default(self) -> Task:
+        """The task with the paper's values."""
+        return self.build(self, resolve(self.params, {}, {}, self.id))
+
+
+def common_params(robots: int, dt_s: float, steps: int, max_speed_mps: float, sensing_m: float,
+                  arena_m: float | Callable, robot_radius_m: float = 0.0,
+                  own: tuple[Param, ...] = ()) -> tuple[Param, ...]:
+    """The parameters every task has, with its defaults, and the task's ``own`` ones (declared
+    before the arena, so that the arena's derived default may read them)."""
+    return (
+        Param("robots", int, robots, "number of robots", low=1, high=10_000),
+        Param("dt_s", float, dt_s, "control period [s]", above=0.0, high=60.0),
+        Param("steps", int, steps, "ticks per episode", low=1, high=10_000_000),
+        Param("max_speed_mps", float, max_speed_mps, "top speed of every robot [m/s]", above=0.0, high=1e3),
+        Param("sensing_m", float, sensing_m, "sensing range [m]", above=0.0, high=1e6),
+        *own,
+        Param("arena_m", float, arena_m, "half-width of the square arena [m] (pictures, geofence)",
+              above=0.0, high=1e6),
+        Param("robot_radius_m", float, robot_radius_m, "robot radius [m] (0: points)", low=0.0, high=100.0),
+    )
+
+
+def spawn_params(half_width: int | Callable, rule: str = "integer") -> tuple[Param, ...]:
+    """The spawn rule and area of tasks that spawn in a square."""
+    return (
+        Param("spawn", str, rule, "spawn rule: integer (distinct random integer points, the paper's) "
+              "or grid (a regular grid, deterministic)", choices=("integer", "grid")),
+        Param("spawn_m", int, half_width, "robots spawn in [-spawn_m, spawn_m]^2 [m]", low=1, high=100_000),
+    )
+
+
+def square_spawn(task: Task, rng: np.random.Generator) -> np.ndarray:
+    """(N, 2) start positions by the scenario's spawn rule in [-spawn_m, spawn_m]^2 [m]."""
+    n, m = task.n_robots, int(task.scenario["spawn_m"])
+    if task.scenario["spawn"] == "grid":
+        return grid_spawn(n, m)
+    return integer_spawn(rng, n, m)
+
+
+def check_spawn_room(scenario: Scenario, task_id: str) -> None:
+    """A ConfigError if spawn_m leaves fewer integer points than robots."""
+    n, m = int(scenario["robots"]), int(scenario["spawn_m"])
+    if (2 * m + 1) ** 2 - 1 < n:
+        raise ConfigError(f"task {task_id}: spawn_m = {m} leaves {(2 * m + 1) ** 2 - 1} spawn points "
+                          f"for {n} robots; raise spawn_m")
+
+
+def grid_spawn(n: int, m: int) -> np.ndarray:
+    """n points of a square grid filling [-m, m]^2, row by row, never the origin. (N, 2) [m]."""
+    side = math.ceil(math.sqrt(n + 1))
+    axis = np.linspace(-m, m, side) if side > 1 else np.zeros(1)
+    grid = np.stack(np.meshgrid(axis, axis, indexing="xy"), axis=-1).reshape(-1, 2)
+    grid = grid[(grid != 0).any(axis=1)]
+    return grid[:n].astype(float)
+
+
+def scenario_preset(preset: Controller, scenario: Scenario) -> Controller:
+    """The task's preset controller with the scenario's top speed."""
+    top = float(scenario["max_speed_mps"])
+    return preset if top == preset.max_speed_mps else replace(preset, max_speed_mps=top)
 
 
 def sum_over_ticks(values) -> float:

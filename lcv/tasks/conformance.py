@@ -24,16 +24,9 @@ def _require(ok: bool, task: Task, what: str) -> None:
 
 def lone_view(task: Task, i: int, pos: np.ndarray, vel: np.ndarray, others: np.ndarray) -> LocalView:
     """A single-robot view of robot i at pos with the given other robots (K, 2) at rest."""
-    groups = task.group_of
     K = len(others)
-    search = task.search
-    return LocalView(
-        pos=pos, vel=vel, group=np.asarray(groups[i]),
-        nb_pos=others.reshape(K, 2), nb_vel=np.zeros((K, 2)),
-        nb_group=np.resize(groups, K), nb_valid=np.ones(K, dtype=bool), sensing=task.sensing,
-        goal=None if task.goals is None else task.goals[i],
-        points=None if search is None else search.points,
-        counters=None if search is None else search.initial())
+    nb = np.resize(np.delete(np.arange(task.n_robots), i), K) if task.n_robots > 1 else np.zeros(K, dtype=int)
+    return task.view(i, pos, vel, nb, others.reshape(K, 2), np.zeros((K, 2)), np.ones(K, dtype=bool))
 
 
 def check(task: Task, seeds=(0, 1, 2)) -> None:
@@ -42,6 +35,9 @@ def check(task: Task, seeds=(0, 1, 2)) -> None:
     _require(task.preset.P.shape == task.preset.shape, task, "preset P has the wrong shape")
     _require(task.dt_s > 0 and task.steps > 0 and N >= 1, task, "dt, steps and robots must be positive")
     _require(task.group_of.shape == (N,), task, "groups must have one entry per robot")
+    _require(task.preset.max_speed_mps <= task.max_speed_mps, task,
+             "the preset is faster than the task's top speed")
+    task.check_controller(task.preset, f"task {task.id}: preset")
     if task.goals is not None:
         _require(task.goals.shape == (N, 2), task, "goals must be (N, 2)")
     for seed in seeds:
@@ -62,12 +58,16 @@ def check(task: Task, seeds=(0, 1, 2)) -> None:
         _require(v.shape == (2,) and bool(np.isfinite(v).all()), task, f"command with {label} is {v}")
         _require(float(np.hypot(*v)) <= task.preset.max_speed_mps * (1 + 1e-12), task,
                  f"command with {label} exceeds the speed limit")
-    counters = None if task.search is None else task.search.initial((1,))
+    env = None if task.environment is None else task.environment.initial((1,))
+    if env is not None:
+        after = task.environment.update(env, pos[None])
+        _require(set(after) == set(env) and all(after[k].shape == env[k].shape for k in env), task,
+                 "the environment's update must keep its arrays' names and shapes")
     if task.cost is not None:
-        terms = task.cost(task, pos[None], counters)
+        terms = task.cost(task, pos[None], env)
         _require(bool(terms) and all(np.shape(t) == (1,) and np.isfinite(t).all() for t in terms.values()),
                  task, "cost terms must be finite (L,) arrays")
     traj = Trajectory(task=task, pos=np.stack([pos, pos + 0.1]), vel=np.stack([vel, vel]),
-                      counters=None if counters is None else np.repeat(counters, 2, axis=0))
+                      env={} if env is None else {k: np.repeat(v, 2, axis=0) for k, v in env.items()})
     metrics = task.metrics(traj)
     _require(isinstance(metrics, dict) and bool(metrics), task, "metrics must be a non-empty dict")

@@ -1,21 +1,24 @@
-"""Flocking (paper Sec. V-A): 40 robots align headings and stay together; hand-tuned, no cost."""
+"""Flocking (paper Sec. V-A): robots align headings and stay together; hand-tuned, no cost.
+
+The paper's 40 robots spawn in [-30, 30]^2; for other robot counts the spawn half-width grows with
+sqrt(robots / 40), keeping the paper's density (set ``spawn_m`` to choose it).
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
 from ..measures import Sensing, norm, unit
-from .base import Task, Trajectory, components, integer_spawn, min_separation, pairwise, preset
-
-N_ROBOTS = 40
-SPAWN_HALF_WIDTH_M = 30
-INITIAL_SPEED_BOX_MPS = 10.0
+from ..scenario import Param, Scenario, scaled_half_width
+from .base import (Task, TaskDef, Trajectory, check_spawn_room, common_params, components,
+                   min_separation, pairwise, preset, scenario_preset, spawn_params, square_spawn)
 
 
-def spawn(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Distinct integer points of [-30, 30]^2; velocities uniform in [-10, 10]^2 [m/s]."""
-    pos = integer_spawn(rng, N_ROBOTS, SPAWN_HALF_WIDTH_M)
-    return pos, rng.uniform(-INITIAL_SPEED_BOX_MPS, INITIAL_SPEED_BOX_MPS, size=(N_ROBOTS, 2))
+def spawn(task: Task, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Start points by the spawn rule; velocities uniform in [-v0, v0]^2 [m/s]."""
+    pos = square_spawn(task, rng)
+    v0 = float(task.scenario["initial_speed_mps"])
+    return pos, rng.uniform(-v0, v0, size=(task.n_robots, 2))
 
 
 def polarization(vel: np.ndarray) -> float:
@@ -34,7 +37,7 @@ def metrics(traj: Trajectory) -> dict:
     """Final polarization (global, and local among sensed neighbours), nearest-neighbour distance
     statistics, connected components at the sensing range; minimum separation over the run."""
     final = traj.pos[-1]
-    nn = pairwise(final).min(axis=-1)
+    nn = pairwise(final).min(axis=-1) if len(final) > 1 else np.array([np.inf])
     tail = traj.vel[-max(1, traj.steps // 10):]
     return {
         "polarization": polarization(traj.vel[-1]),
@@ -48,11 +51,22 @@ def metrics(traj: Trajectory) -> dict:
     }
 
 
-TASK = Task(
+def build(defn: TaskDef, s: Scenario) -> Task:
+    check_spawn_room(s, defn.id)
+    return Task(
+        id=defn.id, summary=defn.summary, n_robots=int(s["robots"]), dt_s=float(s["dt_s"]),
+        steps=int(s["steps"]), sensing=Sensing(range_m=float(s["sensing_m"])),
+        preset=scenario_preset(preset(__file__, "flocking.toml"), s), spawn_rule=spawn, metrics=metrics,
+        arena_m=float(s["arena_m"]), max_speed_mps=float(s["max_speed_mps"]), scenario=s,
+        robot_radius_m=float(s["robot_radius_m"]))
+
+
+TASK = TaskDef(
     id="flocking-v0",
-    summary="40 robots flock: align headings, keep together, stay near the origin (hand-tuned)",
-    n_robots=N_ROBOTS, dt_s=0.05, steps=1500,
-    sensing=Sensing(range_m=4.0),
-    preset=preset(__file__, "flocking.toml"),
-    spawn=spawn, metrics=metrics, arena_m=55.0,
-)
+    summary="robots flock: align headings, keep together, stay near the origin (hand-tuned)",
+    params=common_params(
+        40, 0.05, 1500, 10.0, 4.0, arena_m=lambda v: 55.0 * int(v["spawn_m"]) / 30.0,
+        own=spawn_params(scaled_half_width(30, 40)) + (
+            Param("initial_speed_mps", float, 10.0, "initial velocities uniform in [-v, v]^2 [m/s]",
+                  low=0.0, high=1e3),)),
+    build=build)

@@ -1,23 +1,28 @@
-"""Radial pattern formation (paper Sec. V-C): 100 robots form spokes radiating from the origin;
-hand-tuned, no cost."""
+"""Radial pattern formation (paper Sec. V-C): robots form spokes radiating from the origin;
+hand-tuned, no cost.
+
+The paper's 100 robots spawn in [-40, 40]^2; for other robot counts the spawn half-width grows
+with sqrt(robots / 100).
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
 from ..measures import Sensing, norm
-from .base import Task, Trajectory, integer_spawn, min_separation, pairwise, preset
+from ..scenario import Scenario, scaled_half_width
+from .base import (Task, TaskDef, Trajectory, check_spawn_room, common_params, min_separation,
+                   pairwise, preset, scenario_preset, spawn_params, square_spawn)
 
-N_ROBOTS = 100
 #: Robots whose bearings from the origin differ by less than this belong to one spoke [rad].
 SPOKE_GAP_RAD = np.deg2rad(6.0)
 #: A spoke has at least this many robots.
 SPOKE_MIN_ROBOTS = 3
 
 
-def spawn(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Distinct integer points of [-40, 40]^2, at rest."""
-    return integer_spawn(rng, N_ROBOTS, 40), np.zeros((N_ROBOTS, 2))
+def spawn(task: Task, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Start points by the spawn rule, at rest."""
+    return square_spawn(task, rng), np.zeros((task.n_robots, 2))
 
 
 def spokes(pos: np.ndarray) -> list[np.ndarray]:
@@ -51,16 +56,24 @@ def metrics(traj: Trajectory) -> dict:
         "spoke_length_median_m": float(np.median(lengths)) if lengths else 0.0,
         "radial_spacing_median_m": float(np.median(spacing)) if spacing else 0.0,
         "radius_max_m": float(r.max()),
-        "nn_distance_median_m": float(np.median(pairwise(final).min(axis=-1))),
+        "nn_distance_median_m": float(np.median(pairwise(final).min(axis=-1))) if len(final) > 1 else None,
         "min_separation_m": min_separation(traj.pos),
     }
 
 
-TASK = Task(
+def build(defn: TaskDef, s: Scenario) -> Task:
+    check_spawn_room(s, defn.id)
+    return Task(
+        id=defn.id, summary=defn.summary, n_robots=int(s["robots"]), dt_s=float(s["dt_s"]),
+        steps=int(s["steps"]), sensing=Sensing(range_m=float(s["sensing_m"]), no_neighbour_distance_m=5000.0),
+        preset=scenario_preset(preset(__file__, "pattern.toml"), s), spawn_rule=spawn, metrics=metrics,
+        arena_m=float(s["arena_m"]), max_speed_mps=float(s["max_speed_mps"]), scenario=s,
+        robot_radius_m=float(s["robot_radius_m"]))
+
+
+TASK = TaskDef(
     id="pattern-v0",
-    summary="100 robots form radial spokes around the origin (hand-tuned)",
-    n_robots=N_ROBOTS, dt_s=0.05, steps=500,
-    sensing=Sensing(range_m=15.0, no_neighbour_distance_m=5000.0),
-    preset=preset(__file__, "pattern.toml"),
-    spawn=spawn, metrics=metrics, arena_m=50.0,
-)
+    summary="robots form radial spokes around the origin (hand-tuned)",
+    params=common_params(100, 0.05, 500, 5.0, 15.0, arena_m=lambda v: 1.25 * int(v["spawn_m"]),
+                         own=spawn_params(scaled_half_width(40, 100))),
+    build=build)

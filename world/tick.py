@@ -1,0 +1,142 @@
+"""One tick: what a tick does to the world, for every engine.
+
+``WorldState`` holds L episodes of one task (L parameter sets in the batch engine, L = 1 in the
+lockstep, real-time and motion-capture worlds): positions and velocities (L, N, 2), the task's
+environment state, the cost totals and, when recording, every tick. Within a tick an engine
+
+1. asks ``levels(order)`` which robots move together (the update order),
+2. for each level builds what those robots sense (``view``) or sends it to them, and
+   ``move``s them with their commands (clamped to the task's top speed, then ``x += v dt``), or,
+   for poses measured rather than simulated, ``observe``s them;
+3. calls ``end_tick()``: the environment is updated, the cost terms are read and recorded.
+
+So the batch engine, the lockstep world and the real-time world share every line of it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lcv.measures import LocalView, norm
+from lcv.tasks.base import Task, Trajectory
+
+#: The world clamps a command only when it exceeds the top speed by more than round-off, so a
+#: command the law already limited is integrated bit for bit.
+SPEED_SLACK = 1e-9
+
+
+def clamp_speed(v: np.ndarray, top_mps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Velocities (..., 2) [m/s] no faster than ``top_mps``, and (...,) bool: which were clamped."""
+    speed = norm(v)
+    over = speed > top_mps * (1.0 + SPEED_SLACK)
+    if not over.any():
+        return v, over
+    scale = np.where(over, top_mps / np.where(over, speed, 1.0), 1.0)
+    return v * scale[..., None], over
+
+
+@dataclass
+class WorldState:
+    """L episodes of ``task``: pos, vel (L, N, 2) [m, m/s]; env {name: (L, ...)}; totals
+    {term: (L,)}; clamped (L, N): commands the world slowed to the top speed, per robot."""
+
+    task: Task
+    pos: np.ndarray
+    vel: np.ndarray
+    record: bool = False
+    env: dict[str, np.ndarray] = field(default_factory=dict)
+    totals: dict[str, np.ndarray] = field(default_factory=dict)
+    clamped: np.ndarray = field(init=False)
+    ticks: int = 0
+    _rec: dict[str, list] = field(default_factory=dict)
+
+    def __post_init__(self):
+        # Rows fastest in memory (Fortran order): every array op then runs long inner loops over
+        # the batch instead of loops of length 2 over (x, y); results are bitwise the same.
+        self.pos = np.array(self.pos, dtype=float, order="F")
+        self.vel = np.array(self.vel, dtype=float, order="F")
+        L, N, _ = self.pos.shape
+        if self.task.environment is not None and not self.env:
+            self.env = self.task.environment.initial((L,))
+        self.clamped = np.zeros((L, N), dtype=int)
+        self._not_self = ~np.eye(N, dtype=bool)
+        self._all = np.arange(N)
+        if self.record:
+            self._rec = {"pos": [self.pos.copy()], "vel": [self.vel.copy()], "terms": {},
+                         "env": {k: [v.copy()] for k, v in self.env.items()}}
+
+    @classmethod
+    def single(cls, task: Task, pos: np.ndarray, vel: np.ndarray, record: bool = False) -> "WorldState":
+        """One episode (L = 1) from pos, vel (N, 2)."""
+        return cls(task, np.asarray(pos)[None], np.asarray(vel)[None], record=record)
+
+    # --- within a tick ----------------------------------------------------------------------------
+    def levels(self, order: str) -> list[np.ndarray]:
+        """Groups of robot indices that are evaluated together this tick (see update_levels)."""
+        from .batch import update_levels
+
+        return update_levels(self.pos, order, self.task.sensing.range_m, self.task.max_speed_mps * self.task.dt_s)
+
+    def view(self, J: np.ndarray) -> LocalView:
+        """What robots J sense in every row: leading shape (L, |J|); every robot is a candidate."""
+        return self.task.view(J, self.pos[:, J], self.vel[:, J], self._all, self.pos[:, None],
+                              self.vel[:, None], self._not_self[J], self.env or None, robot_axis=True)
+
+    def move(self, J: np.ndarray, v: np.ndarray) -> None:
+        """Robots J take commands v (L, |J|, 2) [m/s]: clamped to the top speed, integrated."""
+        v, over = clamp_speed(np.asarray(v, dtype=float), self.task.max_speed_mps)
+        if over.any():
+            self.clamped[:, J] += over
+        self.pos[:, J] += v * self.task.dt_s
+        self.vel[:, J] = v
+
+    def observe(self, pos: np.ndarray, vel: np.ndarray) -> None:
+        """Poses measured, not simulated (motion capture): pos, vel (L, N, 2)."""
+        self.pos[...] = pos
+        self.vel[...] = vel
+
+    def end_tick(self) -> dict[str, np.ndarray]:
+        """Update the environment, read this tick's cost terms {term: (L,)}, record the tick."""
+        task = self.task
+        if task.environment is not None:
+            self.env = task.environment.update(self.env, self.pos)
+        terms = {} if task.cost is None else task.cost(task, self.pos, self.env or None)
+        for name, value in terms.items():
+            self.totals[name] = self.totals.get(name, 0.0) + value
+        self.ticks += 1
+        if self.record:
+            rec = self._rec
+            rec["pos"].append(self.pos.copy())
+            rec["vel"].append(self.vel.copy())
+            for name, value in terms.items():
+                rec["terms"].setdefault(name, []).append(value)
+            for name, value in self.env.items():
+                rec["env"][name].append(value.copy())
+        return terms
+
+    # --- what was recorded ------------------------------------------------------------------------
+    def recorded(self) -> dict:
+        """pos, vel (T+1, L, N, 2); env {name: (T+1, L, ...)}; terms {term: (T, L)}."""
+        rec = self._rec
+        return {"pos": np.stack(rec["pos"]), "vel": np.stack(rec["vel"]),
+                "env": {k: np.stack(v) for k, v in rec["env"].items()},
+                "terms": {k: np.stack(v) for k, v in rec["terms"].items()}}
+
+    def trajectory(self, b: int = 0) -> Trajectory:
+        """The recorded episode of row b."""
+        if not self.record:
+            raise ValueError("create the WorldState with record=True to get trajectories")
+        r = self.recorded()
+        return Trajectory(task=self.task, pos=r["pos"][:, b], vel=r["vel"][:, b],
+                          env={k: v[:, b] for k, v in r["env"].items()},
+                          cost_terms={k: v[:, b] for k, v in r["terms"].items()})
+
+
+def run_levels(state: WorldState, order: str, command) -> None:
+    """One whole tick in which ``command(J) -> v (L, |J|, 2)`` gives the commands of robots J for
+    the state as it is when their turn comes (batch: the law; lockstep: the robots' answers)."""
+    for J in state.levels(order):
+        state.move(J, command(J))
+    state.end_tick()
