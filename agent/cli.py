@@ -7,7 +7,7 @@ import argparse
 from lcv import tasks
 from lcv.errors import exit_code
 from lcv.keys import check_name
-from transport.session import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
+from transport import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
 
 from .node import Agent, AgentOptions
 from .params import SafetyLimits

@@ -16,7 +16,7 @@ import logging
 import math
 import os
 import queue
-import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -28,7 +28,7 @@ from lcv.errors import ConfigError, LcvError
 from lcv.keys import Keys, cell_of, cells_within
 from lcv.law import Controller
 from lcv.tasks.base import Task
-from transport.session import Bus, StopFlag, WarnOnce, decode_or_warn, instance_id
+from transport import Bus, Clock, StopFlag, SystemClock, WarnOnce, decode_or_warn, instance_id
 
 from .neighbours import NeighbourTable, Roster, snapshot_view, table_view
 from .params import ParamsState, SafetyLimits, targets
@@ -69,8 +69,10 @@ class AgentOptions:
 
 class Agent:
     def __init__(self, bus: Bus, swarm: str, rid: str, task: Task, controller: Controller,
-                 options: AgentOptions = AgentOptions(), outputs: list[VelocityOutput] | None = None):
+                 options: AgentOptions = AgentOptions(), outputs: list[VelocityOutput] | None = None,
+                 clock: Clock | None = None):
         self.bus, self.keys, self.id, self.task = bus, Keys(swarm), rid, task
+        self.clock = clock or SystemClock()
         self.options = options
         self.params = ParamsState(controller=controller, limits=options.limits)
         self.launch_controller = controller  # from --params (or the task preset)
@@ -92,6 +94,9 @@ class Agent:
         self.missed_deadlines = 0  # timer mode: periods that started late
         self._zero_reason = ""
         self.heard: set[str] = set()  # robots whose pose this robot has received
+        self._next_step = self.clock.monotonic()  # timer mode: when the next control step is due
+        self._next_check = 0.0  # when to look for the launcher next
+        self._last_stamp: float | None = None  # stamp of the own pose the last step used
 
     # --- wiring ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -109,7 +114,7 @@ class Agent:
     def _on_own_pose(self, key: str, payload: bytes) -> None:
         pose = decode_or_warn(payload, key, wire.Pose, self._warn_once)
         if pose is not None:
-            self.own_pose = (pose, time.monotonic())
+            self.own_pose = (pose, self.clock.monotonic())
             self.inbox.put(POSE_EVENT)  # wakes the loop: pose-driven control
 
     def _on_env(self, key: str, payload: bytes) -> None:
@@ -135,43 +140,54 @@ class Agent:
     def run(self, stop: StopFlag) -> int:
         """Until stopped. Real-time control runs on each new own pose (pose-driven, the default)
         or on a fixed-rate timer (``rate_hz``); without fresh poses, a watchdog sends zero."""
-        next_step = time.monotonic()
-        next_check = 0.0
-        last_stamp = None
         while not stop.is_set():
-            now = time.monotonic()
-            realtime = self.episode is not None and self.episode.realtime
-            timer = realtime and self.options.rate_hz is not None
-            timeout = max(0.0, next_step - now) if timer else min(0.2, self.options.stale_s)
             try:
-                item = self.inbox.get(timeout=timeout)
+                item = self.inbox.get(timeout=self._wait_s())
             except queue.Empty:
                 item = None
-            if item is not None and item is not POSE_EVENT:
-                self._handle(*item)
-            self._answer_queries()
-            now = time.monotonic()
-            realtime = self.episode is not None and self.episode.realtime
-            if realtime:
-                stamp = self.own_pose[0].stamp if self.own_pose else None
-                if timer and now >= next_step:
-                    period = 1.0 / self.options.rate_hz
-                    if now - next_step > period:
-                        self.missed_deadlines += 1
-                        next_step = now
-                    next_step += period
-                    self._realtime_step()
-                elif not timer and (stamp != last_stamp or item is None):
-                    last_stamp = stamp
-                    self._realtime_step()  # new pose, or the watchdog (no pose for a while)
-            if now >= next_check:
-                next_check = now + 0.5
-                if self.options.parent_pid and os.getppid() != self.options.parent_pid:
-                    log.warning("launcher %d is gone: stopping", self.options.parent_pid)
-                    break
+            if not self.step(item):
+                break
         self._send_zero("stopping")
         log.info("stopped after %d commands (%d late timer periods)", self.commands_sent, self.missed_deadlines)
         return 0
+
+    def _timer(self) -> bool:
+        return self.episode is not None and self.episode.realtime and self.options.rate_hz is not None
+
+    def _wait_s(self) -> float:
+        """How long the loop may wait for the next message [s]."""
+        if self._timer():
+            return max(0.0, self._next_step - self.clock.monotonic())
+        return min(0.2, self.options.stale_s)
+
+    def step(self, item) -> bool:
+        """One pass of the main loop: handle one inbox item (None: the wait timed out), answer
+        state queries, run the real-time control step when due (a new own pose, the timer, or
+        the watchdog), watch the launcher. False when the agent must stop. Tests drive an agent
+        through this with a manual clock and a memory bus."""
+        timer = self._timer()
+        if item is not None and item is not POSE_EVENT:
+            self._handle(*item)
+        self._answer_queries()
+        now = self.clock.monotonic()
+        if self.episode is not None and self.episode.realtime:
+            stamp = self.own_pose[0].stamp if self.own_pose else None
+            if timer and self.options.rate_hz and now >= self._next_step:
+                period = 1.0 / self.options.rate_hz
+                if now - self._next_step > period:
+                    self.missed_deadlines += 1
+                    self._next_step = now
+                self._next_step += period
+                self._realtime_step()
+            elif not timer and (stamp != self._last_stamp or item is None):
+                self._last_stamp = stamp
+                self._realtime_step()  # new pose, or the watchdog (no pose for a while)
+        if now >= self._next_check:
+            self._next_check = now + 0.5
+            if self.options.parent_pid and os.getppid() != self.options.parent_pid:
+                log.warning("launcher %d is gone: stopping", self.options.parent_pid)
+                return False
+        return True
 
     def status(self) -> wire.Status:
         return wire.Status(id=self.id, instance=self.instance, task=self.task.id,
@@ -194,8 +210,9 @@ class Agent:
         msg = decode_or_warn(payload, key, None, self._warn_once)
         if msg is None:
             return
-        handler = {wire.Tick: self._on_tick, wire.Episode: self._on_episode,
-                   wire.ParamsUpdate: self._on_params, wire.Estop: self._on_estop}.get(type(msg))
+        handlers: dict[type, Callable] = {wire.Tick: self._on_tick, wire.Episode: self._on_episode,
+                                          wire.ParamsUpdate: self._on_params, wire.Estop: self._on_estop}
+        handler = handlers.get(type(msg))
         if handler is None:
             self._warn_once(key + type(msg).__name__, f"{key}: ignored an unexpected {msg.TYPE} message")
             return
@@ -230,47 +247,51 @@ class Agent:
             self._follow_cells()
 
     def _on_tick(self, t: wire.Tick) -> None:
-        if self.episode is None or t.episode != self.episode.episode:
+        roster = self.roster
+        if self.episode is None or roster is None or t.episode != self.episode.episode:
             self._warn_once("tick-episode", f"ignored a tick of unknown episode {t.episode}")
             return
         if t.robots is not None and self.id not in t.robots:
             return
         self._apply_due(t.tick)
-        i = self.roster.index(self.id)
-        if t.pos.shape != (len(self.roster.ids), 2):
-            self._warn_once("tick-shape", f"tick {t.tick}: snapshot has shape {t.pos.shape}, "
-                                          f"expected ({len(self.roster.ids)}, 2)")
+        i = roster.index(self.id)
+        if t.pos.shape != (len(roster.ids), 2) or t.vel.shape != t.pos.shape:
+            self._warn_once("tick-shape", f"tick {t.tick}: snapshot has shapes {t.pos.shape}, {t.vel.shape}; "
+                                          f"expected ({len(roster.ids)}, 2)")
             return
         bad = self._env_mismatch(t.env)
         if bad:
             self._warn_once("tick-env", f"tick {t.tick}: {bad}")
             return
-        view = snapshot_view(self.task, self.roster, i, t.pos, t.vel, t.env or None)
+        view = snapshot_view(self.task, roster, i, t.pos, t.vel, t.env or None)
         v = self._command(view)
         self._send(v, tick=t.tick)
 
     # --- real time --------------------------------------------------------------------------------
     def _realtime_step(self) -> None:
-        now = time.monotonic()
-        own = self.own_pose
+        now = self.clock.monotonic()
+        own, roster = self.own_pose, self.roster
+        if roster is None:
+            return
         if own is None or now - own[1] > self.options.stale_s:
             self._send_zero("own pose is stale" if own else "no pose yet")
             return
         pose = own[0]
         self._apply_due(int(pose.stamp))
         self._follow_cells()
-        self.bus.put(self._pose_key, wire.encode(pose), reliable=False)
+        if self._pose_key is not None:
+            self.bus.put(self._pose_key, wire.encode(pose), reliable=False)
         if self.estopped:
             self._send_zero("e-stop")
             return
-        i = self.roster.index(self.id)
+        i = roster.index(self.id)
         env = None if self.env is None else self.env.arrays
         self._pull_neighbours(now)
         neighbours = self.table.fresh(now)
         for rid in neighbours.keys() - self.heard:
             self.heard.add(rid)
             log.info("heard neighbour %s", rid)
-        view = table_view(self.task, self.roster, i, pose, neighbours, env)
+        view = table_view(self.task, roster, i, pose, neighbours, env)
         self._send(self._command(view), tick=int(pose.stamp))
         self._zero_reason = ""  # moving again: log the next reason to stop
 
@@ -322,7 +343,7 @@ class Agent:
     def _send(self, v: np.ndarray, tick: int) -> None:
         cmd = wire.Command(id=self.id, episode=self.episode.episode if self.episode else "", tick=tick,
                            vel=(float(v[0]), float(v[1])), version=self.params.version,
-                           stamp=time.time(), realtime=bool(self.episode and self.episode.realtime))
+                           stamp=self.clock.time(), realtime=bool(self.episode and self.episode.realtime))
         for out in self.outputs:
             out.send(cmd)
         self.commands_sent += 1
@@ -359,7 +380,7 @@ class Agent:
 
     def _apply_due(self, tick: int | None) -> None:
         """Apply pending updates whose moment has come; called only between control steps."""
-        for version in self.params.due(tick, time.time()):
+        for version in self.params.due(tick, self.clock.time()):
             log.info("now running parameters v%d (%s)", version, self.params.controller.digest())
             self._ack(version, "applied", tick=tick)
 
@@ -381,7 +402,7 @@ class Agent:
         except Exception as e:  # zenoh errors on a closed or unreachable network
             log.info("no parameter state available (%s): running v%d", e, self.params.version)
             return
-        for key, payload, err in replies:
+        for key, payload, _err in replies:
             if payload is None:
                 continue
             state = decode_or_warn(payload, key, wire.ParamsState, self._warn_once)

@@ -6,7 +6,7 @@ import threading
 
 import zenoh
 
-from transport.session import ZenohOptions
+from transport import ZenohOptions
 
 endpoint, rid = sys.argv[1], sys.argv[2]
 stop = threading.Event()

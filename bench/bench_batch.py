@@ -49,7 +49,7 @@ def main(argv=None) -> int:
         task = tasks.get(name)
         for order in ("sequential", "synchronous"):
             pos0, vel0 = spawns(task, [0])
-            b, m = best_of(lambda: run(task, task.preset, pos0, vel0, order=order), args.repeat)
+            b, m = best_of(lambda t=task, p=pos0, v=vel0, o=order: run(t, t.preset, p, v, order=o), args.repeat)
             print(f"{task.id:13s} N={task.n_robots:3d} {task.steps:5d} steps {order:11s}: "
                   f"best {b:.3f} s, median {m:.3f} s")
     return 0

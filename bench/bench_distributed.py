@@ -29,7 +29,7 @@ import zenoh
 
 from deploy.local import LocalSwarm
 from lcv import tasks
-from transport.session import ZenohOptions, free_endpoint
+from transport import ZenohOptions, free_endpoint
 
 TASK_OF_SIZE = {4: "antipodal", 15: "cohesion", 40: "flocking", 100: "pattern"}
 HERE = Path(__file__).resolve().parent
@@ -165,7 +165,8 @@ def main(argv=None) -> int:
               f"sequential {ours['sequential']:7.1f} steps/s", flush=True)
     rate, split = cpu_split()
     for who, roles in split.items():
-        parts = ", ".join(f"{role} {ms:.3f}" for role, ms in sorted(roles.items(), key=lambda kv: -kv[1]) if ms >= 0.005)
+        parts = ", ".join(f"{role} {ms:.3f}" for role, ms in sorted(roles.items(), key=lambda kv: -kv[1])
+                          if ms >= 0.005)
         print(f"CPU per lockstep step, N=4 synchronous ({rate:.0f} steps/s), {who}"
               f"{' (each)' if who == 'agent' else ''}: {sum(roles.values()):.3f} ms = {parts}", flush=True)
     if not args.skip_realtime:

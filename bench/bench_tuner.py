@@ -54,7 +54,8 @@ def main(argv=None) -> int:
         with LocalSwarm(task, say=lambda *a, **k: None) as swarm:
             dist = DistributedEvaluator(swarm, task.preset, "sequential", [0])
             wall, s = one(task, dist, optimizers.DEFAULT_BO_PROFILE, args.calls, args.seeds[0])
-        print(f"distributed BO {optimizers.DEFAULT_BO_PROFILE:7s} seed {args.seeds[0]}: {args.calls} evaluations in {wall:6.1f} s "
+        print(f"distributed BO {optimizers.DEFAULT_BO_PROFILE:7s} seed {args.seeds[0]}: "
+              f"{args.calls} evaluations in {wall:6.1f} s "
               f"(optimizer {s['optimizer_s']:6.1f} s, episodes {s['episode_s']:5.2f} s), best {s['best_cost']:.3f}")
     return 0
 

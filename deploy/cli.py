@@ -186,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: Modules that add the process roles' subcommands (each has ``register(subparsers)``).
-ROLE_MODULES: tuple[str, ...] = ("agent.cli", "world.cli", "deploy.local", "deploy.params", "deploy.tools",
+ROLE_MODULES: tuple[str, ...] = ("agent.cli", "world.cli", "deploy.up", "deploy.params", "deploy.tools",
                                    "deploy.tune_cli", "tuner.experiments")
 
 

@@ -12,12 +12,13 @@ import logging
 import queue
 import sys
 import time
+from typing import Any
 
 from lcv import wire
 from lcv.config import read_toml
 from lcv.errors import EpisodeError, UserError
 from lcv.keys import Keys, check_name
-from transport.session import Bus, WarnOnce, add_zenoh_arguments, decode_or_warn, options_from_args
+from transport import Bus, WarnOnce, add_zenoh_arguments, decode_or_warn, options_from_args
 
 log = logging.getLogger("lcv.params")
 _warn_once = WarnOnce(log)  # a bad answer is logged once per key, then dropped
@@ -26,7 +27,7 @@ _warn_once = WarnOnce(log)  # a bad answer is logged once per key, then dropped
 def robot_states(bus: Bus, keys: Keys, timeout_s: float = 2.0) -> dict[str, wire.Status]:
     """What every live robot runs now, by id."""
     out = {}
-    for key, payload, err in bus.query(keys.all_states(), timeout_s=timeout_s):
+    for key, payload, _err in bus.query(keys.all_states(), timeout_s=timeout_s):
         st = None if payload is None else decode_or_warn(payload, key, wire.Status, _warn_once)
         if st is not None:
             out[st.id] = st
@@ -36,7 +37,7 @@ def robot_states(bus: Bus, keys: Keys, timeout_s: float = 2.0) -> dict[str, wire
 def ledger_version(bus: Bus, keys: Keys) -> int:
     """The newest version the world's ledger has seen (0 if none, or no world)."""
     best = 0
-    for key, payload, err in bus.query(keys.params_state, timeout_s=2.0):
+    for key, payload, _err in bus.query(keys.params_state, timeout_s=2.0):
         state = None if payload is None else decode_or_warn(payload, key, wire.ParamsState, _warn_once)
         if state is not None:
             best = max([best, *(u.version for u in state.updates)])
@@ -70,10 +71,11 @@ def send_update(bus: Bus, swarm: str, table: dict, robots: tuple[str, ...] | Non
     sub = bus.subscribe(keys.all_acks(), lambda k, p: acks.put((k, p, time.monotonic())))
     update = wire.ParamsUpdate(version=version, controller=table, robots=robots, group=group,
                                at_tick=at_tick, at_time=at_time)
-    time.sleep(0.05)  # let the ack subscription reach the router before anyone answers
+    # No wait for the ack subscription: this session declared it before the update, and the router
+    # handles one session's messages in order, so it routes every ack sent in reply to us.
     sent = time.monotonic()
     bus.put(keys.params, wire.encode(update))
-    result = {"version": version, "targets": sorted(targets), "applied": {}, "scheduled": {},
+    result: dict[str, Any] = {"version": version, "targets": sorted(targets), "applied": {}, "scheduled": {},
               "rejected": {}, "silent": [], "latency_s": {}}
     pending = set(targets)
     deadline = sent + timeout_s

@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from lcv.config import check_keys, read_toml, TOP_KEYS
+from lcv.config import TOP_KEYS, check_keys, read_toml
 from lcv.errors import ConfigError
 
 SWITCH_KEYS = ("at_s", "at_tick", "params") + TOP_KEYS

@@ -10,7 +10,7 @@ import time
 from lcv import wire
 from lcv.errors import WireError
 from lcv.keys import Keys
-from transport.session import Bus, StopFlag, add_zenoh_arguments, options_from_args
+from transport import Bus, StopFlag, add_zenoh_arguments, options_from_args
 
 
 def summarize(msg) -> dict:

@@ -25,7 +25,7 @@ def episode_seeds(task, episodes: int, base: int) -> list[int]:
 
 
 def cmd_tune(args) -> int:
-    from tuner.evaluate import BatchEvaluator, DistributedEvaluator
+    from tuner.evaluate import BatchEvaluator, DistributedEvaluator, Evaluator
     from tuner.report import report
     from tuner.tune import tune
 
@@ -60,7 +60,7 @@ def cmd_tune(args) -> int:
     try:
         if args.engine == "distributed":
             swarm = LocalSwarm(task, say=lambda *a, **k: print(*a, file=sys.stderr, **k)).start()
-            evaluator = DistributedEvaluator(swarm, base, args.order, seeds)
+            evaluator: Evaluator = DistributedEvaluator(swarm, base, args.order, seeds)
         else:
             evaluator = BatchEvaluator(task, base, args.order, seeds)
         summary = tune(task, space, args.optimizer, evaluator, out, calls=args.calls, initial=args.initial,

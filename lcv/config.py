@@ -83,8 +83,8 @@ def _scalar(d, where: str) -> ScalarSpec:
     check_keys(d, SCALAR_KEYS, where)
     if "of" not in d:
         raise ConfigError(f"{where}: missing 'of' (the measurement, or a list of them to multiply)")
-    of = d["of"] if isinstance(d["of"], list) else [d["of"]]
-    of = tuple(_name(o, f"{where}.of") for o in of)
+    raw = d["of"] if isinstance(d["of"], list) else [d["of"]]
+    of = tuple(_name(o, f"{where}.of") for o in raw)
     for o in of:
         measures.scalar(o, where=f"{where}.of")
     kw = {k: _number(d[k], f"{where}.{k}") for k in ("gain", "scale", "power") if k in d}
@@ -134,11 +134,11 @@ def controller_from_dict(d: dict, base: Controller | None = None, where: str = "
         if key in d and not isinstance(d[key], list):
             raise ConfigError(f"{where}.{key}: must be a list of tables")
     scalars = (tuple(_scalar(s, f"{where}.scalars[{i}]") for i, s in enumerate(d["scalars"]))
-               if "scalars" in d else base.scalars)
+               if "scalars" in d or base is None else base.scalars)
     vectors = (tuple(_vector(v, f"{where}.vectors[{i}]") for i, v in enumerate(d["vectors"]))
-               if "vectors" in d else base.vectors)
+               if "vectors" in d or base is None else base.vectors)
     rows, cols = [v.name for v in vectors], [s.name for s in scalars]
-    P = _matrix(d["P"], rows, cols, f"{where}: P") if "P" in d else base.P
+    P = _matrix(d["P"], rows, cols, f"{where}: P") if "P" in d or base is None else base.P
     speed_rule = d.get("speed_rule", base.speed_rule if base else "clip")
     if not isinstance(speed_rule, str):
         raise ConfigError(f"{where}.speed_rule: must be \"clip\" or \"renormalise\"")
@@ -146,7 +146,7 @@ def controller_from_dict(d: dict, base: Controller | None = None, where: str = "
         return Controller(
             scalars=scalars, vectors=vectors, P=P,
             gain=_number(d["gain"], f"{where}.gain") if "gain" in d else (base.gain if base else 1.0),
-            speed_rule=speed_rule,
+            speed_rule=speed_rule,  # type: ignore[arg-type]  # validated by Controller
             max_speed_mps=(_number(d["max_speed_mps"], f"{where}.max_speed_mps")
                            if "max_speed_mps" in d else (base.max_speed_mps if base else 1.0)),
         )
@@ -168,7 +168,7 @@ def _toml_value(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, (int, float, np.integer, np.floating)):
-        return _fmt(v) if isinstance(v, (float, np.floating)) else str(int(v))
+        return _fmt(float(v)) if isinstance(v, (float, np.floating)) else str(int(v))
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, (list, tuple)):
@@ -207,7 +207,7 @@ def controller_to_dict(c: Controller) -> dict:
     """A complete params table for ``c`` (plain Python), as ``controller_from_dict`` reads it."""
     scalars = []
     for s in c.scalars:
-        d = {"name": s.name, "of": list(s.of) if len(s.of) > 1 else s.of[0]}
+        d: dict[str, Any] = {"name": s.name, "of": list(s.of) if len(s.of) > 1 else s.of[0]}
         d.update({k: float(getattr(s, k)) for k in ("gain", "scale", "power") if getattr(s, k) != 1.0})
         scalars.append(d)
     vectors = [{"name": v.name, "of": v.of, **({"perp": True} if v.perp else {})} for v in c.vectors]

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import difflib
 import sys
-from typing import Iterable
+from collections.abc import Iterable
 
 
 class LcvError(Exception):

@@ -93,11 +93,11 @@ class Controller:
     def vector_names(self) -> list[str]:
         return [v.name for v in self.vectors]
 
-    def with_P(self, P, where: str = "P") -> "Controller":
+    def with_P(self, P, where: str = "P") -> Controller:
         """The same controller with another P (validated against this one's shape)."""
         return replace(self, P=as_matrix(P, self.shape, where))
 
-    def structure_equals(self, other: "Controller") -> bool:
+    def structure_equals(self, other: Controller) -> bool:
         """Same measurements, gain and speed rule (P may differ)."""
         return (self.scalars, self.vectors, self.gain, self.speed_rule, self.max_speed_mps) == (
             other.scalars, other.vectors, other.gain, other.speed_rule, other.max_speed_mps)
@@ -113,7 +113,7 @@ class Controller:
         return (isinstance(other, Controller) and self.structure_equals(other)
                 and np.array_equal(self.P, other.P))
 
-    __hash__ = None  # mutable-by-content array inside
+    __hash__ = None  # type: ignore[assignment]  # mutable-by-content array inside
 
 
 def as_matrix(P, shape: tuple[int, int], where: str = "P") -> np.ndarray:

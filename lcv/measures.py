@@ -15,8 +15,8 @@ Conventions (see EXPERIMENTS.md):
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -282,7 +282,7 @@ def _vector(name: str, needs: str | None = None):
 
 
 @_scalar("one")
-def _one(m: Measurements) -> np.ndarray:
+def _one(m: Measurements) -> np.ndarray | np.float64:
     """The constant 1 (bias term)."""
     return np.ones(m.v.pos.shape[:-1]) if m.v.pos.ndim > 1 else np.float64(1.0)
 

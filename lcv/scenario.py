@@ -10,8 +10,9 @@ names and out-of-range values are ``ConfigError``s naming the parameter and wher
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any
 
 from .config import read_toml
 from .errors import ConfigError, did_you_mean

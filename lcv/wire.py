@@ -12,9 +12,10 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Callable
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, TypeVar, dataclass_transform
 
 import msgpack
 import numpy as np
@@ -128,22 +129,24 @@ def _enc(x):
     return x
 
 
-MESSAGES: dict[str, type] = {}
+_M = TypeVar("_M")
+MESSAGES: dict[str, Any] = {}
 CONVERTERS: dict[type, dict[str, Callable]] = {}
 FIELDS: dict[type, tuple] = {}  # dataclasses.fields of each message, computed once
 
 
-def message(name: str, **converters: Callable):
+@dataclass_transform(frozen_default=True, field_specifiers=(field,))
+def message(name: str, **converters: Callable) -> Callable[[type[_M]], type[_M]]:
     """Register a dataclass as a wire message with a converter per field."""
-    def register(cls):
+    def register(cls: type[_M]) -> type[_M]:
         cls = dataclass(frozen=True)(cls)
-        missing = {f.name for f in fields(cls)} ^ set(converters)
+        missing = {f.name for f in fields(cls)} ^ set(converters)  # type: ignore[arg-type]
         if missing:
             raise TypeError(f"message {name}: converters and fields differ: {missing}")
-        cls.TYPE = name
+        cls.TYPE = name  # type: ignore[attr-defined]
         MESSAGES[name] = cls
         CONVERTERS[cls] = converters
-        FIELDS[cls] = fields(cls)
+        FIELDS[cls] = fields(cls)  # type: ignore[arg-type]
         return cls
     return register
 
@@ -174,8 +177,10 @@ class Command:
     realtime: bool = False
 
 
-@message("episode", episode=_str, task=_str, order=_str, steps=_int, ids=_tuple_of(_str),
-         controller=_optional(_dict), version=_int, realtime=_bool, rate_hz=_float, scenario=_values)
+# (a field called "order" reads to type checkers as dataclass_transform's own option)
+@message("episode", episode=_str, task=_str, order=_str, steps=_int,  # type: ignore[literal-required]
+         ids=_tuple_of(_str), controller=_optional(_dict), version=_int, realtime=_bool, rate_hz=_float,
+         scenario=_values)
 class Episode:
     """An episode announced by the world. ids: robots in update order. controller: a params
     table (see lcv.config) to run, or None for each agent's launch parameters (lockstep); real
@@ -217,7 +222,8 @@ class Tick:
     env: dict = field(default_factory=dict)
 
 
-@message("run", task=_str, order=_str, seed=_int, steps=_optional(_int), controller=_optional(_dict),
+@message("run", task=_str, order=_str,  # type: ignore[literal-required]
+         seed=_int, steps=_optional(_int), controller=_optional(_dict),
          timeout_s=_float, switches=_tuple_of(_tuple_of(lambda x: x)))
 class RunRequest:
     """Ask the world to run one lockstep episode. switches: ((tick, params table), ...)."""
@@ -250,7 +256,7 @@ class RunReply:
     clamped: tuple = ()
 
     @classmethod
-    def failed(cls, error: str, robot: str | None = None, wall_s: float = 0.0) -> "RunReply":
+    def failed(cls, error: str, robot: str | None = None, wall_s: float = 0.0) -> RunReply:
         return cls(ok=False, error=error, robot=robot, pos=None, vel=None, env={}, terms={}, wall_s=wall_s)
 
 
@@ -299,7 +305,7 @@ class Ack:
     tick: int | None = None
 
 
-def _update(x) -> "ParamsUpdate":
+def _update(x) -> ParamsUpdate:
     if not isinstance(x, dict):
         raise TypeError("expected a params message")
     return decode(msgpack.packb(x, use_bin_type=True), "params/state", ParamsUpdate)
@@ -350,11 +356,11 @@ def decode(payload: bytes, key: str = "?", expect: type | tuple[type, ...] | Non
         raise WireError(f"{key}: expected a map, got {type(body).__name__}")
     if body.get("schema") != SCHEMA:
         raise WireError(f"{key}: schema {body.get('schema')!r}, this build speaks {SCHEMA}")
-    cls = MESSAGES.get(body.get("type"))
+    cls = MESSAGES.get(str(body.get("type")))
     if cls is None:
         raise WireError(f"{key}: unknown message type {body.get('type')!r}")
     if expect is not None and not issubclass(cls, expect):
-        names = [c.TYPE for c in (expect if isinstance(expect, tuple) else (expect,))]
+        names = [getattr(c, "TYPE", c.__name__) for c in (expect if isinstance(expect, tuple) else (expect,))]
         raise WireError(f"{key}: expected {'/'.join(names)}, got {cls.TYPE}")
     values = {}
     converters = CONVERTERS[cls]

@@ -25,7 +25,7 @@ def test_run_antipodal_json(tmp_path, order, golden):
 def test_tasks_show_prints_a_params_file_that_reproduces_the_preset(tmp_path):
     r = run_cli("tasks", "show", "antipodal")
     assert r.returncode == 0, r.stderr
-    line = next(l for l in r.stdout.splitlines() if l.startswith("P = "))
+    line = next(x for x in r.stdout.splitlines() if x.startswith("P = "))
     assert line == "P = [[-0.01, 0.0, 0.8], [0.0, 0.05, 0.0], [0.0, -0.1, -0.1], [0.0, 0.1, 0.0]]"
     params = tmp_path / "p.toml"
     params.write_text(line + "\n")

@@ -9,11 +9,13 @@ import time
 import numpy as np
 import pytest
 
+from deploy.local import LocalSwarm
 from lcv import tasks, wire
 from lcv.keys import Keys
-from deploy.local import LocalSwarm
 from tests.helpers import batch_positions, quiet, run_cli
-from transport.session import Bus, ZenohOptions
+from transport import Bus, ZenohOptions
+
+pytestmark = pytest.mark.slow  # real processes (python3 -m pytest -m 'not slow' skips them)
 
 # Lockstep steps per task for the equivalence test (every task, both orders, one swarm each).
 STEPS = {"antipodal": 100, "foraging": 60, "cohesion": 40, "flocking": 15, "pattern": 6, "antipodal-lab": 200}

@@ -13,7 +13,9 @@ from deploy.local import LocalSwarm
 from deploy.params import robot_states, send_update
 from lcv import tasks, wire
 from tests.helpers import batch_positions, quiet, run_cli
-from transport.session import Bus, ZenohOptions
+from transport import Bus, ZenohOptions
+
+pytestmark = pytest.mark.slow  # real processes (python3 -m pytest -m 'not slow' skips them)
 
 TASK = tasks.get("antipodal")
 # A sideways bias on the goal's perpendicular: changes the direction, not only the (clipped) speed.

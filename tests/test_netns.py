@@ -15,6 +15,8 @@ import pytest
 
 from lcv import tasks
 
+pytestmark = pytest.mark.slow  # real processes (python3 -m pytest -m 'not slow' skips them)
+
 NS = {"world": None, "h1": None, "h2": None}
 
 

@@ -125,7 +125,7 @@ def _lab_swap_ok(d: dict) -> None:
     assert m["min_separation_m"] >= 2 * T.robot_radius_m and m["touched"] is False
 
 
-@pytest.mark.parametrize("engine", ["batch", "distributed"])
+@pytest.mark.parametrize("engine", ["batch", pytest.param("distributed", marks=pytest.mark.slow)])
 def test_antipodal_lab_completes_the_swap_in_both_engines(tmp_path, engine):
     r = run_cli("run", "antipodal-lab", "--engine", engine, "--json", "--out", tmp_path / engine)
     assert r.returncode == 0, r.stderr
@@ -191,7 +191,8 @@ def test_controller_that_measures_what_the_task_lacks_is_refused_naming_file_and
     assert str(f) in r.stderr and "'goal_unit'" in r.stderr and "a goal per robot" in r.stderr
     assert "flocking-v0 has none" in r.stderr
     f2 = tmp_path / "points.toml"
-    f2.write_text('scalars = [{ name = "c", of = "closest_point_counter" }]\nvectors = [{ name = "o", of = "origin_unit" }]\nP = [[1.0]]\n')
+    f2.write_text('scalars = [{ name = "c", of = "closest_point_counter" }]\n'
+                  'vectors = [{ name = "o", of = "origin_unit" }]\nP = [[1.0]]\n')
     r = run_cli("up", "antipodal", "--params", f2, "--out", tmp_path / "u")
     assert r.returncode == 2 and "search points" in r.stderr and "closest_point_counter" in r.stderr
 
@@ -243,6 +244,7 @@ def _user_package(tmp_path, entry_point: bool):
     return pkg
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["task-module", "entry-point"])
 def test_a_task_from_outside_runs_through_lcv_run_and_passes_conformance(tmp_path, how):
     import os

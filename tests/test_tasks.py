@@ -16,9 +16,8 @@ import pytest
 from lcv import tasks
 from lcv.errors import UnknownNameError
 from lcv.tasks.conformance import check
-from world.batch import run, run_parallel, spawns, worker_pool
-
 from tests.helpers import plain_episode
+from world.batch import run, run_parallel, spawns, worker_pool
 
 SEEDS = range(6)
 
@@ -67,6 +66,7 @@ def _episodes(name, order):
 ORDERS = ["sequential", "synchronous"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("order", ORDERS)
 def test_flocking_aligns_and_keeps_spacing(order):
     for m, _ in _episodes("flocking", order):
@@ -75,6 +75,7 @@ def test_flocking_aligns_and_keeps_spacing(order):
         assert m["min_separation_m"] > 0.1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("order", ORDERS)
 def test_cohesion_gathers_groups_apart(order):
     ms = [m for m, _ in _episodes("cohesion", order)]
@@ -85,6 +86,7 @@ def test_cohesion_gathers_groups_apart(order):
     assert any(m["same_group_clusters"] == 3 for m in ms)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("order", ORDERS)
 def test_pattern_forms_spokes(order):
     for m, _ in _episodes("pattern", order):
@@ -99,9 +101,10 @@ def test_antipodal_completes_without_contact(order):
     assert m["min_separation_m"] > 3.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("order", ORDERS)
 def test_foraging_visits_most_points(order):
-    for m, r in _episodes("foraging", order):
+    for m, _ in _episodes("foraging", order):
         assert m["visited_fraction"] >= 0.85
         assert m["mean_idleness"] < 0.6 * 200  # far below never-visited points (200)
 
@@ -134,6 +137,7 @@ def test_parallel_batch_is_identical_to_one_call():
     assert np.array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_parallel_batch_survives_a_killed_worker():
     T = tasks.get("antipodal")
     P = np.random.default_rng(1).uniform(-1, 1, (2000,) + T.preset.shape)
@@ -151,6 +155,7 @@ def test_parallel_batch_survives_a_killed_worker():
     assert np.array_equal(a, c)  # and the pool works again afterwards
 
 
+@pytest.mark.slow
 def test_batch_workers_exit_when_their_parent_is_killed(tmp_path):
     script = tmp_path / "parent.py"
     script.write_text(

@@ -19,6 +19,7 @@ from tuner.space import full_space, space_from_file
 from tuner.tune import read_trials
 
 
+@pytest.mark.slow
 def test_tune_json_and_best_params_reproduce_with_lcv_run(tmp_path):
     out = tmp_path / "t"
     r = run_cli("tune", "antipodal", "--calls", 14, "--initial", 6, "--bounds", -0.8, 0.8, "--seed", 3,
@@ -53,6 +54,7 @@ def test_every_optimizer_spends_the_budget_inside_the_bounds(optimizer, tmp_path
     assert len({tuple(x) for x in xs}) == 17  # no point evaluated twice
 
 
+@pytest.mark.slow
 def test_a_killed_tune_resumes_with_every_evaluation_exactly_once(tmp_path):
     out = tmp_path / "t"
     cmd = [sys.executable, "-m", "deploy.cli", "tune", "antipodal", "--calls", 40, "--initial", 5,
@@ -94,12 +96,14 @@ def test_torn_last_line_is_ignored_on_resume(tmp_path):
     assert len(read_trials(tmp_path / "trials.jsonl")) == 5
 
 
+@pytest.mark.slow
 def test_distributed_evaluation_keeps_the_processes_up_and_matches_batch(tmp_path):
     from deploy.local import LocalSwarm
 
     T = tasks.get("antipodal")
     rng = np.random.default_rng(5)
-    Ps = np.stack([T.preset.P, T.preset.P + rng.normal(0, 0.05, T.preset.shape), rng.uniform(-0.5, 0.5, T.preset.shape)])
+    Ps = np.stack([T.preset.P, T.preset.P + rng.normal(0, 0.05, T.preset.shape),
+                   rng.uniform(-0.5, 0.5, T.preset.shape)])
     batch = BatchEvaluator(T, T.preset, "sequential", [0]).evaluate(Ps)
     with LocalSwarm(T, say=quiet, log_dir=tmp_path / "logs") as swarm:
         pids = {n: p.pid for n, p in swarm.procs.items()}
@@ -163,6 +167,7 @@ def test_report_over_several_tunes(tmp_path):
     assert all(os.path.getsize(p) > 10_000 for p in rep["pictures"].values())
 
 
+@pytest.mark.slow
 def test_cli_tune_with_the_distributed_engine(tmp_path):
     out = tmp_path / "t"
     r = run_cli("tune", "antipodal", "--engine", "distributed", "--optimizer", "random", "--calls", 3,
@@ -177,16 +182,17 @@ def test_cli_tune_with_the_distributed_engine(tmp_path):
         assert t["engine"] == "distributed" and t["cost"] == b.cost, (t["cost"], b.cost)
 
 
+@pytest.mark.slow
 def test_foraging_bo_beats_the_hand_tuned_P_on_held_out_spawns(tmp_path):
     """The authors' BO scored each candidate on one random spawn and did not beat the hand-tuned P;
     scored on 5 fixed spawns (common random numbers) and warm-started, it does on 20 fresh ones."""
     from lcv.config import load_controller
-    from tuner.experiments import EXAMPLES
+    from tuner.experiments import FORAGING_BOUNDS
     from tuner.report import held_out
     from tuner.tune import tune
 
     T = tasks.get("foraging")
-    space = space_from_file(T.preset, EXAMPLES / "foraging-bounds.toml")
+    space = space_from_file(T.preset, FORAGING_BOUNDS)
     assert space.dims == 20
     ev = BatchEvaluator(T, T.preset, "sequential", range(5))
     tune(T, space, "bo", ev, tmp_path, calls=60, initial=10, seed=0, order="sequential",
@@ -220,6 +226,7 @@ def _bowl_space(d: int):
                  index=np.array([(i // 3, i % 3) for i in range(d)]))
 
 
+@pytest.mark.slow
 def test_local_candidates_refine_where_uniform_sampling_does_not():
     """On a 6-d bowl (minimum 1), EI over uniform points (the "lean" profile) keeps exploring
     (1.02-1.06 after 40 calls, seeds 0-2); with perturbations of the best points ("local") BO

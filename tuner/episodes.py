@@ -37,7 +37,8 @@ class EpisodeResult:
 
     def to_json(self) -> dict:
         return {
-            "task": self.task.id, "scenario": self.task.scenario.to_json(), "engine": self.engine, "order": self.order, "seed": self.seed,
+            "task": self.task.id, "scenario": self.task.scenario.to_json(), "engine": self.engine,
+            "order": self.order, "seed": self.seed,
             "steps": self.trajectory.steps, "cost": self.cost, "cost_terms": self.cost_terms,
             "metrics": self.task.metrics(self.trajectory), "params_digest": self.controller.digest(),
             "P": self.controller.P.tolist(), "wall_s": round(self.wall_s, 4), **self.extra,
@@ -70,8 +71,9 @@ def write_run(result: EpisodeResult, out: str | Path, switches=()) -> dict:
     if result.cost is not None:
         title += f": cost {result.cost:.3f}"
     data["picture"] = str(trajectory_png(result.trajectory, out / "trajectory.png", title, switches))
-    np.savez_compressed(out / "trajectory.npz", pos=result.trajectory.pos, vel=result.trajectory.vel,
-                        **{f"env_{k}": v for k, v in result.trajectory.env.items()})
+    arrays = {"pos": result.trajectory.pos, "vel": result.trajectory.vel,
+              **{f"env_{k}": v for k, v in result.trajectory.env.items()}}
+    np.savez_compressed(out / "trajectory.npz", **arrays)  # type: ignore[arg-type]  # numpy's stub
     write_json(out / "result.json", data)
     return data
 

@@ -69,7 +69,7 @@ class BatchEvaluator:
         out = []
         for k in range(K):
             rows = slice(k * E, (k + 1) * E)
-            out.append(_summarise(self.task, res.cost[rows], {t: v[rows] for t, v in res.cost_terms.items()},
+            out.append(_summarise(self.task, res.costs[rows], {t: v[rows] for t, v in res.cost_terms.items()},
                                   res.trajectory(self.task, k * E), each))
         return out
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from lcv.errors import UserError
 from lcv.wire import json_text, write_json
@@ -42,7 +43,8 @@ def antipodal(out: Path, seeds=range(5), budgets=(30, 100), initial: int = 10) -
     runs: dict[str, list[float]] = {}
     dirs = []
     plan = [(f"bo{b}", "bo", b, False) for b in budgets] + [(f"bo{b}-warm", "bo", b, True) for b in budgets]
-    plan += [(f"random{max(budgets)}", "random", max(budgets), False), (f"cmaes{max(budgets)}", "cmaes", max(budgets), False)]
+    top = max(budgets)
+    plan += [(f"random{top}", "random", top, False), (f"cmaes{top}", "cmaes", top, False)]
     for label, opt, calls, warm in plan:
         for s in seeds:
             d = out / f"{label}-s{s}"
@@ -134,7 +136,7 @@ def cmd_experiment(args) -> int:
     if args.calls is not None and args.calls < 12:
         raise UserError(f"--calls must be at least 12 (BO's initial design is 10), got {args.calls}")
     run = antipodal if args.name == "antipodal" else foraging
-    kw = {} if args.seeds is None else {"seeds": range(args.seeds)}
+    kw: dict[str, Any] = {} if args.seeds is None else {"seeds": range(args.seeds)}
     if args.calls is not None:
         kw["calls"] = args.calls
     summary = run(out, **kw)

@@ -34,9 +34,9 @@ def montecarlo(task: Task, controller: Controller, trials: int, low: float, high
     rng = np.random.default_rng(seed)
     P = random_P(rng, trials, controller.shape, low, high)
     pos0, vel0 = (np.repeat(a, trials, axis=0) for a in batch.spawns(task, [seed]))
-    costs = batch.run_parallel(task, controller, pos0, vel0, P=P, order=order, workers=workers).cost
+    costs = batch.run_parallel(task, controller, pos0, vel0, P=P, order=order, workers=workers).costs
     wall = time.perf_counter() - t0
-    preset = batch.run(task, controller, *batch.spawns(task, [seed]), order=order).cost[0]
+    preset = batch.run(task, controller, *batch.spawns(task, [seed]), order=order).costs[0]
     threshold = float(preset) if threshold is None else threshold
     best = int(np.argmin(costs))
     summary = {
@@ -44,7 +44,7 @@ def montecarlo(task: Task, controller: Controller, trials: int, low: float, high
         "low": low, "high": high, "min": float(costs.min()), "median": float(np.median(costs)),
         "mean": float(costs.mean()), "max": float(costs.max()),
         "percentiles": {str(p): float(v) for p, v in zip(PERCENTILES, np.percentile(costs, PERCENTILES))},
-        "threshold": threshold, "fraction_below_threshold": float((costs < threshold).mean()),
+        "threshold": threshold, "fraction_below_threshold": float(np.mean(costs < threshold)),
         "preset_cost": float(preset), "best_P": P[best].tolist(), "wall_s": round(wall, 4),
     }
     return summary, costs

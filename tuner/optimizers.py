@@ -10,6 +10,7 @@ A warm start ``x0`` (e.g. the hand-tuned P) is the first point asked; CMA-ES als
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import numpy as np
 
@@ -25,7 +26,7 @@ from .space import Space
 #: "local": one kernel fit, EI maximised over 2,000 uniform points and 2,000 perturbations of the
 #:   best points so far (see ``BayesOpt._ask_local``); from 60 % of the budget on, local
 #:   refinement of the best point instead of the GP (see ``BayesOpt._ask_refine``).
-BO_PROFILES = {
+BO_PROFILES: dict[str, dict[str, Any]] = {
     "default": {"gp_restarts": 2, "acq_optimizer": "lbfgs",
                 "acq_optimizer_kwargs": {"n_points": 10000, "n_restarts_optimizer": 5}},
     "fast": {"gp_restarts": 2, "acq_optimizer": "lbfgs",

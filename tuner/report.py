@@ -80,7 +80,8 @@ def report(dirs: list[Path], out: Path, mc_trials: int = 2000, mc_low: float = -
     lines = [f"{task.id}: {len(runs)} tune(s); best {summary['best_cost']:.3f} ({summary['best_dir']}); "
              f"hand-tuned {preset_ep.cost:.3f}"]
     for r in summary["runs"]:
-        lines.append(f"  {r['optimizer']:7s} seed {r['seed']:<4d} {r['evaluations']:4d} evaluations  best {r['best_cost']:.3f}")
+        lines.append(f"  {r['optimizer']:7s} seed {r['seed']:<4d} {r['evaluations']:4d} evaluations  "
+                     f"best {r['best_cost']:.3f}")
     if "montecarlo" in summary:
         m = summary["montecarlo"]
         lines.append(f"  Monte Carlo {m['trials']} in [{m['low']:g}, {m['high']:g}]: min {m['min']:.3f}, "
@@ -97,7 +98,7 @@ def held_out(task, controllers: dict, seeds, order: str) -> dict:
     pos0, vel0 = batch.spawns(task, seeds)
     out = {}
     for name, c in controllers.items():
-        costs = batch.run(task, c, pos0, vel0, order=order).cost
+        costs = batch.run(task, c, pos0, vel0, order=order).costs
         out[name] = {"mean": float(np.mean(costs)), "std": float(np.std(costs)),
                      "min": float(np.min(costs)), "max": float(np.max(costs)), "costs": costs.tolist()}
     return out

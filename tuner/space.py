@@ -7,6 +7,7 @@ every dimension carries its name, so logs and reports never depend on the order.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -68,7 +69,7 @@ def full_space(base: Controller, low: float, high: float) -> Space:
                  high=np.full(len(names), float(high)), index=index)
 
 
-def space_from_file(base: Controller, path: str) -> Space:
+def space_from_file(base: Controller, path: str | Path) -> Space:
     """Per-entry bounds from TOML::
 
         [bounds]                      # only the listed entries are tuned
@@ -76,7 +77,7 @@ def space_from_file(base: Controller, path: str) -> Space:
         "P[to_nearest,proximity]" = [-1.0, 0.0]
     """
     d = read_toml(path)
-    check_keys(d, ("bounds",), path)
+    check_keys(d, ("bounds",), str(path))
     table = d.get("bounds")
     if not isinstance(table, dict) or not table:
         raise ConfigError(f"{path}: needs a [bounds] table of \"P[vector,scalar]\" = [low, high]")

@@ -42,8 +42,11 @@ class TuneState:
     episode_s: float = 0.0
 
     @property
-    def best(self) -> dict | None:
-        return min(self.trials, key=lambda t: t["cost"]) if self.trials else None
+    def best(self) -> dict:
+        """The best trial so far (a ValueError before the first)."""
+        if not self.trials:
+            raise ValueError("no trial yet")
+        return min(self.trials, key=lambda t: t["cost"])
 
 
 def read_trials(path: Path) -> list[dict]:
@@ -73,12 +76,16 @@ def _append(path: Path, record: dict) -> None:
 
 
 def progress_bar(done: int, total: int, best: float | None, elapsed: float) -> None:
+    """A bar redrawn in place on a terminal; into a log file or pipe, one line per tenth of the
+    budget (so progress does not pile up as one long line of carriage returns)."""
     width = 30
     fill = int(width * done / max(total, 1))
     best_s = "-" if best is None else f"{best:.3f}"
-    sys.stderr.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {done}/{total}  best {best_s}  {elapsed:.1f} s")
-    if done >= total:
-        sys.stderr.write("\n")
+    line = f"[{'#' * fill}{'.' * (width - fill)}] {done}/{total}  best {best_s}  {elapsed:.1f} s"
+    if sys.stderr.isatty():
+        sys.stderr.write("\r" + line + ("\n" if done >= total else ""))
+    elif done >= total or done % max(1, total // 10) == 0:
+        sys.stderr.write(line + "\n")
     sys.stderr.flush()
 
 

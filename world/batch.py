@@ -19,10 +19,11 @@ import multiprocessing
 import os
 import threading
 import time
+from collections.abc import Mapping
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
-from typing import Literal, Mapping
+from typing import Literal
 
 import numpy as np
 
@@ -48,6 +49,13 @@ class BatchResult:
     cost_terms: dict[str, np.ndarray]
     state: WorldState | None = None
 
+    @property
+    def costs(self) -> np.ndarray:
+        """(B,) total costs; a ValueError for a task without a cost."""
+        if self.cost is None:
+            raise ValueError("this task has no cost")
+        return self.cost
+
     def trajectory(self, task: Task, b: int = 0) -> Trajectory:
         """The recorded episode of row b."""
         if self.state is None or not self.state.record:
@@ -57,12 +65,17 @@ class BatchResult:
     @property
     def pos(self) -> np.ndarray:
         """(T+1, B, N, 2) recorded positions [m] (record=True only)."""
-        return self.state.recorded()["pos"]
+        return self._recorded("pos")
 
     @property
     def vel(self) -> np.ndarray:
         """(T+1, B, N, 2) recorded velocities [m/s] (record=True only)."""
-        return self.state.recorded()["vel"]
+        return self._recorded("vel")
+
+    def _recorded(self, name: str) -> np.ndarray:
+        if self.state is None or not self.state.record:
+            raise ValueError("run with record=True to get recorded states")
+        return self.state.recorded()[name]
 
 
 def spawns(task: Task, seeds) -> tuple[np.ndarray, np.ndarray]:
@@ -98,10 +111,10 @@ def update_levels(X: np.ndarray, order: str, range_m: float, step_m: float) -> l
     depends = np.zeros((N, N), dtype=bool)
     depends[j[close], i[close]] = True  # depends[later, earlier]
     level = np.zeros(N, dtype=int)
-    for j in range(1, N):
-        earlier = level[:j][depends[j, :j]]
+    for later in range(1, N):
+        earlier = level[:later][depends[later, :later]]
         if earlier.size:
-            level[j] = earlier.max() + 1
+            level[later] = earlier.max() + 1
     return [np.flatnonzero(level == k) for k in range(level.max() + 1)]
 
 
@@ -115,7 +128,7 @@ def _batched_P(P: np.ndarray, B: int, shape: tuple[int, int]) -> np.ndarray:
 
 
 def run(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
-        P: np.ndarray | None = None, order: Order = "sequential", steps: int | None = None,
+        P: np.ndarray | None = None, order: str = "sequential", steps: int | None = None,
         record: bool = False, switches: Mapping[int, np.ndarray] | None = None) -> BatchResult:
     """Run B episodes in lockstep.
 
@@ -133,7 +146,7 @@ def run(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
     for tick in range(steps):
         if tick in switches:
             Pb = switches[tick]
-        run_levels(state, order, lambda J: task.command(controller, state.view(J), Pb[:, None]))
+        run_levels(state, order, lambda J, P=Pb: task.command(controller, state.view(J), P[:, None]))
     result = BatchResult(cost=total_cost(state.totals), cost_terms=state.totals, state=state if record else None)
     return result
 
@@ -199,6 +212,7 @@ def run_parallel(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.
         return run(task, controller, pos0, vel0, P=P, **kw)
     Ps = np.array_split(P, chunks) if P is not None and np.ndim(P) == 3 else [P] * chunks
     (pos_here, vel_here, P_here), *theirs = zip(np.array_split(pos0, chunks), np.array_split(vel0, chunks), Ps)
+    futures: list = []
     try:
         futures = [worker_pool(chunks).submit(run, task, controller, a, v, P=p, **kw) for a, v, p in theirs]
     except BrokenProcessPool:  # the pool lost its workers while idle

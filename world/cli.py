@@ -10,12 +10,11 @@ from pathlib import Path
 import numpy as np
 
 from lcv import tasks, wire
-from lcv.wire import write_json
 from lcv.errors import UserError, WireError, exit_code
 from lcv.keys import Keys, check_name
 from lcv.tasks.base import sum_over_ticks, total_cost
-from transport.session import (Bus, StopFlag, add_zenoh_arguments, instance_id, options_from_args,
-                               setup_logging)
+from lcv.wire import write_json
+from transport import Bus, StopFlag, add_zenoh_arguments, instance_id, options_from_args, setup_logging
 
 from .batch import spawns
 from .ledger import ParamsLedger

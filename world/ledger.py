@@ -13,7 +13,7 @@ import threading
 
 from lcv import wire
 from lcv.keys import Keys
-from transport.session import Bus, WarnOnce, decode_or_warn
+from transport import Bus, WarnOnce, decode_or_warn
 
 log = logging.getLogger("lcv.world")
 

@@ -23,7 +23,7 @@ from lcv.config import controller_from_dict, controller_to_dict
 from lcv.errors import LcvError
 from lcv.keys import Keys
 from lcv.tasks.base import Task
-from transport.session import Bus, WarnOnce, decode_or_warn
+from transport import Bus, WarnOnce, decode_or_warn
 
 from .batch import spawns
 from .tick import WorldState, run_levels
@@ -75,7 +75,7 @@ class LockstepWorld:
         while True:
             timeout = deadline - time.monotonic()
             if timeout <= 0:
-                rid = sorted(waiting_for, key=self.index.get)[0]
+                rid = min(waiting_for, key=lambda r: self.index[r])
                 raise RobotFailure(rid, f"robot {rid} did not answer {what} within "
                                         f"{self.tick_timeout_s:g} s (silent or too slow)")
             try:

@@ -23,7 +23,7 @@ import numpy as np
 from lcv import wire
 from lcv.keys import Keys
 from lcv.tasks.base import Task
-from transport.session import Bus, StopFlag, WarnOnce, decode_or_warn
+from transport import Bus, StopFlag, WarnOnce, decode_or_warn
 
 from .tick import WorldState
 
@@ -52,8 +52,8 @@ class RealtimeRecord:
 
     state: WorldState
     versions: list = field(default_factory=list)
-    late: np.ndarray | None = None
-    stale: np.ndarray | None = None
+    late: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    stale: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     overruns: int = 0
     wall_s: float = 0.0
 

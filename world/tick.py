@@ -16,6 +16,7 @@ So the batch engine, the lockstep world and the real-time world share every line
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -50,7 +51,7 @@ class WorldState:
     totals: dict[str, np.ndarray] = field(default_factory=dict)
     clamped: np.ndarray = field(init=False)
     ticks: int = 0
-    _rec: dict[str, list] = field(default_factory=dict)
+    _rec: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
         # Rows fastest in memory (Fortran order): every array op then runs long inner loops over
@@ -68,7 +69,7 @@ class WorldState:
                          "env": {k: [v.copy()] for k, v in self.env.items()}}
 
     @classmethod
-    def single(cls, task: Task, pos: np.ndarray, vel: np.ndarray, record: bool = False) -> "WorldState":
+    def single(cls, task: Task, pos: np.ndarray, vel: np.ndarray, record: bool = False) -> WorldState:
         """One episode (L = 1) from pos, vel (N, 2)."""
         return cls(task, np.asarray(pos)[None], np.asarray(vel)[None], record=record)
 

@@ -16,8 +16,7 @@ import numpy as np
 
 from ..measures import Sensing, norm
 from ..scenario import Param, Scenario
-from .base import (Task, TaskDef, Trajectory, common_params, min_separation, nearest_sensed,
-                   preset, scenario_preset)
+from .base import Task, TaskDef, Trajectory, common_params, min_separation, nearest_sensed, preset, scenario_preset
 
 PROXIMITY_WEIGHT = 20.0
 NO_NEIGHBOUR_M = 1e5

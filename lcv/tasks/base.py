@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Mapping, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -63,7 +64,7 @@ class SearchPoints:
     def visited(self, pos: np.ndarray) -> np.ndarray:
         """(L, M) bool: a robot of pos (L, N, 2) is within the visit radius of the point."""
         d = norm(pos[..., None, :, :] - self.points[:, None, :])  # (L, M, N)
-        return (d < self.visit_radius_m).any(axis=-1)
+        return np.asarray((d < self.visit_radius_m).any(axis=-1))
 
     def update(self, state: dict[str, np.ndarray], pos: np.ndarray) -> dict[str, np.ndarray]:
         c = np.minimum(state["counters"] + 1.0, self.cap)
@@ -83,7 +84,7 @@ class Trajectory:
     cost_terms: name -> (T,) per-tick values.
     """
 
-    task: "Task"
+    task: Task
     pos: np.ndarray
     vel: np.ndarray
     env: dict[str, np.ndarray] = field(default_factory=dict)
@@ -162,13 +163,13 @@ class Task:
     def check_controller(self, c: Controller, where: str) -> Controller:
         """``c`` if this task provides every measurement it uses; else a ConfigError naming
         ``where``, the measurement and what the task lacks."""
-        for kind, specs in (("scalars", c.scalars), ("vectors", c.vectors)):
-            for i, spec in enumerate(specs):
-                for of in (spec.of if kind == "scalars" else (spec.of,)):
-                    need = NEEDS.get(of)
-                    if need is not None and need not in self.provides:
-                        raise ConfigError(f"{where}: {kind}[{i}] '{spec.name}' measures '{of}', which needs "
-                                          f"{NEED_TEXT[need]}; task {self.id} has none")
+        uses = [("scalars", i, s.name, of) for i, s in enumerate(c.scalars) for of in s.of]
+        uses += [("vectors", i, v.name, v.of) for i, v in enumerate(c.vectors)]
+        for kind, i, name, of in uses:
+            need = NEEDS.get(of)
+            if need is not None and need not in self.provides:
+                raise ConfigError(f"{where}: {kind}[{i}] '{name}' measures '{of}', which needs "
+                                  f"{NEED_TEXT[need]}; task {self.id} has none")
         return c
 
     def view(self, robots, pos: np.ndarray, vel: np.ndarray, nb_robots, nb_pos: np.ndarray,
@@ -205,7 +206,7 @@ class TaskDef:
     id: str
     summary: str
     params: tuple[Param, ...]
-    build: Callable[["TaskDef", Scenario], Task]
+    build: Callable[[TaskDef, Scenario], Task]
 
     @property
     def name(self) -> str:
@@ -331,7 +332,7 @@ def nearest_sensed(pos: np.ndarray, range_m: float, none_m: float) -> np.ndarray
     return np.where(np.isfinite(near), near, none_m)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _pair_tables(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Robot pairs i < j of n robots, and (n, n-1): the pairs each robot belongs to."""
     i, j = np.triu_indices(n, k=1)

@@ -12,8 +12,20 @@ import numpy as np
 from ..errors import ConfigError
 from ..measures import Sensing
 from ..scenario import Param, Scenario, scaled_half_width
-from .base import (Task, TaskDef, Trajectory, check_spawn_room, common_params, components,
-                   min_separation, pairwise, preset, scenario_preset, spawn_params, square_spawn)
+from .base import (
+    Task,
+    TaskDef,
+    Trajectory,
+    check_spawn_room,
+    common_params,
+    components,
+    min_separation,
+    pairwise,
+    preset,
+    scenario_preset,
+    spawn_params,
+    square_spawn,
+)
 
 
 def group_ids(n_robots: int, n_groups: int) -> np.ndarray:

@@ -58,9 +58,10 @@ def check(task: Task, seeds=(0, 1, 2)) -> None:
         _require(v.shape == (2,) and bool(np.isfinite(v).all()), task, f"command with {label} is {v}")
         _require(float(np.hypot(*v)) <= task.preset.max_speed_mps * (1 + 1e-12), task,
                  f"command with {label} exceeds the speed limit")
-    env = None if task.environment is None else task.environment.initial((1,))
-    if env is not None:
-        after = task.environment.update(env, pos[None])
+    environment = task.environment
+    env = None if environment is None else environment.initial((1,))
+    if environment is not None and env is not None:
+        after = environment.update(env, pos[None])
         _require(set(after) == set(env) and all(after[k].shape == env[k].shape for k in env), task,
                  "the environment's update must keep its arrays' names and shapes")
     if task.cost is not None:

@@ -10,8 +10,20 @@ import numpy as np
 
 from ..measures import Sensing, norm, unit
 from ..scenario import Param, Scenario, scaled_half_width
-from .base import (Task, TaskDef, Trajectory, check_spawn_room, common_params, components,
-                   min_separation, pairwise, preset, scenario_preset, spawn_params, square_spawn)
+from .base import (
+    Task,
+    TaskDef,
+    Trajectory,
+    check_spawn_room,
+    common_params,
+    components,
+    min_separation,
+    pairwise,
+    preset,
+    scenario_preset,
+    spawn_params,
+    square_spawn,
+)
 
 
 def spawn(task: Task, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -12,8 +12,19 @@ import numpy as np
 
 from ..measures import Sensing, norm
 from ..scenario import Param, Scenario
-from .base import (SearchPoints, Task, TaskDef, Trajectory, check_spawn_room, common_params,
-                   min_separation, preset, scenario_preset, spawn_params, square_spawn)
+from .base import (
+    SearchPoints,
+    Task,
+    TaskDef,
+    Trajectory,
+    check_spawn_room,
+    common_params,
+    min_separation,
+    preset,
+    scenario_preset,
+    spawn_params,
+    square_spawn,
+)
 
 
 def grid_points(per_side: int, spacing_m: float) -> np.ndarray:
@@ -37,6 +48,7 @@ def metrics(traj: Trajectory) -> dict:
     """Fraction of points visited at least once, mean idleness (mean counter over ticks and
     points), final mean counter, minimum separation."""
     search = traj.task.environment
+    assert isinstance(search, SearchPoints)  # the task's own environment
     counters = traj.env["counters"]
     d = norm(traj.pos[1:, None, :, :] - search.points[None, :, None, :])  # (T, M, N)
     visited = (d < search.visit_radius_m).any(axis=(0, 2))

@@ -11,8 +11,19 @@ import numpy as np
 
 from ..measures import Sensing, norm
 from ..scenario import Scenario, scaled_half_width
-from .base import (Task, TaskDef, Trajectory, check_spawn_room, common_params, min_separation,
-                   pairwise, preset, scenario_preset, spawn_params, square_spawn)
+from .base import (
+    Task,
+    TaskDef,
+    Trajectory,
+    check_spawn_room,
+    common_params,
+    min_separation,
+    pairwise,
+    preset,
+    scenario_preset,
+    spawn_params,
+    square_spawn,
+)
 
 #: Robots whose bearings from the origin differ by less than this belong to one spoke [rad].
 SPOKE_GAP_RAD = np.deg2rad(6.0)

@@ -1,95 +1,19 @@
-"""Zenoh sessions, configured in one place.
-
-Topology (DESIGN.md): a star. The world process is a Zenoh *router* listening on an endpoint;
-agents, the tuner and tools are *clients* connected to it. A full peer mesh of many processes
-burns the CPU while idle and loses messages. Multicast scouting and gossip are always off unless
-asked for, so nothing scouts out of the real network interface.
-"""
+"""The Bus: a Zenoh session with the few operations the roles need, and the one place that
+turns received payloads into messages (``decode_or_warn``)."""
 
 from __future__ import annotations
 
-import json
 import logging
 import queue
-import signal
-import socket
-import sys
 import threading
-import uuid
-from dataclasses import dataclass, field
-from typing import Callable
+from collections.abc import Callable
 
 import zenoh
 
 from lcv import wire
-from lcv.errors import UserError, WireError
+from lcv.errors import WireError
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-MODES = ("router", "peer", "client")
-
-
-@dataclass(frozen=True)
-class ZenohOptions:
-    """How to join the swarm's Zenoh network.
-
-    mode: router (the world), client (agents, tools) or peer.
-    listen / connect: endpoints such as ``tcp/127.0.0.1:7447``.
-    scouting: enable multicast scouting and gossip (off by default; never in tests).
-    config_file: a Zenoh JSON5 config to start from (e.g. for TLS and ACLs); flags override it.
-    """
-
-    mode: str = "client"
-    listen: tuple[str, ...] = ()
-    connect: tuple[str, ...] = ()
-    scouting: bool = False
-    config_file: str | None = None
-
-    def config(self) -> zenoh.Config:
-        if self.mode not in MODES:
-            raise UserError(f"zenoh mode {self.mode!r}: choose one of {', '.join(MODES)}")
-        try:
-            conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
-        except Exception as e:  # zenoh raises its own error type with the parser's message
-            raise UserError(f"{self.config_file}: invalid Zenoh config: {e}") from None
-        conf.insert_json5("mode", json.dumps(self.mode))
-        if self.listen:
-            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-        if self.connect:
-            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-        if not self.scouting:
-            conf.insert_json5("scouting/multicast/enabled", "false")
-            conf.insert_json5("scouting/gossip/enabled", "false")
-        return conf
-
-
-def add_zenoh_arguments(p, mode: str = "client") -> None:
-    """The Zenoh flags every role accepts."""
-    g = p.add_argument_group("zenoh")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help=f"endpoint to connect to (default for clients: {DEFAULT_ENDPOINT})")
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help=f"endpoint to listen on (default for the world/router: {DEFAULT_ENDPOINT})")
-    g.add_argument("--zenoh-mode", choices=MODES, default=mode, help=f"zenoh mode (default {mode})")
-    g.add_argument("--zenoh-config", metavar="FILE.json5", help="Zenoh config file (TLS, ACL, ...)")
-    g.add_argument("--scouting", action="store_true",
-                   help="enable multicast scouting and gossip (off by default)")
-
-
-def options_from_args(args) -> ZenohOptions:
-    listen, connect = tuple(args.listen), tuple(args.connect)
-    if args.zenoh_mode == "router" and not listen and not args.zenoh_config:
-        listen = (DEFAULT_ENDPOINT,)
-    if args.zenoh_mode != "router" and not connect and not args.zenoh_config and not args.scouting:
-        connect = (DEFAULT_ENDPOINT,)
-    return ZenohOptions(mode=args.zenoh_mode, listen=listen, connect=connect,
-                        scouting=args.scouting, config_file=args.zenoh_config)
-
-
-def free_endpoint(host: str = "127.0.0.1") -> str:
-    """A TCP endpoint on a port that is free now (for local launches and tests)."""
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return f"tcp/{host}:{s.getsockname()[1]}"
+from .config import ZenohOptions
 
 
 class Bus:
@@ -152,7 +76,7 @@ class Bus:
             out.append((str(sample.key_expr), sample.payload.to_bytes()))
         return out
 
-    def subscribe_queue(self, keyexpr: str, q: "queue.Queue") -> object:
+    def subscribe_queue(self, keyexpr: str, q: queue.Queue) -> object:
         """Deliver (key, payload) tuples into a queue."""
         return self.subscribe(keyexpr, lambda k, p: q.put((k, p)))
 
@@ -173,20 +97,21 @@ class Bus:
         self._handles.append(sub)
         return sub
 
-    def serve(self, keyexpr: str, q: "queue.Queue"):
+    def serve(self, keyexpr: str, q: queue.Queue):
         """Declare a queryable that hands each zenoh.Query to a queue (reply from the main loop,
         then ``query.drop()``)."""
         qab = self.session.declare_queryable(keyexpr, lambda query: q.put(query))
         self._handles.append(qab)
         return qab
 
-    def query(self, selector: str, payload: bytes | None = None, timeout_s: float = 10.0) -> list[tuple[str, bytes | None, str | None]]:
+    def query(self, selector: str, payload: bytes | None = None,
+              timeout_s: float = 10.0) -> list[tuple[str, bytes | None, str | None]]:
         """Send a query; [(key, payload, error)] of the replies received within timeout_s."""
-        out = []
+        out: list[tuple[str, bytes | None, str | None]] = []
         for reply in self.session.get(selector, payload=payload, timeout=timeout_s):
             if reply.ok is not None:
                 out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes(), None))
-            else:
+            elif reply.err is not None:
                 out.append(("", None, reply.err.payload.to_bytes().decode("utf-8", "replace")))
         return out
 
@@ -214,45 +139,12 @@ class Bus:
         self.close()
 
 
-@dataclass
-class StopFlag:
-    """Set by SIGINT / SIGTERM; main loops poll ``stop.is_set()`` or wait on it."""
-
-    event: threading.Event = field(default_factory=threading.Event)
-
-    def install(self) -> "StopFlag":
-        def handler(signum, frame):
-            self.event.set()
-        signal.signal(signal.SIGTERM, handler)
-        signal.signal(signal.SIGINT, handler)
-        return self
-
-    def is_set(self) -> bool:
-        return self.event.is_set()
-
-    def wait(self, timeout: float) -> bool:
-        return self.event.wait(timeout)
-
-    def set(self) -> None:
-        self.event.set()
-
-
-def instance_id() -> str:
-    """A short id telling one run of a process from a restart of the same robot."""
-    return uuid.uuid4().hex[:12]
-
-
-def setup_logging(name: str, verbose: bool) -> None:
-    """One-line log records on stderr, tagged with the process role (``agent[r3]``, ``world``)."""
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, stream=sys.stderr,
-                        format=f"%(asctime)s {name} %(levelname)s %(message)s", datefmt="%H:%M:%S")
-
-
 class WarnOnce:
     """Log a warning the first time a key (or other topic) misbehaves, then stay quiet about it."""
 
     def __init__(self, logger: logging.Logger):
-        self.log, self._seen = logger, set()
+        self.log = logger
+        self._seen: set[str] = set()
 
     def __call__(self, topic: str, message: str) -> None:
         if topic not in self._seen:

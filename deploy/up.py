@@ -1,0 +1,123 @@
+"""``lcv up``: launch a swarm on this machine and run one lockstep episode, or real time until
+Ctrl-C / ``--duration``; write the result and the picture."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from deploy.local import LocalSwarm
+from deploy.schedule import load_schedule
+from lcv import tasks
+from lcv.config import controller_from_dict
+from lcv.errors import EpisodeError
+from lcv.tasks.base import Trajectory
+from lcv.wire import write_json
+from tuner.episodes import result_from_reply
+
+
+def cmd_up(args) -> int:
+    from tuner.episodes import write_run
+
+    task = tasks.task_from_args(args)
+    controller = tasks.load_task_controller(task, args.params)
+    rate = args.rate or 1.0 / task.dt_s
+    schedule = load_schedule(args.schedule, 1.0 / rate if args.realtime else task.dt_s) if args.schedule else []
+    switches = [(s.tick, task.check_controller(controller_from_dict(s.table, base=controller, where=s.source),
+                                               s.source)) for s in schedule]
+    swarm_name = args.swarm or f"{task.name}-{uuid.uuid4().hex[:6]}"
+    out = Path(args.out) if args.out else Path("out") / f"up-{swarm_name}"
+    world_args = ["--seed", str(args.seed)]
+    if args.realtime:
+        world_args += ["--out", str(out)] + (["--duration", str(args.duration)] if args.duration else [])
+        if args.rate:
+            world_args += ["--rate", str(args.rate)]
+    swarm = LocalSwarm(task, swarm=swarm_name, params=args.params, realtime=args.realtime,
+                       world_args=tuple(world_args), log_dir=out / "logs", verbose=args.verbose)
+    with swarm:
+        print(f"swarm name: {swarm.swarm}  (e.g. lcv echo --swarm {swarm.swarm} --connect {swarm.endpoint})")
+        if not args.realtime:
+            print(f"running one {args.order} lockstep episode of {task.id} through {len(swarm.ids)} robot processes...")
+            reply = swarm.run_episode(order=args.order, seed=args.seed, controller=controller,
+                                      switches=switches)
+            result = result_from_reply(task, controller, reply, args.order, args.seed)
+            data = write_run(result, out, switches=[k for k, _ in switches])
+        else:
+            _send_schedule(swarm, schedule)
+            data = _wait_realtime(swarm, args, out)
+    _print_summary(data, out)
+    return 0
+
+
+def _send_schedule(swarm: LocalSwarm, schedule) -> None:
+    """Hand every switch to the robots up front, each to apply at its world tick."""
+    from deploy.params import send_update
+
+    for s in schedule:
+        r = send_update(swarm.client, swarm.swarm, s.table, at_tick=s.tick, until="accepted", timeout_s=10)
+        if r["rejected"] or r["silent"]:
+            raise EpisodeError(f"schedule switch at tick {s.tick} ({s.source}): rejected by "
+                               f"{r['rejected'] or ''} silent {r['silent'] or ''}")
+        print(f"  scheduled v{r['version']} at tick {s.tick}: {s.source}")
+
+
+def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
+    """Wait for the real-time world to finish (duration or Ctrl-C), then draw the picture."""
+    from tuner.pictures import trajectory_png
+
+    world = swarm.procs["world"]
+    until = "Ctrl-C" if not args.duration else f"{args.duration:g} s"
+    print(f"real time at {args.rate or 1.0 / swarm.task.dt_s:g} Hz until {until}...")
+    try:
+        while world.poll() is None:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        print("\nstopping: asking the world to write its recording...")
+        swarm.kill("world", signal.SIGTERM)
+        world.wait(timeout=10)
+    result_file = out / "result.json"
+    if not result_file.exists():
+        raise EpisodeError(f"the world wrote no result; see {swarm.log_dir / 'world.log'}")
+    data = json.loads(result_file.read_text())
+    rec = np.load(out / "recording.npz")
+    traj = Trajectory(task=swarm.task, pos=rec["pos"], vel=rec["vel"],
+                      env={k[4:]: rec[k] for k in rec.files if k.startswith("env_")})
+    switches = sorted({int(v[0]) for v in rec["versions"] if v[2] > 0}) if len(rec["versions"]) else []
+    data["picture"] = str(trajectory_png(traj, out / "trajectory.png",
+                                         f"{swarm.task.id} real time ({data['steps']} ticks)", switches))
+    write_json(result_file, data)
+    return data
+
+
+def _print_summary(data: dict, out: Path) -> None:
+    cost = "n/a" if data.get("cost") is None else f"{data['cost']:.3f}"
+    print(f"{data['task']}: {data['engine']} ({data['order']}), {data['steps']} ticks, cost {cost}")
+    for k, v in data.get("metrics", {}).items():
+        print(f"  {k:32s} {v}")
+    if "missed_deadline_fraction" in data:
+        print(f"  {'missed_deadline_fraction':32s} {data['missed_deadline_fraction']:.4f}")
+    print(f"wrote {out}/result.json and {data['picture']}")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("up", help="launch the world and one process per robot on this machine")
+    p.add_argument("task", help="task name or id")
+    tasks.add_scenario_arguments(p)
+    p.add_argument("--realtime", action="store_true",
+                   help="real time (poses streamed at a fixed rate) instead of one lockstep episode")
+    p.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")
+    p.add_argument("--rate", type=float, metavar="HZ", help="real time: world rate (default 1/dt)")
+    p.add_argument("--order", choices=["sequential", "synchronous"], default="sequential",
+                   help="lockstep update order (default sequential)")
+    p.add_argument("--params", metavar="FILE.toml", help="params file over the task's preset")
+    p.add_argument("--seed", type=int, default=0, help="spawn seed (default 0)")
+    p.add_argument("--schedule", metavar="FILE.toml", help="timed parameter switches (see deploy/schedule.py)")
+    p.add_argument("--swarm", help="swarm name (default: a fresh unique one, printed)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default out/up-<swarm>)")
+    p.add_argument("-v", "--verbose", action="store_true", help="verbose child logs")
+    p.set_defaults(func=cmd_up)

@@ -1,0 +1,138 @@
+"""The agent's and the lockstep world's logic on an in-process bus and a manual clock: e-stop,
+stale pose, late joiner, scheduled swap, silent robot, in milliseconds. (The real-process tests
+prove the same behaviours through Zenoh; these pin the logic down.)"""
+
+from __future__ import annotations
+
+import queue
+
+import numpy as np
+import pytest
+
+from agent.node import Agent, AgentOptions
+from lcv import tasks, wire
+from lcv.keys import Keys
+from transport import ManualClock
+from transport.memory import MemoryBus, MemoryNetwork
+from world.ledger import ParamsLedger
+from world.lockstep import LockstepWorld
+
+TASK = tasks.get("antipodal")
+SWARM = "t"
+K = Keys(SWARM)
+
+
+@pytest.fixture
+def net():
+    return MemoryNetwork()
+
+
+def pump(agent: Agent) -> None:
+    """Everything waiting in the agent's inbox, then one timed-out pass (watchdog, timer)."""
+    while True:
+        try:
+            item = agent.inbox.get_nowait()
+        except queue.Empty:
+            break
+        assert agent.step(item)
+    assert agent.step(None)
+
+
+def commands(net: MemoryNetwork, rid: str = "r0") -> list[wire.Command]:
+    return [wire.decode(p, k, wire.Command) for k, p in net.puts if k == K.cmd_vel(rid)]
+
+
+def realtime_agent(net, clock, stale_s=0.5) -> tuple[Agent, MemoryBus]:
+    world = MemoryBus(net)
+    agent = Agent(MemoryBus(net), SWARM, "r0", TASK, TASK.preset, AgentOptions(stale_s=stale_s), clock=clock)
+    agent.start()
+    world.put(K.episode, wire.encode(wire.Episode(
+        episode="e1", task=TASK.id, order="realtime", steps=-1, ids=("r0", "r1", "r2", "r3"), controller=None,
+        version=0, realtime=True, rate_hz=10.0, scenario=TASK.scenario.to_json())))
+    pump(agent)
+    return agent, world
+
+
+def pose(world: MemoryBus, stamp: float, pos=(-10.0, 0.0)) -> None:
+    world.put(K.world_pose("r0"), wire.encode(wire.Pose(id="r0", stamp=stamp, pos=pos, vel=(0.0, 0.0), group=0)))
+
+
+def test_a_fresh_pose_moves_the_robot_and_a_stale_one_stops_it(net):
+    clock = ManualClock()
+    agent, world = realtime_agent(net, clock, stale_s=0.5)
+    pose(world, 1.0)
+    pump(agent)
+    moving = commands(net)[-1]
+    assert np.hypot(*moving.vel) == pytest.approx(5.0) and moving.tick == 1
+    clock.advance(0.6)  # no pose for longer than stale_s: the watchdog sends zero
+    pump(agent)
+    assert commands(net)[-1].vel == (0.0, 0.0)
+
+
+def test_estop_zeroes_the_next_command(net):
+    clock = ManualClock()
+    agent, world = realtime_agent(net, clock)
+    pose(world, 1.0)
+    pump(agent)
+    assert commands(net)[-1].vel != (0.0, 0.0)
+    world.put(K.estop, wire.encode(wire.Estop(engaged=True, reason="test")))
+    pump(agent)
+    assert commands(net)[-1].vel == (0.0, 0.0) and agent.estopped
+    clock.advance(0.1)
+    pose(world, 2.0)
+    pump(agent)
+    assert commands(net)[-1].vel == (0.0, 0.0)
+
+
+def test_an_update_scheduled_for_tick_k_applies_on_the_pose_of_tick_k(net):
+    clock = ManualClock()
+    agent, world = realtime_agent(net, clock)
+    new = {"P": (TASK.preset.P * 0.5).tolist()}
+    world.put(K.params, wire.encode(wire.ParamsUpdate(version=7, controller=new, at_tick=5)))
+    for stamp in (3.0, 4.0, 5.0, 6.0):
+        clock.advance(0.1)
+        pose(world, stamp)
+        pump(agent)
+    by_tick = {c.tick: c.version for c in commands(net) if c.tick >= 3}
+    assert by_tick == {3: 0, 4: 0, 5: 7, 6: 7}
+    acks = [wire.decode(p, k, wire.Ack) for k, p in net.puts if k == K.ack("r0")]
+    assert [(a.state, a.tick) for a in acks] == [("scheduled", 5), ("applied", 5)]
+
+
+def test_a_late_joiner_asks_the_ledger_and_runs_the_current_parameters(net):
+    world = MemoryBus(net)
+    ledger = ParamsLedger(world, SWARM)
+    try:
+        world.put(K.params, wire.encode(wire.ParamsUpdate(version=3, controller={"P": (TASK.preset.P * 2).tolist()})))
+        agent = Agent(MemoryBus(net), SWARM, "r0", TASK, TASK.preset, clock=ManualClock())
+        agent.start()
+        assert agent.params.version == 3
+        np.testing.assert_array_equal(agent.params.controller.P, TASK.preset.P * 2)
+    finally:
+        ledger.close()
+
+
+def test_a_silent_robot_fails_the_lockstep_episode_with_its_id(net):
+    world_bus = MemoryBus(net)
+    world = LockstepWorld(world_bus, SWARM, TASK, ("r0", "r1", "r2", "r3"), tick_timeout_s=0.05,
+                          ready_timeout_s=0.05)
+    for rid in ("r0", "r1", "r2", "r3"):  # alive, but nobody answers
+        MemoryBus(net).token(K.alive("robot", rid, "i0"))
+    reply = world.run(wire.RunRequest(task=TASK.id, order="sequential", seed=0, steps=5, controller=None,
+                                      timeout_s=5.0))
+    assert not reply.ok and reply.robot == "r0" and "did not answer" in (reply.error or "")
+
+
+def test_a_robot_refuses_an_episode_of_another_scenario(net):
+    clock = ManualClock()
+    world = MemoryBus(net)
+    agent = Agent(MemoryBus(net), SWARM, "r0", TASK, TASK.preset, clock=clock)
+    agent.start()
+    other = tasks.make("antipodal", {"start_radius_m": 5.0})
+    world.put(K.episode, wire.encode(wire.Episode(
+        episode="e2", task=TASK.id, order="sequential", steps=10, ids=("r0", "r1", "r2", "r3"), controller=None,
+        version=1, realtime=False, rate_hz=10.0, scenario=other.scenario.to_json())))
+    pump(agent)
+    ready = [wire.decode(p, k, wire.Ready) for k, p in net.puts if k == K.ready("r0")]
+    assert ready and ready[-1].error and "start_radius_m" in ready[-1].error
+    assert agent.episode is None

@@ -1,0 +1,44 @@
+"""Process plumbing shared by every role: the stop flag (signals), instance ids, logging."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+import uuid
+from dataclasses import dataclass, field
+
+
+@dataclass
+class StopFlag:
+    """Set by SIGINT / SIGTERM; main loops poll ``stop.is_set()`` or wait on it."""
+
+    event: threading.Event = field(default_factory=threading.Event)
+
+    def install(self) -> StopFlag:
+        def handler(signum, frame):
+            self.event.set()
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
+        return self
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        return self.event.wait(timeout)
+
+    def set(self) -> None:
+        self.event.set()
+
+
+def instance_id() -> str:
+    """A short id telling one run of a process from a restart of the same robot."""
+    return uuid.uuid4().hex[:12]
+
+
+def setup_logging(name: str, verbose: bool) -> None:
+    """One-line log records on stderr, tagged with the process role (``agent[r3]``, ``world``)."""
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, stream=sys.stderr,
+                        format=f"%(asctime)s {name} %(levelname)s %(message)s", datefmt="%H:%M:%S")
