@@ -12,7 +12,8 @@ from pathlib import Path
 from lcv import measures, tasks
 from lcv.config import dumps_controller, dumps_P
 from lcv.errors import UserError, exit_code
-from lcv.wire import json_text, write_json
+from lcv.wire import human, json_text, write_json
+from tuner.outputs import output_dir
 from world.batch import ORDERS
 
 
@@ -84,16 +85,14 @@ def cmd_run(args) -> int:
 
     task, controller = _task_and_controller(args)
     steps = args.steps
-    if steps is not None and steps < 1:
-        raise UserError(f"--steps must be at least 1, got {steps}")
+    out = output_dir(args.out, _default_out(task.name, args.engine, args.order, f"s{args.seed}"), args.force)
     if args.engine == "batch":
         result = batch_episode(task, controller, order=args.order, seed=args.seed, steps=steps)
     else:
         from deploy.local import distributed_episode
 
         result = distributed_episode(task, controller, order=args.order, seed=args.seed, steps=steps,
-                                     quiet=args.json)
-    out = Path(args.out) if args.out else _default_out(task.name, args.engine, args.order, f"s{args.seed}")
+                                     quiet=args.json, log_dir=out / "logs")
     data = write_run(result, out)
     if args.json:
         print(json_text(data))
@@ -101,9 +100,9 @@ def cmd_run(args) -> int:
         cost = "n/a (task has no cost)" if data["cost"] is None else f"{data['cost']:.3f}"
         print(f"{task.id}: {args.engine} engine, {args.order} order, seed {args.seed}, "
               f"{data['steps']} steps in {data['wall_s']:.2f} s")
-        print(f"  cost {cost}  {data['cost_terms'] or ''}")
+        print(f"  cost {cost}" + (f"  ({human(data['cost_terms'])})" if data["cost_terms"] else ""))
         for k, v in data["metrics"].items():
-            print(f"  {k:32s} {v}")
+            print(f"  {k:32s} {human(v)}")
         print(f"  wrote {out}/result.json and {data['picture']}")
     return 0
 
@@ -114,10 +113,13 @@ def cmd_montecarlo(args) -> int:
     from tuner.pictures import histogram_png
 
     task, controller = _task_and_controller(args)
+    if task.cost is None:
+        raise UserError(f"task '{task.id}' has no cost, so random parameter sets cannot be scored")
+    if not args.low < args.high:
+        raise UserError(f"bounds: low ({args.low:g}) must be below high ({args.high:g})")
+    out = output_dir(args.out, _default_out(task.name, "montecarlo", args.order, f"s{args.seed}"), args.force)
     summary, costs = montecarlo(task, controller, args.trials, args.low, args.high, seed=args.seed,
                                 order=args.order, threshold=args.threshold)
-    out = Path(args.out) if args.out else _default_out(task.name, "montecarlo", args.order, f"s{args.seed}")
-    out.mkdir(parents=True, exist_ok=True)
     marks = {"hand-tuned": summary["preset_cost"]}
     if args.mark is not None:
         marks["marked"] = args.mark
@@ -145,7 +147,8 @@ def _add_common_run(p, steps=True):
     p.add_argument("--seed", type=int, default=0, help="spawn seed (default 0)")
     if steps:
         p.add_argument("--steps", type=int, help="ticks to run (default: the task's)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default: out/<task>-...)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: out/<task>-..., a fresh one per run)")
+    p.add_argument("--force", action="store_true", help="write into --out even if it holds an earlier run")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 

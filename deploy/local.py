@@ -8,6 +8,7 @@ launcher disappears. Children's logs go to ``<out>/logs/``.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -57,6 +58,7 @@ class LocalSwarm:
         self.params, self.realtime = params, realtime
         self.world_args, self.agent_args = tuple(world_args), tuple(agent_args)
         self.endpoint = endpoint or pick_endpoint()
+        self._temp_logs = log_dir is None  # removed after a clean stop, kept after a failure
         self.log_dir = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(prefix="lcv-logs-"))
         self.say, self.verbose = say, verbose
         self.procs: dict[str, subprocess.Popen] = {}
@@ -200,8 +202,10 @@ class LocalSwarm:
             self.stop()
             raise
 
-    def __exit__(self, *exc):
+    def __exit__(self, exc_type, exc, tb):
         self.stop()
+        if self._temp_logs and exc_type is None:
+            shutil.rmtree(self.log_dir, ignore_errors=True)
 
     # --- lockstep episodes ------------------------------------------------------------------------
     def run_episode(self, order: str = "sequential", seed: int = 0, steps: int | None = None,

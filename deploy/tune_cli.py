@@ -13,6 +13,7 @@ from lcv.config import controller_from_dict
 from lcv.errors import UserError, unknown
 from lcv.wire import json_text
 from tuner import optimizers
+from tuner.outputs import output_dir
 from tuner.space import full_space, space_from_bounds, space_from_file
 
 
@@ -29,7 +30,9 @@ def cmd_tune(args) -> int:
     from tuner.report import report
     from tuner.tune import tune
 
-    out = Path(args.resume or args.out or f"out/tune-{args.task}-{args.optimizer}-s{args.seed}")
+    if not args.resume and not args.task:
+        raise UserError("name a task to tune (e.g. lcv tune antipodal), or --resume DIR")
+    out = Path(args.resume or ".")
     if args.resume:
         conf_file = out / "tune.json"
         if not conf_file.exists():
@@ -56,10 +59,12 @@ def cmd_tune(args) -> int:
         base = tasks.load_task_controller(task, args.params)
         space = space_from_file(base, args.bounds_file) if args.bounds_file else full_space(base, *args.bounds)
         seeds = episode_seeds(task, args.episodes, args.episode_seed)
+        out = output_dir(args.out, Path(f"out/tune-{task.name}-{args.optimizer}-s{args.seed}"), args.force)
     swarm = None
     try:
         if args.engine == "distributed":
-            swarm = LocalSwarm(task, say=lambda *a, **k: print(*a, file=sys.stderr, **k)).start()
+            swarm = LocalSwarm(task, say=lambda *a, **k: print(*a, file=sys.stderr, **k),
+                               log_dir=out / "logs").start()
             evaluator: Evaluator = DistributedEvaluator(swarm, base, args.order, seeds)
         else:
             evaluator = BatchEvaluator(task, base, args.order, seeds)
@@ -85,7 +90,7 @@ def cmd_tune(args) -> int:
 def cmd_report(args) -> int:
     from tuner.report import report
 
-    out = Path(args.out) if args.out else Path(args.dirs[0]) / "report"
+    out = output_dir(args.out, Path(args.dirs[0]) / "report", args.force)
     rep = report([Path(d) for d in args.dirs], out, mc_trials=args.mc_trials, mc_low=args.mc_low,
                  mc_high=args.mc_high)
     if args.json:
@@ -118,7 +123,9 @@ def register(sub) -> None:
                         "BO then refines from a good basin: better tunes, see README (Tuning)")
     p.add_argument("--bo-profile", default=optimizers.DEFAULT_BO_PROFILE, choices=sorted(optimizers.BO_PROFILES),
                    help=f"scikit-optimize settings (default {optimizers.DEFAULT_BO_PROFILE}; see tuner/optimizers.py)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default out/tune-<task>-<optimizer>-s<seed>)")
+    p.add_argument("--out", metavar="DIR",
+                   help="output folder (default out/tune-<task>-<optimizer>-s<seed>, a fresh one per tune)")
+    p.add_argument("--force", action="store_true", help="write into --out even if it holds an earlier run")
     p.add_argument("--resume", metavar="DIR", help="continue the tune in DIR")
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
     p.add_argument("--report-mc-trials", type=int, default=2000, help="Monte Carlo trials in the report")
@@ -127,7 +134,8 @@ def register(sub) -> None:
 
     r = sub.add_parser("report", help="convergence, Monte Carlo histogram and best trajectory of tunes")
     r.add_argument("dirs", nargs="+", metavar="DIR", help="tune folders (same task)")
-    r.add_argument("--out", metavar="DIR", help="where to write (default DIR/report)")
+    r.add_argument("--out", metavar="DIR", help="where to write (default DIR/report, a fresh one per report)")
+    r.add_argument("--force", action="store_true", help="write into --out even if it holds an earlier report")
     r.add_argument("--mc-trials", type=int, default=10000, help="Monte Carlo baseline trials (0: none)")
     r.add_argument("--mc-low", type=float, default=-1.0)
     r.add_argument("--mc-high", type=float, default=1.0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import signal
+import sys
 import time
 import uuid
 from pathlib import Path
@@ -17,8 +18,9 @@ from lcv import tasks
 from lcv.config import controller_from_dict
 from lcv.errors import EpisodeError
 from lcv.tasks.base import Trajectory
-from lcv.wire import write_json
+from lcv.wire import human, write_json
 from tuner.episodes import result_from_reply
+from tuner.outputs import output_dir
 
 
 def cmd_up(args) -> int:
@@ -31,7 +33,12 @@ def cmd_up(args) -> int:
     switches = [(s.tick, task.check_controller(controller_from_dict(s.table, base=controller, where=s.source),
                                                s.source)) for s in schedule]
     swarm_name = args.swarm or f"{task.name}-{uuid.uuid4().hex[:6]}"
-    out = Path(args.out) if args.out else Path("out") / f"up-{swarm_name}"
+    out = output_dir(args.out, Path("out") / f"up-{swarm_name}", args.force)
+    if schedule and args.realtime and args.duration:
+        late = [s for s in schedule if s.tick * (1.0 / rate) >= args.duration]
+        for s in late:
+            print(f"warning: the switch at tick {s.tick} ({s.source}) comes after --duration "
+                  f"{args.duration:g} s and will not happen", file=sys.stderr)
     world_args = ["--seed", str(args.seed)]
     if args.realtime:
         world_args += ["--out", str(out)] + (["--duration", str(args.duration)] if args.duration else [])
@@ -89,16 +96,20 @@ def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
                       env={k[4:]: rec[k] for k in rec.files if k.startswith("env_")})
     switches = sorted({int(v[0]) for v in rec["versions"] if v[2] > 0}) if len(rec["versions"]) else []
     data["picture"] = str(trajectory_png(traj, out / "trajectory.png",
-                                         f"{swarm.task.id} real time ({data['steps']} ticks)", switches))
+                                         f"{swarm.task.id} real time ({data['steps']} ticks)"
+                                         + ("" if data["cost"] is None else f": cost {data['cost']:.3f}"),
+                                         switches))
     write_json(result_file, data)
     return data
 
 
 def _print_summary(data: dict, out: Path) -> None:
     cost = "n/a" if data.get("cost") is None else f"{data['cost']:.3f}"
-    print(f"{data['task']}: {data['engine']} ({data['order']}), {data['steps']} ticks, cost {cost}")
+    how = (f"real time at {data['rate_hz']:g} Hz" if data["engine"] == "realtime"
+           else f"lockstep through robot processes, {data['order']} order")
+    print(f"{data['task']}: {how}, {data['steps']} ticks, cost {cost}")
     for k, v in data.get("metrics", {}).items():
-        print(f"  {k:32s} {v}")
+        print(f"  {k:32s} {human(v)}")
     if "missed_deadline_fraction" in data:
         print(f"  {'missed_deadline_fraction':32s} {data['missed_deadline_fraction']:.4f}")
     print(f"wrote {out}/result.json and {data['picture']}")
@@ -118,6 +129,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="spawn seed (default 0)")
     p.add_argument("--schedule", metavar="FILE.toml", help="timed parameter switches (see deploy/schedule.py)")
     p.add_argument("--swarm", help="swarm name (default: a fresh unique one, printed)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default out/up-<swarm>)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default out/up-<swarm>, a fresh one per run)")
+    p.add_argument("--force", action="store_true", help="write into --out even if it holds an earlier run")
     p.add_argument("-v", "--verbose", action="store_true", help="verbose child logs")
     p.set_defaults(func=cmd_up)

@@ -151,6 +151,12 @@ def read_scenario_file(path: str) -> dict[str, Any]:
     return table
 
 
+def derived(doc: str, fn: Callable[[Mapping[str, Value]], Value]) -> Callable[[Mapping[str, Value]], Value]:
+    """A derived default with the rule it follows (shown by ``lcv tasks show``)."""
+    fn.__doc__ = doc
+    return fn
+
+
 def scaled_half_width(base_m: int, base_robots: int) -> Callable[[Mapping[str, Value]], int]:
     """A derived spawn half-width [m] that keeps the paper's robot density: base_m at
     base_robots, growing with the square root of the robot count (rounded up)."""

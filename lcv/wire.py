@@ -154,7 +154,7 @@ def message(name: str, **converters: Callable) -> Callable[[type[_M]], type[_M]]
 # --- the messages --------------------------------------------------------------------------------
 @message("pose", id=_str, stamp=_float, pos=_vec2, vel=_vec2, group=_int)
 class Pose:
-    """A robot's pose. stamp: tick (lockstep) or seconds (real time). pos [m], vel [m/s]."""
+    """A robot's pose [world frame]. stamp: the world tick it belongs to. pos [m], vel [m/s]."""
     id: str
     stamp: float
     pos: tuple[float, float]
@@ -387,6 +387,21 @@ def to_builtin(x):
     if isinstance(x, np.generic):
         return x.item()
     return x
+
+
+def human(v) -> str:
+    """A value for a person: 6 significant digits (no float noise), n/a for None, yes/no."""
+    if v is None:
+        return "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (float, np.floating)):
+        return f"{float(v):.6g}"
+    if isinstance(v, dict):
+        return ", ".join(f"{k} {human(x)}" for k, x in v.items())
+    if isinstance(v, (list, tuple)):
+        return ", ".join(human(x) for x in v)
+    return str(v)
 
 
 def json_text(data, indent: int | None = None) -> str:

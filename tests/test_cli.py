@@ -81,9 +81,56 @@ def test_bad_params_file_is_one_line_exit_2(tmp_path, name):
     (("run", "antipodel"), "unknown task 'antipodel' (did you mean 'antipodal'?)"),
     (("montecarlo", "flocking", "--trials", 10), "has no cost"),
     (("montecarlo", "antipodal", "--low", 1, "--high", -1), "must be below"),
-    (("run", "antipodal", "--steps", 0), "--steps must be at least 1"),
+    (("run", "antipodal", "--steps", 0), "--steps 0: must be at least 1"),
 ])
 def test_bad_arguments_are_one_line_exit_2(tmp_path, args, fragment):
     r = run_cli(*args, "--out", tmp_path)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr and fragment in r.stderr
+
+
+def test_an_earlier_run_is_never_overwritten(tmp_path):
+    first = run_cli("run", "antipodal", "--steps", 5, "--json", "--out", tmp_path / "o")
+    assert first.returncode == 0, first.stderr
+    again = run_cli("run", "antipodal", "--steps", 5, "--json", "--out", tmp_path / "o")
+    assert again.returncode == 2 and "holds the results of an earlier run" in again.stderr
+    forced = run_cli("run", "antipodal", "--steps", 7, "--json", "--out", tmp_path / "o", "--force")
+    assert forced.returncode == 0 and json.loads(forced.stdout)["steps"] == 7
+    # default folders: a fresh one per run, in the working directory's out/
+    for _ in range(2):
+        r = run_cli("run", "antipodal", "--steps", 3, "--json", cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+    assert (tmp_path / "out" / "antipodal-batch-sequential-s0" / "result.json").exists()
+    assert (tmp_path / "out" / "antipodal-batch-sequential-s0-2" / "result.json").exists()
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (("run", "antipodal", "--seed", -1), "--seed -1: must be 0 or more"),
+    (("run", "antipodal", "--steps", "-3"), "--steps -3: must be at least 1"),
+    (("montecarlo", "antipodal", "--trials", 0), "--trials 0: must be at least 1"),
+    (("montecarlo", "antipodal", "--low", "nan"), "--low nan: must be a finite number"),
+    (("tune", "antipodal", "--calls", 0), "--calls 0: must be at least 1"),
+    (("tune", "antipodal", "--episodes", 0), "--episodes 0: must be at least 1"),
+    (("up", "antipodal", "--realtime", "--rate", 0), "--rate 0: must be greater than 0"),
+    (("up", "antipodal", "--realtime", "--duration", -3), "--duration -3: must be greater than 0"),
+    (("world", "--swarm", "x", "--task", "antipodal", "--tick-timeout", "inf"), "must be a finite number"),
+    (("agent", "--swarm", "x", "--id", "r0", "--task", "antipodal", "--stale", 0), "--stale 0: must be"),
+    (("experiment", "foraging", "--calls", 5), "--calls must be at least 12"),
+])
+def test_bad_numbers_on_every_command_are_one_line_exit_2(tmp_path, args, fragment):
+    r = run_cli(*args, cwd=tmp_path)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert fragment in r.stderr
+    assert not (tmp_path / "out").exists()  # refused before any work
+
+
+@pytest.mark.parametrize("command", [("run", "antipodal"), ("montecarlo", "antipodal", "--trials", 5),
+                                     ("tune", "antipodal", "--calls", 12), ("up", "antipodal")])
+def test_an_unusable_out_is_one_line_exit_2(tmp_path, command):
+    afile = tmp_path / "a-file"
+    afile.write_text("x")
+    for out, fragment in ((afile, "is a file, not a folder"), ("/proc/lcv-test/x", "cannot write there")):
+        r = run_cli(*command, "--out", out)
+        assert r.returncode == 2, r.stderr
+        assert fragment in r.stderr and len(r.stderr.strip().splitlines()) == 1

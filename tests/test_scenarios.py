@@ -276,3 +276,13 @@ def test_a_task_from_outside_runs_through_lcv_run_and_passes_conformance(tmp_pat
 def test_a_missing_task_module_is_one_line_exit_2(tmp_path):
     r = run_cli("--task-module", "no_such_module_xyz", "tasks")
     assert r.returncode == 2 and "no_such_module_xyz" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_up_flocking_with_8_robots_runs_through_8_processes(tmp_path):
+    r = run_cli("up", "flocking", "--robots", 8, "--set", "steps=40", "--out", tmp_path / "up", timeout=180)
+    assert r.returncode == 0, r.stdout + r.stderr
+    d = json.loads((tmp_path / "up" / "result.json").read_text())
+    assert d["scenario"]["robots"] == 8 and d["steps"] == 40 and d["engine"] == "distributed"
+    assert len(list((tmp_path / "up" / "logs").glob("r*.log"))) == 8
+    assert "flocking-v0: lockstep through robot processes, sequential order, 40 ticks" in r.stdout

@@ -147,7 +147,7 @@ def test_bad_tune_arguments_are_one_line_exit_2(args, fragment, tmp_path):
 def test_experiment_with_no_seeds_is_one_line_exit_2(tmp_path):
     r = run_cli("experiment", "antipodal", "--seeds", 0, "--out", tmp_path / "e")
     assert r.returncode == 2, r.stderr
-    assert "--seeds must be at least 1, got 0" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert "--seeds 0: must be at least 1" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "e" / "experiment.json").exists()
 
 

@@ -21,6 +21,8 @@ from typing import Any
 from lcv.errors import UserError
 from lcv.wire import json_text, write_json
 
+from .outputs import output_dir
+
 #: Per-entry bounds of the foraging controller, shipped beside the task (in the wheel too).
 FORAGING_BOUNDS = Path(__file__).resolve().parent.parent / "lcv" / "tasks" / "foraging-bounds.toml"
 
@@ -125,16 +127,13 @@ def summary_text(summary: dict) -> str:
 
 
 def cmd_experiment(args) -> int:
-    if args.seeds is not None and args.seeds < 1:
-        raise UserError(f"--seeds must be at least 1, got {args.seeds}")
-    out = Path(args.out or f"out/experiment-{args.name}")
-    out.mkdir(parents=True, exist_ok=True)
-    _say(f"experiment {args.name} -> {out}")
-    t0 = time.perf_counter()
     if args.calls is not None and args.name != "foraging":
         raise UserError("--calls is for the foraging experiment; antipodal runs the paper's budgets (30, 100)")
     if args.calls is not None and args.calls < 12:
         raise UserError(f"--calls must be at least 12 (BO's initial design is 10), got {args.calls}")
+    out = output_dir(args.out, Path(f"out/experiment-{args.name}"), args.force)
+    _say(f"experiment {args.name} -> {out}")
+    t0 = time.perf_counter()
     run = antipodal if args.name == "antipodal" else foraging
     kw: dict[str, Any] = {} if args.seeds is None else {"seeds": range(args.seeds)}
     if args.calls is not None:
@@ -153,7 +152,8 @@ def cmd_experiment(args) -> int:
 def register(sub) -> None:
     p = sub.add_parser("experiment", help="redo the paper's tuning experiments (minutes; see README)")
     p.add_argument("name", choices=["antipodal", "foraging"])
-    p.add_argument("--out", metavar="DIR", help="output folder (default out/experiment-<name>)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default out/experiment-<name>, fresh per run)")
+    p.add_argument("--force", action="store_true", help="write into --out even if it holds an earlier run")
     p.add_argument("--seeds", type=int, metavar="N",
                    help="optimizer seeds 0..N-1 for every tune (default 5 for antipodal, 3 for foraging)")
     p.add_argument("--calls", type=int, metavar="N",

@@ -133,9 +133,8 @@ class BayesOpt:
     def _refine_start(self, y: list[float]) -> int | None:
         """How many points were told when refinement began, given the GP's values y (None: not
         yet): at ``refine_after`` or later, once the best point is no worse than the base
-        controller. Before that the tune is still looking for a basin worth refining: started
-        cold, refining from 60 % of 30 evaluations left 6 of 20 antipodal tunes below the
-        hand-tuned cost instead of 8."""
+        controller. Before that the tune is still looking for a basin worth refining (refining
+        a cold tune regardless did worse; the README has the figures)."""
         if self.refine_after is None or len(y) < self.refine_after:
             return None
         first_good = next((i for i, v in enumerate(y) if v <= self.refine_below), None)
@@ -144,9 +143,9 @@ class BayesOpt:
     def _ask_refine(self, n: int, start: int) -> list[np.ndarray]:
         """n Gaussian steps from the best point so far, of the size the 1/5 success rule gives
         over the points told since ``start`` (in the GP's [0, 1]^d coordinates). The GP's length
-        scales span the whole box (0.4-100 on the antipodal swap after 100 evaluations) while the
-        cost around a good P changes over steps of 0.5-5 % of it (bench/landscape_antipodal.py),
-        so late in a tune EI keeps proposing points 0.1-0.25 away, which cost more. Step and
+        scales span the whole box while the cost around a good P changes over steps of a few
+        per cent of it (bench/landscape_antipodal.py prints both), so late in a tune EI keeps
+        proposing points far from the best, which cost more. Step and
         random stream depend only on the points told: a resumed tune asks what the uninterrupted
         one would have."""
         o = self.opt
@@ -242,10 +241,9 @@ class CMAES:
 
 #: The GP's cost cap is this many times the base controller's cost: a candidate half as bad again
 #: as the hand-tuned P is simply bad, and modelling how bad spends the GP on the worst region.
-#: For the antipodal swap the cap (398) lies just below the plateau of robots that never reach
-#: their goals (400-440), which the GP then sees as flat instead of a slope to descend.
-#: Antipodal, 30 evaluations, seeds 0-19: 9/20 tunes below the hand-tuned cost with 1.5, 5/20
-#: with 3, 8/20 with 1.2 (measured side by side; the README has the current figures).
+#: For the antipodal swap the cap lies just below the plateau of robots that never reach their
+#: goals, which the GP then sees as flat instead of a slope to descend (the factor was chosen by
+#: comparing 1.2, 1.5 and 3 over 20 seeds; the README has the figures).
 COST_CAP_FACTOR = 1.5
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib import colormaps
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from lcv.tasks.base import Trajectory
 
@@ -73,7 +74,7 @@ def histogram_png(costs: np.ndarray, path: str | Path, title: str = "",
     path = Path(path)
     costs = np.asarray(costs, dtype=float)
     lo = float(min([costs.min(), *(marks or {}).values()]))
-    hi = float(min(np.percentile(costs, 99), 3 * np.median(costs)))
+    hi = float(max(min(np.percentile(costs, 99), 3 * np.median(costs)), *(marks or {}).values(), lo))
     beyond = int((costs > hi).sum())
     fig = Figure(figsize=(7, 4), dpi=110)
     ax = fig.subplots()
@@ -114,8 +115,10 @@ def convergence_png(runs: dict[str, Sequence[float]], path: str | Path, title: s
         ax.axhline(value, color=colour, lw=1.0, ls="--", label=f"{label}: {value:.1f}")
     low = min(b.min() for b in bests.values())
     top = np.median([b[min(len(b) - 1, 4)] for b in bests.values()])
-    top = max(top, *(marks or {}).values()) if marks else top
+    if marks:  # every reference line inside the plotted range
+        top, low = max(top, *marks.values()), min(low, *marks.values())
     ax.set_ylim(low - 0.05 * (top - low) - 1e-9, top + 0.1 * (top - low) + 1e-9)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("evaluation")
     ax.set_ylabel("best cost so far")
     ax.set_title(title, fontsize=10)

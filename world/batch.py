@@ -23,7 +23,6 @@ from collections.abc import Mapping
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 
@@ -32,7 +31,6 @@ from lcv.tasks.base import Task, Trajectory, total_cost
 
 from .tick import WorldState, run_levels
 
-Order = Literal["sequential", "synchronous"]
 ORDERS = ("sequential", "synchronous")
 log = logging.getLogger("lcv.batch")
 

@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from ..measures import Sensing, norm
-from ..scenario import Param, Scenario
+from ..scenario import Param, Scenario, derived
 from .base import Task, TaskDef, Trajectory, common_params, min_separation, nearest_sensed, preset, scenario_preset
 
 PROXIMITY_WEIGHT = 20.0
@@ -75,14 +75,16 @@ def antipodal_params(robots: int, dt_s: float, steps: int, max_speed_mps: float,
     own = (
         Param("start_radius_m", float, start_radius_m, "robots start on a circle of this radius [m]",
               above=0.0, high=1e5),
-        Param("goal_radius_m", float, (lambda v: v["start_radius_m"]) if goal_radius_m is None else goal_radius_m,
-              "each goal lies opposite its start at this radius [m] (default: the start radius)",
+        Param("goal_radius_m", float,
+              derived("start_radius_m", lambda v: v["start_radius_m"]) if goal_radius_m is None else goal_radius_m,
+              "each goal lies opposite its start at this radius [m]",
               low=0.0, high=1e5),
         Param("goal_tolerance_m", float, goal_tolerance_m, "a robot this close to its goal stops [m]",
               above=0.0, high=1e5),
     )
     return common_params(robots, dt_s, steps, max_speed_mps, sensing_m, own=own,
-                         arena_m=lambda v: 1.2 * float(v["start_radius_m"]), robot_radius_m=robot_radius_m)
+                         arena_m=derived("1.2 x start_radius_m", lambda v: 1.2 * float(v["start_radius_m"])),
+                         robot_radius_m=robot_radius_m)
 
 
 def build(defn: TaskDef, s: Scenario, preset_file: str = "antipodal.toml") -> Task:

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..measures import Sensing
-from ..scenario import Param, Scenario, scaled_half_width
+from ..scenario import Param, Scenario, derived, scaled_half_width
 from .base import (
     Task,
     TaskDef,
@@ -76,7 +76,7 @@ TASK = TaskDef(
     id="cohesion-v0",
     summary="robots in groups gather with their own group, keep apart from others (hand-tuned)",
     params=common_params(
-        15, 0.05, 300, 5.0, 25.0, arena_m=lambda v: 2.5 * int(v["spawn_m"]),
+        15, 0.05, 300, 5.0, 25.0, arena_m=derived("2.5 x spawn_m", lambda v: 2.5 * int(v["spawn_m"])),
         own=(Param("groups", int, 3, "number of groups (robot i, from 1, is in group (i mod G) + 1)",
                    low=1, high=10_000),)
         + spawn_params(scaled_half_width(10, 15))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..measures import Sensing, norm, unit
-from ..scenario import Param, Scenario, scaled_half_width
+from ..scenario import Param, Scenario, derived, scaled_half_width
 from .base import (
     Task,
     TaskDef,
@@ -77,7 +77,7 @@ TASK = TaskDef(
     id="flocking-v0",
     summary="robots flock: align headings, keep together, stay near the origin (hand-tuned)",
     params=common_params(
-        40, 0.05, 1500, 10.0, 4.0, arena_m=lambda v: 55.0 * int(v["spawn_m"]) / 30.0,
+        40, 0.05, 1500, 10.0, 4.0, arena_m=derived("55 m x spawn_m / 30", lambda v: 55.0 * int(v["spawn_m"]) / 30.0),
         own=spawn_params(scaled_half_width(30, 40)) + (
             Param("initial_speed_mps", float, 10.0, "initial velocities uniform in [-v, v]^2 [m/s]",
                   low=0.0, high=1e3),)),

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..measures import Sensing, norm
-from ..scenario import Param, Scenario
+from ..scenario import Param, Scenario, derived
 from .base import (
     SearchPoints,
     Task,
@@ -79,8 +79,9 @@ TASK = TaskDef(
     summary="searchers patrol a grid of search points, minimising summed idleness",
     params=common_params(
         5, 0.05, 300, 5.0, 8.0,
-        arena_m=lambda v: max(float(v["spawn_m"]), 0.5 * (int(v["points_per_side"]) - 1)
-                              * float(v["point_spacing_m"])) + 3.5,
+        arena_m=derived("3.5 m beyond the spawn square or the point grid, whichever is wider",
+                        lambda v: max(float(v["spawn_m"]), 0.5 * (int(v["points_per_side"]) - 1)
+                                      * float(v["point_spacing_m"])) + 3.5),
         own=spawn_params(10) + (
             Param("points_per_side", int, 6, "search points form a square grid of this many per side",
                   low=1, high=1000),

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..measures import Sensing, norm
-from ..scenario import Scenario, scaled_half_width
+from ..scenario import Scenario, derived, scaled_half_width
 from .base import (
     Task,
     TaskDef,
@@ -85,6 +85,7 @@ def build(defn: TaskDef, s: Scenario) -> Task:
 TASK = TaskDef(
     id="pattern-v0",
     summary="robots form radial spokes around the origin (hand-tuned)",
-    params=common_params(100, 0.05, 500, 5.0, 15.0, arena_m=lambda v: 1.25 * int(v["spawn_m"]),
+    params=common_params(100, 0.05, 500, 5.0, 15.0,
+                         arena_m=derived("1.25 x spawn_m", lambda v: 1.25 * int(v["spawn_m"])),
                          own=spawn_params(scaled_half_width(40, 100))),
     build=build)

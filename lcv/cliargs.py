@@ -1,0 +1,44 @@
+"""Every number on a command line, checked before any work starts (one line, exit code 2).
+
+argparse converts ``--seed -1`` or ``--rate nan`` without complaint; ``check_numbers`` applies one
+rule per option name, whichever command it belongs to, so a new command inherits the checks.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+from .errors import UserError
+
+Rule = tuple[Callable[[float], bool], str]
+POSITIVE: Rule = (lambda v: v > 0, "must be greater than 0")
+AT_LEAST_1: Rule = (lambda v: v >= 1, "must be at least 1")
+NON_NEGATIVE: Rule = (lambda v: v >= 0, "must be 0 or more")
+ANY: Rule = (lambda v: True, "")
+
+#: argparse dest -> rule. Options not listed need only be finite.
+RULES: dict[str, Rule] = {
+    "seed": NON_NEGATIVE, "episode_seed": NON_NEGATIVE, "at_tick": NON_NEGATIVE, "group": ANY,
+    "steps": AT_LEAST_1, "calls": AT_LEAST_1, "trials": AT_LEAST_1, "episodes": AT_LEAST_1,
+    "initial": AT_LEAST_1, "seeds": AT_LEAST_1, "repeat": AT_LEAST_1, "count": AT_LEAST_1,
+    "mc_trials": NON_NEGATIVE, "report_mc_trials": NON_NEGATIVE,
+    "rate": POSITIVE, "duration": POSITIVE, "stale": POSITIVE, "max_speed": POSITIVE,
+    "max_abs_param": POSITIVE, "cmd_timeout": POSITIVE, "tick_timeout": POSITIVE, "timeout": POSITIVE,
+    "wait": NON_NEGATIVE, "at_time": NON_NEGATIVE, "seconds": POSITIVE,
+}
+
+
+def check_numbers(args) -> None:
+    """A UserError naming the option for the first number that breaks its rule or is not finite."""
+    for dest, value in sorted(vars(args).items()):
+        values = value if isinstance(value, (list, tuple)) else [value]
+        for v in values:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                continue
+            flag = "--" + dest.replace("_", "-")
+            if not math.isfinite(v):
+                raise UserError(f"{flag} {v}: must be a finite number")
+            ok, why = RULES.get(dest, ANY)
+            if not ok(v):
+                raise UserError(f"{flag} {v:g}: {why}")
