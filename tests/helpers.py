@@ -51,6 +51,26 @@ def plain_episode(task: Task, controller, pos0, vel0, order: str, steps: int):
     return np.stack(out)
 
 
+def cli(*args, cwd=None) -> tuple[int, str, str]:
+    """``lcv ARGS`` in this process (deploy.cli.main): (exit code, stdout, stderr). For commands
+    that must refuse their input before any work; run_cli for everything that runs."""
+    import contextlib
+    import io
+
+    from deploy.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    old = os.getcwd()
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = main([str(a) for a in args])
+    finally:
+        os.chdir(old)
+    return code, out.getvalue(), err.getvalue()
+
+
 def quiet(*args, **kwargs):
     """A ``say`` that prints nothing (swarm launches in tests)."""
 

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from tests.helpers import run_cli
+from tests.helpers import cli, run_cli
 
 
 @pytest.mark.parametrize("order, golden", [("sequential", 265.381), ("synchronous", 291.107)])
@@ -89,6 +89,7 @@ def test_bad_arguments_are_one_line_exit_2(tmp_path, args, fragment):
     assert "Traceback" not in r.stderr and fragment in r.stderr
 
 
+@pytest.mark.slow
 def test_an_earlier_run_is_never_overwritten(tmp_path):
     first = run_cli("run", "antipodal", "--steps", 5, "--json", "--out", tmp_path / "o")
     assert first.returncode == 0, first.stderr
@@ -118,10 +119,10 @@ def test_an_earlier_run_is_never_overwritten(tmp_path):
     (("experiment", "foraging", "--calls", 5), "--calls must be at least 12"),
 ])
 def test_bad_numbers_on_every_command_are_one_line_exit_2(tmp_path, args, fragment):
-    r = run_cli(*args, cwd=tmp_path)
-    assert r.returncode == 2, r.stdout + r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
-    assert fragment in r.stderr
+    code, out, err = cli(*args, cwd=tmp_path)
+    assert code == 2, out + err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert fragment in err
     assert not (tmp_path / "out").exists()  # refused before any work
 
 
@@ -131,6 +132,6 @@ def test_an_unusable_out_is_one_line_exit_2(tmp_path, command):
     afile = tmp_path / "a-file"
     afile.write_text("x")
     for out, fragment in ((afile, "is a file, not a folder"), ("/proc/lcv-test/x", "cannot write there")):
-        r = run_cli(*command, "--out", out)
-        assert r.returncode == 2, r.stderr
-        assert fragment in r.stderr and len(r.stderr.strip().splitlines()) == 1
+        code, _, err = cli(*command, "--out", out)
+        assert code == 2, err
+        assert fragment in err and len(err.strip().splitlines()) == 1

@@ -12,7 +12,7 @@ import pytest
 from lcv import tasks
 from lcv.errors import ConfigError
 from lcv.tasks.conformance import check
-from tests.helpers import plain_episode, quiet, run_cli
+from tests.helpers import cli, plain_episode, quiet, run_cli
 from world.batch import run, spawns
 
 #: A robot count other than each task's default, and extra settings (the issue's list).
@@ -172,10 +172,11 @@ def test_scenario_file_then_robots_then_set(tmp_path):
     (("up", "antipodal", "--set", "spawn=grid"), "has no parameter 'spawn'"),
 ])
 def test_bad_scenario_arguments_are_one_line_exit_2(tmp_path, args, fragment):
-    r = run_cli(*args, "--out", tmp_path / "o")
-    assert r.returncode == 2, r.stdout + r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
-    assert fragment in r.stderr
+    code, out, err = cli(*args, "--out", tmp_path / "o")
+    assert code == 2, out + err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert fragment in err
+    assert not (tmp_path / "o").exists()
 
 
 def test_controller_that_measures_what_the_task_lacks_is_refused_naming_file_and_measure(tmp_path):
