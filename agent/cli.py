@@ -5,9 +5,10 @@ from __future__ import annotations
 import argparse
 
 from lcv import tasks
-from lcv.errors import exit_code
+from lcv.errors import UserError, exit_code
 from lcv.keys import check_name
 from transport import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
+from transport.pki import robot_identity
 
 from .node import Agent, AgentOptions
 from .params import SafetyLimits
@@ -24,8 +25,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, metavar="HZ", help="real-time control rate (default: the world's)")
     p.add_argument("--max-abs-param", type=float, default=1000.0,
                    help="reject parameter updates with any |P| above this (default 1000)")
-    p.add_argument("--max-speed", type=float, metavar="M/S",
-                   help="reject controllers faster than this robot can go")
+    s = p.add_argument_group("safety envelope (no message can raise these)")
+    s.add_argument("--max-speed", type=float, metavar="M/S",
+                   help="this robot's top speed (default: the task's); commands are limited to it and "
+                        "controllers faster than it are refused")
+    s.add_argument("--max-accel", type=float, metavar="M/S2", help="acceleration limit (default: none)")
+    s.add_argument("--geofence", type=float, metavar="M",
+                   help="stop at the edge of the square [-M, M]^2 (default: the task's arena when the "
+                        "scenario sets geofence=true, else none)")
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
     p.add_argument("-v", "--verbose", action="store_true")
     add_zenoh_arguments(p, mode="client")
@@ -39,8 +46,12 @@ def run(args) -> int:
     setup_logging(f"agent[{args.rid}]", args.verbose)
     stop = StopFlag().install()
     options = AgentOptions(stale_s=args.stale, rate_hz=args.rate, parent_pid=args.parent_pid,
-                           limits=SafetyLimits(max_abs_P=args.max_abs_param, max_speed_mps=args.max_speed))
-    with Bus(options_from_args(args)) as bus:
+                           limits=SafetyLimits(max_abs_P=args.max_abs_param, max_speed_mps=args.max_speed),
+                           max_accel_mps2=args.max_accel, geofence_m=args.geofence)
+    zenoh_options = options_from_args(args, require_trust=True)
+    if zenoh_options.identity is not None and zenoh_options.identity.name != robot_identity(args.rid):
+        raise UserError(f"--identity {args.identity}: is {zenoh_options.identity.name}, not {robot_identity(args.rid)}")
+    with Bus(zenoh_options) as bus:
         agent = Agent(bus, args.swarm, args.rid, task, controller, options)
         agent.start()
         return agent.run(stop)

@@ -17,7 +17,7 @@ import math
 import os
 import queue
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
@@ -32,6 +32,7 @@ from transport import Bus, Clock, StopFlag, SystemClock, WarnOnce, decode_or_war
 
 from .neighbours import NeighbourTable, Roster, snapshot_view, table_view
 from .params import ParamsState, SafetyLimits, targets
+from .safety import Envelope, SafetyState
 
 log = logging.getLogger("lcv.agent")
 POSE_EVENT = ("", b"")  # inbox item meaning "a new own pose arrived"
@@ -57,13 +58,18 @@ class WireOutput:
 
 @dataclass(frozen=True)
 class AgentOptions:
-    """stale_s: own pose / neighbour age beyond which they are not used [s].
+    """stale_s: own pose / neighbour age beyond which they are not used [s] (the watchdog).
     rate_hz: real-time control on a fixed-rate timer (None: on each new own pose).
+    limits: what parameter updates this robot accepts; its max_speed_mps is the robot's top
+    speed (None: the task's). max_accel_mps2, geofence_m: the safety envelope's acceleration
+    limit and fence half-width (None: none; the fence defaults to the task's when it has one).
     parent_pid: exit when that process is gone (local launches)."""
 
     stale_s: float = 0.5
     rate_hz: float | None = None
     limits: SafetyLimits = SafetyLimits()
+    max_accel_mps2: float | None = None
+    geofence_m: float | None = None
     parent_pid: int | None = None
 
 
@@ -74,7 +80,13 @@ class Agent:
         self.bus, self.keys, self.id, self.task = bus, Keys(swarm), rid, task
         self.clock = clock or SystemClock()
         self.options = options
-        self.params = ParamsState(controller=controller, limits=options.limits)
+        top = options.limits.max_speed_mps if options.limits.max_speed_mps is not None else task.max_speed_mps
+        limits = replace(options.limits, max_speed_mps=top)
+        self.params = ParamsState(controller=controller, limits=limits)
+        limits.check(controller)  # a launch controller faster than the robot is a launch error
+        self.safety = SafetyState(Envelope(
+            top_speed_mps=top, dt_s=task.dt_s, max_accel_mps2=options.max_accel_mps2,
+            geofence_m=options.geofence_m if options.geofence_m is not None else task.geofence_m), robot=rid)
         self.launch_controller = controller  # from --params (or the task preset)
         self.outputs = outputs if outputs is not None else [WireOutput(bus, self.keys, rid)]
         self.instance = instance_id()
@@ -111,9 +123,16 @@ class Agent:
         log.info("robot %s up (instance %s), task %s", self.id, self.instance, self.task.id)
 
     # callbacks: decode and hand over, nothing else -------------------------------------------------
+    def _id_matches(self, key: str, rid: str) -> bool:
+        """The robot id in a message's key is the id in its body (a forged pose is dropped)."""
+        if self.keys.robot_of(key) == rid:
+            return True
+        self._warn_once(f"{key}:id", f"{key}: dropped a message that speaks for robot {rid!r}")
+        return False
+
     def _on_own_pose(self, key: str, payload: bytes) -> None:
         pose = decode_or_warn(payload, key, wire.Pose, self._warn_once)
-        if pose is not None:
+        if pose is not None and self._id_matches(key, pose.id) and pose.id == self.id:
             self.own_pose = (pose, self.clock.monotonic())
             self.inbox.put(POSE_EVENT)  # wakes the loop: pose-driven control
 
@@ -193,7 +212,8 @@ class Agent:
         return wire.Status(id=self.id, instance=self.instance, task=self.task.id,
                            group=self._group(), version=self.params.version,
                            digest=self.params.controller.digest(),
-                           episode=self.episode.episode if self.episode else None, estopped=self.estopped)
+                           episode=self.episode.episode if self.episode else None, estopped=self.estopped,
+                           interventions=dict(self.safety.interventions))
 
     def _answer_queries(self) -> None:
         while True:
@@ -327,18 +347,24 @@ class Agent:
         for sub in self._cells.values():
             for key, payload in self.bus.drain(sub):
                 pose = decode_or_warn(payload, key, wire.Pose, self._warn_once)
-                if pose is not None:
+                if pose is not None and self._id_matches(key, pose.id):
                     self.table.update(pose, now)
 
     # --- the law and its output -------------------------------------------------------------------
     def _command(self, view) -> np.ndarray:
+        """The law's command for a view, through the safety envelope; zero while e-stopped or
+        if the law fails (logged with its error, counted)."""
         if self.estopped:
+            self.safety.stop()
             return np.zeros(2)
-        v = self.task.command(self.params.controller, view)
-        if not np.isfinite(v).all():  # never happens by construction; never send it if it does
-            self._warn_once("nan", "the law gave a non-finite velocity: sending zero")
+        try:
+            v = self.task.command(self.params.controller, view)
+        except Exception as e:  # a bug in a measure or a controller must stop this robot, loudly
+            self._warn_once("law-error", f"the law failed ({type(e).__name__}: {e}): sending zero")
+            self.safety.count("law error: zero")
+            self.safety.stop()
             return np.zeros(2)
-        return v
+        return self.safety.apply(v, view.pos)
 
     def _send(self, v: np.ndarray, tick: int) -> None:
         cmd = wire.Command(id=self.id, episode=self.episode.episode if self.episode else "", tick=tick,
@@ -349,6 +375,7 @@ class Agent:
         self.commands_sent += 1
 
     def _send_zero(self, why: str) -> None:
+        self.safety.stop()
         if self.episode is not None and self.episode.realtime:
             if why != self._zero_reason:
                 log.info("sending zero velocity: %s", why)
@@ -357,6 +384,7 @@ class Agent:
 
     # --- parameters and e-stop --------------------------------------------------------------------
     def _on_estop(self, e: wire.Estop) -> None:
+        """Latching: engaged until an explicit release (with TLS, only the operator may send one)."""
         if e.engaged != self.estopped:
             log.warning("e-stop %s: %s", "ENGAGED" if e.engaged else "released", e.reason)
         self.estopped = e.engaged
@@ -396,15 +424,22 @@ class Agent:
         return int(self.task.group_of[self.roster.index(self.id)])
 
     def _ask_for_current_params(self) -> None:
-        """A late joiner or a restarted robot asks for the parameters in force before it moves."""
-        try:
-            replies = self.bus.query(self.keys.params_state, timeout_s=1.0)
-        except Exception as e:  # zenoh errors on a closed or unreachable network
-            log.info("no parameter state available (%s): running v%d", e, self.params.version)
-            return
-        for key, payload, _err in replies:
-            if payload is None:
-                continue
+        """A late joiner or a restarted robot asks for the e-stop and the parameters in force
+        before it moves (a robot that starts while the e-stop is engaged starts stopped)."""
+        for key, payload in self._ask(self.keys.estop_state):
+            e = decode_or_warn(payload, key, wire.Estop, self._warn_once)
+            if e is not None and e.engaged:
+                self._on_estop(e)
+        for key, payload in self._ask(self.keys.params_state):
             state = decode_or_warn(payload, key, wire.ParamsState, self._warn_once)
             for u in state.updates if state is not None else ():
                 self._on_params(u)
+
+    def _ask(self, selector: str) -> list[tuple[str, bytes]]:
+        """The replies to a state query (none if the network is closed or nobody answers)."""
+        try:
+            replies = self.bus.query(selector, timeout_s=1.0)
+        except Exception as e:  # zenoh errors on a closed or unreachable network
+            log.info("no answer on %s (%s)", selector, e)
+            return []
+        return [(k, p) for k, p, _err in replies if p is not None]

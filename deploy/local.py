@@ -23,7 +23,9 @@ from lcv.errors import EpisodeError, UserError
 from lcv.keys import Keys, check_name
 from lcv.law import Controller
 from lcv.tasks.base import Task
-from transport import DEFAULT_ENDPOINT, Bus, ZenohOptions, free_endpoint
+from transport import DEFAULT_ENDPOINT, Bus, ZenohOptions, free_endpoint, pki
+from transport.pki import Identity, robot_identity
+from transport.trust import register_swarm, swarm_dir
 from tuner.episodes import result_from_reply
 from world.cli import robot_ids
 
@@ -50,14 +52,18 @@ class LocalSwarm:
     def __init__(self, task: Task, swarm: str | None = None, ids: tuple[str, ...] | None = None,
                  params: str | None = None, realtime: bool = False, world_args: tuple = (),
                  agent_args: tuple = (), log_dir: Path | None = None, endpoint: str | None = None,
-                 say=print, verbose: bool = False):
+                 say=print, verbose: bool = False, secure: bool = True):
         self.task = task
         self.swarm = check_name(swarm or f"s{uuid.uuid4().hex[:8]}", "swarm")
         self.keys = Keys(self.swarm)
         self.ids = ids or robot_ids(task.n_robots)
         self.params, self.realtime = params, realtime
         self.world_args, self.agent_args = tuple(world_args), tuple(agent_args)
-        self.endpoint = endpoint or pick_endpoint()
+        self.secure = secure
+        #: throwaway identities for this run (secure by default), in the per-user state folder
+        self.pki: Path | None = swarm_dir(self.swarm) / "pki" if secure else None
+        endpoint = endpoint or pick_endpoint()
+        self.endpoint = endpoint.replace("tcp/", "tls/", 1) if secure else endpoint
         self._temp_logs = log_dir is None  # removed after a clean stop, kept after a failure
         self.log_dir = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(prefix="lcv-logs-"))
         self.say, self.verbose = say, verbose
@@ -78,7 +84,7 @@ class LocalSwarm:
 
     def world_argv(self) -> list[str]:
         argv = ["world", "--swarm", self.swarm, "--task", self.task.id, *self.task.scenario.argv(),
-                "--ids", ",".join(self.ids), "--listen", self.endpoint, *self.world_args]
+                "--ids", ",".join(self.ids), "--listen", self.endpoint, *self._trust("world"), *self.world_args]
         if self.realtime:
             argv.append("--realtime")
         return argv + (["-v"] if self.verbose else [])
@@ -86,10 +92,18 @@ class LocalSwarm:
     def agent_argv(self, rid: str) -> list[str]:
         argv = ["agent", "--swarm", self.swarm, "--id", rid, "--task", self.task.id,
                 *self.task.scenario.argv(), "--connect", self.endpoint, "--parent-pid", str(os.getpid()),
-                *self.agent_args]
+                *self._trust(robot_identity(rid)), *self.agent_args]
         if self.params:
             argv += ["--params", str(self.params)]
         return argv + (["-v"] if self.verbose else [])
+
+    def _trust(self, identity: str) -> list[str]:
+        return ["--identity", str(self.pki / identity)] if self.pki is not None else ["--insecure"]
+
+    def options(self, role: str = "operator") -> ZenohOptions:
+        """How a client of ``role`` (operator, tuner, observer, robot-<id>) joins this swarm."""
+        identity = Identity.load(self.pki / role) if self.pki is not None else None
+        return ZenohOptions(mode="client", connect=(self.endpoint,), identity=identity)
 
     def start_agent(self, rid: str) -> subprocess.Popen:
         """Start (or restart) the agent process of robot ``rid``."""
@@ -108,8 +122,12 @@ class LocalSwarm:
 
     def start(self, timeout_s: float = 60.0) -> LocalSwarm:
         t0 = time.monotonic()
+        if self.pki is not None:
+            pki.init(self.pki, self.ids)
+        register_swarm(self.swarm, self.endpoint, self.pki, os.getpid())
         self.say(f"swarm {self.swarm}: world on {self.endpoint}, {len(self.ids)} robots "
-                 f"({self.task.id}); logs in {self.log_dir}")
+                 f"({self.task.id}); {'mutual TLS' if self.secure else 'INSECURE (plain TCP)'}; "
+                 f"logs in {self.log_dir}")
         self._spawn("world", self.world_argv())
         self.bus = self._connect(deadline=t0 + timeout_s)
         self.bus.watch_alive(self.keys.all_alive(), self._on_alive)
@@ -121,7 +139,7 @@ class LocalSwarm:
 
     def _connect(self, deadline: float) -> Bus:
         """Open a client session to the world's router (retrying while it starts)."""
-        opts = ZenohOptions(mode="client", connect=(self.endpoint,))
+        opts = self.options("operator")
         while True:
             self._check_world()
             try:
@@ -194,6 +212,7 @@ class LocalSwarm:
             if proc.poll() is None:
                 self.kill(name, signal.SIGKILL)
                 proc.wait(timeout=5)
+        shutil.rmtree(swarm_dir(self.swarm), ignore_errors=True)  # the registry entry, throwaway keys
 
     def __enter__(self):
         try:

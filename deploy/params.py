@@ -110,7 +110,7 @@ def cmd_set(args) -> int:
     table = read_toml(args.file)
     table.pop("meta", None)
     robots = tuple(r.strip() for r in args.robots.split(",")) if args.robots else None
-    with Bus(options_from_args(args)) as bus:
+    with Bus(options_from_args(args, role="operator")) as bus:
         r = send_update(bus, args.swarm, table, robots=robots, group=args.group, at_tick=args.at_tick,
                         at_time=args.at_time, wait=args.wait, timeout_s=args.timeout)
     if args.json:
@@ -129,7 +129,7 @@ def cmd_set(args) -> int:
 
 def cmd_get(args) -> int:
     check_name(args.swarm, "swarm")
-    with Bus(options_from_args(args)) as bus:
+    with Bus(options_from_args(args, role="observer")) as bus:
         states = robot_states(bus, Keys(args.swarm))
     if args.json:
         print(json.dumps({rid: wire.to_builtin(vars(st)) for rid, st in sorted(states.items())}))

@@ -30,7 +30,7 @@ def cmd_echo(args) -> int:
     q: queue.Queue = queue.Queue(maxsize=10000)
     count = 0
     deadline = None if args.duration is None else time.monotonic() + args.duration
-    with Bus(options_from_args(args)) as bus:
+    with Bus(options_from_args(args, role="observer")) as bus:
         bus.subscribe(keyexpr, lambda k, p: q.put_nowait((k, p)) if not q.full() else None)
         print(f"listening on {keyexpr} (Ctrl-C to stop)", file=sys.stderr)
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):

@@ -15,7 +15,8 @@ All keys live under ``lcv/<swarm>/`` so that runs never cross-talk:
     world/run                   queryable: run one lockstep episode (tuner -> world)
     world/env                   environment state (search-point counters), real time
     params                      parameter update for the whole swarm
-    estop                       emergency stop (reliable)
+    estop                       emergency stop (reliable, latching)
+    estop/state                 queryable: the e-stop in force now
     alive/<role>/<id>/<instance> liveliness tokens (role: robot | world)
 
 Names (swarm, robot ids) are validated: letters, digits, '_' and '-' only.
@@ -146,6 +147,11 @@ class Keys:
     def estop(self) -> str:
         return f"{self.prefix}/estop"
 
+    @property
+    def estop_state(self) -> str:
+        """Queryable: the e-stop in force now (for robots that start or restart)."""
+        return f"{self.prefix}/estop/state"
+
     def alive(self, role: str, rid: str, instance: str) -> str:
         return f"{self.prefix}/alive/{role}/{check_name(rid, 'id')}/{check_name(instance, 'instance')}"
 
@@ -155,6 +161,13 @@ class Keys:
     @property
     def everything(self) -> str:
         return f"{self.prefix}/**"
+
+    def robot_of(self, key: str) -> str | None:
+        """The robot id a ``robot/<id>/...`` or ``world/<id>/...`` key of this swarm names, or None."""
+        parts = key.split("/")
+        if len(parts) >= 5 and parts[:2] == [ROOT, self.swarm] and parts[2] in ("robot", "world"):
+            return parts[3]
+        return None
 
     def parse_alive(self, key: str) -> tuple[str, str, str] | None:
         """(role, id, instance) of a liveliness key of this swarm, or None."""

@@ -47,6 +47,42 @@ def _float(x) -> float:
     return float(x)
 
 
+#: Versions and ticks are non-negative 63-bit integers (so every peer's int64 holds them).
+MAX_COUNTER = 2**63 - 1
+#: Positions beyond this are not a robot's [m]; stamps beyond MAX_STAMP are not a tick.
+MAX_POSITION_M = 1e7
+MAX_STAMP = 2.0**53
+
+
+def _counter(x) -> int:
+    v = _int(x)
+    if not 0 <= v <= MAX_COUNTER:
+        raise ValueError(f"{v} is not a non-negative 63-bit integer")
+    return v
+
+
+def _tick(x) -> int:
+    """A tick, or -1 for 'none yet'."""
+    v = _int(x)
+    if not -1 <= v <= MAX_COUNTER:
+        raise ValueError(f"{v} is not a tick (-1 .. 2^63-1)")
+    return v
+
+
+def _stamp(x) -> float:
+    v = _float(x)
+    if not -1.0 <= v <= MAX_STAMP:
+        raise ValueError(f"{v} is not a stamp (-1 .. 2^53)")
+    return v
+
+
+def _position(x) -> tuple[float, float]:
+    p = _vec2(x)
+    if max(abs(p[0]), abs(p[1])) > MAX_POSITION_M:
+        raise ValueError(f"{p} is farther than {MAX_POSITION_M:g} m from the origin")
+    return p
+
+
 def _bool(x) -> bool:
     if not isinstance(x, bool):
         raise TypeError(f"expected true/false, got {type(x).__name__}")
@@ -152,7 +188,7 @@ def message(name: str, **converters: Callable) -> Callable[[type[_M]], type[_M]]
 
 
 # --- the messages --------------------------------------------------------------------------------
-@message("pose", id=_str, stamp=_float, pos=_vec2, vel=_vec2, group=_int)
+@message("pose", id=_str, stamp=_stamp, pos=_position, vel=_vec2, group=_int)
 class Pose:
     """A robot's pose [world frame]. stamp: the world tick it belongs to. pos [m], vel [m/s]."""
     id: str
@@ -162,7 +198,7 @@ class Pose:
     group: int = 0
 
 
-@message("command", id=_str, episode=_str, tick=_int, vel=_vec2, version=_int, stamp=_float,
+@message("command", id=_str, episode=_str, tick=_tick, vel=_vec2, version=_counter, stamp=_float,
          realtime=_bool)
 class Command:
     """A robot's commanded velocity [m/s; world frame] for ``tick`` of ``episode`` (lockstep: the
@@ -179,7 +215,7 @@ class Command:
 
 # (a field called "order" reads to type checkers as dataclass_transform's own option)
 @message("episode", episode=_str, task=_str, order=_str, steps=_int,  # type: ignore[literal-required]
-         ids=_tuple_of(_str), controller=_optional(_dict), version=_int, realtime=_bool, rate_hz=_float,
+         ids=_tuple_of(_str), controller=_optional(_dict), version=_counter, realtime=_bool, rate_hz=_float,
          scenario=_values)
 class Episode:
     """An episode announced by the world. ids: robots in update order. controller: a params
@@ -198,7 +234,7 @@ class Episode:
     scenario: dict = field(default_factory=dict)
 
 
-@message("ready", id=_str, episode=_str, version=_int, instance=_str, error=_optional(_str))
+@message("ready", id=_str, episode=_str, version=_counter, instance=_str, error=_optional(_str))
 class Ready:
     """A robot has loaded an episode (or could not: ``error``)."""
     id: str
@@ -208,7 +244,7 @@ class Ready:
     error: str | None = None
 
 
-@message("tick", episode=_str, tick=_int, robots=_optional(_tuple_of(_str)), pos=_array, vel=_array,
+@message("tick", episode=_str, tick=_counter, robots=_optional(_tuple_of(_str)), pos=_array, vel=_array,
          env=_arrays)
 class Tick:
     """Lockstep tick: the robots asked to answer (None: all) and the snapshot they sense.
@@ -223,7 +259,7 @@ class Tick:
 
 
 @message("run", task=_str, order=_str,  # type: ignore[literal-required]
-         seed=_int, steps=_optional(_int), controller=_optional(_dict),
+         seed=_counter, steps=_optional(_counter), controller=_optional(_dict),
          timeout_s=_float, switches=_tuple_of(_tuple_of(lambda x: x)))
 class RunRequest:
     """Ask the world to run one lockstep episode. switches: ((tick, params table), ...)."""
@@ -267,8 +303,8 @@ class Env:
     arrays: dict
 
 
-@message("params", version=_int, controller=_dict, robots=_optional(_tuple_of(_str)),
-         group=_optional(_int), at_tick=_optional(_int), at_time=_optional(_float))
+@message("params", version=_counter, controller=_dict, robots=_optional(_tuple_of(_str)),
+         group=_optional(_int), at_tick=_optional(_counter), at_time=_optional(_float))
 class ParamsUpdate:
     """A parameter update: a params table (P alone, or a whole controller), its target (all when
     robots and group are None) and when to apply it (at once when at_tick and at_time are None;
@@ -290,8 +326,8 @@ def _ack_state(x) -> str:
     return x
 
 
-@message("ack", id=_str, version=_int, state=_ack_state, reason=_optional(_str), running=_int,
-         digest=_str, tick=_optional(_int))
+@message("ack", id=_str, version=_counter, state=_ack_state, reason=_optional(_str), running=_counter,
+         digest=_str, tick=_optional(_tick))
 class Ack:
     """A robot's answer to parameter update ``version``: applied (at ``tick`` in lockstep),
     scheduled (for ``tick``), or rejected with ``reason`` (it keeps what it had). ``running``
@@ -317,10 +353,17 @@ class ParamsState:
     updates: tuple = ()
 
 
-@message("status", id=_str, instance=_str, task=_str, group=_int, version=_int, digest=_str,
-         episode=_optional(_str), estopped=_bool)
+def _counts(x) -> dict[str, int]:
+    if not isinstance(x, dict) or not all(isinstance(k, str) for k in x):
+        raise TypeError("expected a map of counts")
+    return {k: _counter(v) for k, v in x.items()}
+
+
+@message("status", id=_str, instance=_str, task=_str, group=_int, version=_counter, digest=_str,
+         episode=_optional(_str), estopped=_bool, interventions=_counts)
 class Status:
-    """What a robot runs now (the answer to ``robot/<id>/state``)."""
+    """What a robot runs now (the answer to ``robot/<id>/state``). interventions: how often its
+    safety envelope changed a command, by reason."""
     id: str
     instance: str
     task: str
@@ -329,11 +372,14 @@ class Status:
     digest: str
     episode: str | None
     estopped: bool
+    interventions: dict = field(default_factory=dict)
 
 
 @message("estop", engaged=_bool, reason=_str)
 class Estop:
-    """Emergency stop: every robot commands zero velocity while engaged."""
+    """Emergency stop: every robot commands zero velocity while engaged. Latching: a robot stays
+    stopped until an explicit release, and one that starts while it is engaged starts stopped
+    (it asks the world's ledger, ``estop/state``)."""
     engaged: bool
     reason: str
 

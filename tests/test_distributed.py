@@ -13,7 +13,7 @@ from deploy.local import LocalSwarm
 from lcv import tasks, wire
 from lcv.keys import Keys
 from tests.helpers import batch_positions, quiet, run_cli
-from transport import Bus, ZenohOptions
+from transport import Bus
 
 pytestmark = pytest.mark.slow  # real processes (python3 -m pytest -m 'not slow' skips them)
 
@@ -92,8 +92,10 @@ def test_silent_robot_times_out_with_its_id(tmp_path):
 
 
 def test_garbage_on_every_key_is_dropped_and_everyone_keeps_running(tmp_path):
+    """Insecure on purpose: with TLS the router's rules would keep most of it from the robots;
+    here every decoder and handler sees it."""
     task = tasks.get("antipodal")
-    with LocalSwarm(task, say=quiet, log_dir=tmp_path / "logs") as swarm:
+    with LocalSwarm(task, say=quiet, log_dir=tmp_path / "logs", secure=False) as swarm:
         k = Keys(swarm.swarm)
         keys = [k.episode, k.tick, k.params, k.estop, k.env, k.all_cmd_vel().replace("*", "r1"),
                 k.ready("r1"), k.ack("r1"), k.robot_params("r1")]
@@ -133,8 +135,7 @@ def test_realtime_episode_moves_robots_and_zeroes_on_estop(tmp_path):
     out = tmp_path / "rt"
     with LocalSwarm(task, say=quiet, realtime=True, log_dir=tmp_path / "logs",
                     world_args=("--duration", "6", "--out", str(out))) as swarm:
-        opts = ZenohOptions(mode="client", connect=(swarm.endpoint,))
-        with Bus(opts) as bus:
+        with Bus(swarm.options("operator")) as bus:
             time.sleep(3.0)
             bus.put(swarm.keys.estop, wire.encode(wire.Estop(engaged=True, reason="test")))
             time.sleep(1.5)

@@ -13,7 +13,7 @@ from deploy.local import LocalSwarm
 from deploy.params import robot_states, send_update
 from lcv import tasks, wire
 from tests.helpers import batch_positions, quiet, run_cli
-from transport import Bus, ZenohOptions
+from transport import Bus
 
 pytestmark = pytest.mark.slow  # real processes (python3 -m pytest -m 'not slow' skips them)
 
@@ -54,7 +54,7 @@ def realtime_swarm(tmp_path):
     swarm = LocalSwarm(TASK, say=quiet, realtime=True, log_dir=tmp_path / "logs",
                        world_args=("--duration", "60", "--out", str(out)))
     with swarm:
-        with Bus(ZenohOptions(mode="client", connect=(swarm.endpoint,))) as bus:
+        with Bus(swarm.options("operator")) as bus:
             deadline = time.monotonic() + 20
             while time.monotonic() < deadline and not all(
                     st.episode for st in robot_states(bus, swarm.keys).values()):
@@ -69,7 +69,7 @@ def test_params_set_wait_switches_every_robot_within_two_periods(realtime_swarm,
     f = tmp_path / "p.toml"
     f.write_text(f"P = {NEW_P}\n")
     time.sleep(1.0)
-    r = run_cli("params", "set", f, "--swarm", swarm.swarm, "--connect", swarm.endpoint, "--wait", "--json")
+    r = run_cli("params", "set", f, "--swarm", swarm.swarm, "--wait", "--json")
     assert r.returncode == 0, r.stdout + r.stderr
     res = json.loads(r.stdout)
     assert sorted(res["applied"]) == list(swarm.ids) and not res["rejected"] and not res["silent"]
@@ -113,7 +113,7 @@ def test_cli_wait_exits_non_zero_with_rejections(realtime_swarm, tmp_path):
     swarm, bus, out = realtime_swarm
     f = tmp_path / "bad.toml"
     f.write_text("P = [[1.0, 2.0]]\n")
-    r = run_cli("params", "set", f, "--swarm", swarm.swarm, "--connect", swarm.endpoint, "--wait")
+    r = run_cli("params", "set", f, "--swarm", swarm.swarm, "--wait")
     assert r.returncode == 1
     assert r.stdout.count("REJECTED") == 4 and "expected 4 x 3" in r.stdout
 

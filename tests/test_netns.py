@@ -70,21 +70,27 @@ def stop(procs):
 
 
 def test_agents_on_two_hosts_find_the_world_and_each_other(hosts, tmp_path):
+    """Mutual TLS across the hosts: the world's certificate names its two addresses."""
+    from transport import pki
+
     names, addr = hosts
     swarm = f"net{uuid.uuid4().hex[:6]}"
+    ids = pki.init(tmp_path / "pki", ["r0", "r1", "r2", "r3"], hosts=(addr["h1"], addr["h2"]))
+    assert "robot-r3" in ids
     out = tmp_path / "rt"
     logs = {k: open(tmp_path / f"{k}.log", "wb") for k in ("world", "r0", "r1", "r2", "r3")}
     procs = []
     try:
         procs.append(spawn(names["world"], [
             "world", "--swarm", swarm, "--task", "antipodal", "--realtime", "--duration", "14",
-            "--out", str(out), "--listen", f"tcp/{addr['h1']}:7447", "--listen", f"tcp/{addr['h2']}:7447",
-            "-v"], logs["world"]))
+            "--out", str(out), "--listen", f"tls/{addr['h1']}:7447", "--listen", f"tls/{addr['h2']}:7447",
+            "--identity", str(tmp_path / "pki" / "world"), "-v"], logs["world"]))
         time.sleep(1.0)
         for rid, host in (("r0", "h1"), ("r1", "h1"), ("r2", "h2"), ("r3", "h2")):
             procs.append(spawn(names[host], [
                 "agent", "--swarm", swarm, "--id", rid, "--task", "antipodal",
-                "--connect", f"tcp/{addr[host]}:7447", "-v"], logs[rid]))
+                "--connect", f"tls/{addr[host]}:7447", "--identity", str(tmp_path / "pki" / f"robot-{rid}"),
+                "-v"], logs[rid]))
         procs[0].wait(timeout=40)
     finally:
         stop(procs)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -18,8 +19,11 @@ pytestmark = pytest.mark.slow
 
 def test_wheel_installs_and_runs_commands_that_read_packaged_files(tmp_path):
     wheels = tmp_path / "wheels"
+    src = tmp_path / "src"  # built from a copy: setuptools leaves build/ beside the sources
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", "out", "build", "*.egg-info", "__pycache__",
+                                                              ".venv", ".pytest_cache", ".mypy_cache", ".ruff_cache"))
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                    "-w", str(wheels), str(ROOT)], check=True, capture_output=True, timeout=300)
+                    "-w", str(wheels), str(src)], check=True, capture_output=True, timeout=300)
     (wheel,) = wheels.glob("lcv_swarm-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     for data in ("lcv/tasks/antipodal.toml", "lcv/tasks/antipodal-lab.toml", "lcv/tasks/foraging-bounds.toml"):

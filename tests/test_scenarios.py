@@ -31,7 +31,7 @@ def test_defaults_are_the_papers_values():
     assert a.scenario.to_json() == {
         "robots": 4, "dt_s": 0.1, "steps": 100, "max_speed_mps": 5.0, "sensing_m": 16.0,
         "start_radius_m": 10.0, "goal_radius_m": 10.0, "goal_tolerance_m": 0.25, "arena_m": 12.0,
-        "robot_radius_m": 0.0}
+        "robot_radius_m": 0.0, "geofence": False}
     starts, _ = a.spawn(np.random.default_rng(0))
     assert np.array_equal(starts, [[-10.0, 0.0], [10.0, 0.0], [0.0, 10.0], [0.0, -10.0]])
     assert np.array_equal(a.goals, -starts)

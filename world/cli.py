@@ -14,7 +14,17 @@ from lcv.errors import UserError, WireError, exit_code
 from lcv.keys import Keys, check_name
 from lcv.tasks.base import sum_over_ticks, total_cost
 from lcv.wire import write_json
-from transport import Bus, StopFlag, add_zenoh_arguments, instance_id, options_from_args, setup_logging
+from transport import (
+    Bus,
+    StopFlag,
+    WarnOnce,
+    add_zenoh_arguments,
+    decode_or_warn,
+    instance_id,
+    options_from_args,
+    setup_logging,
+)
+from transport.trust import acl
 
 from .batch import spawns
 from .ledger import ParamsLedger
@@ -108,9 +118,20 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     world.wait_for_robots(stop, args.wait)
     log.info("world streaming %s at %.1f Hz for %s", task.id, rate, ", ".join(ids))
     rec = world.run(stop, args.duration)
+    rec.interventions = robot_interventions(bus, Keys(args.swarm))
     if args.out:
         write_realtime(Path(args.out), task, ids, args.seed, rate, rec)
     return 0
+
+
+def robot_interventions(bus: Bus, keys: Keys) -> dict[str, dict[str, int]]:
+    """What each live robot's safety envelope did, by reason (from their state replies)."""
+    out = {}
+    for key, payload, _err in bus.query(keys.all_states(), timeout_s=1.0):
+        st = None if payload is None else decode_or_warn(payload, key, wire.Status, WarnOnce(log))
+        if st is not None and keys.robot_of(key) == st.id:
+            out[st.id] = dict(st.interventions)
+    return dict(sorted(out.items()))
 
 
 def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
@@ -131,6 +152,8 @@ def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
         "late_commands": dict(zip(ids, rec.late.tolist())),
         "stale_ticks": dict(zip(ids, rec.stale.tolist())),
         "speed_clamped_ticks": dict(zip(ids, clamped.tolist())),
+        "rejected_commands": dict(sorted(rec.rejected.items())),
+        "safety_interventions": rec.interventions,
         "missed_deadline_fraction": float(rec.late.sum() / max(1, ticks * len(ids))),
         "versions": [list(map(int, v)) for v in versions],
     }
@@ -144,8 +167,11 @@ def run(args) -> int:
     ids = ids_from_args(args, task)
     setup_logging("world", args.verbose)
     stop = StopFlag().install()
-    with Bus(options_from_args(args)) as bus:
-        ledger = ParamsLedger(bus, args.swarm)
+    zenoh_options = options_from_args(args, acl=acl(args.swarm, ids), require_trust=True)
+    if zenoh_options.identity is not None and zenoh_options.identity.name != "world":
+        raise UserError(f"--identity {args.identity}: is {zenoh_options.identity.name}, not world")
+    with Bus(zenoh_options) as bus:
+        ledger = ParamsLedger(bus, args.swarm, ids)
         try:
             if args.realtime:
                 return run_realtime(bus, args, task, ids, stop)

@@ -1,8 +1,15 @@
-"""The parameters in force for a swarm, kept by the world and served to late joiners.
+"""What is in force for a swarm, kept by the world and served to robots that start or restart:
+the parameter updates (``params/state``) and the e-stop (``estop/state``).
 
-The world hears every update (``params`` and ``robot/<id>/params``) and answers queries on
-``params/state`` with them, oldest first; a robot that starts or restarts mid-run asks before
-it moves, and applies those addressed to it exactly as if it had heard them live.
+The world hears every update (``params`` and ``robot/<id>/params``) and answers queries with the
+updates in force, oldest first; a robot that starts or restarts mid-run asks before it moves and
+applies those addressed to it exactly as if it had heard them live. The ledger is bounded: an
+update addressed to robots outside the swarm is dropped; a later update that addresses at least
+the same robots and sets at least the same fields supersedes an earlier one (so a tune's
+thousand P-only updates leave one); at most ``MAX_UPDATES`` remain (the oldest go, logged).
+
+The e-stop latches: once engaged it stays engaged until an explicit release, and a robot that
+starts while it is engaged starts stopped.
 """
 
 from __future__ import annotations
@@ -16,40 +23,82 @@ from lcv.keys import Keys
 from transport import Bus, WarnOnce, decode_or_warn
 
 log = logging.getLogger("lcv.world")
+MAX_UPDATES = 64
 
+
+def supersedes(new: wire.ParamsUpdate, old: wire.ParamsUpdate) -> bool:
+    """Whether ``new`` leaves nothing of ``old`` in force: it addresses every robot ``old`` did
+    and sets every field ``old`` set (an update is applied over the controller in force)."""
+    if not set(old.controller) <= set(new.controller):
+        return False
+    if new.robots is None and new.group is None:
+        return True
+    if new.robots is not None:
+        return old.robots is not None and set(old.robots) <= set(new.robots)
+    return old.robots is None and old.group == new.group
 
 class ParamsLedger:
-    def __init__(self, bus: Bus, swarm: str):
+    def __init__(self, bus: Bus, swarm: str, ids: tuple[str, ...] | None = None):
         self.bus, self.keys = bus, Keys(swarm)
-        self.updates: list[wire.ParamsUpdate] = []
+        self.ids = None if ids is None else frozenset(ids)
+        self._updates: list[wire.ParamsUpdate] = []  # oldest first
+        self.estop = wire.Estop(engaged=False, reason="never engaged")
         self._lock = threading.Lock()
         self._warn_once = WarnOnce(log)
         self.queries: queue.Queue = queue.Queue()
         bus.subscribe(self.keys.params, self._on_update)
         bus.subscribe(f"{self.keys.prefix}/robot/*/params", self._on_update)
+        bus.subscribe(self.keys.estop, self._on_estop)
         bus.serve(self.keys.params_state, self.queries)
-        self._thread = threading.Thread(target=self._serve, name="params-ledger", daemon=True)
+        bus.serve(self.keys.estop_state, self.queries)
+        self._thread = threading.Thread(target=self._serve, name="ledger", daemon=True)
         self._thread.start()
+
+    @property
+    def updates(self) -> list[wire.ParamsUpdate]:
+        """The updates in force, oldest first."""
+        with self._lock:
+            return list(self._updates)
 
     def _on_update(self, key: str, payload: bytes) -> None:
         u = decode_or_warn(payload, key, wire.ParamsUpdate, self._warn_once)
         if u is None:
             return
+        if self.ids is not None and u.robots is not None and not set(u.robots) <= self.ids:
+            self._warn_once(f"{key}:unknown", f"{key}: dropped update v{u.version} for robots outside the swarm "
+                                              f"({', '.join(sorted(set(u.robots) - self.ids))})")
+            return
         with self._lock:
-            self.updates = [x for x in self.updates if x.version != u.version or x.robots != u.robots]
-            self.updates.append(u)
-            self.updates.sort(key=lambda x: x.version)
+            if any(old.version == u.version for old in self._updates):
+                return
+            kept = [old for old in self._updates if old.version > u.version or not supersedes(u, old)]
+            kept.append(u)
+            kept.sort(key=lambda x: x.version)
+            if len(kept) > MAX_UPDATES:
+                self._warn_once("ledger-full", f"parameter ledger holds more than {MAX_UPDATES} updates that "
+                                               "supersede none of each other: dropping the oldest")
+                kept = kept[-MAX_UPDATES:]
+            self._updates = kept
+
+    def _on_estop(self, key: str, payload: bytes) -> None:
+        e = decode_or_warn(payload, key, wire.Estop, self._warn_once)
+        if e is not None:
+            with self._lock:
+                self.estop = e
 
     def _serve(self) -> None:
-        """Answer params/state queries on a thread of our own (not a zenoh callback)."""
+        """Answer state queries on a thread of our own (not a zenoh callback)."""
         while True:
             q = self.queries.get()
             if q is None:
                 return
-            with self._lock:
-                state = wire.ParamsState(updates=tuple(self.updates))
             try:
-                q.reply(self.keys.params_state, wire.encode(state))
+                if str(q.selector).startswith(self.keys.estop_state):
+                    with self._lock:
+                        e = self.estop
+                    q.reply(self.keys.estop_state, wire.encode(e))
+                else:
+                    q.reply(self.keys.params_state, wire.encode(wire.ParamsState(updates=tuple(self.updates))))
             finally:
                 q.drop()
 
@@ -59,4 +108,4 @@ class ParamsLedger:
 
     def latest_version(self) -> int:
         with self._lock:
-            return self.updates[-1].version if self.updates else 0
+            return max((u.version for u in self._updates), default=0)

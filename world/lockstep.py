@@ -87,8 +87,12 @@ class LockstepWorld:
                     raise RobotFailure(a, f"robot {a} died during {what} (liveliness token lost)")
                 continue
             msg = decode_or_warn(b, a, (wire.Command, wire.Ready, wire.Ack), self._warn_once)
-            if msg is not None:
-                return msg
+            if msg is None:
+                continue
+            if self.keys.robot_of(a) != msg.id:
+                self._warn_once(f"{a}:id", f"{a}: dropped a {msg.TYPE} that speaks for robot {msg.id!r}")
+                continue
+            return msg
 
     # --- one episode ------------------------------------------------------------------------------
     def run(self, req: wire.RunRequest) -> wire.RunReply:

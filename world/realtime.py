@@ -12,6 +12,7 @@ The pose source is pluggable: ``SimKinematics`` integrates the commands with the
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 import uuid
@@ -25,7 +26,7 @@ from lcv.keys import Keys
 from lcv.tasks.base import Task
 from transport import Bus, StopFlag, WarnOnce, decode_or_warn
 
-from .tick import WorldState
+from .tick import SPEED_SLACK, WorldState
 
 log = logging.getLogger("lcv.world")
 
@@ -56,6 +57,8 @@ class RealtimeRecord:
     stale: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     overruns: int = 0
     wall_s: float = 0.0
+    rejected: dict = field(default_factory=dict)
+    interventions: dict = field(default_factory=dict)  # robot -> {reason: count}, from the robots
 
 
 class RealtimeWorld:
@@ -66,6 +69,7 @@ class RealtimeWorld:
         self.source = source or SimKinematics()
         self.index = {rid: i for i, rid in enumerate(self.ids)}
         self._latest: dict[str, tuple[wire.Command, float]] = {}
+        self.rejected: dict[str, int] = {}  # key -> commands dropped (forged id, too fast)
         self._lock = threading.Lock()
         self._warn_once = WarnOnce(log)
         self.estop = False
@@ -95,10 +99,23 @@ class RealtimeWorld:
         return missing
 
     def _on_command(self, key: str, payload: bytes) -> None:
+        """A robot's latest command, if it is one: from the robot its key names, of this episode,
+        no faster than the task's top speed (anything else is dropped, logged once, counted)."""
         cmd = decode_or_warn(payload, key, wire.Command, self._warn_once)
-        if cmd is not None and cmd.id in self.index and cmd.realtime and cmd.episode == self.episode:
+        if cmd is None or not cmd.realtime or cmd.episode != self.episode:
+            return
+        why = None
+        if self.keys.robot_of(key) != cmd.id or cmd.id not in self.index:
+            why = f"speaks for robot {cmd.id!r}"
+        elif math.hypot(*cmd.vel) > self.task.max_speed_mps * (1 + SPEED_SLACK):
+            why = f"asks for {math.hypot(*cmd.vel):.3g} m/s, above the top speed {self.task.max_speed_mps:g} m/s"
+        if why is not None:
+            self._warn_once(key + why[:12], f"{key}: dropped a command that {why}")
             with self._lock:
-                self._latest[cmd.id] = (cmd, time.monotonic())
+                self.rejected[key] = self.rejected.get(key, 0) + 1
+            return
+        with self._lock:
+            self._latest[cmd.id] = (cmd, time.monotonic())
 
     def _on_estop(self, key: str, payload: bytes) -> None:
         e = decode_or_warn(payload, key, wire.Estop, self._warn_once)
@@ -162,6 +179,8 @@ class RealtimeWorld:
             if progress is not None:
                 progress(tick, now - t0)
         rec.wall_s = time.monotonic() - t0
+        with self._lock:
+            rec.rejected = dict(self.rejected)
         return rec
 
     def _publish(self, tick: int) -> None:

@@ -16,7 +16,17 @@ import numpy as np
 
 from ..measures import Sensing, norm
 from ..scenario import Param, Scenario, derived
-from .base import Task, TaskDef, Trajectory, common_params, min_separation, nearest_sensed, preset, scenario_preset
+from .base import (
+    Task,
+    TaskDef,
+    Trajectory,
+    common_fields,
+    common_params,
+    min_separation,
+    nearest_sensed,
+    preset,
+    scenario_preset,
+)
 
 PROXIMITY_WEIGHT = 20.0
 NO_NEIGHBOUR_M = 1e5
@@ -70,7 +80,7 @@ def metrics(traj: Trajectory) -> dict:
 
 def antipodal_params(robots: int, dt_s: float, steps: int, max_speed_mps: float, sensing_m: float,
                      start_radius_m: float, goal_tolerance_m: float, robot_radius_m: float,
-                     goal_radius_m: float | None = None) -> tuple[Param, ...]:
+                     goal_radius_m: float | None = None, geofence: bool = False) -> tuple[Param, ...]:
     """The antipodal swap's parameters; the arena is 1.2 x the start circle unless set."""
     own = (
         Param("start_radius_m", float, start_radius_m, "robots start on a circle of this radius [m]",
@@ -84,7 +94,7 @@ def antipodal_params(robots: int, dt_s: float, steps: int, max_speed_mps: float,
     )
     return common_params(robots, dt_s, steps, max_speed_mps, sensing_m, own=own,
                          arena_m=derived("1.2 x start_radius_m", lambda v: 1.2 * float(v["start_radius_m"])),
-                         robot_radius_m=robot_radius_m)
+                         robot_radius_m=robot_radius_m, geofence=geofence)
 
 
 def build(defn: TaskDef, s: Scenario, preset_file: str = "antipodal.toml") -> Task:
@@ -92,11 +102,9 @@ def build(defn: TaskDef, s: Scenario, preset_file: str = "antipodal.toml") -> Ta
     goals = -starts * (float(s["goal_radius_m"]) / float(s["start_radius_m"]))
     tol = float(s["goal_tolerance_m"])
     return Task(
-        id=defn.id, summary=defn.summary, n_robots=int(s["robots"]), dt_s=float(s["dt_s"]),
-        steps=int(s["steps"]), sensing=Sensing(range_m=float(s["sensing_m"])),
+        **common_fields(defn, s), sensing=Sensing(range_m=float(s["sensing_m"])),
         preset=scenario_preset(preset(__file__, preset_file), s), spawn_rule=spawn, metrics=metrics,
-        arena_m=float(s["arena_m"]), max_speed_mps=float(s["max_speed_mps"]), scenario=s,
-        robot_radius_m=float(s["robot_radius_m"]), goals=goals + 0.0, goal_tolerance_m=tol,
+        goals=goals + 0.0, goal_tolerance_m=tol,
         cost=cost, cost_note=f"sum over {s['steps']} ticks of robots farther than {tol:g} m from their goal "
                              f"+ 20/d_nn^2 (no dt factor)",
         fixed_spawn=True)
@@ -120,5 +128,5 @@ LAB = TaskDef(
     summary="the paper's hardware run: 2 robots swap sides at 0.1 m/s (radius 0.08 m)",
     params=antipodal_params(robots=2, dt_s=0.1, steps=300, max_speed_mps=0.1, sensing_m=0.25,
                             start_radius_m=1.0, goal_radius_m=0.5, goal_tolerance_m=0.05,
-                            robot_radius_m=0.08),
+                            robot_radius_m=0.08, geofence=True),
     build=build_lab)

@@ -113,6 +113,7 @@ class Task:
     max_speed_mps: the robots' top speed; the world never integrates a faster command.
     arena_m: half-width of the square arena [m] (pictures; the geofence).
     robot_radius_m: the robots' radius [m] (0: points); two robots closer than two radii touch.
+    geofence_m: half-width of the square the robots' safety envelope keeps them in (None: none).
     scenario: the parameter values this task was built with.
     """
 
@@ -129,6 +130,7 @@ class Task:
     max_speed_mps: float
     scenario: Scenario
     robot_radius_m: float = 0.0
+    geofence_m: float | None = None
     groups: np.ndarray | None = None
     goals: np.ndarray | None = None
     goal_tolerance_m: float | None = None
@@ -226,7 +228,7 @@ class TaskDef:
 
 def common_params(robots: int, dt_s: float, steps: int, max_speed_mps: float, sensing_m: float,
                   arena_m: float | Callable, robot_radius_m: float = 0.0,
-                  own: tuple[Param, ...] = ()) -> tuple[Param, ...]:
+                  own: tuple[Param, ...] = (), geofence: bool = False) -> tuple[Param, ...]:
     """The parameters every task has, with its defaults, and the task's ``own`` ones (declared
     before the arena, so that the arena's derived default may read them)."""
     return (
@@ -239,7 +241,17 @@ def common_params(robots: int, dt_s: float, steps: int, max_speed_mps: float, se
         Param("arena_m", float, arena_m, "half-width of the square arena [m] (pictures, geofence)",
               above=0.0, high=1e6),
         Param("robot_radius_m", float, robot_radius_m, "robot radius [m] (0: points)", low=0.0, high=100.0),
+        Param("geofence", bool, geofence, "robots stop at the arena's edge (the safety envelope's geofence; "
+              "off in the paper's simulations, whose robots roam beyond the pictured arena)"),
     )
+
+
+def common_fields(defn: TaskDef, s: Scenario) -> dict[str, Any]:
+    """The Task fields every task takes from its common parameters."""
+    return dict(id=defn.id, summary=defn.summary, n_robots=int(s["robots"]), dt_s=float(s["dt_s"]),
+                steps=int(s["steps"]), arena_m=float(s["arena_m"]), max_speed_mps=float(s["max_speed_mps"]),
+                scenario=s, robot_radius_m=float(s["robot_radius_m"]),
+                geofence_m=float(s["arena_m"]) if s["geofence"] else None)
 
 
 def spawn_params(half_width: int | Callable, rule: str = "integer") -> tuple[Param, ...]:

@@ -17,6 +17,7 @@ from .base import (
     TaskDef,
     Trajectory,
     check_spawn_room,
+    common_fields,
     common_params,
     components,
     min_separation,
@@ -65,11 +66,9 @@ def build(defn: TaskDef, s: Scenario) -> Task:
     if int(s["groups"]) > int(s["robots"]):
         raise ConfigError(f"task {defn.id}: groups = {s['groups']} is more than robots = {s['robots']}")
     return Task(
-        id=defn.id, summary=defn.summary, n_robots=int(s["robots"]), dt_s=float(s["dt_s"]),
-        steps=int(s["steps"]), sensing=Sensing(range_m=float(s["sensing_m"]), no_other_group_distance_m=1000.0),
+        **common_fields(defn, s), sensing=Sensing(range_m=float(s["sensing_m"]), no_other_group_distance_m=1000.0),
         preset=scenario_preset(preset(__file__, "cohesion.toml"), s), spawn_rule=spawn, metrics=metrics,
-        arena_m=float(s["arena_m"]), max_speed_mps=float(s["max_speed_mps"]), scenario=s,
-        robot_radius_m=float(s["robot_radius_m"]), groups=group_ids(int(s["robots"]), int(s["groups"])))
+        groups=group_ids(int(s["robots"]), int(s["groups"])))
 
 
 TASK = TaskDef(

@@ -18,6 +18,7 @@ from .base import (
     TaskDef,
     Trajectory,
     check_spawn_room,
+    common_fields,
     common_params,
     min_separation,
     preset,
@@ -65,11 +66,8 @@ def build(defn: TaskDef, s: Scenario) -> Task:
     points = grid_points(int(s["points_per_side"]), float(s["point_spacing_m"]))
     cap = float(s["counter_cap"])
     return Task(
-        id=defn.id, summary=defn.summary, n_robots=int(s["robots"]), dt_s=float(s["dt_s"]),
-        steps=int(s["steps"]), sensing=Sensing(range_m=float(s["sensing_m"])),
+        **common_fields(defn, s), sensing=Sensing(range_m=float(s["sensing_m"])),
         preset=scenario_preset(preset(__file__, "foraging.toml"), s), spawn_rule=spawn, metrics=metrics,
-        arena_m=float(s["arena_m"]), max_speed_mps=float(s["max_speed_mps"]), scenario=s,
-        robot_radius_m=float(s["robot_radius_m"]),
         environment=SearchPoints(points=points, start=cap, cap=cap, visit_radius_m=float(s["visit_radius_m"])),
         cost=cost, cost_note=f"sum over {s['steps']} ticks of all {len(points)} counters (capped idleness)")
 

@@ -16,6 +16,7 @@ from .base import (
     TaskDef,
     Trajectory,
     check_spawn_room,
+    common_fields,
     common_params,
     min_separation,
     pairwise,
@@ -75,11 +76,8 @@ def metrics(traj: Trajectory) -> dict:
 def build(defn: TaskDef, s: Scenario) -> Task:
     check_spawn_room(s, defn.id)
     return Task(
-        id=defn.id, summary=defn.summary, n_robots=int(s["robots"]), dt_s=float(s["dt_s"]),
-        steps=int(s["steps"]), sensing=Sensing(range_m=float(s["sensing_m"]), no_neighbour_distance_m=5000.0),
-        preset=scenario_preset(preset(__file__, "pattern.toml"), s), spawn_rule=spawn, metrics=metrics,
-        arena_m=float(s["arena_m"]), max_speed_mps=float(s["max_speed_mps"]), scenario=s,
-        robot_radius_m=float(s["robot_radius_m"]))
+        **common_fields(defn, s), sensing=Sensing(range_m=float(s["sensing_m"]), no_neighbour_distance_m=5000.0),
+        preset=scenario_preset(preset(__file__, "pattern.toml"), s), spawn_rule=spawn, metrics=metrics)
 
 
 TASK = TaskDef(

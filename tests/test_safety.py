@@ -1,0 +1,190 @@
+"""The safety envelope and the application's checks, on the memory bus and a manual clock (the
+rogue-peer suite through real processes is in test_trust.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agent.node import Agent, AgentOptions
+from agent.safety import Envelope, SafetyState
+from lcv import tasks, wire
+from lcv.errors import WireError
+from lcv.keys import Keys
+from tests.test_agent_logic import SWARM, TASK, K, commands, pose, pump, realtime_agent
+from transport import ManualClock
+from transport.memory import MemoryBus, MemoryNetwork
+from world.ledger import MAX_UPDATES, ParamsLedger
+from world.realtime import RealtimeWorld
+from world.tick import WorldState
+
+LAB = tasks.get("antipodal-lab")
+
+
+def test_a_command_of_50_mps_leaves_at_the_top_speed():
+    s = SafetyState(Envelope(top_speed_mps=5.0, dt_s=0.1))
+    v = s.apply(np.array([30.0, 40.0]), (0.0, 0.0))
+    assert math.hypot(*v) == pytest.approx(5.0) and v[0] / v[1] == pytest.approx(0.75)
+    assert s.interventions == {"speed limited to the top speed 5 m/s": 1}
+
+
+def test_a_robot_steered_out_of_the_geofence_stops_at_its_edge():
+    e = Envelope(top_speed_mps=0.1, dt_s=0.1, geofence_m=1.2)
+    s = SafetyState(e)
+    pos = np.array([1.0, -1.1])
+    for _ in range(100):  # a law that drives straight out, diagonally, for 10 s
+        v = s.apply(np.array([0.1, -0.1]), pos)
+        pos = pos + v * e.dt_s
+        assert abs(pos[0]) <= 1.2 + 1e-12 and abs(pos[1]) <= 1.2 + 1e-12
+    assert pos[0] == pytest.approx(1.2) and pos[1] == pytest.approx(-1.2)
+    assert s.apply(np.array([0.1, 0.0]), pos).tolist() == [0.0, 0.0]  # at the edge: no further out
+    assert s.apply(np.array([-0.1, 0.0]), pos).tolist() == [-0.1, 0.0]  # back in is allowed
+    outside = s.apply(np.array([0.06, 0.05]), np.array([1.5, 0.0]))
+    assert outside[0] == 0.0 and outside[1] == pytest.approx(0.05)
+
+
+def test_the_acceleration_limit_ramps_up_and_brakes_before_the_fence():
+    e = Envelope(top_speed_mps=1.0, dt_s=0.1, max_accel_mps2=2.0, geofence_m=1.0)
+    s = SafetyState(e)
+    v = s.apply(np.array([1.0, 0.0]), (0.0, 0.0))
+    assert v[0] == pytest.approx(0.2)  # 2 m/s^2 x 0.1 s
+    pos, speeds = np.zeros(2), []
+    for _ in range(60):
+        v = s.apply(np.array([1.0, 0.0]), pos)
+        pos = pos + v * e.dt_s
+        speeds.append(v[0])
+    assert pos[0] <= 1.0 + 1e-9 and max(speeds) <= 1.0 + 1e-12
+    assert all(abs(b - a) <= 0.2 + 1e-9 for a, b in zip(speeds, speeds[1:]))
+    s.stop()
+    assert s.apply(np.array([1.0, 0.0]), (0.0, 0.0))[0] == pytest.approx(0.2)  # from rest again
+
+
+def test_an_update_may_lower_the_top_speed_never_raise_it(tmp_path):
+    net = MemoryNetwork()
+    clock = ManualClock()
+    agent, world = realtime_agent(net, clock)
+    faster = {"max_speed_mps": 50.0, "P": (TASK.preset.P * -10).tolist()}
+    world.put(K.params, wire.encode(wire.ParamsUpdate(version=1, controller=faster)))
+    pump(agent)
+    acks = [wire.decode(p, k, wire.Ack) for k, p in net.puts if k == K.ack("r0")]
+    assert acks[-1].state == "rejected" and "exceeds this robot's limit 5" in acks[-1].reason
+    slower = {"max_speed_mps": 2.0}
+    world.put(K.params, wire.encode(wire.ParamsUpdate(version=2, controller=slower)))
+    pose(world, 1.0)
+    pump(agent)
+    assert math.hypot(*commands(net)[-1].vel) == pytest.approx(2.0)
+
+
+def test_the_estop_latches_and_a_robot_that_starts_while_engaged_starts_stopped():
+    net = MemoryNetwork()
+    world = MemoryBus(net)
+    ledger = ParamsLedger(world, SWARM, ("r0", "r1", "r2", "r3"))
+    try:
+        world.put(K.estop, wire.encode(wire.Estop(engaged=True, reason="person in the arena")))
+        clock = ManualClock()
+        agent = Agent(MemoryBus(net), SWARM, "r0", TASK, TASK.preset, AgentOptions(), clock=clock)
+        agent.start()
+        assert agent.estopped
+        world.put(K.episode, wire.encode(wire.Episode(
+            episode="e1", task=TASK.id, order="realtime", steps=-1, ids=("r0", "r1", "r2", "r3"),
+            controller=None, version=0, realtime=True, rate_hz=10.0, scenario=TASK.scenario.to_json())))
+        for stamp in (1.0, 2.0, 3.0):
+            clock.advance(0.1)
+            pose(world, stamp)
+            pump(agent)
+        assert {c.vel for c in commands(net)} == {(0.0, 0.0)}
+        world.put(K.estop, wire.encode(wire.Estop(engaged=False, reason="clear")))
+        clock.advance(0.1)
+        pose(world, 4.0)
+        pump(agent)
+        assert commands(net)[-1].vel != (0.0, 0.0)
+    finally:
+        ledger.close()
+
+
+def test_forged_poses_are_dropped_by_the_agent():
+    net = MemoryNetwork()
+    clock = ManualClock()
+    agent, world = realtime_agent(net, clock)
+    pose(world, 1.0)
+    pump(agent)
+    # r1's cell key, but the body says r2; and a pose for r0 published on r1's world key
+    world.put(K.robot_pose("r1", (0, 0)), wire.encode(wire.Pose(id="r2", stamp=1.0, pos=(-9.5, 0.0),
+                                                                  vel=(0.0, 0.0), group=0)))
+    world.put(K.world_pose("r1"), wire.encode(wire.Pose(id="r0", stamp=2.0, pos=(50.0, 50.0),
+                                                          vel=(0.0, 0.0), group=0)))
+    clock.advance(0.05)
+    pump(agent)
+    agent._pull_neighbours(clock.monotonic())
+    assert "r2" not in agent.table.fresh(clock.monotonic())
+    assert agent.own_pose is not None and agent.own_pose[0].pos == (-10.0, 0.0)
+
+
+def test_the_world_drops_forged_and_too_fast_commands():
+    net = MemoryNetwork()
+    bus = MemoryBus(net)
+    ids = ("r0", "r1", "r2", "r3")
+    world = RealtimeWorld(bus, SWARM, TASK, ids, WorldState(TASK, *[a for a in _spawn()]), rate_hz=10.0)
+    rogue = MemoryBus(net)
+
+    def cmd(rid, vel):
+        return wire.encode(wire.Command(id=rid, episode=world.episode, tick=1, vel=vel, version=0, stamp=0.0,
+                                        realtime=True))
+    rogue.put(K.cmd_vel("r1"), cmd("r0", (1.0, 0.0)))  # speaks for r0 on r1's key
+    rogue.put(K.cmd_vel("r2"), cmd("r2", (400.0, 0.0)))  # 400 m/s
+    rogue.put(K.cmd_vel("r3"), cmd("r3", (3.0, 4.0)))  # within the top speed: taken
+    assert set(world._latest) == {"r3"}
+    assert world.rejected == {K.cmd_vel("r1"): 1, K.cmd_vel("r2"): 1}
+
+
+def _spawn():
+    from world.batch import spawns
+
+    return spawns(TASK, [0])
+
+
+@pytest.mark.parametrize("field, value", [("version", 2**63), ("version", 2**64 - 1), ("version", -1)])
+def test_versions_beyond_63_bits_or_negative_do_not_decode(field, value):
+    body = wire.msgpack.packb({"schema": wire.SCHEMA, "type": "params", "version": value,
+                               "controller": {"P": [[0.0]]}})
+    with pytest.raises(WireError, match="non-negative 63-bit"):
+        wire.decode(body, "k", wire.ParamsUpdate)
+
+
+def test_poses_far_away_or_stamped_1e308_do_not_decode():
+    for stamp, pos in ((1e308, (0.0, 0.0)), (1.0, (1e9, 0.0))):
+        body = wire.msgpack.packb({"schema": wire.SCHEMA, "type": "pose", "id": "r0", "stamp": stamp,
+                                   "pos": list(pos), "vel": [0.0, 0.0], "group": 0})
+        with pytest.raises(WireError):
+            wire.decode(body, "k", wire.Pose)
+
+
+def test_the_ledger_is_bounded_and_ignores_robots_outside_the_swarm():
+    net = MemoryNetwork()
+    world = MemoryBus(net)
+    ledger = ParamsLedger(world, SWARM, ("r0", "r1"))
+    try:
+        op = MemoryBus(net)
+        for v in range(1, 1001):  # a tune's worth of P-only updates to everyone
+            op.put(K.params, wire.encode(wire.ParamsUpdate(version=v, controller={"P": [[float(v)]]})))
+        assert [u.version for u in ledger.updates] == [1000]
+        op.put(K.params, wire.encode(wire.ParamsUpdate(version=1001, controller={"P": [[0.0]]}, robots=("r9",))))
+        assert [u.version for u in ledger.updates] == [1000]
+        structure = {"scalars": [], "vectors": [], "P": []}
+        op.put(K.params, wire.encode(wire.ParamsUpdate(version=1002, controller=structure, robots=("r0",))))
+        op.put(K.params, wire.encode(wire.ParamsUpdate(version=1003, controller={"P": [[1.0]]}, robots=("r0",))))
+        assert [u.version for u in ledger.updates] == [1000, 1002, 1003]  # P alone keeps the structure
+        for v in range(2000, 2000 + 2 * MAX_UPDATES):  # updates that supersede nothing
+            op.put(K.params, wire.encode(wire.ParamsUpdate(version=v, controller={"P": [[1.0]]}, group=v)))
+        assert len(ledger.updates) == MAX_UPDATES
+    finally:
+        ledger.close()
+
+
+def test_keys_name_the_robot_they_speak_for():
+    k = Keys("s")
+    assert k.robot_of(k.cmd_vel("r1")) == "r1" and k.robot_of(k.robot_pose("r2", (1, -3))) == "r2"
+    assert k.robot_of(k.world_pose("r3")) == "r3" and k.robot_of(k.params) is None
+    assert Keys("t").robot_of(k.cmd_vel("r1")) is None

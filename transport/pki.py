@@ -1,0 +1,161 @@
+"""Identities: a certificate authority and one key pair per participant of a swarm.
+
+Layout of a PKI folder (``lcv pki init DIR --robots r0,r1``)::
+
+    DIR/ca.pem, DIR/ca.key           the authority (keep ca.key off the robots)
+    DIR/<name>/cert.pem, key.pem     one identity; ca.pem beside them, so the folder is all a
+    DIR/<name>/ca.pem                participant needs (``--identity DIR/<name>``)
+
+An identity's name is its certificate's common name and says its role: ``world`` (also the
+router), ``robot-<id>``, ``operator`` (parameters, e-stop), ``tuner`` (episode requests) and
+``observer`` (read only). Keys are ECDSA P-256, written 0600 in folders 0700. Made with the
+``cryptography`` package.
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from lcv.errors import ConfigError, UserError
+from lcv.keys import check_name
+
+ROLES = ("world", "operator", "tuner", "observer")
+ROBOT_PREFIX = "robot-"
+
+
+def robot_identity(rid: str) -> str:
+    return ROBOT_PREFIX + check_name(rid, "robot id")
+
+
+def role_of(name: str) -> tuple[str, str | None]:
+    """(role, robot id or None) of an identity name."""
+    if name.startswith(ROBOT_PREFIX):
+        return "robot", name[len(ROBOT_PREFIX):]
+    if name in ROLES:
+        return name, None
+    raise ConfigError(f"identity {name!r}: not a role of lcv ({', '.join(ROLES)}, robot-<id>)")
+
+
+@dataclass(frozen=True)
+class Identity:
+    """One participant's certificate, key and the authority's certificate (paths)."""
+
+    name: str
+    cert: Path
+    key: Path
+    ca: Path
+
+    @classmethod
+    def load(cls, folder: str | Path) -> Identity:
+        """The identity in ``folder`` (cert.pem, key.pem, ca.pem); a UserError naming what is missing."""
+        folder = Path(folder)
+        files = {f: folder / f for f in ("cert.pem", "key.pem", "ca.pem")}
+        missing = [f for f, p in files.items() if not p.is_file()]
+        if missing:
+            raise UserError(f"--identity {folder}: missing {', '.join(missing)} (make one with lcv pki init)")
+        if files["key.pem"].stat().st_mode & 0o077:
+            raise UserError(f"--identity {folder}: key.pem is readable by others; chmod 600 it")
+        return cls(name=common_name(files["cert.pem"]), cert=files["cert.pem"], key=files["key.pem"],
+                   ca=files["ca.pem"])
+
+
+def common_name(cert_file: Path) -> str:
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    cert = x509.load_pem_x509_certificate(cert_file.read_bytes())
+    return str(cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value)
+
+
+def _write_private(path: Path, data: bytes) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.chmod(path, 0o600)
+
+
+def _private_dir(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    os.chmod(path, 0o700)
+    return path
+
+
+def init(folder: str | Path, robots: list[str] | tuple[str, ...], days: int = 365,
+         hosts: tuple[str, ...] = ("localhost", "127.0.0.1")) -> list[str]:
+    """Make (or complete) a PKI in ``folder``: the authority if there is none, then every missing
+    identity of the roles and robots. Idempotent: existing identities are kept. ``hosts``: the
+    names and addresses the world's (the router's) certificate is valid for; clients check it,
+    so no other identity can pose as the router. Returns the names made."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    folder = _private_dir(Path(folder))
+    now = datetime.datetime.now(datetime.UTC)
+    pem = serialization.Encoding.PEM
+    ca_cert_file, ca_key_file = folder / "ca.pem", folder / "ca.key"
+    made = []
+    if ca_cert_file.exists() != ca_key_file.exists():
+        raise UserError(f"{folder}: has one of ca.pem and ca.key but not the other")
+    if not ca_cert_file.exists():
+        new_key = ec.generate_private_key(ec.SECP256R1())
+        authority = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "lcv-swarm authority")])
+        ca = (x509.CertificateBuilder().subject_name(authority).issuer_name(authority)
+              .public_key(new_key.public_key())
+              .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(minutes=5))
+              .not_valid_after(now + datetime.timedelta(days=days))
+              .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+              .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                           content_commitment=False, key_encipherment=False,
+                                           data_encipherment=False, key_agreement=False, encipher_only=False,
+                                           decipher_only=False), critical=True)
+              .sign(new_key, hashes.SHA256()))
+        _write_private(ca_key_file, new_key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
+                                                          serialization.NoEncryption()))
+        ca_cert_file.write_bytes(ca.public_bytes(pem))
+        made.append("ca")
+    ca = x509.load_pem_x509_certificate(ca_cert_file.read_bytes())
+    ca_key = serialization.load_pem_private_key(ca_key_file.read_bytes(), password=None)
+    if not isinstance(ca_key, ec.EllipticCurvePrivateKey):
+        raise UserError(f"{ca_key_file}: not an lcv authority key (ECDSA)")
+    names = [*ROLES, *(robot_identity(r) for r in robots)]
+    sans: list[x509.GeneralName] = []
+    for h in hosts:
+        try:
+            sans.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            sans.append(x509.DNSName(h))
+    for name in names:
+        d = folder / name
+        if (d / "cert.pem").exists() and (d / "key.pem").exists():
+            continue
+        _private_dir(d)
+        key = ec.generate_private_key(ec.SECP256R1())
+        builder = (x509.CertificateBuilder()
+                   .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+                   .issuer_name(ca.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+                   .not_valid_before(now - datetime.timedelta(minutes=5))
+                   .not_valid_after(now + datetime.timedelta(days=days))
+                   .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                   .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
+                                                         ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False))
+        own_name = [x509.DNSName(f"{name}.lcv.invalid")]  # never a host: only the world can be the router
+        builder = builder.add_extension(x509.SubjectAlternativeName(sans if name == "world" else own_name),
+                                        critical=False)
+        cert = builder.sign(ca_key, hashes.SHA256())
+        _write_private(d / "key.pem", key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
+                                                        serialization.NoEncryption()))
+        (d / "cert.pem").write_bytes(cert.public_bytes(pem))
+        (d / "ca.pem").write_bytes(ca_cert_file.read_bytes())
+        made.append(name)
+    return made
+
+
+def identities(folder: str | Path) -> list[str]:
+    """The identity names of a PKI folder."""
+    return sorted(p.name for p in Path(folder).iterdir() if (p / "cert.pem").is_file())

@@ -1,0 +1,105 @@
+"""Who may do what on a swarm's wire: the router's access-control rules, generated from the
+roles, and the per-user registry through which the tools on this machine find a running swarm.
+
+Least privilege, default deny. The router (the world) checks what each client *sends* (ingress)
+against its certificate's common name; everyone may receive what is published in the swarm
+(reading is not acting; the observer role is exactly that and no more):
+
+| identity        | may put                                        | may query                     |
+| --------------- | ---------------------------------------------- | ----------------------------- |
+| ``robot-<id>``  | ``robot/<id>/**`` (pose, cmd_vel, ready, ack), | ``params/state``,             |
+|                 | its liveliness token, replies on its state     | ``estop/state``               |
+| ``operator``    | ``params``, ``robot/*/params``, ``estop``      | everything                    |
+| ``tuner``       | nothing                                        | ``world/run``, states         |
+| ``observer``    | nothing                                        | states                        |
+
+The world is the router itself; its own session is not a client of these rules. Clients connect
+in client mode with multicast scouting and gossip off (with gossip, peers would reach each other
+around the router's rules).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from lcv.keys import Keys
+
+from .pki import robot_identity
+
+READ = ["put", "delete", "reply", "query", "liveliness_token", "declare_subscriber", "declare_queryable"]
+
+
+def acl(swarm: str, robots: tuple[str, ...] | list[str]) -> dict:
+    """The router's ``access_control`` config for a swarm and its robots."""
+    k = Keys(swarm)
+    P = k.prefix
+    rules: list[dict] = [
+        # everyone may subscribe, and receive what is published, replied or declared in the swarm
+        {"id": "read", "permission": "allow", "flows": ["ingress"],
+         "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+         "key_exprs": [f"{P}/**"]},
+        {"id": "receive", "permission": "allow", "flows": ["egress"], "messages": READ,
+         "key_exprs": [f"{P}/**"]},
+        {"id": "ask-state", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": [k.params_state, k.estop_state, k.all_states()]},
+        {"id": "operator-act", "permission": "allow", "flows": ["ingress"], "messages": ["put", "query"],
+         "key_exprs": [k.params, f"{P}/robot/*/params", k.estop, k.run]},
+        {"id": "tuner-run", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": [k.run]},
+    ]
+    subjects = [{"id": name, "cert_common_names": [name]} for name in ("operator", "tuner", "observer")]
+    policies = [{"rules": ["read", "receive", "ask-state", "operator-act"], "subjects": ["operator"]},
+                {"rules": ["read", "receive", "ask-state", "tuner-run"], "subjects": ["tuner"]},
+                {"rules": ["read", "receive", "ask-state"], "subjects": ["observer"]}]
+    for rid in robots:
+        name = robot_identity(rid)
+        rules.append({"id": f"{name}-act", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["put", "liveliness_token", "declare_queryable", "reply"],
+                      "key_exprs": [f"{P}/robot/{rid}/**", f"{P}/alive/robot/{rid}/**"]})
+        subjects.append({"id": name, "cert_common_names": [name]})
+        policies.append({"rules": ["read", "receive", "ask-state", f"{name}-act"], "subjects": [name]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+# --- the registry of swarms running on this machine -----------------------------------------------
+def state_dir() -> Path:
+    """The per-user folder of running swarms ($XDG_STATE_HOME/lcv or ~/.local/state/lcv), 0700."""
+    base = Path(os.environ.get("XDG_STATE_HOME") or Path.home() / ".local" / "state") / "lcv" / "swarms"
+    base.mkdir(parents=True, exist_ok=True)
+    os.chmod(base, 0o700)
+    return base
+
+
+def swarm_dir(swarm: str) -> Path:
+    return state_dir() / Keys(swarm).swarm
+
+
+def register_swarm(swarm: str, endpoint: str, pki: Path | None, pid: int) -> Path:
+    """Advertise a swarm to the tools on this machine (``swarm.json`` in its state folder)."""
+    d = swarm_dir(swarm)
+    d.mkdir(parents=True, exist_ok=True)
+    os.chmod(d, 0o700)
+    f = d / "swarm.json"
+    tmp = d / f".swarm.json.{os.getpid()}"
+    tmp.write_text(json.dumps({"swarm": swarm, "endpoint": endpoint, "pki": None if pki is None else str(pki),
+                               "pid": pid}))
+    tmp.replace(f)
+    return f
+
+
+def find_swarm(swarm: str) -> dict | None:
+    """A running swarm's registry entry ({swarm, endpoint, pki, pid}), or None (none, or its
+    launcher is gone)."""
+    f = swarm_dir(swarm) / "swarm.json"
+    try:
+        entry = json.loads(f.read_text())
+    except (OSError, ValueError):
+        return None
+    try:
+        os.kill(int(entry["pid"]), 0)
+    except (OSError, KeyError, ValueError, TypeError):
+        return None  # a stale entry of a launcher that died
+    return entry
