@@ -174,10 +174,17 @@ class Agent:
         return self.episode is not None and self.episode.realtime and self.options.rate_hz is not None
 
     def _wait_s(self) -> float:
-        """How long the loop may wait for the next message [s]."""
+        """How long the loop may wait for the next message [s]: until the timer's next step, or
+        until the own pose turns stale (so the watchdog's zero goes out at stale_s, not later)."""
+        now = self.clock.monotonic()
         if self._timer():
-            return max(0.0, self._next_step - self.clock.monotonic())
-        return min(0.2, self.options.stale_s)
+            return max(0.0, self._next_step - now)
+        wait = min(0.2, self.options.stale_s)
+        if self.own_pose is not None and self.episode is not None and self.episode.realtime:
+            until_stale = self.own_pose[1] + self.options.stale_s - now
+            if until_stale > 0:
+                wait = min(wait, until_stale + 0.002)
+        return wait
 
     def step(self, item) -> bool:
         """One pass of the main loop: handle one inbox item (None: the wait timed out), answer
@@ -186,7 +193,10 @@ class Agent:
         through this with a manual clock and a memory bus."""
         timer = self._timer()
         if item is not None and item is not POSE_EVENT:
-            self._handle(*item)
+            try:
+                self._handle(*item)
+            except Exception as e:  # a message must never kill the robot: log, count, go on
+                self.bus.faults.error(item[0], e)
         self._answer_queries()
         now = self.clock.monotonic()
         if self.episode is not None and self.episode.realtime:
@@ -197,10 +207,10 @@ class Agent:
                     self.missed_deadlines += 1
                     self._next_step = now
                 self._next_step += period
-                self._realtime_step()
+                self._guarded_step()
             elif not timer and (stamp != self._last_stamp or item is None):
                 self._last_stamp = stamp
-                self._realtime_step()  # new pose, or the watchdog (no pose for a while)
+                self._guarded_step()  # new pose, or the watchdog (no pose for a while)
         if now >= self._next_check:
             self._next_check = now + 0.5
             if self.options.parent_pid and os.getppid() != self.options.parent_pid:
@@ -244,6 +254,9 @@ class Agent:
             return
         error = None
         try:
+            if len(ep.ids) != self.task.n_robots or len(set(ep.ids)) != len(ep.ids):
+                raise ConfigError(f"episode names {len(ep.ids)} robots ({len(set(ep.ids))} distinct); "
+                                  f"this robot's scenario has {self.task.n_robots}")
             if tasks.definition(ep.task).id != self.task.id:
                 raise ConfigError(f"episode is for task {ep.task}, this robot runs {self.task.id}")
             mine = self.task.scenario.to_json()
@@ -288,6 +301,15 @@ class Agent:
         self._send(v, tick=t.tick)
 
     # --- real time --------------------------------------------------------------------------------
+    def _guarded_step(self) -> None:
+        """A real-time step; if it fails, the robot is stopped and the failure reported."""
+        try:
+            self._realtime_step()
+        except Exception as e:
+            self.bus.faults.error(f"{self.keys.prefix}/robot/{self.id} (control step)", e)
+            self.safety.count("control step failed: zero")
+            self._send_zero("the control step failed")
+
     def _realtime_step(self) -> None:
         now = self.clock.monotonic()
         own, roster = self.own_pose, self.roster

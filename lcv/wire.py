@@ -140,6 +140,7 @@ def _optional(conv: Callable) -> Callable:
     def convert(x):
         return None if x is None else conv(x)
     convert.__name__ = f"optional_{conv.__name__}"
+    convert.inner = conv  # type: ignore[attr-defined]  # (for property-based tests)
     return convert
 
 
@@ -148,6 +149,8 @@ def _tuple_of(conv: Callable) -> Callable:
         if not isinstance(x, (list, tuple)):
             raise TypeError("expected a list")
         return tuple(conv(v) for v in x)
+    convert.__name__ = f"tuple_of_{conv.__name__}"
+    convert.inner = conv  # type: ignore[attr-defined]
     return convert
 
 

@@ -174,3 +174,52 @@ def test_pki_init_makes_keys_only_their_owner_reads_and_is_idempotent(tmp_path):
     (tmp_path / "p" / "robot-r0" / "key.pem").chmod(0o644)
     with pytest.raises(Exception, match="readable by others"):
         Identity.load(tmp_path / "p" / "robot-r0")
+
+
+def test_a_pose_stream_that_stops_zeroes_the_robot_within_stale_s(tmp_path):
+    """A real agent process, a test world that streams its poses and then stops: the agent's first
+    zero command follows its last pose by no more than stale_s (and a few ms)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from lcv.keys import Keys
+    from transport import free_endpoint
+
+    stale = 0.3
+    endpoint = free_endpoint()
+    k = Keys("wd")
+    with Bus(ZenohOptions(mode="router", listen=(endpoint,))) as world:
+        alive: list[str] = []
+        world.watch_alive(k.all_alive("robot"), lambda key, up: alive.append(key) if up else None)
+        got: list[tuple[float, wire.Command]] = []
+        world.subscribe(k.cmd_vel("r0"), lambda key, p: got.append((time.monotonic(), wire.decode(p, key))))
+        log = open(tmp_path / "agent.log", "wb")
+        agent = subprocess.Popen([sys.executable, "-m", "agent", "--swarm", "wd", "--id", "r0", "--task", "antipodal",
+                                  "--connect", endpoint, "--insecure", "--stale", str(stale), "-v"],
+                                 stdout=log, stderr=log, stdin=subprocess.DEVNULL, start_new_session=True)
+        try:
+            deadline = time.monotonic() + 30
+            while not alive and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert alive, (tmp_path / "agent.log").read_text()
+            ep = wire.Episode(episode="wd1", task=TASK.id, order="realtime", steps=-1, ids=("r0", "r1", "r2", "r3"),
+                              controller=None, version=0, realtime=True, rate_hz=10.0, scenario=TASK.scenario.to_json())
+            world.put(k.episode, wire.encode(ep))
+            for tick in range(20):  # 2 s of poses at 10 Hz
+                world.put(k.world_pose("r0"), wire.encode(wire.Pose(id="r0", stamp=float(tick), pos=(-10.0, 0.0),
+                                                                    vel=(0.0, 0.0), group=0)), reliable=False)
+                last_pose = time.monotonic()
+                time.sleep(0.1)
+            time.sleep(1.0)
+        finally:
+            os.killpg(agent.pid, signal.SIGTERM)
+            agent.wait(timeout=10)
+            log.close()
+    moving = [c for t, c in got if t < last_pose and c.vel != (0.0, 0.0)]
+    assert len(moving) >= 10  # it drove while poses came
+    zero_at = next(t for t, c in got if t > last_pose and c.vel == (0.0, 0.0))
+    delay = zero_at - last_pose
+    assert delay <= stale + 0.05, f"first zero {delay:.3f} s after the last pose (stale_s {stale})"
+    assert "own pose is stale" in (tmp_path / "agent.log").read_text()

@@ -14,6 +14,7 @@ from lcv import wire
 from lcv.errors import WireError
 
 from .config import ZenohOptions
+from .faults import Faults, guard
 
 
 class Bus:
@@ -23,6 +24,7 @@ class Bus:
 
     def __init__(self, options: ZenohOptions):
         self.session = zenoh.open(options.config())
+        self.faults = Faults()
         self._handles: list = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._lock = threading.Lock()
@@ -51,9 +53,11 @@ class Bus:
 
     # receiving ---------------------------------------------------------------------------------
     def subscribe(self, keyexpr: str, callback: Callable[[str, bytes], None]):
-        """Declare a subscriber; callback(key, payload) runs on a zenoh thread (keep it tiny)."""
-        sub = self.session.declare_subscriber(
-            keyexpr, lambda s: callback(str(s.key_expr), s.payload.to_bytes()))
+        """Declare a subscriber; callback(key, payload) runs on a zenoh thread (keep it tiny).
+        Guarded: a payload over MAX_MESSAGE_BYTES is dropped before decoding, and an exception in
+        the callback is logged with the key and counted, never raised into zenoh."""
+        guarded = guard(callback, self.faults)
+        sub = self.session.declare_subscriber(keyexpr, lambda s: guarded(str(s.key_expr), s.payload.to_bytes()))
         self._handles.append(sub)
         return sub
 
@@ -65,15 +69,16 @@ class Bus:
         self._handles.append(sub)
         return sub
 
-    @staticmethod
-    def drain(sub, limit: int = 10_000) -> list[tuple[str, bytes]]:
-        """Every (key, payload) waiting in a pull subscriber, oldest first."""
+    def drain(self, sub, limit: int = 10_000) -> list[tuple[str, bytes]]:
+        """Every (key, payload) waiting in a pull subscriber, oldest first (oversized ones dropped)."""
         out = []
         for _ in range(limit):
             sample = sub.try_recv()
             if sample is None:
                 break
-            out.append((str(sample.key_expr), sample.payload.to_bytes()))
+            key, payload = str(sample.key_expr), sample.payload.to_bytes()
+            if self.faults.fits(key, payload):
+                out.append((key, payload))
         return out
 
     def subscribe_queue(self, keyexpr: str, q: queue.Queue) -> object:

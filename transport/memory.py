@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 import zenoh
 
+from .faults import Faults, guard
+
 
 def _matches(keyexpr: str, key: str) -> bool:
     return zenoh.KeyExpr(keyexpr).intersects(zenoh.KeyExpr(key))
@@ -85,6 +87,7 @@ class MemoryBus:
 
     def __init__(self, network: MemoryNetwork):
         self.network = network
+        self.faults = Faults()
         self.handles: list[_Handle] = []
         with network.lock:
             network.buses.append(self)
@@ -111,19 +114,19 @@ class MemoryBus:
 
     # receiving ---------------------------------------------------------------------------------
     def subscribe(self, keyexpr: str, callback: Callable[[str, bytes], None]):
-        return self._add(_Handle(self, "sub", keyexpr, callback=callback))
+        return self._add(_Handle(self, "sub", keyexpr, callback=guard(callback, self.faults)))
 
     def subscribe_pull(self, keyexpr: str, capacity: int = 256):
         return self._add(_Handle(self, "pull", keyexpr, ring=collections.deque(maxlen=capacity)))
 
-    @staticmethod
-    def drain(sub, limit: int = 10_000) -> list[tuple[str, bytes]]:
+    def drain(self, sub, limit: int = 10_000) -> list[tuple[str, bytes]]:
         out = []
         for _ in range(limit):
             s = sub.try_recv()
             if s is None:
                 break
-            out.append((s.key, s.payload))
+            if self.faults.fits(s.key, s.payload):
+                out.append((s.key, s.payload))
         return out
 
     def subscribe_queue(self, keyexpr: str, q: queue.Queue):
