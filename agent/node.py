@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import queue
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -23,12 +22,12 @@ from typing import Protocol
 import numpy as np
 
 from lcv import tasks, wire
-from lcv.config import controller_from_dict
+from lcv.config import controller_from_dict, controller_to_dict
 from lcv.errors import ConfigError, LcvError
 from lcv.keys import Keys, cell_of, cells_within
 from lcv.law import Controller
 from lcv.tasks.base import Task
-from transport import Bus, Clock, StopFlag, SystemClock, WarnOnce, decode_or_warn, instance_id
+from transport import Bus, Clock, StopFlag, SystemClock, WarnOnce, decode_or_warn, instance_id, watch_parent
 
 from .neighbours import NeighbourTable, Roster, snapshot_view, table_view
 from .params import ParamsState, SafetyLimits, targets
@@ -107,7 +106,6 @@ class Agent:
         self._zero_reason = ""
         self.heard: set[str] = set()  # robots whose pose this robot has received
         self._next_step = self.clock.monotonic()  # timer mode: when the next control step is due
-        self._next_check = 0.0  # when to look for the launcher next
         self._last_stamp: float | None = None  # stamp of the own pose the last step used
 
     # --- wiring ---------------------------------------------------------------------------------
@@ -157,8 +155,10 @@ class Agent:
 
     # --- main loop --------------------------------------------------------------------------------
     def run(self, stop: StopFlag) -> int:
-        """Until stopped. Real-time control runs on each new own pose (pose-driven, the default)
-        or on a fixed-rate timer (``rate_hz``); without fresh poses, a watchdog sends zero."""
+        """Until stopped (or the launcher is gone). Real-time control runs on each new own pose
+        (pose-driven, the default) or on a fixed-rate timer (``rate_hz``); without fresh poses, a
+        watchdog sends zero."""
+        watch_parent(self.options.parent_pid, stop, f"robot {self.id}", log)
         while not stop.is_set():
             try:
                 item = self.inbox.get(timeout=self._wait_s())
@@ -211,11 +211,6 @@ class Agent:
             elif not timer and (stamp != self._last_stamp or item is None):
                 self._last_stamp = stamp
                 self._guarded_step()  # new pose, or the watchdog (no pose for a while)
-        if now >= self._next_check:
-            self._next_check = now + 0.5
-            if self.options.parent_pid and os.getppid() != self.options.parent_pid:
-                log.warning("launcher %d is gone: stopping", self.options.parent_pid)
-                return False
         return True
 
     def status(self) -> wire.Status:
@@ -223,7 +218,10 @@ class Agent:
                            group=self._group(), version=self.params.version,
                            digest=self.params.controller.digest(),
                            episode=self.episode.episode if self.episode else None, estopped=self.estopped,
-                           interventions=dict(self.safety.interventions))
+                           interventions=dict(self.safety.interventions),
+                           controller=controller_to_dict(self.params.controller),
+                           limits={"max_abs_P": self.params.limits.max_abs_P,
+                                   "max_speed_mps": self.params.limits.max_speed_mps})
 
     def _answer_queries(self) -> None:
         while True:

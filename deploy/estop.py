@@ -17,7 +17,7 @@ from lcv.errors import EpisodeError
 from lcv.keys import Keys, check_name
 from transport import Bus, add_zenoh_arguments, decode_or_warn, options_from_args
 
-from .params import _warn_once, robot_states
+from .params import _warn_once, require_swarm, robot_states
 
 
 def ledger_estop(bus: Bus, keys: Keys) -> wire.Estop | None:
@@ -48,8 +48,10 @@ def set_estop(bus: Bus, swarm: str, engaged: bool, reason: str, timeout_s: float
 
 def cmd_estop(args) -> int:
     check_name(args.swarm, "swarm")
-    with Bus(options_from_args(args, role="observer" if args.action == "status" else "operator")) as bus:
+    options = options_from_args(args, role="observer" if args.action == "status" else "operator")
+    with Bus(options) as bus:
         keys = Keys(args.swarm)
+        require_swarm(bus, keys, ", ".join(options.connect))
         if args.action == "status":
             ledger = ledger_estop(bus, keys)
             stopped = {rid: st.estopped for rid, st in sorted(robot_states(bus, keys).items())}

@@ -25,11 +25,16 @@ from lcv.law import Controller
 from lcv.tasks.base import Task
 from transport import DEFAULT_ENDPOINT, Bus, ZenohOptions, free_endpoint, pki
 from transport.pki import Identity, robot_identity
-from transport.trust import register_swarm, swarm_dir
+from transport.trust import swarm_dir
 from tuner.episodes import result_from_reply
 from world.cli import robot_ids
 
 GRACE_S = 3.0
+PORT_ATTEMPTS = 5
+
+
+class PortTaken(Exception):
+    """The world could not listen on its endpoint: another process has the port."""
 
 
 def pick_endpoint() -> str:
@@ -84,7 +89,8 @@ class LocalSwarm:
 
     def world_argv(self) -> list[str]:
         argv = ["world", "--swarm", self.swarm, "--task", self.task.id, *self.task.scenario.argv(),
-                "--ids", ",".join(self.ids), "--listen", self.endpoint, *self._trust("world"), *self.world_args]
+                "--ids", ",".join(self.ids), "--listen", self.endpoint, "--parent-pid", str(os.getpid()),
+                *self._trust("world"), *self.world_args]
         if self.realtime:
             argv.append("--realtime")
         return argv + (["-v"] if self.verbose else [])
@@ -124,12 +130,20 @@ class LocalSwarm:
         t0 = time.monotonic()
         if self.pki is not None:
             pki.init(self.pki, self.ids)
-        register_swarm(self.swarm, self.endpoint, self.pki, os.getpid())
+        for _ in range(PORT_ATTEMPTS):
+            self._spawn("world", self.world_argv())
+            try:
+                self.bus = self._connect(deadline=t0 + timeout_s)
+                break
+            except PortTaken:  # another launch took the port between our check and the world's bind
+                scheme = self.endpoint.split("/", 1)[0]
+                self.endpoint = free_endpoint(scheme=scheme)
+                self.say(f"swarm {self.swarm}: that port was taken; retrying on {self.endpoint}")
+        else:
+            raise EpisodeError(f"swarm {self.swarm}: no free port after {PORT_ATTEMPTS} attempts")
         self.say(f"swarm {self.swarm}: world on {self.endpoint}, {len(self.ids)} robots "
                  f"({self.task.id}); {'mutual TLS' if self.secure else 'INSECURE (plain TCP)'}; "
                  f"logs in {self.log_dir}")
-        self._spawn("world", self.world_argv())
-        self.bus = self._connect(deadline=t0 + timeout_s)
         self.bus.watch_alive(self.keys.all_alive(), self._on_alive)
         for rid in self.ids:
             self.start_agent(rid)
@@ -152,7 +166,11 @@ class LocalSwarm:
     def _check_world(self) -> None:
         w = self.procs.get("world")
         if w is not None and w.poll() is not None:
-            tail = (self.log_dir / "world.log").read_text(errors="replace").strip().splitlines()[-3:]
+            text = (self.log_dir / "world.log").read_text(errors="replace")
+            tail = text.strip().splitlines()[-3:]
+            if "in use" in text and self.bus is None:
+                (self.log_dir / "world.log").rename(self.log_dir / f"world.port-taken.{w.pid}.log")
+                raise PortTaken(self.endpoint)
             raise EpisodeError(f"the world process exited with code {w.returncode}: " + " | ".join(tail))
 
     def _on_alive(self, key: str, alive: bool) -> None:

@@ -24,6 +24,41 @@ log = logging.getLogger("lcv.params")
 _warn_once = WarnOnce(log)  # a bad answer is logged once per key, then dropped
 
 
+def require_swarm(bus: Bus, keys: Keys, where: str) -> None:
+    """An EpisodeError unless the swarm's world is reachable through ``bus`` (a tool that reaches a
+    router without that swarm says so, rather than that no robot answered)."""
+    if bus.alive_now(keys.all_alive("world")):
+        return
+    from transport.trust import running_swarms
+
+    others = [s for s in running_swarms() if s != keys.swarm]
+    raise EpisodeError(f"no swarm '{keys.swarm}' at {where}: its world is not there"
+                       + (f" (swarms running on this machine: {', '.join(others)})" if others else
+                          " (no swarm is registered on this machine; pass --connect for one elsewhere)"))
+
+
+def check_update(table: dict, st: wire.Status, where: str) -> None:
+    """Refuse here what robot ``st`` would refuse (a UserError naming the file and the robot):
+    the update over the controller it runs, its task's measurements, its limits."""
+    from agent.params import SafetyLimits
+    from lcv import tasks
+    from lcv.config import controller_from_dict
+
+    if not st.controller:
+        return  # an older robot that does not say what it runs: it checks the update itself
+    try:
+        base = controller_from_dict(st.controller, where=f"robot {st.id}'s controller")
+        c = controller_from_dict(table, base=base, where=where)
+        tasks.get(st.task).check_controller(c, where)
+    except UserError as e:
+        raise UserError(f"{e} (for robot {st.id}; nothing was sent)") from None
+    try:
+        SafetyLimits(max_abs_P=float(st.limits.get("max_abs_P", 1000.0)),
+                     max_speed_mps=st.limits.get("max_speed_mps")).check(c)
+    except UserError as e:
+        raise UserError(f"{where}: {e} (for robot {st.id}; nothing was sent)") from None
+
+
 def robot_states(bus: Bus, keys: Keys, timeout_s: float = 2.0) -> dict[str, wire.Status]:
     """What every live robot runs now, by id."""
     out = {}
@@ -47,9 +82,10 @@ def ledger_version(bus: Bus, keys: Keys) -> int:
 def send_update(bus: Bus, swarm: str, table: dict, robots: tuple[str, ...] | None = None,
                 group: int | None = None, at_tick: int | None = None, at_time: float | None = None,
                 wait: bool = True, timeout_s: float = 10.0, states: dict | None = None,
-                until: str = "applied") -> dict:
+                until: str = "applied", where: str = "update", check: bool = True) -> dict:
     """Publish an update and (with ``wait``) collect every targeted robot's answer, until each
     one applied it (``until="applied"``) or at least accepted it (``until="accepted"``).
+    ``check``: first refuse here what a targeted robot would refuse (nothing is sent then).
 
     Returns {"version", "targets", "applied": {id: tick}, "scheduled": {id: tick},
     "rejected": {id: reason}, "silent": [ids], "latency_s": {id: seconds}}.
@@ -67,6 +103,8 @@ def send_update(bus: Bus, swarm: str, table: dict, robots: tuple[str, ...] | Non
                if (robots is None or rid in robots) and (group is None or st.group == group)]
     if not targets:
         raise UserError(f"no live robot matches the target (group {group})")
+    for rid in targets if check else ():
+        check_update(table, states[rid], where)
     acks: queue.Queue = queue.Queue()
     sub = bus.subscribe(keys.all_acks(), lambda k, p: acks.put((k, p, time.monotonic())))
     update = wire.ParamsUpdate(version=version, controller=table, robots=robots, group=group,
@@ -110,9 +148,12 @@ def cmd_set(args) -> int:
     table = read_toml(args.file)
     table.pop("meta", None)
     robots = tuple(r.strip() for r in args.robots.split(",")) if args.robots else None
-    with Bus(options_from_args(args, role="operator")) as bus:
+    options = options_from_args(args, role="operator")
+    with Bus(options) as bus:
+        require_swarm(bus, Keys(args.swarm), ", ".join(options.connect))
         r = send_update(bus, args.swarm, table, robots=robots, group=args.group, at_tick=args.at_tick,
-                        at_time=args.at_time, wait=args.wait, timeout_s=args.timeout)
+                        at_time=args.at_time, wait=args.wait, timeout_s=args.timeout, where=str(args.file),
+                        check=not args.no_local_check)
     if args.json:
         print(json.dumps(r))
     else:
@@ -129,7 +170,9 @@ def cmd_set(args) -> int:
 
 def cmd_get(args) -> int:
     check_name(args.swarm, "swarm")
-    with Bus(options_from_args(args, role="observer")) as bus:
+    options = options_from_args(args, role="observer")
+    with Bus(options) as bus:
+        require_swarm(bus, Keys(args.swarm), ", ".join(options.connect))
         states = robot_states(bus, Keys(args.swarm))
     if args.json:
         print(json.dumps({rid: wire.to_builtin(vars(st)) for rid, st in sorted(states.items())}))
@@ -158,6 +201,8 @@ def register(sub) -> None:
     s.add_argument("--wait", action="store_true",
                    help="exit 0 once every targeted robot applied it; non-zero with rejections or silence")
     s.add_argument("--timeout", type=float, default=10.0, metavar="S", help="with --wait (default 10 s)")
+    s.add_argument("--no-local-check", action="store_true",
+                   help="send even what this tool would refuse (each robot checks it again anyway)")
     s.add_argument("--json", action="store_true")
     add_zenoh_arguments(s, mode="client")
     s.set_defaults(func=cmd_set)

@@ -88,9 +88,18 @@ def cmd_tune(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from tuner.report import report
+    from tuner.report import recording_path, report, report_recording
 
-    out = output_dir(args.out, Path(args.dirs[0]) / "report", args.force)
+    first = Path(args.dirs[0])
+    recording = recording_path(first)
+    if recording is not None:  # a run (or its recording), not tunes
+        if len(args.dirs) > 1:
+            raise UserError("report one recording at a time")
+        default = (first if first.is_dir() else first.parent) / "report"
+        rep = report_recording(recording, output_dir(args.out, default, args.force))
+        print(json_text(rep) if args.json else "\n".join(rep["text"] + [f"wrote {rep['picture']}"]))
+        return 0
+    out = output_dir(args.out, first / "report", args.force)
     rep = report([Path(d) for d in args.dirs], out, mc_trials=args.mc_trials, mc_low=args.mc_low,
                  mc_high=args.mc_high)
     if args.json:
@@ -132,8 +141,10 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_tune)
 
-    r = sub.add_parser("report", help="convergence, Monte Carlo histogram and best trajectory of tunes")
-    r.add_argument("dirs", nargs="+", metavar="DIR", help="tune folders (same task)")
+    r = sub.add_parser("report", help="tunes: convergence, Monte Carlo histogram, best trajectory; "
+                                      "a run: metrics and picture from its recording")
+    r.add_argument("dirs", nargs="+", metavar="DIR",
+                   help="tune folders (same task), or one run folder / recording.mcap (also a partial one)")
     r.add_argument("--out", metavar="DIR", help="where to write (default DIR/report, a fresh one per report)")
     r.add_argument("--force", action="store_true", help="write into --out even if it holds an earlier report")
     r.add_argument("--mc-trials", type=int, default=10000, help="Monte Carlo baseline trials (0: none)")

@@ -45,9 +45,11 @@ def cmd_up(args) -> int:
         if args.rate:
             world_args += ["--rate", str(args.rate)]
     swarm = LocalSwarm(task, swarm=swarm_name, params=args.params, realtime=args.realtime,
-                       world_args=tuple(world_args), log_dir=out / "logs", verbose=args.verbose)
+                       world_args=tuple(world_args), log_dir=out / "logs", verbose=args.verbose,
+                       secure=not args.insecure)
+    interrupt_on_signals()  # SIGTERM and SIGHUP stop a launch as cleanly as Ctrl-C
     with swarm:
-        print(f"swarm name: {swarm.swarm}  (e.g. lcv echo --swarm {swarm.swarm} --connect {swarm.endpoint})")
+        print(f"swarm name: {swarm.swarm}  (lcv echo --swarm {swarm.swarm}, lcv estop engage --swarm {swarm.swarm})")
         if not args.realtime:
             print(f"running one {args.order} lockstep episode of {task.id} through {len(swarm.ids)} robot processes...")
             reply = swarm.run_episode(order=args.order, seed=args.seed, controller=controller,
@@ -58,7 +60,14 @@ def cmd_up(args) -> int:
             _send_schedule(swarm, schedule)
             data = _wait_realtime(swarm, args, out)
     _print_summary(data, out)
-    return 0
+    return 1 if data.get("robots_lost") else 0
+
+
+def interrupt_on_signals() -> None:
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, interrupt)
+    signal.signal(signal.SIGHUP, interrupt)
 
 
 def _send_schedule(swarm: LocalSwarm, schedule) -> None:
@@ -89,7 +98,7 @@ def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
         world.wait(timeout=10)
     result_file = out / "result.json"
     if not result_file.exists():
-        raise EpisodeError(f"the world wrote no result; see {swarm.log_dir / 'world.log'}")
+        return _world_died(swarm, out)
     data = json.loads(result_file.read_text())
     rec = np.load(out / "recording.npz")
     traj = Trajectory(task=swarm.task, pos=rec["pos"], vel=rec["vel"],
@@ -103,6 +112,21 @@ def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
     return data
 
 
+def _world_died(swarm: LocalSwarm, out: Path) -> dict:
+    """The world ended without a result (killed): report what its streamed recording holds."""
+    from tuner.report import report_recording
+
+    code = swarm.procs["world"].returncode
+    recording = out / "recording.mcap"
+    if not recording.exists():
+        raise EpisodeError(f"the world exited ({code}) before recording anything; "
+                           f"see {swarm.log_dir / 'world.log'}")
+    rep = report_recording(recording, out)
+    raise EpisodeError(f"the world exited ({code}) before the end: {rep['ticks']} ticks over {rep['span_s']:g} s "
+                       f"were recovered from {recording} (picture: {rep['picture']}); "
+                       f"see {swarm.log_dir / 'world.log'}")
+
+
 def _print_summary(data: dict, out: Path) -> None:
     cost = "n/a" if data.get("cost") is None else f"{data['cost']:.3f}"
     how = (f"real time at {data['rate_hz']:g} Hz" if data["engine"] == "realtime"
@@ -112,6 +136,11 @@ def _print_summary(data: dict, out: Path) -> None:
         print(f"  {k:32s} {human(v)}")
     if "missed_deadline_fraction" in data:
         print(f"  {'missed_deadline_fraction':32s} {data['missed_deadline_fraction']:.4f}")
+    for rid, losses in sorted(data.get("robots_lost", {}).items()):
+        back = data.get("robots_rejoined", {}).get(rid, [])
+        when = ", ".join(f"{t:g} s (tick {k})" for t, k in losses)
+        print(f"  ROBOT LOST: {rid} at {when}" + (f"; rejoined at {', '.join(f'{t:g} s' for t, _ in back)}"
+                                                   if back else ""))
     print(f"wrote {out}/result.json and {data['picture']}")
 
 
@@ -132,4 +161,6 @@ def register(sub) -> None:
     p.add_argument("--out", metavar="DIR", help="output folder (default out/up-<swarm>, a fresh one per run)")
     p.add_argument("--force", action="store_true", help="write into --out even if it holds an earlier run")
     p.add_argument("-v", "--verbose", action="store_true", help="verbose child logs")
+    p.add_argument("--insecure", action="store_true",
+                   help="plain TCP and no identities (default: throwaway identities, mutual TLS)")
     p.set_defaults(func=cmd_up)

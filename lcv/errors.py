@@ -29,6 +29,10 @@ class WireError(LcvError):
     """A message that could not be decoded: names the key and the field."""
 
 
+class TransportError(LcvError):
+    """A Zenoh session could not be opened (an endpoint in use, unreachable, a TLS failure)."""
+
+
 class EpisodeError(LcvError):
     """An episode could not complete: a robot missing, dead or silent. Names the robot id."""
 

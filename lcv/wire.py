@@ -363,10 +363,11 @@ def _counts(x) -> dict[str, int]:
 
 
 @message("status", id=_str, instance=_str, task=_str, group=_int, version=_counter, digest=_str,
-         episode=_optional(_str), estopped=_bool, interventions=_counts)
+         episode=_optional(_str), estopped=_bool, interventions=_counts, controller=_dict, limits=_dict)
 class Status:
     """What a robot runs now (the answer to ``robot/<id>/state``). interventions: how often its
-    safety envelope changed a command, by reason."""
+    safety envelope changed a command, by reason. controller: the params table in force (whole);
+    limits: what it accepts (max_abs_P, max_speed_mps), so a tool can check an update first."""
     id: str
     instance: str
     task: str
@@ -376,6 +377,8 @@ class Status:
     episode: str | None
     estopped: bool
     interventions: dict = field(default_factory=dict)
+    controller: dict = field(default_factory=dict)
+    limits: dict = field(default_factory=dict)
 
 
 @message("estop", engaged=_bool, reason=_str)

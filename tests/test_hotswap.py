@@ -12,6 +12,7 @@ import pytest
 from deploy.local import LocalSwarm
 from deploy.params import robot_states, send_update
 from lcv import tasks, wire
+from lcv.errors import UserError
 from tests.helpers import batch_positions, quiet, run_cli
 from transport import Bus
 
@@ -99,7 +100,9 @@ def test_params_set_wait_switches_every_robot_within_two_periods(realtime_swarm,
 def test_bad_update_is_rejected_by_every_robot_and_they_keep_moving(realtime_swarm, bad, fragment):
     swarm, bus, out = realtime_swarm
     before = robot_states(bus, swarm.keys)
-    res = send_update(bus, swarm.swarm, bad, timeout_s=5)
+    with pytest.raises(UserError, match="nothing was sent"):  # the tool refuses it first...
+        send_update(bus, swarm.swarm, bad, timeout_s=5)
+    res = send_update(bus, swarm.swarm, bad, timeout_s=5, check=False)  # ...and so do the robots
     assert sorted(res["rejected"]) == list(swarm.ids)
     assert all(fragment in reason for reason in res["rejected"].values()), res["rejected"]
     after = robot_states(bus, swarm.keys)
@@ -114,6 +117,8 @@ def test_cli_wait_exits_non_zero_with_rejections(realtime_swarm, tmp_path):
     f = tmp_path / "bad.toml"
     f.write_text("P = [[1.0, 2.0]]\n")
     r = run_cli("params", "set", f, "--swarm", swarm.swarm, "--wait")
+    assert r.returncode == 2 and "nothing was sent" in r.stderr and str(f) in r.stderr  # refused locally
+    r = run_cli("params", "set", f, "--swarm", swarm.swarm, "--wait", "--no-local-check")
     assert r.returncode == 1
     assert r.stdout.count("REJECTED") == 4 and "expected 4 x 3" in r.stdout
 

@@ -11,7 +11,7 @@ from collections.abc import Callable
 import zenoh
 
 from lcv import wire
-from lcv.errors import WireError
+from lcv.errors import TransportError, WireError
 
 from .config import ZenohOptions
 from .faults import Faults, guard
@@ -23,7 +23,13 @@ class Bus:
     is undeclared on close, so a process never hangs at exit."""
 
     def __init__(self, options: ZenohOptions):
-        self.session = zenoh.open(options.config())
+        conf = options.config()
+        try:
+            self.session = zenoh.open(conf)
+        except zenoh.ZError as e:
+            where = ", ".join(options.listen or options.connect) or "the configured endpoints"
+            raise TransportError(f"cannot open a Zenoh {options.mode} session on {where}: "
+                                 f"{str(e).split(' at /')[0]}") from None
         self.faults = Faults()
         self._handles: list = []
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -57,7 +63,13 @@ class Bus:
         Guarded: a payload over MAX_MESSAGE_BYTES is dropped before decoding, and an exception in
         the callback is logged with the key and counted, never raised into zenoh."""
         guarded = guard(callback, self.faults)
-        sub = self.session.declare_subscriber(keyexpr, lambda s: guarded(str(s.key_expr), s.payload.to_bytes()))
+
+        def deliver(sample) -> None:
+            key = str(sample.key_expr)
+            if self.faults.fits(key, len(sample.payload)):  # judged before the payload is copied
+                guarded(key, sample.payload.to_bytes())
+
+        sub = self.session.declare_subscriber(keyexpr, deliver)
         self._handles.append(sub)
         return sub
 
@@ -76,9 +88,9 @@ class Bus:
             sample = sub.try_recv()
             if sample is None:
                 break
-            key, payload = str(sample.key_expr), sample.payload.to_bytes()
-            if self.faults.fits(key, payload):
-                out.append((key, payload))
+            key = str(sample.key_expr)
+            if self.faults.fits(key, len(sample.payload)):
+                out.append((key, sample.payload.to_bytes()))
         return out
 
     def subscribe_queue(self, keyexpr: str, q: queue.Queue) -> object:
@@ -101,6 +113,11 @@ class Bus:
             keyexpr, lambda s: callback(str(s.key_expr), s.kind == zenoh.SampleKind.PUT), history=True)
         self._handles.append(sub)
         return sub
+
+    def alive_now(self, keyexpr: str, timeout_s: float = 1.0) -> list[str]:
+        """The liveliness tokens matching keyexpr right now."""
+        return [str(r.ok.key_expr) for r in self.session.liveliness().get(keyexpr, timeout=timeout_s)
+                if r.ok is not None]
 
     def serve(self, keyexpr: str, q: queue.Queue):
         """Declare a queryable that hands each zenoh.Query to a queue (reply from the main loop,

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import zenoh
 
-from lcv.errors import UserError
+from lcv.errors import EpisodeError, UserError
 
 from .pki import Identity
 
@@ -115,13 +115,17 @@ def options_from_args(args, role: str | None = None, acl: dict | None = None,
     elif args.identity:
         identity = Identity.load(args.identity)
     elif role is not None and not connect and getattr(args, "swarm", None):
-        from .trust import find_swarm
+        from .trust import find_swarm, running_swarms
 
         entry = find_swarm(args.swarm)
-        if entry is not None:
-            connect = (entry["endpoint"],)
-            if entry.get("pki"):
-                identity = Identity.load(Path(entry["pki"]) / role)
+        if entry is None:
+            others = running_swarms()
+            raise EpisodeError(f"no swarm '{args.swarm}' is running on this machine"
+                               + (f" (running: {', '.join(others)})" if others else "")
+                               + "; for a swarm elsewhere pass --connect ENDPOINT (and --identity DIR)")
+        connect = (entry["endpoint"],)
+        if entry.get("pki"):
+            identity = Identity.load(Path(entry["pki"]) / role)
     default = DEFAULT_TLS_ENDPOINT if identity is not None else DEFAULT_ENDPOINT
     if args.zenoh_mode == "router" and not listen and not args.zenoh_config:
         listen = (default,)

@@ -25,14 +25,16 @@ class Faults:
         self.errors: dict[str, int] = {}
         self._lock = threading.Lock()
 
-    def fits(self, key: str, payload: bytes) -> bool:
-        if len(payload) <= MAX_MESSAGE_BYTES:
+    def fits(self, key: str, payload: bytes | int) -> bool:
+        """Whether a payload (or its size in bytes) is small enough to decode; logs the first drop."""
+        size = payload if isinstance(payload, int) else len(payload)
+        if size <= MAX_MESSAGE_BYTES:
             return True
         with self._lock:
             first = key not in self.oversized
             self.oversized[key] = self.oversized.get(key, 0) + 1
         if first:
-            log.warning("%s: dropped a message of %d bytes (limit %d) before decoding", key, len(payload),
+            log.warning("%s: dropped a message of %d bytes (limit %d) before decoding", key, size,
                         MAX_MESSAGE_BYTES)
         return False
 

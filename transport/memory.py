@@ -156,6 +156,9 @@ class MemoryBus:
                 callback(t.keyexpr, True)
         return h
 
+    def alive_now(self, keyexpr: str, timeout_s: float = 1.0) -> list[str]:
+        return [t.keyexpr for t in self.network.handles("token") if _matches(keyexpr, t.keyexpr)]
+
     def serve(self, keyexpr: str, q: queue.Queue):
         return self._add(_Handle(self, "queryable", keyexpr, target=q))
 

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import sys
 import threading
+import time
 import uuid
 from dataclasses import dataclass, field
 
@@ -21,6 +23,7 @@ class StopFlag:
             self.event.set()
         signal.signal(signal.SIGTERM, handler)
         signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGHUP, handler)
         return self
 
     def is_set(self) -> bool:
@@ -42,3 +45,20 @@ def setup_logging(name: str, verbose: bool) -> None:
     """One-line log records on stderr, tagged with the process role (``agent[r3]``, ``world``)."""
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, stream=sys.stderr,
                         format=f"%(asctime)s {name} %(levelname)s %(message)s", datefmt="%H:%M:%S")
+
+
+def watch_parent(parent_pid: int | None, stop: StopFlag, what: str, log: logging.Logger) -> None:
+    """Set ``stop`` within 0.2 s of the process ``parent_pid`` going away (even by SIGKILL: a
+    launched process never outlives its launcher). None: nothing to watch."""
+    if not parent_pid:
+        return
+
+    def watch():
+        while not stop.is_set():
+            if os.getppid() != parent_pid:
+                log.warning("%s: launcher %d is gone: stopping", what, parent_pid)
+                stop.set()
+                return
+            time.sleep(0.2)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()

@@ -103,3 +103,8 @@ def find_swarm(swarm: str) -> dict | None:
     except (OSError, KeyError, ValueError, TypeError):
         return None  # a stale entry of a launcher that died
     return entry
+
+
+def running_swarms() -> list[str]:
+    """Names of the swarms whose launchers are alive on this machine."""
+    return sorted(d.name for d in state_dir().iterdir() if d.is_dir() and find_swarm(d.name) is not None)

@@ -102,3 +102,41 @@ def held_out(task, controllers: dict, seeds, order: str) -> dict:
         out[name] = {"mean": float(np.mean(costs)), "std": float(np.std(costs)),
                      "min": float(np.min(costs)), "max": float(np.max(costs)), "costs": costs.tolist()}
     return out
+
+
+# --- a run's recording ---------------------------------------------------------------------------
+def recording_path(path: Path) -> Path | None:
+    """The MCAP recording a path names: the file itself, or a run folder's recording.mcap."""
+    if path.is_file() and path.suffix == ".mcap":
+        return path
+    if path.is_dir() and (path / "recording.mcap").is_file() and not (path / "tune.json").exists():
+        return path / "recording.mcap"
+    return None
+
+
+def report_recording(path: Path, out: Path) -> dict:
+    """Metrics, cost and a picture from a recording, complete or recovered from a killed world."""
+    from lcv.tasks.base import Trajectory, sum_over_ticks, total_cost
+    from world.recording import read
+
+    rec = read(path)
+    meta = rec.metadata
+    if "task" not in meta or len(rec.tick) == 0:
+        raise UserError(f"{path}: not an lcv recording, or it holds no tick")
+    task = tasks.make(meta["task"], meta.get("scenario") or None)
+    traj = Trajectory(task=task, pos=rec.pos, vel=rec.vel, env=rec.env, cost_terms=rec.terms)
+    terms = {k: sum_over_ticks(v) for k, v in rec.terms.items()}
+    cost = total_cost(terms)
+    span = float(rec.t[-1] - rec.t[0]) if len(rec.t) > 1 else 0.0
+    state = "complete" if rec.complete else "recovered from a run that did not finish (killed?)"
+    title = f"{task.id} {meta.get('engine', '')}: {len(rec.tick) - 1} ticks, {span:.1f} s" + (
+        "" if cost is None else f", cost {cost:.3f}") + ("" if rec.complete else " (partial)")
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {"recording": str(path), "complete": rec.complete, "task": task.id, "scenario": task.scenario.to_json(),
+               "ticks": int(len(rec.tick) - 1), "span_s": round(span, 3), "cost": cost, "cost_terms": terms,
+               "metrics": task.metrics(traj) if len(rec.tick) > 1 else {},
+               "picture": str(trajectory_png(traj, out / "trajectory.png", title))}
+    summary["text"] = [f"{path}: {state}", f"  {summary['ticks']} ticks over {span:.1f} s" +
+                       ("" if cost is None else f", cost {cost:.3f}")]
+    write_json(out / "report.json", summary)
+    return summary

@@ -68,6 +68,25 @@ def read_trials(path: Path) -> list[dict]:
     return out
 
 
+def heal_trials(path: Path) -> str | None:
+    """Set aside a torn last line (a tune killed while writing it): it is appended to
+    ``<log>.torn`` (never deleted) and the log is cut back to its last whole line, so that the
+    evaluation is done again. Returns the torn text, or None if the log was whole."""
+    if not path.exists():
+        return None
+    data = path.read_bytes()
+    cut = data.rfind(b"\n") + 1
+    tail = data[cut:]
+    if not tail:
+        return None
+    with open(path.with_name(path.name + ".torn"), "ab") as f:
+        f.write(tail + b"\n")
+        f.flush()
+        os.fsync(f.fileno())
+    write_text_atomic(path, data[:cut].decode("utf-8", "replace"))
+    return tail.decode("utf-8", "replace")
+
+
 def _append(path: Path, record: dict) -> None:
     with open(path, "a", encoding="utf-8") as f:
         f.write(json_text(record) + "\n")
@@ -116,6 +135,10 @@ def tune(task: Task, space: Space, optimizer: str, evaluator: Evaluator, out: Pa
         diff = [k for k in conf if k != "calls" and old.get(k) != conf[k]]
         if diff:
             raise UserError(f"{out}: --resume with other settings ({', '.join(diff)}) than the tune there")
+        torn = heal_trials(trials_path)
+        if torn is not None:
+            print(f"{trials_path}: its last line was torn ({len(torn)} characters, kept in "
+                  f"{trials_path.name}.torn); that evaluation is done again", file=sys.stderr)
     elif trials_path.exists() and read_trials(trials_path):
         raise UserError(f"{out} already holds a tune: use --resume, or another --out")
     write_json(conf_path, conf)

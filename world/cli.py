@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import queue
 from pathlib import Path
 
@@ -23,13 +24,15 @@ from transport import (
     instance_id,
     options_from_args,
     setup_logging,
+    watch_parent,
 )
-from transport.trust import acl
+from transport.trust import acl, register_swarm
 
 from .batch import spawns
 from .ledger import ParamsLedger
 from .lockstep import LockstepWorld
 from .realtime import RealtimeWorld
+from .recording import Recorder, lcv_version
 from .tick import WorldState
 
 log = logging.getLogger("lcv.world")
@@ -57,6 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="real time: a command older than this is replaced by zero (default 0.5 s)")
     p.add_argument("--tick-timeout", type=float, default=2.0, metavar="S",
                    help="lockstep: a robot silent this long fails the episode (default 2 s)")
+    p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
     p.add_argument("-v", "--verbose", action="store_true")
     add_zenoh_arguments(p, mode="router")
 
@@ -117,7 +121,18 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     announce_ready(bus, args.swarm)
     world.wait_for_robots(stop, args.wait)
     log.info("world streaming %s at %.1f Hz for %s", task.id, rate, ", ".join(ids))
-    rec = world.run(stop, args.duration)
+    recorder = None
+    if args.out:
+        recorder = Recorder(Path(args.out) / "recording.mcap", {
+            "task": task.id, "scenario": task.scenario.to_json(), "seed": args.seed, "ids": list(ids),
+            "rate_hz": rate, "engine": "realtime", "swarm": args.swarm, "lcv": lcv_version()})
+    try:
+        rec = world.run(stop, args.duration, record=None if recorder is None else (
+            lambda tick, t, s, terms: recorder.tick(tick, t, s.pos[0], s.vel[0], {k: v[0] for k, v in s.env.items()},
+                                                    {k: float(v[0]) for k, v in terms.items()})))
+    finally:
+        if recorder is not None:
+            recorder.close()
     rec.interventions = robot_interventions(bus, Keys(args.swarm))
     if args.out:
         write_realtime(Path(args.out), task, ids, args.seed, rate, rec)
@@ -154,6 +169,7 @@ def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
         "speed_clamped_ticks": dict(zip(ids, clamped.tolist())),
         "rejected_commands": dict(sorted(rec.rejected.items())),
         "safety_interventions": rec.interventions,
+        "robots_lost": rec.lost, "robots_rejoined": rec.rejoined,
         "missed_deadline_fraction": float(rec.late.sum() / max(1, ticks * len(ids))),
         "versions": [list(map(int, v)) for v in versions],
     }
@@ -167,10 +183,12 @@ def run(args) -> int:
     ids = ids_from_args(args, task)
     setup_logging("world", args.verbose)
     stop = StopFlag().install()
+    watch_parent(args.parent_pid, stop, "world", log)
     zenoh_options = options_from_args(args, acl=acl(args.swarm, ids), require_trust=True)
     if zenoh_options.identity is not None and zenoh_options.identity.name != "world":
         raise UserError(f"--identity {args.identity}: is {zenoh_options.identity.name}, not world")
     with Bus(zenoh_options) as bus:
+        registry = advertise(args.swarm, zenoh_options)
         ledger = ParamsLedger(bus, args.swarm, ids)
         try:
             if args.realtime:
@@ -178,6 +196,20 @@ def run(args) -> int:
             return serve_lockstep(bus, args, task, ids, stop)
         finally:
             ledger.close()
+            if registry is not None:
+                registry.unlink(missing_ok=True)
+
+
+def advertise(swarm: str, options) -> Path | None:
+    """Tell the tools on this machine where this swarm is (the per-user registry), and where its
+    identities are when they are beside the world's (a PKI folder made by lcv pki init)."""
+    if not options.listen:
+        return None
+    endpoint = options.listen[0].replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
+    pki_dir = None
+    if options.identity is not None and (options.identity.cert.parent.parent / "operator").is_dir():
+        pki_dir = options.identity.cert.parent.parent
+    return register_swarm(swarm, endpoint, pki_dir, os.getpid())
 
 
 def register(sub) -> None:

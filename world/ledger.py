@@ -47,7 +47,9 @@ class ParamsLedger:
         self._warn_once = WarnOnce(log)
         self.queries: queue.Queue = queue.Queue()
         bus.subscribe(self.keys.params, self._on_update)
-        bus.subscribe(f"{self.keys.prefix}/robot/*/params", self._on_update)
+        for rid in ids if ids is not None else ("*",):  # the swarm's robots only: others never reach us
+            bus.subscribe(self.keys.robot_params(rid) if rid != "*" else f"{self.keys.prefix}/robot/*/params",
+                          self._on_update)
         bus.subscribe(self.keys.estop, self._on_estop)
         bus.serve(self.keys.params_state, self.queries)
         bus.serve(self.keys.estop_state, self.queries)

@@ -59,6 +59,8 @@ class RealtimeRecord:
     wall_s: float = 0.0
     rejected: dict = field(default_factory=dict)
     interventions: dict = field(default_factory=dict)  # robot -> {reason: count}, from the robots
+    lost: dict = field(default_factory=dict)  # robot -> [(run time [s], tick)] of each loss
+    rejoined: dict = field(default_factory=dict)
 
 
 class RealtimeWorld:
@@ -78,6 +80,32 @@ class RealtimeWorld:
         bus.subscribe(self.keys.all_cmd_vel(), self._on_command)
         bus.subscribe(self.keys.estop, self._on_estop)
         bus.subscribe(self.keys.all_ready(), self._on_ready)
+        self._alive: dict[str, set[str]] = {rid: set() for rid in self.ids}
+        self._t0: float | None = None  # when the run started (monotonic)
+        self._tick = 0
+        self.lost: dict[str, list[tuple[float, int]]] = {}  # robot -> [(run time [s], tick)] of each loss
+        self.rejoined: dict[str, list[tuple[float, int]]] = {}
+        bus.watch_alive(self.keys.all_alive("robot"), self._on_alive)
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        """A robot's liveliness token came or went: a death (or a rejoin) is logged with its id and
+        time and counted in the result, never silent."""
+        parsed = self.keys.parse_alive(key)
+        if parsed is None or parsed[1] not in self._alive:
+            return
+        _, rid, instance = parsed
+        with self._lock:
+            was = bool(self._alive[rid])
+            (self._alive[rid].add if alive else self._alive[rid].discard)(instance)
+            now = bool(self._alive[rid])
+            if self._t0 is None or was == now:
+                return
+            at = (round(time.monotonic() - self._t0, 3), self._tick)
+            (self.rejoined if now else self.lost).setdefault(rid, []).append(at)
+        if now:
+            log.warning("robot %s rejoined at %.1f s (tick %d)", rid, *at)
+        else:
+            log.warning("robot %s LOST at %.1f s (tick %d): its liveliness token is gone", rid, *at)
 
     def _on_ready(self, key: str, payload: bytes) -> None:
         r = decode_or_warn(payload, key, wire.Ready, self._warn_once)
@@ -131,14 +159,20 @@ class RealtimeWorld:
             controller=None, version=0, realtime=True, rate_hz=self.rate_hz,
             scenario=self.task.scenario.to_json())))
 
-    def run(self, stop: StopFlag, duration_s: float | None, progress=None) -> RealtimeRecord:
+    def run(self, stop: StopFlag, duration_s: float | None, progress=None, record=None) -> RealtimeRecord:
+        """Until stopped or ``duration_s``. record(tick, t_s, state, terms): called after every tick
+        (and once for the start), e.g. to stream the run to disk."""
         N, dt = len(self.ids), 1.0 / self.rate_hz
         state = self.state
         rec = RealtimeRecord(state=state, late=np.zeros(N, int), stale=np.zeros(N, int))
         running = [-1] * N
         t0 = time.monotonic()
+        with self._lock:
+            self._t0 = t0
         next_tick, next_announce, tick = t0, t0, 0
         self._publish(tick)
+        if record is not None:
+            record(tick, 0.0, state, {})
         while not stop.is_set():
             now = time.monotonic()
             if duration_s is not None and now - t0 >= duration_s:
@@ -154,6 +188,7 @@ class RealtimeWorld:
                 next_tick = now
             next_tick += dt
             tick += 1
+            self._tick = tick
             commands = np.zeros((N, 2))
             with self._lock:
                 latest = dict(self._latest)
@@ -174,13 +209,17 @@ class RealtimeWorld:
             if self.estop:
                 commands[:] = 0.0
             self.source.step(state, commands, dt)
-            state.end_tick()
+            terms = state.end_tick()
             self._publish(tick)
+            if record is not None:
+                record(tick, now - t0, state, terms)
             if progress is not None:
                 progress(tick, now - t0)
         rec.wall_s = time.monotonic() - t0
         with self._lock:
             rec.rejected = dict(self.rejected)
+            rec.lost = {k: list(v) for k, v in self.lost.items()}
+            rec.rejoined = {k: list(v) for k, v in self.rejoined.items()}
         return rec
 
     def _publish(self, tick: int) -> None:
