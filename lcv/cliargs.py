@@ -24,7 +24,7 @@ RULES: dict[str, Rule] = {
     "initial": AT_LEAST_1, "seeds": AT_LEAST_1, "repeat": AT_LEAST_1, "count": AT_LEAST_1,
     "mc_trials": NON_NEGATIVE, "report_mc_trials": NON_NEGATIVE,
     "rate": POSITIVE, "duration": POSITIVE, "stale": POSITIVE, "max_speed": POSITIVE,
-    "max_accel": POSITIVE, "geofence": POSITIVE,
+    "max_accel": POSITIVE, "geofence": POSITIVE, "mocap_timeout": POSITIVE,
     "max_abs_param": POSITIVE, "cmd_timeout": POSITIVE, "tick_timeout": POSITIVE, "timeout": POSITIVE,
     "wait": NON_NEGATIVE, "at_time": NON_NEGATIVE, "seconds": POSITIVE, "days": AT_LEAST_1,
 }

@@ -22,7 +22,7 @@ import numpy as np
 
 from .errors import WireError
 
-SCHEMA = 2  # 2: environments as named arrays, scenarios in episodes
+SCHEMA = 3  # 2: environments as named arrays, scenarios in episodes; 3: poses carry yaw
 MAX_ARRAY_ELEMENTS = 10_000_000
 
 
@@ -191,14 +191,24 @@ def message(name: str, **converters: Callable) -> Callable[[type[_M]], type[_M]]
 
 
 # --- the messages --------------------------------------------------------------------------------
-@message("pose", id=_str, stamp=_stamp, pos=_position, vel=_vec2, group=_int)
+def _yaw(x) -> float:
+    v = _float(x)
+    if not -4.0 <= v <= 4.0:
+        raise ValueError(f"{v} is not a heading in (-pi, pi]")
+    return v
+
+
+@message("pose", id=_str, stamp=_stamp, pos=_position, vel=_vec2, group=_int, yaw=_yaw)
 class Pose:
-    """A robot's pose [world frame]. stamp: the world tick it belongs to. pos [m], vel [m/s]."""
+    """A robot's pose [world frame]. stamp: the world tick it belongs to. pos [m], vel [m/s],
+    yaw: heading [rad, (-pi, pi], counter-clockwise from +x] (0 for simulated holonomic robots,
+    which have none; motion capture measures it)."""
     id: str
     stamp: float
     pos: tuple[float, float]
     vel: tuple[float, float]
     group: int = 0
+    yaw: float = 0.0
 
 
 @message("command", id=_str, episode=_str, tick=_tick, vel=_vec2, version=_counter, stamp=_float,
@@ -407,7 +417,8 @@ def decode(payload: bytes, key: str = "?", expect: type | tuple[type, ...] | Non
     if not isinstance(body, dict):
         raise WireError(f"{key}: expected a map, got {type(body).__name__}")
     if body.get("schema") != SCHEMA:
-        raise WireError(f"{key}: schema {body.get('schema')!r}, this build speaks {SCHEMA}")
+        raise WireError(f"{key}: schema {body.get('schema')!r}; this build accepts schema {SCHEMA} only "
+                        f"(every participant of a swarm must run the same lcv-swarm)")
     cls = MESSAGES.get(str(body.get("type")))
     if cls is None:
         raise WireError(f"{key}: unknown message type {body.get('type')!r}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import queue
 from pathlib import Path
@@ -60,6 +61,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="real time: a command older than this is replaced by zero (default 0.5 s)")
     p.add_argument("--tick-timeout", type=float, default=2.0, metavar="S",
                    help="lockstep: a robot silent this long fails the episode (default 2 s)")
+    m = p.add_argument_group("motion capture (real time: poses measured instead of simulated)")
+    m.add_argument("--mocap", metavar="SYSTEM",
+                   help="vicon, optitrack, qualisys, vrpn, ... (the motioncapture package)")
+    m.add_argument("--mocap-host", default="127.0.0.1", help="the mocap server (default 127.0.0.1)")
+    m.add_argument("--mocap-timeout", type=float, default=5.0, metavar="S", help="connect timeout (default 5 s)")
+    m.add_argument("--bodies", metavar="ID=BODY,...", help="each robot's rigid body name (default: its id)")
+    m.add_argument("--lab-flip", default="", metavar="AXES", help="flip these lab axes: x, y or xy (the paper's: xy)")
+    m.add_argument("--lab-rotation", type=float, default=0.0, metavar="DEG", help="then rotate by this [deg]")
+    m.add_argument("--lab-origin", default="0,0", metavar="X,Y", help="then subtract this point [m]")
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
     p.add_argument("-v", "--verbose", action="store_true")
     add_zenoh_arguments(p, mode="router")
@@ -117,7 +127,9 @@ def serve_lockstep(bus: Bus, args, task, ids, stop: StopFlag) -> int:
 def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     rate = args.rate or 1.0 / task.dt_s
     state = WorldState(task, *spawns(task, [args.seed]), record=True)
-    world = RealtimeWorld(bus, args.swarm, task, ids, state, rate_hz=rate, cmd_timeout_s=args.cmd_timeout)
+    source = mocap_source(args, ids) if args.mocap else None
+    world = RealtimeWorld(bus, args.swarm, task, ids, state, rate_hz=rate, cmd_timeout_s=args.cmd_timeout,
+                          source=source)
     announce_ready(bus, args.swarm)
     world.wait_for_robots(stop, args.wait)
     log.info("world streaming %s at %.1f Hz for %s", task.id, rate, ", ".join(ids))
@@ -137,6 +149,31 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     if args.out:
         write_realtime(Path(args.out), task, ids, args.seed, rate, rec)
     return 0
+
+
+def mocap_source(args, ids):
+    """The motion-capture pose source the world's flags describe."""
+    from .mocap import FrameTransform, MocapReader, MocapSource
+
+    bodies = {rid: rid for rid in ids}
+    for item in (args.bodies or "").split(","):
+        if item.strip():
+            rid, sep, body = item.partition("=")
+            if not sep or rid.strip() not in bodies:
+                raise UserError(f"--bodies {item!r}: expected ID=BODY with ID one of {', '.join(ids)}")
+            bodies[rid.strip()] = body.strip()
+    if set(args.lab_flip) - set("xy"):
+        raise UserError(f"--lab-flip {args.lab_flip!r}: name the axes to flip, x, y or xy")
+    try:
+        origin = tuple(float(v) for v in args.lab_origin.split(","))
+    except ValueError:
+        origin = ()
+    if len(origin) != 2:
+        raise UserError(f"--lab-origin {args.lab_origin!r}: expected X,Y in metres")
+    transform = FrameTransform(origin_m=(origin[0], origin[1]), rotation_rad=math.radians(args.lab_rotation),
+                               flip_x="x" in args.lab_flip, flip_y="y" in args.lab_flip)
+    reader = MocapReader(args.mocap, {"hostname": args.mocap_host}, timeout_s=args.mocap_timeout)
+    return MocapSource(reader, bodies, ids, transform)
 
 
 def robot_interventions(bus: Bus, keys: Keys) -> dict[str, dict[str, int]]:
@@ -169,7 +206,7 @@ def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
         "speed_clamped_ticks": dict(zip(ids, clamped.tolist())),
         "rejected_commands": dict(sorted(rec.rejected.items())),
         "safety_interventions": rec.interventions,
-        "robots_lost": rec.lost, "robots_rejoined": rec.rejoined,
+        "robots_lost": rec.lost, "robots_rejoined": rec.rejoined, "pose_rejected": rec.pose_rejected,
         "missed_deadline_fraction": float(rec.late.sum() / max(1, ticks * len(ids))),
         "versions": [list(map(int, v)) for v in versions],
     }

@@ -22,6 +22,7 @@ from typing import Protocol
 import numpy as np
 
 from lcv import wire
+from lcv.errors import EpisodeError
 from lcv.keys import Keys
 from lcv.tasks.base import Task
 from transport import Bus, StopFlag, WarnOnce, decode_or_warn
@@ -61,6 +62,7 @@ class RealtimeRecord:
     interventions: dict = field(default_factory=dict)  # robot -> {reason: count}, from the robots
     lost: dict = field(default_factory=dict)  # robot -> [(run time [s], tick)] of each loss
     rejoined: dict = field(default_factory=dict)
+    pose_rejected: dict = field(default_factory=dict)  # robot -> {reason: ticks} (motion capture)
 
 
 class RealtimeWorld:
@@ -116,11 +118,16 @@ class RealtimeWorld:
         """Announce the episode until every robot is ready (or timeout); the ids still missing.
         Robots that join later are welcome: real time does not need everyone."""
         deadline = time.monotonic() + timeout_s
+        unposed: list[str] = []
         while not stop.is_set() and time.monotonic() < deadline:
             self.announce()
-            if self.ready >= set(self.ids):
+            unposed = self.source.ready() if hasattr(self.source, "ready") else []
+            if self.ready >= set(self.ids) and not unposed:
                 return []
             stop.wait(0.3)
+        if unposed:  # real robots: no episode starts until every robot has a fresh, plausible pose
+            raise EpisodeError(f"no fresh, plausible pose after {timeout_s:g} s for {', '.join(unposed)} "
+                               f"(is each rigid body tracked?)")
         missing = [r for r in self.ids if r not in self.ready]
         if missing:
             log.warning("starting without %s (not ready after %.0f s)", ", ".join(missing), timeout_s)
@@ -219,16 +226,23 @@ class RealtimeWorld:
         with self._lock:
             rec.rejected = dict(self.rejected)
             rec.lost = {k: list(v) for k, v in self.lost.items()}
+            rec.pose_rejected = {k: dict(v) for k, v in getattr(self.source, "rejected", {}).items() if v}
             rec.rejoined = {k: list(v) for k, v in self.rejoined.items()}
         return rec
 
     def _publish(self, tick: int) -> None:
+        """Every robot's pose, except those the pose source has no fresh, plausible pose for
+        (motion capture): their agents' watchdogs then send zero."""
         groups = self.task.group_of
-        pos, vel = self.state.pos[0], self.state.vel[0]
+        pos, vel, yaw = self.state.pos[0], self.state.vel[0], self.state.yaw[0]
+        fresh = getattr(self.source, "fresh", None)
         for i, rid in enumerate(self.ids):
+            if fresh is not None and not fresh[i]:
+                continue
             self.bus.put(self.keys.world_pose(rid), wire.encode(wire.Pose(
                 id=rid, stamp=float(tick), pos=(float(pos[i, 0]), float(pos[i, 1])),
-                vel=(float(vel[i, 0]), float(vel[i, 1])), group=int(groups[i]))), reliable=False)
+                vel=(float(vel[i, 0]), float(vel[i, 1])), group=int(groups[i]),
+                yaw=float(math.remainder(yaw[i], 2 * math.pi)))), reliable=False)
         if self.state.env:
             self.bus.put(self.keys.env, wire.encode(wire.Env(
                 stamp=float(tick), arrays={k: v[0] for k, v in self.state.env.items()})), reliable=False)

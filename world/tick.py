@@ -50,6 +50,7 @@ class WorldState:
     env: dict[str, np.ndarray] = field(default_factory=dict)
     totals: dict[str, np.ndarray] = field(default_factory=dict)
     clamped: np.ndarray = field(init=False)
+    yaw: np.ndarray = field(init=False)  # (L, N) headings [rad]: 0 for simulated holonomic robots
     ticks: int = 0
     _rec: dict[str, Any] = field(default_factory=dict)
 
@@ -62,6 +63,7 @@ class WorldState:
         if self.task.environment is not None and not self.env:
             self.env = self.task.environment.initial((L,))
         self.clamped = np.zeros((L, N), dtype=int)
+        self.yaw = np.zeros((L, N))
         self._not_self = ~np.eye(N, dtype=bool)
         self._all = np.arange(N)
         if self.record:
@@ -93,10 +95,12 @@ class WorldState:
         self.pos[:, J] += v * self.task.dt_s
         self.vel[:, J] = v
 
-    def observe(self, pos: np.ndarray, vel: np.ndarray) -> None:
-        """Poses measured, not simulated (motion capture): pos, vel (L, N, 2)."""
+    def observe(self, pos: np.ndarray, vel: np.ndarray, yaw: np.ndarray | None = None) -> None:
+        """Poses measured, not simulated (motion capture): pos, vel (L, N, 2), yaw (L, N)."""
         self.pos[...] = pos
         self.vel[...] = vel
+        if yaw is not None:
+            self.yaw[...] = yaw
 
     def end_tick(self) -> dict[str, np.ndarray]:
         """Update the environment, read this tick's cost terms {term: (L,)}, record the tick."""
