@@ -195,7 +195,7 @@ class LocalSwarm:
         last = -1
         while True:
             up = sum(self.is_alive(n) for n in names)
-            if up != last and len(names) > 8:
+            if up != last and len(names) > 8 and (up == len(names) or sys.stdout.isatty()):
                 self.say(f"  {up}/{len(names)} processes up", end="\r" if up < len(names) else "\n")
                 last = up
             if up == len(names):
