@@ -29,6 +29,7 @@ def forged_messages(k, episode: str = "e") -> list[tuple[str, bytes]]:
     """What an attacker sends: commands and poses for another robot, the world's ticks, poses and
     episodes, the operator's parameters and e-stop."""
     fast = wire.Command(id="r0", episode=episode, tick=0, vel=(400.0, 0.0), version=0, stamp=0.0, realtime=False)
+    # every forged message is recognisable (is_forged) so an observer can count what got through
     flee = {"max_speed_mps": 50.0, "P": (-TASK.preset.P).tolist()}
     return [
         (k.cmd_vel("r0"), wire.encode(fast)),
@@ -46,6 +47,19 @@ def forged_messages(k, episode: str = "e") -> list[tuple[str, bytes]]:
     ]
 
 
+def is_forged(key: str, payload: bytes) -> bool:
+    """Whether a message seen on the wire is one of forged_messages'."""
+    try:
+        m = wire.decode(payload, key)
+    except Exception:
+        return False
+    return ((isinstance(m, wire.Command) and m.vel == (400.0, 0.0))
+            or (isinstance(m, wire.Pose) and m.pos in ((100.0, 100.0), (0.1, 0.0)))
+            or (isinstance(m, wire.ParamsUpdate) and m.version >= 2**62)
+            or (isinstance(m, wire.Estop) and m.reason == MARK)
+            or (isinstance(m, (wire.Episode, wire.Ready)) and m.episode == MARK))
+
+
 def flood(bus: Bus, messages, stop: threading.Event, sent: list) -> None:
     while not stop.is_set():
         for key, payload in messages:
@@ -58,8 +72,7 @@ def test_with_tls_a_robots_certificate_changes_nothing_of_other_robots_world_or_
     with LocalSwarm(TASK, say=quiet, log_dir=tmp_path / "logs") as swarm:
         seen: list[str] = []
         with Bus(swarm.options("observer")) as watcher, Bus(swarm.options("robot-r1")) as rogue:
-            watcher.subscribe(swarm.keys.everything, lambda k, p: seen.append(k) if MARK.encode() in p or
-                              b"400" in p else None)
+            watcher.subscribe(swarm.keys.everything, lambda k, p: seen.append(k) if is_forged(k, p) else None)
             stop, sent = threading.Event(), []
             t = threading.Thread(target=flood, args=(rogue, forged_messages(swarm.keys), stop, sent))
             t.start()
