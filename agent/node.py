@@ -164,8 +164,7 @@ class Agent:
                 item = self.inbox.get(timeout=self._wait_s())
             except queue.Empty:
                 item = None
-            if not self.step(item):
-                break
+            self.step(item)
         self._send_zero("stopping")
         log.info("stopped after %d commands (%d late timer periods)", self.commands_sent, self.missed_deadlines)
         return 0
@@ -186,11 +185,11 @@ class Agent:
                 wait = min(wait, until_stale + 0.002)
         return wait
 
-    def step(self, item) -> bool:
+    def step(self, item) -> None:
         """One pass of the main loop: handle one inbox item (None: the wait timed out), answer
         state queries, run the real-time control step when due (a new own pose, the timer, or
-        the watchdog), watch the launcher. False when the agent must stop. Tests drive an agent
-        through this with a manual clock and a memory bus."""
+        the watchdog). Tests drive an agent through this with a manual clock and a memory bus;
+        the launcher is watched by a thread of its own (``watch_parent``)."""
         timer = self._timer()
         if item is not None and item is not POSE_EVENT:
             try:
@@ -211,7 +210,6 @@ class Agent:
             elif not timer and (stamp != self._last_stamp or item is None):
                 self._last_stamp = stamp
                 self._guarded_step()  # new pose, or the watchdog (no pose for a while)
-        return True
 
     def status(self) -> wire.Status:
         return wire.Status(id=self.id, instance=self.instance, task=self.task.id,

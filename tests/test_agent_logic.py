@@ -34,8 +34,8 @@ def pump(agent: Agent) -> None:
             item = agent.inbox.get_nowait()
         except queue.Empty:
             break
-        assert agent.step(item)
-    assert agent.step(None)
+        agent.step(item)
+    agent.step(None)
 
 
 def commands(net: MemoryNetwork, rid: str = "r0") -> list[wire.Command]:

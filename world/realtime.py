@@ -111,7 +111,7 @@ class RealtimeWorld:
 
     def _on_ready(self, key: str, payload: bytes) -> None:
         r = decode_or_warn(payload, key, wire.Ready, self._warn_once)
-        if r is not None and r.episode == self.episode and r.error is None:
+        if r is not None and r.episode == self.episode and r.error is None and self.keys.robot_of(key) == r.id:
             self.ready.add(r.id)
 
     def wait_for_robots(self, stop: StopFlag, timeout_s: float) -> list[str]:
