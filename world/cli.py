@@ -126,7 +126,9 @@ def serve_lockstep(bus: Bus, args, task, ids, stop: StopFlag) -> int:
 
 def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     rate = args.rate or 1.0 / task.dt_s
-    state = WorldState(task, *spawns(task, [args.seed]), record=True)
+    # Nothing is kept in memory tick by tick: the run goes to disk as it is made (recording.mcap),
+    # and the result is computed from that file, so an hours-long run does not grow the world.
+    state = WorldState(task, *spawns(task, [args.seed]))
     source = mocap_source(args, ids) if args.mocap else None
     world = RealtimeWorld(bus, args.swarm, task, ids, state, rate_hz=rate, cmd_timeout_s=args.cmd_timeout,
                           source=source)
@@ -187,12 +189,18 @@ def robot_interventions(bus: Bus, keys: Keys) -> dict[str, dict[str, int]]:
 
 
 def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
-    """recording.npz (pos, vel, env_<name>, versions) and result.json (cost, metrics, health)."""
+    """From the run's recording.mcap: recording.npz (pos, vel, env_<name>, versions) and
+    result.json (cost, metrics, health)."""
+    from lcv.tasks.base import Trajectory
+
+    from .recording import read
+
     out.mkdir(parents=True, exist_ok=True)
-    traj = rec.state.trajectory()
+    recorded = read(out / "recording.mcap")
+    traj = Trajectory(task=task, pos=recorded.pos, vel=recorded.vel, env=recorded.env, cost_terms=recorded.terms)
     versions = np.array(rec.versions, dtype=np.int64).reshape(-1, 3)
-    np.savez_compressed(out / "recording.npz", pos=traj.pos, vel=traj.vel, versions=versions,
-                        **{f"env_{k}": v for k, v in traj.env.items()})
+    arrays = {"pos": traj.pos, "vel": traj.vel, "versions": versions, **{f"env_{k}": v for k, v in traj.env.items()}}
+    np.savez_compressed(out / "recording.npz", **arrays)  # type: ignore[arg-type]  # numpy's stub
     terms = {k: sum_over_ticks(v) for k, v in traj.cost_terms.items()}
     ticks = traj.steps
     clamped = rec.state.clamped[0]
