@@ -14,6 +14,7 @@ All keys live under ``lcv/<swarm>/`` so that runs never cross-talk:
     world/episode               episode announcement (world -> robots)
     world/run                   queryable: run one lockstep episode (tuner -> world)
     world/env                   environment state (search-point counters), real time
+    world/state                 queryable: the real-time world's health
     params                      parameter update for the whole swarm
     estop                       emergency stop (reliable, latching)
     estop/state                 queryable: the e-stop in force now
@@ -129,6 +130,11 @@ class Keys:
     @property
     def run(self) -> str:
         return f"{self.prefix}/world/run"
+
+    @property
+    def world_state(self) -> str:
+        """Queryable: the real-time world's health (tick, rate, overruns, per-robot commands)."""
+        return f"{self.prefix}/world/state"
 
     @property
     def env(self) -> str:

@@ -391,6 +391,20 @@ class Status:
     limits: dict = field(default_factory=dict)
 
 
+@message("world_status", task=_str, tick=_counter, rate_hz=_float, elapsed_s=_float, overruns=_counter,
+         estop=_bool, robots=_dict)
+class WorldStatus:
+    """The real-time world's health (the answer to ``world/state``). robots: id -> {"alive",
+    "command_age_s" (-1: none yet), "speed_mps", "late", "stale", "rejected", "lost"}."""
+    task: str
+    tick: int
+    rate_hz: float
+    elapsed_s: float
+    overruns: int
+    estop: bool
+    robots: dict
+
+
 @message("estop", engaged=_bool, reason=_str)
 class Estop:
     """Emergency stop: every robot commands zero velocity while engaged. Latching: a robot stays

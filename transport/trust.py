@@ -43,7 +43,7 @@ def acl(swarm: str, robots: tuple[str, ...] | list[str]) -> dict:
         {"id": "receive", "permission": "allow", "flows": ["egress"], "messages": READ,
          "key_exprs": [f"{P}/**"]},
         {"id": "ask-state", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
-         "key_exprs": [k.params_state, k.estop_state, k.all_states()]},
+         "key_exprs": [k.params_state, k.estop_state, k.all_states(), k.world_state]},
         {"id": "operator-act", "permission": "allow", "flows": ["ingress"], "messages": ["put", "query"],
          "key_exprs": [k.params, f"{P}/robot/*/params", k.estop, k.run]},
         {"id": "tuner-run", "permission": "allow", "flows": ["ingress"], "messages": ["query"],

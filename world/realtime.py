@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
 import threading
 import time
 import uuid
@@ -82,6 +83,8 @@ class RealtimeWorld:
         bus.subscribe(self.keys.all_cmd_vel(), self._on_command)
         bus.subscribe(self.keys.estop, self._on_estop)
         bus.subscribe(self.keys.all_ready(), self._on_ready)
+        self.status_queries: queue.Queue = queue.Queue()
+        bus.serve(self.keys.world_state, self.status_queries)
         self._alive: dict[str, set[str]] = {rid: set() for rid in self.ids}
         self._t0: float | None = None  # when the run started (monotonic)
         self._tick = 0
@@ -121,6 +124,7 @@ class RealtimeWorld:
         unposed: list[str] = []
         while not stop.is_set() and time.monotonic() < deadline:
             self.announce()
+            self._answer_status(None)
             unposed = self.source.ready() if hasattr(self.source, "ready") else []
             if self.ready >= set(self.ids) and not unposed:
                 return []
@@ -159,6 +163,38 @@ class RealtimeWorld:
         if e.engaged != self.estop:
             log.warning("e-stop %s: %s", "ENGAGED" if e.engaged else "released", e.reason)
         self.estop = e.engaged
+
+    def _answer_status(self, rec: RealtimeRecord | None) -> None:
+        """Reply to every waiting ``world/state`` query (from the main loop, never a callback)."""
+        while True:
+            try:
+                q = self.status_queries.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                q.reply(self.keys.world_state, wire.encode(self.status(rec)))
+            finally:
+                q.drop()
+
+    def status(self, rec: RealtimeRecord | None) -> wire.WorldStatus:
+        now = time.monotonic()
+        with self._lock:
+            latest = dict(self._latest)
+            alive = {rid: bool(s) for rid, s in self._alive.items()}
+            lost = {rid: len(v) for rid, v in self.lost.items()}
+            rejected = dict(self.rejected)
+        robots = {}
+        for i, rid in enumerate(self.ids):
+            cmd = latest.get(rid)
+            robots[rid] = {
+                "alive": alive[rid], "command_age_s": round(now - cmd[1], 3) if cmd else -1.0,
+                "speed_mps": round(float(np.hypot(*self.state.vel[0, i])), 4),
+                "late": int(rec.late[i]) if rec is not None else 0,
+                "stale": int(rec.stale[i]) if rec is not None else 0,
+                "rejected": int(rejected.get(self.keys.cmd_vel(rid), 0)), "lost": lost.get(rid, 0)}
+        return wire.WorldStatus(task=self.task.id, tick=self._tick, rate_hz=self.rate_hz,
+                                elapsed_s=round(now - self._t0, 3) if self._t0 is not None else 0.0,
+                                overruns=rec.overruns if rec is not None else 0, estop=self.estop, robots=robots)
 
     def announce(self) -> None:
         self.bus.put(self.keys.episode, wire.encode(wire.Episode(
@@ -220,6 +256,7 @@ class RealtimeWorld:
             self._publish(tick)
             if record is not None:
                 record(tick, now - t0, state, terms)
+            self._answer_status(rec)
             if progress is not None:
                 progress(tick, now - t0)
         rec.wall_s = time.monotonic() - t0
