@@ -27,7 +27,7 @@ from lcv.errors import ConfigError, LcvError
 from lcv.keys import Keys, cell_of, cells_within
 from lcv.law import Controller
 from lcv.tasks.base import Task
-from transport import Bus, Clock, StopFlag, SystemClock, WarnOnce, decode_or_warn, instance_id, watch_parent
+from transport import Bus, Clock, StopFlag, SystemClock, WarnOnce, answers, decode_or_warn, instance_id, watch_parent
 
 from .neighbours import NeighbourTable, Roster, snapshot_view, table_view
 from .params import ParamsState, SafetyLimits, targets
@@ -105,6 +105,8 @@ class Agent:
         self.missed_deadlines = 0  # timer mode: periods that started late
         self._zero_reason = ""
         self.heard: set[str] = set()  # robots whose pose this robot has received
+        env = task.environment
+        self._env_shapes = {} if env is None else {k: v.shape for k, v in env.initial().items()}
         self._next_step = self.clock.monotonic()  # timer mode: when the next control step is due
         self._last_stamp: float | None = None  # stamp of the own pose the last step used
 
@@ -146,11 +148,9 @@ class Agent:
 
     def _env_mismatch(self, arrays: dict) -> str | None:
         """Why environment arrays do not fit this task (names and shapes), or None."""
-        environment = self.task.environment
-        want = {} if environment is None else {k: v.shape for k, v in environment.initial().items()}
         got = {k: v.shape for k, v in arrays.items()}
-        if got != want:
-            return f"environment arrays {got}, this task's are {want}"
+        if got != self._env_shapes:
+            return f"environment arrays {got}, this task's are {self._env_shapes}"
         return None
 
     # --- main loop --------------------------------------------------------------------------------
@@ -444,20 +444,17 @@ class Agent:
     def _ask_for_current_params(self) -> None:
         """A late joiner or a restarted robot asks for the e-stop and the parameters in force
         before it moves (a robot that starts while the e-stop is engaged starts stopped)."""
-        for key, payload in self._ask(self.keys.estop_state):
-            e = decode_or_warn(payload, key, wire.Estop, self._warn_once)
-            if e is not None and e.engaged:
+        for _, e in self._ask(self.keys.estop_state, wire.Estop):
+            if e.engaged:
                 self._on_estop(e)
-        for key, payload in self._ask(self.keys.params_state):
-            state = decode_or_warn(payload, key, wire.ParamsState, self._warn_once)
-            for u in state.updates if state is not None else ():
+        for _, state in self._ask(self.keys.params_state, wire.ParamsState):
+            for u in state.updates:
                 self._on_params(u)
 
-    def _ask(self, selector: str) -> list[tuple[str, bytes]]:
-        """The replies to a state query (none if the network is closed or nobody answers)."""
+    def _ask(self, selector: str, expect) -> list:
+        """The decoded replies to a state query (none if the network is closed or nobody answers)."""
         try:
-            replies = self.bus.query(selector, timeout_s=1.0)
+            return answers(self.bus, selector, expect, self._warn_once, timeout_s=1.0)
         except Exception as e:  # zenoh errors on a closed or unreachable network
             log.info("no answer on %s (%s)", selector, e)
             return []
-        return [(k, p) for k, p, _err in replies if p is not None]

@@ -15,18 +15,15 @@ import time
 from lcv import wire
 from lcv.errors import EpisodeError
 from lcv.keys import Keys, check_name
-from transport import Bus, add_zenoh_arguments, decode_or_warn, options_from_args
+from transport import Bus, add_zenoh_arguments, answers, options_from_args
 
 from .params import _warn_once, require_swarm, robot_states
 
 
 def ledger_estop(bus: Bus, keys: Keys) -> wire.Estop | None:
     """The e-stop in force according to the world's ledger (None: no world answered)."""
-    for key, payload, _err in bus.query(keys.estop_state, timeout_s=2.0):
-        e = None if payload is None else decode_or_warn(payload, key, wire.Estop, _warn_once)
-        if e is not None:
-            return e
-    return None
+    found = answers(bus, keys.estop_state, wire.Estop, _warn_once)
+    return found[0][1] if found else None
 
 
 def set_estop(bus: Bus, swarm: str, engaged: bool, reason: str, timeout_s: float = 5.0) -> dict:

@@ -18,7 +18,8 @@ from lcv import wire
 from lcv.config import read_toml
 from lcv.errors import EpisodeError, UserError
 from lcv.keys import Keys, check_name
-from transport import Bus, WarnOnce, add_zenoh_arguments, decode_or_warn, options_from_args
+from transport import Bus, WarnOnce, add_zenoh_arguments, answers, decode_or_warn, options_from_args
+from transport.bus import robot_states as bus_robot_states
 
 log = logging.getLogger("lcv.params")
 _warn_once = WarnOnce(log)  # a bad answer is logged once per key, then dropped
@@ -61,22 +62,13 @@ def check_update(table: dict, st: wire.Status, where: str) -> None:
 
 def robot_states(bus: Bus, keys: Keys, timeout_s: float = 2.0) -> dict[str, wire.Status]:
     """What every live robot runs now, by id."""
-    out = {}
-    for key, payload, _err in bus.query(keys.all_states(), timeout_s=timeout_s):
-        st = None if payload is None else decode_or_warn(payload, key, wire.Status, _warn_once)
-        if st is not None:
-            out[st.id] = st
-    return out
+    return bus_robot_states(bus, keys, _warn_once, timeout_s)
 
 
 def ledger_version(bus: Bus, keys: Keys) -> int:
     """The newest version the world's ledger has seen (0 if none, or no world)."""
-    best = 0
-    for key, payload, _err in bus.query(keys.params_state, timeout_s=2.0):
-        state = None if payload is None else decode_or_warn(payload, key, wire.ParamsState, _warn_once)
-        if state is not None:
-            best = max([best, *(u.version for u in state.updates)])
-    return best
+    return max((u.version for _, state in answers(bus, keys.params_state, wire.ParamsState, _warn_once)
+                for u in state.updates), default=0)
 
 
 def send_update(bus: Bus, swarm: str, table: dict, robots: tuple[str, ...] | None = None,

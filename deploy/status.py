@@ -12,18 +12,15 @@ import time
 
 from lcv import wire
 from lcv.keys import Keys, check_name
-from transport import Bus, add_zenoh_arguments, decode_or_warn, options_from_args
+from transport import Bus, add_zenoh_arguments, answers, options_from_args
 
 from .estop import ledger_estop
 from .params import _warn_once, require_swarm, robot_states
 
 
 def world_status(bus: Bus, keys: Keys) -> wire.WorldStatus | None:
-    for key, payload, _err in bus.query(keys.world_state, timeout_s=1.0):
-        st = None if payload is None else decode_or_warn(payload, key, wire.WorldStatus, _warn_once)
-        if st is not None:
-            return st
-    return None
+    found = answers(bus, keys.world_state, wire.WorldStatus, _warn_once, timeout_s=1.0)
+    return found[0][1] if found else None
 
 
 def snapshot(bus: Bus, keys: Keys) -> dict:

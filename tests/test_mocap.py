@@ -71,7 +71,7 @@ def test_lost_frozen_jumping_and_flipped_bodies_are_caught_and_recover():
     r.show(t, cf0=((0.003, 0.0, 0.0), quat(0.0)))  # r1 occluded
     now[0] = t + 0.3
     v = s.verdicts()
-    assert v["r0"] != "ok" or True  # r0's last frame is 0.3 s old too: stale
+    assert v["r0"].startswith("lost")  # its last frame is 0.3 s old too (stale after 0.2 s)
     assert v["r1"].startswith("lost")
     t = now[0]
     for k in range(8):  # r1 frozen: the same pose again and again

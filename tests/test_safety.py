@@ -61,7 +61,7 @@ def test_the_acceleration_limit_ramps_up_and_brakes_before_the_fence():
     assert s.apply(np.array([1.0, 0.0]), (0.0, 0.0))[0] == pytest.approx(0.2)  # from rest again
 
 
-def test_an_update_may_lower_the_top_speed_never_raise_it(tmp_path):
+def test_an_update_may_lower_the_top_speed_never_raise_it():
     net = MemoryNetwork()
     clock = ManualClock()
     agent, world = realtime_agent(net, clock)

@@ -149,7 +149,7 @@ def test_insecure_the_application_checks_still_stop_forgeries(tmp_path):
                 rogue.put(k.cmd_vel("r0"), wire.encode(other))  # speaks for r1 on r0's key
                 rogue.put(k.params, wire.msgpack.packb({"schema": wire.SCHEMA, "type": "params", "version": 2**64 - 1,
                                                         "controller": {"P": [[1.0]]}}))
-                rogue.put(k.episode, forged_messages(k, episode)[6][1])  # a controller faster than the robots
+                rogue.put(k.episode, dict(forged_messages(k, episode))[k.episode])  # a 50 m/s controller
                 time.sleep(0.05)
             assert sorted(robot_states(rogue, k)) == list(swarm.ids)  # every robot outlived the forgeries
             assert swarm.procs["world"].wait(timeout=20) == 0

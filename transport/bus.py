@@ -174,6 +174,24 @@ class WarnOnce:
             self.log.warning(message)
 
 
+def answers(bus, selector: str, expect, warn: WarnOnce, timeout_s: float = 2.0) -> list:
+    """[(key, message)] of the replies to one query that decode as ``expect`` (error replies and
+    bad payloads dropped, the latter warned once per key)."""
+    out = []
+    for key, payload, _err in bus.query(selector, timeout_s=timeout_s):
+        msg = None if payload is None else decode_or_warn(payload, key, expect, warn)
+        if msg is not None:
+            out.append((key, msg))
+    return out
+
+
+def robot_states(bus, keys, warn: WarnOnce, timeout_s: float = 2.0) -> dict:
+    """{id: wire.Status} of every live robot of a swarm (``keys``); a reply that speaks for
+    another robot than its key names is dropped."""
+    return {st.id: st for key, st in answers(bus, keys.all_states(), wire.Status, warn, timeout_s)
+            if keys.robot_of(key) == st.id}
+
+
 def decode_or_warn(payload: bytes, key: str, expect, warn: WarnOnce):
     """The decoded message, or None after warning once for this key (bad input is dropped)."""
     try:

@@ -62,9 +62,6 @@ class MemoryQuery:
     def reply(self, key: str, payload: bytes) -> None:
         self.replies.append((key, payload, None))
 
-    def reply_err(self, payload: bytes) -> None:
-        self.replies.append(("", None, payload.decode("utf-8", "replace")))
-
     def drop(self) -> None:
         self.done.set()
 

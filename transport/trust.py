@@ -7,11 +7,12 @@ against its certificate's common name; everyone may receive what is published in
 
 | identity        | may put                                        | may query                     |
 | --------------- | ---------------------------------------------- | ----------------------------- |
-| ``robot-<id>``  | ``robot/<id>/**`` (pose, cmd_vel, ready, ack), | ``params/state``,             |
-|                 | its liveliness token, replies on its state     | ``estop/state``               |
-| ``operator``    | ``params``, ``robot/*/params``, ``estop``      | everything                    |
-| ``tuner``       | nothing                                        | ``world/run``, states         |
-| ``observer``    | nothing                                        | states                        |
+| ``robot-<id>``  | ``robot/<id>/**`` (pose, cmd_vel, ready, ack), | the states: ``params/state``, |
+|                 | its liveliness token, replies on its state     | ``estop/state``, robots',     |
+|                 |                                                | ``world/state``               |
+| ``operator``    | ``params``, ``robot/*/params``, ``estop``      | the states, ``world/run``     |
+| ``tuner``       | nothing                                        | the states, ``world/run``     |
+| ``observer``    | nothing                                        | the states                    |
 
 The world is the router itself; its own session is not a client of these rules. Clients connect
 in client mode with multicast scouting and gossip off (with gossip, peers would reach each other

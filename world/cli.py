@@ -21,12 +21,12 @@ from transport import (
     StopFlag,
     WarnOnce,
     add_zenoh_arguments,
-    decode_or_warn,
     instance_id,
     options_from_args,
     setup_logging,
     watch_parent,
 )
+from transport.bus import robot_states
 from transport.trust import acl, register_swarm
 
 from .batch import spawns
@@ -180,12 +180,8 @@ def mocap_source(args, ids):
 
 def robot_interventions(bus: Bus, keys: Keys) -> dict[str, dict[str, int]]:
     """What each live robot's safety envelope did, by reason (from their state replies)."""
-    out = {}
-    for key, payload, _err in bus.query(keys.all_states(), timeout_s=1.0):
-        st = None if payload is None else decode_or_warn(payload, key, wire.Status, WarnOnce(log))
-        if st is not None and keys.robot_of(key) == st.id:
-            out[st.id] = dict(st.interventions)
-    return dict(sorted(out.items()))
+    states = robot_states(bus, keys, WarnOnce(log), timeout_s=1.0)
+    return {rid: dict(st.interventions) for rid, st in sorted(states.items())}
 
 
 def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:

@@ -2,7 +2,7 @@
 
 The world is the simulator's clock and sensor: for tick k it sends the robots whose turn it is
 the snapshot they sense (``Tick``), waits for every one of their ``Command`` messages for tick k,
-then integrates ``x += v dt``. The update order is the batch engine's (``update_levels``):
+then integrates ``x += v dt``. The update order is the batch engine's (``world.tick.update_levels``):
 synchronous is one group per tick, sequential is robot after robot, with robots that cannot sense
 each other within the tick grouped together. So the trajectory equals the batch engine's to
 round-off. A robot whose liveliness token goes away, that answers with an error, or that stays

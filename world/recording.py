@@ -49,13 +49,12 @@ class Recorder:
         self._sequence = 0
         self._flush()
 
-    def tick(self, tick: int, t_s: float, pos: np.ndarray, vel: np.ndarray, env: dict, terms: dict,
-             extra: dict | None = None) -> None:
+    def tick(self, tick: int, t_s: float, pos: np.ndarray, vel: np.ndarray, env: dict, terms: dict) -> None:
         """One tick: pos, vel (N, 2); env {name: array}; terms {name: float}; t_s: run time [s]."""
         body = {"tick": int(tick), "t": float(t_s), "pos": np.asarray(pos, dtype=float).tolist(),
                 "vel": np.asarray(vel, dtype=float).tolist(),
                 "env": {k: np.asarray(v, dtype=float).tolist() for k, v in env.items()},
-                "terms": {k: float(v) for k, v in terms.items()}, **(extra or {})}
+                "terms": {k: float(v) for k, v in terms.items()}}
         now_ns = time.time_ns()
         self._writer.add_message(self._channel, log_time=now_ns, publish_time=now_ns, sequence=self._sequence,
                                  data=msgpack.packb(body, use_bin_type=True))

@@ -78,8 +78,6 @@ class WorldState:
     # --- within a tick ----------------------------------------------------------------------------
     def levels(self, order: str) -> list[np.ndarray]:
         """Groups of robot indices that are evaluated together this tick (see update_levels)."""
-        from .batch import update_levels
-
         return update_levels(self.pos, order, self.task.sensing.range_m, self.task.max_speed_mps * self.task.dt_s)
 
     def view(self, J: np.ndarray) -> LocalView:
@@ -137,6 +135,40 @@ class WorldState:
         return Trajectory(task=self.task, pos=r["pos"][:, b], vel=r["vel"][:, b],
                           env={k: v[:, b] for k, v in r["env"].items()},
                           cost_terms={k: v[:, b] for k, v in r["terms"].items()})
+
+
+def update_levels(X: np.ndarray, order: str, range_m: float, step_m: float) -> list[np.ndarray]:
+    """The robots of one tick, as groups that can be evaluated together.
+
+    synchronous: one group, all robots measure the tick's snapshot.
+    sequential: robot j must see the new pose of every robot i < j that it could sense. A command
+    depends only on robots strictly within the sensing range (every measure is local), and a robot
+    moves at most ``step_m`` per tick, so i and j are independent within a tick when they start
+    at least range + step apart in every row. Level(j) = 1 + max level of the earlier robots it
+    depends on; evaluating level by level is exactly the one-by-one order, with fewer, larger
+    array operations. X (B, N, 2) [m].
+    """
+    N = X.shape[1]
+    if order == "synchronous" or N == 1:
+        return [np.arange(N)]
+    reach = range_m + step_m + 1e-9 * (1.0 + range_m)  # margin for round-off in the moves
+    i, j = np.triu_indices(N, k=1)
+
+    def close_in(rows: slice) -> np.ndarray:
+        d = X[rows, i] - X[rows, j]  # (rows, pairs, 2)
+        return ((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) < reach * reach).any(axis=0)
+
+    close = close_in(slice(0, 64))  # the union over rows: often complete after a few rows
+    if not close.all() and X.shape[0] > 64:
+        close |= close_in(slice(64, None))
+    depends = np.zeros((N, N), dtype=bool)
+    depends[j[close], i[close]] = True  # depends[later, earlier]
+    level = np.zeros(N, dtype=int)
+    for later in range(1, N):
+        earlier = level[:later][depends[later, :later]]
+        if earlier.size:
+            level[later] = earlier.max() + 1
+    return [np.flatnonzero(level == k) for k in range(level.max() + 1)]
 
 
 def run_levels(state: WorldState, order: str, command) -> None:
