@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from lcv import tasks
+from lcv import inventory, tasks
 from lcv.errors import UserError, exit_code
-from lcv.keys import check_name
+from lcv.keys import Keys, check_name
 from transport import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
 from transport.pki import robot_identity
 
-from .node import Agent, AgentOptions
+from .drivers import make_driver
+from .node import Agent, AgentOptions, VelocityOutput, WireOutput
 from .params import SafetyLimits
 
 
@@ -33,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--geofence", type=float, metavar="M",
                    help="stop at the edge of the square [-M, M]^2 (default: the task's arena when the "
                         "scenario sets geofence=true, else none)")
+    p.add_argument("--inventory", metavar="LAB.toml",
+                   help="a lab inventory: this robot's driver, top speed and the arena's geofence come "
+                        "from its entry (flags given here win)")
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
     p.add_argument("-v", "--verbose", action="store_true")
     add_zenoh_arguments(p, mode="client")
@@ -43,18 +47,29 @@ def run(args) -> int:
     check_name(args.rid, "robot id")
     task = tasks.task_from_args(args)
     controller = tasks.load_task_controller(task, args.params)
+    robot = inventory.load(args.inventory).robot(args.rid) if args.inventory else None
+    lab = inventory.load(args.inventory) if args.inventory else None
+    max_speed = args.max_speed if args.max_speed is not None else (robot.max_speed_mps if robot else None)
+    geofence = args.geofence if args.geofence is not None else (lab.geofence_m if lab else None)
     setup_logging(f"agent[{args.rid}]", args.verbose)
     stop = StopFlag().install()
     options = AgentOptions(stale_s=args.stale, rate_hz=args.rate, parent_pid=args.parent_pid,
-                           limits=SafetyLimits(max_abs_P=args.max_abs_param, max_speed_mps=args.max_speed),
-                           max_accel_mps2=args.max_accel, geofence_m=args.geofence)
+                           limits=SafetyLimits(max_abs_P=args.max_abs_param, max_speed_mps=max_speed),
+                           max_accel_mps2=args.max_accel, geofence_m=geofence)
     zenoh_options = options_from_args(args, require_trust=True)
     if zenoh_options.identity is not None and zenoh_options.identity.name != robot_identity(args.rid):
         raise UserError(f"--identity {args.identity}: is {zenoh_options.identity.name}, not {robot_identity(args.rid)}")
     with Bus(zenoh_options) as bus:
-        agent = Agent(bus, args.swarm, args.rid, task, controller, options)
-        agent.start()
-        return agent.run(stop)
+        outputs: list[VelocityOutput] = [WireOutput(bus, Keys(args.swarm), args.rid)]
+        driver = make_driver(args.rid, robot.driver, args.stale) if robot is not None else None
+        if driver is not None:
+            outputs.append(driver)
+        agent = Agent(bus, args.swarm, args.rid, task, controller, options, outputs=outputs)
+        try:
+            agent.start()
+            return agent.run(stop)
+        finally:
+            agent.close_outputs()  # again if run() did: closing twice is harmless
 
 
 def register(sub) -> None:

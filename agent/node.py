@@ -40,9 +40,15 @@ CELL_MARGIN = 0.25  # recompute the subscribed cells after moving this fraction 
 
 
 class VelocityOutput(Protocol):
-    """Where a robot's command goes: the wire (default), a robot driver, or both."""
+    """Where a robot's command goes: the wire (always) and a robot driver (``agent.drivers``).
+    send: each command (world frame) with the yaw [rad] of the pose it was computed from (None
+    in lockstep); estop: zero now, and hold it; close: zero, then let go (the agent is stopping)."""
 
-    def send(self, cmd: wire.Command) -> None: ...
+    def send(self, cmd: wire.Command, yaw: float | None) -> None: ...
+
+    def estop(self) -> None: ...
+
+    def close(self) -> None: ...
 
 
 class WireOutput:
@@ -51,8 +57,14 @@ class WireOutput:
     def __init__(self, bus: Bus, keys: Keys, rid: str):
         self.bus, self.key = bus, keys.cmd_vel(rid)
 
-    def send(self, cmd: wire.Command) -> None:
+    def send(self, cmd: wire.Command, yaw: float | None) -> None:
         self.bus.put(self.key, wire.encode(cmd), reliable=not cmd.realtime)
+
+    def estop(self) -> None:
+        pass  # the agent sends a zero command itself
+
+    def close(self) -> None:
+        pass
 
 
 @dataclass(frozen=True)
@@ -166,8 +178,17 @@ class Agent:
                 item = None
             self.step(item)
         self._send_zero("stopping")
+        self.close_outputs()
         log.info("stopped after %d commands (%d late timer periods)", self.commands_sent, self.missed_deadlines)
         return 0
+
+    def close_outputs(self) -> None:
+        """Each output sends zero and lets go (a driver's failure is logged, the others still close)."""
+        for out in self.outputs:
+            try:
+                out.close()
+            except Exception as e:
+                log.warning("closing output %s failed: %s", type(out).__name__, e)
 
     def _timer(self) -> bool:
         return self.episode is not None and self.episode.realtime and self.options.rate_hz is not None
@@ -388,8 +409,9 @@ class Agent:
         cmd = wire.Command(id=self.id, episode=self.episode.episode if self.episode else "", tick=tick,
                            vel=(float(v[0]), float(v[1])), version=self.params.version,
                            stamp=self.clock.time(), realtime=bool(self.episode and self.episode.realtime))
+        yaw = self.own_pose[0].yaw if self.own_pose is not None and cmd.realtime else None
         for out in self.outputs:
-            out.send(cmd)
+            out.send(cmd, yaw)
         self.commands_sent += 1
 
     def _send_zero(self, why: str) -> None:
@@ -407,6 +429,8 @@ class Agent:
             log.warning("e-stop %s: %s", "ENGAGED" if e.engaged else "released", e.reason)
         self.estopped = e.engaged
         if e.engaged:
+            for out in self.outputs:
+                out.estop()
             self._send_zero("e-stop")
 
     def _on_params(self, u: wire.ParamsUpdate) -> None:
