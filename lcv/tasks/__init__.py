@@ -124,12 +124,14 @@ def add_scenario_arguments(p) -> None:
     g.add_argument("--scenario", metavar="FILE.toml", help="scenario parameters from a TOML file")
 
 
-def task_from_args(args, name: str | None = None) -> Task:
-    """The task named by ``args.task`` (or ``name``) with the scenario of ``args``: the file,
-    then --robots, then --set (later wins)."""
+def task_from_args(args, name: str | None = None, defaults: Mapping[str, Any] | None = None,
+                   defaults_from: str = "") -> Task:
+    """The task named by ``args.task`` (or ``name``) with the scenario of ``args``: ``defaults``
+    (e.g. a lab inventory's, read from ``defaults_from``), the file, then --robots, then --set
+    (later wins)."""
     name = name or args.task
-    settings: dict[str, Any] = {}
-    where: dict[str, str] = {}
+    settings: dict[str, Any] = dict(defaults or {})
+    where: dict[str, str] = {k: defaults_from for k in settings}
     if getattr(args, "scenario", None):
         table = read_scenario_file(args.scenario)
         file_task = table.pop("task", None)

@@ -1,0 +1,332 @@
+"""The lab inventory: which robots exist, how each is driven, where the mocap and the world are.
+
+One TOML file (``examples/lab.toml`` is the paper's hardware swap) read by ``lcv up --inventory``,
+the world (mocap system, frame transform, rigid bodies), every agent (its driver, top speed) and
+the lab in a box (the same file plays against a simulated lab). Every key is checked; an error
+names the file and the key. A resolved copy (``Inventory.to_json``, ports filled in for a lab in a
+box) is written beside a run's results and is what its processes read.
+
+    task = "antipodal-lab"
+    [world]   listen = "tls/0.0.0.0:7448", rate_hz = 10
+    [mocap]   system = "optitrack", hostname = "192.168.1.10", flip = "xy", rotation_deg = 0,
+              origin_m = [0, 0], stale_s = 0.2, settings = { port_command = "1510" }
+    [arena]   geofence_m = 1.2
+    [[robots]] id = "r0", body = "robot1", host = "robot1", max_speed_mps = 0.1, radius_m = 0.08
+      [robots.driver] kind = "ros2", router = "tcp/127.0.0.1:7447", topic = "/robot1/cmd_vel",
+                      drive = "omni" | "diff", offset_m = 0.05, message = "Twist", distro = "auto"
+    [lab_sim] latency_s, noise_m, accel_mps2, cmd_timeout_s, mocap_rate_hz,
+              events = [{ at_s = 5, robot = "r0", kind = "occlude" | "freeze" | "jump", for_s = 1 }]
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from .config import check_keys, read_toml
+from .errors import ConfigError
+from .keys import check_name
+
+DRIVERS = ("ros2", "crazyflie", "none")
+DRIVES = ("omni", "diff")
+EVENTS = ("occlude", "freeze", "jump")
+ROS_ROUTER = "tcp/127.0.0.1:7447"  # rmw_zenoh's router on the robot computer (Zenoh's default port)
+WORLD_LISTEN = "tls/0.0.0.0:7448"  # not 7447: a base station running ROS has rmw_zenoh's router there
+
+
+def _get(table: dict, key: str, kind, default, where: str):
+    """table[key] checked against kind (a type or tuple of types); default if absent."""
+    if key not in table:
+        return default
+    value = table[key]
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    if isinstance(value, bool) and bool not in kinds or not isinstance(value, kinds):
+        names = " or ".join(k.__name__ for k in kinds)
+        raise ConfigError(f"{where}.{key}: must be {names}, got {value!r}")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{where}.{key}: {value} is not a finite number")
+    return value
+
+
+def _positive(table: dict, key: str, default, where: str, allow_zero: bool = False):
+    value = _get(table, key, (int, float), default, where)
+    if value is not None and (value < 0 or (value == 0 and not allow_zero)):
+        raise ConfigError(f"{where}.{key}: must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+    return None if value is None else float(value)
+
+
+def _choice(table: dict, key: str, choices, default, where: str) -> str:
+    value = _get(table, key, str, default, where)
+    if value not in choices:
+        raise ConfigError(f"{where}.{key}: {value!r} is not one of {', '.join(choices)}")
+    return value
+
+
+@dataclass(frozen=True)
+class DriverSpec:
+    """How a robot is driven. kind: ros2 (a geometry_msgs Twist through the robot's rmw_zenoh
+    router), crazyflie (cflib) or none (the wire only). rate_hz: the driver streams at this rate."""
+
+    kind: str = "none"
+    rate_hz: float = 20.0
+    # ros2
+    router: str = ROS_ROUTER
+    domain: int = 0
+    topic: str = ""
+    message: str = "Twist"  # or TwistStamped
+    drive: str = "omni"  # omni: body-frame (vx, vy); diff: unicycle (v, w) about a point offset_m ahead
+    offset_m: float = 0.05
+    distro: str = "auto"  # auto: the type hash from the robot's subscriber's liveliness token
+    frame_id: str = ""
+    # crazyflie
+    uri: str = ""
+    height_m: float = 0.5
+    takeoff_s: float = 2.0
+    land_s: float = 2.0
+
+    KEYS = ("kind", "rate_hz", "router", "domain", "topic", "message", "drive", "offset_m", "distro",
+            "frame_id", "uri", "height_m", "takeoff_s", "land_s")
+
+    @classmethod
+    def parse(cls, t: dict, where: str, body: str) -> DriverSpec:
+        check_keys(t, cls.KEYS, where)
+        kind = _choice(t, "kind", DRIVERS, "none", where)
+        d = cls(kind=kind, rate_hz=_positive(t, "rate_hz", 20.0, where),
+                router=_get(t, "router", str, ROS_ROUTER, where), domain=_get(t, "domain", int, 0, where),
+                topic=_get(t, "topic", str, f"/{body}/cmd_vel", where),
+                message=_choice(t, "message", ("Twist", "TwistStamped"), "Twist", where),
+                drive=_choice(t, "drive", DRIVES, "omni", where), offset_m=_positive(t, "offset_m", 0.05, where),
+                distro=_choice(t, "distro", ("auto", "humble", "jazzy", "kilted", "rolling"), "auto", where),
+                frame_id=_get(t, "frame_id", str, "", where), uri=_get(t, "uri", str, "", where),
+                height_m=_positive(t, "height_m", 0.5, where), takeoff_s=_positive(t, "takeoff_s", 2.0, where),
+                land_s=_positive(t, "land_s", 2.0, where))
+        if kind == "ros2" and not d.router.startswith(("tcp/", "udp/", "tls/", "quic/", "unixsock-stream/")):
+            raise ConfigError(f"{where}.router: {d.router!r} is not a Zenoh endpoint (e.g. {ROS_ROUTER})")
+        if kind == "ros2" and not d.topic.startswith("/"):
+            raise ConfigError(f"{where}.topic: {d.topic!r} must be an absolute ROS topic (/name/cmd_vel)")
+        if kind == "crazyflie" and not d.uri:
+            raise ConfigError(f"{where}.uri: a crazyflie driver needs its radio uri (radio://0/80/2M/E7E7E7E7E7)")
+        if not 0 <= d.domain <= 232:
+            raise ConfigError(f"{where}.domain: ROS domain ids are 0-232, got {d.domain}")
+        return d
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """One robot: its id in the swarm, its rigid body in the mocap, the computer it runs on, its
+    top speed [m/s] and radius [m] (None: the task's), its driver; start: where the lab in a box
+    places it (x, y [m], yaw [rad], task frame; None: the task's start)."""
+
+    id: str
+    body: str
+    host: str = "localhost"
+    max_speed_mps: float | None = None
+    radius_m: float | None = None
+    driver: DriverSpec = DriverSpec()
+    start: tuple[float, float, float] | None = None
+
+    KEYS = ("id", "body", "host", "max_speed_mps", "radius_m", "driver", "start")
+
+    @classmethod
+    def parse(cls, t: dict, where: str) -> RobotSpec:
+        check_keys(t, cls.KEYS, where)
+        rid = _get(t, "id", str, None, where)
+        if rid is None:
+            raise ConfigError(f"{where}: every robot needs an id")
+        check_name(rid, f"{where}.id")
+        body = _get(t, "body", str, rid, where)
+        start = _get(t, "start", list, None, where)
+        if start is not None and (len(start) not in (2, 3) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in start)):
+            raise ConfigError(f"{where}.start: expected [x, y] or [x, y, yaw], got {start!r}")
+        return cls(id=rid, body=body, host=_get(t, "host", str, "localhost", where),
+                   max_speed_mps=_positive(t, "max_speed_mps", None, where),
+                   radius_m=_positive(t, "radius_m", None, where),
+                   driver=DriverSpec.parse(_get(t, "driver", dict, {}, where), f"{where}.driver", body),
+                   start=None if start is None else (float(start[0]), float(start[1]),
+                                                     float(start[2]) if len(start) == 3 else 0.0))
+
+
+@dataclass(frozen=True)
+class MocapSpec:
+    """The motion-capture system (a motioncapture backend) and the lab-to-task frame transform."""
+
+    system: str = "optitrack"
+    hostname: str = "127.0.0.1"
+    settings: dict = field(default_factory=dict)  # more motioncapture settings (strings)
+    flip: str = ""
+    rotation_deg: float = 0.0
+    origin_m: tuple[float, float] = (0.0, 0.0)
+    stale_s: float = 0.2
+    timeout_s: float = 5.0
+
+    KEYS = ("system", "hostname", "settings", "flip", "rotation_deg", "origin_m", "stale_s", "timeout_s")
+
+    @classmethod
+    def parse(cls, t: dict, where: str) -> MocapSpec:
+        check_keys(t, cls.KEYS, where)
+        flip = _get(t, "flip", str, "", where)
+        if set(flip) - set("xy"):
+            raise ConfigError(f"{where}.flip: {flip!r}: name the lab axes to flip, x, y or xy")
+        origin = _get(t, "origin_m", list, [0.0, 0.0], where)
+        if len(origin) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in origin):
+            raise ConfigError(f"{where}.origin_m: expected [x, y] in metres, got {origin!r}")
+        settings = _get(t, "settings", dict, {}, where)
+        return cls(system=_get(t, "system", str, "optitrack", where),
+                   hostname=_get(t, "hostname", str, "127.0.0.1", where),
+                   settings={str(k): str(v) for k, v in settings.items()}, flip=flip,
+                   rotation_deg=float(_get(t, "rotation_deg", (int, float), 0.0, where)),
+                   origin_m=(float(origin[0]), float(origin[1])),
+                   stale_s=_positive(t, "stale_s", 0.2, where), timeout_s=_positive(t, "timeout_s", 5.0, where))
+
+    def config(self) -> dict[str, str]:
+        """The motioncapture.connect settings."""
+        return {"hostname": self.hostname, **self.settings}
+
+
+@dataclass(frozen=True)
+class LabEvent:
+    """A scripted fault of the lab in a box: at_s [s] after the first command, for_s long."""
+
+    at_s: float
+    robot: str
+    kind: str
+    for_s: float = 1.0
+    jump_m: float = 0.5
+
+
+@dataclass(frozen=True)
+class LabSimSpec:
+    """The simulated lab: command latency [s], pose noise [m] and [rad], acceleration limit
+    [m/s^2], the robots' own command timeout [s] (what a ROS base does when commands stop),
+    the mocap frame rate [Hz], scripted faults, and a seed."""
+
+    latency_s: float = 0.02
+    noise_m: float = 0.0005
+    noise_yaw_rad: float = 0.002
+    accel_mps2: float = 1.0
+    cmd_timeout_s: float = 0.5
+    mocap_rate_hz: float = 100.0
+    events: tuple[LabEvent, ...] = ()
+    seed: int = 0
+
+    KEYS = ("latency_s", "noise_m", "noise_yaw_rad", "accel_mps2", "cmd_timeout_s", "mocap_rate_hz", "events",
+            "seed")
+
+    @classmethod
+    def parse(cls, t: dict, where: str, ids) -> LabSimSpec:
+        check_keys(t, cls.KEYS, where)
+        events = []
+        for i, e in enumerate(_get(t, "events", list, [], where)):
+            w = f"{where}.events[{i}]"
+            if not isinstance(e, dict):
+                raise ConfigError(f"{w}: expected a table {{ at_s, robot, kind, for_s }}")
+            check_keys(e, ("at_s", "robot", "kind", "for_s", "jump_m"), w)
+            robot = _get(e, "robot", str, "", w)
+            if robot not in ids:
+                raise ConfigError(f"{w}.robot: {robot!r} is not a robot of this inventory ({', '.join(ids)})")
+            events.append(LabEvent(at_s=_positive(e, "at_s", 0.0, w, allow_zero=True), robot=robot,
+                                   kind=_choice(e, "kind", EVENTS, "", w), for_s=_positive(e, "for_s", 1.0, w),
+                                   jump_m=_positive(e, "jump_m", 0.5, w)))
+        return cls(latency_s=_positive(t, "latency_s", 0.02, where, allow_zero=True),
+                   noise_m=_positive(t, "noise_m", 0.0005, where, allow_zero=True),
+                   noise_yaw_rad=_positive(t, "noise_yaw_rad", 0.002, where, allow_zero=True),
+                   accel_mps2=_positive(t, "accel_mps2", 1.0, where),
+                   cmd_timeout_s=_positive(t, "cmd_timeout_s", 0.5, where),
+                   mocap_rate_hz=_positive(t, "mocap_rate_hz", 100.0, where),
+                   events=tuple(events), seed=_get(t, "seed", int, 0, where))
+
+
+@dataclass(frozen=True)
+class Inventory:
+    """A whole lab (see the module docstring). ``source``: the file it was read from."""
+
+    task: str
+    robots: tuple[RobotSpec, ...]
+    mocap: MocapSpec = MocapSpec()
+    world_listen: str = WORLD_LISTEN
+    world_host: str = "localhost"
+    rate_hz: float | None = None
+    geofence_m: float | None = None
+    lab_sim: LabSimSpec = LabSimSpec()
+    scenario: dict = field(default_factory=dict)  # --set values for the task
+    source: str = ""
+
+    TOP = ("task", "scenario", "world", "mocap", "arena", "robots", "lab_sim")
+
+    @property
+    def ids(self) -> tuple[str, ...]:
+        return tuple(r.id for r in self.robots)
+
+    def robot(self, rid: str) -> RobotSpec:
+        for r in self.robots:
+            if r.id == rid:
+                return r
+        raise ConfigError(f"{self.source}: no robot {rid!r} in the inventory ({', '.join(self.ids)})")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], where: str) -> Inventory:
+        check_keys(d, cls.TOP, where)
+        robots_t = _get(d, "robots", list, [], where)
+        if not robots_t:
+            raise ConfigError(f"{where}: no [[robots]]: an inventory names at least one robot")
+        robots = tuple(RobotSpec.parse(r if isinstance(r, dict) else {"?": r}, f"{where}: robots[{i}]")
+                       for i, r in enumerate(robots_t))
+        for what in ("id", "body"):
+            values = [getattr(r, what) for r in robots]
+            dup = sorted({v for v in values if values.count(v) > 1})
+            if dup:
+                raise ConfigError(f"{where}: robots share the {what} {dup[0]!r}; each needs its own")
+        world = _get(d, "world", dict, {}, where)
+        check_keys(world, ("listen", "host", "rate_hz"), f"{where}: world")
+        arena = _get(d, "arena", dict, {}, where)
+        check_keys(arena, ("geofence_m",), f"{where}: arena")
+        scenario = _get(d, "scenario", dict, {}, where)
+        ids = tuple(r.id for r in robots)
+        return cls(task=_get(d, "task", str, "antipodal-lab", where), robots=robots,
+                   mocap=MocapSpec.parse(_get(d, "mocap", dict, {}, where), f"{where}: mocap"),
+                   world_listen=_get(world, "listen", str, WORLD_LISTEN, f"{where}: world"),
+                   world_host=_get(world, "host", str, "localhost", f"{where}: world"),
+                   rate_hz=_positive(world, "rate_hz", None, f"{where}: world"),
+                   geofence_m=_positive(arena, "geofence_m", None, f"{where}: arena"),
+                   lab_sim=LabSimSpec.parse(_get(d, "lab_sim", dict, {}, where), f"{where}: lab_sim", ids),
+                   scenario=dict(scenario), source=where)
+
+    def to_json(self) -> str:
+        """The resolved inventory as JSON (what a run's processes read; ``load`` reads it back)."""
+        d = asdict(self)
+        d.pop("source")
+        return json.dumps(d, indent=1)
+
+    @classmethod
+    def from_json(cls, text: str, where: str) -> Inventory:
+        try:
+            d = json.loads(text)
+            robots = tuple(RobotSpec(**{**r, "driver": DriverSpec(**r["driver"]),
+                                        "start": None if r["start"] is None else tuple(r["start"])})
+                           for r in d.pop("robots"))
+            lab = d.pop("lab_sim")
+            lab = LabSimSpec(**{**lab, "events": tuple(LabEvent(**e) for e in lab["events"])})
+            mocap = d.pop("mocap")
+            mocap = MocapSpec(**{**mocap, "origin_m": tuple(mocap["origin_m"])})
+            return cls(**d, robots=robots, lab_sim=lab, mocap=mocap, source=where)
+        except (ValueError, KeyError, TypeError) as e:
+            raise ConfigError(f"{where}: not a resolved inventory ({type(e).__name__}: {e})") from None
+
+    def with_robot(self, rid: str, **changes) -> Inventory:
+        return replace(self, robots=tuple(replace(r, **changes) if r.id == rid else r for r in self.robots))
+
+
+def load(path: str | Path) -> Inventory:
+    """An inventory from its TOML file (or the resolved JSON copy a run writes)."""
+    path = Path(path)
+    if path.suffix == ".json":
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as e:
+            raise ConfigError(f"{path}: cannot read ({e.strerror or e})") from None
+        return Inventory.from_json(text, str(path))
+    return Inventory.from_dict(read_toml(path), str(path))
