@@ -52,7 +52,8 @@ class FakeReader:
 
 def source(reader, now):
     return MocapSource(reader, {"r0": "cf0", "r1": "cf1"}, ("r0", "r1"), FrameTransform(),
-                       Plausibility(stale_s=0.2, freeze_frames=5, max_speed_mps=1.0, max_yaw_rate_rps=10.0),
+                       Plausibility(stale_s=0.2, freeze_s=0.05, settle_s=0.015, max_speed_mps=1.0,
+                                    max_yaw_rate_rps=10.0),
                        clock=lambda: now[0])
 
 
@@ -93,7 +94,7 @@ def test_lost_frozen_jumping_and_flipped_bodies_are_caught_and_recover():
     t += 0.01
     now[0] = t
     r.show(t, cf0=((0.504, 0.0, 0.0), quat(math.pi)), cf1=((1.0, 0.504, 0.0), quat(0.0)))  # a flipped solution
-    assert s.verdicts()["r0"].startswith("heading flipped")
+    assert s.verdicts()["r0"].startswith("flipped")
 
 
 def test_the_world_publishes_only_robots_with_a_plausible_pose():
@@ -108,7 +109,7 @@ def test_the_world_publishes_only_robots_with_a_plausible_pose():
     world._publish(1)
     poses = [wire.decode(p, k, wire.Pose) for k, p in net.puts if "/pose" in k]
     assert [p.id for p in poses] == ["r0"] and poses[0].yaw == pytest.approx(0.5)
-    assert s.rejected["r1"] == {"never seen": 1}
+    assert s.rejected["r1"] == {"unseen": 1}
 
 
 def test_connecting_to_an_absent_vicon_is_a_clear_error_within_the_timeout():

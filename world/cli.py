@@ -70,6 +70,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--lab-flip", default="", metavar="AXES", help="flip these lab axes: x, y or xy (the paper's: xy)")
     m.add_argument("--lab-rotation", type=float, default=0.0, metavar="DEG", help="then rotate by this [deg]")
     m.add_argument("--lab-origin", default="0,0", metavar="X,Y", help="then subtract this point [m]")
+    m.add_argument("--inventory", metavar="LAB.toml",
+                   help="take the mocap system, its settings, the frame transform and the rigid bodies from "
+                        "a lab inventory (instead of the flags above)")
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
     p.add_argument("-v", "--verbose", action="store_true")
     add_zenoh_arguments(p, mode="router")
@@ -129,7 +132,8 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     # Nothing is kept in memory tick by tick: the run goes to disk as it is made (recording.mcap),
     # and the result is computed from that file, so an hours-long run does not grow the world.
     state = WorldState(task, *spawns(task, [args.seed]))
-    source = mocap_source(args, ids) if args.mocap else None
+    source = inventory_mocap_source(args.inventory, ids) if args.inventory else (
+        mocap_source(args, ids) if args.mocap else None)
     world = RealtimeWorld(bus, args.swarm, task, ids, state, rate_hz=rate, cmd_timeout_s=args.cmd_timeout,
                           source=source)
     announce_ready(bus, args.swarm)
@@ -147,6 +151,8 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     finally:
         if recorder is not None:
             recorder.close()
+        if source is not None:
+            source.close()
     rec.interventions = robot_interventions(bus, Keys(args.swarm))
     if args.out:
         write_realtime(Path(args.out), task, ids, args.seed, rate, rec)
@@ -176,6 +182,22 @@ def mocap_source(args, ids):
                                flip_x="x" in args.lab_flip, flip_y="y" in args.lab_flip)
     reader = MocapReader(args.mocap, {"hostname": args.mocap_host}, timeout_s=args.mocap_timeout)
     return MocapSource(reader, bodies, ids, transform)
+
+
+def inventory_mocap_source(path: str, ids: tuple[str, ...]):
+    """The motion-capture pose source a lab inventory describes (its robots must be ``ids``)."""
+    from lcv import inventory
+
+    from .mocap import FrameTransform, MocapReader, MocapSource, Plausibility
+
+    inv = inventory.load(path)
+    if set(inv.ids) != set(ids):
+        raise UserError(f"{path}: the inventory's robots {', '.join(inv.ids)} are not this world's {', '.join(ids)}")
+    m = inv.mocap
+    transform = FrameTransform(origin_m=m.origin_m, rotation_rad=math.radians(m.rotation_deg),
+                               flip_x="x" in m.flip, flip_y="y" in m.flip)
+    reader = MocapReader(m.system, m.config(), timeout_s=m.timeout_s)
+    return MocapSource(reader, {r.id: r.body for r in inv.robots}, ids, transform, Plausibility(stale_s=m.stale_s))
 
 
 def robot_interventions(bus: Bus, keys: Keys) -> dict[str, dict[str, int]]:

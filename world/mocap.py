@@ -62,13 +62,14 @@ class FrameTransform:
 
 @dataclass(frozen=True)
 class Plausibility:
-    """What a real pose looks like. stale_s: no new frame of the body for this long; freeze_frames:
-    this many identical poses in a row (the mocap repeating its last solution); max_speed_mps: a
-    jump faster than this between frames; max_yaw_rate_rps: a heading change faster than this (a
-    flipped solution)."""
+    """What a real pose looks like. stale_s: no new frame of the body for this long; freeze_s: the
+    identical pose repeated for this long [s] (the mocap repeating its last solution: a real one
+    jitters by tenths of a millimetre); max_speed_mps: a jump faster than this between frames;
+    max_yaw_rate_rps: a heading change faster than this (a flipped solution)."""
 
     stale_s: float = 0.2
-    freeze_frames: int = 30
+    freeze_s: float = 0.3
+    settle_s: float = 0.3
     max_speed_mps: float = 2.0
     max_yaw_rate_rps: float = 20.0
 
@@ -81,8 +82,9 @@ class BodyTrack:
     yaw: float = 0.0
     t: float = -math.inf
     vel: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    repeats: int = 0
-    verdict: str = "never seen"
+    same_since: float | None = None  # time of the first frame of a run of identical poses
+    settling_until: float = -math.inf  # after a jump or flip: not trusted before this time
+    verdict: str = "unseen (no frame of its body yet)"
 
     def update(self, pos: np.ndarray, yaw: float, t: float, rules: Plausibility) -> str:
         """Take a new measurement at time t [s]; the verdict ("ok" or why not)."""
@@ -93,26 +95,33 @@ class BodyTrack:
             step = float(np.hypot(*(pos - self.pos)))
             dyaw = abs(math.remainder(yaw - self.yaw, 2 * math.pi))
             if step == 0.0 and dyaw == 0.0:
-                self.repeats += 1
+                if self.same_since is None:
+                    self.same_since = self.t
             else:
-                self.repeats = 0
-            if step / dt > rules.max_speed_mps and self.verdict == "ok":
-                self.verdict = f"jumped {step:.3f} m in {dt:.3f} s"
-                self.pos, self.yaw, self.t = pos, yaw, t  # re-anchor: the next frames must be consistent
-                return self.verdict
-            if dyaw / dt > rules.max_yaw_rate_rps and self.verdict == "ok":
-                self.verdict = f"heading flipped by {math.degrees(dyaw):.0f} deg"
+                self.same_since = None
+            jump = step / dt > rules.max_speed_mps
+            if jump or dyaw / dt > rules.max_yaw_rate_rps:
+                self.verdict = (f"jumped {step:.3f} m in {dt:.3f} s" if jump
+                                else f"flipped: the heading turned {math.degrees(dyaw):.0f} deg")
+                # re-anchor: the next frames must agree with this one for settle_s
                 self.pos, self.yaw, self.t = pos, yaw, t
+                self.settling_until = t + rules.settle_s
                 return self.verdict
             self.vel = (pos - self.pos) / dt
         self.pos, self.yaw, self.t = pos, yaw, t
-        self.verdict = "frozen (the same pose repeated)" if self.repeats >= rules.freeze_frames else "ok"
+        held = 0.0 if self.same_since is None else t - self.same_since
+        if held >= rules.freeze_s:
+            self.verdict = f"frozen (the same pose for {held:.2f} s)"
+        elif t < self.settling_until:
+            self.verdict = f"settling (after a jump or flip, {self.settling_until - t:.2f} s to go)"
+        else:
+            self.verdict = "ok"
         return self.verdict
 
     def fresh(self, now: float, rules: Plausibility) -> str:
         """The verdict now: stale if no frame came for stale_s."""
         if self.pos is None:
-            return "never seen"
+            return "unseen (no frame of its body yet)"
         if now - self.t > rules.stale_s:
             return f"lost (no pose for {now - self.t:.2f} s)"
         return self.verdict
@@ -132,6 +141,7 @@ class MocapReader:
         self.received = -math.inf  # monotonic time of the latest frame
         self.frames = 0
         self._lock = threading.Lock()
+        self._closing = False
         ctx = multiprocessing.get_context("spawn")
         mine, theirs = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(target=_client, args=(system, self.config, theirs), name="mocap", daemon=True)
@@ -154,7 +164,8 @@ class MocapReader:
             try:
                 _, frame = self._pipe.recv()
             except (EOFError, OSError):  # the client died: frames stop, every body turns stale
-                log.error("motion capture client stopped")
+                if not self._closing:
+                    log.error("motion capture client stopped")
                 return
             bodies = {name: (np.array(p, dtype=float), tuple(q)) for name, (p, q) in frame.items()}
             with self._lock:
@@ -166,6 +177,7 @@ class MocapReader:
             return dict(self.bodies), self.received
 
     def close(self) -> None:
+        self._closing = True
         if self._proc.is_alive():
             self._proc.kill()
         self._proc.join(timeout=5)
@@ -195,7 +207,8 @@ class MocapSource:
     """The world's pose source for real robots: ``step`` observes the measured poses of every
     robot whose rigid body has a fresh, plausible pose; the others keep their last pose and are
     reported (``fresh`` is False for them, so the world does not publish a pose for them and their
-    agents' watchdogs send zero). ``rejected``: robot -> {reason: frames}."""
+    agents' watchdogs send zero). ``rejected``: robot -> {kind: ticks}, the kinds: lost, unseen,
+    frozen, jumped, flipped, settling."""
 
     def __init__(self, reader, bodies: dict[str, str], ids: tuple[str, ...], transform: FrameTransform,
                  rules: Plausibility = Plausibility(), clock=time.monotonic):
@@ -223,6 +236,9 @@ class MocapSource:
             out[rid] = track.fresh(now, self.rules)
         return out
 
+    def close(self) -> None:
+        self.reader.close()
+
     def ready(self) -> list[str]:
         """Robots without a fresh, plausible pose (an episode starts only when this is empty)."""
         return [rid for rid, v in self.verdicts().items() if v != "ok"]
@@ -234,7 +250,7 @@ class MocapSource:
             if not ok:
                 if self.fresh[i] or not self.rejected[rid]:
                     log.warning("robot %s: no plausible pose: %s", rid, verdicts[rid])
-                self.rejected[rid][verdicts[rid].split(" (")[0]] += 1
+                self.rejected[rid][verdicts[rid].split()[0].rstrip(":")] += 1  # by kind: lost, frozen, ...
             self.fresh[i] = ok
         pos, vel, yaw = state.pos[0].copy(), np.zeros_like(state.vel[0]), state.yaw[0].copy()
         for i, rid in enumerate(self.ids):

@@ -1,0 +1,5 @@
+import sys
+
+from world.lab.cli import main
+
+sys.exit(main())

@@ -1,0 +1,252 @@
+"""The lab in a box: a process that plays the physical lab for rehearsals and tests.
+
+It is what the robots and the motion-capture system would be, and nothing of the swarm: for each
+robot of an inventory it runs that robot's ROS 2 side (a Zenoh router on the robot's router
+endpoint, as rmw_zenoh's is, with a ``cmd_vel`` subscriber declared as an rmw_zenoh node
+declares it) and decodes the Twist bytes as the robot would (attachment and CDR checked; a
+malformed sample is dropped and counted, as rmw_zenoh drops it); it moves simulated omni-wheel or
+differential-drive bases with command latency, an acceleration limit and the base's own command
+timeout; and it serves their poses as an OptiTrack would (``natnet.NatNetServer``, in the lab
+frame of the inventory's transform, with noise), including scripted occlusions, freezes and jumps.
+
+It writes ``lab.json`` (every 0.5 s and at the end: per robot what it received) and
+``lab-commands.jsonl`` (every command a robot received, with its receive time).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from lcv import tasks
+from lcv.errors import WireError
+from lcv.inventory import Inventory, LabSimSpec, RobotSpec
+from lcv.wire import write_json
+from transport import StopFlag, ZenohOptions, ros2
+from world.mocap import FrameTransform
+
+from .natnet import BodyFrame, NatNetServer
+
+log = logging.getLogger("lcv.lab")
+BODY_HEIGHT_M = 0.1
+LAB_DISTRO = "jazzy"  # what the simulated robots run when the inventory says "auto"
+
+
+@dataclass
+class SimBase:
+    """One robot's true state in the task frame and its command pipeline. pos: (2,) [m] (for a
+    differential drive, the point offset_m ahead of the axle); yaw [rad]; vel: (2,) [m/s]."""
+
+    spec: RobotSpec
+    lab: LabSimSpec
+    pos: np.ndarray
+    yaw: float
+    vel: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    turn: float = 0.0
+    pending: deque = field(default_factory=deque)  # (due time, linear (3,), angular (3,))
+    command: tuple = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    commanded_at: float = -math.inf
+
+    def receive(self, linear, angular, now: float) -> None:
+        self.pending.append((now + self.lab.latency_s, linear, angular))
+
+    def step(self, dt: float, now: float) -> None:
+        while self.pending and self.pending[0][0] <= now:
+            _, linear, angular = self.pending.popleft()
+            self.command, self.commanded_at = (linear, angular), now
+        linear, angular = self.command
+        if now - self.commanded_at > self.lab.cmd_timeout_s:  # the base's own timeout: stop
+            linear, angular = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        max_dv = self.lab.accel_mps2 * dt
+        if self.spec.driver.drive == "diff":
+            d = self.spec.driver.offset_m
+            v_now = c * self.vel[0] + s * self.vel[1]  # the offset point's forward speed
+            v = v_now + float(np.clip(linear[0] - v_now, -max_dv, max_dv))
+            w = self.turn + float(np.clip(angular[2] - self.turn, -max_dv / d, max_dv / d))
+            self.vel = np.array([c * v - s * w * d, s * v + c * w * d])  # velocity of the offset point
+            axle = self.pos - d * np.array([c, s]) + v * dt * np.array([c, s])
+            self.yaw, self.turn = self.yaw + w * dt, w
+            self.pos = axle + d * np.array([math.cos(self.yaw), math.sin(self.yaw)])
+        else:
+            target = np.array([c * linear[0] - s * linear[1], s * linear[0] + c * linear[1]])
+            change = target - self.vel
+            norm = float(np.hypot(*change))
+            if norm > max_dv:
+                change *= max_dv / norm
+            self.vel = self.vel + change
+            self.pos = self.pos + self.vel * dt
+            self.yaw += angular[2] * dt
+            self.turn = angular[2]
+
+
+class RobotEndpoint:
+    """A robot's ROS 2 side: its router (listening where the inventory says) and its cmd_vel
+    subscription, declared with the liveliness tokens an rmw_zenoh node declares."""
+
+    def __init__(self, base: SimBase, received: list):
+        spec = base.spec.driver
+        self.base, self.received = base, received
+        self.distro = LAB_DISTRO if spec.distro == "auto" else spec.distro
+        self.stamped = spec.message == "TwistStamped"
+        ros = ros2.TWIST_STAMPED if self.stamped else ros2.TWIST
+        self.type_hash = ros2.type_hash(ros, self.distro)
+        self.session = zenoh.open(ZenohOptions(mode="router", listen=(spec.router,)).config())
+        zid = str(self.session.info.zid())
+        node = ros2.Endpoint(domain=spec.domain, zid=zid, nid="0", id="0", kind="NN", enclave="/",
+                             namespace="/", node=f"{base.spec.body}_base")
+        sub = ros2.Endpoint(domain=spec.domain, zid=zid, nid="0", id="10", kind="MS", enclave="/",
+                            namespace="/", node=node.node, topic=spec.topic, dds_type=ros2.dds_type(ros),
+                            type_hash=self.type_hash)
+        self.key = sub.key
+        self.count = 0
+        self.zeros = 0
+        self.rejected: dict[str, int] = {}
+        self.last: dict | None = None
+        self._handles: list = [self.session.liveliness().declare_token(node.token()),
+                         self.session.liveliness().declare_token(sub.token()),
+                         self.session.declare_subscriber(self.key, self._on_sample)]
+
+    def _on_sample(self, sample) -> None:
+        now = time.monotonic()
+        try:
+            att = sample.attachment.to_bytes() if sample.attachment is not None else None
+            seq, stamp_ns, _ = ros2.parse_attachment(att, ros2.gid_size(self.type_hash))
+            linear, angular = ros2.twist_from_cdr(sample.payload.to_bytes(), self.stamped)
+        except WireError as e:
+            reason = str(e).split(":")[0]
+            self.rejected[reason] = self.rejected.get(reason, 0) + 1
+            return
+        self.base.receive(linear, angular, now)
+        self.count += 1
+        zero = not any(linear) and not any(angular)
+        self.zeros += zero
+        self.last = {"t": now, "seq": seq, "linear": linear, "angular": angular}
+        self.received.append({"t": now, "robot": self.base.spec.id, "seq": seq, "stamp_ns": stamp_ns,
+                              "linear": linear, "angular": angular})
+
+    def close(self) -> None:
+        for h in reversed(self._handles):
+            h.undeclare()
+        self.session.close()
+
+
+class LabSim:
+    """The whole lab: bases, their ROS endpoints, the NatNet server, the scripted faults."""
+
+    def __init__(self, inv: Inventory, out: Path | None = None):
+        self.inv, self.out, self.spec = inv, out, inv.lab_sim
+        task = tasks.make(inv.task, inv.scenario, where={k: inv.source for k in inv.scenario})
+        starts, _ = task.spawn(np.random.default_rng(0))
+        self.transform = FrameTransform(origin_m=inv.mocap.origin_m, rotation_rad=math.radians(inv.mocap.rotation_deg),
+                                        flip_x="x" in inv.mocap.flip, flip_y="y" in inv.mocap.flip)
+        self.rng = np.random.default_rng(self.spec.seed)
+        self.bases = []
+        for i, r in enumerate(inv.robots):
+            start = r.start or (float(starts[i][0]), float(starts[i][1]), 0.0)
+            self.bases.append(SimBase(spec=r, lab=self.spec, pos=np.array(start[:2]), yaw=start[2]))
+        self.received: list[dict] = []
+        self.endpoints = [RobotEndpoint(b, self.received) for b in self.bases if b.spec.driver.kind == "ros2"]
+        port = int(inv.mocap.settings.get("port_command", "1510"))
+        self.natnet = NatNetServer({i + 1: r.body for i, r in enumerate(inv.robots)}, host=inv.mocap.hostname,
+                                   command_port=port)
+        self.frozen: dict[int, BodyFrame] = {}
+        self.first_command_at: float | None = None
+        self.events_done: list[dict] = []
+
+    def mocap_frame(self, now: float) -> list[BodyFrame]:
+        """What the mocap sees now: each base in the lab frame, with noise and the active faults."""
+        A_inv = np.linalg.inv(self.transform.matrix)
+        active = self._active_events(now)
+        frame = []
+        for i, b in enumerate(self.bases):
+            lab_xy = A_inv @ (b.pos + np.asarray(self.transform.origin_m))
+            heading = A_inv @ np.array([math.cos(b.yaw), math.sin(b.yaw)])
+            lab_yaw = math.atan2(heading[1], heading[0]) + self.rng.normal(0, self.spec.noise_yaw_rad)
+            lab_xy = lab_xy + self.rng.normal(0, self.spec.noise_m, 2)
+            kinds = {e.kind: e for e in active.get(b.spec.id, [])}
+            if "jump" in kinds:
+                lab_xy = lab_xy + np.array([kinds["jump"].jump_m, 0.0])
+            body = BodyFrame(i + 1, (float(lab_xy[0]), float(lab_xy[1]), BODY_HEIGHT_M),
+                             (0.0, 0.0, math.sin(lab_yaw / 2), math.cos(lab_yaw / 2)), tracked="occlude" not in kinds)
+            if "freeze" in kinds:
+                body = self.frozen.setdefault(i, body)
+            else:
+                self.frozen.pop(i, None)
+            frame.append(body)
+        return frame
+
+    def _active_events(self, now: float) -> dict[str, list]:
+        if self.first_command_at is None:
+            return {}
+        t = now - self.first_command_at
+        active: dict[str, list] = {}
+        for e in self.spec.events:
+            if e.at_s <= t < e.at_s + e.for_s:
+                active.setdefault(e.robot, []).append(e)
+                note = {"robot": e.robot, "kind": e.kind, "at_s": e.at_s, "for_s": e.for_s}
+                if note not in self.events_done:
+                    self.events_done.append(note)
+                    log.info("lab: %s of %s for %g s", e.kind, e.robot, e.for_s)
+        return active
+
+    def run(self, stop: StopFlag, ready: Path | None = None) -> None:
+        dt = 1.0 / self.spec.mocap_rate_hz
+        if ready is not None:
+            write_json(ready, {"natnet_port": self.natnet.command_port,
+                               "routers": {b.spec.id: b.spec.driver.router for b in self.bases}})
+        log.info("lab in a box: %d robots, NatNet on %s:%d", len(self.bases), self.inv.mocap.hostname,
+                 self.natnet.command_port)
+        next_t, last_summary = time.monotonic(), 0.0
+        commands_written = 0
+        log_file = open(self.out / "lab-commands.jsonl", "a") if self.out else None
+        try:
+            while not stop.is_set():
+                now = time.monotonic()
+                if self.first_command_at is None and self.received:
+                    self.first_command_at = self.received[0]["t"]
+                for b in self.bases:
+                    b.step(dt, now)
+                self.natnet.send(self.mocap_frame(now), int(now * 1e7))
+                if log_file is not None and len(self.received) > commands_written:
+                    for rec in self.received[commands_written:]:
+                        log_file.write(json.dumps(rec) + "\n")
+                    commands_written = len(self.received)
+                    log_file.flush()
+                if self.out is not None and now - last_summary > 0.5:
+                    write_json(self.out / "lab.json", self.summary())
+                    last_summary = now
+                next_t += dt
+                stop.wait(max(0.0, next_t - time.monotonic()))
+        finally:
+            if log_file is not None:
+                log_file.close()
+            if self.out is not None:
+                write_json(self.out / "lab.json", self.summary())
+
+    def summary(self) -> dict:
+        """Per robot: where it is, what it received (count, zeros, rejected, the last command)."""
+        eps = {ep.base.spec.id: ep for ep in self.endpoints}
+        robots = {}
+        for b in self.bases:
+            ep = eps.get(b.spec.id)
+            robots[b.spec.id] = {
+                "pos": [round(float(v), 4) for v in b.pos], "yaw": round(b.yaw, 4),
+                "speed_mps": round(float(np.hypot(*b.vel)), 4),
+                "received": ep.count if ep else 0, "zeros": ep.zeros if ep else 0,
+                "rejected": dict(ep.rejected) if ep else {}, "last": ep.last if ep else None,
+                "topic_key": ep.key if ep else None}
+        return {"t": time.monotonic(), "robots": robots, "events": self.events_done}
+
+    def close(self) -> None:
+        self.natnet.close()
+        for ep in self.endpoints:
+            ep.close()
