@@ -57,7 +57,8 @@ class LocalSwarm:
     def __init__(self, task: Task, swarm: str | None = None, ids: tuple[str, ...] | None = None,
                  params: str | None = None, realtime: bool = False, world_args: tuple = (),
                  agent_args: tuple = (), log_dir: Path | None = None, endpoint: str | None = None,
-                 say=print, verbose: bool = False, secure: bool = True):
+                 say=print, verbose: bool = False, secure: bool = True,
+                 sidecars: tuple[tuple[str, list[str], Path], ...] = ()):
         self.task = task
         self.swarm = check_name(swarm or f"s{uuid.uuid4().hex[:8]}", "swarm")
         self.keys = Keys(self.swarm)
@@ -72,6 +73,9 @@ class LocalSwarm:
         self._temp_logs = log_dir is None  # removed after a clean stop, kept after a failure
         self.log_dir = Path(log_dir) if log_dir else Path(tempfile.mkdtemp(prefix="lcv-logs-"))
         self.say, self.verbose = say, verbose
+        #: processes started before the world, each with the file it writes once it serves
+        #: (the lab in a box: the world's mocap client must find its server)
+        self.sidecars = tuple(sidecars)
         self.procs: dict[str, subprocess.Popen] = {}
         self.bus: Bus | None = None
         self._alive: dict[str, set[str]] = {}
@@ -130,6 +134,8 @@ class LocalSwarm:
         t0 = time.monotonic()
         if self.pki is not None:
             pki.init(self.pki, self.ids)
+        for name, argv, ready in self.sidecars:
+            self._start_sidecar(name, argv, ready, deadline=t0 + timeout_s)
         for _ in range(PORT_ATTEMPTS):
             self._spawn("world", self.world_argv())
             try:
@@ -150,6 +156,18 @@ class LocalSwarm:
         self.wait_alive(["world", *self.ids], deadline=t0 + timeout_s)
         self.say(f"swarm {self.swarm}: all {len(self.ids)} robots up in {time.monotonic() - t0:.1f} s")
         return self
+
+    def _start_sidecar(self, name: str, argv: list[str], ready: Path, deadline: float) -> None:
+        ready.unlink(missing_ok=True)
+        proc = self._spawn(name, [*argv, "--ready", str(ready), "--parent-pid", str(os.getpid())])
+        while not ready.exists():
+            if proc.poll() is not None:
+                tail = (self.log_dir / f"{name}.log").read_text(errors="replace").strip().splitlines()[-3:]
+                raise EpisodeError(f"{name} exited with code {proc.returncode} while starting: " + " | ".join(tail))
+            if time.monotonic() > deadline:
+                raise EpisodeError(f"{name} did not start in time; see {self.log_dir / (name + '.log')}")
+            time.sleep(0.05)
+        self.say(f"swarm {self.swarm}: {name} up")
 
     def _connect(self, deadline: float) -> Bus:
         """Open a client session to the world's router (retrying while it starts)."""
@@ -218,18 +236,21 @@ class LocalSwarm:
                 self.bus.close()
             finally:
                 self.bus = None
-        for name in self.procs:
-            self.kill(name, signal.SIGTERM)
-        deadline = time.monotonic() + GRACE_S
-        for proc in self.procs.values():
-            try:
-                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
-        for name, proc in self.procs.items():
-            if proc.poll() is None:
-                self.kill(name, signal.SIGKILL)
-                proc.wait(timeout=5)
+        sidecars = {name for name, _, _ in self.sidecars}
+        # the swarm first (its drivers send zero on the way out), then what plays the lab
+        for group in ([n for n in self.procs if n not in sidecars], [n for n in self.procs if n in sidecars]):
+            for name in group:
+                self.kill(name, signal.SIGTERM)
+            deadline = time.monotonic() + GRACE_S
+            for name in group:
+                try:
+                    self.procs[name].wait(timeout=max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+            for name in group:
+                if self.procs[name].poll() is None:
+                    self.kill(name, signal.SIGKILL)
+                    self.procs[name].wait(timeout=5)
         shutil.rmtree(swarm_dir(self.swarm), ignore_errors=True)  # the registry entry, throwaway keys
 
     def __enter__(self):

@@ -12,11 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
+from deploy import lab
 from deploy.local import LocalSwarm
 from deploy.schedule import load_schedule
-from lcv import tasks
+from lcv import inventory, tasks
 from lcv.config import controller_from_dict
-from lcv.errors import EpisodeError
+from lcv.errors import EpisodeError, UserError
 from lcv.tasks.base import Trajectory
 from lcv.wire import human, write_json
 from tuner.episodes import result_from_reply
@@ -26,8 +27,16 @@ from tuner.outputs import output_dir
 def cmd_up(args) -> int:
     from tuner.episodes import write_run
 
-    task = tasks.task_from_args(args)
+    inv = inventory.load(args.inventory) if args.inventory else None
+    if args.lab_sim and inv is None:
+        raise UserError("--lab-sim plays a lab inventory: give --inventory LAB.toml")
+    task = tasks.task_from_args(args, defaults=inv.scenario if inv else None, defaults_from=inv.source if inv else "")
     controller = tasks.load_task_controller(task, args.params)
+    if inv is not None:
+        lab.check_inventory(inv, task)
+        args.realtime = True  # robots, or their stand-ins, move in real time
+        args.duration = args.duration or task.steps * task.dt_s
+        args.rate = args.rate or inv.rate_hz
     rate = args.rate or 1.0 / task.dt_s
     schedule = load_schedule(args.schedule, 1.0 / rate if args.realtime else task.dt_s) if args.schedule else []
     switches = [(s.tick, task.check_controller(controller_from_dict(s.table, base=controller, where=s.source),
@@ -44,9 +53,19 @@ def cmd_up(args) -> int:
         world_args += ["--out", str(out)] + (["--duration", str(args.duration)] if args.duration else [])
         if args.rate:
             world_args += ["--rate", str(args.rate)]
-    swarm = LocalSwarm(task, swarm=swarm_name, params=args.params, realtime=args.realtime,
-                       world_args=tuple(world_args), log_dir=out / "logs", verbose=args.verbose,
-                       secure=not args.insecure)
+    agent_args: list[str] = []
+    sidecars: list = []
+    if inv is not None:
+        resolved = lab.write_resolved(lab.resolve(inv, args.lab_sim), out)
+        world_args += ["--inventory", str(resolved)]
+        agent_args += ["--inventory", str(resolved)]
+        if args.lab_sim:
+            sidecars.append(("lab", ["world.lab", "--inventory", str(resolved), "--out", str(out)],
+                             out / "lab.ready"))
+    swarm = LocalSwarm(task, swarm=swarm_name, ids=inv.ids if inv else None, params=args.params,
+                       realtime=args.realtime, world_args=tuple(world_args), agent_args=tuple(agent_args),
+                       log_dir=out / "logs", verbose=args.verbose, secure=not args.insecure,
+                       sidecars=tuple(sidecars), endpoint=lab.local_endpoint(inv) if inv else None)
     interrupt_on_signals()  # SIGTERM and SIGHUP stop a launch as cleanly as Ctrl-C
     with swarm:
         print(f"swarm name: {swarm.swarm}  (lcv echo --swarm {swarm.swarm}, lcv estop engage --swarm {swarm.swarm})")
@@ -60,6 +79,13 @@ def cmd_up(args) -> int:
             _send_schedule(swarm, schedule)
             data = _wait_realtime(swarm, args, out)
     _print_summary(data, out)
+    if inv is not None:
+        ok, lines = lab.verdict(task, inv, data, lab.reference(task, controller), lab.read_lab(out))
+        print(f"{task.id} with {', '.join(inv.ids)} ({'lab in a box' if args.lab_sim else inv.source}):")
+        print("\n".join(lines))
+        data["verdict"] = {"ok": ok, "lines": [line.strip() for line in lines]}
+        write_json(out / "result.json", data)
+        return 0 if ok else 1
     return 1 if data.get("robots_lost") else 0
 
 
@@ -161,6 +187,11 @@ def register(sub) -> None:
     p.add_argument("--out", metavar="DIR", help="output folder (default out/up-<swarm>, a fresh one per run)")
     p.add_argument("--force", action="store_true", help="write into --out even if it holds an earlier run")
     p.add_argument("-v", "--verbose", action="store_true", help="verbose child logs")
+    p.add_argument("--inventory", metavar="LAB.toml",
+                   help="run on the robots of a lab inventory (real time, motion capture, drivers); "
+                        "see README 'Running on robots'")
+    p.add_argument("--lab-sim", action="store_true",
+                   help="with --inventory: play the lab in a box instead of the real robots and mocap")
     p.add_argument("--insecure", action="store_true",
                    help="plain TCP and no identities (default: throwaway identities, mutual TLS)")
     p.set_defaults(func=cmd_up)

@@ -108,3 +108,60 @@ def test_agents_on_two_hosts_find_the_world_and_each_other(hosts, tmp_path):
     r0 = (tmp_path / "r0.log").read_text()
     # r0 (host 1) hears r2 and r3 (host 2) through the world's router: they start 14.1 m apart
     assert "heard neighbour r2" in r0 and "heard neighbour r3" in r0, r0[-2000:]
+
+
+def test_the_hardware_swap_with_agents_on_two_robot_hosts(hosts, tmp_path):
+    """The lab rehearsal across hosts: agents (with their ROS 2 drivers) on the two robot hosts;
+    the world, its mocap client and the lab in a box on the base station. Each robot's router is
+    served by the lab from the base, on the address its host reaches."""
+    from dataclasses import replace
+    from pathlib import Path
+
+    from deploy import lab
+    from lcv import inventory
+    from transport import pki
+
+    names, addr = hosts
+    swarm = f"lab{uuid.uuid4().hex[:6]}"
+    pki.init(tmp_path / "pki", ["r0", "r1"], hosts=(addr["h1"], addr["h2"]))
+    inv = inventory.load(Path(__file__).resolve().parent.parent / "examples" / "lab.toml")
+    inv = lab.resolve(inv, lab_sim=True)  # the mocap on the base's loopback, a free NatNet port
+    host_of = {"r0": "h1", "r1": "h2"}
+    for r in inv.robots:
+        inv = inv.with_robot(r.id, driver=replace(r.driver, router=f"tcp/{addr[host_of[r.id]]}:7450"))
+    out = tmp_path / "rt"
+    resolved = lab.write_resolved(inv, out)
+    logs = {k: open(tmp_path / f"{k}.log", "wb") for k in ("lab", "world", "r0", "r1")}
+    procs = []
+    try:
+        procs.append(spawn(names["world"], ["world.lab", "--inventory", str(resolved), "--out", str(out),
+                                            "--ready", str(out / "lab.ready")], logs["lab"]))
+        deadline = time.monotonic() + 20
+        while not (out / "lab.ready").exists():
+            assert procs[0].poll() is None and time.monotonic() < deadline, (tmp_path / "lab.log").read_text()
+            time.sleep(0.1)
+        procs.append(spawn(names["world"], [
+            "world", "--swarm", swarm, "--task", "antipodal-lab", "--realtime", "--duration", "22",
+            "--out", str(out), "--inventory", str(resolved), "--ids", "r0,r1",
+            "--listen", f"tls/{addr['h1']}:7448", "--listen", f"tls/{addr['h2']}:7448",
+            "--identity", str(tmp_path / "pki" / "world"), "-v"], logs["world"]))
+        time.sleep(1.0)
+        for rid, host in host_of.items():
+            procs.append(spawn(names[host], [
+                "agent", "--swarm", swarm, "--id", rid, "--task", "antipodal-lab", "--inventory", str(resolved),
+                "--connect", f"tls/{addr[host]}:7448", "--identity", str(tmp_path / "pki" / f"robot-{rid}"),
+                "-v"], logs[rid]))
+        procs[1].wait(timeout=60)
+    finally:
+        stop(procs[1:])
+        stop(procs[:1])
+        for f in logs.values():
+            f.close()
+    data = json.loads((out / "result.json").read_text())
+    m = data["metrics"]
+    assert m["final_goal_error_max_m"] <= 0.05 and m["min_separation_m"] >= 0.16, (
+        m, (tmp_path / "world.log").read_text()[-1500:])
+    report = json.loads((out / "lab.json").read_text())["robots"]
+    for rid in ("r0", "r1"):  # the Twist samples crossed from the robot hosts and were accepted
+        assert report[rid]["received"] > 100 and report[rid]["rejected"] == {}, report[rid]
+    assert "ROS 2 Twist on 0/omni1/cmd_vel" in (tmp_path / "r0.log").read_text()
