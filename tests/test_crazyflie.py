@@ -68,21 +68,21 @@ def command(vx, vy):
 
 def test_takeoff_stream_land():
     link = StubLink()
-    spec = DriverSpec(kind="crazyflie", uri="radio://0/80/2M/E7E7E7E7E7", rate_hz=50, height_m=0.4,
-                      takeoff_s=0.2, land_s=0.05)
+    spec = DriverSpec(kind="crazyflie", uri="radio://0/80/2M/E7E7E7E7E7", rate_hz=100, height_m=0.4,
+                      takeoff_s=0.1, land_s=0.02)
     d = CrazyflieDriver("cf1", spec, stale_s=0.3, cf=link)
     d.start()
-    time.sleep(0.1)
+    time.sleep(0.05)
     assert link.packets == []  # no command yet: it stays on the ground
-    for _ in range(25):
+    for _ in range(20):
         d.send(command(0.2, -0.1), None)
-        time.sleep(0.02)
+        time.sleep(0.01)
     d.close()
     kinds = link.kinds()
     assert kinds[0] == "takeoff" and "velocity" in kinds and kinds[-2:] == ["notify-stop", "land"]
     takeoff = next(data for port, _, data in link.packets if port == CRTPPort.SETPOINT_HL)
     _, group, height, yaw, use_yaw, duration = struct.unpack("<BBff?f", takeoff)
-    assert (height, duration) == pytest.approx((0.4, 0.2))
+    assert (height, duration) == pytest.approx((0.4, 0.1))
     vel = [struct.unpack("<Bffff", data) for port, ch, data in link.packets
            if port == CRTPPort.COMMANDER_GENERIC and ch == 0]
     assert vel[-1][1:] == pytest.approx((0.2, -0.1, 0.0, 0.0))  # world-frame vx, vy; hold height, no yaw
@@ -93,17 +93,17 @@ def test_takeoff_stream_land():
 
 def test_emergency_stop_cuts_the_motors_and_latches():
     link = StubLink()
-    d = CrazyflieDriver("cf1", DriverSpec(kind="crazyflie", uri="radio://x", rate_hz=50, takeoff_s=0.05),
+    d = CrazyflieDriver("cf1", DriverSpec(kind="crazyflie", uri="radio://x", rate_hz=100, takeoff_s=0.03),
                         stale_s=0.3, cf=link)
     d.start()
     for _ in range(10):
         d.send(command(0.1, 0.0), None)
-        time.sleep(0.02)
+        time.sleep(0.01)
     d.estop()
     n = len(link.packets)
     for _ in range(10):  # commands after the e-stop: nothing reaches the motors
         d.send(command(0.1, 0.0), None)
-        time.sleep(0.02)
+        time.sleep(0.01)
     d.close()
     kinds = link.kinds()
     assert kinds[n - 1] == "emergency-stop"

@@ -127,6 +127,7 @@ def wait_for(cond, timeout_s=5.0):
     return False
 
 
+@pytest.mark.slow  # real Zenoh sessions and a router
 @pytest.mark.parametrize("distro,message,drive", [("humble", "Twist", "omni"), ("jazzy", "TwistStamped", "diff")])
 def test_the_driver_finds_the_robots_subscriber_and_drives_it_byte_exact(distro, message, drive):
     """Through a real Zenoh router: the driver reads type and hash from the robot's liveliness token
