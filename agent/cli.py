@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import math
+import time
 
 from lcv import inventory, tasks
-from lcv.errors import UserError, exit_code
+from lcv.errors import TransportError, UserError, exit_code
 from lcv.keys import Keys, check_name
 from transport import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
 from transport.pki import robot_identity
@@ -13,6 +16,8 @@ from transport.pki import robot_identity
 from .drivers import make_driver
 from .node import Agent, AgentOptions, VelocityOutput, WireOutput
 from .params import SafetyLimits
+
+log = logging.getLogger("lcv.agent")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -37,6 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--inventory", metavar="LAB.toml",
                    help="a lab inventory: this robot's driver, top speed and the arena's geofence come "
                         "from its entry (flags given here win)")
+    p.add_argument("--wait-for-world", type=float, default=0.0, metavar="S",
+                   help="keep trying to reach the world for S seconds (inf: until stopped; default: fail at once)")
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
     p.add_argument("-v", "--verbose", action="store_true")
     add_zenoh_arguments(p, mode="client")
@@ -45,10 +52,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     check_name(args.swarm, "swarm")
     check_name(args.rid, "robot id")
-    task = tasks.task_from_args(args)
-    controller = tasks.load_task_controller(task, args.params)
-    robot = inventory.load(args.inventory).robot(args.rid) if args.inventory else None
     lab = inventory.load(args.inventory) if args.inventory else None
+    robot = lab.robot(args.rid) if lab else None
+    task = tasks.task_from_args(args, defaults=lab.scenario if lab else None, defaults_from=lab.source if lab else "")
+    controller = tasks.load_task_controller(task, args.params)
     max_speed = args.max_speed if args.max_speed is not None else (robot.max_speed_mps if robot else None)
     geofence = args.geofence if args.geofence is not None else (lab.geofence_m if lab else None)
     setup_logging(f"agent[{args.rid}]", args.verbose)
@@ -59,7 +66,10 @@ def run(args) -> int:
     zenoh_options = options_from_args(args, require_trust=True)
     if zenoh_options.identity is not None and zenoh_options.identity.name != robot_identity(args.rid):
         raise UserError(f"--identity {args.identity}: is {zenoh_options.identity.name}, not {robot_identity(args.rid)}")
-    with Bus(zenoh_options) as bus:
+    bus = connect(zenoh_options, args.wait_for_world, stop)
+    if bus is None:
+        return 0  # stopped while waiting
+    with bus:
         outputs: list[VelocityOutput] = [WireOutput(bus, Keys(args.swarm), args.rid)]
         driver = make_driver(args.rid, robot.driver, args.stale) if robot is not None else None
         if driver is not None:
@@ -70,6 +80,24 @@ def run(args) -> int:
             return agent.run(stop)
         finally:
             agent.close_outputs()  # again if run() did: closing twice is harmless
+
+
+def connect(options, wait_s: float, stop: StopFlag) -> Bus | None:
+    """The session with the world, retried every second for up to wait_s (a deployed robot may
+    start before the base station's world); None if stopped meanwhile."""
+    deadline = time.monotonic() + wait_s
+    said = False
+    while True:
+        try:
+            return Bus(options)
+        except TransportError as e:
+            if time.monotonic() >= deadline:
+                raise
+            if not said:
+                log.warning("%s; retrying every second%s", e, "" if math.isinf(wait_s) else f" for {wait_s:g} s")
+                said = True
+            if stop.wait(1.0):
+                return None
 
 
 def register(sub) -> None:

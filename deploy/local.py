@@ -58,7 +58,8 @@ class LocalSwarm:
                  params: str | None = None, realtime: bool = False, world_args: tuple = (),
                  agent_args: tuple = (), log_dir: Path | None = None, endpoint: str | None = None,
                  say=print, verbose: bool = False, secure: bool = True,
-                 sidecars: tuple[tuple[str, list[str], Path], ...] = ()):
+                 sidecars: tuple[tuple[str, list[str], Path], ...] = (), pki_dir: Path | None = None,
+                 start_agents: bool = True):
         self.task = task
         self.swarm = check_name(swarm or f"s{uuid.uuid4().hex[:8]}", "swarm")
         self.keys = Keys(self.swarm)
@@ -66,8 +67,12 @@ class LocalSwarm:
         self.params, self.realtime = params, realtime
         self.world_args, self.agent_args = tuple(world_args), tuple(agent_args)
         self.secure = secure
-        #: throwaway identities for this run (secure by default), in the per-user state folder
-        self.pki: Path | None = swarm_dir(self.swarm) / "pki" if secure else None
+        #: throwaway identities for this run (secure by default), in the per-user state folder, or
+        #: a lab's own (pki_dir, e.g. deployed agents hold theirs): used as it is, never removed
+        self.own_pki = pki_dir is not None
+        self.pki: Path | None = pki_dir if pki_dir is not None else (swarm_dir(self.swarm) / "pki" if secure else None)
+        #: False: the agents run elsewhere (deployed to robot computers); wait for them all the same
+        self.start_agents = start_agents
         endpoint = endpoint or pick_endpoint()
         self.endpoint = endpoint.replace("tcp/", "tls/", 1) if secure else endpoint
         self._temp_logs = log_dir is None  # removed after a clean stop, kept after a failure
@@ -132,7 +137,7 @@ class LocalSwarm:
 
     def start(self, timeout_s: float = 60.0) -> LocalSwarm:
         t0 = time.monotonic()
-        if self.pki is not None:
+        if self.pki is not None and not self.own_pki:
             pki.init(self.pki, self.ids)
         for name, argv, ready in self.sidecars:
             self._start_sidecar(name, argv, ready, deadline=t0 + timeout_s)
@@ -151,8 +156,11 @@ class LocalSwarm:
                  f"({self.task.id}); {'mutual TLS' if self.secure else 'INSECURE (plain TCP)'}; "
                  f"logs in {self.log_dir}")
         self.bus.watch_alive(self.keys.all_alive(), self._on_alive)
-        for rid in self.ids:
-            self.start_agent(rid)
+        if self.start_agents:
+            for rid in self.ids:
+                self.start_agent(rid)
+        else:
+            self.say(f"swarm {self.swarm}: waiting for the deployed agents of {', '.join(self.ids)} ...")
         self.wait_alive(["world", *self.ids], deadline=t0 + timeout_s)
         self.say(f"swarm {self.swarm}: all {len(self.ids)} robots up in {time.monotonic() - t0:.1f} s")
         return self

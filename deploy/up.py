@@ -28,8 +28,9 @@ def cmd_up(args) -> int:
     from tuner.episodes import write_run
 
     inv = inventory.load(args.inventory) if args.inventory else None
-    if args.lab_sim and inv is None:
-        raise UserError("--lab-sim plays a lab inventory: give --inventory LAB.toml")
+    if (args.lab_sim or args.deployed) and inv is None:
+        flag = "--lab-sim" if args.lab_sim else "--deployed"
+        raise UserError(f"{flag} needs a lab inventory: give --inventory LAB.toml")
     task = tasks.task_from_args(args, defaults=inv.scenario if inv else None, defaults_from=inv.source if inv else "")
     controller = tasks.load_task_controller(task, args.params)
     if inv is not None:
@@ -41,7 +42,7 @@ def cmd_up(args) -> int:
     schedule = load_schedule(args.schedule, 1.0 / rate if args.realtime else task.dt_s) if args.schedule else []
     switches = [(s.tick, task.check_controller(controller_from_dict(s.table, base=controller, where=s.source),
                                                s.source)) for s in schedule]
-    swarm_name = args.swarm or f"{task.name}-{uuid.uuid4().hex[:6]}"
+    swarm_name = args.swarm or (inv.deploy.swarm if inv and args.deployed else f"{task.name}-{uuid.uuid4().hex[:6]}")
     out = output_dir(args.out, Path("out") / f"up-{swarm_name}", args.force)
     if schedule and args.realtime and args.duration:
         late = [s for s in schedule if s.tick * (1.0 / rate) >= args.duration]
@@ -55,8 +56,16 @@ def cmd_up(args) -> int:
             world_args += ["--rate", str(args.rate)]
     agent_args: list[str] = []
     sidecars: list = []
+    endpoint = lab.local_endpoint(inv) if inv else None
     if inv is not None:
-        resolved = lab.write_resolved(lab.resolve(inv, args.lab_sim), out)
+        if args.deployed:  # the robots hold their copy (lcv deploy install); the world and the lab use the same
+            from deploy.deploy_cli import robot_inventory
+
+            resolved = lab.write_resolved(robot_inventory(inv, args.lab_sim), out)
+            endpoint = f"tcp/{inv.world_address}:{endpoint.rsplit(':', 1)[-1]}" if endpoint else None
+            world_args += ["--wait", "300"]
+        else:
+            resolved = lab.write_resolved(lab.resolve(inv, args.lab_sim), out)
         world_args += ["--inventory", str(resolved)]
         agent_args += ["--inventory", str(resolved)]
         if args.lab_sim:
@@ -65,7 +74,9 @@ def cmd_up(args) -> int:
     swarm = LocalSwarm(task, swarm=swarm_name, ids=inv.ids if inv else None, params=args.params,
                        realtime=args.realtime, world_args=tuple(world_args), agent_args=tuple(agent_args),
                        log_dir=out / "logs", verbose=args.verbose, secure=not args.insecure,
-                       sidecars=tuple(sidecars), endpoint=lab.local_endpoint(inv) if inv else None)
+                       sidecars=tuple(sidecars), endpoint=endpoint,
+                       pki_dir=inv.relative(inv.deploy.pki) if inv and args.deployed else None,
+                       start_agents=not args.deployed)
     interrupt_on_signals()  # SIGTERM and SIGHUP stop a launch as cleanly as Ctrl-C
     with swarm:
         print(f"swarm name: {swarm.swarm}  (lcv echo --swarm {swarm.swarm}, lcv estop engage --swarm {swarm.swarm})")
@@ -192,6 +203,9 @@ def register(sub) -> None:
                         "see README 'Running on robots'")
     p.add_argument("--lab-sim", action="store_true",
                    help="with --inventory: play the lab in a box instead of the real robots and mocap")
+    p.add_argument("--deployed", action="store_true",
+                   help="with --inventory: the agents run on the robot computers (lcv deploy start); the world "
+                        "listens on the inventory's world address, with the lab's identities, and waits for them")
     p.add_argument("--insecure", action="store_true",
                    help="plain TCP and no identities (default: throwaway identities, mutual TLS)")
     p.set_defaults(func=cmd_up)

@@ -27,8 +27,10 @@ RULES: dict[str, Rule] = {
     "max_accel": POSITIVE, "geofence": POSITIVE, "mocap_timeout": POSITIVE,
     "max_abs_param": POSITIVE, "cmd_timeout": POSITIVE, "tick_timeout": POSITIVE, "timeout": POSITIVE,
     "wait": NON_NEGATIVE, "at_time": NON_NEGATIVE, "seconds": POSITIVE, "days": AT_LEAST_1,
-    "watch": POSITIVE,
+    "watch": POSITIVE, "wait_for_world": NON_NEGATIVE, "lines": AT_LEAST_1,
 }
+#: options where "inf" means "for ever"
+UNBOUNDED = {"wait_for_world"}
 
 
 def check_numbers(args) -> None:
@@ -39,7 +41,7 @@ def check_numbers(args) -> None:
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 continue
             flag = "--" + dest.replace("_", "-")
-            if not math.isfinite(v):
+            if not math.isfinite(v) and not (dest in UNBOUNDED and v == math.inf):
                 raise UserError(f"{flag} {v}: must be a finite number")
             ok, why = RULES.get(dest, ANY)
             if not ok(v):

@@ -241,6 +241,53 @@ class LabSimSpec:
 
 
 @dataclass(frozen=True)
+class HostSpec:
+    """A robot computer as ``lcv deploy`` reaches it over SSH: its address and port, the user and
+    private key, its Python (3.11 or later), and the folder the project is installed into."""
+
+    name: str
+    address: str = ""
+    port: int = 22
+    user: str = "root"
+    key: str = "~/.ssh/id_ed25519"
+    python: str = "python3"
+    dir: str = "lcv-swarm"  # relative to the user's home
+
+    KEYS = ("address", "port", "user", "key", "python", "dir")
+
+    @classmethod
+    def parse(cls, name: str, t: dict, where: str) -> HostSpec:
+        check_keys(t, cls.KEYS, where)
+        port = _get(t, "port", int, 22, where)
+        if not 0 < port < 65536:
+            raise ConfigError(f"{where}.port: {port} is not a TCP port")
+        return cls(name=name, address=_get(t, "address", str, name, where), port=port,
+                   user=_get(t, "user", str, "root", where), key=_get(t, "key", str, "~/.ssh/id_ed25519", where),
+                   python=_get(t, "python", str, "python3", where), dir=_get(t, "dir", str, "lcv-swarm", where))
+
+
+@dataclass(frozen=True)
+class DeploySpec:
+    """How a lab is deployed: the swarm's name, the identities folder (``lcv pki init``; made by
+    ``lcv deploy install`` when absent; relative to the inventory), the SSH known-hosts file the
+    robot computers' host keys are checked against (never skipped)."""
+
+    swarm: str = "lab"
+    pki: str = "lab-pki"
+    known_hosts: str = "~/.ssh/known_hosts"
+
+    KEYS = ("swarm", "pki", "known_hosts")
+
+    @classmethod
+    def parse(cls, t: dict, where: str) -> DeploySpec:
+        check_keys(t, cls.KEYS, where)
+        swarm = _get(t, "swarm", str, "lab", where)
+        check_name(swarm, f"{where}.swarm")
+        return cls(swarm=swarm, pki=_get(t, "pki", str, "lab-pki", where),
+                   known_hosts=_get(t, "known_hosts", str, "~/.ssh/known_hosts", where))
+
+
+@dataclass(frozen=True)
 class Inventory:
     """A whole lab (see the module docstring). ``source``: the file it was read from."""
 
@@ -253,9 +300,12 @@ class Inventory:
     geofence_m: float | None = None
     lab_sim: LabSimSpec = LabSimSpec()
     scenario: dict = field(default_factory=dict)  # --set values for the task
+    world_address: str = "127.0.0.1"  # how the robot computers reach the base station
+    hosts: dict = field(default_factory=dict)  # name -> HostSpec
+    deploy: DeploySpec = DeploySpec()
     source: str = ""
 
-    TOP = ("task", "scenario", "world", "mocap", "arena", "robots", "lab_sim")
+    TOP = ("task", "scenario", "world", "mocap", "arena", "robots", "lab_sim", "hosts", "deploy")
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -281,7 +331,14 @@ class Inventory:
             if dup:
                 raise ConfigError(f"{where}: robots share the {what} {dup[0]!r}; each needs its own")
         world = _get(d, "world", dict, {}, where)
-        check_keys(world, ("listen", "host", "rate_hz"), f"{where}: world")
+        check_keys(world, ("listen", "host", "address", "rate_hz"), f"{where}: world")
+        hosts_t = _get(d, "hosts", dict, {}, where)
+        hosts = {}
+        for name, t in hosts_t.items():
+            check_name(name, f"{where}: hosts.{name}")
+            if not isinstance(t, dict):
+                raise ConfigError(f"{where}: hosts.{name}: expected a table (address, user, key, ...)")
+            hosts[name] = HostSpec.parse(name, t, f"{where}: hosts.{name}")
         arena = _get(d, "arena", dict, {}, where)
         check_keys(arena, ("geofence_m",), f"{where}: arena")
         scenario = _get(d, "scenario", dict, {}, where)
@@ -293,7 +350,9 @@ class Inventory:
                    rate_hz=_positive(world, "rate_hz", None, f"{where}: world"),
                    geofence_m=_positive(arena, "geofence_m", None, f"{where}: arena"),
                    lab_sim=LabSimSpec.parse(_get(d, "lab_sim", dict, {}, where), f"{where}: lab_sim", ids),
-                   scenario=dict(scenario), source=where)
+                   scenario=dict(scenario), world_address=_get(world, "address", str, "127.0.0.1", f"{where}: world"),
+                   hosts=hosts, deploy=DeploySpec.parse(_get(d, "deploy", dict, {}, where), f"{where}: deploy"),
+                   source=where)
 
     def to_json(self) -> str:
         """The resolved inventory as JSON (what a run's processes read; ``load`` reads it back)."""
@@ -312,9 +371,27 @@ class Inventory:
             lab = LabSimSpec(**{**lab, "events": tuple(LabEvent(**e) for e in lab["events"])})
             mocap = d.pop("mocap")
             mocap = MocapSpec(**{**mocap, "origin_m": tuple(mocap["origin_m"])})
-            return cls(**d, robots=robots, lab_sim=lab, mocap=mocap, source=where)
+            hosts = {k: HostSpec(**v) for k, v in d.pop("hosts").items()}
+            deploy = DeploySpec(**d.pop("deploy"))
+            return cls(**d, robots=robots, lab_sim=lab, mocap=mocap, hosts=hosts, deploy=deploy, source=where)
         except (ValueError, KeyError, TypeError) as e:
             raise ConfigError(f"{where}: not a resolved inventory ({type(e).__name__}: {e})") from None
+
+    def host(self, name: str) -> HostSpec:
+        """A robot computer by name ([hosts.NAME], or the name as its address with the defaults)."""
+        return self.hosts.get(name) or HostSpec(name=name, address=name)
+
+    def robots_on(self) -> dict[str, list[RobotSpec]]:
+        """host name -> the robots that run on it, in inventory order."""
+        out: dict[str, list[RobotSpec]] = {}
+        for r in self.robots:
+            out.setdefault(r.host, []).append(r)
+        return out
+
+    def relative(self, path: str) -> Path:
+        """A path of the inventory (e.g. deploy.pki): ~ expanded, relative to the inventory's folder."""
+        p = Path(path).expanduser()
+        return p if p.is_absolute() else Path(self.source).parent / p
 
     def with_robot(self, rid: str, **changes) -> Inventory:
         return replace(self, robots=tuple(replace(r, **changes) if r.id == rid else r for r in self.robots))

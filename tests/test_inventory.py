@@ -23,6 +23,9 @@ def test_the_example_inventory_is_the_papers_lab():
     assert inv.robot("r1").driver.topic == "/omni2/cmd_vel" and inv.robot("r1").driver.message == "Twist"
     assert inv.mocap.flip == "xy" and inv.geofence_m == 1.2 and inv.world_listen.endswith(":7448")
     lab.check_inventory(inv, tasks.make("antipodal-lab", {}))
+    assert inv.host("omni1").address == "omni1.local" and inv.host("omni2").user == "lab"
+    assert inv.deploy.swarm == "lab" and inv.world_address == "192.168.10.5"
+    assert {h: [r.id for r in rs] for h, rs in inv.robots_on().items()} == {"omni1": ["r0"], "omni2": ["r1"]}
 
 
 @pytest.mark.parametrize("text,error", [
@@ -38,6 +41,9 @@ def test_the_example_inventory_is_the_papers_lab():
     ('task = "antipodal-lab"\n', r"no \[\[robots\]\]"),
     ('[[robots]]\nid = "r 0"\n', "r 0"),
     ('[[robots]]\nid = "r0"\n[robots.driver]\nkind = "crazyflie"\n', "needs its radio uri"),
+    ('[[robots]]\nid = "r0"\n[hosts.h1]\nadress = "10.0.0.2"\n', "hosts.h1: unknown key 'adress'.*address"),
+    ('[[robots]]\nid = "r0"\n[hosts.h1]\nport = 70000\n', "70000 is not a TCP port"),
+    ('[[robots]]\nid = "r0"\n[deploy]\nswarm = "my lab"\n', "my lab"),
 ])
 def test_mistakes_name_the_file_and_key(tmp_path, text, error):
     f = tmp_path / "lab.toml"
@@ -65,7 +71,7 @@ def test_lcv_up_refuses_an_inventory_of_another_task_and_lab_sim_without_one(tmp
     code, _, err = cli("up", "antipodal", "--inventory", str(EXAMPLE), "--out", str(tmp_path / "o"))
     assert code == 2 and "inventory of task antipodal-lab, not antipodal-v0" in err
     code, _, err = cli("up", "antipodal-lab", "--lab-sim", "--out", str(tmp_path / "p"))
-    assert code == 2 and "--lab-sim plays a lab inventory" in err
+    assert code == 2 and "--lab-sim needs a lab inventory" in err
     f = tmp_path / "three.toml"
     f.write_text('[[robots]]\nid = "a"\n[[robots]]\nid = "b"\n[[robots]]\nid = "c"\n')
     code, _, err = cli("up", "antipodal-lab", "--inventory", str(f), "--out", str(tmp_path / "q"))

@@ -165,3 +165,98 @@ def test_the_hardware_swap_with_agents_on_two_robot_hosts(hosts, tmp_path):
     for rid in ("r0", "r1"):  # the Twist samples crossed from the robot hosts and were accepted
         assert report[rid]["received"] > 100 and report[rid]["rejected"] == {}, report[rid]
     assert "ROS 2 Twist on 0/omni1/cmd_vel" in (tmp_path / "r0.log").read_text()
+
+
+def test_deploy_to_two_robot_computers_running_sshd(hosts, tmp_path):
+    """lcv deploy from the base station to two robot computers (network namespaces with OpenSSH's
+    sshd and no registry): check, install, start, the swap against the lab in a box with the agents
+    on the robot computers, status, logs, stop; then nothing of ours runs or listens there."""
+    import platform as platform_mod
+    import shutil
+    from pathlib import Path
+
+    from deploy import remote
+    from lcv import inventory
+    from tests.sshd import make_key, sshd_config
+
+    if not Path("/usr/sbin/sshd").exists():
+        pytest.skip("needs OpenSSH's sshd (.ci/run installs it: apt-get install openssh-server)")
+    names, addr = hosts
+    robot_addr = {"h1": "10.213.1.2", "h2": "10.213.2.2"}
+    for h in ("h1", "h2"):  # a robot reaches every address of the base station through its link
+        sh("ip", "-n", names[h], "route", "add", "default", "via", addr[h])
+    key = tmp_path / "id_ed25519"
+    make_key(key)
+    authorized = tmp_path / "authorized_keys"
+    authorized.write_text(Path(str(key) + ".pub").read_text())
+    Path("/run/sshd").mkdir(exist_ok=True)  # sshd's privilege-separation folder
+    known, sshds = "", []
+    tag = names["h1"][3:8]
+    dirs = {h: f"lcv-{tag}-{h}" for h in ("h1", "h2")}
+    try:
+        for h in ("h1", "h2"):
+            conf = sshd_config(tmp_path / f"sshd-{h}", robot_addr[h], 22, authorized)
+            sshds.append(subprocess.Popen(["ip", "netns", "exec", names[h], "/usr/sbin/sshd", "-D", "-f", str(conf),
+                                           "-E", str(tmp_path / f"sshd-{h}.log")], start_new_session=True))
+            pub = (tmp_path / f"sshd-{h}" / "ssh_host_ed25519_key.pub").read_text().split()
+            known += f"{robot_addr[h]} {pub[0]} {pub[1]}\n"
+        (tmp_path / "known_hosts").write_text(known)
+        text = (Path(__file__).resolve().parent.parent / "examples" / "lab.toml").read_text().split("# --- deploy")[0]
+        text = text.replace('host = "omni1"', 'host = "h1"').replace('host = "omni2"', 'host = "h2"')
+        text = text.replace('address = "192.168.10.5"', f'address = "{addr["h1"]}"')
+        text += f'\n[deploy]\nswarm = "dep{tag}"\npki = "pki"\nknown_hosts = "{tmp_path / "known_hosts"}"\n'
+        for h in ("h1", "h2"):
+            text += f'\n[hosts.{h}]\naddress = "{robot_addr[h]}"\nkey = "{key}"\ndir = "{dirs[h]}"\n'
+        inv_file = tmp_path / "lab.toml"
+        inv_file.write_text(text)
+        inv = inventory.load(inv_file)
+        glibc = tuple(int(x) for x in platform_mod.libc_ver()[1].split(".")[:2])
+        plat = remote.Platform(python=sys.version_info[:2], machine=platform_mod.machine(), glibc=glibc)
+        remote.dependency_wheels(plat, remote.robot_requirements(inv, "h1"), print)  # the base's cache, online
+
+        def deploy(*args, timeout=300):
+            r = subprocess.run(["ip", "netns", "exec", names["world"], sys.executable, "-m", "deploy.cli", "deploy",
+                                *args, "--inventory", str(inv_file)], capture_output=True, text=True, timeout=timeout)
+            return r.returncode, r.stdout + r.stderr
+
+        code, out = deploy("check")
+        assert code == 0 and "h1: Python 3." in out and "h2: Python 3." in out, out
+        t = time.monotonic()
+        code, out = deploy("install", "--lab-sim")
+        install_s = time.monotonic() - t
+        assert code == 0 and "h1: installed lcv-swarm" in out and "h2: installed lcv-swarm" in out, out
+        t = time.monotonic()
+        code, out = deploy("start")
+        start_s = time.monotonic() - t
+        assert code == 0 and "h1/r0: started" in out and "h2/r1: started" in out, out
+        print(f"\ndeploy to 2 netns hosts: install {install_s:.1f} s, start {start_s:.1f} s; "
+              f"{[ln for ln in out.splitlines() if 'started' in ln]}")
+        code, out = deploy("check")
+        assert "r0: driver ros2: not reachable" in out  # no lab yet: the check names it
+        run = tmp_path / "up"
+        up = subprocess.run(["ip", "netns", "exec", names["world"], sys.executable, "-m", "deploy.cli", "up",
+                             "antipodal-lab", "--inventory", str(inv_file), "--deployed", "--lab-sim", "--out",
+                             str(run)], capture_output=True, text=True, timeout=150)
+        assert up.returncode == 0, up.stdout + up.stderr
+        assert "SWAPPED" in up.stdout and "NOT SWAPPED" not in up.stdout, up.stdout
+        code, out = deploy("status")
+        assert code == 0 and "h1/r0: running" in out and "h2/r1: running" in out, out
+        code, out = deploy("logs", "--lines", "400")
+        assert "--- h1/r0" in out and "ROS 2 Twist on 0/omni1/cmd_vel" in out, out
+        code, out = deploy("stop")
+        assert code == 0 and "h1/r0: stopped" in out and "h2/r1: stopped" in out, out
+        code, out = deploy("stop")
+        assert code == 0 and "h1/r0: not running" in out
+        for h in ("h1", "h2"):  # only sshd is left in a robot computer, and only it listens
+            pids = sh("ip", "netns", "pids", names[h]).stdout.split()
+            cmds = [Path(f"/proc/{p}/cmdline").read_bytes().split(b"\0")[0].decode() for p in pids
+                    if Path(f"/proc/{p}/cmdline").exists()]
+            assert all("sshd" in c for c in cmds), cmds
+            listening = sh("ip", "netns", "exec", names[h], "ss", "-Htln").stdout.split("\n")
+            assert [ln for ln in listening if ln.strip() and ":22 " not in ln] == [], listening
+        mb = subprocess.run(["du", "-sm", str(Path.home() / dirs["h1"])], capture_output=True, text=True).stdout
+        print(f"installed on a robot: {mb.split()[0]} MB")
+    finally:
+        stop(sshds)
+        for d in dirs.values():
+            shutil.rmtree(Path.home() / d, ignore_errors=True)

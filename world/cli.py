@@ -242,7 +242,10 @@ def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
 
 def run(args) -> int:
     check_name(args.swarm, "swarm")
-    task = tasks.task_from_args(args)
+    from lcv import inventory
+
+    lab = inventory.load(args.inventory) if args.inventory else None
+    task = tasks.task_from_args(args, defaults=lab.scenario if lab else None, defaults_from=lab.source if lab else "")
     ids = ids_from_args(args, task)
     setup_logging("world", args.verbose)
     stop = StopFlag().install()

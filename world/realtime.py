@@ -103,8 +103,8 @@ class RealtimeWorld:
             was = bool(self._alive[rid])
             (self._alive[rid].add if alive else self._alive[rid].discard)(instance)
             now = bool(self._alive[rid])
-            if self._t0 is None or was == now:
-                return
+            if self._t0 is None or was == now or (now and rid not in self.lost):
+                return  # before the run, no change, or back from a loss the run never saw
             at = (round(time.monotonic() - self._t0, 3), self._tick)
             (self.rejoined if now else self.lost).setdefault(rid, []).append(at)
         if now:
