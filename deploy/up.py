@@ -122,6 +122,7 @@ def _send_schedule(swarm: LocalSwarm, schedule) -> None:
 def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
     """Wait for the real-time world to finish (duration or Ctrl-C), then draw the picture."""
     from tuner.pictures import trajectory_png
+    from tuner.report import realtime_title
 
     world = swarm.procs["world"]
     until = "Ctrl-C" if not args.duration else f"{args.duration:g} s"
@@ -142,9 +143,7 @@ def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
                       env={k[4:]: rec[k] for k in rec.files if k.startswith("env_")})
     switches = sorted({int(v[0]) for v in rec["versions"] if v[2] > 0}) if len(rec["versions"]) else []
     data["picture"] = str(trajectory_png(traj, out / "trajectory.png",
-                                         f"{swarm.task.id} real time ({data['steps']} ticks)"
-                                         + ("" if data["cost"] is None else f": cost {data['cost']:.3f}"),
-                                         switches))
+                                         realtime_title(swarm.task.id, data["steps"], data["cost"]), switches))
     write_json(result_file, data)
     return data
 

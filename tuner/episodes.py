@@ -61,7 +61,11 @@ def batch_episode(task: Task, controller: Controller, order: str = "sequential",
 
 
 def write_run(result: EpisodeResult, out: str | Path, switches=()) -> dict:
-    """Write result.json, trajectory.png and trajectory.npz into ``out``; return the JSON."""
+    """Write result.json, trajectory.png, trajectory.npz and recording.mcap (the run with its
+    scene, for Foxglove and ``lcv report``) into ``out``; return the JSON."""
+    from lcv.config import controller_to_dict
+    from world.recording import lcv_version, write_trajectory
+
     from .pictures import trajectory_png
 
     out = Path(out)
@@ -71,6 +75,11 @@ def write_run(result: EpisodeResult, out: str | Path, switches=()) -> dict:
     if result.cost is not None:
         title += f": cost {result.cost:.3f}"
     data["picture"] = str(trajectory_png(result.trajectory, out / "trajectory.png", title, switches))
+    versions = [(int(v[0]), int(v[2])) for v in result.extra.get("versions", [])]
+    write_trajectory(out / "recording.mcap", result.trajectory, {
+        "task": result.task.id, "scenario": result.task.scenario.to_json(), "engine": result.engine,
+        "order": result.order, "seed": result.seed, "controller": controller_to_dict(result.controller),
+        "lcv": lcv_version(), "title": title, "switches": [int(k) for k in switches]}, versions=versions)
     arrays = {"pos": result.trajectory.pos, "vel": result.trajectory.vel,
               **{f"env_{k}": v for k, v in result.trajectory.env.items()}}
     np.savez_compressed(out / "trajectory.npz", **arrays)  # type: ignore[arg-type]  # numpy's stub

@@ -114,6 +114,18 @@ def recording_path(path: Path) -> Path | None:
     return None
 
 
+def realtime_title(task_id: str, ticks: int, cost: float | None) -> str:
+    """The title of a real-time run's picture (the run's own and its report's are the same)."""
+    return f"{task_id} real time ({ticks} ticks)" + ("" if cost is None else f": cost {cost:.3f}")
+
+
+def recording_switches(rec) -> list[int]:
+    """Ticks where parameters changed: the run's own list, else its version events."""
+    if rec.metadata.get("switches") is not None:
+        return [int(k) for k in rec.metadata["switches"]]
+    return sorted({int(e["tick"]) for e in rec.events if e.get("kind") == "version" and e.get("version", 0) > 0})
+
+
 def report_recording(path: Path, out: Path) -> dict:
     """Metrics, cost and a picture from a recording, complete or recovered from a killed world."""
     from lcv.tasks.base import Trajectory, sum_over_ticks, total_cost
@@ -129,13 +141,13 @@ def report_recording(path: Path, out: Path) -> dict:
     cost = total_cost(terms)
     span = float(rec.t[-1] - rec.t[0]) if len(rec.t) > 1 else 0.0
     state = "complete" if rec.complete else "recovered from a run that did not finish (killed?)"
-    title = f"{task.id} {meta.get('engine', '')}: {len(rec.tick) - 1} ticks, {span:.1f} s" + (
-        "" if cost is None else f", cost {cost:.3f}") + ("" if rec.complete else " (partial)")
+    title = meta.get("title") or realtime_title(task.id, len(rec.tick) - 1, cost)
+    title += "" if rec.complete else " (partial)"
     out.mkdir(parents=True, exist_ok=True)
     summary = {"recording": str(path), "complete": rec.complete, "task": task.id, "scenario": task.scenario.to_json(),
                "ticks": int(len(rec.tick) - 1), "span_s": round(span, 3), "cost": cost, "cost_terms": terms,
                "metrics": task.metrics(traj) if len(rec.tick) > 1 else {},
-               "picture": str(trajectory_png(traj, out / "trajectory.png", title))}
+               "picture": str(trajectory_png(traj, out / "trajectory.png", title, recording_switches(rec)))}
     summary["text"] = [f"{path}: {state}", f"  {summary['ticks']} ticks over {span:.1f} s" +
                        ("" if cost is None else f", cost {cost:.3f}")]
     write_json(out / "report.json", summary)

@@ -8,6 +8,7 @@ import math
 import os
 import queue
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -70,6 +71,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--lab-flip", default="", metavar="AXES", help="flip these lab axes: x, y or xy (the paper's: xy)")
     m.add_argument("--lab-rotation", type=float, default=0.0, metavar="DEG", help="then rotate by this [deg]")
     m.add_argument("--lab-origin", default="0,0", metavar="X,Y", help="then subtract this point [m]")
+    m.add_argument("--replay", metavar="FILE.mcap",
+                   help="real time: take the poses of a recording, tick by tick (its rate and length by default)")
     m.add_argument("--inventory", metavar="LAB.toml",
                    help="take the mocap system, its settings, the frame transform and the rigid bodies from "
                         "a lab inventory (instead of the flags above)")
@@ -132,8 +135,19 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     # Nothing is kept in memory tick by tick: the run goes to disk as it is made (recording.mcap),
     # and the result is computed from that file, so an hours-long run does not grow the world.
     state = WorldState(task, *spawns(task, [args.seed]))
-    source = inventory_mocap_source(args.inventory, ids) if args.inventory else (
-        mocap_source(args, ids) if args.mocap else None)
+    source: Any = None
+    if args.replay:
+        from .recording import RecordingSource, read
+
+        recorded = read(args.replay)
+        source = RecordingSource(recorded, ids, where=args.replay)
+        source.start(state)
+        rate = args.rate or float(recorded.metadata.get("rate_hz") or 1.0 / task.dt_s)
+        args.duration = args.duration or (len(recorded.tick) - 1) / rate
+    elif args.inventory:
+        source = inventory_mocap_source(args.inventory, ids)
+    elif args.mocap:
+        source = mocap_source(args, ids)
     world = RealtimeWorld(bus, args.swarm, task, ids, state, rate_hz=rate, cmd_timeout_s=args.cmd_timeout,
                           source=source)
     announce_ready(bus, args.swarm)
@@ -141,15 +155,32 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     log.info("world streaming %s at %.1f Hz for %s", task.id, rate, ", ".join(ids))
     recorder = None
     if args.out:
+        secured = bus_identity(args) is not None
         recorder = Recorder(Path(args.out) / "recording.mcap", {
             "task": task.id, "scenario": task.scenario.to_json(), "seed": args.seed, "ids": list(ids),
-            "rate_hz": rate, "engine": "realtime", "swarm": args.swarm, "lcv": lcv_version()})
+            "rate_hz": rate, "engine": "realtime", "swarm": args.swarm, "lcv": lcv_version(),
+            "identities": {"world": "world", **{rid: f"robot-{rid}" for rid in ids}} if secured else "insecure",
+            "poses": f"replayed from {args.replay}" if args.replay else (
+                "motion capture" if source is not None else "simulated")}, task=task, ids=ids)
+
+    def record(tick, t, s, terms):
+        assert recorder is not None
+        recorder.tick(tick, t, s.pos[0], s.vel[0], {k: v[0] for k, v in s.env.items()},
+                      {k: float(v[0]) for k, v in terms.items()}, yaw=s.yaw[0], estop=world.estop,
+                      fresh=getattr(source, "fresh", None))
+
+    rec = None
     try:
-        rec = world.run(stop, args.duration, record=None if recorder is None else (
-            lambda tick, t, s, terms: recorder.tick(tick, t, s.pos[0], s.vel[0], {k: v[0] for k, v in s.env.items()},
-                                                    {k: float(v[0]) for k, v in terms.items()})))
+        rec = world.run(stop, args.duration, record=None if recorder is None else record)
     finally:
         if recorder is not None:
+            if rec is not None:  # what happened, with its tick (a killed world loses only these)
+                for tick, i, version in rec.versions:
+                    recorder.event("version", tick / rate, tick=int(tick), robot=ids[int(i)], version=int(version))
+                for kind, table in (("lost", rec.lost), ("rejoined", rec.rejoined)):
+                    for rid, times in table.items():
+                        for t_s, tick in times:
+                            recorder.event(kind, t_s, robot=rid, tick=int(tick))
             recorder.close()
         if source is not None:
             source.close()
@@ -157,6 +188,11 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     if args.out:
         write_realtime(Path(args.out), task, ids, args.seed, rate, rec)
     return 0
+
+
+def bus_identity(args):
+    """The identity the world runs with (None: --insecure)."""
+    return getattr(args, "identity", None) if not getattr(args, "insecure", False) else None
 
 
 def mocap_source(args, ids):

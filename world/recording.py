@@ -1,10 +1,14 @@
 """Recordings of runs in MCAP, written while the run goes.
 
-The world adds one message per tick on ``/lcv/world/tick`` (msgpack: tick, time, pos, vel,
-environment, cost terms) and flushes a chunk to disk (and fsyncs it) at least every ``flush_s``
-seconds, so a killed world loses at most the last second: MCAP's stream reader recovers every
-chunk before the torn end (``read``). The run's metadata (task, scenario, seed, robot ids, rate,
-lcv version) is the first record after the header.
+Channels: ``/lcv/world/tick`` (msgpack, one per tick: tick, time, pos, vel, yaw, environment,
+cost terms); ``/lcv/scene`` (Foxglove's ``SceneUpdate``, protobuf: what Foxglove draws, the same
+scene as ``lcv view``); ``/lcv/world/events`` (msgpack: parameter versions with their ticks, the
+e-stop, losses); and, for ``lcv record``, one channel per wire key with the samples as they were
+on the wire. The writer flushes a chunk to disk (and fsyncs it) at least every ``flush_s`` seconds,
+so a killed process loses at most the last second: MCAP's stream reader recovers every chunk
+before the torn end (``read``). The run's metadata (task, scenario, seed, robot ids, rate,
+identities, lcv version) is the first record after the header; a closed file also has
+``lcv.summary`` metadata (what was written, what was dropped).
 """
 
 from __future__ import annotations
@@ -19,7 +23,9 @@ import msgpack
 import numpy as np
 
 TICK_TOPIC = "/lcv/world/tick"
+EVENT_TOPIC = "/lcv/world/events"
 METADATA_NAME = "lcv.run"
+SUMMARY_NAME = "lcv.summary"
 
 
 def lcv_version() -> str:
@@ -32,33 +38,73 @@ def lcv_version() -> str:
 
 
 class Recorder:
-    """Writes a run's ticks into an MCAP file as they happen."""
+    """Writes a run into an MCAP file as it happens. task and ids: draw the scene too."""
 
-    def __init__(self, path: str | Path, metadata: dict, flush_s: float = 1.0):
+    def __init__(self, path: str | Path, metadata: dict, flush_s: float = 1.0, task=None, ids=None):
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, compression=CompressionType.NONE)
+        # LZ4 chunks: fast, and each chunk is whole on disk once flushed (a torn file keeps them)
+        self._writer = Writer(self._file, compression=CompressionType.LZ4)
         self._writer.start(profile="", library=f"lcv-swarm {lcv_version()}")
         self._writer.add_metadata(METADATA_NAME, {k: _text(v) for k, v in metadata.items()})
-        self._channel = self._writer.register_channel(topic=TICK_TOPIC, message_encoding="msgpack", schema_id=0)
+        self._channels: dict[str, int] = {}
+        self._scene = None
+        if task is not None:
+            from .scene import SCENE_TOPIC, SceneBuilder, scene_schema
+
+            name, encoding, data = scene_schema()
+            schema = self._writer.register_schema(name=name, encoding=encoding, data=data)
+            self._channels[SCENE_TOPIC] = self._writer.register_channel(
+                topic=SCENE_TOPIC, message_encoding=encoding, schema_id=schema)
+            self._scene = SceneBuilder(task, ids if ids is not None else [f"r{i}" for i in range(task.n_robots)])
         self.flush_s = flush_s
         self._last_flush = time.monotonic()
         self._sequence = 0
         self._flush()
 
-    def tick(self, tick: int, t_s: float, pos: np.ndarray, vel: np.ndarray, env: dict, terms: dict) -> None:
-        """One tick: pos, vel (N, 2); env {name: array}; terms {name: float}; t_s: run time [s]."""
+    def _put(self, topic: str, data: bytes, log_ns: int) -> None:
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._channels[topic] = self._writer.register_channel(
+                topic=topic, message_encoding="msgpack", schema_id=0)
+        self._writer.add_message(channel, log_time=log_ns, publish_time=log_ns, sequence=self._sequence, data=data)
+        self._sequence += 1
+        self.flush_if_due()
+
+    def tick(self, tick: int, t_s: float, pos: np.ndarray, vel: np.ndarray, env: dict, terms: dict,
+             yaw: np.ndarray | None = None, estop: bool = False, fresh: np.ndarray | None = None,
+             log_ns: int | None = None) -> None:
+        """One tick: pos, vel (N, 2); yaw (N,) [rad]; env {name: array}; terms {name: float};
+        t_s: run time [s]; log_ns: its log time [ns] (default: now; a batch run: t_s)."""
         body = {"tick": int(tick), "t": float(t_s), "pos": np.asarray(pos, dtype=float).tolist(),
                 "vel": np.asarray(vel, dtype=float).tolist(),
+                "yaw": (np.zeros(len(pos)) if yaw is None else np.asarray(yaw, dtype=float)).tolist(),
                 "env": {k: np.asarray(v, dtype=float).tolist() for k, v in env.items()},
                 "terms": {k: float(v) for k, v in terms.items()}}
-        now_ns = time.time_ns()
-        self._writer.add_message(self._channel, log_time=now_ns, publish_time=now_ns, sequence=self._sequence,
-                                 data=msgpack.packb(body, use_bin_type=True))
-        self._sequence += 1
+        now_ns = time.time_ns() if log_ns is None else log_ns
+        self._put(TICK_TOPIC, msgpack.packb(body, use_bin_type=True), now_ns)
+        if self._scene is not None:
+            from .scene import SCENE_TOPIC
+
+            scene = self._scene.update(t_s, np.asarray(pos), None if yaw is None else np.asarray(yaw), env, estop,
+                                       fresh)
+            self._writer.add_message(self._channels[SCENE_TOPIC], log_time=now_ns, publish_time=now_ns,
+                                     sequence=self._sequence, data=scene.encode())
+            self._sequence += 1
+
+    def event(self, kind: str, t_s: float, log_ns: int | None = None, **fields) -> None:
+        """Something that happened at run time t_s [s]: a parameter version, the e-stop, a loss."""
+        self._put(EVENT_TOPIC, msgpack.packb({"kind": kind, "t": float(t_s), **fields}, use_bin_type=True),
+                  time.time_ns() if log_ns is None else log_ns)
+
+    def wire(self, key: str, payload: bytes, log_ns: int) -> None:
+        """A sample as it was on the wire (lcv record), on the channel of its key."""
+        self._put(key, payload, log_ns)
+
+    def flush_if_due(self) -> None:
         if time.monotonic() - self._last_flush >= self.flush_s:
             self._flush()
 
@@ -67,11 +113,32 @@ class Recorder:
         os.fsync(self._file.fileno())
         self._last_flush = time.monotonic()
 
-    def close(self) -> None:
+    def close(self, summary: dict | None = None) -> None:
+        if summary is not None:
+            self._writer.add_metadata(SUMMARY_NAME, {k: _text(v) for k, v in summary.items()})
         self._writer.finish()
         self._file.flush()
         os.fsync(self._file.fileno())
         self._file.close()
+
+
+def write_trajectory(path: Path, traj, metadata: dict, ids=None, versions=()) -> Path:
+    """A finished run (batch or lockstep) as a recording: every tick at its simulated time (log
+    time = tick x dt from 0), the scene, and the parameter versions (tick, version) as events."""
+    task = traj.task
+    rec = Recorder(path, metadata, task=task, ids=ids)
+    try:
+        T = traj.pos.shape[0]
+        for k in range(T):
+            terms = {name: float(v[k - 1]) for name, v in traj.cost_terms.items()} if k > 0 else {}
+            env = {name: v[k] for name, v in traj.env.items()}
+            rec.tick(k, k * task.dt_s, traj.pos[k], traj.vel[k], env, terms, log_ns=int(round(k * task.dt_s * 1e9)))
+        for tick, version in versions:
+            rec.event("version", tick * task.dt_s, log_ns=int(round(tick * task.dt_s * 1e9)), tick=int(tick),
+                      version=int(version))
+    finally:
+        rec.close({"ticks": int(traj.pos.shape[0])})
+    return Path(path)
 
 
 def _text(v) -> str:
@@ -91,8 +158,10 @@ class Recording:
     t: np.ndarray
     pos: np.ndarray
     vel: np.ndarray
+    yaw: np.ndarray | None = None  # (T+1, N) [rad]
     env: dict = field(default_factory=dict)
     terms: dict = field(default_factory=dict)
+    events: list = field(default_factory=list)
     complete: bool = True
 
 
@@ -104,6 +173,7 @@ def read(path: str | Path) -> Recording:
     meta: dict = {}
     channels: dict[int, str] = {}
     ticks: list[dict] = []
+    events: list[dict] = []
     complete = False
     with open(path, "rb") as f:
         reader = StreamReader(f, emit_chunks=True)
@@ -117,6 +187,8 @@ def read(path: str | Path) -> Recording:
                         channels[r.id] = r.topic
                     elif isinstance(r, Message) and channels.get(r.channel_id) == TICK_TOPIC:
                         ticks.append(msgpack.unpackb(r.data, raw=False))
+                    elif isinstance(r, Message) and channels.get(r.channel_id) == EVENT_TOPIC:
+                        events.append(msgpack.unpackb(r.data, raw=False))
                 if isinstance(record, Footer):
                     complete = True
         except Exception:  # the torn tail of a killed writer: keep what came before it
@@ -129,6 +201,7 @@ def read(path: str | Path) -> Recording:
         t=np.array([t["t"] for t in ticks], dtype=float),
         pos=np.array([t["pos"] for t in ticks], dtype=float).reshape(-1, n, 2),
         vel=np.array([t["vel"] for t in ticks], dtype=float).reshape(-1, n, 2),
+        yaw=np.array([t.get("yaw") or [0.0] * n for t in ticks], dtype=float).reshape(-1, n), events=events,
         env={k: np.array([t["env"][k] for t in ticks], dtype=float) for k in env_names},
         terms={k: np.array([t["terms"][k] for t in ticks[1:]], dtype=float) for k in term_names},
         complete=complete)
@@ -139,3 +212,35 @@ def _decode(v: str):
         return json.loads(v)
     except ValueError:
         return v
+
+
+class RecordingSource:
+    """The world's pose source from a recording: world tick k shows the recording's tick k (pos,
+    vel, yaw), so agents get the recorded run's poses again (a lab's motion capture replayed, to
+    debug a hardware run offline). Past the recording's end, the last poses stay (``done``)."""
+
+    def __init__(self, rec: Recording, ids: tuple[str, ...], where: str = "recording"):
+        from lcv.errors import ConfigError
+
+        if rec.pos.shape[0] == 0:
+            raise ConfigError(f"{where}: holds no tick to replay")
+        if rec.pos.shape[1] != len(ids):
+            raise ConfigError(f"{where}: has {rec.pos.shape[1]} robots; this world has {len(ids)}")
+        self.rec, self.k = rec, 0
+        self.fresh = np.ones(len(ids), dtype=bool)
+        self.yaw = rec.yaw if rec.yaw is not None else np.zeros(rec.pos.shape[:2])
+
+    @property
+    def done(self) -> bool:
+        return self.k >= self.rec.pos.shape[0] - 1
+
+    def start(self, state) -> None:
+        """Put the world at the recording's first tick."""
+        state.observe(self.rec.pos[0][None], self.rec.vel[0][None], self.yaw[0][None])
+
+    def step(self, state, commands: np.ndarray, dt: float) -> None:
+        self.k = min(self.k + 1, self.rec.pos.shape[0] - 1)
+        state.observe(self.rec.pos[self.k][None], self.rec.vel[self.k][None], self.yaw[self.k][None])
+
+    def close(self) -> None:
+        pass

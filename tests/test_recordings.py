@@ -1,0 +1,78 @@
+"""Recordings through real processes: lcv record takes a swarm's whole wire (observer role, mutual
+TLS), a recording replayed as the world's pose source puts the same poses on the wire, and every
+batch run leaves an MCAP file whose report draws the run's own picture."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deploy.local import LocalSwarm
+from lcv import tasks, wire
+from tests.helpers import run_cli
+from world.recording import SUMMARY_NAME, read
+
+pytestmark = pytest.mark.slow
+
+
+def wire_messages(path: Path) -> list[tuple[str, bytes, int]]:
+    """(key, payload, log time [ns]) of every message of an lcv record file, and its summary."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        out = [(ch.topic, msg.data, msg.log_time) for _, ch, msg in reader.iter_messages()]
+        summary = {m.name: m.metadata for m in reader.iter_metadata()}
+    return out, summary
+
+
+def test_record_a_swarm_then_replay_its_poses(tmp_path):
+    task = tasks.get("antipodal")
+    first, second = tmp_path / "first", tmp_path / "second"
+    with LocalSwarm(task, realtime=True, world_args=("--duration", "5", "--out", str(first)),
+                    log_dir=tmp_path / "logs1", say=lambda *a, **k: None) as swarm:
+        r = subprocess.run([sys.executable, "-m", "deploy.cli", "record", "--swarm", swarm.swarm, "--duration", "3",
+                            "--out", str(tmp_path / "wire.mcap")], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and "none dropped" in r.stdout, r.stdout + r.stderr
+        swarm.procs["world"].wait(timeout=30)
+    messages, meta = wire_messages(tmp_path / "wire.mcap")
+    keys = {k for k, _, _ in messages}
+    prefix = f"lcv/{swarm.swarm}"
+    assert {f"{prefix}/world/r0/pose", f"{prefix}/robot/r3/cmd_vel", f"{prefix}/world/episode"} <= keys
+    assert meta["lcv.run"]["identity"] == "observer" and int(meta[SUMMARY_NAME]["dropped"]) == 0
+    cmd = next(p for k, p, _ in messages if k == f"{prefix}/robot/r3/cmd_vel")
+    assert wire.decode(cmd, "cmd_vel", wire.Command).id == "r3"  # as it was on the wire
+    original = read(first / "recording.mcap")
+    # the recording as the pose source of a new run: the world puts the recorded poses on the wire
+    with LocalSwarm(task, realtime=True, world_args=("--replay", str(first / "recording.mcap"), "--out", str(second)),
+                    log_dir=tmp_path / "logs2", say=lambda *a, **k: None) as swarm2:
+        r = subprocess.run([sys.executable, "-m", "deploy.cli", "record", "--swarm", swarm2.swarm, "--duration", "3",
+                            "--out", str(tmp_path / "replayed.mcap")], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        swarm2.procs["world"].wait(timeout=30)
+    replayed, _ = wire_messages(tmp_path / "replayed.mcap")
+    poses = [wire.decode(p, k, wire.Pose) for k, p, _ in replayed if k.endswith("/pose") and "/world/" in k]
+    assert len(poses) > 40
+    ids = original.metadata["ids"]
+    for pose in poses:  # every pose an agent received is the original run's pose at that tick
+        k = int(pose.stamp)
+        assert pose.pos == tuple(original.pos[k][ids.index(pose.id)]), (pose, k)
+    again = read(second / "recording.mcap")
+    n = min(len(again.tick), len(original.tick))
+    assert n > 30 and np.array_equal(again.pos[:n], original.pos[:n])
+    assert again.metadata["poses"].startswith("replayed from")
+
+
+def test_a_batch_run_leaves_a_recording_whose_report_is_the_runs_picture(tmp_path):
+    r = run_cli("run", "foraging", "--out", tmp_path / "run")
+    assert r.returncode == 0, r.stderr
+    rec = read(tmp_path / "run" / "recording.mcap")
+    assert rec.complete and rec.metadata["engine"] == "batch" and "controller" in rec.metadata
+    assert len(rec.tick) == tasks.get("foraging").steps + 1 and "counters" in rec.env
+    r = run_cli("report", tmp_path / "run" / "recording.mcap", "--out", tmp_path / "rep")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "rep" / "trajectory.png").read_bytes() == (tmp_path / "run" / "trajectory.png").read_bytes()
