@@ -191,8 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
 #: Modules that add the process roles' subcommands (each has ``register(subparsers)``).
 ROLE_MODULES: tuple[str, ...] = ("agent.cli", "world.cli", "deploy.up", "deploy.params", "deploy.estop",
                                    "deploy.status", "deploy.pki_cli", "deploy.tools", "deploy.tune_cli",
-                                   "deploy.deploy_cli", "deploy.record", "deploy.view", "world.lab.cli",
-                                   "tuner.experiments")
+                                   "deploy.deploy_cli", "deploy.record", "deploy.replay", "deploy.view",
+                                   "world.lab.cli", "tuner.experiments")
 
 
 def _register_roles(sub) -> None:

@@ -96,7 +96,7 @@ def cmd_report(args) -> int:
         if len(args.dirs) > 1:
             raise UserError("report one recording at a time")
         default = (first if first.is_dir() else first.parent) / "report"
-        rep = report_recording(recording, output_dir(args.out, default, args.force))
+        rep = report_recording(recording, output_dir(args.out, default, args.force), animate=args.animate)
         print(json_text(rep) if args.json else "\n".join(rep["text"] + [f"wrote {rep['picture']}"]))
         return 0
     out = output_dir(args.out, first / "report", args.force)
@@ -150,5 +150,7 @@ def register(sub) -> None:
     r.add_argument("--mc-trials", type=int, default=10000, help="Monte Carlo baseline trials (0: none)")
     r.add_argument("--mc-low", type=float, default=-1.0)
     r.add_argument("--mc-high", type=float, default=1.0)
+    r.add_argument("--animate", choices=["gif", "mp4"],
+                   help="a run or recording: also an animation (mp4 needs ffmpeg; else a gif)")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=cmd_report)

@@ -27,7 +27,7 @@ RULES: dict[str, Rule] = {
     "max_accel": POSITIVE, "geofence": POSITIVE, "mocap_timeout": POSITIVE,
     "max_abs_param": POSITIVE, "cmd_timeout": POSITIVE, "tick_timeout": POSITIVE, "timeout": POSITIVE,
     "wait": NON_NEGATIVE, "at_time": NON_NEGATIVE, "seconds": POSITIVE, "days": AT_LEAST_1,
-    "watch": POSITIVE, "wait_for_world": NON_NEGATIVE, "lines": AT_LEAST_1,
+    "watch": POSITIVE, "wait_for_world": NON_NEGATIVE, "lines": AT_LEAST_1, "speed": POSITIVE,
 }
 #: options where "inf" means "for ever"
 UNBOUNDED = {"wait_for_world"}

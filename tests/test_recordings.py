@@ -61,6 +61,23 @@ def test_record_a_swarm_then_replay_its_poses(tmp_path):
     for pose in poses:  # every pose an agent received is the original run's pose at that tick
         k = int(pose.stamp)
         assert pose.pos == tuple(original.pos[k][ids.index(pose.id)]), (pose, k)
+    # the wire recording played back onto a wire of its own, 4x faster, recorded again
+    replay = subprocess.Popen([sys.executable, "-m", "deploy.cli", "replay", str(tmp_path / "wire.mcap"),
+                               "--speed", "4", "--swarm", "again", "--wait", "2"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert "as swarm again" in replay.stdout.readline()
+        r = subprocess.run([sys.executable, "-m", "deploy.cli", "record", "--swarm", "again", "--duration", "2.5",
+                            "--out", str(tmp_path / "again.mcap")], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert replay.wait(timeout=30) == 0
+    finally:
+        if replay.poll() is None:
+            replay.kill()
+    played, _ = wire_messages(tmp_path / "again.mcap")
+    moved = [(k.replace("lcv/again/", f"{prefix}/"), p) for k, p, _ in played]
+    assert moved == [(k, p) for k, p, _ in messages]  # every sample, in order, as it was
+    span = (played[-1][2] - played[0][2]) / 1e9
+    assert span < 0.5 * (messages[-1][2] - messages[0][2]) / 1e9
     again = read(second / "recording.mcap")
     n = min(len(again.tick), len(original.tick))
     assert n > 30 and np.array_equal(again.pos[:n], original.pos[:n])
@@ -73,6 +90,10 @@ def test_a_batch_run_leaves_a_recording_whose_report_is_the_runs_picture(tmp_pat
     rec = read(tmp_path / "run" / "recording.mcap")
     assert rec.complete and rec.metadata["engine"] == "batch" and "controller" in rec.metadata
     assert len(rec.tick) == tasks.get("foraging").steps + 1 and "counters" in rec.env
-    r = run_cli("report", tmp_path / "run" / "recording.mcap", "--out", tmp_path / "rep")
+    r = run_cli("report", tmp_path / "run" / "recording.mcap", "--out", tmp_path / "rep", "--animate", "gif")
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "rep" / "trajectory.png").read_bytes() == (tmp_path / "run" / "trajectory.png").read_bytes()
+    from PIL import Image
+
+    with Image.open(tmp_path / "rep" / "trajectory.gif") as gif:
+        assert gif.n_frames >= 50 and gif.size[0] >= 300

@@ -66,6 +66,51 @@ def trajectory_png(traj: Trajectory, path: str | Path, title: str = "",
     return path
 
 
+def trajectory_animation(traj: Trajectory, path: str | Path, title: str = "", frames: int = 80,
+                         fps: int = 10) -> Path:
+    """The run as an animation: robots (dots) with their recent trails, goals and search points.
+    An MP4 if ``path`` ends in .mp4 and ffmpeg is there, else a GIF (Pillow, which matplotlib
+    brings). At most ``frames`` frames, evenly over the run."""
+    import shutil
+
+    from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
+
+    path = Path(path)
+    if path.suffix == ".mp4" and shutil.which("ffmpeg") is None:
+        path = path.with_suffix(".gif")
+    task, T, N = traj.task, traj.pos.shape[0], traj.pos.shape[1]
+    ticks = np.unique(np.linspace(0, T - 1, min(frames, T)).astype(int))
+    fig = Figure(figsize=(4.8, 4.8), dpi=80)
+    ax = fig.subplots()
+    lim = max(task.arena_m, float(np.abs(traj.pos).max()) * 1.05)
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.grid(True, lw=0.3)
+    if task.goals is not None:
+        ax.plot(task.goals[:, 0], task.goals[:, 1], "kx", ms=7)
+    points = getattr(task.environment, "points", None)
+    if points is not None:
+        ax.plot(points[:, 0], points[:, 1], "ks", ms=2)
+    colours = [colormaps["viridis"](i / max(1, N - 1)) for i in range(N)]
+    trails = [ax.plot([], [], "-", lw=0.8, color=c, alpha=0.7)[0] for c in colours]
+    dots = ax.scatter(traj.pos[0, :, 0], traj.pos[0, :, 1], c=colours, s=16, zorder=3)
+    label = ax.set_title(title, fontsize=9)
+    tail = max(1, T // 5)
+
+    def draw(k):
+        for i, line in enumerate(trails):
+            line.set_data(traj.pos[max(0, k - tail):k + 1, i, 0], traj.pos[max(0, k - tail):k + 1, i, 1])
+        dots.set_offsets(traj.pos[k])
+        label.set_text(f"{title}  t = {k * task.dt_s:.1f} s")
+        return [*trails, dots, label]
+
+    anim = FuncAnimation(fig, draw, frames=ticks, blit=False)
+    writer = FFMpegWriter(fps=fps) if path.suffix == ".mp4" else PillowWriter(fps=fps)
+    anim.save(str(path), writer=writer)
+    return path
+
+
 def histogram_png(costs: np.ndarray, path: str | Path, title: str = "",
                   marks: dict[str, float] | None = None, bins: int = 80) -> Path:
     """Histogram of episode costs with vertical markers (e.g. {"hand-tuned": 265.4}). The axis

@@ -126,7 +126,7 @@ def recording_switches(rec) -> list[int]:
     return sorted({int(e["tick"]) for e in rec.events if e.get("kind") == "version" and e.get("version", 0) > 0})
 
 
-def report_recording(path: Path, out: Path) -> dict:
+def report_recording(path: Path, out: Path, animate: str | None = None) -> dict:
     """Metrics, cost and a picture from a recording, complete or recovered from a killed world."""
     from lcv.tasks.base import Trajectory, sum_over_ticks, total_cost
     from world.recording import read
@@ -150,5 +150,10 @@ def report_recording(path: Path, out: Path) -> dict:
                "picture": str(trajectory_png(traj, out / "trajectory.png", title, recording_switches(rec)))}
     summary["text"] = [f"{path}: {state}", f"  {summary['ticks']} ticks over {span:.1f} s" +
                        ("" if cost is None else f", cost {cost:.3f}")]
+    if animate and len(rec.tick) > 1:
+        from .pictures import trajectory_animation
+
+        summary["animation"] = str(trajectory_animation(traj, out / f"trajectory.{animate}", task.id))
+        summary["text"].append(f"  animation: {summary['animation']}")
     write_json(out / "report.json", summary)
     return summary
