@@ -55,6 +55,7 @@ class StreamingDriver:
         self.sent = 0
         self.zeros = 0
         self.closed = False
+        self._last_error = ""
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._loop, name=f"{self.name}-{self.rid}", daemon=True)
@@ -105,8 +106,11 @@ class StreamingDriver:
         try:
             self.emit(vx, vy, yaw)
         except Exception as e:  # a driver failure must be loud but must not kill the agent
-            log.warning("robot %s: %s driver failed to send: %s", self.rid, self.name, e)
+            if str(e) != self._last_error:  # once per kind of failure, not at the control rate
+                log.warning("robot %s: %s driver failed to send: %s", self.rid, self.name, e)
+                self._last_error = str(e)
             return
+        self._last_error = ""
         self.sent += 1
         self.zeros += vx == 0.0 and vy == 0.0
 

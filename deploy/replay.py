@@ -12,6 +12,7 @@ connect to their world).
 from __future__ import annotations
 
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -96,7 +97,7 @@ def cmd_replay(args) -> int:
         log.warning("replaying on %s: anyone who reaches it sees the recorded traffic", endpoint)
     old, new = f"lcv/{recorded}/", f"{Keys(name).prefix}/"
     with Bus(ZenohOptions(mode="router", listen=(endpoint,))) as bus:
-        registry = register_swarm(name, endpoint, None, __import__("os").getpid())
+        registry = register_swarm(name, endpoint, None, os.getpid())
         try:
             print(f"replaying {path} ({len(messages)} messages) as swarm {name} on {endpoint} at x{args.speed:g} "
                   f"(lcv view --swarm {name}) ...", flush=True)

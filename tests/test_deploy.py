@@ -152,10 +152,12 @@ def test_supervised_agents_start_restart_and_stop_cleanly(lab):
     assert code == 0 and "h1/r0: not running" in out
 
 
+@pytest.mark.slow
 def test_the_supervisor_restarts_a_killed_agent_and_stops_it_with_sigterm(tmp_path):
     state, log = tmp_path / "s.json", tmp_path / "a.log"
+    marks = tmp_path / "marks"  # one line per start, once the child's SIGTERM handler is in place
     child = [sys.executable, "-c", "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(0)); "
-             "time.sleep(60)"]
+             f"open({str(marks)!r}, 'a').write('up\\n'); time.sleep(60)"]
     sup = subprocess.Popen([sys.executable, "-m", "deploy.supervise", "--state", str(state), "--log", str(log),
                             "--", *child], start_new_session=True)
     try:
@@ -164,12 +166,18 @@ def test_the_supervisor_restarts_a_killed_agent_and_stops_it_with_sigterm(tmp_pa
             assert time.monotonic() < deadline
             time.sleep(0.05)
         first = json.loads(state.read_text())["agent"]
+        while not marks.exists() or marks.read_text().count("up") < 1:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
         os.kill(first, signal.SIGKILL)
         while json.loads(state.read_text()).get("starts") != 2 or not json.loads(state.read_text()).get("agent"):
             assert time.monotonic() < deadline + 5, state.read_text()
             time.sleep(0.05)
         second = json.loads(state.read_text())["agent"]
         assert second != first and "exited with -9; restarting in 1 s" in log.read_text()
+        while not marks.exists() or marks.read_text().count("up") < 2:
+            assert time.monotonic() < deadline + 10
+            time.sleep(0.05)
         sup.send_signal(signal.SIGTERM)
         assert sup.wait(timeout=15) == 0
         final = json.loads(state.read_text())

@@ -4,6 +4,7 @@ Zenoh sessions to a robot's stand-in (the lab in a box's robot endpoint)."""
 from __future__ import annotations
 
 import math
+from collections import deque
 import struct
 import time
 
@@ -115,7 +116,7 @@ def lab_robot(distro: str, message: str, drive: str) -> tuple[RobotEndpoint, Dri
                       distro=distro, rate_hz=50.0)
     base = SimBase(spec=RobotSpec(id="r0", body="omni1", driver=spec), lab=LabSimSpec(latency_s=0.0),
                    pos=np.zeros(2), yaw=0.0)
-    return RobotEndpoint(base, []), spec
+    return RobotEndpoint(base, deque()), spec
 
 
 def wait_for(cond, timeout_s=5.0):

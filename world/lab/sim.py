@@ -92,7 +92,7 @@ class RobotEndpoint:
     """A robot's ROS 2 side: its router (listening where the inventory says) and its cmd_vel
     subscription, declared with the liveliness tokens an rmw_zenoh node declares."""
 
-    def __init__(self, base: SimBase, received: list):
+    def __init__(self, base: SimBase, received: deque):
         spec = base.spec.driver
         self.base, self.received = base, received
         self.distro = LAB_DISTRO if spec.distro == "auto" else spec.distro
@@ -153,7 +153,7 @@ class LabSim:
         for i, r in enumerate(inv.robots):
             start = r.start or (float(starts[i][0]), float(starts[i][1]), 0.0)
             self.bases.append(SimBase(spec=r, lab=self.spec, pos=np.array(start[:2]), yaw=start[2]))
-        self.received: list[dict] = []
+        self.received: deque = deque()  # commands not yet written to lab-commands.jsonl
         self.endpoints = [RobotEndpoint(b, self.received) for b in self.bases if b.spec.driver.kind == "ros2"]
         port = int(inv.mocap.settings.get("port_command", "1510"))
         self.natnet = NatNetServer({i + 1: r.body for i, r in enumerate(inv.robots)}, host=inv.mocap.hostname,
@@ -206,7 +206,6 @@ class LabSim:
         log.info("lab in a box: %d robots, NatNet on %s:%d", len(self.bases), self.inv.mocap.hostname,
                  self.natnet.command_port)
         next_t, last_summary = time.monotonic(), 0.0
-        commands_written = 0
         log_file = open(self.out / "lab-commands.jsonl", "a") if self.out else None
         try:
             while not stop.is_set():
@@ -216,10 +215,13 @@ class LabSim:
                 for b in self.bases:
                     b.step(dt, now)
                 self.natnet.send(self.mocap_frame(now), int(now * 1e7))
-                if log_file is not None and len(self.received) > commands_written:
-                    for rec in self.received[commands_written:]:
+                wrote = False
+                while self.received and self.first_command_at is not None:
+                    rec = self.received.popleft()  # the zenoh threads append, this loop takes
+                    if log_file is not None:
                         log_file.write(json.dumps(rec) + "\n")
-                    commands_written = len(self.received)
+                        wrote = True
+                if wrote and log_file is not None:
                     log_file.flush()
                 if self.out is not None and now - last_summary > 0.5:
                     write_json(self.out / "lab.json", self.summary())
