@@ -4,9 +4,9 @@ Zenoh sessions to a robot's stand-in (the lab in a box's robot endpoint)."""
 from __future__ import annotations
 
 import math
-from collections import deque
 import struct
 import time
+from collections import deque
 
 import numpy as np
 import pytest
