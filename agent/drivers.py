@@ -68,21 +68,30 @@ class StreamingDriver:
             self._latest = (cmd.vel[0], cmd.vel[1], self._yaw, self.clock())
 
     def estop(self) -> None:
+        """Forget the command and stop the robot now (the stream then sends zero)."""
         with self._lock:
             self._latest = None
-        self._emit_guarded(0.0, 0.0, self._yaw)
+        self.stop_now()
 
     def close(self) -> None:
+        """Stop streaming, hand the robot back stopped, let go. Closing twice is harmless."""
         if self.closed:
             return
         self.closed = True
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
+        self.hand_back()
+        self.disconnect()
+
+    def stop_now(self) -> None:
+        self._emit_guarded(0.0, 0.0, self._yaw)
+
+    def hand_back(self) -> None:
+        """Zero, a few times: the robot must not keep its last command until its own timeout."""
         for _ in range(CLOSE_REPEATS):
             self._emit_guarded(0.0, 0.0, self._yaw)
             time.sleep(min(self.period, 0.05))
-        self.disconnect()
 
     def current(self) -> tuple[float, float, float]:
         """What goes out now: the latest command while fresh, else zero (vx, vy, yaw)."""
@@ -232,25 +241,16 @@ class CrazyflieDriver(StreamingDriver):
         if self.phase == "flying":
             self.cf.commander.send_velocity_world_setpoint(vx, vy, 0.0, 0.0)
 
-    def estop(self) -> None:
-        with self._lock:
-            self._latest = None
+    def stop_now(self) -> None:
         self.cf.supervisor.send_emergency_stop()
         self.phase = "stopped"
 
-    def close(self) -> None:
-        if self.closed:
-            return
-        self.closed = True
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+    def hand_back(self) -> None:
         if self.phase in ("takeoff", "flying"):
             self.cf.commander.send_notify_setpoint_stop()
             self.cf.high_level_commander.land(0.0, self.spec.land_s)
             self.phase = "landed"
             time.sleep(self.spec.land_s)  # the link must stay up while the high-level commander lands
-        self.disconnect()
 
     def disconnect(self) -> None:
         close = getattr(self.cf, "close_link", None)
