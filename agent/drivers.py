@@ -149,6 +149,7 @@ class Ros2Twist(StreamingDriver):
         self.gid = b""
         self.sequence = 0
         self._tokens: list = []
+        self._bad_tokens: set[str] = set()
         self._waiting_logged = False
         if spec.distro != "auto":  # a fixed distribution: the key is known without a subscriber
             self._use(ros2.dds_type(self.ros_type), ros2.type_hash(self.ros_type, spec.distro))
@@ -170,15 +171,21 @@ class Ros2Twist(StreamingDriver):
         for token in self.bus.alive_now(f"{ros2.ADMIN_SPACE}/{self.spec.domain}/**", timeout_s=timeout_s):
             try:
                 ep = ros2.Endpoint.parse(token)
-            except WireError as e:
-                log.warning("robot %s: %s", self.rid, e)
+                kind = ros2.ros_type(ep.dds_type) if ep.kind == "MS" and ep.topic.strip("/") == want else None
+            except WireError as e:  # a token of another format (or a rogue one) is skipped, not fatal
+                self._warn_token(token, str(e))
                 continue
-            if ep.kind == "MS" and ep.topic.strip("/") == want:
-                if ros2.ros_type(ep.dds_type) != self.ros_type:
-                    raise ConfigError(f"robot {self.rid}: {self.spec.topic} takes {ros2.ros_type(ep.dds_type)}, "
+            if kind is not None:
+                if kind != self.ros_type:
+                    raise ConfigError(f"robot {self.rid}: {self.spec.topic} takes {kind}, "
                                       f"the inventory says {self.ros_type}")
                 return ep
         return None
+
+    def _warn_token(self, token: str, why: str) -> None:
+        if token not in self._bad_tokens:
+            self._bad_tokens.add(token)
+            log.warning("robot %s: ignored a liveliness token: %s", self.rid, why)
 
     def emit(self, vx: float, vy: float, yaw: float) -> None:
         if self.key is None:

@@ -119,6 +119,34 @@ def lab_robot(distro: str, message: str, drive: str) -> tuple[RobotEndpoint, Dri
     return RobotEndpoint(base, deque()), spec
 
 
+STRAY = "@ros2_lv/0/ab/1/2/MS/%/%/rogue/%omni1%cmd_vel/NotAType/x/::,:,:,:,,"
+
+
+@pytest.mark.slow  # a real Zenoh router
+def test_a_stray_token_does_not_stop_the_driver_finding_the_robot():
+    import zenoh
+
+    from transport import ZenohOptions
+
+    spec = DriverSpec(kind="ros2", router=free_endpoint(), topic="/omni1/cmd_vel")
+    router = zenoh.open(ZenohOptions(mode="router", listen=(spec.router,)).config())
+    driver = Ros2Twist("r0", spec, stale_s=0.3)
+    try:
+        stray = router.liveliness().declare_token(STRAY)
+        assert driver.discover() is None  # skipped, with a warning; not an error
+        real = ros2.Endpoint(domain=0, zid="cd", nid="0", id="10", kind="MS", enclave="/", namespace="/",
+                             node="omni1_base", topic="/omni1/cmd_vel", dds_type=ros2.dds_type(ros2.TWIST),
+                             type_hash=TWIST_HASH)
+        token = router.liveliness().declare_token(real.token())
+        found = driver.discover()
+        assert found is not None and found.key == real.key
+        token.undeclare()
+        stray.undeclare()
+    finally:
+        driver.disconnect()
+        router.close()
+
+
 def wait_for(cond, timeout_s=5.0):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -141,6 +169,8 @@ def test_the_driver_finds_the_robots_subscriber_and_drives_it_byte_exact(distro,
     robot, spec = lab_robot(distro, message, drive)
     captured: list = []
     tap = zenoh.open(ZenohOptions(mode="client", connect=(spec.router,)).config())
+    # a stray token on the robot's graph, for the same topic but not an rmw_zenoh type: ignored
+    stray = tap.liveliness().declare_token(STRAY)
     tap_sub = tap.declare_subscriber(robot.key, lambda s: captured.append(
         (s.payload.to_bytes(), s.attachment.to_bytes() if s.attachment is not None else None)))
     driver = Ros2Twist("r0", spec, stale_s=0.3)
@@ -179,6 +209,7 @@ def test_the_driver_finds_the_robots_subscriber_and_drives_it_byte_exact(distro,
         assert robot.last["linear"] == (0.0, 0.0, 0.0) and robot.last["angular"] == (0.0, 0.0, 0.0)
     finally:
         driver.close()
+        stray.undeclare()
         tap_sub.undeclare()
         tap.close()
         robot.close()
