@@ -23,6 +23,7 @@ import time
 from typing import Any
 
 BACKOFF_S = (1.0, 2.0, 4.0, 8.0, 16.0, 30.0)
+LOG_ROTATE_BYTES = 20 * 2**20  # at a (re)start, a log this big becomes LOG.1 (the one before is dropped)
 HEALTHY_S = 60.0
 STOP_GRACE_S = 10.0
 
@@ -34,6 +35,15 @@ def write_state(path: str, state: dict) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def rotate(log_path: str) -> None:
+    """Keep a robot's disk from filling with one endless log."""
+    try:
+        if os.path.getsize(log_path) >= LOG_ROTATE_BYTES:
+            os.replace(log_path, log_path + ".1")
+    except OSError:
+        pass
 
 
 def wait_for(child: subprocess.Popen, stopping) -> int:
@@ -65,6 +75,7 @@ def supervise(cmd: list[str], state_path: str, log_path: str) -> int:
                              "started_at": None, "cmd": cmd, "stopping": False}
     failures = 0
     while not stopping:
+        rotate(log_path)
         with open(log_path, "ab") as log:
             log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} supervisor: starting the agent\n".encode())
             log.flush()

@@ -31,6 +31,7 @@ from .errors import ConfigError
 from .keys import check_name
 
 DRIVERS = ("ros2", "crazyflie", "none")
+PATH_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-/~")
 DRIVES = ("omni", "diff")
 EVENTS = ("occlude", "freeze", "jump")
 ROS_ROUTER = "tcp/127.0.0.1:7447"  # rmw_zenoh's router on the robot computer (Zenoh's default port)
@@ -261,9 +262,14 @@ class HostSpec:
         port = _get(t, "port", int, 22, where)
         if not 0 < port < 65536:
             raise ConfigError(f"{where}.port: {port} is not a TCP port")
-        return cls(name=name, address=_get(t, "address", str, name, where), port=port,
+        spec = cls(name=name, address=_get(t, "address", str, name, where), port=port,
                    user=_get(t, "user", str, "root", where), key=_get(t, "key", str, "~/.ssh/id_ed25519", where),
                    python=_get(t, "python", str, "python3", where), dir=_get(t, "dir", str, "lcv-swarm", where))
+        for key in ("dir", "python"):  # they go into the robot's shell: plain paths only
+            value = getattr(spec, key)
+            if not value or not set(value) <= PATH_CHARS or value.startswith("-"):
+                raise ConfigError(f"{where}.{key}: {value!r}: use a plain path (letters, digits, . _ - / ~)")
+        return spec
 
 
 @dataclass(frozen=True)

@@ -259,3 +259,16 @@ def test_install_start_the_swap_a_killed_agent_and_stop(lab):
         assert st["supervisor"] is None and st["agent"] is None
     leftover = subprocess.run(["pgrep", "-f", str(tmp)], capture_output=True, text=True).stdout.split()
     assert leftover == [], leftover
+
+
+def test_a_long_agent_log_is_rotated_at_a_restart(tmp_path, monkeypatch):
+    from deploy import supervise
+
+    log = tmp_path / "r0.log"
+    monkeypatch.setattr(supervise, "LOG_ROTATE_BYTES", 1000)
+    log.write_bytes(b"x" * 999)
+    supervise.rotate(str(log))
+    assert log.exists() and not (tmp_path / "r0.log.1").exists()
+    log.write_bytes(b"y" * 1000)
+    supervise.rotate(str(log))
+    assert not log.exists() and (tmp_path / "r0.log.1").read_bytes() == b"y" * 1000

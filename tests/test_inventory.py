@@ -43,6 +43,7 @@ def test_the_example_inventory_is_the_papers_lab():
     ('[[robots]]\nid = "r0"\n[robots.driver]\nkind = "crazyflie"\n', "needs its radio uri"),
     ('[[robots]]\nid = "r0"\n[hosts.h1]\nadress = "10.0.0.2"\n', "hosts.h1: unknown key 'adress'.*address"),
     ('[[robots]]\nid = "r0"\n[hosts.h1]\nport = 70000\n', "70000 is not a TCP port"),
+    ('[[robots]]\nid = "r0"\n[hosts.h1]\ndir = "lcv; rm -rf ~"\n', r"hosts.h1.dir: .*plain path"),
     ('[[robots]]\nid = "r0"\n[deploy]\nswarm = "my lab"\n', "my lab"),
 ])
 def test_mistakes_name_the_file_and_key(tmp_path, text, error):
