@@ -22,7 +22,7 @@ STEPS = [
     ("+ msgpack", "import msgpack"),
     ("+ zenoh (module)", "import zenoh"),
     ("+ a zenoh session", "s = zenoh.open(zenoh.Config())"),
-    ("+ lcv.tasks (every task, entry points)", "import lcv.tasks"),
+    ("+ lcv.tasks (every built-in task)", "import lcv.tasks"),
     ("+ agent.cli (the agent's code)", "import agent.cli"),
 ]
 

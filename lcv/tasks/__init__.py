@@ -13,7 +13,6 @@ from __future__ import annotations
 import importlib
 import os
 from collections.abc import Mapping
-from importlib.metadata import entry_points
 from typing import Any
 
 from ..config import load_controller
@@ -69,6 +68,8 @@ def _load_outside() -> None:
         return
     _loaded_outside = True
     load_modules()
+    from importlib.metadata import entry_points  # here: an agent names its task by id and never scans
+
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         try:
             defn = ep.load()

@@ -95,7 +95,9 @@ class Trajectory:
         return self.pos.shape[0] - 1
 
 
-SpawnFn = Callable[["Task", np.random.Generator], tuple[np.ndarray, np.ndarray]]
+# "np.random.Generator" as a string: naming it here would import numpy.random (6 MB) into every
+# agent, which never spawns
+SpawnFn = Callable[["Task", "np.random.Generator"], tuple[np.ndarray, np.ndarray]]
 CostFn = Callable[["Task", np.ndarray, "dict[str, np.ndarray] | None"], dict[str, np.ndarray]]
 MetricsFn = Callable[[Trajectory], dict]
 
