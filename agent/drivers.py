@@ -156,11 +156,8 @@ class Ros2Twist(StreamingDriver):
 
     def _use(self, dds: str, type_hash: str) -> None:
         """Publish on the topic with this type and hash; declare our node and publisher tokens."""
-        node = ros2.Endpoint(domain=self.spec.domain, zid=self.zid, nid="0", id="0", kind="NN", enclave="/",
-                             namespace="/", node=f"lcv_agent_{self.rid}")
-        pub = ros2.Endpoint(domain=self.spec.domain, zid=self.zid, nid="0", id="1", kind="MP", enclave="/",
-                            namespace="/", node=node.node, topic=self.spec.topic, dds_type=dds,
-                            type_hash=type_hash)
+        node, pub = ros2.node_with("MP", self.spec.domain, self.zid, f"lcv_agent_{self.rid}", self.spec.topic,
+                                   dds, type_hash)
         self.key, self.gid = pub.key, ros2.gid_for(pub.token(), ros2.gid_size(type_hash))
         self._tokens = [self.bus.token(node.token()), self.bus.token(pub.token())]
         log.info("robot %s: ROS 2 %s on %s via %s", self.rid, self.spec.message, self.key, self.spec.router)
@@ -210,10 +207,9 @@ class Ros2Twist(StreamingDriver):
         self.bus.publisher(self.key, reliable=True).put(
             payload, attachment=ros2.attachment(self.sequence, now_ns, self.gid))
 
-    def _emit_guarded(self, vx: float, vy: float, yaw: float) -> None:
-        if self.key is None and self._stop.is_set():
-            return  # closing before a subscriber was ever seen: nothing to zero
-        super()._emit_guarded(vx, vy, yaw)
+    def hand_back(self) -> None:
+        if self.key is not None:  # a robot that was never reached has nothing to zero
+            super().hand_back()
 
     def disconnect(self) -> None:
         self.bus.close()

@@ -23,7 +23,6 @@ import json
 import shlex
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +30,7 @@ from lcv import inventory, tasks
 from lcv.errors import EpisodeError, UserError
 from lcv.inventory import Inventory
 
+from . import lab
 from . import remote as rm
 
 CLOCK_WARN_S = 0.010
@@ -48,25 +48,10 @@ def layout(inv: Inventory, host: str) -> dict[str, str]:
             "run": f"{d}/run", "log": f"{d}/log"}
 
 
-def robot_inventory(inv: Inventory, lab_sim: bool) -> Inventory:
-    """The inventory the robots read: for a lab in a box, each robot's router is the lab's, on the
-    base station's address at a fixed port (7450, 7451, ...), so the copy stays right between runs."""
-    if not lab_sim:
-        return inv
-    from deploy import lab
-
-    out = lab.resolve(inv, lab_sim=True)
-    for i, r in enumerate(inv.robots):
-        if r.driver.kind == "ros2":
-            out = out.with_robot(r.id, driver=replace(r.driver, router=f"tcp/{inv.world_address}:{7450 + i}"))
-    return replace(out, mocap=replace(out.mocap, settings={**out.mocap.settings, "port_command": "1510"}))
-
-
 def agent_command(inv: Inventory, host: str, rid: str) -> str:
     p = layout(inv, host)
-    port = inv.world_listen.rsplit(":", 1)[-1]
     agent = [p["python"], "-m", "agent", "--swarm", inv.deploy.swarm, "--id", rid, "--task", inv.task,
-             "--inventory", p["inventory"], "--connect", f"tls/{inv.world_address}:{port}",
+             "--inventory", p["inventory"], "--connect", f"tls/{inv.world_address}:{inv.world_port}",
              "--identity", f"{p['identity']}/robot-{rid}", "--wait-for-world", "inf", "-v"]
     sup = [p["python"], "-m", "deploy.supervise", "--daemon", "--state", f"{p['run']}/{rid}.json",
            "--log", f"{p['log']}/{rid}.log", "--"]
@@ -129,7 +114,7 @@ def install(inv: Inventory, hosts: list[str], args) -> list[rm.Outcome]:
     """In three steps: every host's platform and free space (at once); the wheels, here, once per
     platform; then every host's copy and install (at once)."""
     pki_dir = ensure_pki(inv)
-    inv_text = robot_inventory(inv, args.lab_sim).to_json()
+    inv_text = lab.resolve(inv, args.lab_sim, deployed=True).to_json()
 
     async def survey(r: rm.Remote, out: rm.Outcome) -> None:
         plat, _ = await r.platform()

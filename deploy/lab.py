@@ -34,28 +34,29 @@ def check_inventory(inv: Inventory, task: Task) -> None:
                           f"{task.n_robots} (set scenario.robots in the inventory)")
 
 
-def resolve(inv: Inventory, lab_sim: bool) -> Inventory:
-    """The inventory a run's processes read. For a lab in a box every robot computer and the mocap
-    are this machine: each robot's ROS router gets a free loopback port (they would all want
-    7447), and the NatNet server a free command port."""
+def resolve(inv: Inventory, lab_sim: bool, deployed: bool = False) -> Inventory:
+    """The inventory a run's processes read. For a lab in a box the mocap is this machine's (an
+    OptiTrack stand-in on loopback), and so are the robots' ROS routers: with the agents here too,
+    each on a free loopback port (they would all want 7447) and the NatNet server on a free one;
+    with the agents deployed to the robot computers, on this machine's ``world.address`` at fixed
+    ports (7450, 7451, ...; NatNet 1510), so the copy the robots hold stays right between runs."""
     if not lab_sim:
         return inv
     out = inv
-    for r in inv.robots:
+    for i, r in enumerate(inv.robots):
         if r.driver.kind == "ros2":
-            router = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
-            out = out.with_robot(r.id, driver=replace(r.driver, router=router))
-    settings = {**inv.mocap.settings, "port_command": str(_free_port(socket.SOCK_DGRAM))}
+            where = f"{inv.world_address}:{7450 + i}" if deployed else f"127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+            out = out.with_robot(r.id, driver=replace(r.driver, router=f"tcp/{where}"))
+    natnet = "1510" if deployed else str(_free_port(socket.SOCK_DGRAM))
+    settings = {**inv.mocap.settings, "port_command": natnet}
     return replace(out, mocap=replace(inv.mocap, system="optitrack", hostname="127.0.0.1", settings=settings))
 
 
-def local_endpoint(inv: Inventory) -> str:
-    """Where a world on this machine listens for the inventory: its port, on loopback (the
-    launcher's throwaway certificates name this machine only)."""
-    port = inv.world_listen.rsplit(":", 1)[-1]
-    if not port.isdigit():
-        raise ConfigError(f"{inv.source}: world.listen {inv.world_listen!r}: expected tls/HOST:PORT")
-    return f"tcp/127.0.0.1:{port}"
+def world_endpoint(inv: Inventory, deployed: bool) -> str:
+    """Where a world on this machine listens for the inventory's run: its port, on loopback (the
+    launcher's throwaway certificates name this machine only), or on ``world.address`` for
+    agents deployed to the robot computers (the lab's certificates name it)."""
+    return f"tcp/{inv.world_address if deployed else '127.0.0.1'}:{inv.world_port}"
 
 
 def write_resolved(inv: Inventory, out: Path) -> Path:

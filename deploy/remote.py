@@ -218,8 +218,8 @@ def project_root() -> Path:
     return root
 
 
-def _pip(*args: str, where: str) -> None:
-    r = subprocess.run([sys.executable, "-m", "pip", *args], capture_output=True, text=True)
+def _pip(*args: str, where: str, env: dict | None = None) -> None:
+    r = subprocess.run([sys.executable, "-m", "pip", *args], capture_output=True, text=True, env=env)
     if r.returncode != 0:
         tail = (r.stderr or r.stdout).strip().splitlines()
         raise UserError(f"{where}: pip failed: {tail[-1] if tail else r.returncode}")
@@ -246,12 +246,8 @@ def project_wheel() -> Path:
     project = WHEEL_CACHE / "project"
     for old in project.glob("lcv_swarm-*.whl"):
         old.unlink()
-    env = dict(os.environ, SOURCE_DATE_EPOCH="315532800")
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-                        str(project), str(project_root())], capture_output=True, text=True, env=env)
-    if r.returncode != 0:
-        tail = (r.stderr or r.stdout).strip().splitlines()
-        raise UserError(f"building the lcv-swarm wheel: {tail[-1] if tail else r.returncode}")
+    _pip("wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(project), str(project_root()),
+         where="building the lcv-swarm wheel", env=dict(os.environ, SOURCE_DATE_EPOCH="315532800"))
     (own,) = project.glob("lcv_swarm-*.whl")
     return own
 

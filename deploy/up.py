@@ -56,16 +56,13 @@ def cmd_up(args) -> int:
             world_args += ["--rate", str(args.rate)]
     agent_args: list[str] = []
     sidecars: list = []
-    endpoint = lab.local_endpoint(inv) if inv else None
+    endpoint = None
     if inv is not None:
-        if args.deployed:  # the robots hold their copy (lcv deploy install); the world and the lab use the same
-            from deploy.deploy_cli import robot_inventory
-
-            resolved = lab.write_resolved(robot_inventory(inv, args.lab_sim), out)
-            endpoint = f"tcp/{inv.world_address}:{endpoint.rsplit(':', 1)[-1]}" if endpoint else None
+        # deployed: the robots hold their copy (lcv deploy install), the world and the lab use the same
+        resolved = lab.write_resolved(lab.resolve(inv, args.lab_sim, deployed=args.deployed), out)
+        endpoint = lab.world_endpoint(inv, deployed=args.deployed)
+        if args.deployed:
             world_args += ["--wait", "300"]
-        else:
-            resolved = lab.write_resolved(lab.resolve(inv, args.lab_sim), out)
         world_args += ["--inventory", str(resolved)]
         agent_args += ["--inventory", str(resolved)]
         if args.lab_sim:

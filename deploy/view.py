@@ -22,7 +22,7 @@ from lcv import tasks, wire
 from lcv.errors import LcvError
 from lcv.keys import Keys, check_name
 from transport import Bus, StopFlag, WarnOnce, add_zenoh_arguments, decode_or_warn, options_from_args, setup_logging
-from world.scene import FRAME, SCENE_TOPIC, SceneBuilder
+from world.scene import FRAME, SCENE_TOPIC, SceneBuilder, pose_msg, timestamp
 
 log = logging.getLogger("lcv.view")
 POSES_TOPIC = "/lcv/poses"
@@ -93,11 +93,8 @@ class LiveScene:
                 pos[i], yaw[i], fresh[i] = p.pos, p.yaw, now - at <= stale_s
                 t = max(t, p.stamp / ep.rate_hz if ep.rate_hz else 0.0)
         scene = builder.update(t, pos, yaw, env, self.estop, fresh)
-        stamp = m.Timestamp(int(t), int((t % 1) * 1e9))
-        poses_msg = m.PosesInFrame(timestamp=stamp, frame_id=FRAME, poses=[
-            m.Pose(position=m.Vector3(x=float(pos[i][0]), y=float(pos[i][1]), z=0.0),
-                   orientation=m.Quaternion(x=0.0, y=0.0, z=float(np.sin(yaw[i] / 2)), w=float(np.cos(yaw[i] / 2))))
-            for i in range(n)])
+        poses_msg = m.PosesInFrame(timestamp=timestamp(t), frame_id=FRAME,
+                                   poses=[pose_msg(pos[i][0], pos[i][1], float(yaw[i])) for i in range(n)])
         return scene, poses_msg
 
 

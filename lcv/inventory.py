@@ -314,6 +314,11 @@ class Inventory:
     TOP = ("task", "scenario", "world", "mocap", "arena", "robots", "lab_sim", "hosts", "deploy")
 
     @property
+    def world_port(self) -> int:
+        """The port of ``world.listen`` (checked when the inventory is read)."""
+        return int(self.world_listen.rsplit(":", 1)[-1])
+
+    @property
     def ids(self) -> tuple[str, ...]:
         return tuple(r.id for r in self.robots)
 
@@ -349,9 +354,13 @@ class Inventory:
         check_keys(arena, ("geofence_m",), f"{where}: arena")
         scenario = _get(d, "scenario", dict, {}, where)
         ids = tuple(r.id for r in robots)
+        listen = _get(world, "listen", str, WORLD_LISTEN, f"{where}: world")
+        port = listen.rsplit(":", 1)[-1]
+        if not port.isdigit() or not 0 < int(port) < 65536:
+            raise ConfigError(f"{where}: world.listen {listen!r}: expected an endpoint tls/HOST:PORT")
         return cls(task=_get(d, "task", str, "antipodal-lab", where), robots=robots,
                    mocap=MocapSpec.parse(_get(d, "mocap", dict, {}, where), f"{where}: mocap"),
-                   world_listen=_get(world, "listen", str, WORLD_LISTEN, f"{where}: world"),
+                   world_listen=listen,
                    world_host=_get(world, "host", str, "localhost", f"{where}: world"),
                    rate_hz=_positive(world, "rate_hz", None, f"{where}: world"),
                    geofence_m=_positive(arena, "geofence_m", None, f"{where}: arena"),

@@ -43,6 +43,7 @@ def test_the_example_inventory_is_the_papers_lab():
     ('[[robots]]\nid = "r0"\n[robots.driver]\nkind = "crazyflie"\n', "needs its radio uri"),
     ('[[robots]]\nid = "r0"\n[hosts.h1]\nadress = "10.0.0.2"\n', "hosts.h1: unknown key 'adress'.*address"),
     ('[[robots]]\nid = "r0"\n[hosts.h1]\nport = 70000\n', "70000 is not a TCP port"),
+    ('[world]\nlisten = "tls/0.0.0.0"\n[[robots]]\nid = "r0"\n', r"world.listen .*tls/HOST:PORT"),
     ('[[robots]]\nid = "r0"\n[hosts.h1]\ndir = "lcv; rm -rf ~"\n', r"hosts.h1.dir: .*plain path"),
     ('[[robots]]\nid = "r0"\n[deploy]\nswarm = "my lab"\n', "my lab"),
 ])
@@ -65,7 +66,11 @@ def test_a_resolved_copy_reads_back_the_same_and_the_lab_gets_its_own_ports(tmp_
     back = inventory.load(path)
     assert back.to_json() == sim.to_json() and back.robot("r0").driver == sim.robot("r0").driver
     assert lab.resolve(inv, lab_sim=False) == inv
-    assert lab.local_endpoint(inv) == "tcp/127.0.0.1:7448"
+    assert lab.world_endpoint(inv, deployed=False) == "tcp/127.0.0.1:7448"
+    assert lab.world_endpoint(inv, deployed=True) == "tcp/192.168.10.5:7448"
+    deployed = lab.resolve(inv, lab_sim=True, deployed=True)  # fixed ports: the robots' copy stays right
+    assert [r.driver.router for r in deployed.robots] == ["tcp/192.168.10.5:7450", "tcp/192.168.10.5:7451"]
+    assert deployed.mocap.settings["port_command"] == "1510" and deployed == lab.resolve(inv, True, True)
 
 
 def test_lcv_up_refuses_an_inventory_of_another_task_and_lab_sim_without_one(tmp_path):

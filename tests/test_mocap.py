@@ -36,6 +36,17 @@ def test_the_papers_flip_turns_lab_poses_and_headings_half_round():
     assert mirror.pose((0.0, 0.0, 0.0), quat(0.3))[1] == pytest.approx(-0.3)
 
 
+@pytest.mark.parametrize("t", [FrameTransform(flip_x=True, flip_y=True), FrameTransform(flip_y=True),
+                               FrameTransform(rotation_rad=0.7, origin_m=(1.5, -0.2), flip_x=True)])
+def test_to_lab_is_the_inverse_of_pose(t):
+    """What the lab in a box shows the mocap is what the world turns back into the task frame."""
+    for pos, yaw in (((0.3, -1.2), 0.4), ((-2.0, 0.5), -2.9)):
+        lab, lab_yaw = t.to_lab(pos, yaw)
+        back, back_yaw = t.pose((*lab, 0.1), quat(lab_yaw))
+        np.testing.assert_allclose(back, pos, atol=1e-12)
+        assert math.remainder(back_yaw - yaw, 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
+
+
 class FakeReader:
     """Frames as a test dictates: {body: (position, quaternion)} at a monotonic time."""
 

@@ -6,28 +6,17 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from deploy.local import LocalSwarm
+from deploy.replay import wire_messages
 from lcv import tasks, wire
 from tests.helpers import run_cli
 from world.recording import SUMMARY_NAME, read
 
 pytestmark = pytest.mark.slow
-
-
-def wire_messages(path: Path) -> list[tuple[str, bytes, int]]:
-    """(key, payload, log time [ns]) of every message of an lcv record file, and its summary."""
-    from mcap.reader import make_reader
-
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        out = [(ch.topic, msg.data, msg.log_time) for _, ch, msg in reader.iter_messages()]
-        summary = {m.name: m.metadata for m in reader.iter_metadata()}
-    return out, summary
 
 
 def test_record_a_swarm_then_replay_its_poses(tmp_path):

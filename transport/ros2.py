@@ -120,6 +120,16 @@ class Endpoint:
                    qos=parts[12] if kind != "NN" else DEFAULT_QOS)
 
 
+def node_with(kind: str, domain: int, zid: str, node: str, topic: str, dds: str, type_hash: str
+              ) -> tuple[Endpoint, Endpoint]:
+    """A node in the root namespace and one publisher (kind MP) or subscription (MS) of it, as
+    rmw_zenoh declares them: declare both tokens so the ROS graph shows the entity."""
+    n = Endpoint(domain=domain, zid=zid, nid="0", id="0", kind="NN", enclave="/", namespace="/", node=node)
+    entity = Endpoint(domain=domain, zid=zid, nid="0", id="1", kind=kind, enclave="/", namespace="/", node=node,
+                      topic=topic, dds_type=dds, type_hash=type_hash)
+    return n, entity
+
+
 def gid_for(token: str, size: int) -> bytes:
     """A stable GID for one of our entities (rmw_zenoh hashes its token with XXH3-128; any stable
     unique bytes serve: subscribers use the GID to tell publishers apart)."""

@@ -28,11 +28,8 @@ def trajectory_png(traj: Trajectory, path: str | Path, title: str = "",
     task = traj.task
     fig = Figure(figsize=(6.4, 6.4), dpi=110)
     ax = fig.subplots()
-    groups = task.group_of
-    uniq = list(np.unique(groups))
-    for i in range(traj.pos.shape[1]):
-        colour = GROUP_COLOURS[uniq.index(groups[i]) % len(GROUP_COLOURS)] if len(uniq) > 1 \
-            else colormaps["viridis"](i / max(1, traj.pos.shape[1] - 1))
+    uniq = list(np.unique(task.group_of))
+    for i, colour in enumerate(robot_colours(task, traj.pos.shape[1])):
         p = traj.pos[:, i]
         ax.plot(p[:, 0], p[:, 1], "-", lw=0.7, color=colour, alpha=0.75)
         ax.plot(*p[0], "o", mfc="none", mec=colour, ms=5)
@@ -40,16 +37,7 @@ def trajectory_png(traj: Trajectory, path: str | Path, title: str = "",
         for k in switches:
             if 0 < k < len(p):
                 ax.plot(*p[k], "D", color="black", ms=3)
-    if task.goals is not None:
-        ax.plot(task.goals[:, 0], task.goals[:, 1], "kx", ms=8, label="goals")
-    points = getattr(task.environment, "points", None)
-    if points is not None:
-        ax.plot(points[:, 0], points[:, 1], "ks", ms=3, label="search points")
-    lim = max(task.arena_m, float(np.abs(traj.pos).max()) * 1.05)
-    ax.set_xlim(-lim, lim)
-    ax.set_ylim(-lim, lim)
-    ax.set_aspect("equal")
-    ax.grid(True, lw=0.3)
+    arena(ax, traj, goal_ms=8, point_ms=3)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(title or f"{task.id}: {traj.steps} steps", fontsize=10)
@@ -64,6 +52,29 @@ def trajectory_png(traj: Trajectory, path: str | Path, title: str = "",
     fig.tight_layout()
     fig.savefig(path)
     return path
+
+
+def robot_colours(task, n: int) -> list:
+    """Each robot's colour: its group's when the task has groups, else along viridis."""
+    uniq = list(np.unique(task.group_of))
+    if len(uniq) > 1:
+        return [GROUP_COLOURS[uniq.index(g) % len(GROUP_COLOURS)] for g in task.group_of]
+    return [colormaps["viridis"](i / max(1, n - 1)) for i in range(n)]
+
+
+def arena(ax, traj: Trajectory, goal_ms: float, point_ms: float) -> None:
+    """The square the run happened in (square axes, a grid), its goals and its search points."""
+    task = traj.task
+    if task.goals is not None:
+        ax.plot(task.goals[:, 0], task.goals[:, 1], "kx", ms=goal_ms, label="goals")
+    points = getattr(task.environment, "points", None)
+    if points is not None:
+        ax.plot(points[:, 0], points[:, 1], "ks", ms=point_ms, label="search points")
+    lim = max(task.arena_m, float(np.abs(traj.pos).max()) * 1.05)
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.grid(True, lw=0.3)
 
 
 def trajectory_animation(traj: Trajectory, path: str | Path, title: str = "", frames: int = 80,
@@ -82,17 +93,8 @@ def trajectory_animation(traj: Trajectory, path: str | Path, title: str = "", fr
     ticks = np.unique(np.linspace(0, T - 1, min(frames, T)).astype(int))
     fig = Figure(figsize=(4.8, 4.8), dpi=80)
     ax = fig.subplots()
-    lim = max(task.arena_m, float(np.abs(traj.pos).max()) * 1.05)
-    ax.set_xlim(-lim, lim)
-    ax.set_ylim(-lim, lim)
-    ax.set_aspect("equal")
-    ax.grid(True, lw=0.3)
-    if task.goals is not None:
-        ax.plot(task.goals[:, 0], task.goals[:, 1], "kx", ms=7)
-    points = getattr(task.environment, "points", None)
-    if points is not None:
-        ax.plot(points[:, 0], points[:, 1], "ks", ms=2)
-    colours = [colormaps["viridis"](i / max(1, N - 1)) for i in range(N)]
+    arena(ax, traj, goal_ms=7, point_ms=2)
+    colours = robot_colours(task, N)
     trails = [ax.plot([], [], "-", lw=0.8, color=c, alpha=0.7)[0] for c in colours]
     dots = ax.scatter(traj.pos[0, :, 0], traj.pos[0, :, 1], c=colours, s=16, zorder=3)
     label = ax.set_title(title, fontsize=9)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import os
 import queue
 from pathlib import Path
@@ -130,7 +129,8 @@ def serve_lockstep(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     return 0
 
 
-def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
+def run_realtime(bus: Bus, args, task, ids, stop: StopFlag, secured: bool = False) -> int:
+    """A real-time run (``secured``: the world has an identity, so every participant has one)."""
     rate = args.rate or 1.0 / task.dt_s
     # Nothing is kept in memory tick by tick: the run goes to disk as it is made (recording.mcap),
     # and the result is computed from that file, so an hours-long run does not grow the world.
@@ -147,7 +147,7 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     elif args.inventory:
         source = inventory_mocap_source(args.inventory, ids)
     elif args.mocap:
-        source = mocap_source(args, ids)
+        source = flags_mocap_source(args, ids)
     world = RealtimeWorld(bus, args.swarm, task, ids, state, rate_hz=rate, cmd_timeout_s=args.cmd_timeout,
                           source=source)
     announce_ready(bus, args.swarm)
@@ -155,7 +155,6 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     log.info("world streaming %s at %.1f Hz for %s", task.id, rate, ", ".join(ids))
     recorder = None
     if args.out:
-        secured = bus_identity(args) is not None
         recorder = Recorder(Path(args.out) / "recording.mcap", {
             "task": task.id, "scenario": task.scenario.to_json(), "seed": args.seed, "ids": list(ids),
             "rate_hz": rate, "engine": "realtime", "swarm": args.swarm, "lcv": lcv_version(),
@@ -190,14 +189,11 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     return 0
 
 
-def bus_identity(args):
-    """The identity the world runs with (None: --insecure)."""
-    return getattr(args, "identity", None) if not getattr(args, "insecure", False) else None
-
-
-def mocap_source(args, ids):
+def flags_mocap_source(args, ids):
     """The motion-capture pose source the world's flags describe."""
-    from .mocap import FrameTransform, MocapReader, MocapSource
+    from lcv.inventory import MocapSpec
+
+    from .mocap import mocap_source
 
     bodies = {rid: rid for rid in ids}
     for item in (args.bodies or "").split(","):
@@ -214,26 +210,21 @@ def mocap_source(args, ids):
         origin = ()
     if len(origin) != 2:
         raise UserError(f"--lab-origin {args.lab_origin!r}: expected X,Y in metres")
-    transform = FrameTransform(origin_m=(origin[0], origin[1]), rotation_rad=math.radians(args.lab_rotation),
-                               flip_x="x" in args.lab_flip, flip_y="y" in args.lab_flip)
-    reader = MocapReader(args.mocap, {"hostname": args.mocap_host}, timeout_s=args.mocap_timeout)
-    return MocapSource(reader, bodies, ids, transform)
+    spec = MocapSpec(system=args.mocap, hostname=args.mocap_host, flip=args.lab_flip, rotation_deg=args.lab_rotation,
+                     origin_m=(origin[0], origin[1]), timeout_s=args.mocap_timeout)
+    return mocap_source(spec, bodies, ids)
 
 
 def inventory_mocap_source(path: str, ids: tuple[str, ...]):
     """The motion-capture pose source a lab inventory describes (its robots must be ``ids``)."""
     from lcv import inventory
 
-    from .mocap import FrameTransform, MocapReader, MocapSource, Plausibility
+    from .mocap import mocap_source
 
     inv = inventory.load(path)
     if set(inv.ids) != set(ids):
         raise UserError(f"{path}: the inventory's robots {', '.join(inv.ids)} are not this world's {', '.join(ids)}")
-    m = inv.mocap
-    transform = FrameTransform(origin_m=m.origin_m, rotation_rad=math.radians(m.rotation_deg),
-                               flip_x="x" in m.flip, flip_y="y" in m.flip)
-    reader = MocapReader(m.system, m.config(), timeout_s=m.timeout_s)
-    return MocapSource(reader, {r.id: r.body for r in inv.robots}, ids, transform, Plausibility(stale_s=m.stale_s))
+    return mocap_source(inv.mocap, {r.id: r.body for r in inv.robots}, ids)
 
 
 def robot_interventions(bus: Bus, keys: Keys) -> dict[str, dict[str, int]]:
@@ -294,7 +285,7 @@ def run(args) -> int:
         ledger = ParamsLedger(bus, args.swarm, ids)
         try:
             if args.realtime:
-                return run_realtime(bus, args, task, ids, stop)
+                return run_realtime(bus, args, task, ids, stop, secured=zenoh_options.identity is not None)
             return serve_lockstep(bus, args, task, ids, stop)
         finally:
             ledger.close()

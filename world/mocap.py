@@ -59,6 +59,27 @@ class FrameTransform:
         heading = A @ np.array([math.cos(yaw_lab), math.sin(yaw_lab)])
         return pos, math.atan2(heading[1], heading[0])
 
+    def to_lab(self, pos, yaw: float) -> tuple[np.ndarray, float]:
+        """The inverse of ``pose``: a task-frame (pos (2,) [m], yaw [rad]) in the lab frame (what
+        a mocap system sees; the lab in a box uses it)."""
+        A_inv = np.linalg.inv(self.matrix)
+        lab = A_inv @ (np.asarray(pos, dtype=float) + np.asarray(self.origin_m, dtype=float))
+        heading = A_inv @ np.array([math.cos(yaw), math.sin(yaw)])
+        return lab, math.atan2(heading[1], heading[0])
+
+    @classmethod
+    def from_spec(cls, m) -> FrameTransform:
+        """The transform of an inventory's ``[mocap]`` (an ``lcv.inventory.MocapSpec``)."""
+        return cls(origin_m=m.origin_m, rotation_rad=math.radians(m.rotation_deg), flip_x="x" in m.flip,
+                   flip_y="y" in m.flip)
+
+
+def mocap_source(m, bodies: dict[str, str], ids: tuple[str, ...]) -> MocapSource:
+    """The world's pose source for a mocap described by an ``lcv.inventory.MocapSpec``: its client
+    connected (under its timeout), the frame transform, the plausibility rules."""
+    reader = MocapReader(m.system, m.config(), timeout_s=m.timeout_s)
+    return MocapSource(reader, bodies, ids, FrameTransform.from_spec(m), Plausibility(stale_s=m.stale_s))
+
 
 @dataclass(frozen=True)
 class Plausibility:

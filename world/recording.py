@@ -66,6 +66,7 @@ class Recorder:
         self._flush()
 
     def _put(self, topic: str, data: bytes, log_ns: int) -> None:
+        """One message on a topic's channel (a new topic gets a schemaless msgpack channel)."""
         channel = self._channels.get(topic)
         if channel is None:
             channel = self._channels[topic] = self._writer.register_channel(
@@ -91,9 +92,7 @@ class Recorder:
 
             scene = self._scene.update(t_s, np.asarray(pos), None if yaw is None else np.asarray(yaw), env, estop,
                                        fresh)
-            self._writer.add_message(self._channels[SCENE_TOPIC], log_time=now_ns, publish_time=now_ns,
-                                     sequence=self._sequence, data=scene.encode())
-            self._sequence += 1
+            self._put(SCENE_TOPIC, scene.encode(), now_ns)
 
     def event(self, kind: str, t_s: float, log_ns: int | None = None, **fields) -> None:
         """Something that happened at run time t_s [s]: a parameter version, the e-stop, a loss."""

@@ -25,9 +25,16 @@ def _fx():
     return m
 
 
-def _pose(m, x: float, y: float, yaw: float = 0.0, z: float = 0.0):
+def pose_msg(x: float, y: float, yaw: float = 0.0, z: float = 0.0):
+    """A Foxglove Pose at (x, y, z) [m] with heading yaw [rad] about z."""
+    m = _fx()
     return m.Pose(position=m.Vector3(x=float(x), y=float(y), z=z),
                   orientation=m.Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))
+
+
+def timestamp(t_s: float):
+    """A Foxglove Timestamp of t_s [s]."""
+    return _fx().Timestamp(int(t_s), int((t_s % 1) * 1e9))
 
 
 def _color(i: int, n: int, alpha: float = 1.0):
@@ -52,7 +59,7 @@ class SceneBuilder:
         """The scene at run time t_s [s]: pos (N, 2) [m], yaw (N,) [rad]; env: the task's
         environment arrays; fresh (N,) False: a robot without a current pose (drawn grey)."""
         m = _fx()
-        stamp = m.Timestamp(int(t_s), int((t_s % 1) * 1e9))
+        stamp = timestamp(t_s)
         yaw = np.zeros(len(self.ids)) if yaw is None else yaw
         R = self.task.sensing.range_m
         entities = []
@@ -65,32 +72,32 @@ class SceneBuilder:
             r = self.radius
             entities.append(m.SceneEntity(
                 timestamp=stamp, frame_id=FRAME, id=f"robot/{rid}",
-                cylinders=[m.CylinderPrimitive(pose=_pose(m, x, y, z=0.01), size=m.Vector3(x=2 * r, y=2 * r, z=0.02),
+                cylinders=[m.CylinderPrimitive(pose=pose_msg(x, y, z=0.01), size=m.Vector3(x=2 * r, y=2 * r, z=0.02),
                                                bottom_scale=1.0, top_scale=1.0, color=solid),
-                           m.CylinderPrimitive(pose=_pose(m, x, y), size=m.Vector3(x=2 * R, y=2 * R, z=0.001),
+                           m.CylinderPrimitive(pose=pose_msg(x, y), size=m.Vector3(x=2 * R, y=2 * R, z=0.001),
                                                bottom_scale=1.0, top_scale=1.0, color=faint)],
-                arrows=[m.ArrowPrimitive(pose=_pose(m, x, y, float(yaw[i]), 0.03), shaft_length=1.5 * r,
+                arrows=[m.ArrowPrimitive(pose=pose_msg(x, y, float(yaw[i]), 0.03), shaft_length=1.5 * r,
                                          shaft_diameter=0.3 * r, head_length=0.6 * r, head_diameter=0.6 * r,
                                          color=solid)],
-                lines=[m.LinePrimitive(type=m.LinePrimitiveLineType.LineStrip, pose=_pose(m, 0, 0), thickness=2.0,
+                lines=[m.LinePrimitive(type=m.LinePrimitiveLineType.LineStrip, pose=pose_msg(0, 0), thickness=2.0,
                                        scale_invariant=True, color=solid,
                                        points=[m.Point3(x=a, y=b, z=0.0) for a, b in self.trails[i]])],
-                texts=[m.TextPrimitive(pose=_pose(m, x, y + 1.5 * r, z=0.05), billboard=True, font_size=12.0,
+                texts=[m.TextPrimitive(pose=pose_msg(x, y + 1.5 * r, z=0.05), billboard=True, font_size=12.0,
                                        scale_invariant=True, color=solid, text=rid)]))
         if self.task.goals is not None:
             tol = self.task.goal_tolerance_m or self.radius
             entities.append(m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="goals", cubes=[
-                m.CubePrimitive(pose=_pose(m, g[0], g[1]), size=m.Vector3(x=2 * tol, y=2 * tol, z=0.005),
+                m.CubePrimitive(pose=pose_msg(g[0], g[1]), size=m.Vector3(x=2 * tol, y=2 * tol, z=0.005),
                                 color=self._colors[i][1]) for i, g in enumerate(self.task.goals)]))
         points = getattr(self.task.environment, "points", None)
         if points is not None:
             entities.append(m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="search_points", spheres=[
-                m.SpherePrimitive(pose=_pose(m, p[0], p[1]), size=m.Vector3(x=0.5 * self.radius, y=0.5 * self.radius,
+                m.SpherePrimitive(pose=pose_msg(p[0], p[1]), size=m.Vector3(x=0.5 * self.radius, y=0.5 * self.radius,
                                                                              z=0.5 * self.radius),
                                   color=m.Color(r=0.9, g=0.4, b=0.1, a=0.8)) for p in np.asarray(points)]))
         a = self.task.arena_m
         entities.append(m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="status", texts=[
-            m.TextPrimitive(pose=_pose(m, -a, a, z=0.1), billboard=True, font_size=16.0, scale_invariant=True,
+            m.TextPrimitive(pose=pose_msg(-a, a, z=0.1), billboard=True, font_size=16.0, scale_invariant=True,
                             color=m.Color(r=0.9, g=0.1, b=0.1, a=1.0) if estop else m.Color(r=0.2, g=0.2, b=0.2, a=1),
                             text=("E-STOP ENGAGED  " if estop else "") + f"{self.task.id}  t = {t_s:.1f} s")]))
         return m.SceneUpdate(entities=entities)

@@ -101,11 +101,8 @@ class RobotEndpoint:
         self.type_hash = ros2.type_hash(ros, self.distro)
         self.session = zenoh.open(ZenohOptions(mode="router", listen=(spec.router,)).config())
         zid = str(self.session.info.zid())
-        node = ros2.Endpoint(domain=spec.domain, zid=zid, nid="0", id="0", kind="NN", enclave="/",
-                             namespace="/", node=f"{base.spec.body}_base")
-        sub = ros2.Endpoint(domain=spec.domain, zid=zid, nid="0", id="10", kind="MS", enclave="/",
-                            namespace="/", node=node.node, topic=spec.topic, dds_type=ros2.dds_type(ros),
-                            type_hash=self.type_hash)
+        node, sub = ros2.node_with("MS", spec.domain, zid, f"{base.spec.body}_base", spec.topic, ros2.dds_type(ros),
+                                   self.type_hash)
         self.key = sub.key
         self.count = 0
         self.zeros = 0
@@ -129,9 +126,9 @@ class RobotEndpoint:
         self.count += 1
         zero = not any(linear) and not any(angular)
         self.zeros += zero
-        self.last = {"t": now, "seq": seq, "linear": linear, "angular": angular}
-        self.received.append({"t": now, "robot": self.base.spec.id, "seq": seq, "stamp_ns": stamp_ns,
-                              "linear": linear, "angular": angular})
+        self.last = {"t": now, "robot": self.base.spec.id, "seq": seq, "stamp_ns": stamp_ns, "linear": linear,
+                     "angular": angular}
+        self.received.append(self.last)
 
     def close(self) -> None:
         for h in reversed(self._handles):
@@ -146,8 +143,7 @@ class LabSim:
         self.inv, self.out, self.spec = inv, out, inv.lab_sim
         task = tasks.make(inv.task, inv.scenario, where={k: inv.source for k in inv.scenario})
         starts, _ = task.spawn(np.random.default_rng(0))
-        self.transform = FrameTransform(origin_m=inv.mocap.origin_m, rotation_rad=math.radians(inv.mocap.rotation_deg),
-                                        flip_x="x" in inv.mocap.flip, flip_y="y" in inv.mocap.flip)
+        self.transform = FrameTransform.from_spec(inv.mocap)
         self.rng = np.random.default_rng(self.spec.seed)
         self.bases = []
         for i, r in enumerate(inv.robots):
@@ -164,13 +160,11 @@ class LabSim:
 
     def mocap_frame(self, now: float) -> list[BodyFrame]:
         """What the mocap sees now: each base in the lab frame, with noise and the active faults."""
-        A_inv = np.linalg.inv(self.transform.matrix)
         active = self._active_events(now)
         frame = []
         for i, b in enumerate(self.bases):
-            lab_xy = A_inv @ (b.pos + np.asarray(self.transform.origin_m))
-            heading = A_inv @ np.array([math.cos(b.yaw), math.sin(b.yaw)])
-            lab_yaw = math.atan2(heading[1], heading[0]) + self.rng.normal(0, self.spec.noise_yaw_rad)
+            lab_xy, lab_yaw = self.transform.to_lab(b.pos, b.yaw)
+            lab_yaw += self.rng.normal(0, self.spec.noise_yaw_rad)
             lab_xy = lab_xy + self.rng.normal(0, self.spec.noise_m, 2)
             kinds = {e.kind: e for e in active.get(b.spec.id, [])}
             if "jump" in kinds:
