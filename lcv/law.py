@@ -15,6 +15,7 @@ import numpy as np
 
 from . import measures
 from .errors import ConfigError, unknown
+from .exact import MAX_POWER, power, power_steps
 from .measures import MIN_DISTANCE_M, LocalView, Measurements, norm, perp, unit
 
 SpeedRule = Literal["clip", "renormalise"]
@@ -25,8 +26,10 @@ SPEED_RULES = ("clip", "renormalise")
 class ScalarSpec:
     """One scalar: ``gain * (scale * prod(of)) ** power``.
 
-    of: measurement names, multiplied together (usually one). A negative power is an inverse power;
-    its base is clamped to at least MIN_DISTANCE_M so the value stays finite.
+    of: measurement names, multiplied together (usually one). power: a non-zero multiple of 1/2,
+    at most MAX_POWER in size (computed as products and a square root, lcv.exact, so that every
+    engine and machine gives the same bits). A negative power is an inverse power; its base is
+    clamped to at least MIN_DISTANCE_M so the value stays finite.
     """
 
     name: str
@@ -42,9 +45,10 @@ class ScalarSpec:
         if self.scale != 1.0:
             x = self.scale * x
         if self.power < 0:
-            x = np.maximum(x, MIN_DISTANCE_M) ** self.power
+            x = power(np.maximum(x, MIN_DISTANCE_M), self.power, np.sqrt)
         elif self.power != 1.0:
-            x = x**self.power
+            with np.errstate(invalid="ignore"):  # a half power of a negative value is NaN: zero command
+                x = power(x, self.power, np.sqrt)
         return self.gain * x if self.gain != 1.0 else x
 
 
@@ -151,6 +155,10 @@ def validate(c: Controller) -> None:
         for attr in ("gain", "scale", "power"):
             if not np.isfinite(getattr(s, attr)):
                 raise ConfigError(f"scalars[{i}] '{s.name}'.{attr}: must be a finite number")
+        if power_steps(s.power) is None:
+            raise ConfigError(f"scalars[{i}] '{s.name}'.power: {s.power:g} is not a non-zero multiple of 1/2 "
+                              f"between -{MAX_POWER} and {MAX_POWER} (e.g. -3, -1, 0.5, 6; for a constant, "
+                              f"measure 'one')")
     for i, v in enumerate(c.vectors):
         measures.vector(v.of, where=f"vectors[{i}] '{v.name}'")
     if c.speed_rule not in SPEED_RULES:
@@ -210,4 +218,5 @@ def velocity(c: Controller, view: LocalView, P: np.ndarray | None = None,
     if c.gain != 1.0:
         v = c.gain * v
     v = limit_speed(v, c.speed_rule, c.max_speed_mps)
-    return np.where(np.isfinite(v), v, 0.0)  # belt and braces: a command is never NaN
+    # belt and braces: a command is never NaN; + 0.0 makes a zero +0.0, whatever its sign
+    return np.where(np.isfinite(v), v, 0.0) + 0.0

@@ -21,9 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import unknown
+from .exact import atan2_array
+from .lean import MIN_DISTANCE_M, Sensing, cached
 
-#: Distances below this are treated as this in inverse powers [m]; keeps 1/d^k finite.
-MIN_DISTANCE_M = 1e-6
+__all__ = ["MIN_DISTANCE_M", "Sensing", "LocalView", "Measurements", "norm", "unit", "perp"]
 
 
 def norm(v: np.ndarray) -> np.ndarray:
@@ -47,44 +48,17 @@ def perp(v: np.ndarray) -> np.ndarray:
     return v[..., ::-1] * _PERP_SIGNS
 
 
+def ordered_sum(a: np.ndarray, axis: int) -> np.ndarray:
+    """The sum along ``axis``, added left to right: ``np.sum`` adds pairwise or in an order set by
+    memory layout, and a row's value must not depend on its batch (lcv.lean adds left to right)."""
+    return np.take(np.add.accumulate(a, axis=axis), -1, axis=axis)
+
+
 def gather(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """``a[..., idx, ...]`` per leading index: a (L, K, *rest), idx (L,) ints -> (L, *rest)."""
     lead = idx.shape
     flat = a.reshape((-1,) + a.shape[len(lead):])
     return flat[np.arange(flat.shape[0]), idx.ravel()].reshape(lead + a.shape[len(lead) + 1:])
-
-
-class cached:
-    """A lock-free cached property: computed on first access, then a plain attribute."""
-
-    def __init__(self, fn):
-        self.fn, self.name = fn, fn.__name__
-        self.__doc__ = fn.__doc__
-
-    def __get__(self, obj, owner=None):
-        if obj is None:
-            return self
-        value = obj.__dict__[self.name] = self.fn(obj)
-        return value
-
-
-@dataclass(frozen=True)
-class Sensing:
-    """How a task's robots sense, and the values measurements take when nothing is sensed.
-
-    range_m: neighbours and search points count when strictly closer than this [m].
-    no_neighbour_distance_m: nearest-neighbour distance when no neighbour is sensed [m]
-        (None: the sensing range).
-    no_other_group_distance_m: distance to the other-group centroid when none is sensed [m].
-    """
-
-    range_m: float
-    no_neighbour_distance_m: float | None = None
-    no_other_group_distance_m: float = 1000.0
-
-    @property
-    def nn_default_m(self) -> float:
-        return self.range_m if self.no_neighbour_distance_m is None else self.no_neighbour_distance_m
 
 
 @dataclass(frozen=True)
@@ -198,7 +172,7 @@ class Measurements:
     def _centroid_rel(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Vector from self to the centroid of masked candidates (zero if none), and the count."""
         count = mask.sum(axis=-1)
-        total = (self.rel * mask[..., None]).sum(axis=-2)
+        total = ordered_sum(np.where(mask[..., None], self.rel, 0.0), axis=-2)
         return total / np.maximum(count, 1)[..., None], count
 
     @cached
@@ -340,7 +314,7 @@ def _speed(m: Measurements) -> np.ndarray:
 def _mean_neighbour_speed(m: Measurements) -> np.ndarray:
     """Mean speed of sensed neighbours [m/s]; 0 if none."""
     count = m.sensed.sum(axis=-1)
-    return (norm(m.v.nb_vel) * m.sensed).sum(axis=-1) / np.maximum(count, 1)
+    return ordered_sum(np.where(m.sensed, norm(m.v.nb_vel), 0.0), axis=-1) / np.maximum(count, 1)
 
 
 @_scalar("nn_origin_distance_gap")
@@ -354,7 +328,7 @@ def _nn_bearing_gap(m: Measurements) -> np.ndarray:
     """Angle of (origin -> nearest neighbour) minus angle of (origin -> self), wrapped to
     (-pi, pi] [rad]; 0 if no neighbour."""
     nn_pos = m.nn_pos
-    a = np.arctan2(nn_pos[..., 1], nn_pos[..., 0]) - np.arctan2(m.v.pos[..., 1], m.v.pos[..., 0])
+    a = atan2_array(nn_pos[..., 1], nn_pos[..., 0]) - atan2_array(m.v.pos[..., 1], m.v.pos[..., 0])
     wrapped = np.pi - np.mod(np.pi - a, 2.0 * np.pi)  # in (-pi, pi]
     return np.where(m.has_nb, wrapped, 0.0)
 
@@ -407,7 +381,7 @@ def _heading_unit(m: Measurements) -> np.ndarray:
     arithmetic mean of angles; this is the proper circular mean). Robots at rest have no heading
     and do not count; zero if no one has one or the headings cancel."""
     own = unit(m.v.vel)
-    others = (unit(m.v.nb_vel) * m.sensed[..., None]).sum(axis=-2)
+    others = ordered_sum(np.where(m.sensed[..., None], unit(m.v.nb_vel), 0.0), axis=-2)
     return unit(own + others)
 
 
@@ -420,15 +394,15 @@ def _velocity(m: Measurements) -> np.ndarray:
 @_vector("neighbour_velocity_unit")
 def _neighbour_velocity_unit(m: Measurements) -> np.ndarray:
     """Unit vector of the mean velocity of sensed neighbours; zero if none."""
-    return unit((m.v.nb_vel * m.sensed[..., None]).sum(axis=-2))
+    return unit(ordered_sum(np.where(m.sensed[..., None], m.v.nb_vel, 0.0), axis=-2))
 
 
 @_vector("weighted_points_unit", needs="search_points")
 def _weighted_points_unit(m: Measurements) -> np.ndarray:
     """Unit vector to the counter-weighted centroid of sensed search points (the weighted sum of
     the vectors to them); zero if none is sensed or the weighted sum vanishes."""
-    w = m._counters * m.point_sensed
-    return unit((m.point_rel * w[..., None]).sum(axis=-2))
+    w = np.where(m.point_sensed, m._counters, 0.0)
+    return unit(ordered_sum(m.point_rel * w[..., None], axis=-2))
 
 
 @_vector("closest_point_unit", needs="search_points")

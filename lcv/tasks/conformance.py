@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import lean, measures
 from ..errors import LcvError
-from ..measures import LocalView
+from ..law import Controller, measure
+from ..measures import LocalView, Measurements
 from .base import Task, Trajectory
 
 
@@ -72,3 +74,70 @@ def check(task: Task, seeds=(0, 1, 2)) -> None:
                       env={} if env is None else {k: np.repeat(v, 2, axis=0) for k, v in env.items()})
     metrics = task.metrics(traj)
     _require(isinstance(metrics, dict) and bool(metrics), task, "metrics must be a non-empty dict")
+
+
+# --- the lean single-robot law against the batch engine's rows ------------------------------------
+def lean_view(task: Task, b: int, i: int, pos: np.ndarray, vel: np.ndarray,
+              env: dict[str, np.ndarray] | None) -> lean.View:
+    """Robot i's view of row b of a state pos, vel (B, N, 2), env {name: (B, ...)}: every other
+    robot a candidate, in robot order, as the batch engine's view has them."""
+    g = task.group_of
+    nb = [(float(pos[b, j, 0]), float(pos[b, j, 1]), float(vel[b, j, 0]), float(vel[b, j, 1]), int(g[j]))
+          for j in range(task.n_robots) if j != i]
+    fields = {} if task.environment is None else task.environment.view_fields(
+        None if env is None else {k: v[b] for k, v in env.items()}, robot_axis=False)
+    return lean.View(pos=(float(pos[b, i, 0]), float(pos[b, i, 1])), vel=(float(vel[b, i, 0]), float(vel[b, i, 1])),
+                     group=int(g[i]), nb=nb, sensing=task.sensing,
+                     goal=None if task.goals is None else (float(task.goals[i, 0]), float(task.goals[i, 1])),
+                     points=None if "points" not in fields else [tuple(p) for p in fields["points"].tolist()],
+                     counters=None if "counters" not in fields else fields["counters"].tolist())
+
+
+def _differs(a: float, b: float) -> bool:
+    return not (a == b or (a != a and b != b))
+
+
+def lean_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: np.ndarray,
+                    env: dict[str, np.ndarray] | None = None, limit: int = 10) -> list[str]:
+    """Where the lean single-robot law (lcv.lean) differs from the batch engine's rows, for the
+    state pos, vel (B, N, 2) (env: {name: (B, ...)}): every measurement the task provides (by
+    value), the controller's S and V (by value), and the command (bit for bit), both in the
+    synchronous layout (B, N) and the sequential one (B, 1). Empty when they agree."""
+    B, N, _ = pos.shape
+    everyone, not_self = np.arange(N), ~np.eye(N, dtype=bool)
+    provided = [n for n in (*measures.SCALARS, *measures.VECTORS) if measures.NEEDS.get(n, "") in task.provides | {""}]
+    law = lean.Law.of(controller, task.goal_tolerance_m)
+    out: list[str] = []
+    layouts = [("synchronous", everyone)] + [("sequential", np.array([i])) for i in range(N)]
+    for layout, J in layouts:
+        view = task.view(J, pos[:, J], vel[:, J], everyone, pos[:, None], vel[:, None], not_self[J],
+                         env, robot_axis=True)
+        m = Measurements(view)
+        S, V = measure(controller, m)
+        cmd = task.command(controller, view)
+        for b in range(B):
+            for col, i in enumerate(J):
+                lv = lean_view(task, b, int(i), pos, vel, env)
+                row = lean.Row(lv)
+                where = f"{layout} row {b} robot {i}"
+                for name in provided:
+                    if name in measures.SCALARS:
+                        pairs = [(float(m.scalar(name)[b, col]), row.scalar(name))]
+                    else:
+                        pairs = list(zip(m.vector(name)[b, col].tolist(), row.vector(name)))
+                    if any(_differs(a, c) for a, c in pairs):
+                        out.append(f"{where}: measure {name}: batch {[a for a, _ in pairs]}, "
+                                   f"lean {[c for _, c in pairs]}")
+                lS, lV = law.measure(lean.Row(lv))
+                for k, s in enumerate(controller.scalars):
+                    if _differs(float(S[b, col, k]), lS[k]):
+                        out.append(f"{where}: scalar {s.name}: batch {float(S[b, col, k])!r}, lean {lS[k]!r}")
+                for j, v in enumerate(controller.vectors):
+                    if any(_differs(float(a), c) for a, c in zip(V[b, col, j], lV[j])):
+                        out.append(f"{where}: vector {v.name}: batch {V[b, col, j].tolist()}, lean {lV[j]}")
+                got = np.array(law.command(lv))
+                if got.tobytes() != np.ascontiguousarray(cmd[b, col]).tobytes():
+                    out.append(f"{where}: command: batch {cmd[b, col].tolist()}, lean {got.tolist()}")
+                if len(out) >= limit:
+                    return out
+    return out

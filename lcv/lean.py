@@ -1,0 +1,391 @@
+"""The law for one robot, in plain Python floats: what a robot's own process runs.
+
+The batch engine evaluates ``lcv.law`` and ``lcv.measures`` over arrays; one robot needs one row
+of that, for which numpy's cost per call (about 70 calls on arrays of 2-4 elements) was most of
+the agent's step, and numpy itself most of its memory. This module computes the row with floats,
+in the same IEEE operations in the same order (sums left to right, ``lcv.exact``'s powers and
+atan2, the same guards), so the two agree to the last bit: tests/test_lean.py compares every
+measure, transform and speed rule over random and degenerate states and fails if either path
+changes alone. It imports no numpy.
+
+Shapes: a point or vector is a pair of floats (x, y) [m or m/s; world frame].
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from .exact import atan2_float, power, sqrt_float
+
+#: Distances below this are treated as this in inverse powers [m]; keeps 1/d^k finite.
+MIN_DISTANCE_M = 1e-6
+
+Vec = tuple[float, float]
+
+
+class cached:
+    """A lock-free cached property: computed on first access, then a plain attribute."""
+
+    def __init__(self, fn):
+        self.fn, self.name = fn, fn.__name__
+        self.__doc__ = fn.__doc__
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        value = obj.__dict__[self.name] = self.fn(obj)
+        return value
+
+
+@dataclass(frozen=True)
+class Sensing:
+    """How a task's robots sense, and the values measurements take when nothing is sensed.
+
+    range_m: neighbours and search points count when strictly closer than this [m].
+    no_neighbour_distance_m: nearest-neighbour distance when no neighbour is sensed [m]
+        (None: the sensing range).
+    no_other_group_distance_m: distance to the other-group centroid when none is sensed [m].
+    """
+
+    range_m: float
+    no_neighbour_distance_m: float | None = None
+    no_other_group_distance_m: float = 1000.0
+
+    @property
+    def nn_default_m(self) -> float:
+        return self.range_m if self.no_neighbour_distance_m is None else self.no_neighbour_distance_m
+
+
+def norm(x: float, y: float) -> float:
+    """|(x, y)|, as lcv.measures.norm computes it (not math.hypot, which rounds differently)."""
+    return math.sqrt(x * x + y * y)
+
+
+def unit(x: float, y: float) -> Vec:
+    """(x, y) / |(x, y)|; the unit vector of a zero vector is zero."""
+    n = math.sqrt(x * x + y * y)
+    d = n if n > 0.0 else 1.0
+    return x / d, y / d
+
+
+@dataclass(frozen=True)
+class View:
+    """What one robot senses.
+
+    pos, vel: its own position [m] and velocity [m/s]; group: its group id.
+    nb: the candidate neighbours in robot order, each (x, y, vx, vy, group); the strict range
+    rule is applied here, so they need not be filtered. goal: its goal [m] or None. points: the
+    search points ((x, y), ...) [m] and counters (one float each), or None.
+    """
+
+    pos: Vec
+    vel: Vec
+    group: int
+    nb: Sequence[tuple[float, float, float, float, int]]
+    sensing: Sensing
+    goal: Vec | None = None
+    points: Sequence[Vec] | None = None
+    counters: Sequence[float] | None = None
+
+
+class Row:
+    """The measurements of one View, each computed at most once and only when asked for."""
+
+    def __init__(self, view: View):
+        self.v = view
+        self._values: dict = {}
+
+    def scalar(self, name: str) -> float:
+        try:
+            return self._values[name]
+        except KeyError:
+            value = self._values[name] = SCALARS[name](self)
+            return value
+
+    def vector(self, name: str) -> Vec:
+        key = ("v", name)
+        try:
+            return self._values[key]
+        except KeyError:
+            value = self._values[key] = VECTORS[name](self)
+            return value
+
+    # --- shared intermediate quantities (lcv.measures.Measurements, one row) ------------------------
+    @cached
+    def sensed(self) -> list[tuple[float, float, float, float, float, int]]:
+        """Sensed neighbours in robot order: (rel x, rel y, distance, vx, vy, group)."""
+        px, py = self.v.pos
+        r = self.v.sensing.range_m
+        out = []
+        for x, y, vx, vy, g in self.v.nb:
+            rx, ry = x - px, y - py
+            d = math.sqrt(rx * rx + ry * ry)
+            if d < r:
+                out.append((rx, ry, d, vx, vy, g))
+        return out
+
+    @cached
+    def nearest(self) -> tuple[float, float, float, float, float, int] | None:
+        """The nearest sensed neighbour (the first on ties), None if none."""
+        best = None
+        for s in self.sensed:
+            if best is None or s[2] < best[2]:
+                best = s
+        return best
+
+    @cached
+    def nn_rel(self) -> Vec:
+        n = self.nearest
+        return (0.0, 0.0) if n is None else (n[0], n[1])
+
+    @cached
+    def nn_pos(self) -> Vec:
+        rx, ry = self.nn_rel
+        return self.v.pos[0] + rx, self.v.pos[1] + ry
+
+    def centroid_rel(self, which: Callable[[int], bool] | None) -> tuple[Vec, int]:
+        """Vector to the centroid of the sensed neighbours whose group passes ``which`` (all: None),
+        zero if none, and their count."""
+        tx = ty = 0.0
+        count = 0
+        for rx, ry, _, _, _, g in self.sensed:
+            if which is None or which(g):
+                tx += rx
+                ty += ry
+                count += 1
+        d = max(count, 1)
+        return (tx / d, ty / d), count
+
+    @cached
+    def same(self) -> tuple[Vec, int]:
+        g = self.v.group
+        return self.centroid_rel(lambda h: h == g)
+
+    @cached
+    def other(self) -> tuple[Vec, int]:
+        g = self.v.group
+        return self.centroid_rel(lambda h: h != g)
+
+    @cached
+    def closest_point(self) -> tuple[Vec, float, bool]:
+        """(vector to the closest sensed search point, its counter, any sensed)."""
+        px, py = self.v.pos
+        r = self.v.sensing.range_m
+        best_d, best = math.inf, None
+        for k, (x, y) in enumerate(self._points):
+            rx, ry = x - px, y - py
+            d = math.sqrt(rx * rx + ry * ry)
+            if d < r and d < best_d:
+                best_d, best = d, (rx, ry, k)
+        if best is None:
+            return (0.0, 0.0), 0.0, False
+        return (best[0], best[1]), float(self._counters[best[2]]), True
+
+    @property
+    def _points(self) -> Sequence[Vec]:
+        if self.v.points is None:
+            raise ValueError("this measurement needs search points; the task declares none")
+        return self.v.points
+
+    @property
+    def _counters(self) -> Sequence[float]:
+        if self.v.counters is None:
+            raise ValueError("this measurement needs search-point counters; the task declares none")
+        return self.v.counters
+
+    @property
+    def _goal(self) -> Vec:
+        if self.v.goal is None:
+            raise ValueError("this measurement needs a goal; the task declares none")
+        return self.v.goal
+
+
+# --- the library, one row: the same names as lcv.measures ---------------------------------------
+SCALARS: dict[str, Callable[[Row], float]] = {}
+VECTORS: dict[str, Callable[[Row], Vec]] = {}
+#: What a measurement needs from its task beyond robots ('goal', 'search_points').
+NEEDS: dict[str, str] = {}
+
+
+def _scalar(name: str, needs: str | None = None):
+    def register(fn):
+        SCALARS[name] = fn
+        if needs:
+            NEEDS[name] = needs
+        return fn
+    return register
+
+
+def _vector(name: str, needs: str | None = None):
+    def register(fn):
+        VECTORS[name] = fn
+        if needs:
+            NEEDS[name] = needs
+        return fn
+    return register
+
+
+_scalar("one")(lambda m: 1.0)
+_scalar("neighbour_count")(lambda m: float(len(m.sensed)))
+_scalar("same_group_count")(lambda m: float(m.same[1]))
+_scalar("other_group_count")(lambda m: float(m.other[1]))
+_scalar("origin_distance")(lambda m: norm(*m.v.pos))
+_scalar("goal_distance", needs="goal")(lambda m: norm(m._goal[0] - m.v.pos[0], m._goal[1] - m.v.pos[1]))
+_scalar("speed")(lambda m: norm(*m.v.vel))
+_scalar("closest_point_counter", needs="search_points")(lambda m: m.closest_point[1])
+
+
+@_scalar("nn_distance")
+def _nn_distance(m: Row) -> float:
+    n = m.nearest
+    return m.v.sensing.nn_default_m if n is None else n[2]
+
+
+@_scalar("other_centroid_distance")
+def _other_centroid_distance(m: Row) -> float:
+    (x, y), count = m.other
+    return norm(x, y) if count > 0 else m.v.sensing.no_other_group_distance_m
+
+
+@_scalar("mean_neighbour_speed")
+def _mean_neighbour_speed(m: Row) -> float:
+    total = 0.0
+    for s in m.sensed:
+        total += norm(s[3], s[4])
+    return total / max(len(m.sensed), 1)
+
+
+@_scalar("nn_origin_distance_gap")
+def _nn_origin_distance_gap(m: Row) -> float:
+    return 0.0 if m.nearest is None else m.scalar("origin_distance") - norm(*m.nn_pos)
+
+
+@_scalar("nn_bearing_gap")
+def _nn_bearing_gap(m: Row) -> float:
+    if m.nearest is None:
+        return 0.0
+    (nx, ny), (px, py) = m.nn_pos, m.v.pos
+    a = atan2_float(ny, nx) - atan2_float(py, px)
+    return math.pi - (math.pi - a) % (2.0 * math.pi)  # Python's % is numpy's mod, bit for bit
+
+
+_vector("nn_unit")(lambda m: unit(*m.nn_rel))
+_vector("centroid_unit")(lambda m: unit(*m.centroid_rel(None)[0]))
+_vector("same_centroid_unit")(lambda m: unit(*m.same[0]))
+_vector("other_centroid_unit")(lambda m: unit(*m.other[0]))
+_vector("origin_unit")(lambda m: unit(-m.v.pos[0], -m.v.pos[1]))
+_vector("goal_unit", needs="goal")(lambda m: unit(m._goal[0] - m.v.pos[0], m._goal[1] - m.v.pos[1]))
+_vector("velocity")(lambda m: m.v.vel)
+_vector("closest_point_unit", needs="search_points")(lambda m: unit(*m.closest_point[0]))
+
+
+@_vector("heading_unit")
+def _heading_unit(m: Row) -> Vec:
+    ox, oy = unit(*m.v.vel)
+    sx = sy = 0.0
+    for s in m.sensed:
+        ux, uy = unit(s[3], s[4])
+        sx += ux
+        sy += uy
+    return unit(ox + sx, oy + sy)
+
+
+@_vector("neighbour_velocity_unit")
+def _neighbour_velocity_unit(m: Row) -> Vec:
+    sx = sy = 0.0
+    for s in m.sensed:
+        sx += s[3]
+        sy += s[4]
+    return unit(sx, sy)
+
+
+@_vector("weighted_points_unit", needs="search_points")
+def _weighted_points_unit(m: Row) -> Vec:
+    px, py = m.v.pos
+    r = m.v.sensing.range_m
+    sx = sy = 0.0
+    for (x, y), c in zip(m._points, m._counters):
+        rx, ry = x - px, y - py
+        if math.sqrt(rx * rx + ry * ry) < r:
+            sx += rx * c
+            sy += ry * c
+    return unit(sx, sy)
+
+
+# --- the controller ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Law:
+    """A controller compiled for Rows: scalars (of, gain, scale, power), vectors (of, perp), P
+    as rows of floats (n_vectors x n_scalars), gain, speed rule, top speed [m/s], and the task's
+    goal tolerance [m] (a robot this close to its goal stops; None: no such rule)."""
+
+    scalars: tuple[tuple[tuple[str, ...], float, float, float], ...]
+    vectors: tuple[tuple[str, bool], ...]
+    P: tuple[tuple[float, ...], ...]
+    gain: float
+    renormalise: bool
+    max_speed_mps: float
+    goal_tolerance_m: float | None = None
+
+    @classmethod
+    def of(cls, controller, goal_tolerance_m: float | None = None) -> Law:
+        """Compile an lcv.law.Controller (its P is read once, as floats)."""
+        return cls(scalars=tuple((tuple(s.of), float(s.gain), float(s.scale), float(s.power))
+                                 for s in controller.scalars),
+                   vectors=tuple((v.of, bool(v.perp)) for v in controller.vectors),
+                   P=tuple(tuple(float(x) for x in row) for row in controller.P),
+                   gain=float(controller.gain), renormalise=controller.speed_rule == "renormalise",
+                   max_speed_mps=float(controller.max_speed_mps), goal_tolerance_m=goal_tolerance_m)
+
+    def measure(self, m: Row) -> tuple[list[float], list[Vec]]:
+        """S (n floats) and V (m pairs), as lcv.law.measure computes one row of them."""
+        S = []
+        for of, gain, scale, p in self.scalars:
+            x = m.scalar(of[0])
+            for other in of[1:]:
+                x = x * m.scalar(other)
+            if scale != 1.0:
+                x = scale * x
+            if p < 0:
+                x = power(x if (x != x or x > MIN_DISTANCE_M) else MIN_DISTANCE_M, p)  # numpy's maximum
+            elif p != 1.0:
+                x = power(x, p, sqrt_float)
+            S.append(gain * x if gain != 1.0 else x)
+        V = []
+        for name, perp in self.vectors:
+            x, y = m.vector(name)
+            V.append((y, -x) if perp else (x, y))
+        return S, V
+
+    def command(self, view: View) -> Vec:
+        """The commanded velocity (x, y) [m/s; world frame], bitwise the batch engine's row."""
+        m = Row(view)
+        S, V = self.measure(m)
+        vx = vy = 0.0
+        for j, (row, (ux, uy)) in enumerate(zip(self.P, V)):
+            c = row[0] * S[0]
+            for k in range(1, len(S)):
+                c += row[k] * S[k]
+            if j == 0:
+                vx, vy = c * ux, c * uy
+            else:
+                vx += c * ux
+                vy += c * uy
+        if self.gain != 1.0:
+            vx, vy = self.gain * vx, self.gain * vy
+        top = self.max_speed_mps
+        if self.renormalise:
+            ux, uy = unit(vx, vy)
+            vx, vy = top * ux, top * uy
+        else:
+            speed = norm(vx, vy)
+            f = top / (speed if (speed != speed or speed > top) else top)  # numpy's maximum
+            vx, vy = vx * f, vy * f
+        vx = (vx if math.isfinite(vx) else 0.0) + 0.0
+        vy = (vy if math.isfinite(vy) else 0.0) + 0.0
+        tol = self.goal_tolerance_m
+        if tol is not None and view.goal is not None and m.scalar("goal_distance") <= tol:
+            return 0.0, 0.0
+        return vx, vy

@@ -1,0 +1,196 @@
+"""The lean single-robot law (lcv.lean) gives bitwise the batch engine's rows; lcv.exact's
+arithmetic is the same for floats and arrays, and close to the C library's."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from lcv import exact, lean, measures, tasks
+from lcv.errors import ConfigError
+from lcv.law import Controller, ScalarSpec, VectorSpec
+from lcv.tasks.conformance import lean_mismatches
+from world.batch import spawns
+
+TASKS = ["antipodal", "antipodal-lab", "cohesion", "flocking", "foraging", "pattern"]
+POWERS = (-3.0, -2.0, -1.5, -1.0, -0.5, 0.5, 1.0, 2.0, 2.5, 3.0, 6.0)
+
+
+def _small(name: str) -> tasks.Task:
+    """The task with few robots (the batch engine's rows are the same for any count)."""
+    t = tasks.get(name)
+    return t if t.n_robots <= 7 else tasks.definition(name).make({"robots": 7})
+
+
+def random_states(task: tasks.Task, rng: np.random.Generator, B: int = 6):
+    """B rows near the task's spawn, moved and shuffled so neighbours come and go; velocities
+    random, some robots at rest. pos, vel (B, N, 2), env or None."""
+    pos, vel = spawns(task, rng.integers(0, 1000, B))
+    R = task.sensing.range_m
+    pos = pos * rng.uniform(0.05, 1.0, (B, 1, 1)) + rng.normal(0.0, 0.3 * R, pos.shape)
+    vel = rng.normal(0.0, task.max_speed_mps, vel.shape) * (rng.random(vel.shape[:2]) < 0.8)[..., None]
+    env = None
+    if task.environment is not None:
+        env = task.environment.initial((B,))
+        env = {k: rng.integers(0, 201, v.shape).astype(float) for k, v in env.items()}
+    return pos, vel, env
+
+
+def degenerate_states(task: tasks.Task) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(label, pos (1, N, 2), vel (1, N, 2)) for the cases a law must define."""
+    N, R = task.n_robots, task.sensing.range_m
+    zeros = np.zeros((1, N, 2))
+    ring = np.stack([np.cos(np.arange(N) * 2 * np.pi / N), np.sin(np.arange(N) * 2 * np.pi / N)], -1)[None]
+    line = np.stack([np.arange(N) * R, np.zeros(N)], -1)[None]  # neighbours exactly at the range
+    out = [("all at the origin", zeros, zeros), ("all at one point", zeros + 3.25, zeros + 0.5),
+           ("alone: others beyond range", line * 1.5, zeros), ("exactly at the range", line, zeros),
+           ("equal distances (ties)", ring * (R / 4), -ring), ("negative zeros", -zeros, -zeros),
+           ("far away", zeros + 1e6 + line, zeros), ("tiny separations", line * 1e-9, zeros)]
+    if task.goals is not None:
+        out.append(("everyone at the goal", task.goals[None].copy(), zeros))
+    return out
+
+
+def random_controller(task: tasks.Task, rng: np.random.Generator) -> Controller:
+    """Every measurement the task provides, as scalars with random transforms (products too)
+    and as vectors (some turned), a random P, gain and speed rule."""
+    provided = task.provides | {""}
+    sc = [n for n in measures.SCALARS if measures.NEEDS.get(n, "") in provided]
+    vc = [n for n in measures.VECTORS if measures.NEEDS.get(n, "") in provided]
+    scalars = []
+    for k, name in enumerate(sc):
+        of = (name,) if rng.random() < 0.7 else (name, str(rng.choice(sc)))
+        scalars.append(ScalarSpec(name=f"s{k}", of=of, gain=float(rng.choice([1.0, rng.normal(0, 3)])),
+                                  scale=float(rng.choice([1.0, rng.uniform(0.01, 2)])),
+                                  power=float(rng.choice(POWERS))))
+    vectors = [VectorSpec(name=f"v{j}", of=name, perp=bool(rng.random() < 0.4)) for j, name in enumerate(vc)]
+    P = rng.normal(0, 1, (len(vectors), len(scalars))) * (rng.random((len(vectors), len(scalars))) < 0.6)
+    return Controller(scalars=tuple(scalars), vectors=tuple(vectors), P=P, gain=float(rng.choice([1.0, 10.0])),
+                      speed_rule=str(rng.choice(["clip", "renormalise"])),  # type: ignore[arg-type]
+                      max_speed_mps=task.max_speed_mps)
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_lean_law_is_the_batch_row_for_presets_and_random_controllers(name):
+    task = _small(name)
+    rng = np.random.default_rng(abs(hash(name)) % 2**32)
+    for trial in range(8):
+        pos, vel, env = random_states(task, rng)
+        controller = task.preset if trial == 0 else random_controller(task, rng)
+        assert lean_mismatches(task, controller, pos, vel, env) == [], f"trial {trial}"
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_lean_law_is_the_batch_row_in_degenerate_states(name):
+    task = _small(name)
+    rng = np.random.default_rng(7)
+    controllers = [task.preset] + [random_controller(task, rng) for _ in range(3)]
+    env = None if task.environment is None else task.environment.initial((1,))
+    for label, pos, vel in degenerate_states(task):
+        for c in controllers:
+            assert lean_mismatches(task, c, pos, vel, env) == [], label
+    if env is not None:  # counters at zero: the weighted centroid vanishes
+        pos, vel, _ = random_states(task, rng, B=1)
+        assert lean_mismatches(task, controllers[1], pos, vel, {k: 0 * v for k, v in env.items()}) == []
+
+
+def test_both_paths_know_the_same_measurements():
+    assert set(lean.SCALARS) == set(measures.SCALARS)
+    assert set(lean.VECTORS) == set(measures.VECTORS)
+    assert lean.NEEDS == measures.NEEDS
+
+
+def _task_for(name: str) -> tasks.Task:
+    need = measures.NEEDS.get(name)
+    if need == "goal":
+        return _small("antipodal")
+    return _small("foraging" if need == "search_points" else "cohesion")
+
+
+def _nudged(fn, vector: bool):
+    if vector:
+        return lambda m: tuple(np.add(fn(m), np.full(2, 1e-9)) * 1.0)
+    return lambda m: fn(m) + 1e-9
+
+
+@pytest.mark.parametrize("path", ["lean", "batch"])
+@pytest.mark.parametrize("name", sorted({*measures.SCALARS, *measures.VECTORS}))
+def test_a_measure_changed_in_one_path_only_is_caught(monkeypatch, path, name):
+    """Nudge one measurement in one path by 1e-9: the conformance check names it."""
+    task = _task_for(name)
+    registry = (lean if path == "lean" else measures).SCALARS if name in measures.SCALARS else \
+        (lean if path == "lean" else measures).VECTORS
+    vector = name in measures.VECTORS
+    if path == "batch" and vector:
+        fn = registry[name]
+        monkeypatch.setitem(registry, name, lambda m: fn(m) + 1e-9)
+    else:
+        monkeypatch.setitem(registry, name, _nudged(registry[name], vector))
+    pos, vel, env = random_states(task, np.random.default_rng(3), B=2)
+    found = lean_mismatches(task, task.preset, pos, vel, env, limit=10_000)
+    assert any(f"measure {name}:" in line for line in found), found[:3]
+
+
+def test_a_changed_transform_or_speed_rule_is_caught(monkeypatch):
+    task = _small("flocking")
+    pos, vel, env = random_states(task, np.random.default_rng(4), B=2)
+    monkeypatch.setattr(lean, "power", lambda x, p, sqrt=exact.sqrt_float: exact.power(x, p, sqrt) * (1 + 2**-50))
+    assert any("scalar repulsion" in line for line in lean_mismatches(task, task.preset, pos, vel, env))
+    monkeypatch.undo()
+    of = lean.Law.of
+    monkeypatch.setattr(lean.Law, "of", classmethod(
+        lambda cls, c, tol=None: replace(of(c, tol), max_speed_mps=c.max_speed_mps * (1 + 2**-50))))
+    fast = Controller(scalars=task.preset.scalars, vectors=task.preset.vectors, P=np.asarray(task.preset.P) * 50,
+                      max_speed_mps=task.max_speed_mps)
+    found = lean_mismatches(task, fast, pos, vel, env)
+    assert found and all("command" in line for line in found)
+
+
+# --- lcv.exact ------------------------------------------------------------------------------------
+SPECIAL = [0.0, -0.0, math.inf, -math.inf, math.nan, 1.0, -1.0, 1e-300, -5e-324, 0.4375, 2.4375, 2.0**66]
+
+
+def test_atan2_is_the_same_for_floats_and_arrays_and_within_an_ulp_of_libm():
+    rng = np.random.default_rng(0)
+    y = np.concatenate([rng.uniform(-20, 20, 20000), rng.normal(0, 1e-8, 500), rng.uniform(-1e10, 1e10, 500)])
+    x = np.concatenate([rng.uniform(-20, 20, 20000), rng.uniform(-1, 1, 500), rng.uniform(-1e-3, 1e-3, 500)])
+    sy, sx = np.meshgrid(SPECIAL, SPECIAL)
+    y, x = np.concatenate([y, sy.ravel()]), np.concatenate([x, sx.ravel()])
+    arr = exact.atan2_array(y, x)
+    flt = np.array([exact.atan2_float(a, b) for a, b in zip(y.tolist(), x.tolist())])
+    nan = np.isnan(arr)
+    assert np.array_equal(nan, np.isnan(flt))
+    assert np.array_equal(arr[~nan].view(np.int64), flt[~nan].view(np.int64))  # signed zeros too
+    ref = np.array([math.atan2(a, b) for a, b in zip(y.tolist(), x.tolist())])
+    assert np.array_equal(np.isnan(ref), nan)
+    assert np.all(np.abs(arr[~nan] - ref[~nan]) <= np.spacing(np.abs(ref[~nan])))
+    edge = [0.0, -0.0, math.inf, -math.inf, math.nan, 1.0, -1.0]  # fdlibm's special cases are libm's
+    for a in edge:
+        for b in edge:
+            want, got = math.atan2(a, b), exact.atan2_float(a, b)
+            assert (want != want and got != got) or (want == got and math.copysign(1, want) == math.copysign(1, got))
+
+
+@pytest.mark.parametrize("p", POWERS + (-16.0, 16.0, 4.0))
+def test_powers_are_products_the_same_for_floats_and_arrays(p):
+    x = np.concatenate([np.random.default_rng(1).uniform(1e-6, 30, 5000), [0.0, 1.0, math.inf, math.nan]])
+    with np.errstate(divide="ignore"):  # 0 ** negative is inf, as numpy's
+        arr = exact.power(x, p, np.sqrt)
+    flt = np.array([math.inf if (v == 0 and p < 0) else exact.power(v, p) for v in x.tolist()])  # 1/0 raises
+    with np.errstate(divide="ignore"):
+        assert np.array_equal(arr, flt, equal_nan=True)
+        ref = x**p
+    ok = np.isfinite(ref)
+    # each squaring can double a relative error: within (|p| + 2) machine epsilons of the C library's
+    assert np.all(np.abs(arr[ok] - ref[ok]) <= (abs(p) + 2) * np.finfo(float).eps * np.abs(ref[ok]))
+    assert exact.power(-4.0, 0.5) != exact.power(-4.0, 0.5)  # NaN, as numpy: the command turns zero
+
+
+@pytest.mark.parametrize("bad", [0.0, 1.3, 1 / 3, 16.5, -17.0])
+def test_a_power_that_is_not_a_half_multiple_is_refused_by_name(bad):
+    with pytest.raises(ConfigError, match=r"scalars\[0\] 's'\.power: .* multiple of 1/2"):
+        Controller(scalars=(ScalarSpec("s", ("speed",), power=bad),), vectors=(VectorSpec("v", "velocity"),),
+                   P=[[1.0]])
