@@ -23,9 +23,9 @@ import numpy as np
 
 from lcv import tasks, wire
 from lcv.config import controller_from_dict, controller_to_dict
+from lcv.controller import Controller
 from lcv.errors import ConfigError, LcvError
 from lcv.keys import Keys, cell_of, cells_within
-from lcv.law import Controller
 from lcv.tasks.base import Task
 from transport import Bus, Clock, StopFlag, SystemClock, WarnOnce, answers, decode_or_warn, instance_id, watch_parent
 

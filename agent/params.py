@@ -9,11 +9,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from lcv.config import controller_from_dict
+from lcv.controller import Controller
 from lcv.errors import ConfigError
-from lcv.law import Controller
 from lcv.wire import ParamsUpdate
 
 
@@ -26,11 +24,11 @@ class SafetyLimits:
     max_speed_mps: float | None = None
 
     def check(self, c: Controller) -> None:
-        worst = float(np.abs(c.P).max())
-        if worst > self.max_abs_P:
-            r, k = np.unravel_index(int(np.abs(c.P).argmax()), c.P.shape)
-            raise ConfigError(f"P[{c.vector_names[r]},{c.scalar_names[k]}] = {c.P[r, k]:g} is outside "
-                              f"this robot's bound |P| <= {self.max_abs_P:g}")
+        for r, row in enumerate(c.P):
+            for k, x in enumerate(row):
+                if abs(x) > self.max_abs_P:
+                    raise ConfigError(f"P[{c.vector_names[r]},{c.scalar_names[k]}] = {x:g} is outside "
+                                      f"this robot's bound |P| <= {self.max_abs_P:g}")
         if self.max_speed_mps is not None and c.max_speed_mps > self.max_speed_mps:
             raise ConfigError(f"max_speed_mps {c.max_speed_mps:g} exceeds this robot's limit "
                               f"{self.max_speed_mps:g}")

@@ -16,9 +16,9 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from lcv.controller import Controller
 from lcv.errors import ConfigError
 from lcv.inventory import Inventory
-from lcv.law import Controller
 from lcv.tasks.base import Task
 
 TIME_MARGIN = 0.2  # a real-time swap within 20 % of the batch engine's time is "as simulated"

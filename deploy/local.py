@@ -19,9 +19,9 @@ from pathlib import Path
 
 from lcv import wire
 from lcv.config import controller_to_dict
+from lcv.controller import Controller
 from lcv.errors import EpisodeError, UserError
 from lcv.keys import Keys, check_name
-from lcv.law import Controller
 from lcv.tasks.base import Task
 from transport import DEFAULT_ENDPOINT, Bus, ZenohOptions, free_endpoint, pki
 from transport.pki import Identity, robot_identity

@@ -22,16 +22,15 @@ error that names the file and key and suggests the closest valid one.
 
 from __future__ import annotations
 
+import math
+import numbers
 import re
 import tomllib
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from . import measures
+from .controller import Controller, ScalarSpec, VectorSpec, as_matrix, scalar_measure, vector_measure
 from .errors import ConfigError, did_you_mean, unknown
-from .law import Controller, ScalarSpec, VectorSpec, as_matrix
 
 TOP_KEYS = ("gain", "speed_rule", "max_speed_mps", "scalars", "vectors", "P", "meta")
 SCALAR_KEYS = ("name", "of", "gain", "scale", "power")
@@ -66,7 +65,7 @@ def check_keys(table: dict, allowed, where: str) -> None:
 def _number(value, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{where}: must be a number, got {value!r}")
-    if not np.isfinite(value):
+    if not math.isfinite(value):
         raise ConfigError(f"{where}: {value} is not a finite number")
     return float(value)
 
@@ -86,7 +85,7 @@ def _scalar(d, where: str) -> ScalarSpec:
     raw = d["of"] if isinstance(d["of"], list) else [d["of"]]
     of = tuple(_name(o, f"{where}.of") for o in raw)
     for o in of:
-        measures.scalar(o, where=f"{where}.of")
+        scalar_measure(o, where=f"{where}.of")
     kw = {k: _number(d[k], f"{where}.{k}") for k in ("gain", "scale", "power") if k in d}
     return ScalarSpec(name=_name(d.get("name", "_".join(of)), f"{where}.name"), of=of, **kw)
 
@@ -98,7 +97,7 @@ def _vector(d, where: str) -> VectorSpec:
     if "of" not in d:
         raise ConfigError(f"{where}: missing 'of' (the vector measurement)")
     of = _name(d["of"], f"{where}.of")
-    measures.vector(of, where=f"{where}.of")
+    vector_measure(of, where=f"{where}.of")
     is_perp = d.get("perp", False)
     if not isinstance(is_perp, bool):
         raise ConfigError(f"{where}.perp: must be true or false")
@@ -106,10 +105,10 @@ def _vector(d, where: str) -> VectorSpec:
     return VectorSpec(name=_name(d.get("name", default), f"{where}.name"), of=of, perp=is_perp)
 
 
-def _matrix(P, rows: list[str], cols: list[str], where: str) -> np.ndarray:
+def _matrix(P, rows: list[str], cols: list[str], where: str) -> tuple[tuple[float, ...], ...]:
     """P from a list of rows or a table of named rows (each a table of named columns)."""
     if isinstance(P, dict):
-        out = np.zeros((len(rows), len(cols)))
+        out = [[0.0] * len(cols) for _ in rows]
         for r, row in P.items():
             if r not in rows:
                 raise unknown("row (vector)", r, rows, f"{where}")
@@ -118,7 +117,7 @@ def _matrix(P, rows: list[str], cols: list[str], where: str) -> np.ndarray:
             for c, value in row.items():
                 if c not in cols:
                     raise unknown("column (scalar)", c, cols, f"{where}.{r}")
-                out[rows.index(r), cols.index(c)] = _number(value, f"{where}.{r}.{c}")
+                out[rows.index(r)][cols.index(c)] = _number(value, f"{where}.{r}.{c}")
         return as_matrix(out, (len(rows), len(cols)), where)
     return as_matrix(P, (len(rows), len(cols)), where)
 
@@ -167,8 +166,8 @@ def _fmt(x: float) -> str:
 def _toml_value(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
-    if isinstance(v, (int, float, np.integer, np.floating)):
-        return _fmt(float(v)) if isinstance(v, (float, np.floating)) else str(int(v))
+    if isinstance(v, numbers.Real):  # numpy's numbers too
+        return str(int(v)) if isinstance(v, numbers.Integral) else _fmt(float(v))
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, (list, tuple)):
@@ -176,7 +175,7 @@ def _toml_value(v) -> str:
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 
-def dumps_P(P: np.ndarray) -> str:
+def dumps_P(P) -> str:
     """The one-line params form: ``P = [[...], ...]``."""
     return "P = [" + ", ".join("[" + ", ".join(_fmt(x) for x in row) + "]" for row in P) + "]\n"
 
@@ -212,4 +211,4 @@ def controller_to_dict(c: Controller) -> dict:
         scalars.append(d)
     vectors = [{"name": v.name, "of": v.of, **({"perp": True} if v.perp else {})} for v in c.vectors]
     return {"gain": float(c.gain), "speed_rule": c.speed_rule, "max_speed_mps": float(c.max_speed_mps),
-            "scalars": scalars, "vectors": vectors, "P": c.P.tolist()}
+            "scalars": scalars, "vectors": vectors, "P": [list(row) for row in c.P]}

@@ -87,7 +87,7 @@ def test_estop_zeroes_the_next_command(net):
 def test_an_update_scheduled_for_tick_k_applies_on_the_pose_of_tick_k(net):
     clock = ManualClock()
     agent, world = realtime_agent(net, clock)
-    new = {"P": (TASK.preset.P * 0.5).tolist()}
+    new = {"P": (TASK.preset.P_array * 0.5).tolist()}
     world.put(K.params, wire.encode(wire.ParamsUpdate(version=7, controller=new, at_tick=5)))
     for stamp in (3.0, 4.0, 5.0, 6.0):
         clock.advance(0.1)
@@ -103,11 +103,12 @@ def test_a_late_joiner_asks_the_ledger_and_runs_the_current_parameters(net):
     world = MemoryBus(net)
     ledger = ParamsLedger(world, SWARM)
     try:
-        world.put(K.params, wire.encode(wire.ParamsUpdate(version=3, controller={"P": (TASK.preset.P * 2).tolist()})))
+        doubled = {"P": (TASK.preset.P_array * 2).tolist()}
+        world.put(K.params, wire.encode(wire.ParamsUpdate(version=3, controller=doubled)))
         agent = Agent(MemoryBus(net), SWARM, "r0", TASK, TASK.preset, clock=ManualClock())
         agent.start()
         assert agent.params.version == 3
-        np.testing.assert_array_equal(agent.params.controller.P, TASK.preset.P * 2)
+        np.testing.assert_array_equal(agent.params.controller.P, TASK.preset.P_array * 2)
     finally:
         ledger.close()
 

@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow  # real processes (python3 -m pytest -m 'not slow'
 
 TASK = tasks.get("antipodal")
 # A sideways bias on the goal's perpendicular: changes the direction, not only the (clipped) speed.
-NEW_P = (TASK.preset.P + np.array([[0, 0, 0], [0, 0, 0.3], [0, 0, 0], [0, 0, 0]])).tolist()
+NEW_P = (TASK.preset.P_array + np.array([[0, 0, 0], [0, 0, 0.3], [0, 0, 0], [0, 0, 0]])).tolist()
 
 
 def test_lockstep_update_at_tick_k_equals_old_then_new(tmp_path):
@@ -78,7 +78,7 @@ def test_params_set_wait_switches_every_robot_within_two_periods(realtime_swarm,
     assert max(res["latency_s"].values()) < 2 * period, res["latency_s"]
     # --at-tick: every robot switches on the same world tick
     k = int(_world_pose(bus, swarm, "r0").stamp) + 15
-    res2 = send_update(bus, swarm.swarm, {"P": TASK.preset.P.tolist()}, at_tick=k, timeout_s=10)
+    res2 = send_update(bus, swarm.swarm, {"P": TASK.preset.P_array.tolist()}, at_tick=k, timeout_s=10)
     assert sorted(res2["applied"]) == list(swarm.ids)
     assert set(res2["applied"].values()) == {k}
     states = robot_states(bus, swarm.keys)

@@ -54,7 +54,7 @@ def test_cohesion_preset_has_the_row_the_paper_dropped():
     assert c.shape == (6, 6)
     assert np.array_equal(c.P[3], [-0.1, 0.1, 0, 0, 0, 1.2])
     # the paper prints 3 x P with the 10/d^3 gain folded in for the other rows
-    assert np.allclose(3 * c.P[[0, 1, 2, 4, 5]][:, [0, 1, 4, 5]],
+    assert np.allclose(3 * c.P_array[[0, 1, 2, 4, 5]][:, [0, 1, 4, 5]],
                        [[-0.3, -0.3, 0, 5.4], [0.3, 0, 0, -2.4], [0, -0.3, 0, 0.9],
                         [0, 0, 0, 1.2], [0, 0, 0.03, 0.03]])
 

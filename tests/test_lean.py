@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from lcv import exact, lean, measures, tasks
+from lcv.controller import Controller, ScalarSpec, VectorSpec
 from lcv.errors import ConfigError
-from lcv.law import Controller, ScalarSpec, VectorSpec
 from lcv.tasks.conformance import lean_mismatches
 from world.batch import spawns
 

@@ -65,7 +65,7 @@ def test_an_update_may_lower_the_top_speed_never_raise_it():
     net = MemoryNetwork()
     clock = ManualClock()
     agent, world = realtime_agent(net, clock)
-    faster = {"max_speed_mps": 50.0, "P": (TASK.preset.P * -10).tolist()}
+    faster = {"max_speed_mps": 50.0, "P": (TASK.preset.P_array * -10).tolist()}
     world.put(K.params, wire.encode(wire.ParamsUpdate(version=1, controller=faster)))
     pump(agent)
     acks = [wire.decode(p, k, wire.Ack) for k, p in net.puts if k == K.ack("r0")]

@@ -134,7 +134,7 @@ def test_antipodal_lab_completes_the_swap_in_both_engines(tmp_path, engine):
 
 def test_antipodal_lab_is_the_papers_controller():
     lab, paper = tasks.get("antipodal-lab"), tasks.get("antipodal")
-    np.testing.assert_allclose(lab.preset.P, 0.2 * paper.preset.P, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(lab.preset.P, 0.2 * paper.preset.P_array, rtol=0, atol=1e-15)
     prox = next(s for s in lab.preset.scalars if s.name == "proximity")
     assert (prox.gain, prox.power) == (0.5, -2.0)
     assert lab.preset.max_speed_mps == 0.1 and lab.dt_s == 0.1 and lab.sensing.range_m == 0.25

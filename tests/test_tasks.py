@@ -120,7 +120,7 @@ def test_batch_engine_equals_plain_per_robot_law(name, order):
     T = tasks.get(name)
     steps = EQUIV_STEPS[name]
     rng = np.random.default_rng(7)
-    Ps = np.stack([T.preset.P, T.preset.P * 0.9, T.preset.P + rng.normal(0, 0.01, T.preset.shape)])
+    Ps = np.stack([T.preset.P_array, T.preset.P_array * 0.9, T.preset.P_array + rng.normal(0, 0.01, T.preset.shape)])
     pos0, vel0 = spawns(T, [3, 3, 4])
     res = run(T, T.preset, pos0, vel0, P=Ps, order=order, steps=steps, record=True)
     for b in range(3):
@@ -194,7 +194,7 @@ def _alive(pid: int) -> bool:
 
 def test_switch_at_tick_k_equals_old_then_new():
     T = tasks.get("antipodal")
-    new = T.preset.P * 1.5
+    new = T.preset.P_array * 1.5
     pos0, vel0 = spawns(T, [0])
     switched = run(T, T.preset, pos0, vel0, switches={40: new}, record=True)
     before = run(T, T.preset, pos0, vel0, steps=40, record=True)

@@ -30,7 +30,7 @@ def forged_messages(k, episode: str = "e") -> list[tuple[str, bytes]]:
     episodes, the operator's parameters and e-stop."""
     fast = wire.Command(id="r0", episode=episode, tick=0, vel=(400.0, 0.0), version=0, stamp=0.0, realtime=False)
     # every forged message is recognisable (is_forged) so an observer can count what got through
-    flee = {"max_speed_mps": 50.0, "P": (-TASK.preset.P).tolist()}
+    flee = {"max_speed_mps": 50.0, "P": (-TASK.preset.P_array).tolist()}
     return [
         (k.cmd_vel("r0"), wire.encode(fast)),
         (k.world_pose("r0"), wire.encode(wire.Pose(id="r0", stamp=1.0, pos=(100.0, 100.0), vel=(0.0, 0.0),

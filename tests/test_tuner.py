@@ -102,7 +102,7 @@ def test_distributed_evaluation_keeps_the_processes_up_and_matches_batch(tmp_pat
 
     T = tasks.get("antipodal")
     rng = np.random.default_rng(5)
-    Ps = np.stack([T.preset.P, T.preset.P + rng.normal(0, 0.05, T.preset.shape),
+    Ps = np.stack([T.preset.P_array, T.preset.P_array + rng.normal(0, 0.05, T.preset.shape),
                    rng.uniform(-0.5, 0.5, T.preset.shape)])
     batch = BatchEvaluator(T, T.preset, "sequential", [0]).evaluate(Ps)
     with LocalSwarm(T, say=quiet, log_dir=tmp_path / "logs") as swarm:
@@ -121,7 +121,7 @@ def test_bounds_file_tunes_only_the_listed_entries(tmp_path):
     space = space_from_file(T.preset, f)
     assert space.names == ("P[to_goal,bias]", "P[to_nearest_perp,proximity]")
     P = space.to_P([1.2, -0.3])
-    expected = T.preset.P.copy()
+    expected = T.preset.P_array.copy()
     expected[0, 2], expected[3, 1] = 1.2, -0.3
     assert np.array_equal(P, expected)
     f.write_text('[bounds]\n"P[to_gaol,bias]" = [0.0, 1.5]\n')
@@ -214,7 +214,7 @@ def test_warm_started_bo_improves_on_the_hand_tuned_antipodal_P_within_the_autho
     s = tune(T, full_space(T.preset, -0.8, 0.8), "bo", ev, tmp_path, calls=30, initial=10, seed=0,
              order="sequential", show_progress=False, warm_start=True)
     trials = read_trials(tmp_path / "trials.jsonl")
-    assert trials[0]["P"] == T.preset.P.tolist() and trials[0]["cost"] == pytest.approx(265.381, abs=5e-4)
+    assert trials[0]["P"] == T.preset.P_array.tolist() and trials[0]["cost"] == pytest.approx(265.381, abs=5e-4)
     assert len(trials) == 30 and s["best_cost"] < 255.0, s["best_cost"]
 
 

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from lcv import wire
+from lcv.controller import Controller
 from lcv.errors import EpisodeError
-from lcv.law import Controller
 from lcv.tasks.base import Task, Trajectory, sum_over_ticks, total_cost
 from lcv.wire import to_builtin, write_json
 from world import batch
@@ -41,7 +41,7 @@ class EpisodeResult:
             "order": self.order, "seed": self.seed,
             "steps": self.trajectory.steps, "cost": self.cost, "cost_terms": self.cost_terms,
             "metrics": self.task.metrics(self.trajectory), "params_digest": self.controller.digest(),
-            "P": self.controller.P.tolist(), "wall_s": round(self.wall_s, 4), **self.extra,
+            "P": [list(row) for row in self.controller.P], "wall_s": round(self.wall_s, 4), **self.extra,
         }
 
 

@@ -16,7 +16,7 @@ from typing import Protocol
 
 import numpy as np
 
-from lcv.law import Controller
+from lcv.controller import Controller
 from lcv.tasks.base import Task
 from world import batch
 

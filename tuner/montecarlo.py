@@ -6,8 +6,8 @@ import time
 
 import numpy as np
 
+from lcv.controller import Controller
 from lcv.errors import UserError
-from lcv.law import Controller
 from lcv.tasks.base import Task
 from world import batch
 

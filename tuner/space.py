@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from lcv.config import check_keys, read_toml
+from lcv.controller import Controller
 from lcv.errors import ConfigError, UserError, did_you_mean
-from lcv.law import Controller
 
 
 def dim_name(vector: str, scalar: str) -> str:

@@ -145,7 +145,7 @@ def tune(task: Task, space: Space, optimizer: str, evaluator: Evaluator, out: Pa
 
     state = TuneState(trials=read_trials(trials_path))
     t = time.perf_counter()
-    reference = evaluator.evaluate(space.base.P[None])[0].cost if optimizer == "bo" else None
+    reference = evaluator.evaluate(space.base.P_array[None])[0].cost if optimizer == "bo" else None
     state.episode_s += time.perf_counter() - t
     opt = optimizers.make(optimizer, space, seed, initial, bo_profile,
                           x0=space.from_P(space.base.P) if warm_start else None, reference_cost=reference,

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lcv.law import Controller
+from lcv.controller import Controller
 from lcv.tasks.base import Task, Trajectory, total_cost
 
 from .tick import WorldState, run_levels
@@ -105,7 +105,7 @@ def run(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
     state = WorldState(task, pos0, vel0, record=record)
     B = state.pos.shape[0]
     shape = controller.shape
-    Pb = np.asfortranarray(_batched_P(controller.P if P is None else P, B, shape))
+    Pb = np.asfortranarray(_batched_P(controller.P_array if P is None else P, B, shape))
     switches = {int(k): np.asfortranarray(_batched_P(v, B, shape)) for k, v in (switches or {}).items()}
     for tick in range(steps):
         if tick in switches:

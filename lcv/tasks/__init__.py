@@ -16,8 +16,8 @@ from collections.abc import Mapping
 from typing import Any
 
 from ..config import load_controller
+from ..controller import Controller
 from ..errors import ConfigError, UserError, unknown
-from ..law import Controller
 from ..scenario import parse_sets, read_scenario_file
 from . import antipodal, cohesion, flocking, foraging, pattern
 from .base import Task, TaskDef

@@ -34,7 +34,7 @@ def lone_view(task: Task, i: int, pos: np.ndarray, vel: np.ndarray, others: np.n
 def check(task: Task, seeds=(0, 1, 2)) -> None:
     """Raise ConformanceError unless ``task`` satisfies the task contract."""
     N = task.n_robots
-    _require(task.preset.P.shape == task.preset.shape, task, "preset P has the wrong shape")
+    _require(np.shape(task.preset.P) == task.preset.shape, task, "preset P has the wrong shape")
     _require(task.dt_s > 0 and task.steps > 0 and N >= 1, task, "dt, steps and robots must be positive")
     _require(task.group_of.shape == (N,), task, "groups must have one entry per robot")
     _require(task.preset.max_speed_mps <= task.max_speed_mps, task,
