@@ -1,4 +1,4 @@
-"""The agent's view of the world: latest-only neighbour table and LocalView builders.
+"""The agent's view of the world: latest-only neighbour table and the lean law's View builders.
 
 Neighbour poses arrive on zenoh callback threads and are written into a dict (latest-only); the
 control loop reads a consistent copy. Entries older than ``stale_s`` are dropped; the law itself
@@ -10,11 +10,10 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass, field
 
-import numpy as np
-
-from lcv.measures import LocalView
+from lcv import lean
+from lcv.lean import Vec
 from lcv.tasks.base import Task
-from lcv.wire import Pose
+from lcv.wire import Floats, Pose
 
 
 @dataclass(frozen=True)
@@ -60,23 +59,28 @@ class NeighbourTable:
             return {k: p for k, (p, _) in self._latest.items()}
 
 
-def snapshot_view(task: Task, roster: Roster, i: int, pos: np.ndarray, vel: np.ndarray,
-                  env: dict[str, np.ndarray] | None) -> LocalView:
+def _view(task: Task, i: int, pos: Vec, vel: Vec, nb: list, env: dict[str, Floats] | None) -> lean.View:
+    fields = {} if task.environment is None else task.environment.robot_fields(
+        None if env is None else {k: v.values for k, v in env.items()})
+    goal = None if task.goal_points is None else task.goal_points[i]
+    return lean.View(pos=pos, vel=vel, group=task.group_ids[i], nb=nb, sensing=task.sensing, goal=goal, **fields)
+
+
+def snapshot_view(task: Task, roster: Roster, i: int, pos: Floats, vel: Floats,
+                  env: dict[str, Floats] | None) -> lean.View:
     """Robot i's view of a lockstep snapshot pos, vel (N, 2): every other robot is a candidate,
     in roster order (so nearest-neighbour ties resolve as in the batch engine)."""
-    N = len(roster.ids)
-    valid = np.ones(N, dtype=bool)
-    valid[i] = False
-    return task.view(i, pos[i], vel[i], np.arange(N), pos, vel, valid, env)
+    p, v, g = pos.values, vel.values, task.group_ids
+    nb = [(p[2 * j], p[2 * j + 1], v[2 * j], v[2 * j + 1], g[j]) for j in range(len(roster.ids)) if j != i]
+    return _view(task, i, (p[2 * i], p[2 * i + 1]), (v[2 * i], v[2 * i + 1]), nb, env)
 
 
 def table_view(task: Task, roster: Roster, i: int, own: Pose, neighbours: dict[str, Pose],
-               env: dict[str, np.ndarray] | None) -> LocalView:
+               env: dict[str, Floats] | None) -> lean.View:
     """Robot i's view in real time from its own pose and the fresh neighbour poses (roster order;
     robots outside the roster are ignored)."""
+    g = task.group_ids
     known = sorted((j, p) for k, p in neighbours.items()
                    if k != own.id and (j := roster.get(k)) is not None)
-    nb_pos = np.array([p.pos for _, p in known], dtype=float).reshape(-1, 2)
-    nb_vel = np.array([p.vel for _, p in known], dtype=float).reshape(-1, 2)
-    return task.view(i, np.array(own.pos), np.array(own.vel), np.array([j for j, _ in known], dtype=int),
-                     nb_pos, nb_vel, np.ones(len(known), dtype=bool), env)
+    nb = [(p.pos[0], p.pos[1], p.vel[0], p.vel[1], g[j]) for j, p in known]
+    return _view(task, i, own.pos, own.vel, nb, env)

@@ -19,9 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Protocol
 
-import numpy as np
-
-from lcv import tasks, wire
+from lcv import lean, tasks, wire
 from lcv.config import controller_from_dict, controller_to_dict
 from lcv.controller import Controller
 from lcv.errors import ConfigError, LcvError
@@ -118,7 +116,8 @@ class Agent:
         self._zero_reason = ""
         self.heard: set[str] = set()  # robots whose pose this robot has received
         env = task.environment
-        self._env_shapes = {} if env is None else {k: v.shape for k, v in env.initial().items()}
+        self._env_shapes = {} if env is None else env.shapes()
+        self._law: tuple[Controller, lean.Law] | None = None  # the running controller, compiled
         self._next_step = self.clock.monotonic()  # timer mode: when the next control step is due
         self._last_stamp: float | None = None  # stamp of the own pose the last step used
 
@@ -313,7 +312,9 @@ class Agent:
         if bad:
             self._warn_once("tick-env", f"tick {t.tick}: {bad}")
             return
-        view = snapshot_view(self.task, roster, i, t.pos, t.vel, t.env or None)
+        pos, vel = t.pos, t.vel
+        assert isinstance(pos, wire.Floats) and isinstance(vel, wire.Floats)  # as decoded from the wire
+        view = snapshot_view(self.task, roster, i, pos, vel, t.env or None)
         v = self._command(view)
         self._send(v, tick=t.tick)
 
@@ -390,22 +391,25 @@ class Agent:
                     self.table.update(pose, now)
 
     # --- the law and its output -------------------------------------------------------------------
-    def _command(self, view) -> np.ndarray:
-        """The law's command for a view, through the safety envelope; zero while e-stopped or
-        if the law fails (logged with its error, counted)."""
+    def _command(self, view: lean.View) -> tuple[float, float]:
+        """The law's command for a view (lcv.lean: bitwise the batch engine's), through the safety
+        envelope; zero while e-stopped or if the law fails (logged with its error, counted)."""
         if self.estopped:
             self.safety.stop()
-            return np.zeros(2)
+            return 0.0, 0.0
         try:
-            v = self.task.command(self.params.controller, view)
+            c = self.params.controller
+            if self._law is None or self._law[0] is not c:
+                self._law = (c, lean.Law.of(c, self.task.goal_tolerance_m))
+            v = self._law[1].command(view)
         except Exception as e:  # a bug in a measure or a controller must stop this robot, loudly
             self._warn_once("law-error", f"the law failed ({type(e).__name__}: {e}): sending zero")
             self.safety.count("law error: zero")
             self.safety.stop()
-            return np.zeros(2)
+            return 0.0, 0.0
         return self.safety.apply(v, view.pos)
 
-    def _send(self, v: np.ndarray, tick: int) -> None:
+    def _send(self, v: tuple[float, float], tick: int) -> None:
         cmd = wire.Command(id=self.id, episode=self.episode.episode if self.episode else "", tick=tick,
                            vel=(float(v[0]), float(v[1])), version=self.params.version,
                            stamp=self.clock.time(), realtime=bool(self.episode and self.episode.realtime))
@@ -420,7 +424,7 @@ class Agent:
             if why != self._zero_reason:
                 log.info("sending zero velocity: %s", why)
             self._zero_reason = why
-            self._send(np.zeros(2), tick=int(self.own_pose[0].stamp) if self.own_pose else -1)
+            self._send((0.0, 0.0), tick=int(self.own_pose[0].stamp) if self.own_pose else -1)
 
     # --- parameters and e-stop --------------------------------------------------------------------
     def _on_estop(self, e: wire.Estop) -> None:
@@ -463,7 +467,7 @@ class Agent:
         """This robot's group in the current episode (-1 before the first episode)."""
         if self.roster is None:
             return -1
-        return int(self.task.group_of[self.roster.index(self.id)])
+        return self.task.group_ids[self.roster.index(self.id)]
 
     def _ask_for_current_params(self) -> None:
         """A late joiner or a restarted robot asks for the e-stop and the parameters in force

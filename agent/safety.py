@@ -22,8 +22,6 @@ import math
 from collections import Counter
 from dataclasses import dataclass, field
 
-import numpy as np
-
 log = logging.getLogger("lcv.safety")
 
 #: Interventions smaller than this fraction of the top speed are round-off, not counted.
@@ -59,11 +57,12 @@ class Envelope:
 
 @dataclass
 class SafetyState:
-    """The envelope with what it remembers: the last command sent, and the interventions."""
+    """The envelope with what it remembers: the last command sent (x, y) [m/s], and the
+    interventions. Plain floats: a robot's process has no numpy."""
 
     envelope: Envelope
     robot: str = ""
-    last: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    last: tuple[float, float] = (0.0, 0.0)
     interventions: Counter = field(default_factory=Counter)
 
     def count(self, reason: str) -> None:
@@ -71,48 +70,50 @@ class SafetyState:
             log.warning("robot %s: safety envelope: %s", self.robot, reason)
         self.interventions[reason] += 1
 
-    def apply(self, v: np.ndarray, pos) -> np.ndarray:
-        """The command (2,) [m/s] the robot may take at position pos (2,) [m]."""
+    def apply(self, v, pos) -> tuple[float, float]:
+        """The command (x, y) [m/s] the robot may take at position pos (x, y) [m] (None: unknown)."""
         e = self.envelope
-        v = np.array(v, dtype=float)
-        if not np.isfinite(v).all():
+        vx, vy = float(v[0]), float(v[1])
+        if not (math.isfinite(vx) and math.isfinite(vy)):
             self.count("non-finite command replaced by zero")
-            v = np.zeros(2)
-        speed = math.hypot(v[0], v[1])
+            vx = vy = 0.0
+        speed = math.hypot(vx, vy)
         if speed > e.top_speed_mps * (1 + SLACK):
             self.count(f"speed limited to the top speed {e.top_speed_mps:g} m/s")
-            v = v * (e.top_speed_mps / speed)
-        if e.max_accel_mps2 is not None and v.any():
+            f = e.top_speed_mps / speed
+            vx, vy = vx * f, vy * f
+        if e.max_accel_mps2 is not None and (vx or vy):
             step = e.max_accel_mps2 * e.dt_s
-            dv = v - self.last
-            n = math.hypot(dv[0], dv[1])
+            lx, ly = self.last
+            dx, dy = vx - lx, vy - ly
+            n = math.hypot(dx, dy)
             if n > step * (1 + SLACK):
                 self.count(f"acceleration limited to {e.max_accel_mps2:g} m/s^2")
-                v = self.last + dv * (step / n)
+                vx, vy = lx + dx * (step / n), ly + dy * (step / n)
+        out = (vx, vy)
         if e.geofence_m is not None and pos is not None:  # last: the fence is hard
-            v = self._fence(v, np.asarray(pos, dtype=float))
-        self.last = v
-        return v
+            out = self._fence(out, (float(pos[0]), float(pos[1])))
+        self.last = out
+        return out
 
     def stop(self) -> None:
         """A stop was sent (always immediate): the acceleration limit starts from rest."""
-        self.last = np.zeros(2)
+        self.last = (0.0, 0.0)
 
-    def _fence(self, v: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    def _fence(self, v: tuple[float, float], pos: tuple[float, float]) -> tuple[float, float]:
         e = self.envelope
         fence = e.geofence_m
         assert fence is not None
-        out = v.copy()
+        out = list(v)
         for k in range(2):
-            room = fence - pos[k] if v[k] > 0 else fence + pos[k]  # distance to the edge ahead
             if v[k] == 0:
                 continue
-            room = max(room, 0.0)
+            room = max(fence - pos[k] if v[k] > 0 else fence + pos[k], 0.0)  # distance to the edge ahead
             allowed = room / e.dt_s
             if e.max_accel_mps2 is not None:
                 allowed = min(allowed, braking_speed(room, e.max_accel_mps2, e.dt_s))
             if abs(v[k]) > allowed * (1 + SLACK) + 1e-12:
                 out[k] = math.copysign(allowed, v[k])
-        if not np.array_equal(out, v):
+        if (out[0], out[1]) != v:
             self.count(f"geofence: held inside the {fence:g} m square")
-        return out
+        return out[0], out[1]

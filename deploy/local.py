@@ -59,7 +59,7 @@ class LocalSwarm:
                  agent_args: tuple = (), log_dir: Path | None = None, endpoint: str | None = None,
                  say=print, verbose: bool = False, secure: bool = True,
                  sidecars: tuple[tuple[str, list[str], Path], ...] = (), pki_dir: Path | None = None,
-                 start_agents: bool = True):
+                 start_agents: bool = True, agent_python: str | None = None):
         self.task = task
         self.swarm = check_name(swarm or f"s{uuid.uuid4().hex[:8]}", "swarm")
         self.keys = Keys(self.swarm)
@@ -73,6 +73,8 @@ class LocalSwarm:
         self.pki: Path | None = pki_dir if pki_dir is not None else (swarm_dir(self.swarm) / "pki" if secure else None)
         #: False: the agents run elsewhere (deployed to robot computers); wait for them all the same
         self.start_agents = start_agents
+        #: the interpreter the agents run on (default: this one; a robot's venv, to measure one)
+        self.agent_python = agent_python or sys.executable
         endpoint = endpoint or pick_endpoint()
         self.endpoint = endpoint.replace("tcp/", "tls/", 1) if secure else endpoint
         self._temp_logs = log_dir is None  # removed after a clean stop, kept after a failure
@@ -86,11 +88,11 @@ class LocalSwarm:
         self._alive: dict[str, set[str]] = {}
 
     # --- processes --------------------------------------------------------------------------------
-    def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+    def _spawn(self, name: str, argv: list[str], python: str = sys.executable) -> subprocess.Popen:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log = open(self.log_dir / f"{name}.log", "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        proc = subprocess.Popen([sys.executable, "-m", *argv], stdin=subprocess.DEVNULL,
+        proc = subprocess.Popen([python, "-m", *argv], stdin=subprocess.DEVNULL,
                                 stdout=log, stderr=log, start_new_session=True, env=env)
         log.close()
         self.procs[name] = proc
@@ -125,7 +127,7 @@ class LocalSwarm:
         old = self.procs.get(rid)
         if old is not None and old.poll() is None:
             raise UserError(f"robot {rid} is already running (pid {old.pid})")
-        return self._spawn(rid, self.agent_argv(rid))
+        return self._spawn(rid, self.agent_argv(rid), python=self.agent_python)
 
     def kill(self, name: str, sig=signal.SIGKILL) -> None:
         """Send a signal to one process's group (tests use this to kill a robot)."""

@@ -25,8 +25,11 @@ from typing import Any
 from lcv.errors import UserError
 from lcv.inventory import HostSpec, Inventory
 
-#: what an agent process imports (checked by running one in a venv with only these: tests/test_deploy)
-ROBOT_REQUIREMENTS = ("numpy>=1.26", "msgpack>=1.0", "eclipse-zenoh>=1.10,<1.11", "cryptography>=41")
+#: what an agent process imports (checked by running one in a venv with only these: tests/test_deploy).
+#: No numpy (the agent runs the lean law, lcv.lean) and no cryptography (identities are made on the
+#: base station; the agent reads its certificate's name with the standard library); the ROS 2
+#: driver's rosbags brings numpy along.
+ROBOT_REQUIREMENTS = ("msgpack>=1.0", "eclipse-zenoh>=1.10,<1.11")
 DRIVER_REQUIREMENTS = {"ros2": ("rosbags>=0.10",), "crazyflie": ("cflib>=0.1.25",), "none": ()}
 MIN_PYTHON = (3, 11)
 MIN_INSTALL_MB = 300  # an install measured here: 211 MB (the venv 174, the wheels kept for re-installs 38)

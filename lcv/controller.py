@@ -11,7 +11,6 @@ lcv.law over arrays).
 from __future__ import annotations
 
 import functools
-import hashlib
 import math
 import numbers
 import struct
@@ -21,7 +20,7 @@ from typing import Literal
 from . import lean
 from .errors import ConfigError, unknown
 from .exact import MAX_POWER, power_steps
-from .lazy import np
+from .lazy import np, sha256
 
 SpeedRule = Literal["clip", "renormalise"]
 SPEED_RULES = ("clip", "renormalise")
@@ -104,7 +103,7 @@ class Controller:
 
     def digest(self) -> str:
         """A short stable digest of structure and P, to tell parameter versions apart."""
-        h = hashlib.sha256(repr((self.scalars, self.vectors, float(self.gain), self.speed_rule,
+        h = sha256(repr((self.scalars, self.vectors, float(self.gain), self.speed_rule,
                                  float(self.max_speed_mps))).encode())
         flat = [x for row in self.P for x in row]
         h.update(struct.pack(f"<{len(flat)}d", *flat))  # the bytes of P as little-endian float64

@@ -6,10 +6,9 @@ itself is data (lcv.controller), and lcv.lean evaluates the same law for one rob
 
 from __future__ import annotations
 
-import numpy as np
-
 from .controller import SPEED_RULES, Controller, ScalarSpec, SpeedRule, VectorSpec, as_matrix, validate
 from .exact import power
+from .lazy import np
 from .measures import MIN_DISTANCE_M, LocalView, Measurements, norm, perp, unit
 
 __all__ = ["Controller", "ScalarSpec", "VectorSpec", "SpeedRule", "SPEED_RULES", "as_matrix", "validate",

@@ -18,10 +18,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
-
 from .errors import unknown
 from .exact import atan2_array
+from .lazy import np
 from .lean import MIN_DISTANCE_M, Sensing, cached
 
 __all__ = ["MIN_DISTANCE_M", "Sensing", "LocalView", "Measurements", "norm", "unit", "perp"]
@@ -40,12 +39,9 @@ def unit(v: np.ndarray) -> np.ndarray:
     return v / np.where(n > 0.0, n, 1.0)[..., None]
 
 
-_PERP_SIGNS = np.array([1.0, -1.0])
-
-
 def perp(v: np.ndarray) -> np.ndarray:
     """The perpendicular (x, y) -> (y, -x), as in the paper (a clockwise quarter turn)."""
-    return v[..., ::-1] * _PERP_SIGNS
+    return v[..., ::-1] * (1.0, -1.0)
 
 
 def ordered_sum(a: np.ndarray, axis: int) -> np.ndarray:
@@ -228,8 +224,8 @@ class Measurements:
 
 
 # --- the library ------------------------------------------------------------------------------
-ScalarFn = Callable[[Measurements], np.ndarray]
-VectorFn = Callable[[Measurements], np.ndarray]
+ScalarFn = Callable[[Measurements], "np.ndarray"]
+VectorFn = Callable[[Measurements], "np.ndarray"]
 SCALARS: dict[str, ScalarFn] = {}
 VECTORS: dict[str, VectorFn] = {}
 #: What a measurement needs from its task beyond robots ('goal', 'search_points'); checked when a

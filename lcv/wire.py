@@ -11,16 +11,18 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import tempfile
+from array import array
 from collections.abc import Callable
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any, TypeVar, dataclass_transform
 
 import msgpack
-import numpy as np
 
 from .errors import WireError
+from .lazy import np
 
 SCHEMA = 3  # 2: environments as named arrays, scenarios in episodes; 3: poses carry yaw
 MAX_ARRAY_ELEMENTS = 10_000_000
@@ -95,25 +97,69 @@ def _vec2(x) -> tuple[float, float]:
     return (_float(x[0]), _float(x[1]))
 
 
-def _array(x) -> np.ndarray:
+class Floats:
+    """A float64 array as a robot receives it, without numpy: ``shape`` and ``values``, the
+    elements flat in C order (an ``array('d')``). ``np.asarray(x)`` views it as an array."""
+
+    __slots__ = ("shape", "values")
+
+    def __init__(self, shape: tuple[int, ...], values: array):
+        self.shape, self.values = shape, values
+
+    def __array__(self, dtype=None, copy=None):
+        a = np.frombuffer(self.values, dtype=float).reshape(self.shape)
+        return a if dtype is None else a.astype(dtype)
+
+    def __repr__(self) -> str:
+        return f"Floats(shape={self.shape}, values={self.values.tolist()})"
+
+
+def _array_parts(x) -> tuple[tuple[int, ...], bytes]:
+    """The shape and little-endian float64 bytes of an encoded array, checked."""
     if not isinstance(x, dict) or set(x) != {"shape", "f8"}:
         raise TypeError("expected an array {shape, f8}")
+    if not isinstance(x["shape"], list):
+        raise TypeError("expected an array shape [n, ...]")
     shape = tuple(_int(s) for s in x["shape"])
     if any(s < 0 for s in shape) or math.prod(shape) > MAX_ARRAY_ELEMENTS:
         raise ValueError(f"bad array shape {shape}")
     data = x["f8"]
     if not isinstance(data, bytes) or len(data) != 8 * math.prod(shape):
         raise ValueError(f"array data does not match shape {shape}")
+    return shape, data
+
+
+def _array(x) -> np.ndarray:
+    shape, data = _array_parts(x)
     arr = np.frombuffer(data, dtype="<f8").reshape(shape)
     if not np.isfinite(arr).all():
         raise ValueError("array has a non-finite value")
     return arr
 
 
-def _arrays(x) -> dict[str, np.ndarray]:
-    if not isinstance(x, dict) or not all(isinstance(k, str) for k in x):
-        raise TypeError("expected a map of named arrays")
-    return {k: _array(v) for k, v in x.items()}
+def _floats(x) -> Floats:
+    """An array for a robot: Floats, checked finite without numpy."""
+    shape, data = _array_parts(x)
+    values = array("d")
+    values.frombytes(data)
+    if sys.byteorder == "big":
+        values.byteswap()
+    if not math.isfinite(sum(values)) and not all(map(math.isfinite, values)):  # sum: one pass if all finite
+        raise ValueError("array has a non-finite value")
+    return Floats(shape, values)
+
+
+def _named(conv: Callable) -> Callable:
+    def convert(x) -> dict:
+        if not isinstance(x, dict) or not all(isinstance(k, str) for k in x):
+            raise TypeError("expected a map of named arrays")
+        return {k: conv(v) for k, v in x.items()}
+    convert.__name__ = f"named_{conv.__name__}"
+    return convert
+
+
+_arrays = _named(_array)
+_floats_map = _named(_floats)
 
 
 def _scalar_value(x):
@@ -154,15 +200,26 @@ def _tuple_of(conv: Callable) -> Callable:
     return convert
 
 
+_PLAIN = (str, bool, int, float, bytes, type(None))
+
+
 def _enc(x):
+    if isinstance(x, _PLAIN):  # first: numpy is not touched (nor loaded, in a robot) for plain data
+        return x
     if hasattr(x, "TYPE"):  # a nested message
         return {"schema": SCHEMA, "type": x.TYPE, **{f.name: _enc(getattr(x, f.name)) for f in FIELDS[type(x)]}}
-    if isinstance(x, np.ndarray):
-        return {"shape": list(x.shape), "f8": np.ascontiguousarray(x, dtype="<f8").tobytes()}
-    if isinstance(x, tuple):
+    if isinstance(x, (tuple, list)):
         return [_enc(v) for v in x]
     if isinstance(x, dict):
         return {k: _enc(v) for k, v in x.items()}
+    if isinstance(x, Floats):
+        values = x.values
+        if sys.byteorder == "big":
+            values = array("d", values)
+            values.byteswap()
+        return {"shape": list(x.shape), "f8": values.tobytes()}
+    if isinstance(x, np.ndarray):
+        return {"shape": list(x.shape), "f8": np.ascontiguousarray(x, dtype="<f8").tobytes()}
     if isinstance(x, np.generic):
         return x.item()
     return x
@@ -257,17 +314,18 @@ class Ready:
     error: str | None = None
 
 
-@message("tick", episode=_str, tick=_counter, robots=_optional(_tuple_of(_str)), pos=_array, vel=_array,
-         env=_arrays)
+@message("tick", episode=_str, tick=_counter, robots=_optional(_tuple_of(_str)), pos=_floats, vel=_floats,
+         env=_floats_map)
 class Tick:
     """Lockstep tick: the robots asked to answer (None: all) and the snapshot they sense.
     pos, vel (N, 2) in the episode's id order; env: the task's environment state as named
-    arrays (e.g. search-point ``counters`` (M,)), empty without an environment."""
+    arrays (e.g. search-point ``counters`` (M,)), empty without an environment. Sent as arrays,
+    received as Floats (a robot has no numpy)."""
     episode: str
     tick: int
     robots: tuple[str, ...] | None
-    pos: np.ndarray
-    vel: np.ndarray
+    pos: np.ndarray | Floats
+    vel: np.ndarray | Floats
     env: dict = field(default_factory=dict)
 
 
@@ -309,9 +367,10 @@ class RunReply:
         return cls(ok=False, error=error, robot=robot, pos=None, vel=None, env={}, terms={}, wall_s=wall_s)
 
 
-@message("env", stamp=_float, arrays=_arrays)
+@message("env", stamp=_float, arrays=_floats_map)
 class Env:
-    """The task's environment state in real time, as named arrays (e.g. ``counters`` (M,))."""
+    """The task's environment state in real time, as named arrays (e.g. ``counters`` (M,)); sent
+    as arrays, received as Floats."""
     stamp: float
     arrays: dict
 
@@ -455,10 +514,14 @@ def decode(payload: bytes, key: str = "?", expect: type | tuple[type, ...] | Non
 
 def to_builtin(x):
     """numpy scalars and arrays to plain Python, for JSON files and logs."""
+    if isinstance(x, _PLAIN):
+        return x
     if isinstance(x, dict):
         return {str(k): to_builtin(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [to_builtin(v) for v in x]
+    if isinstance(x, Floats):
+        return np.asarray(x).tolist()
     if isinstance(x, np.ndarray):
         return x.tolist()
     if isinstance(x, np.generic):
@@ -472,12 +535,14 @@ def human(v) -> str:
         return "n/a"
     if isinstance(v, bool):
         return "yes" if v else "no"
-    if isinstance(v, (float, np.floating)):
-        return f"{float(v):.6g}"
+    if isinstance(v, float):
+        return f"{v:.6g}"
     if isinstance(v, dict):
         return ", ".join(f"{k} {human(x)}" for k, x in v.items())
     if isinstance(v, (list, tuple)):
         return ", ".join(human(x) for x in v)
+    if not isinstance(v, _PLAIN) and isinstance(v, np.floating):
+        return f"{float(v):.6g}"
     return str(v)
 
 

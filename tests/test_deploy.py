@@ -210,7 +210,7 @@ def test_install_start_the_swap_a_killed_agent_and_stop(lab):
                           text=True, check=True)
     names = {p["name"].lower() for p in json.loads(site.stdout)}
     assert {"lcv-swarm", "numpy", "eclipse-zenoh", "rosbags"} <= names
-    assert not names & {"matplotlib", "scikit-optimize", "scipy", "asyncssh", "cma", "mcap"}, names
+    assert not names & {"matplotlib", "scikit-optimize", "scipy", "asyncssh", "cma", "mcap", "cryptography"}, names
     key = tmp / "h1" / "lcv-h1" / "identity" / "robot-r0" / "key.pem"
     assert key.stat().st_mode & 0o777 == 0o600
     assert not (tmp / "h1" / "lcv-h1" / "identity" / "robot-r1").exists()  # its own key only

@@ -4,11 +4,15 @@ arithmetic is the same for floats and arrays, and close to the C library's."""
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from deploy.local import LocalSwarm
+from deploy.status import world_status
 from lcv import exact, lean, measures, tasks
 from lcv.controller import Controller, ScalarSpec, VectorSpec
 from lcv.errors import ConfigError
@@ -194,3 +198,32 @@ def test_a_power_that_is_not_a_half_multiple_is_refused_by_name(bad):
     with pytest.raises(ConfigError, match=r"scalars\[0\] 's'\.power: .* multiple of 1/2"):
         Controller(scalars=(ScalarSpec("s", ("speed",), power=bad),), vectors=(VectorSpec("v", "velocity"),),
                    P=[[1.0]])
+
+
+def _mapped(pid: int, library: str) -> bool:
+    return library in Path(f"/proc/{pid}/maps").read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("realtime", [False, True])
+def test_a_running_agent_loads_neither_numpy_nor_cryptography(realtime):
+    """Robot processes through a lockstep episode (ticks, environment arrays) or 4 s of real time
+    (poses, cells, the environment stream) with mutual TLS: no numpy, no cryptography mapped."""
+    task = tasks.get("foraging")
+    args = ("--duration", "30") if realtime else ()
+    with LocalSwarm(task, realtime=realtime, world_args=args, say=lambda *a, **k: None) as swarm:
+        if realtime:
+            time.sleep(4.0)
+            status = world_status(swarm.bus, swarm.keys)
+            assert status is not None
+            for rid, row in status.robots.items():  # every robot is commanding, and moving
+                assert 0 <= row["command_age_s"] < 0.5 and row["speed_mps"] > 0, (rid, row)
+        else:
+            reply = swarm.run_episode(order="sequential", steps=20)
+            assert reply.ok and np.asarray(reply.pos).shape == (21, task.n_robots, 2)
+        world = swarm.procs["world"].pid
+        assert _mapped(world, "_multiarray_umath")  # the check can see numpy where it is
+        for rid in swarm.ids:
+            pid = swarm.procs[rid].pid
+            assert not _mapped(pid, "_multiarray_umath"), f"{rid} loaded numpy"
+            assert not _mapped(pid, "cryptography"), f"{rid} loaded cryptography"

@@ -36,11 +36,11 @@ def test_a_robot_steered_out_of_the_geofence_stops_at_its_edge():
     pos = np.array([1.0, -1.1])
     for _ in range(100):  # a law that drives straight out, diagonally, for 10 s
         v = s.apply(np.array([0.1, -0.1]), pos)
-        pos = pos + v * e.dt_s
+        pos = pos + np.asarray(v) * e.dt_s
         assert abs(pos[0]) <= 1.2 + 1e-12 and abs(pos[1]) <= 1.2 + 1e-12
     assert pos[0] == pytest.approx(1.2) and pos[1] == pytest.approx(-1.2)
-    assert s.apply(np.array([0.1, 0.0]), pos).tolist() == [0.0, 0.0]  # at the edge: no further out
-    assert s.apply(np.array([-0.1, 0.0]), pos).tolist() == [-0.1, 0.0]  # back in is allowed
+    assert s.apply(np.array([0.1, 0.0]), pos) == (0.0, 0.0)  # at the edge: no further out
+    assert s.apply(np.array([-0.1, 0.0]), pos) == (-0.1, 0.0)  # back in is allowed
     outside = s.apply(np.array([0.06, 0.05]), np.array([1.5, 0.0]))
     assert outside[0] == 0.0 and outside[1] == pytest.approx(0.05)
 
@@ -53,7 +53,7 @@ def test_the_acceleration_limit_ramps_up_and_brakes_before_the_fence():
     pos, speeds = np.zeros(2), []
     for _ in range(60):
         v = s.apply(np.array([1.0, 0.0]), pos)
-        pos = pos + v * e.dt_s
+        pos = pos + np.asarray(v) * e.dt_s
         speeds.append(v[0])
     assert pos[0] <= 1.0 + 1e-9 and max(speeds) <= 1.0 + 1e-12
     assert all(abs(b - a) <= 0.2 + 1e-9 for a, b in zip(speeds, speeds[1:]))

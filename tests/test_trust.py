@@ -16,6 +16,7 @@ from deploy.estop import set_estop
 from deploy.local import LocalSwarm
 from deploy.params import robot_states
 from lcv import tasks, wire
+from lcv.errors import UserError
 from tests.helpers import batch_positions, quiet, run_cli
 from transport import Bus, ZenohOptions, pki
 from transport.pki import Identity
@@ -187,6 +188,25 @@ def test_pki_init_makes_keys_only_their_owner_reads_and_is_idempotent(tmp_path):
     (tmp_path / "p" / "robot-r0" / "key.pem").chmod(0o644)
     with pytest.raises(Exception, match="readable by others"):
         Identity.load(tmp_path / "p" / "robot-r0")
+
+
+def test_a_certificates_name_is_read_as_cryptography_reads_it(tmp_path):
+    """The agent reads its certificate's common name from the DER with the standard library;
+    for every identity of a PKI (a 64-character name too) it is cryptography's reading."""
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    pki.init(tmp_path / "p", ["r0", "r" * 58])
+    certs = [f for f in (tmp_path / "p").rglob("*.pem") if f.name in ("cert.pem", "ca.pem")]
+    assert len(certs) >= 10
+    for f in certs:
+        cert = x509.load_pem_x509_certificate(f.read_bytes())
+        assert pki.common_name(f) == cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value
+    bad = tmp_path / "bad.pem"
+    for text in ("not a certificate", "-----BEGIN CERTIFICATE-----\nMIIB\n-----END CERTIFICATE-----\n"):
+        bad.write_text(text)
+        with pytest.raises(UserError, match="not a certificate lcv can read"):
+            pki.common_name(bad)
 
 
 def test_a_pose_stream_that_stops_zeroes_the_robot_within_stale_s(tmp_path):

@@ -14,6 +14,7 @@ router), ``robot-<id>``, ``operator`` (parameters, e-stop), ``tuner`` (episode r
 
 from __future__ import annotations
 
+import base64
 import datetime
 import ipaddress
 import os
@@ -64,11 +65,57 @@ class Identity:
 
 
 def common_name(cert_file: Path) -> str:
-    from cryptography import x509
-    from cryptography.x509.oid import NameOID
+    """The subject's common name of a PEM certificate. Read from its DER with the standard
+    library (cryptography costs a robot's process 6 MB; tests/test_trust.py checks the two agree)."""
+    try:
+        return der_common_name(_pem_der(cert_file.read_text()))
+    except (ValueError, IndexError, UnicodeDecodeError) as e:
+        raise UserError(f"{cert_file}: not a certificate lcv can read ({e})") from None
 
-    cert = x509.load_pem_x509_certificate(cert_file.read_bytes())
-    return str(cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value)
+
+def _pem_der(text: str) -> bytes:
+    begin, end = "-----BEGIN CERTIFICATE-----", "-----END CERTIFICATE-----"
+    if begin not in text or end not in text:
+        raise ValueError("no PEM certificate block")
+    return base64.b64decode(text.split(begin, 1)[1].split(end, 1)[0], validate=False)
+
+
+def _der(data: bytes, at: int) -> tuple[int, int, int]:
+    """One DER element at ``at``: (tag, start of its content, end of its content)."""
+    tag, n = data[at], data[at + 1]
+    at += 2
+    if n & 0x80:  # long form: the next n & 0x7f bytes are the length
+        k = n & 0x7F
+        n = int.from_bytes(data[at:at + k], "big")
+        at += k
+    if at + n > len(data):
+        raise ValueError("truncated DER")
+    return tag, at, at + n
+
+
+_CN_OID = bytes([0x06, 0x03, 0x55, 0x04, 0x03])  # 2.5.4.3, commonName
+
+
+def der_common_name(der: bytes) -> str:
+    """The subject's commonName of a DER X.509 certificate (RFC 5280: Certificate -> tbsCertificate
+    -> [version], serial, signature, issuer, validity, subject)."""
+    _, tbs, _ = _der(der, 0)  # Certificate
+    _, at, _ = _der(der, tbs)  # tbsCertificate: its fields follow
+    fields: list[tuple[int, int, int]] = []
+    while len(fields) < 6:
+        tag, start, end = _der(der, at)
+        if not (fields == [] and tag == 0xA0):  # skip the optional explicit version
+            fields.append((tag, start, end))
+        at = end
+    _, at, subject_end = fields[4]
+    while at < subject_end:  # RDN sets of (OID, value) sequences
+        _, set_start, set_end = _der(der, at)
+        _, seq, _ = _der(der, set_start)
+        if der[seq:seq + len(_CN_OID)] == _CN_OID:
+            _, value, value_end = _der(der, seq + len(_CN_OID))
+            return der[value:value_end].decode("utf-8")
+        at = set_end
+    raise ValueError("the subject has no common name")
 
 
 def _write_private(path: Path, data: bytes) -> None:

@@ -23,12 +23,12 @@ hash), never assumed: see ``Endpoint.parse`` and ``gid_size``.
 
 from __future__ import annotations
 
-import hashlib
 import re
 from dataclasses import dataclass
 from functools import lru_cache
 
 from lcv.errors import ConfigError, WireError
+from lcv.lazy import sha256
 
 ADMIN_SPACE = "@ros2_lv"
 NO_TYPE_HASH = "TypeHashNotSupported"  # Humble: rmw_zenoh puts this where the hash would be
@@ -133,7 +133,7 @@ def node_with(kind: str, domain: int, zid: str, node: str, topic: str, dds: str,
 def gid_for(token: str, size: int) -> bytes:
     """A stable GID for one of our entities (rmw_zenoh hashes its token with XXH3-128; any stable
     unique bytes serve: subscribers use the GID to tell publishers apart)."""
-    return hashlib.sha256(token.encode()).digest()[:size]
+    return sha256(token.encode()).digest()[:size]
 
 
 def attachment(sequence: int, stamp_ns: int, gid: bytes) -> bytes:

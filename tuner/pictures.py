@@ -67,7 +67,7 @@ def arena(ax, traj: Trajectory, goal_ms: float, point_ms: float) -> None:
     task = traj.task
     if task.goals is not None:
         ax.plot(task.goals[:, 0], task.goals[:, 1], "kx", ms=goal_ms, label="goals")
-    points = getattr(task.environment, "points", None)
+    points = getattr(task.environment, "points_array", None)
     if points is not None:
         ax.plot(points[:, 0], points[:, 1], "ks", ms=point_ms, label="search points")
     lim = max(task.arena_m, float(np.abs(traj.pos).max()) * 1.05)

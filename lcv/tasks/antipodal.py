@@ -12,8 +12,7 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
+from ..lazy import np
 from ..measures import Sensing, norm
 from ..scenario import Param, Scenario, derived
 from .base import (
@@ -32,22 +31,21 @@ PROXIMITY_WEIGHT = 20.0
 NO_NEIGHBOUR_M = 1e5
 
 
-def circle_starts(n: int, radius_m: float) -> np.ndarray:
-    """(n, 2) starts in pairs of opposite points on a circle [m]; exact zeros where the paper has
-    them (cos and sin of multiples of pi/2 are snapped)."""
+def circle_starts(n: int, radius_m: float) -> list[tuple[float, float]]:
+    """n starts (x, y) [m] in pairs of opposite points on a circle; exact zeros where the paper has
+    them (cos and sin of multiples of pi/2 are snapped, and no zero is negative)."""
     pairs = math.ceil(n / 2)
     out = []
     for k in range(pairs):
         th = math.pi - k * math.pi / pairs
-        p = np.array([math.cos(th), math.sin(th)])
-        p[np.abs(p) < 1e-12] = 0.0
-        out += [radius_m * p, -radius_m * p]
-    return np.array(out[:n]) + 0.0  # + 0.0 turns -0.0 into 0.0
+        x, y = (0.0 if abs(c) < 1e-12 else c for c in (math.cos(th), math.sin(th)))
+        out += [(radius_m * x + 0.0, radius_m * y + 0.0), (-radius_m * x + 0.0, -radius_m * y + 0.0)]
+    return out[:n]
 
 
 def spawn(task: Task, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Fixed starts on the circle, at rest (the rng is unused)."""
-    starts = circle_starts(task.n_robots, float(task.scenario["start_radius_m"]))
+    starts = np.array(circle_starts(task.n_robots, float(task.scenario["start_radius_m"]))).reshape(-1, 2)
     return starts, np.zeros_like(starts)
 
 
@@ -99,12 +97,13 @@ def antipodal_params(robots: int, dt_s: float, steps: int, max_speed_mps: float,
 
 def build(defn: TaskDef, s: Scenario, preset_file: str = "antipodal.toml") -> Task:
     starts = circle_starts(int(s["robots"]), float(s["start_radius_m"]))
-    goals = -starts * (float(s["goal_radius_m"]) / float(s["start_radius_m"]))
+    f = float(s["goal_radius_m"]) / float(s["start_radius_m"])
+    goals = tuple((-x * f + 0.0, -y * f + 0.0) for x, y in starts)
     tol = float(s["goal_tolerance_m"])
     return Task(
         **common_fields(defn, s), sensing=Sensing(range_m=float(s["sensing_m"])),
         preset=scenario_preset(preset(__file__, preset_file), s), spawn_rule=spawn, metrics=metrics,
-        goals=goals + 0.0, goal_tolerance_m=tol,
+        goal_points=goals, goal_tolerance_m=tol,
         cost=cost, cost_note=f"sum over {s['steps']} ticks of robots farther than {tol:g} m from their goal "
                              f"+ 20/d_nn^2 (no dt factor)",
         fixed_spawn=True)

@@ -8,16 +8,15 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
-import numpy as np
-
 from ..config import load_controller
 from ..errors import ConfigError
 from ..law import Controller, velocity
+from ..lazy import np
 from ..measures import NEEDS, LocalView, Measurements, Sensing, norm
 from ..scenario import Param, Scenario, resolve
 
@@ -43,6 +42,16 @@ class Environment(Protocol):
         has a robot axis after the state's leading dimensions (the batch engine)."""
         ...
 
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        """The state's array shapes without leading dimensions (no arrays made: robots check
+        what they receive against these without numpy)."""
+        ...
+
+    def robot_fields(self, state: dict[str, Sequence[float]] | None) -> dict[str, Any]:
+        """lcv.lean.View keyword fields from one robot's state: arrays as flat sequences of
+        floats (None: the initial state)."""
+        ...
+
 
 @dataclass(frozen=True)
 class SearchPoints:
@@ -52,27 +61,40 @@ class SearchPoints:
     point has a robot strictly closer than ``visit_radius_m`` is reset to ``reset_to``.
     """
 
-    points: np.ndarray  # (M, 2) [m]
+    points: tuple[tuple[float, float], ...]  # M points (x, y) [m]; points_array is (M, 2)
     start: float = 200.0
     cap: float = 200.0
     reset_to: float = 1.0
     visit_radius_m: float = 2.0
+
+    @functools.cached_property
+    def points_array(self) -> np.ndarray:
+        """The points as an (M, 2) array [m]."""
+        return np.array(self.points, dtype=float).reshape(-1, 2)
+
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        """The state's array shapes (no leading dimensions), without making the arrays."""
+        return {"counters": (len(self.points),)}
 
     def initial(self, lead: tuple[int, ...] = ()) -> dict[str, np.ndarray]:
         return {"counters": np.full(lead + (len(self.points),), self.start)}
 
     def visited(self, pos: np.ndarray) -> np.ndarray:
         """(L, M) bool: a robot of pos (L, N, 2) is within the visit radius of the point."""
-        d = norm(pos[..., None, :, :] - self.points[:, None, :])  # (L, M, N)
+        d = norm(pos[..., None, :, :] - self.points_array[:, None, :])  # (L, M, N)
         return np.asarray((d < self.visit_radius_m).any(axis=-1))
 
     def update(self, state: dict[str, np.ndarray], pos: np.ndarray) -> dict[str, np.ndarray]:
         c = np.minimum(state["counters"] + 1.0, self.cap)
         return {"counters": np.where(self.visited(pos), self.reset_to, c)}
 
+    def robot_fields(self, state: dict[str, Sequence[float]] | None) -> dict[str, Any]:
+        counters = [self.start] * len(self.points) if state is None else state["counters"]
+        return {"points": self.points, "counters": counters}
+
     def view_fields(self, state: dict[str, np.ndarray] | None, robot_axis: bool) -> dict[str, Any]:
         counters = (self.initial() if state is None else state)["counters"]
-        return {"points": self.points, "counters": counters[..., None, :] if robot_axis else counters}
+        return {"points": self.points_array, "counters": counters[..., None, :] if robot_axis else counters}
 
 
 @dataclass
@@ -95,10 +117,9 @@ class Trajectory:
         return self.pos.shape[0] - 1
 
 
-# "np.random.Generator" as a string: naming it here would import numpy.random (6 MB) into every
-# agent, which never spawns
-SpawnFn = Callable[["Task", "np.random.Generator"], tuple[np.ndarray, np.ndarray]]
-CostFn = Callable[["Task", np.ndarray, "dict[str, np.ndarray] | None"], dict[str, np.ndarray]]
+# numpy's types as strings: naming them here would import numpy into every agent (lcv.lazy)
+SpawnFn = Callable[["Task", "np.random.Generator"], "tuple[np.ndarray, np.ndarray]"]
+CostFn = Callable[["Task", "np.ndarray", "dict[str, np.ndarray] | None"], "dict[str, np.ndarray]"]
 MetricsFn = Callable[[Trajectory], dict]
 
 
@@ -107,7 +128,8 @@ class Task:
     """A task with the values of one scenario, declared in one place.
 
     spawn_rule(task, rng) -> (pos (N, 2) [m], vel (N, 2) [m/s]).
-    groups (N,) ints. goals (N, 2) or None; a robot within goal_tolerance_m of its goal stops.
+    groups: N group ids (None: all 0). goal_points: N goals (x, y) [m] or None; a robot within
+    goal_tolerance_m of its goal stops. (group_of and goals are the same as arrays.)
     environment: the state beside the robots (search points...) or None.
     cost(task, pos (L, N, 2), env state {name: (L, ...)} | None) -> {term: (L,)} for one tick,
     read after the tick's moves; None for a task without a cost (hand-tuned only).
@@ -133,8 +155,8 @@ class Task:
     scenario: Scenario
     robot_radius_m: float = 0.0
     geofence_m: float | None = None
-    groups: np.ndarray | None = None
-    goals: np.ndarray | None = None
+    groups: tuple[int, ...] | None = None
+    goal_points: tuple[tuple[float, float], ...] | None = None
     goal_tolerance_m: float | None = None
     environment: Environment | None = None
     cost: CostFn | None = None
@@ -145,16 +167,32 @@ class Task:
     def name(self) -> str:
         return self.id.rsplit("-v", 1)[0]
 
+    @property
+    def group_ids(self) -> tuple[int, ...]:
+        """The group id of each robot (all 0 for single-group tasks), N ints."""
+        return self.groups if self.groups is not None else (0,) * self.n_robots
+
     @functools.cached_property
     def group_of(self) -> np.ndarray:
-        """(N,) group id of each robot (all 0 for single-group tasks). Shared: do not modify."""
-        return self.groups if self.groups is not None else np.zeros(self.n_robots, dtype=int)
+        """(N,) group ids as a read-only int array."""
+        g = np.array(self.group_ids, dtype=int)
+        g.setflags(write=False)
+        return g
+
+    @functools.cached_property
+    def goals(self) -> np.ndarray | None:
+        """(N, 2) goals as a read-only array [m], None without goals (goal_points as floats)."""
+        if self.goal_points is None:
+            return None
+        g = np.array(self.goal_points, dtype=float).reshape(-1, 2)
+        g.setflags(write=False)
+        return g
 
     @property
     def provides(self) -> frozenset[str]:
         """What this task gives the measurements: 'goal', 'search_points'."""
         out = set()
-        if self.goals is not None:
+        if self.goal_points is not None:
             out.add("goal")
         if isinstance(self.environment, SearchPoints):
             out.add("search_points")

@@ -7,9 +7,8 @@ Robot i, counted from 1, is in group (i mod G) + 1. The paper's 15 robots in 3 g
 
 from __future__ import annotations
 
-import numpy as np
-
 from ..errors import ConfigError
+from ..lazy import np
 from ..measures import Sensing
 from ..scenario import Param, Scenario, derived, scaled_half_width
 from .base import (
@@ -29,9 +28,9 @@ from .base import (
 )
 
 
-def group_ids(n_robots: int, n_groups: int) -> np.ndarray:
-    """(N,) group of each robot: robot i, counted from 1, is in group (i mod G) + 1."""
-    return np.array([(i % n_groups) + 1 for i in range(1, n_robots + 1)])
+def group_ids(n_robots: int, n_groups: int) -> tuple[int, ...]:
+    """The group of each robot: robot i, counted from 1, is in group (i mod G) + 1."""
+    return tuple((i % n_groups) + 1 for i in range(1, n_robots + 1))
 
 
 def spawn(task: Task, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

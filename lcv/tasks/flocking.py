@@ -6,8 +6,7 @@ sqrt(robots / 40), keeping the paper's density (set ``spawn_m`` to choose it).
 
 from __future__ import annotations
 
-import numpy as np
-
+from ..lazy import np
 from ..measures import Sensing, norm, unit
 from ..scenario import Param, Scenario, derived, scaled_half_width
 from .base import (

@@ -8,8 +8,7 @@ the spawn area ([-10, 10]^2) does not grow with the robot count: the points fix 
 
 from __future__ import annotations
 
-import numpy as np
-
+from ..lazy import np
 from ..measures import Sensing, norm
 from ..scenario import Param, Scenario, derived
 from .base import (
@@ -28,11 +27,11 @@ from .base import (
 )
 
 
-def grid_points(per_side: int, spacing_m: float) -> np.ndarray:
-    """(per_side^2, 2) points of a square grid centred on the origin [m] (6 x 5 m: the paper's
-    x, y in {-12.5, -7.5, ..., 12.5})."""
-    axis = (np.arange(per_side) - (per_side - 1) / 2.0) * spacing_m
-    return np.stack(np.meshgrid(axis, axis, indexing="ij"), axis=-1).reshape(-1, 2)
+def grid_points(per_side: int, spacing_m: float) -> tuple[tuple[float, float], ...]:
+    """per_side^2 points (x, y) of a square grid centred on the origin [m], x-major (6 x 5 m: the
+    paper's x, y in {-12.5, -7.5, ..., 12.5})."""
+    axis = [(i - (per_side - 1) / 2.0) * spacing_m for i in range(per_side)]
+    return tuple((x, y) for x in axis for y in axis)
 
 
 def spawn(task: Task, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -51,7 +50,7 @@ def metrics(traj: Trajectory) -> dict:
     search = traj.task.environment
     assert isinstance(search, SearchPoints)  # the task's own environment
     counters = traj.env["counters"]
-    d = norm(traj.pos[1:, None, :, :] - search.points[None, :, None, :])  # (T, M, N)
+    d = norm(traj.pos[1:, None, :, :] - search.points_array[None, :, None, :])  # (T, M, N)
     visited = (d < search.visit_radius_m).any(axis=(0, 2))
     return {
         "visited_fraction": float(visited.mean()),

@@ -7,8 +7,9 @@ with sqrt(robots / 100).
 
 from __future__ import annotations
 
-import numpy as np
+import math
 
+from ..lazy import np
 from ..measures import Sensing, norm
 from ..scenario import Scenario, derived, scaled_half_width
 from .base import (
@@ -27,7 +28,7 @@ from .base import (
 )
 
 #: Robots whose bearings from the origin differ by less than this belong to one spoke [rad].
-SPOKE_GAP_RAD = np.deg2rad(6.0)
+SPOKE_GAP_RAD = math.radians(6.0)
 #: A spoke has at least this many robots.
 SPOKE_MIN_ROBOTS = 3
 
