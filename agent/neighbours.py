@@ -59,20 +59,20 @@ class NeighbourTable:
             return {k: p for k, (p, _) in self._latest.items()}
 
 
-def _view(task: Task, i: int, pos: Vec, vel: Vec, nb: list, env: dict[str, Floats] | None) -> lean.View:
+def _view(task: Task, i: int, pos: Vec, vel: Vec, env: dict[str, Floats] | None, **nb) -> lean.View:
     fields = {} if task.environment is None else task.environment.robot_fields(
         None if env is None else {k: v.values for k, v in env.items()})
     goal = None if task.goal_points is None else task.goal_points[i]
-    return lean.View(pos=pos, vel=vel, group=task.group_ids[i], nb=nb, sensing=task.sensing, goal=goal, **fields)
+    return lean.View(pos=pos, vel=vel, group=task.group_ids[i], sensing=task.sensing, goal=goal, **nb, **fields)
 
 
 def snapshot_view(task: Task, roster: Roster, i: int, pos: Floats, vel: Floats,
                   env: dict[str, Floats] | None) -> lean.View:
     """Robot i's view of a lockstep snapshot pos, vel (N, 2): every other robot is a candidate,
-    in roster order (so nearest-neighbour ties resolve as in the batch engine)."""
-    p, v, g = pos.values, vel.values, task.group_ids
-    nb = [(p[2 * j], p[2 * j + 1], v[2 * j], v[2 * j + 1], g[j]) for j in range(len(roster.ids)) if j != i]
-    return _view(task, i, (p[2 * i], p[2 * i + 1]), (v[2 * i], v[2 * i + 1]), nb, env)
+    in roster order (so nearest-neighbour ties resolve as in the batch engine); nothing copied."""
+    p, v = pos.values, vel.values
+    return _view(task, i, (p[2 * i], p[2 * i + 1]), (v[2 * i], v[2 * i + 1]), env,
+                 nb_pos=p, nb_vel=v, nb_group=task.group_ids, skip=i)
 
 
 def table_view(task: Task, roster: Roster, i: int, own: Pose, neighbours: dict[str, Pose],
@@ -82,5 +82,5 @@ def table_view(task: Task, roster: Roster, i: int, own: Pose, neighbours: dict[s
     g = task.group_ids
     known = sorted((j, p) for k, p in neighbours.items()
                    if k != own.id and (j := roster.get(k)) is not None)
-    nb = [(p.pos[0], p.pos[1], p.vel[0], p.vel[1], g[j]) for j, p in known]
-    return _view(task, i, own.pos, own.vel, nb, env)
+    return _view(task, i, own.pos, own.vel, env, nb_pos=[c for _, p in known for c in p.pos],
+                 nb_vel=[c for _, p in known for c in p.vel], nb_group=[g[j] for j, _ in known])

@@ -118,6 +118,8 @@ class Agent:
         env = task.environment
         self._env_shapes = {} if env is None else env.shapes()
         self._law: tuple[Controller, lean.Law] | None = None  # the running controller, compiled
+        self._handlers: dict[type, Callable] = {wire.Tick: self._on_tick, wire.Episode: self._on_episode,
+                                                wire.ParamsUpdate: self._on_params, wire.Estop: self._on_estop}
         self._next_step = self.clock.monotonic()  # timer mode: when the next control step is due
         self._last_stamp: float | None = None  # stamp of the own pose the last step used
 
@@ -256,9 +258,7 @@ class Agent:
         msg = decode_or_warn(payload, key, None, self._warn_once)
         if msg is None:
             return
-        handlers: dict[type, Callable] = {wire.Tick: self._on_tick, wire.Episode: self._on_episode,
-                                          wire.ParamsUpdate: self._on_params, wire.Estop: self._on_estop}
-        handler = handlers.get(type(msg))
+        handler = self._handlers.get(type(msg))
         if handler is None:
             self._warn_once(key + type(msg).__name__, f"{key}: ignored an unexpected {msg.TYPE} message")
             return

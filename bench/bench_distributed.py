@@ -133,19 +133,36 @@ def rss_mb(pid: int) -> float:
 
 
 def realtime(seconds: float) -> dict:
+    """100 agents (pattern) at 10 Hz: lateness, stale and waiting ticks from the world's result;
+    CPU per agent step and per world tick over the middle of the run; resident memory."""
     task = tasks.get("pattern")
     out_dir = Path(tempfile.mkdtemp(prefix="lcv-bench-rt-"))
+    rate = 10.0
     with LocalSwarm(task, realtime=True, say=lambda *a, **k: None,
-                    world_args=("--rate", "10", "--duration", str(seconds), "--out", str(out_dir))) as swarm:
-        time.sleep(min(10.0, seconds / 2))
-        rss = [rss_mb(p.pid) for name, p in swarm.procs.items() if name != "world"]
-        world_rss = rss_mb(swarm.procs["world"].pid)
+                    world_args=("--rate", str(rate), "--duration", str(seconds), "--out", str(out_dir))) as swarm:
+        warm = min(10.0, seconds / 4)
+        time.sleep(warm)
+        agents = [p.pid for name, p in swarm.procs.items() if name != "world"]
+        world = swarm.procs["world"].pid
+        cpu0 = {pid: sum(thread_cpu_s(pid).values()) for pid in [*agents, world]}
+        t0 = time.monotonic()
+        time.sleep(max(1.0, seconds - 2 * warm))
+        cpu1 = {pid: sum(thread_cpu_s(pid).values()) for pid in [*agents, world]}
+        ticks = (time.monotonic() - t0) * rate
+        rss = [rss_mb(pid) for pid in agents]
+        world_rss = rss_mb(world)
         swarm.procs["world"].wait(timeout=seconds + 120)
     data = json.loads((out_dir / "result.json").read_text())
+    agent_ms = sorted(1e3 * (cpu1[p] - cpu0[p]) / ticks for p in agents)
     return {"ticks": data["steps"], "missed_deadline_fraction": data["missed_deadline_fraction"],
-            "world_overruns": data["world_overruns"], "agent_rss_mb_median": sorted(rss)[len(rss) // 2],
-            "agent_rss_mb_max": max(rss), "world_rss_mb": world_rss,
-            "stale_ticks_total": sum(data["stale_ticks"].values())}
+            "world_overruns": data["world_overruns"],
+            "stale_ticks_total": sum(data["stale_ticks"].values()),
+            "waiting_ticks_total (before a robot's first command)": sum(data.get("waiting_ticks", {}).values()),
+            "agent_cpu_ms_per_step_median": round(agent_ms[len(agent_ms) // 2], 3),
+            "agent_cpu_ms_per_step_max": round(agent_ms[-1], 3),
+            "world_cpu_ms_per_tick": round(1e3 * (cpu1[world] - cpu0[world]) / ticks, 3),
+            "agent_rss_mb_median": round(sorted(rss)[len(rss) // 2], 1), "agent_rss_mb_max": round(max(rss), 1),
+            "world_rss_mb": round(world_rss, 1)}
 
 
 def main(argv=None) -> int:

@@ -75,16 +75,21 @@ class View:
     """What one robot senses.
 
     pos, vel: its own position [m] and velocity [m/s]; group: its group id.
-    nb: the candidate neighbours in robot order, each (x, y, vx, vy, group); the strict range
-    rule is applied here, so they need not be filtered. goal: its goal [m] or None. points: the
+    nb_pos, nb_vel: the candidate neighbours' positions [m] and velocities [m/s] in robot order,
+    flat (x0, y0, x1, y1, ...); nb_group: their group ids; skip: the index of a candidate to
+    leave out (the robot itself in a whole snapshot), -1 for none. The strict range rule is
+    applied here, so candidates need not be filtered. goal: its goal [m] or None. points: the
     search points ((x, y), ...) [m] and counters (one float each), or None.
     """
 
     pos: Vec
     vel: Vec
     group: int
-    nb: Sequence[tuple[float, float, float, float, int]]
+    nb_pos: Sequence[float]
+    nb_vel: Sequence[float]
+    nb_group: Sequence[int]
     sensing: Sensing
+    skip: int = -1
     goal: Vec | None = None
     points: Sequence[Vec] | None = None
     counters: Sequence[float] | None = None
@@ -116,14 +121,17 @@ class Row:
     @cached
     def sensed(self) -> list[tuple[float, float, float, float, float, int]]:
         """Sensed neighbours in robot order: (rel x, rel y, distance, vx, vy, group)."""
-        px, py = self.v.pos
-        r = self.v.sensing.range_m
+        v = self.v
+        px, py = v.pos
+        r, skip, P, V = v.sensing.range_m, v.skip, v.nb_pos, v.nb_vel
         out = []
-        for x, y, vx, vy, g in self.v.nb:
-            rx, ry = x - px, y - py
+        for k, g in enumerate(v.nb_group):
+            if k == skip:
+                continue
+            rx, ry = P[2 * k] - px, P[2 * k + 1] - py
             d = math.sqrt(rx * rx + ry * ry)
             if d < r:
-                out.append((rx, ry, d, vx, vy, g))
+                out.append((rx, ry, d, V[2 * k], V[2 * k + 1], g))
         return out
 
     @cached

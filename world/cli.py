@@ -256,6 +256,7 @@ def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
         "wall_s": round(rec.wall_s, 3), "world_overruns": rec.overruns,
         "late_commands": dict(zip(ids, rec.late.tolist())),
         "stale_ticks": dict(zip(ids, rec.stale.tolist())),
+        "waiting_ticks": dict(zip(ids, rec.waiting.tolist())),
         "speed_clamped_ticks": dict(zip(ids, clamped.tolist())),
         "rejected_commands": dict(sorted(rec.rejected.items())),
         "safety_interventions": rec.interventions,

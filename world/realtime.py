@@ -51,12 +51,14 @@ class SimKinematics:
 class RealtimeRecord:
     """What a real-time run recorded beyond the WorldState: versions: (tick, robot index,
     version) at each change; late: commands older than one tick when applied, per robot;
-    stale: ticks a robot was held at zero for a stale command; overruns; wall_s."""
+    stale: ticks a robot was held at zero for a stale command; waiting: ticks at zero before its
+    first command (it is starting); overruns; wall_s."""
 
     state: WorldState
     versions: list = field(default_factory=list)
     late: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     stale: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    waiting: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     overruns: int = 0
     wall_s: float = 0.0
     rejected: dict = field(default_factory=dict)
@@ -207,7 +209,7 @@ class RealtimeWorld:
         (and once for the start), e.g. to stream the run to disk."""
         N, dt = len(self.ids), 1.0 / self.rate_hz
         state = self.state
-        rec = RealtimeRecord(state=state, late=np.zeros(N, int), stale=np.zeros(N, int))
+        rec = RealtimeRecord(state=state, late=np.zeros(N, int), stale=np.zeros(N, int), waiting=np.zeros(N, int))
         running = [-1] * N
         t0 = time.monotonic()
         with self._lock:
@@ -248,7 +250,7 @@ class RealtimeWorld:
                     rec.versions.append((cmd.tick, i, cmd.version))
             for rid in self.ids:
                 if rid not in latest:
-                    rec.stale[self.index[rid]] += 1
+                    rec.waiting[self.index[rid]] += 1
             if self.estop:
                 commands[:] = 0.0
             self.source.step(state, commands, dt)

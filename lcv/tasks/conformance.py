@@ -81,13 +81,12 @@ def lean_view(task: Task, b: int, i: int, pos: np.ndarray, vel: np.ndarray,
               env: dict[str, np.ndarray] | None) -> lean.View:
     """Robot i's view of row b of a state pos, vel (B, N, 2), env {name: (B, ...)}: every other
     robot a candidate, in robot order, as the batch engine's view has them."""
-    g = task.group_of
-    nb = [(float(pos[b, j, 0]), float(pos[b, j, 1]), float(vel[b, j, 0]), float(vel[b, j, 1]), int(g[j]))
-          for j in range(task.n_robots) if j != i]
+    g = task.group_ids
     fields = {} if task.environment is None else task.environment.view_fields(
         None if env is None else {k: v[b] for k, v in env.items()}, robot_axis=False)
     return lean.View(pos=(float(pos[b, i, 0]), float(pos[b, i, 1])), vel=(float(vel[b, i, 0]), float(vel[b, i, 1])),
-                     group=int(g[i]), nb=nb, sensing=task.sensing,
+                     group=g[i], nb_pos=pos[b].ravel().tolist(), nb_vel=vel[b].ravel().tolist(), nb_group=g,
+                     skip=i, sensing=task.sensing,
                      goal=None if task.goals is None else (float(task.goals[i, 0]), float(task.goals[i, 1])),
                      points=None if "points" not in fields else [tuple(p) for p in fields["points"].tolist()],
                      counters=None if "counters" not in fields else fields["counters"].tolist())
