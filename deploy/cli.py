@@ -109,8 +109,8 @@ def cmd_run(args) -> int:
 
 # --- lcv montecarlo -------------------------------------------------------------------------------
 def cmd_montecarlo(args) -> int:
+    from tuner.histogram import histogram_png
     from tuner.montecarlo import montecarlo
-    from tuner.pictures import histogram_png
 
     task, controller = _task_and_controller(args)
     if task.cost is None:
@@ -152,7 +152,9 @@ def _add_common_run(p, steps=True):
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``command`` (one of ROLE_COMMANDS or a built-in), only that command's
+    module is imported (each role's imports cost start-up: 0.1 s for all of them)."""
     ap = argparse.ArgumentParser(prog="lcv", description=(
         "lcv-swarm: decentralised multi-robot control with v = sum_j (P @ S)_j V_j. "
         "Each role (agent, world, tuner) is a subcommand."))
@@ -184,26 +186,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mark", type=float, help="mark this cost on the histogram (e.g. a tuned result)")
     p.set_defaults(func=cmd_montecarlo)
 
-    _register_roles(sub)
+    _register_roles(sub, command)
     return ap
 
 
-#: Modules that add the process roles' subcommands (each has ``register(subparsers)``).
-ROLE_MODULES: tuple[str, ...] = ("agent.cli", "world.cli", "deploy.up", "deploy.params", "deploy.estop",
-                                   "deploy.status", "deploy.pki_cli", "deploy.tools", "deploy.tune_cli",
-                                   "deploy.deploy_cli", "deploy.record", "deploy.replay", "deploy.view",
-                                   "world.lab.cli", "tuner.experiments")
+#: The module that adds each role's subcommand (each has ``register(subparsers)``).
+ROLE_COMMANDS: dict[str, str] = {
+    "agent": "agent.cli", "world": "world.cli", "up": "deploy.up", "params": "deploy.params",
+    "estop": "deploy.estop", "status": "deploy.status", "pki": "deploy.pki_cli", "echo": "deploy.tools",
+    "tune": "deploy.tune_cli", "report": "deploy.tune_cli", "deploy": "deploy.deploy_cli",
+    "record": "deploy.record", "replay": "deploy.replay", "view": "deploy.view", "lab-sim": "world.lab.cli",
+    "experiment": "tuner.experiments"}
+BUILT_IN = ("tasks", "run", "montecarlo")
 
 
-def _register_roles(sub) -> None:
+def _register_roles(sub, command: str | None) -> None:
     import importlib
 
-    for module in ROLE_MODULES:
+    if command in BUILT_IN:
+        return
+    wanted = [ROLE_COMMANDS[command]] if command in ROLE_COMMANDS else list(dict.fromkeys(ROLE_COMMANDS.values()))
+    for module in wanted:
         importlib.import_module(module).register(sub)
 
 
+def _command_in(argv: list[str]) -> str | None:
+    """The subcommand an argument list names (the first argument that is one), or None."""
+    return next((a for a in argv if a in ROLE_COMMANDS or a in BUILT_IN), None)
+
+
 def main(argv=None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else [str(a) for a in argv]
+    parser = build_parser(_command_in(argv))
     args = parser.parse_args(argv)
     if args.task_module:
         code = exit_code(lambda a: tasks.load_modules(a.task_module), args)

@@ -143,7 +143,7 @@ def test_parallel_batch_survives_a_killed_worker():
     P = np.random.default_rng(1).uniform(-1, 1, (2000,) + T.preset.shape)
     pos0, vel0 = spawns(T, [0] * 2000)
     a = run(T, T.preset, pos0, vel0, P=P).cost
-    worker_pool(2).submit(int).result(timeout=60)  # workers up
+    worker_pool(2)[0].submit(int).result(timeout=60)  # workers up
     victims = multiprocessing.active_children()
     assert victims
     for proc in victims:
@@ -162,7 +162,7 @@ def test_batch_workers_exit_when_their_parent_is_killed(tmp_path):
         "import multiprocessing, time\n"
         "from world.batch import worker_pool\n"
         "if __name__ == '__main__':\n"
-        "    worker_pool(2).submit(int).result(timeout=60)\n"
+        "    worker_pool(2)[0].submit(int).result(timeout=60)\n"
         "    print(*[p.pid for p in multiprocessing.active_children()], flush=True)\n"
         "    time.sleep(120)\n")
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,

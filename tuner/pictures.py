@@ -1,4 +1,5 @@
-"""Pictures a person would rather look at than read: trajectories, cost histograms, convergence.
+"""Pictures a person would rather look at than read: trajectories and convergence (the cost
+histogram is tuner/histogram.py, drawn with Pillow for the Monte Carlo command's start-up).
 
 matplotlib's object API (Figure, no pyplot: 0.15 s less start-up and no global figure state);
 every function writes one PNG and returns its path.
@@ -110,32 +111,6 @@ def trajectory_animation(traj: Trajectory, path: str | Path, title: str = "", fr
     anim = FuncAnimation(fig, draw, frames=ticks, blit=False)
     writer = FFMpegWriter(fps=fps) if path.suffix == ".mp4" else PillowWriter(fps=fps)
     anim.save(str(path), writer=writer)
-    return path
-
-
-def histogram_png(costs: np.ndarray, path: str | Path, title: str = "",
-                  marks: dict[str, float] | None = None, bins: int = 80) -> Path:
-    """Histogram of episode costs with vertical markers (e.g. {"hand-tuned": 265.4}). The axis
-    ends at three times the median or the 99th percentile, whichever is lower (near-collisions
-    reach 10^8); the trials beyond are counted in the axis label."""
-    path = Path(path)
-    costs = np.asarray(costs, dtype=float)
-    lo = float(min([costs.min(), *(marks or {}).values()]))
-    hi = float(max(min(np.percentile(costs, 99), 3 * np.median(costs)), *(marks or {}).values(), lo))
-    beyond = int((costs > hi).sum())
-    fig = Figure(figsize=(7, 4), dpi=110)
-    ax = fig.subplots()
-    ax.hist(costs[costs <= hi], bins=bins, range=(lo, hi), color="tab:gray", edgecolor="white", lw=0.3)
-    for (label, value), colour in zip((marks or {}).items(), ["tab:red", "tab:blue", "tab:green"]):
-        ax.axvline(value, color=colour, lw=1.5, ls="--")
-        ax.plot([value], [0], "*", color=colour, ms=14, clip_on=False, label=f"{label}: {value:.1f}")
-    if marks:
-        ax.legend(fontsize=8)
-    ax.set_xlabel("episode cost" + (f"  ({beyond} trials above {hi:.0f} not shown)" if beyond else ""))
-    ax.set_ylabel("trials")
-    ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
     return path
 
 

@@ -19,8 +19,9 @@ from lcv.errors import UserError
 from lcv.wire import write_json, write_text_atomic
 
 from .episodes import batch_episode
+from .histogram import histogram_png
 from .montecarlo import montecarlo
-from .pictures import convergence_png, histogram_png, trajectory_png
+from .pictures import convergence_png, trajectory_png
 from .tune import TRIALS, read_trials
 
 

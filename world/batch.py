@@ -33,6 +33,31 @@ from .tick import WorldState, run_levels
 
 ORDERS = ("sequential", "synchronous")
 log = logging.getLogger("lcv.batch")
+_MALLOC_SET = False
+#: The caller's share of a batch when the worker pool starts cold (measured here: a spawned
+#: worker computes after about 0.3 s, a 10^4-row Monte Carlo takes 0.8 s of one core).
+COLD_SHARE = 0.6
+
+
+def keep_freed_memory() -> None:
+    """Ask glibc to keep freed blocks up to 64 MB in the heap instead of returning them to the
+    system: an engine step allocates and frees arrays of (B, N, 2) floats, hundreds of kB each,
+    which glibc otherwise maps and unmaps every time, paying page faults (31 % of the Monte
+    Carlo's engine time here). At most 256 MB of freed memory stays with the process. Once per
+    process; nothing on other C libraries."""
+    global _MALLOC_SET
+    if _MALLOC_SET:
+        return
+    _MALLOC_SET = True
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+        libc.mallopt(M_MMAP_THRESHOLD, 64 << 20)
+        libc.mallopt(M_TRIM_THRESHOLD, 256 << 20)
+    except (OSError, AttributeError):  # not glibc
+        pass
 
 
 @dataclass
@@ -101,6 +126,7 @@ def run(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
     """
     if order not in ORDERS:
         raise ValueError(f"unknown order {order!r}; choose from {ORDERS}")
+    keep_freed_memory()
     steps = task.steps if steps is None else steps
     state = WorldState(task, pos0, vel0, record=record)
     B = state.pos.shape[0]
@@ -125,20 +151,24 @@ _POOL_SIZE = 0
 _POOL_LOCK = threading.Lock()
 
 
-def worker_pool(workers: int) -> ProcessPoolExecutor:
+def worker_pool(workers: int) -> tuple[ProcessPoolExecutor, bool]:
     """Spawned worker processes for batch rows, started once and reused (``workers`` - 1 of them:
-    the caller computes one share itself). Processes, not threads: an engine step is many short
-    numpy calls, and handing the GIL between threads costs more here than the calls save."""
+    the caller computes one share itself), and whether they were started by this call (cold:
+    their interpreters still start and import the engine, about 0.3 s here). Processes, not
+    threads: an engine step is many short numpy calls, and handing the GIL between threads costs
+    more here than the calls save."""
     global _POOL, _POOL_SIZE
     size = max(1, workers - 1)
     with _POOL_LOCK:
-        if _POOL is None or _POOL_SIZE < size:
+        cold = _POOL is None or _POOL_SIZE < size
+        if cold:
             if _POOL is not None:
                 _POOL.shutdown(cancel_futures=True)
             _POOL = ProcessPoolExecutor(size, mp_context=multiprocessing.get_context("spawn"),
                                         initializer=_exit_with_parent, initargs=(os.getpid(),))
             _POOL_SIZE = size
-        return _POOL
+        assert _POOL is not None
+        return _POOL, cold
 
 
 def _exit_with_parent(parent_pid: int) -> None:
@@ -174,11 +204,17 @@ def run_parallel(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.
     chunks = min(workers, max(1, B // min_rows_per_worker))
     if chunks == 1:
         return run(task, controller, pos0, vel0, P=P, **kw)
-    Ps = np.array_split(P, chunks) if P is not None and np.ndim(P) == 3 else [P] * chunks
-    (pos_here, vel_here, P_here), *theirs = zip(np.array_split(pos0, chunks), np.array_split(vel0, chunks), Ps)
+    pool, cold = worker_pool(chunks)
+    # a cold pool's workers start late: the caller takes COLD_SHARE of the rows instead of 1/chunks
+    share = max(1.0 / chunks, COLD_SHARE) if cold else 1.0 / chunks
+    here = round(B * share)
+    bounds = [0, here] + [here + round(k * (B - here) / (chunks - 1)) for k in range(1, chunks)]
+    rows_P = np.asarray(P) if P is not None and np.ndim(P) == 3 else None  # one P per row: split too
+    (pos_here, vel_here, P_here), *theirs = [
+        (pos0[a:b], vel0[a:b], P if rows_P is None else rows_P[a:b]) for a, b in zip(bounds, bounds[1:])]
     futures: list = []
     try:
-        futures = [worker_pool(chunks).submit(run, task, controller, a, v, P=p, **kw) for a, v, p in theirs]
+        futures = [pool.submit(run, task, controller, a, v, P=p, **kw) for a, v, p in theirs]
     except BrokenProcessPool:  # the pool lost its workers while idle
         futures = [None] * len(theirs)
     results = [run(task, controller, pos_here, vel_here, P=P_here, **kw)]
