@@ -51,6 +51,7 @@ def main(argv=None) -> int:
             times: dict[str, list[float]] = {name: [] for name in trees}
             for _ in range(args.runs):  # alternate, so both see the same machine
                 for name, tree in trees.items():
+                    time.sleep(1.0)  # the previous run's worker processes have exited
                     times[name].append(one_run(tree, Path(tmp) / name.replace(" ", "_")))
             print(f"machine: {os.cpu_count()} cores; lcv {' '.join(COMMAND)}")
             for name, ts in times.items():

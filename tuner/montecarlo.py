@@ -33,10 +33,14 @@ def montecarlo(task: Task, controller: Controller, trials: int, low: float, high
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     P = random_P(rng, trials, controller.shape, low, high)
-    pos0, vel0 = (np.repeat(a, trials, axis=0) for a in batch.spawns(task, [seed]))
-    costs = batch.run_parallel(task, controller, pos0, vel0, P=P, order=order, workers=workers).costs
+    # the controller's own P rides along as one more row (rows are independent: the same cost as
+    # a run of its own)
+    P = np.concatenate([P, controller.P_array[None]])
+    pos0, vel0 = (np.repeat(a, trials + 1, axis=0) for a in batch.spawns(task, [seed]))
+    every = batch.run_parallel(task, controller, pos0, vel0, P=P, order=order, workers=workers).costs
+    assert every is not None  # the task has a cost (checked above)
+    costs, preset = every[:trials], every[trials]
     wall = time.perf_counter() - t0
-    preset = batch.run(task, controller, *batch.spawns(task, [seed]), order=order).costs[0]
     threshold = float(preset) if threshold is None else threshold
     best = int(np.argmin(costs))
     summary = {
