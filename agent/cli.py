@@ -7,13 +7,12 @@ import logging
 import math
 import time
 
-from lcv import inventory, tasks
+from lcv import tasks
 from lcv.errors import TransportError, UserError, exit_code
 from lcv.keys import Keys, check_name
 from transport import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
 from transport.pki import robot_identity
 
-from .drivers import make_driver
 from .node import Agent, AgentOptions, VelocityOutput, WireOutput
 from .params import SafetyLimits
 
@@ -52,7 +51,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     check_name(args.swarm, "swarm")
     check_name(args.rid, "robot id")
-    lab = inventory.load(args.inventory) if args.inventory else None
+    lab = None
+    if args.inventory:  # a lab robot: its inventory and driver (an agent of a simulation needs neither)
+        from lcv import inventory
+
+        lab = inventory.load(args.inventory)
     robot = lab.robot(args.rid) if lab else None
     task = tasks.task_from_args(args, defaults=lab.scenario if lab else None, defaults_from=lab.source if lab else "")
     controller = tasks.load_task_controller(task, args.params)
@@ -71,9 +74,12 @@ def run(args) -> int:
         return 0  # stopped while waiting
     with bus:
         outputs: list[VelocityOutput] = [WireOutput(bus, Keys(args.swarm), args.rid)]
-        driver = make_driver(args.rid, robot.driver, args.stale) if robot is not None else None
-        if driver is not None:
-            outputs.append(driver)
+        if robot is not None:
+            from .drivers import make_driver
+
+            driver = make_driver(args.rid, robot.driver, args.stale)
+            if driver is not None:
+                outputs.append(driver)
         agent = Agent(bus, args.swarm, args.rid, task, controller, options, outputs=outputs)
         try:
             agent.start()

@@ -4,7 +4,6 @@ exits with code 2."""
 
 from __future__ import annotations
 
-import difflib
 import sys
 from collections.abc import Iterable
 
@@ -40,6 +39,8 @@ class EpisodeError(LcvError):
 def did_you_mean(name: str, choices: Iterable[str]) -> str:
     """`` (did you mean 'x'?)`` for the closest choice, or the list of choices when none is close."""
     choices = sorted(set(choices))
+    import difflib  # only when a name is wrong
+
     close = difflib.get_close_matches(name, choices, n=1, cutoff=0.6)
     if close:
         return f" (did you mean '{close[0]}'?)"

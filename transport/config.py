@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import socket
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,6 +56,10 @@ class ZenohOptions:
         except Exception as e:  # zenoh raises its own error type with the parser's message
             raise UserError(f"{self.config_file}: invalid Zenoh config: {e}") from None
         conf.insert_json5("mode", json.dumps(self.mode))
+        if not self.config_file:  # (a user's file decides for itself)
+            # small payloads, mostly between hosts: zenoh's shared memory would only cost each
+            # session its set-up (0.25 MB of a robot's memory, measured)
+            conf.insert_json5("transport/shared_memory/enabled", "false")
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         if self.connect:
@@ -138,6 +141,8 @@ def options_from_args(args, role: str | None = None, acl: dict | None = None,
 
 def free_endpoint(host: str = "127.0.0.1", scheme: str = "tcp") -> str:
     """An endpoint (``tcp`` or ``tls``) on a port that is free now (for local launches and tests)."""
+    import socket  # here: a robot's agent never picks a port, and socket is 0.6 MB of its memory
+
     with socket.socket() as s:
         s.bind((host, 0))
         return f"{scheme}/{host}:{s.getsockname()[1]}"

@@ -14,9 +14,7 @@ router), ``robot-<id>``, ``operator`` (parameters, e-stop), ``tuner`` (episode r
 
 from __future__ import annotations
 
-import base64
-import datetime
-import ipaddress
+import binascii
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,7 +75,7 @@ def _pem_der(text: str) -> bytes:
     begin, end = "-----BEGIN CERTIFICATE-----", "-----END CERTIFICATE-----"
     if begin not in text or end not in text:
         raise ValueError("no PEM certificate block")
-    return base64.b64decode(text.split(begin, 1)[1].split(end, 1)[0], validate=False)
+    return binascii.a2b_base64(text.split(begin, 1)[1].split(end, 1)[0])
 
 
 def _der(data: bytes, at: int) -> tuple[int, int, int]:
@@ -137,6 +135,9 @@ def init(folder: str | Path, robots: list[str] | tuple[str, ...], days: int = 36
     identity of the roles and robots. Idempotent: existing identities are kept. ``hosts``: the
     names and addresses the world's (the router's) certificate is valid for; clients check it,
     so no other identity can pose as the router. Returns the names made."""
+    import datetime  # (here, as cryptography: making identities is the base station's work)
+    import ipaddress
+
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec

@@ -8,7 +8,6 @@ import signal
 import sys
 import threading
 import time
-import uuid
 from dataclasses import dataclass, field
 
 
@@ -38,7 +37,7 @@ class StopFlag:
 
 def instance_id() -> str:
     """A short id telling one run of a process from a restart of the same robot."""
-    return uuid.uuid4().hex[:12]
+    return os.urandom(6).hex()  # (not uuid: 0.3 MB of an agent's memory for 12 hex digits)
 
 
 def setup_logging(name: str, verbose: bool) -> None:
