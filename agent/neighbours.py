@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from lcv import lean
 from lcv.lean import Vec
 from lcv.tasks.base import Task
-from lcv.wire import Floats, Pose
+from lcv.wire import Floats, Pose, Snapshot
 
 
 @dataclass(frozen=True)
@@ -73,6 +73,18 @@ def snapshot_view(task: Task, roster: Roster, i: int, pos: Floats, vel: Floats,
     p, v = pos.values, vel.values
     return _view(task, i, (p[2 * i], p[2 * i + 1]), (v[2 * i], v[2 * i + 1]), env,
                  nb_pos=p, nb_vel=v, nb_group=task.group_ids, skip=i)
+
+
+def sensed_view(task: Task, i: int, own: Pose, snap: Snapshot) -> lean.View:
+    """Robot i's view of a world snapshot (real time, the world sensing): every other robot whose
+    pose is fresh is a candidate, in roster order."""
+    p, v, g = snap.pos.values, snap.vel.values, task.group_ids  # type: ignore[union-attr]  # Floats
+    env = snap.env or None
+    if all(snap.fresh):
+        return _view(task, i, own.pos, own.vel, env, nb_pos=p, nb_vel=v, nb_group=g, skip=i)
+    keep = [j for j, fresh in enumerate(snap.fresh) if fresh and j != i]
+    return _view(task, i, own.pos, own.vel, env, nb_pos=[p[k] for j in keep for k in (2 * j, 2 * j + 1)],
+                 nb_vel=[v[k] for j in keep for k in (2 * j, 2 * j + 1)], nb_group=[g[j] for j in keep])
 
 
 def table_view(task: Task, roster: Roster, i: int, own: Pose, neighbours: dict[str, Pose],

@@ -22,12 +22,12 @@ from typing import Protocol
 from lcv import lean, tasks, wire
 from lcv.config import controller_from_dict, controller_to_dict
 from lcv.controller import Controller
-from lcv.errors import ConfigError, LcvError
+from lcv.errors import ConfigError, LcvError, WireError
 from lcv.keys import Keys, cell_of, cells_within
 from lcv.tasks.base import Task
 from transport import Bus, Clock, StopFlag, SystemClock, WarnOnce, answers, decode_or_warn, instance_id, watch_parent
 
-from .neighbours import NeighbourTable, Roster, snapshot_view, table_view
+from .neighbours import NeighbourTable, Roster, sensed_view, snapshot_view, table_view
 from .params import ParamsState, SafetyLimits, targets
 from .safety import Envelope, SafetyState
 
@@ -101,7 +101,8 @@ class Agent:
         self.instance = instance_id()
         self.inbox: queue.Queue = queue.Queue()
         self.queries: queue.Queue = queue.Queue()  # robot/<id>/state queries, answered in the loop
-        self.own_pose: tuple[wire.Pose, float] | None = None  # latest from world/<id>/pose
+        self.own_pose: tuple[wire.Pose, float] | None = None  # latest from world/<id>/pose (or the snapshot)
+        self.snapshot: tuple[wire.Snapshot, float] | None = None  # latest, with the world sensing
         self.env: wire.Env | None = None
         self.table = NeighbourTable(rid, options.stale_s)
         self.episode: wire.Episode | None = None
@@ -131,6 +132,7 @@ class Agent:
         self.bus.serve(k.state(self.id), self.queries)
         self.bus.subscribe(k.world_pose(self.id), self._on_own_pose)
         self.bus.subscribe(k.env, self._on_env)
+        self.bus.subscribe(k.world_snapshot, self._on_snapshot)
         self.bus.token(k.alive("robot", self.id, self.instance))
         self._ask_for_current_params()
         log.info("robot %s up (instance %s), task %s", self.id, self.instance, self.task.id)
@@ -148,6 +150,41 @@ class Agent:
         if pose is not None and self._id_matches(key, pose.id) and pose.id == self.id:
             self.own_pose = (pose, self.clock.monotonic())
             self.inbox.put(POSE_EVENT)  # wakes the loop: pose-driven control
+
+    def _on_snapshot(self, key: str, payload: bytes) -> None:
+        """Real time with the world sensing: this robot's row is its own pose (when fresh), the
+        other rows are what it senses. Checked like the messages it replaces."""
+        ep, roster = self.episode, self.roster
+        if ep is None or roster is None or not ep.realtime or ep.sensing != "world":
+            return
+        snap = decode_or_warn(payload, key, wire.Snapshot, self._warn_once)
+        if snap is None:
+            return
+        N = len(roster.ids)
+        if (snap.pos.shape, snap.vel.shape, snap.yaw.shape, len(snap.fresh)) != ((N, 2), (N, 2), (N,), N):
+            self._warn_once(key + "shape", f"{key}: dropped a snapshot of shapes {snap.pos.shape}, "
+                                           f"{snap.vel.shape}, {snap.yaw.shape}; the episode has {N} robots")
+            return
+        bad = self._env_mismatch(snap.env)
+        if bad:
+            self._warn_once(key + "env", f"{key}: dropped a snapshot: {bad}")
+            return
+        assert isinstance(snap.pos, wire.Floats) and isinstance(snap.vel, wire.Floats) \
+            and isinstance(snap.yaw, wire.Floats)  # as decoded from the wire
+        now = self.clock.monotonic()
+        self.snapshot = (snap, now)
+        i = roster.index(self.id)
+        if not snap.fresh[i]:
+            return  # no pose for this robot: its own pose turns stale, the watchdog sends zero
+        p, v = snap.pos.values, snap.vel.values
+        try:
+            pose = wire.checked(wire.Pose, key, id=self.id, stamp=float(snap.tick), pos=(p[2 * i], p[2 * i + 1]),
+                                vel=(v[2 * i], v[2 * i + 1]), group=self._group(), yaw=snap.yaw.values[i])
+        except WireError as e:
+            self._warn_once(key + "pose", f"dropped a snapshot: {e}")
+            return
+        self.own_pose = (pose, now)
+        self.inbox.put(POSE_EVENT)
 
     def _on_env(self, key: str, payload: bytes) -> None:
         env = decode_or_warn(payload, key, wire.Env, self._warn_once)
@@ -292,7 +329,7 @@ class Agent:
         self.bus.put(self.keys.ready(self.id), wire.encode(wire.Ready(
             id=self.id, episode=ep.episode, version=self.params.version, instance=self.instance,
             error=error)))
-        if error is None and ep.realtime:
+        if error is None and ep.realtime and ep.sensing == "robots":
             self._follow_cells()
 
     def _on_tick(self, t: wire.Tick) -> None:
@@ -338,20 +375,25 @@ class Agent:
             return
         pose = own[0]
         self._apply_due(int(pose.stamp))
-        self._follow_cells()
-        if self._pose_key is not None:
-            self.bus.put(self._pose_key, wire.encode(pose), reliable=False)
+        world_sensing = self.episode is not None and self.episode.sensing == "world"
+        if not world_sensing:
+            self._follow_cells()
+            if self._pose_key is not None:
+                self.bus.put(self._pose_key, wire.encode(pose), reliable=False)
         if self.estopped:
             self._send_zero("e-stop")
             return
         i = roster.index(self.id)
-        env = None if self.env is None else self.env.arrays
-        self._pull_neighbours(now)
-        neighbours = self.table.fresh(now)
-        for rid in neighbours.keys() - self.heard:
-            self.heard.add(rid)
-            log.info("heard neighbour %s", rid)
-        view = table_view(self.task, roster, i, pose, neighbours, env)
+        if world_sensing and self.snapshot is not None:
+            view = sensed_view(self.task, i, pose, self.snapshot[0])
+        else:
+            env = None if self.env is None else self.env.arrays
+            self._pull_neighbours(now)
+            neighbours = self.table.fresh(now)
+            for rid in neighbours.keys() - self.heard:
+                self.heard.add(rid)
+                log.info("heard neighbour %s", rid)
+            view = table_view(self.task, roster, i, pose, neighbours, env)
         self._send(self._command(view), tick=int(pose.stamp))
         self._zero_reason = ""  # moving again: log the next reason to stop
 

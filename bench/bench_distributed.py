@@ -8,8 +8,9 @@
 2. Where the CPU of a lockstep step goes (N=4, synchronous): milliseconds of CPU per step for
    the world and per agent, split into the process's main thread, its other Python threads (zenoh's
    callback dispatch) and zenoh's own threads (rx, tx, ...), from /proc/<pid>/task/*/stat.
-3. Real time: 100 agent processes (pattern task) with the world at 10 Hz for 60 s: the fraction of
-   missed control deadlines and the resident memory per agent process.
+3. Real time: 100 agent processes (pattern task) with the world at 10 Hz for 60 s, robots hearing
+   each other (the default) and the world sensing (one snapshot per tick): the fraction of late
+   commands, stale ticks, CPU per agent step and world tick, resident memory per agent process.
 """
 
 from __future__ import annotations
@@ -132,14 +133,15 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def realtime(seconds: float) -> dict:
+def realtime(seconds: float, sensing: str = "robots") -> dict:
     """100 agents (pattern) at 10 Hz: lateness, stale and waiting ticks from the world's result;
     CPU per agent step and per world tick over the middle of the run; resident memory."""
     task = tasks.get("pattern")
     out_dir = Path(tempfile.mkdtemp(prefix="lcv-bench-rt-"))
     rate = 10.0
     with LocalSwarm(task, realtime=True, say=lambda *a, **k: None,
-                    world_args=("--rate", str(rate), "--duration", str(seconds), "--out", str(out_dir))) as swarm:
+                    world_args=("--rate", str(rate), "--duration", str(seconds), "--out", str(out_dir),
+                                "--sensing", sensing)) as swarm:
         warm = min(10.0, seconds / 4)
         time.sleep(warm)
         agents = [p.pid for name, p in swarm.procs.items() if name != "world"]
@@ -187,8 +189,9 @@ def main(argv=None) -> int:
         print(f"CPU per lockstep step, N=4 synchronous ({rate:.0f} steps/s), {who}"
               f"{' (each)' if who == 'agent' else ''}: {sum(roles.values()):.3f} ms = {parts}", flush=True)
     if not args.skip_realtime:
-        r = realtime(args.realtime_seconds)
-        print(f"real time, 100 agents at 10 Hz for {args.realtime_seconds:g} s: {r}")
+        for sensing in ("robots", "world"):
+            r = realtime(args.realtime_seconds, sensing)
+            print(f"real time, 100 agents at 10 Hz for {args.realtime_seconds:g} s, sensing {sensing}: {r}", flush=True)
     return 0
 
 

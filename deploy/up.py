@@ -54,6 +54,7 @@ def cmd_up(args) -> int:
         world_args += ["--out", str(out)] + (["--duration", str(args.duration)] if args.duration else [])
         if args.rate:
             world_args += ["--rate", str(args.rate)]
+        world_args += ["--sensing", args.sensing]
     agent_args: list[str] = []
     sidecars: list = []
     endpoint = None
@@ -185,6 +186,9 @@ def register(sub) -> None:
                    help="real time (poses streamed at a fixed rate) instead of one lockstep episode")
     p.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")
     p.add_argument("--rate", type=float, metavar="HZ", help="real time: world rate (default 1/dt)")
+    p.add_argument("--sensing", choices=("robots", "world"), default="robots",
+                   help="real time: robots hear each other's poses (default), or the world sends every "
+                        "pose in one snapshot per tick (motion-capture labs, large simulated swarms)")
     p.add_argument("--order", choices=["sequential", "synchronous"], default="sequential",
                    help="lockstep update order (default sequential)")
     p.add_argument("--params", metavar="FILE.toml", help="params file over the task's preset")

@@ -14,6 +14,7 @@ All keys live under ``lcv/<swarm>/`` so that runs never cross-talk:
     world/episode               episode announcement (world -> robots)
     world/run                   queryable: run one lockstep episode (tuner -> world)
     world/env                   environment state (search-point counters), real time
+    world/snapshot              every robot's pose in one message, real time with the world sensing
     world/state                 queryable: the real-time world's health
     params                      parameter update for the whole swarm
     estop                       emergency stop (reliable, latching)
@@ -115,6 +116,10 @@ class Keys:
 
     def world_pose(self, rid: str) -> str:
         return f"{self.prefix}/world/{check_name(rid, 'robot id')}/pose"
+
+    @property
+    def world_snapshot(self) -> str:
+        return f"{self.prefix}/world/snapshot"
 
     def robot_tick(self, rid: str) -> str:
         return f"{self.prefix}/world/{check_name(rid, 'robot id')}/tick"

@@ -283,15 +283,26 @@ class Command:
     realtime: bool = False
 
 
+SENSING = ("robots", "world")
+
+
+def _sensing(x) -> str:
+    if x not in SENSING:
+        raise ValueError(f"expected one of {SENSING}")
+    return x
+
+
 # (a field called "order" reads to type checkers as dataclass_transform's own option)
 @message("episode", episode=_str, task=_str, order=_str, steps=_int,  # type: ignore[literal-required]
          ids=_tuple_of(_str), controller=_optional(_dict), version=_counter, realtime=_bool, rate_hz=_float,
-         scenario=_values)
+         scenario=_values, sensing=_sensing)
 class Episode:
     """An episode announced by the world. ids: robots in update order. controller: a params
     table (see lcv.config) to run, or None for each agent's launch parameters (lockstep); real
     time keeps whatever each robot runs. scenario: the task's parameter values (a robot built
-    with other values refuses the episode)."""
+    with other values refuses the episode). sensing (real time): "robots", each robot hears its
+    neighbours' own poses (the default), or "world", the world sends every pose in one Snapshot
+    per tick (a motion-capture lab, where every pose comes from one place anyway)."""
     episode: str
     task: str
     order: str
@@ -302,6 +313,7 @@ class Episode:
     realtime: bool
     rate_hz: float
     scenario: dict = field(default_factory=dict)
+    sensing: str = "robots"
 
 
 @message("ready", id=_str, episode=_str, version=_counter, instance=_str, error=_optional(_str))
@@ -326,6 +338,21 @@ class Tick:
     robots: tuple[str, ...] | None
     pos: np.ndarray | Floats
     vel: np.ndarray | Floats
+    env: dict = field(default_factory=dict)
+
+
+@message("snapshot", tick=_counter, pos=_floats, vel=_floats, yaw=_floats, fresh=_tuple_of(_bool),
+         env=_floats_map)
+class Snapshot:
+    """Real time with the world sensing: every robot's pose at world tick ``tick``, in the
+    episode's id order: pos, vel (N, 2) [m, m/s], yaw (N,) [rad]; fresh (N,): whether a robot's
+    pose may be used (motion capture: not stale, plausible); env: the environment's arrays.
+    Sent as arrays, received as Floats."""
+    tick: int
+    pos: np.ndarray | Floats
+    vel: np.ndarray | Floats
+    yaw: np.ndarray | Floats
+    fresh: tuple[bool, ...]
     env: dict = field(default_factory=dict)
 
 
@@ -471,6 +498,19 @@ class Estop:
     (it asks the world's ledger, ``estop/state``)."""
     engaged: bool
     reason: str
+
+
+def checked(cls: type[_M], key: str = "?", **values) -> _M:
+    """A message built from values received inside another one (a Snapshot's row as a Pose), each
+    through its field's converter: WireError naming the key and field, as ``decode`` would."""
+    converters = CONVERTERS[cls]
+    out = {}
+    for name, value in values.items():
+        try:
+            out[name] = converters[name](value)
+        except (TypeError, ValueError) as e:
+            raise WireError(f"{key}: {cls.TYPE} field '{name}': {e}") from None  # type: ignore[attr-defined]
+    return cls(**out)
 
 
 def encode(msg) -> bytes:

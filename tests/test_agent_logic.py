@@ -69,6 +69,46 @@ def test_a_fresh_pose_moves_the_robot_and_a_stale_one_stops_it(net):
     assert commands(net)[-1].vel == (0.0, 0.0)
 
 
+STARTS = np.array([[-10.0, 0.0], [10.0, 0.0], [0.0, 10.0], [0.0, -10.0]])
+
+
+def snapshot(world: MemoryBus, tick: int, fresh=(True, True, True, True), pos=STARTS) -> None:
+    n = len(pos)
+    world.put(K.world_snapshot, wire.encode(wire.Snapshot(tick=tick, pos=pos, vel=np.zeros((n, 2)), yaw=np.zeros(n),
+                                                          fresh=tuple(fresh))))
+
+
+def test_with_the_world_sensing_a_robot_drives_from_its_row_of_the_snapshot(net):
+    """Its own pose is its row, the other rows what it senses: the command is the batch engine's
+    row bit for bit; a snapshot of the wrong shape is dropped; a row that is not fresh makes its
+    own pose stale (zero); it publishes no pose of its own."""
+    from world.tick import WorldState
+
+    clock = ManualClock()
+    world = MemoryBus(net)
+    agent = Agent(MemoryBus(net), SWARM, "r0", TASK, TASK.preset, AgentOptions(stale_s=0.5), clock=clock)
+    agent.start()
+    world.put(K.episode, wire.encode(wire.Episode(
+        episode="e1", task=TASK.id, order="realtime", steps=-1, ids=("r0", "r1", "r2", "r3"), controller=None,
+        version=0, realtime=True, rate_hz=10.0, scenario=TASK.scenario.to_json(), sensing="world")))
+    pump(agent)
+    pos = STARTS + [[0.5, 0.3], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]
+    snapshot(world, 1, pos=pos)
+    pump(agent)
+    got = commands(net)[-1]
+    view = WorldState.single(TASK, pos, np.zeros((4, 2))).view(np.arange(4))
+    want = TASK.command(TASK.preset, view)[0, 0]
+    assert got.tick == 1 and got.vel == (float(want[0]), float(want[1])) and np.hypot(*got.vel) > 1.0
+    snapshot(world, 2, pos=STARTS[:3])  # three rows for four robots: dropped
+    pump(agent)
+    assert agent.snapshot is not None and agent.snapshot[0].tick == 1
+    snapshot(world, 3, fresh=(False, True, True, True))  # no pose for r0 (motion capture lost it)
+    clock.advance(0.6)
+    pump(agent)
+    assert commands(net)[-1].vel == (0.0, 0.0)
+    assert not [k for k, _ in net.puts if k.startswith(f"{K.prefix}/robot/r0/pose")]
+
+
 def test_estop_zeroes_the_next_command(net):
     clock = ManualClock()
     agent, world = realtime_agent(net, clock)

@@ -130,11 +130,14 @@ def test_bad_controller_in_a_run_request_is_refused_cleanly(tmp_path):
         assert swarm.run_episode(steps=5).ok
 
 
-def test_realtime_episode_moves_robots_and_zeroes_on_estop(tmp_path):
+@pytest.mark.parametrize("sensing", ["robots", "world"])
+def test_realtime_episode_moves_robots_and_zeroes_on_estop(tmp_path, sensing):
+    """Robots hearing each other (the default) or the world sending one snapshot per tick: every
+    robot drives toward its goal, and the e-stop stops them all."""
     task = tasks.get("antipodal")
     out = tmp_path / "rt"
     with LocalSwarm(task, say=quiet, realtime=True, log_dir=tmp_path / "logs",
-                    world_args=("--duration", "6", "--out", str(out))) as swarm:
+                    world_args=("--duration", "6", "--out", str(out), "--sensing", sensing)) as swarm:
         with Bus(swarm.options("operator")) as bus:
             time.sleep(3.0)
             bus.put(swarm.keys.estop, wire.encode(wire.Estop(engaged=True, reason="test")))

@@ -60,6 +60,9 @@ BY_CONVERTER = {
     wire._vec2: st.tuples(finite, finite),
     wire._array: array(),
     wire._arrays: st.dictionaries(st.sampled_from(["counters", "x"]), array(2), max_size=2),
+    wire._floats: array(),
+    wire._floats_map: st.dictionaries(st.sampled_from(["counters", "x"]), array(2), max_size=2),
+    wire._sensing: st.sampled_from(wire.SENSING),
     wire._dict: controller,
     wire._counter: st.one_of(st.integers(0, 10), st.sampled_from([2**62, 2**63 - 1])),
     wire._tick: st.one_of(st.integers(-1, 10), st.just(2**63 - 1)),
@@ -96,7 +99,8 @@ def body_of(cls):
 KEYS = {K.episode: wire.Episode, K.tick: wire.Tick, K.robot_tick("r0"): wire.Tick, K.params: wire.ParamsUpdate,
         K.robot_params("r0"): wire.ParamsUpdate, K.robot_params("r99"): wire.ParamsUpdate, K.estop: wire.Estop,
         K.world_pose("r0"): wire.Pose, K.env: wire.Env, K.robot_pose("r1", (0, 0)): wire.Pose,
-        K.robot_pose("r0", (0, 0)): wire.Pose, K.cmd_vel("r1"): wire.Command, K.ready("r1"): wire.Ready}
+        K.robot_pose("r0", (0, 0)): wire.Pose, K.cmd_vel("r1"): wire.Command, K.ready("r1"): wire.Ready,
+        K.world_snapshot: wire.Snapshot}
 ANY_TYPE = sorted(wire.MESSAGES.values(), key=lambda c: c.TYPE)
 
 

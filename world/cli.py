@@ -52,6 +52,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--realtime", action="store_true",
                    help="stream poses at a fixed rate instead of serving lockstep episodes")
     p.add_argument("--rate", type=float, metavar="HZ", help="real-time rate (default 1/dt of the task)")
+    p.add_argument("--sensing", choices=("robots", "world"), default="robots",
+                   help="real time: robots (each robot is sent its own pose and hears its neighbours', "
+                        "the default) or world (the world sends every pose in one snapshot per tick: for a "
+                        "motion-capture lab, where every pose comes from one place anyway, and large "
+                        "simulated swarms)")
     p.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")
     p.add_argument("--seed", type=int, default=0, help="real time: spawn seed (default 0)")
     p.add_argument("--out", metavar="DIR", help="real time: write recording.npz and result.json here")
@@ -149,7 +154,7 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag, secured: bool = Fals
     elif args.mocap:
         source = flags_mocap_source(args, ids)
     world = RealtimeWorld(bus, args.swarm, task, ids, state, rate_hz=rate, cmd_timeout_s=args.cmd_timeout,
-                          source=source)
+                          source=source, sensing=args.sensing)
     announce_ready(bus, args.swarm)
     world.wait_for_robots(stop, args.wait)
     log.info("world streaming %s at %.1f Hz for %s", task.id, rate, ", ".join(ids))

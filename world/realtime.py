@@ -70,7 +70,13 @@ class RealtimeRecord:
 
 class RealtimeWorld:
     def __init__(self, bus: Bus, swarm: str, task: Task, ids: tuple[str, ...], state: WorldState,
-                 rate_hz: float, source: PoseSource | None = None, cmd_timeout_s: float = 0.5):
+                 rate_hz: float, source: PoseSource | None = None, cmd_timeout_s: float = 0.5,
+                 sensing: str = "robots"):
+        if sensing not in wire.SENSING:
+            raise ValueError(f"sensing {sensing!r}: choose one of {wire.SENSING}")
+        #: "robots": each robot is sent its own pose and hears its neighbours' (the default);
+        #: "world": every pose goes out in one Snapshot per tick (wire.Episode)
+        self.sensing = sensing
         self.bus, self.keys, self.task, self.ids = bus, Keys(swarm), task, tuple(ids)
         self.state, self.rate_hz, self.cmd_timeout_s = state, rate_hz, cmd_timeout_s
         self.source = source or SimKinematics()
@@ -202,7 +208,7 @@ class RealtimeWorld:
         self.bus.put(self.keys.episode, wire.encode(wire.Episode(
             episode=self.episode, task=self.task.id, order="realtime", steps=-1, ids=self.ids,
             controller=None, version=0, realtime=True, rate_hz=self.rate_hz,
-            scenario=self.task.scenario.to_json())))
+            scenario=self.task.scenario.to_json(), sensing=self.sensing)))
 
     def run(self, stop: StopFlag, duration_s: float | None, progress=None, record=None) -> RealtimeRecord:
         """Until stopped or ``duration_s``. record(tick, t_s, state, terms): called after every tick
@@ -275,6 +281,12 @@ class RealtimeWorld:
         groups = self.task.group_of
         pos, vel, yaw = self.state.pos[0], self.state.vel[0], self.state.yaw[0]
         fresh = getattr(self.source, "fresh", None)
+        if self.sensing == "world":  # one message for everyone, instead of N poses and N (N-1) forwards
+            self.bus.put(self.keys.world_snapshot, wire.encode(wire.Snapshot(
+                tick=tick, pos=pos, vel=vel, yaw=np.array([math.remainder(y, 2 * math.pi) for y in yaw]),
+                fresh=tuple(True for _ in self.ids) if fresh is None else tuple(bool(f) for f in fresh),
+                env={k: v[0] for k, v in self.state.env.items()})), reliable=False)
+            return
         for i, rid in enumerate(self.ids):
             if fresh is not None and not fresh[i]:
                 continue
