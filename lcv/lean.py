@@ -95,27 +95,47 @@ class View:
     counters: Sequence[float] | None = None
 
 
-class Row:
-    """The measurements of one View, each computed at most once and only when asked for."""
+class Memo:
+    """Measurements of one view, each computed at most once, only when asked for, by its function
+    in the class's registries (``scalars``, ``vectors``: name -> function of the instance); the
+    batch engine's Measurements (lcv.measures) and the lean Row share it."""
 
-    def __init__(self, view: View):
+    scalars: dict[str, Callable] = {}
+    vectors: dict[str, Callable] = {}
+
+    def __init__(self, view) -> None:
         self.v = view
         self._values: dict = {}
 
-    def scalar(self, name: str) -> float:
+    def scalar(self, name: str):
         try:
             return self._values[name]
         except KeyError:
-            value = self._values[name] = SCALARS[name](self)
+            value = self._values[name] = self.scalars[name](self)
             return value
 
-    def vector(self, name: str) -> Vec:
+    def vector(self, name: str):
         key = ("v", name)
         try:
             return self._values[key]
         except KeyError:
-            value = self._values[key] = VECTORS[name](self)
+            value = self._values[key] = self.vectors[name](self)
             return value
+
+
+# --- the library, one row: the same names as lcv.measures ---------------------------------------
+SCALARS: dict[str, Callable[[Row], float]] = {}
+VECTORS: dict[str, Callable[[Row], Vec]] = {}
+#: What a measurement needs from its task beyond robots ('goal', 'search_points').
+NEEDS: dict[str, str] = {}
+
+
+class Row(Memo):
+    """The measurements of one View (floats, pairs)."""
+
+    scalars = SCALARS
+    vectors = VECTORS
+    v: View
 
     # --- shared intermediate quantities (lcv.measures.Measurements, one row) ------------------------
     @cached
@@ -210,29 +230,21 @@ class Row:
         return self.v.goal
 
 
-# --- the library, one row: the same names as lcv.measures ---------------------------------------
-SCALARS: dict[str, Callable[[Row], float]] = {}
-VECTORS: dict[str, Callable[[Row], Vec]] = {}
-#: What a measurement needs from its task beyond robots ('goal', 'search_points').
-NEEDS: dict[str, str] = {}
+def registrar(registry: dict[str, Callable], needs: dict[str, str]) -> Callable:
+    """A decorator ``@named(name, needs=None)`` that files a measurement's function under ``name``
+    in ``registry``, and what it needs from its task ('goal', 'search_points') in ``needs``."""
+    def named(name: str, what: str | None = None) -> Callable:
+        def register(fn):
+            registry[name] = fn
+            if what:
+                needs[name] = what
+            return fn
+        return register
+    return named
 
 
-def _scalar(name: str, needs: str | None = None):
-    def register(fn):
-        SCALARS[name] = fn
-        if needs:
-            NEEDS[name] = needs
-        return fn
-    return register
-
-
-def _vector(name: str, needs: str | None = None):
-    def register(fn):
-        VECTORS[name] = fn
-        if needs:
-            NEEDS[name] = needs
-        return fn
-    return register
+_scalar = registrar(SCALARS, NEEDS)
+_vector = registrar(VECTORS, NEEDS)
 
 
 _scalar("one")(lambda m: 1.0)
@@ -240,9 +252,9 @@ _scalar("neighbour_count")(lambda m: float(len(m.sensed)))
 _scalar("same_group_count")(lambda m: float(m.same[1]))
 _scalar("other_group_count")(lambda m: float(m.other[1]))
 _scalar("origin_distance")(lambda m: norm(*m.v.pos))
-_scalar("goal_distance", needs="goal")(lambda m: norm(m._goal[0] - m.v.pos[0], m._goal[1] - m.v.pos[1]))
+_scalar("goal_distance", "goal")(lambda m: norm(m._goal[0] - m.v.pos[0], m._goal[1] - m.v.pos[1]))
 _scalar("speed")(lambda m: norm(*m.v.vel))
-_scalar("closest_point_counter", needs="search_points")(lambda m: m.closest_point[1])
+_scalar("closest_point_counter", "search_points")(lambda m: m.closest_point[1])
 
 
 @_scalar("nn_distance")
@@ -284,9 +296,9 @@ _vector("centroid_unit")(lambda m: unit(*m.centroid_rel(None)[0]))
 _vector("same_centroid_unit")(lambda m: unit(*m.same[0]))
 _vector("other_centroid_unit")(lambda m: unit(*m.other[0]))
 _vector("origin_unit")(lambda m: unit(-m.v.pos[0], -m.v.pos[1]))
-_vector("goal_unit", needs="goal")(lambda m: unit(m._goal[0] - m.v.pos[0], m._goal[1] - m.v.pos[1]))
+_vector("goal_unit", "goal")(lambda m: unit(m._goal[0] - m.v.pos[0], m._goal[1] - m.v.pos[1]))
 _vector("velocity")(lambda m: m.v.vel)
-_vector("closest_point_unit", needs="search_points")(lambda m: unit(*m.closest_point[0]))
+_vector("closest_point_unit", "search_points")(lambda m: unit(*m.closest_point[0]))
 
 
 @_vector("heading_unit")
@@ -309,7 +321,7 @@ def _neighbour_velocity_unit(m: Row) -> Vec:
     return unit(sx, sy)
 
 
-@_vector("weighted_points_unit", needs="search_points")
+@_vector("weighted_points_unit", "search_points")
 def _weighted_points_unit(m: Row) -> Vec:
     px, py = m.v.pos
     r = m.v.sensing.range_m

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from .errors import unknown
 from .exact import atan2_array
 from .lazy import np
-from .lean import MIN_DISTANCE_M, Sensing, cached
+from .lean import MIN_DISTANCE_M, Memo, Sensing, cached, registrar
 
 __all__ = ["MIN_DISTANCE_M", "Sensing", "LocalView", "Measurements", "norm", "unit", "perp"]
 
@@ -93,30 +93,17 @@ class LocalView:
             object.__setattr__(self, "nb_valid", np.zeros(lead + (1,), dtype=bool))
 
 
-class Measurements:
-    """Lazily computed, cached measurements of one LocalView. Each quantity is computed at most
-    once and only if some requested measure needs it."""
+SCALARS: dict[str, Callable] = {}
+VECTORS: dict[str, Callable] = {}
 
-    def __init__(self, view: LocalView):
-        self.v = view
-        self._values: dict = {}
 
-    def scalar(self, name: str) -> np.ndarray:
-        """The scalar measurement ``name`` (L,), computed once per view."""
-        try:
-            return self._values[name]
-        except KeyError:
-            value = self._values[name] = SCALARS[name](self)
-            return value
+class Measurements(Memo):
+    """Lazily computed, cached measurements of one LocalView (arrays with leading shape L). Each
+    quantity is computed at most once and only if some requested measure needs it."""
 
-    def vector(self, name: str) -> np.ndarray:
-        """The vector measurement ``name`` (L, 2), computed once per view."""
-        key = ("v", name)
-        try:
-            return self._values[key]
-        except KeyError:
-            value = self._values[key] = VECTORS[name](self)
-            return value
+    scalars = SCALARS
+    vectors = VECTORS
+    v: LocalView
 
     # --- shared intermediate quantities -------------------------------------------------------
     @cached
@@ -226,29 +213,13 @@ class Measurements:
 # --- the library ------------------------------------------------------------------------------
 ScalarFn = Callable[[Measurements], "np.ndarray"]
 VectorFn = Callable[[Measurements], "np.ndarray"]
-SCALARS: dict[str, ScalarFn] = {}
-VECTORS: dict[str, VectorFn] = {}
 #: What a measurement needs from its task beyond robots ('goal', 'search_points'); checked when a
 #: controller is loaded for a task (Task.check_controller).
 NEEDS: dict[str, str] = {}
 
 
-def _scalar(name: str, needs: str | None = None):
-    def register(fn: ScalarFn) -> ScalarFn:
-        SCALARS[name] = fn
-        if needs:
-            NEEDS[name] = needs
-        return fn
-    return register
-
-
-def _vector(name: str, needs: str | None = None):
-    def register(fn: VectorFn) -> VectorFn:
-        VECTORS[name] = fn
-        if needs:
-            NEEDS[name] = needs
-        return fn
-    return register
+_scalar = registrar(SCALARS, NEEDS)
+_vector = registrar(VECTORS, NEEDS)
 
 
 @_scalar("one")
@@ -294,7 +265,7 @@ def _origin_distance(m: Measurements) -> np.ndarray:
     return norm(m.v.pos)
 
 
-@_scalar("goal_distance", needs="goal")
+@_scalar("goal_distance", "goal")
 def _goal_distance(m: Measurements) -> np.ndarray:
     """Distance to the robot's goal [m]."""
     return norm(m._goal - m.v.pos)
@@ -329,7 +300,7 @@ def _nn_bearing_gap(m: Measurements) -> np.ndarray:
     return np.where(m.has_nb, wrapped, 0.0)
 
 
-@_scalar("closest_point_counter", needs="search_points")
+@_scalar("closest_point_counter", "search_points")
 def _closest_point_counter(m: Measurements) -> np.ndarray:
     """Counter of the closest sensed search point; 0 if none."""
     return m.closest_point[1]
@@ -365,7 +336,7 @@ def _origin_unit(m: Measurements) -> np.ndarray:
     return unit(-m.v.pos)
 
 
-@_vector("goal_unit", needs="goal")
+@_vector("goal_unit", "goal")
 def _goal_unit(m: Measurements) -> np.ndarray:
     """Unit vector to the robot's goal; zero at the goal."""
     return unit(m._goal - m.v.pos)
@@ -393,7 +364,7 @@ def _neighbour_velocity_unit(m: Measurements) -> np.ndarray:
     return unit(ordered_sum(np.where(m.sensed[..., None], m.v.nb_vel, 0.0), axis=-2))
 
 
-@_vector("weighted_points_unit", needs="search_points")
+@_vector("weighted_points_unit", "search_points")
 def _weighted_points_unit(m: Measurements) -> np.ndarray:
     """Unit vector to the counter-weighted centroid of sensed search points (the weighted sum of
     the vectors to them); zero if none is sensed or the weighted sum vanishes."""
@@ -401,7 +372,7 @@ def _weighted_points_unit(m: Measurements) -> np.ndarray:
     return unit(ordered_sum(m.point_rel * w[..., None], axis=-2))
 
 
-@_vector("closest_point_unit", needs="search_points")
+@_vector("closest_point_unit", "search_points")
 def _closest_point_unit(m: Measurements) -> np.ndarray:
     """Unit vector to the closest sensed search point; zero if none."""
     return unit(m.closest_point[0])
