@@ -12,7 +12,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 from array import array
 from collections.abc import Callable
 from dataclasses import MISSING, dataclass, field, fields
@@ -594,6 +593,8 @@ def json_text(data, indent: int | None = None) -> str:
 def write_text_atomic(path, text: str) -> None:
     """Write a file so that a reader, a crash or a second writer never sees half of it: write a
     uniquely named file beside it, fsync, then rename over."""
+    import tempfile  # here: tempfile (and shutil, bz2, lzma with it) is 0.8 MB of a robot's memory
+
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
