@@ -66,8 +66,7 @@ def _view(task: Task, i: int, pos: Vec, vel: Vec, env: dict[str, Floats] | None,
     return lean.View(pos=pos, vel=vel, group=task.group_ids[i], sensing=task.sensing, goal=goal, **nb, **fields)
 
 
-def snapshot_view(task: Task, roster: Roster, i: int, pos: Floats, vel: Floats,
-                  env: dict[str, Floats] | None) -> lean.View:
+def snapshot_view(task: Task, i: int, pos: Floats, vel: Floats, env: dict[str, Floats] | None) -> lean.View:
     """Robot i's view of a lockstep snapshot pos, vel (N, 2): every other robot is a candidate,
     in roster order (so nearest-neighbour ties resolve as in the batch engine); nothing copied."""
     p, v = pos.values, vel.values
@@ -78,10 +77,10 @@ def snapshot_view(task: Task, roster: Roster, i: int, pos: Floats, vel: Floats,
 def sensed_view(task: Task, i: int, own: Pose, snap: Snapshot) -> lean.View:
     """Robot i's view of a world snapshot (real time, the world sensing): every other robot whose
     pose is fresh is a candidate, in roster order."""
-    p, v, g = snap.pos.values, snap.vel.values, task.group_ids  # type: ignore[union-attr]  # Floats
     env = snap.env or None
-    if all(snap.fresh):
-        return _view(task, i, own.pos, own.vel, env, nb_pos=p, nb_vel=v, nb_group=g, skip=i)
+    if all(snap.fresh):  # own is row i: the lockstep snapshot's view
+        return snapshot_view(task, i, snap.pos, snap.vel, env)  # type: ignore[arg-type]  # Floats
+    p, v, g = snap.pos.values, snap.vel.values, task.group_ids  # type: ignore[union-attr]
     keep = [j for j, fresh in enumerate(snap.fresh) if fresh and j != i]
     return _view(task, i, own.pos, own.vel, env, nb_pos=[p[k] for j in keep for k in (2 * j, 2 * j + 1)],
                  nb_vel=[v[k] for j in keep for k in (2 * j, 2 * j + 1)], nb_group=[g[j] for j in keep])

@@ -161,13 +161,10 @@ class Agent:
         if snap is None:
             return
         N = len(roster.ids)
-        if (snap.pos.shape, snap.vel.shape, snap.yaw.shape, len(snap.fresh)) != ((N, 2), (N, 2), (N,), N):
-            self._warn_once(key + "shape", f"{key}: dropped a snapshot of shapes {snap.pos.shape}, "
-                                           f"{snap.vel.shape}, {snap.yaw.shape}; the episode has {N} robots")
-            return
-        bad = self._env_mismatch(snap.env)
+        bad = self._snapshot_mismatch(snap.env, pos=(snap.pos.shape, (N, 2)), vel=(snap.vel.shape, (N, 2)),
+                                      yaw=(snap.yaw.shape, (N,)), fresh=((len(snap.fresh),), (N,)))
         if bad:
-            self._warn_once(key + "env", f"{key}: dropped a snapshot: {bad}")
+            self._warn_once(key + "snapshot", f"{key}: dropped a snapshot: {bad}")
             return
         assert isinstance(snap.pos, wire.Floats) and isinstance(snap.vel, wire.Floats) \
             and isinstance(snap.yaw, wire.Floats)  # as decoded from the wire
@@ -195,6 +192,14 @@ class Agent:
             self._warn_once(key + "shape", f"{key}: dropped an environment message: {bad}")
             return
         self.env = env
+
+    def _snapshot_mismatch(self, env: dict, **shapes: tuple[tuple, tuple]) -> str | None:
+        """Why a snapshot does not fit this episode (shapes: field -> (its shape, the episode's)),
+        or its environment arrays this task, or None."""
+        for name, (got, want) in shapes.items():
+            if got != want:
+                return f"{name} has shape {got}, expected {want} for the episode's robots"
+        return self._env_mismatch(env)
 
     def _env_mismatch(self, arrays: dict) -> str | None:
         """Why environment arrays do not fit this task (names and shapes), or None."""
@@ -341,17 +346,14 @@ class Agent:
             return
         self._apply_due(t.tick)
         i = roster.index(self.id)
-        if t.pos.shape != (len(roster.ids), 2) or t.vel.shape != t.pos.shape:
-            self._warn_once("tick-shape", f"tick {t.tick}: snapshot has shapes {t.pos.shape}, {t.vel.shape}; "
-                                          f"expected ({len(roster.ids)}, 2)")
-            return
-        bad = self._env_mismatch(t.env)
+        N = len(roster.ids)
+        bad = self._snapshot_mismatch(t.env, pos=(t.pos.shape, (N, 2)), vel=(t.vel.shape, (N, 2)))
         if bad:
-            self._warn_once("tick-env", f"tick {t.tick}: {bad}")
+            self._warn_once("tick-snapshot", f"tick {t.tick}: dropped: {bad}")
             return
         pos, vel = t.pos, t.vel
         assert isinstance(pos, wire.Floats) and isinstance(vel, wire.Floats)  # as decoded from the wire
-        view = snapshot_view(self.task, roster, i, pos, vel, t.env or None)
+        view = snapshot_view(self.task, i, pos, vel, t.env or None)
         v = self._command(view)
         self._send(v, tick=t.tick)
 

@@ -14,7 +14,7 @@ import functools
 import math
 import numbers
 import struct
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Literal
 
 from . import lean
@@ -64,7 +64,7 @@ class Controller:
 
     scalars: tuple[ScalarSpec, ...]
     vectors: tuple[VectorSpec, ...]
-    P: tuple[tuple[float, ...], ...] = field(compare=False)
+    P: tuple[tuple[float, ...], ...]
     gain: float = 1.0
     speed_rule: SpeedRule = "clip"
     max_speed_mps: float = 1.0
@@ -104,15 +104,10 @@ class Controller:
     def digest(self) -> str:
         """A short stable digest of structure and P, to tell parameter versions apart."""
         h = sha256(repr((self.scalars, self.vectors, float(self.gain), self.speed_rule,
-                                 float(self.max_speed_mps))).encode())
+                         float(self.max_speed_mps))).encode())
         flat = [x for row in self.P for x in row]
         h.update(struct.pack(f"<{len(flat)}d", *flat))  # the bytes of P as little-endian float64
         return h.hexdigest()[:12]
-
-    def __eq__(self, other) -> bool:
-        return isinstance(other, Controller) and self.structure_equals(other) and self.P == other.P
-
-    __hash__ = None  # type: ignore[assignment]  # mutable-by-content array inside
 
 
 def _shape_of(x) -> tuple[int, ...] | None:

@@ -6,13 +6,10 @@ itself is data (lcv.controller), and lcv.lean evaluates the same law for one rob
 
 from __future__ import annotations
 
-from .controller import SPEED_RULES, Controller, ScalarSpec, SpeedRule, VectorSpec, as_matrix, validate
+from .controller import Controller, ScalarSpec, VectorSpec
 from .exact import power
 from .lazy import np
 from .measures import MIN_DISTANCE_M, LocalView, Measurements, norm, perp, unit
-
-__all__ = ["Controller", "ScalarSpec", "VectorSpec", "SpeedRule", "SPEED_RULES", "as_matrix", "validate",
-           "scalar_value", "vector_value", "measure", "limit_speed", "weighted_sum", "velocity"]
 
 
 def scalar_value(s: ScalarSpec, m: Measurements) -> np.ndarray:

@@ -17,7 +17,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from .exact import atan2_float, power, sqrt_float
+from .exact import atan2_float, power
 
 #: Distances below this are treated as this in inverse powers [m]; keeps 1/d^k finite.
 MIN_DISTANCE_M = 1e-6
@@ -65,9 +65,14 @@ def norm(x: float, y: float) -> float:
 
 def unit(x: float, y: float) -> Vec:
     """(x, y) / |(x, y)|; the unit vector of a zero vector is zero."""
-    n = math.sqrt(x * x + y * y)
+    n = norm(x, y)
     d = n if n > 0.0 else 1.0
     return x / d, y / d
+
+
+def maximum(x: float, floor: float) -> float:
+    """numpy's maximum of a value and a floor: NaN stays NaN (max() would depend on the order)."""
+    return x if (x != x or x > floor) else floor
 
 
 @dataclass(frozen=True)
@@ -121,6 +126,25 @@ class Memo:
         except KeyError:
             value = self._values[key] = self.vectors[name](self)
             return value
+
+    # what a measurement needs beyond robots: an error naming it when the task has none
+    @property
+    def _points(self):
+        if self.v.points is None:
+            raise ValueError("this measurement needs search points; the task declares none")
+        return self.v.points
+
+    @property
+    def _counters(self):
+        if self.v.counters is None:
+            raise ValueError("this measurement needs search-point counters; the task declares none")
+        return self.v.counters
+
+    @property
+    def _goal(self):
+        if self.v.goal is None:
+            raise ValueError("this measurement needs a goal; the task declares none")
+        return self.v.goal
 
 
 # --- the library, one row: the same names as lcv.measures ---------------------------------------
@@ -204,39 +228,22 @@ class Row(Memo):
         best_d, best = math.inf, None
         for k, (x, y) in enumerate(self._points):
             rx, ry = x - px, y - py
-            d = math.sqrt(rx * rx + ry * ry)
+            d = norm(rx, ry)
             if d < r and d < best_d:
                 best_d, best = d, (rx, ry, k)
         if best is None:
             return (0.0, 0.0), 0.0, False
         return (best[0], best[1]), float(self._counters[best[2]]), True
 
-    @property
-    def _points(self) -> Sequence[Vec]:
-        if self.v.points is None:
-            raise ValueError("this measurement needs search points; the task declares none")
-        return self.v.points
 
-    @property
-    def _counters(self) -> Sequence[float]:
-        if self.v.counters is None:
-            raise ValueError("this measurement needs search-point counters; the task declares none")
-        return self.v.counters
-
-    @property
-    def _goal(self) -> Vec:
-        if self.v.goal is None:
-            raise ValueError("this measurement needs a goal; the task declares none")
-        return self.v.goal
-
-
-def registrar(registry: dict[str, Callable], needs: dict[str, str]) -> Callable:
-    """A decorator ``@named(name, needs=None)`` that files a measurement's function under ``name``
-    in ``registry``, and what it needs from its task ('goal', 'search_points') in ``needs``."""
+def registrar(registry: dict[str, Callable], needs: dict[str, str] | None = None) -> Callable:
+    """A decorator ``@named(name, what=None)`` that files a measurement's function under ``name``
+    in ``registry``, and what it needs from its task ('goal', 'search_points') in ``needs`` (the
+    lean library declares that once, for both libraries)."""
     def named(name: str, what: str | None = None) -> Callable:
         def register(fn):
             registry[name] = fn
-            if what:
+            if what and needs is not None:
                 needs[name] = what
             return fn
         return register
@@ -328,7 +335,7 @@ def _weighted_points_unit(m: Row) -> Vec:
     sx = sy = 0.0
     for (x, y), c in zip(m._points, m._counters):
         rx, ry = x - px, y - py
-        if math.sqrt(rx * rx + ry * ry) < r:
+        if norm(rx, ry) < r:
             sx += rx * c
             sy += ry * c
     return unit(sx, sy)
@@ -351,7 +358,7 @@ class Law:
 
     @classmethod
     def of(cls, controller, goal_tolerance_m: float | None = None) -> Law:
-        """Compile an lcv.law.Controller (its P is read once, as floats)."""
+        """Compile an lcv.controller.Controller (its P is read once, as floats)."""
         return cls(scalars=tuple((tuple(s.of), float(s.gain), float(s.scale), float(s.power))
                                  for s in controller.scalars),
                    vectors=tuple((v.of, bool(v.perp)) for v in controller.vectors),
@@ -369,9 +376,9 @@ class Law:
             if scale != 1.0:
                 x = scale * x
             if p < 0:
-                x = power(x if (x != x or x > MIN_DISTANCE_M) else MIN_DISTANCE_M, p)  # numpy's maximum
+                x = power(maximum(x, MIN_DISTANCE_M), p)
             elif p != 1.0:
-                x = power(x, p, sqrt_float)
+                x = power(x, p)
             S.append(gain * x if gain != 1.0 else x)
         V = []
         for name, perp in self.vectors:
@@ -400,8 +407,7 @@ class Law:
             ux, uy = unit(vx, vy)
             vx, vy = top * ux, top * uy
         else:
-            speed = norm(vx, vy)
-            f = top / (speed if (speed != speed or speed > top) else top)  # numpy's maximum
+            f = top / maximum(norm(vx, vy), top)
             vx, vy = vx * f, vy * f
         vx = (vx if math.isfinite(vx) else 0.0) + 0.0
         vy = (vy if math.isfinite(vy) else 0.0) + 0.0

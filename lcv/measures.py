@@ -18,7 +18,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from .errors import unknown
+from . import lean
 from .exact import atan2_array
 from .lazy import np
 from .lean import MIN_DISTANCE_M, Memo, Sensing, cached, registrar
@@ -191,35 +191,14 @@ class Measurements(Memo):
         counter = gather(counters, idx)
         return np.where(any_[..., None], vec, 0.0), np.where(any_, counter, 0.0), any_
 
-    @property
-    def _points(self) -> np.ndarray:
-        if self.v.points is None:
-            raise ValueError("this measurement needs search points; the task declares none")
-        return self.v.points
-
-    @property
-    def _counters(self) -> np.ndarray:
-        if self.v.counters is None:
-            raise ValueError("this measurement needs search-point counters; the task declares none")
-        return self.v.counters
-
-    @property
-    def _goal(self) -> np.ndarray:
-        if self.v.goal is None:
-            raise ValueError("this measurement needs a goal; the task declares none")
-        return self.v.goal
 
 
 # --- the library ------------------------------------------------------------------------------
-ScalarFn = Callable[[Measurements], "np.ndarray"]
-VectorFn = Callable[[Measurements], "np.ndarray"]
-#: What a measurement needs from its task beyond robots ('goal', 'search_points'); checked when a
-#: controller is loaded for a task (Task.check_controller).
-NEEDS: dict[str, str] = {}
-
-
-_scalar = registrar(SCALARS, NEEDS)
-_vector = registrar(VECTORS, NEEDS)
+#: What a measurement needs from its task beyond robots ('goal', 'search_points'), declared once
+#: in lcv.lean; checked when a controller is loaded for a task (Task.check_controller).
+NEEDS = lean.NEEDS
+_scalar = registrar(SCALARS)
+_vector = registrar(VECTORS)
 
 
 @_scalar("one")
@@ -265,7 +244,7 @@ def _origin_distance(m: Measurements) -> np.ndarray:
     return norm(m.v.pos)
 
 
-@_scalar("goal_distance", "goal")
+@_scalar("goal_distance")
 def _goal_distance(m: Measurements) -> np.ndarray:
     """Distance to the robot's goal [m]."""
     return norm(m._goal - m.v.pos)
@@ -300,7 +279,7 @@ def _nn_bearing_gap(m: Measurements) -> np.ndarray:
     return np.where(m.has_nb, wrapped, 0.0)
 
 
-@_scalar("closest_point_counter", "search_points")
+@_scalar("closest_point_counter")
 def _closest_point_counter(m: Measurements) -> np.ndarray:
     """Counter of the closest sensed search point; 0 if none."""
     return m.closest_point[1]
@@ -336,7 +315,7 @@ def _origin_unit(m: Measurements) -> np.ndarray:
     return unit(-m.v.pos)
 
 
-@_vector("goal_unit", "goal")
+@_vector("goal_unit")
 def _goal_unit(m: Measurements) -> np.ndarray:
     """Unit vector to the robot's goal; zero at the goal."""
     return unit(m._goal - m.v.pos)
@@ -364,7 +343,7 @@ def _neighbour_velocity_unit(m: Measurements) -> np.ndarray:
     return unit(ordered_sum(np.where(m.sensed[..., None], m.v.nb_vel, 0.0), axis=-2))
 
 
-@_vector("weighted_points_unit", "search_points")
+@_vector("weighted_points_unit")
 def _weighted_points_unit(m: Measurements) -> np.ndarray:
     """Unit vector to the counter-weighted centroid of sensed search points (the weighted sum of
     the vectors to them); zero if none is sensed or the weighted sum vanishes."""
@@ -372,26 +351,10 @@ def _weighted_points_unit(m: Measurements) -> np.ndarray:
     return unit(ordered_sum(m.point_rel * w[..., None], axis=-2))
 
 
-@_vector("closest_point_unit", "search_points")
+@_vector("closest_point_unit")
 def _closest_point_unit(m: Measurements) -> np.ndarray:
     """Unit vector to the closest sensed search point; zero if none."""
     return unit(m.closest_point[0])
-
-
-def scalar(name: str, where: str = "") -> ScalarFn:
-    """The scalar measurement called ``name``; a clear error with a suggestion if unknown."""
-    try:
-        return SCALARS[name]
-    except KeyError:
-        raise unknown("scalar measurement", name, SCALARS, where) from None
-
-
-def vector(name: str, where: str = "") -> VectorFn:
-    """The vector measurement called ``name``; a clear error with a suggestion if unknown."""
-    try:
-        return VECTORS[name]
-    except KeyError:
-        raise unknown("vector measurement", name, VECTORS, where) from None
 
 
 def describe(name: str) -> str:

@@ -502,14 +502,24 @@ class Estop:
 def checked(cls: type[_M], key: str = "?", **values) -> _M:
     """A message built from values received inside another one (a Snapshot's row as a Pose), each
     through its field's converter: WireError naming the key and field, as ``decode`` would."""
+    return cls(**_converted(cls, key, values))
+
+
+def _converted(cls, key: str, body: dict) -> dict:
+    """Each field of ``cls`` present in ``body`` through its converter; WireError naming the key
+    and the field for a bad value or a missing field without a default."""
+    values = {}
     converters = CONVERTERS[cls]
-    out = {}
-    for name, value in values.items():
+    for f in FIELDS[cls]:
+        if f.name not in body:
+            if f.default is MISSING and f.default_factory is MISSING:
+                raise WireError(f"{key}: {cls.TYPE} is missing field '{f.name}'")
+            continue
         try:
-            out[name] = converters[name](value)
+            values[f.name] = converters[f.name](body[f.name])
         except (TypeError, ValueError) as e:
-            raise WireError(f"{key}: {cls.TYPE} field '{name}': {e}") from None  # type: ignore[attr-defined]
-    return cls(**out)
+            raise WireError(f"{key}: {cls.TYPE} field '{f.name}': {e}") from None
+    return values
 
 
 def encode(msg) -> bytes:
@@ -537,18 +547,7 @@ def decode(payload: bytes, key: str = "?", expect: type | tuple[type, ...] | Non
     if expect is not None and not issubclass(cls, expect):
         names = [getattr(c, "TYPE", c.__name__) for c in (expect if isinstance(expect, tuple) else (expect,))]
         raise WireError(f"{key}: expected {'/'.join(names)}, got {cls.TYPE}")
-    values = {}
-    converters = CONVERTERS[cls]
-    for f in FIELDS[cls]:
-        if f.name not in body:
-            if f.default is MISSING and f.default_factory is MISSING:
-                raise WireError(f"{key}: {cls.TYPE} is missing field '{f.name}'")
-            continue
-        try:
-            values[f.name] = converters[f.name](body[f.name])
-        except (TypeError, ValueError) as e:
-            raise WireError(f"{key}: {cls.TYPE} field '{f.name}': {e}") from None
-    return cls(**values)
+    return cls(**_converted(cls, key, body))
 
 
 def to_builtin(x):

@@ -7,8 +7,9 @@ import pytest
 
 from lcv import tasks
 from lcv.config import controller_from_dict, dumps_controller, dumps_P, load_controller, parse_toml
+from lcv.controller import Controller, ScalarSpec, VectorSpec
 from lcv.errors import ConfigError, UnknownNameError
-from lcv.law import Controller, ScalarSpec, VectorSpec, limit_speed, velocity
+from lcv.law import limit_speed, velocity
 from lcv.measures import LocalView, Sensing, perp, unit
 
 

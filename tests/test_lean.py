@@ -61,9 +61,7 @@ def degenerate_states(task: tasks.Task) -> list[tuple[str, np.ndarray, np.ndarra
 def random_controller(task: tasks.Task, rng: np.random.Generator) -> Controller:
     """Every measurement the task provides, as scalars with random transforms (products too)
     and as vectors (some turned), a random P, gain and speed rule."""
-    provided = task.provides | {""}
-    sc = [n for n in measures.SCALARS if measures.NEEDS.get(n, "") in provided]
-    vc = [n for n in measures.VECTORS if measures.NEEDS.get(n, "") in provided]
+    sc, vc = task.measurements()
     scalars = []
     for k, name in enumerate(sc):
         of = (name,) if rng.random() < 0.7 else (name, str(rng.choice(sc)))
@@ -104,7 +102,9 @@ def test_lean_law_is_the_batch_row_in_degenerate_states(name):
 def test_both_paths_know_the_same_measurements():
     assert set(lean.SCALARS) == set(measures.SCALARS)
     assert set(lean.VECTORS) == set(measures.VECTORS)
-    assert lean.NEEDS == measures.NEEDS
+    # what a measurement needs is declared once, in lcv.lean, for measurements that exist
+    assert set(lean.NEEDS) <= set(lean.SCALARS) | set(lean.VECTORS)
+    assert set(lean.NEEDS.values()) == {"goal", "search_points"}
 
 
 def _task_for(name: str) -> tasks.Task:

@@ -14,6 +14,7 @@ after all moves, then the cost terms are read.
 
 from __future__ import annotations
 
+import functools
 import logging
 import multiprocessing
 import os
@@ -33,22 +34,18 @@ from .tick import WorldState, run_levels
 
 ORDERS = ("sequential", "synchronous")
 log = logging.getLogger("lcv.batch")
-_MALLOC_SET = False
 #: The caller's share of a batch when the worker pool starts cold (measured here: a spawned
 #: worker computes after about 0.3 s, a 10^4-row Monte Carlo takes 0.8 s of one core).
 COLD_SHARE = 0.6
 
 
+@functools.cache
 def keep_freed_memory() -> None:
     """Ask glibc to keep freed blocks up to 64 MB in the heap instead of returning them to the
     system: an engine step allocates and frees arrays of (B, N, 2) floats, hundreds of kB each,
     which glibc otherwise maps and unmaps every time, paying page faults (31 % of the Monte
     Carlo's engine time here). At most 256 MB of freed memory stays with the process. Once per
-    process; nothing on other C libraries."""
-    global _MALLOC_SET
-    if _MALLOC_SET:
-        return
-    _MALLOC_SET = True
+    process (cached); nothing on other C libraries."""
     try:
         import ctypes
 

@@ -13,11 +13,14 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
+from .. import lean
 from ..config import load_controller
+from ..controller import Controller
 from ..errors import ConfigError
-from ..law import Controller, velocity
+from ..law import velocity
 from ..lazy import np
-from ..measures import NEEDS, LocalView, Measurements, Sensing, norm
+from ..lean import NEEDS
+from ..measures import LocalView, Measurements, Sensing, norm
 from ..scenario import Param, Scenario, resolve
 
 
@@ -69,8 +72,10 @@ class SearchPoints:
 
     @functools.cached_property
     def points_array(self) -> np.ndarray:
-        """The points as an (M, 2) array [m]."""
-        return np.array(self.points, dtype=float).reshape(-1, 2)
+        """The points as a read-only (M, 2) array [m]."""
+        a = np.array(self.points, dtype=float).reshape(-1, 2)
+        a.setflags(write=False)
+        return a
 
     def shapes(self) -> dict[str, tuple[int, ...]]:
         """The state's array shapes (no leading dimensions), without making the arrays."""
@@ -167,7 +172,7 @@ class Task:
     def name(self) -> str:
         return self.id.rsplit("-v", 1)[0]
 
-    @property
+    @functools.cached_property
     def group_ids(self) -> tuple[int, ...]:
         """The group id of each robot (all 0 for single-group tasks), N ints."""
         return self.groups if self.groups is not None else (0,) * self.n_robots
@@ -197,6 +202,12 @@ class Task:
         if isinstance(self.environment, SearchPoints):
             out.add("search_points")
         return frozenset(out)
+
+    def measurements(self) -> tuple[list[str], list[str]]:
+        """The scalar and vector measurements this task provides what they need for."""
+        ok = self.provides | {""}
+        return ([n for n in lean.SCALARS if NEEDS.get(n, "") in ok],
+                [n for n in lean.VECTORS if NEEDS.get(n, "") in ok])
 
     def spawn(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Initial pos (N, 2) [m] and vel (N, 2) [m/s] for one seed's generator."""

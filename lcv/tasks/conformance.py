@@ -9,8 +9,9 @@ from __future__ import annotations
 import numpy as np
 
 from .. import lean, measures
+from ..controller import Controller
 from ..errors import LcvError
-from ..law import Controller, measure
+from ..law import measure
 from ..measures import LocalView, Measurements
 from .base import Task, Trajectory
 
@@ -82,14 +83,12 @@ def lean_view(task: Task, b: int, i: int, pos: np.ndarray, vel: np.ndarray,
     """Robot i's view of row b of a state pos, vel (B, N, 2), env {name: (B, ...)}: every other
     robot a candidate, in robot order, as the batch engine's view has them."""
     g = task.group_ids
-    fields = {} if task.environment is None else task.environment.view_fields(
-        None if env is None else {k: v[b] for k, v in env.items()}, robot_axis=False)
+    fields = {} if task.environment is None else task.environment.robot_fields(
+        None if env is None else {k: v[b].tolist() for k, v in env.items()})
     return lean.View(pos=(float(pos[b, i, 0]), float(pos[b, i, 1])), vel=(float(vel[b, i, 0]), float(vel[b, i, 1])),
                      group=g[i], nb_pos=pos[b].ravel().tolist(), nb_vel=vel[b].ravel().tolist(), nb_group=g,
-                     skip=i, sensing=task.sensing,
-                     goal=None if task.goals is None else (float(task.goals[i, 0]), float(task.goals[i, 1])),
-                     points=None if "points" not in fields else [tuple(p) for p in fields["points"].tolist()],
-                     counters=None if "counters" not in fields else fields["counters"].tolist())
+                     skip=i, sensing=task.sensing, goal=None if task.goal_points is None else task.goal_points[i],
+                     **fields)
 
 
 def _differs(a: float, b: float) -> bool:
@@ -104,7 +103,7 @@ def lean_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: np
     synchronous layout (B, N) and the sequential one (B, 1). Empty when they agree."""
     B, N, _ = pos.shape
     everyone, not_self = np.arange(N), ~np.eye(N, dtype=bool)
-    provided = [n for n in (*measures.SCALARS, *measures.VECTORS) if measures.NEEDS.get(n, "") in task.provides | {""}]
+    provided = [n for names in task.measurements() for n in names]
     law = lean.Law.of(controller, task.goal_tolerance_m)
     out: list[str] = []
     layouts = [("synchronous", everyone)] + [("sequential", np.array([i])) for i in range(N)]
@@ -127,7 +126,7 @@ def lean_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: np
                     if any(_differs(a, c) for a, c in pairs):
                         out.append(f"{where}: measure {name}: batch {[a for a, _ in pairs]}, "
                                    f"lean {[c for _, c in pairs]}")
-                lS, lV = law.measure(lean.Row(lv))
+                lS, lV = law.measure(row)
                 for k, s in enumerate(controller.scalars):
                     if _differs(float(S[b, col, k]), lS[k]):
                         out.append(f"{where}: scalar {s.name}: batch {float(S[b, col, k])!r}, lean {lS[k]!r}")
