@@ -99,8 +99,8 @@ class Agent:
         self.launch_controller = controller  # from --params (or the task preset)
         self.outputs = outputs if outputs is not None else [WireOutput(bus, self.keys, rid)]
         self.instance = instance_id()
-        self.inbox: queue.Queue = queue.Queue()
-        self.queries: queue.Queue = queue.Queue()  # robot/<id>/state queries, answered in the loop
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()  # C-implemented: a tenth of Queue's cost
+        self.queries: queue.SimpleQueue = queue.SimpleQueue()  # robot/<id>/state queries, answered in the loop
         self.own_pose: tuple[wire.Pose, float] | None = None  # latest from world/<id>/pose (or the snapshot)
         self.snapshot: tuple[wire.Snapshot, float] | None = None  # latest, with the world sensing
         self.env: wire.Env | None = None
@@ -286,11 +286,8 @@ class Agent:
                                    "max_speed_mps": self.params.limits.max_speed_mps})
 
     def _answer_queries(self) -> None:
-        while True:
-            try:
-                q = self.queries.get_nowait()
-            except queue.Empty:
-                return
+        while not self.queries.empty():  # only this thread takes from it
+            q = self.queries.get_nowait()
             try:
                 q.reply(self.keys.state(self.id), wire.encode(self.status()))
             finally:

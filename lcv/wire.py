@@ -12,6 +12,7 @@ import json
 import math
 import os
 import sys
+import threading
 from array import array
 from collections.abc import Callable
 from dataclasses import MISSING, dataclass, field, fields
@@ -25,6 +26,7 @@ from .lazy import np
 
 SCHEMA = 3  # 2: environments as named arrays, scenarios in episodes; 3: poses carry yaw
 MAX_ARRAY_ELEMENTS = 10_000_000
+_local = threading.local()  # per-thread msgpack packer (encode)
 
 
 # --- field converters: raise ValueError / TypeError with a short reason ----------------------------
@@ -41,6 +43,8 @@ def _int(x) -> int:
 
 
 def _float(x) -> float:
+    if type(x) is float and math.isfinite(x):  # what msgpack gives for a float: the common case first
+        return x
     if isinstance(x, bool) or not isinstance(x, (int, float)):
         raise TypeError(f"expected a number, got {type(x).__name__}")
     if not math.isfinite(x):
@@ -115,15 +119,17 @@ class Floats:
 
 def _array_parts(x) -> tuple[tuple[int, ...], bytes]:
     """The shape and little-endian float64 bytes of an encoded array, checked."""
-    if not isinstance(x, dict) or set(x) != {"shape", "f8"}:
+    if not isinstance(x, dict) or len(x) != 2 or "shape" not in x or "f8" not in x:
         raise TypeError("expected an array {shape, f8}")
-    if not isinstance(x["shape"], list):
+    shape = x["shape"]
+    if not isinstance(shape, list):
         raise TypeError("expected an array shape [n, ...]")
-    shape = tuple(_int(s) for s in x["shape"])
-    if any(s < 0 for s in shape) or math.prod(shape) > MAX_ARRAY_ELEMENTS:
+    shape = tuple(map(_int, shape))
+    size = math.prod(shape)
+    if (shape and min(shape) < 0) or size > MAX_ARRAY_ELEMENTS:
         raise ValueError(f"bad array shape {shape}")
     data = x["f8"]
-    if not isinstance(data, bytes) or len(data) != 8 * math.prod(shape):
+    if not isinstance(data, bytes) or len(data) != 8 * size:
         raise ValueError(f"array data does not match shape {shape}")
     return shape, data
 
@@ -139,8 +145,7 @@ def _array(x) -> np.ndarray:
 def _floats(x) -> Floats:
     """An array for a robot: Floats, checked finite without numpy."""
     shape, data = _array_parts(x)
-    values = array("d")
-    values.frombytes(data)
+    values = array("d", data)
     if sys.byteorder == "big":
         values.byteswap()
     if not math.isfinite(sum(values)) and not all(map(math.isfinite, values)):  # sum: one pass if all finite
@@ -202,15 +207,13 @@ def _tuple_of(conv: Callable) -> Callable:
 _PLAIN = (str, bool, int, float, bytes, type(None))
 
 
-def _enc(x):
-    if isinstance(x, _PLAIN):  # first: numpy is not touched (nor loaded, in a robot) for plain data
-        return x
+def _default(x):
+    """What msgpack cannot pack by itself (it packs str, int, float, bool, bytes, None, tuples,
+    lists and dicts, float subclasses such as numpy's float64 included): a nested message, an
+    array (Floats or numpy's), a numpy scalar. numpy is not touched (nor loaded, in a robot) for
+    the rest."""
     if hasattr(x, "TYPE"):  # a nested message
-        return {"schema": SCHEMA, "type": x.TYPE, **{f.name: _enc(getattr(x, f.name)) for f in FIELDS[type(x)]}}
-    if isinstance(x, (tuple, list)):
-        return [_enc(v) for v in x]
-    if isinstance(x, dict):
-        return {k: _enc(v) for k, v in x.items()}
+        return {"schema": SCHEMA, "type": x.TYPE, **x.__dict__}
     if isinstance(x, Floats):
         values = x.values
         if sys.byteorder == "big":
@@ -221,13 +224,14 @@ def _enc(x):
         return {"shape": list(x.shape), "f8": np.ascontiguousarray(x, dtype="<f8").tobytes()}
     if isinstance(x, np.generic):
         return x.item()
-    return x
+    raise TypeError(f"cannot encode a {type(x).__name__}")
 
 
 _M = TypeVar("_M")
 MESSAGES: dict[str, Any] = {}
 CONVERTERS: dict[type, dict[str, Callable]] = {}
 FIELDS: dict[type, tuple] = {}  # dataclasses.fields of each message, computed once
+BUILDERS: dict[type, Callable[[dict, str], Any]] = {}  # compiled per message (_compile_builder)
 
 
 @dataclass_transform(frozen_default=True, field_specifiers=(field,))
@@ -238,12 +242,48 @@ def message(name: str, **converters: Callable) -> Callable[[type[_M]], type[_M]]
         missing = {f.name for f in fields(cls)} ^ set(converters)  # type: ignore[arg-type]
         if missing:
             raise TypeError(f"message {name}: converters and fields differ: {missing}")
+        if hasattr(cls, "__post_init__"):  # the compiled decoder does not call __init__
+            raise TypeError(f"message {name}: a message is plain data (no __post_init__)")
         cls.TYPE = name  # type: ignore[attr-defined]
         MESSAGES[name] = cls
         CONVERTERS[cls] = converters
         FIELDS[cls] = fields(cls)  # type: ignore[arg-type]
+        BUILDERS[cls] = _compile_builder(cls, name, FIELDS[cls], converters)
         return cls
     return register
+
+
+def _compile_builder(cls: type, name: str, flds: tuple, converters: dict[str, Callable]) -> Callable:
+    """``build(body, key) -> message``: each field of ``cls`` from ``body`` through its converter,
+    defaults for absent optional fields, WireError naming the key and the field for a missing or
+    bad one. Generated once per message class (as dataclasses generate ``__init__``), so that a
+    decode runs straight-line code: no loop over fields, and the instance is filled without the
+    frozen ``__init__``'s per-field ``object.__setattr__`` (a message has no ``__post_init__``)."""
+    env: dict[str, Any] = {"WireError": WireError, "new": object.__new__, "cls": cls, "MISSING": MISSING}
+    required = tuple(f.name for f in flds if f.default is MISSING and f.default_factory is MISSING)
+    env["required"], env["required_set"] = required, frozenset(required)
+    lines = ["def build(body, key):",
+             "    if not required_set.issubset(body):",
+             "        field = next(f for f in required if f not in body)",
+             f"        raise WireError(f\"{{key}}: {name} is missing field '{{field}}'\")",
+             "    field = None",
+             "    try:"]
+    for i, f in enumerate(flds):
+        env[f"c{i}"] = converters[f.name]
+        lines.append(f"        field = {f.name!r}")
+        if f.name in required:
+            lines.append(f"        v{i} = c{i}(body[{f.name!r}])")
+        else:
+            env[f"d{i}"] = f.default if f.default is not MISSING else f.default_factory
+            default = f"d{i}" if f.default is not MISSING else f"d{i}()"
+            lines.append(f"        v{i} = c{i}(body[{f.name!r}]) if {f.name!r} in body else {default}")
+    lines += ["    except (TypeError, ValueError) as e:",
+              f"        raise WireError(f\"{{key}}: {name} field '{{field}}': {{e}}\") from None",
+              "    m = new(cls)",
+              "    m.__dict__.update(" + ", ".join(f"{f.name}=v{i}" for i, f in enumerate(flds)) + ")",
+              "    return m"]
+    exec("\n".join(lines), env)  # noqa: S102 - source built above from field names only
+    return env["build"]
 
 
 # --- the messages --------------------------------------------------------------------------------
@@ -502,32 +542,16 @@ class Estop:
 def checked(cls: type[_M], key: str = "?", **values) -> _M:
     """A message built from values received inside another one (a Snapshot's row as a Pose), each
     through its field's converter: WireError naming the key and field, as ``decode`` would."""
-    return cls(**_converted(cls, key, values))
-
-
-def _converted(cls, key: str, body: dict) -> dict:
-    """Each field of ``cls`` present in ``body`` through its converter; WireError naming the key
-    and the field for a bad value or a missing field without a default."""
-    values = {}
-    converters = CONVERTERS[cls]
-    for f in FIELDS[cls]:
-        if f.name not in body:
-            if f.default is MISSING and f.default_factory is MISSING:
-                raise WireError(f"{key}: {cls.TYPE} is missing field '{f.name}'")
-            continue
-        try:
-            values[f.name] = converters[f.name](body[f.name])
-        except (TypeError, ValueError) as e:
-            raise WireError(f"{key}: {cls.TYPE} field '{f.name}': {e}") from None
-    return values
+    return BUILDERS[cls](values, key)
 
 
 def encode(msg) -> bytes:
-    """Encode a registered message."""
-    body = {"schema": SCHEMA, "type": msg.TYPE}
-    for f in FIELDS[type(msg)]:
-        body[f.name] = _enc(getattr(msg, f.name))
-    return msgpack.packb(body, use_bin_type=True)
+    """Encode a registered message (msgpack packs the fields; ``_default`` what it cannot)."""
+    try:
+        pack = _local.pack
+    except AttributeError:  # one packer per thread (a Packer is not thread-safe)
+        pack = _local.pack = msgpack.Packer(default=_default, use_bin_type=True, buf_size=4096).pack
+    return pack({"schema": SCHEMA, "type": msg.TYPE, **msg.__dict__})
 
 
 def decode(payload: bytes, key: str = "?", expect: type | tuple[type, ...] | None = None) -> Any:
@@ -547,7 +571,7 @@ def decode(payload: bytes, key: str = "?", expect: type | tuple[type, ...] | Non
     if expect is not None and not issubclass(cls, expect):
         names = [getattr(c, "TYPE", c.__name__) for c in (expect if isinstance(expect, tuple) else (expect,))]
         raise WireError(f"{key}: expected {'/'.join(names)}, got {cls.TYPE}")
-    return cls(**_converted(cls, key, body))
+    return BUILDERS[cls](body, key)
 
 
 def to_builtin(x):

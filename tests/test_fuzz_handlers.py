@@ -71,6 +71,7 @@ BY_CONVERTER = {
     wire._values: st.one_of(st.just(TASK.scenario.to_json()), st.dictionaries(st.text(max_size=5), finite, max_size=2)),
     wire._counts: st.dictionaries(st.text(max_size=5), st.integers(0, 2**63 - 1), max_size=2),
     wire._ack_state: st.sampled_from(wire.ACK_STATES),
+    wire._yaw: st.floats(-4.0, 4.0),
 }
 
 

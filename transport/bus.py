@@ -93,7 +93,7 @@ class Bus:
                 out.append((key, sample.payload.to_bytes()))
         return out
 
-    def subscribe_queue(self, keyexpr: str, q: queue.Queue) -> object:
+    def subscribe_queue(self, keyexpr: str, q: queue.SimpleQueue | queue.Queue) -> object:
         """Deliver (key, payload) tuples into a queue."""
         return self.subscribe(keyexpr, lambda k, p: q.put((k, p)))
 
@@ -119,7 +119,7 @@ class Bus:
         return [str(r.ok.key_expr) for r in self.session.liveliness().get(keyexpr, timeout=timeout_s)
                 if r.ok is not None]
 
-    def serve(self, keyexpr: str, q: queue.Queue):
+    def serve(self, keyexpr: str, q: queue.SimpleQueue | queue.Queue):
         """Declare a queryable that hands each zenoh.Query to a queue (reply from the main loop,
         then ``query.drop()``)."""
         qab = self.session.declare_queryable(keyexpr, lambda query: q.put(query))

@@ -31,7 +31,7 @@ class _Handle:
     keyexpr: str
     callback: Callable | None = None
     ring: collections.deque | None = None
-    target: queue.Queue | None = None
+    target: queue.SimpleQueue | queue.Queue | None = None
 
     def undeclare(self) -> None:
         self.bus.unsubscribe(self)
@@ -126,7 +126,7 @@ class MemoryBus:
                 out.append((s.key, s.payload))
         return out
 
-    def subscribe_queue(self, keyexpr: str, q: queue.Queue):
+    def subscribe_queue(self, keyexpr: str, q: queue.SimpleQueue | queue.Queue):
         return self.subscribe(keyexpr, lambda k, p: q.put((k, p)))
 
     def unsubscribe(self, handle) -> None:
@@ -156,7 +156,7 @@ class MemoryBus:
     def alive_now(self, keyexpr: str, timeout_s: float = 1.0) -> list[str]:
         return [t.keyexpr for t in self.network.handles("token") if _matches(keyexpr, t.keyexpr)]
 
-    def serve(self, keyexpr: str, q: queue.Queue):
+    def serve(self, keyexpr: str, q: queue.SimpleQueue | queue.Queue):
         return self._add(_Handle(self, "queryable", keyexpr, target=q))
 
     def query(self, selector: str, payload: bytes | None = None,

@@ -48,7 +48,7 @@ class LockstepWorld:
         self.tick_timeout_s, self.ready_timeout_s = tick_timeout_s, ready_timeout_s
         self.index = {rid: i for i, rid in enumerate(self.ids)}
         self.alive: dict[str, set[str]] = {rid: set() for rid in self.ids}
-        self.inbox: queue.Queue = queue.Queue()
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._warn_once = WarnOnce(log)
         self.version = 0
         self._last_version = [-1] * len(self.ids)  # parameter version of each robot's last command

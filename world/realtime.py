@@ -91,7 +91,7 @@ class RealtimeWorld:
         bus.subscribe(self.keys.all_cmd_vel(), self._on_command)
         bus.subscribe(self.keys.estop, self._on_estop)
         bus.subscribe(self.keys.all_ready(), self._on_ready)
-        self.status_queries: queue.Queue = queue.Queue()
+        self.status_queries: queue.SimpleQueue = queue.SimpleQueue()
         bus.serve(self.keys.world_state, self.status_queries)
         self._alive: dict[str, set[str]] = {rid: set() for rid in self.ids}
         self._t0: float | None = None  # when the run started (monotonic)
