@@ -1,13 +1,12 @@
 """The agent's view of the world: latest-only neighbour table and the lean law's View builders.
 
-Neighbour poses arrive on zenoh callback threads and are written into a dict (latest-only); the
-control loop reads a consistent copy. Entries older than ``stale_s`` are dropped; the law itself
-applies the strict sensing-range rule.
+Neighbour poses wait in zenoh ring channels until the control loop drains them into a dict
+(latest-only). Entries older than ``stale_s`` are dropped; the law itself applies the strict
+sensing-range rule.
 """
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass, field
 
 from lcv import lean
@@ -36,27 +35,24 @@ class Roster:
 
 
 class NeighbourTable:
-    """Latest pose of every other robot heard from, with its arrival time (monotonic seconds)."""
+    """Latest pose of every other robot heard from, with its arrival time (monotonic seconds).
+    The control loop's own (it drains the cell subscriptions itself): no lock."""
 
     def __init__(self, own_id: str, stale_s: float):
         self.own_id = own_id
         self.stale_s = stale_s
         self._latest: dict[str, tuple[Pose, float]] = {}
-        self._lock = threading.Lock()
 
     def update(self, pose: Pose, now: float) -> None:
-        """Called from a callback thread: a dict write, nothing else."""
         if pose.id != self.own_id:
-            with self._lock:
-                self._latest[pose.id] = (pose, now)
+            self._latest[pose.id] = (pose, now)
 
     def fresh(self, now: float) -> dict[str, Pose]:
         """Poses younger than stale_s; older entries are dropped."""
-        with self._lock:
-            stale = [k for k, (_, t) in self._latest.items() if now - t > self.stale_s]
-            for k in stale:
-                del self._latest[k]
-            return {k: p for k, (p, _) in self._latest.items()}
+        stale = [k for k, (_, t) in self._latest.items() if now - t > self.stale_s]
+        for k in stale:
+            del self._latest[k]
+        return {k: p for k, (p, _) in self._latest.items()}
 
 
 def _view(task: Task, i: int, pos: Vec, vel: Vec, env: dict[str, Floats] | None, **nb) -> lean.View:

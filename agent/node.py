@@ -140,7 +140,7 @@ class Agent:
     # callbacks: decode and hand over, nothing else -------------------------------------------------
     def _id_matches(self, key: str, rid: str) -> bool:
         """The robot id in a message's key is the id in its body (a forged pose is dropped)."""
-        if self.keys.robot_of(key) == rid:
+        if self.keys.speaks_for(key, rid):
             return True
         self._warn_once(f"{key}:id", f"{key}: dropped a message that speaks for robot {rid!r}")
         return False

@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass
+from functools import cached_property
 
 from .errors import ConfigError
 
@@ -172,6 +173,20 @@ class Keys:
     @property
     def everything(self) -> str:
         return f"{self.prefix}/**"
+
+    @cached_property
+    def _id_prefixes(self) -> tuple[str, str]:
+        return f"{self.prefix}/robot/", f"{self.prefix}/world/"
+
+    def speaks_for(self, key: str, rid: str) -> bool:
+        """Whether ``key`` is a ``robot/<rid>/...`` or ``world/<rid>/...`` key of this swarm: the
+        id a message's key names is the id in its body. ``robot_of(key) == rid``, in a few string
+        comparisons (the agent checks every neighbour pose it hears)."""
+        for p in self._id_prefixes:
+            if key.startswith(p):
+                end = len(p) + len(rid)
+                return key.startswith(rid, len(p)) and key.startswith("/", end) and "/" not in rid
+        return False
 
     def robot_of(self, key: str) -> str | None:
         """The robot id a ``robot/<id>/...`` or ``world/<id>/...`` key of this swarm names, or None."""

@@ -30,18 +30,33 @@ _local = threading.local()  # per-thread msgpack packer (encode)
 
 
 # --- field converters: raise ValueError / TypeError with a short reason ----------------------------
+def _fast(check: str, value: str = "x") -> Callable[[Callable], Callable]:
+    """Give a converter a fast path for the message builders (``_compile_builder``): where the
+    expression ``check`` on the received value ``x`` holds, the converter would return ``value``
+    (an expression on x) and is not called; anything else goes through the converter, which
+    decides (and names what is wrong). A fast path may accept less than its converter, never more
+    (tests/test_wire.py holds every builder to the plain converters)."""
+    def attach(conv: Callable) -> Callable:
+        conv.fast = (check, value)  # type: ignore[attr-defined]
+        return conv
+    return attach
+
+
+@_fast("type(x) is str")
 def _str(x) -> str:
     if not isinstance(x, str):
         raise TypeError(f"expected a string, got {type(x).__name__}")
     return x
 
 
+@_fast("type(x) is int")
 def _int(x) -> int:
     if isinstance(x, bool) or not isinstance(x, int):
         raise TypeError(f"expected an integer, got {type(x).__name__}")
     return x
 
 
+@_fast("type(x) is float and isfinite(x)")
 def _float(x) -> float:
     if type(x) is float and math.isfinite(x):  # what msgpack gives for a float: the common case first
         return x
@@ -59,6 +74,7 @@ MAX_POSITION_M = 1e7
 MAX_STAMP = 2.0**53
 
 
+@_fast("type(x) is int and 0 <= x <= MAX_COUNTER")
 def _counter(x) -> int:
     v = _int(x)
     if not 0 <= v <= MAX_COUNTER:
@@ -66,6 +82,7 @@ def _counter(x) -> int:
     return v
 
 
+@_fast("type(x) is int and -1 <= x <= MAX_COUNTER")
 def _tick(x) -> int:
     """A tick, or -1 for 'none yet'."""
     v = _int(x)
@@ -74,6 +91,7 @@ def _tick(x) -> int:
     return v
 
 
+@_fast("type(x) is float and -1.0 <= x <= MAX_STAMP")
 def _stamp(x) -> float:
     v = _float(x)
     if not -1.0 <= v <= MAX_STAMP:
@@ -81,6 +99,8 @@ def _stamp(x) -> float:
     return v
 
 
+@_fast("type(x) is list and len(x) == 2 and type(x[0]) is float and type(x[1]) is float "
+       "and abs(x[0]) <= MAX_POSITION_M and abs(x[1]) <= MAX_POSITION_M", "(x[0], x[1])")
 def _position(x) -> tuple[float, float]:
     p = _vec2(x)
     if max(abs(p[0]), abs(p[1])) > MAX_POSITION_M:
@@ -88,12 +108,15 @@ def _position(x) -> tuple[float, float]:
     return p
 
 
+@_fast("type(x) is bool")
 def _bool(x) -> bool:
     if not isinstance(x, bool):
         raise TypeError(f"expected true/false, got {type(x).__name__}")
     return x
 
 
+@_fast("type(x) is list and len(x) == 2 and type(x[0]) is float and type(x[1]) is float "
+       "and isfinite(x[0]) and isfinite(x[1])", "(x[0], x[1])")
 def _vec2(x) -> tuple[float, float]:
     if not isinstance(x, (list, tuple)) or len(x) != 2:
         raise ValueError("expected [x, y]")
@@ -257,9 +280,11 @@ def _compile_builder(cls: type, name: str, flds: tuple, converters: dict[str, Ca
     """``build(body, key) -> message``: each field of ``cls`` from ``body`` through its converter,
     defaults for absent optional fields, WireError naming the key and the field for a missing or
     bad one. Generated once per message class (as dataclasses generate ``__init__``), so that a
-    decode runs straight-line code: no loop over fields, and the instance is filled without the
-    frozen ``__init__``'s per-field ``object.__setattr__`` (a message has no ``__post_init__``)."""
-    env: dict[str, Any] = {"WireError": WireError, "new": object.__new__, "cls": cls, "MISSING": MISSING}
+    decode runs straight-line code: no loop over fields, a converter's fast path inline (``_fast``),
+    and the instance filled without the frozen ``__init__``'s per-field ``object.__setattr__`` (a
+    message has no ``__post_init__``)."""
+    env: dict[str, Any] = {"WireError": WireError, "new": object.__new__, "cls": cls, "isfinite": math.isfinite,
+                           "MAX_COUNTER": MAX_COUNTER, "MAX_STAMP": MAX_STAMP, "MAX_POSITION_M": MAX_POSITION_M}
     required = tuple(f.name for f in flds if f.default is MISSING and f.default_factory is MISSING)
     env["required"], env["required_set"] = required, frozenset(required)
     lines = ["def build(body, key):",
@@ -270,13 +295,16 @@ def _compile_builder(cls: type, name: str, flds: tuple, converters: dict[str, Ca
              "    try:"]
     for i, f in enumerate(flds):
         env[f"c{i}"] = converters[f.name]
+        fast = getattr(converters[f.name], "fast", None)
+        convert = f"{fast[1]} if {fast[0]} else c{i}(x)" if fast else f"c{i}(x)"
         lines.append(f"        field = {f.name!r}")
         if f.name in required:
-            lines.append(f"        v{i} = c{i}(body[{f.name!r}])")
+            lines += [f"        x = body[{f.name!r}]", f"        v{i} = {convert}"]
         else:
             env[f"d{i}"] = f.default if f.default is not MISSING else f.default_factory
             default = f"d{i}" if f.default is not MISSING else f"d{i}()"
-            lines.append(f"        v{i} = c{i}(body[{f.name!r}]) if {f.name!r} in body else {default}")
+            lines += [f"        if {f.name!r} in body:", f"            x = body[{f.name!r}]",
+                      f"            v{i} = {convert}", "        else:", f"            v{i} = {default}"]
     lines += ["    except (TypeError, ValueError) as e:",
               f"        raise WireError(f\"{{key}}: {name} field '{{field}}': {{e}}\") from None",
               "    m = new(cls)",
@@ -287,6 +315,7 @@ def _compile_builder(cls: type, name: str, flds: tuple, converters: dict[str, Ca
 
 
 # --- the messages --------------------------------------------------------------------------------
+@_fast("type(x) is float and -4.0 <= x <= 4.0")
 def _yaw(x) -> float:
     v = _float(x)
     if not -4.0 <= v <= 4.0:

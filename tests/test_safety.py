@@ -188,3 +188,9 @@ def test_keys_name_the_robot_they_speak_for():
     assert k.robot_of(k.cmd_vel("r1")) == "r1" and k.robot_of(k.robot_pose("r2", (1, -3))) == "r2"
     assert k.robot_of(k.world_pose("r3")) == "r3" and k.robot_of(k.params) is None
     assert Keys("t").robot_of(k.cmd_vel("r1")) is None
+    keys = [k.cmd_vel("r1"), k.robot_pose("r1", (0, 0)), k.world_pose("r1"), k.params, k.tick, "lcv/s/robot/r1",
+            "lcv/s/robot/r1/", "lcv/s/robot//pose", "lcv/s/world/r1/pose", "lcv/t/robot/r1/cmd_vel",
+            "lcv/s/robotx/r1/a", "lcv/ss/robot/r1/a", "x/s/robot/r1/a", "lcv/s/robot/r10/cmd_vel"]
+    for key in keys:  # the fast check answers as the parse does, for ids that would fool a prefix test
+        for rid in ("r1", "r10", "r", "", "r1/pose", "r1/cmd_vel", "pose", "s", "robot"):
+            assert k.speaks_for(key, rid) == (k.robot_of(key) == rid), (key, rid)

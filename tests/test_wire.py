@@ -3,6 +3,7 @@ loop over the fields would, and the bytes keep their documented form."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import MISSING
 
 import msgpack
@@ -114,3 +115,25 @@ def test_a_message_with_a_post_init_is_refused_at_registration():
 
             def __post_init__(self):
                 pass
+
+
+FAST = sorted({c for cls in wire.MESSAGES.values() for c in wire.CONVERTERS[cls].values() if hasattr(c, "fast")},
+              key=lambda c: c.__name__)
+NUMBERS = [0.0, -0.0, 1.5, -1.0, -1.0000001, 4.0, 4.0000001, -4.0, 1e7, 1e7 + 2, -1e7, 2.0**53, 2.0**53 * 2,
+           float("inf"), float("-inf"), float("nan"), 0, 1, -1, -2, 2**63 - 1, 2**63, True, False]
+VALUES = [*NUMBERS, "r1", "", None, b"x", [1.0, 2.0], (1.0, 2.0), [1.0], [1.0, 2.0, 3.0], [1, 2.0],
+          *([a, b] for a in NUMBERS[:16] for b in (0.5, float("nan"), 1e7 + 2))]
+
+
+@pytest.mark.parametrize("conv", FAST, ids=lambda c: c.__name__)
+def test_a_fast_path_accepts_only_what_its_converter_accepts_and_gives_the_same_value(conv):
+    check, value = conv.fast
+    env = {"isfinite": math.isfinite, "MAX_COUNTER": wire.MAX_COUNTER, "MAX_STAMP": wire.MAX_STAMP,
+           "MAX_POSITION_M": wire.MAX_POSITION_M}
+    taken = 0
+    for x in VALUES:
+        if eval(check, env, {"x": x}):  # noqa: S307 - the converter's own fast-path expression
+            fast = eval(value, env, {"x": x})  # noqa: S307
+            assert fast == conv(x) and type(fast) is type(conv(x)), (conv.__name__, x)
+            taken += 1
+    assert taken >= 2  # the fast path is taken for ordinary values

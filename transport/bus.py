@@ -189,7 +189,7 @@ def robot_states(bus, keys, warn: WarnOnce, timeout_s: float = 2.0) -> dict:
     """{id: wire.Status} of every live robot of a swarm (``keys``); a reply that speaks for
     another robot than its key names is dropped."""
     return {st.id: st for key, st in answers(bus, keys.all_states(), wire.Status, warn, timeout_s)
-            if keys.robot_of(key) == st.id}
+            if keys.speaks_for(key, st.id)}
 
 
 def decode_or_warn(payload: bytes, key: str, expect, warn: WarnOnce):

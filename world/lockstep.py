@@ -89,7 +89,7 @@ class LockstepWorld:
             msg = decode_or_warn(b, a, (wire.Command, wire.Ready, wire.Ack), self._warn_once)
             if msg is None:
                 continue
-            if self.keys.robot_of(a) != msg.id:
+            if not self.keys.speaks_for(a, msg.id):
                 self._warn_once(f"{a}:id", f"{a}: dropped a {msg.TYPE} that speaks for robot {msg.id!r}")
                 continue
             return msg

@@ -122,7 +122,7 @@ class RealtimeWorld:
 
     def _on_ready(self, key: str, payload: bytes) -> None:
         r = decode_or_warn(payload, key, wire.Ready, self._warn_once)
-        if r is not None and r.episode == self.episode and r.error is None and self.keys.robot_of(key) == r.id:
+        if r is not None and r.episode == self.episode and r.error is None and self.keys.speaks_for(key, r.id):
             self.ready.add(r.id)
 
     def wait_for_robots(self, stop: StopFlag, timeout_s: float) -> list[str]:
@@ -152,7 +152,7 @@ class RealtimeWorld:
         if cmd is None or not cmd.realtime or cmd.episode != self.episode:
             return
         why = None
-        if self.keys.robot_of(key) != cmd.id or cmd.id not in self.index:
+        if not self.keys.speaks_for(key, cmd.id) or cmd.id not in self.index:
             why = f"speaks for robot {cmd.id!r}"
         elif math.hypot(*cmd.vel) > self.task.max_speed_mps * (1 + SPEED_SLACK):
             why = f"asks for {math.hypot(*cmd.vel):.3g} m/s, above the top speed {self.task.max_speed_mps:g} m/s"
