@@ -7,8 +7,10 @@
    pays).
 2. The agent processes of a running real-time swarm (4 robots, mutual TLS) after 6 s: RSS, PSS
    (shared pages divided among the processes that map them) and private memory, (a) on this
-   interpreter and (b) in a robot's venv as ``lcv deploy`` installs it (msgpack, eclipse-zenoh and
-   the project's wheel: no numpy, no cryptography), made here under a temporary folder.
+   interpreter (this sandbox sets PYTHONDONTWRITEBYTECODE: every module is compiled at start, and
+   the compiler's peak stays in the heap) and (b) in a robot's venv as ``lcv deploy`` installs it
+   (msgpack, eclipse-zenoh and the project's wheel, byte-compiled by pip: no numpy, no
+   cryptography), made here under a temporary folder.
 """
 
 from __future__ import annotations
@@ -71,14 +73,24 @@ def robot_venv(where: Path) -> str:
     return str(venv / "bin" / "python")
 
 
-def swarm_memory(agent_python: str | None) -> tuple[list[dict], dict]:
+def swarm_memory(agent_python: str | None, cwd: Path | None = None) -> tuple[list[dict], dict]:
+    """Memory of the agents of a running swarm, started in ``cwd``: from a folder outside the
+    checkout, ``python -m agent`` imports the venv's installed wheel (byte-compiled by pip, as on
+    a robot), not this checkout's sources."""
+    import os
+
     from deploy.local import LocalSwarm
     from lcv import tasks
 
-    with LocalSwarm(tasks.get("antipodal"), realtime=True, world_args=("--duration", "30"),
-                    say=lambda *a, **k: None, agent_python=agent_python) as swarm:
-        time.sleep(6.0)
-        return [memory_mb(swarm.procs[rid].pid) for rid in swarm.ids], memory_mb(swarm.procs["world"].pid)
+    here = os.getcwd()
+    os.chdir(cwd or here)
+    try:
+        with LocalSwarm(tasks.get("antipodal"), realtime=True, world_args=("--duration", "30"),
+                        say=lambda *a, **k: None, agent_python=agent_python) as swarm:
+            time.sleep(6.0)
+            return [memory_mb(swarm.procs[rid].pid) for rid in swarm.ids], memory_mb(swarm.procs["world"].pid)
+    finally:
+        os.chdir(here)
 
 
 def show(label: str, agents: list[dict], world: dict | None) -> None:
@@ -102,7 +114,7 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory(prefix="lcv-bench-mem-") as tmp:
             python = robot_venv(Path(tmp))
             print(f"bare zenoh client session in the robot venv       {rss_after(python, BARE_CLIENT):6.1f} MB")
-            agents, _ = swarm_memory(python)
+            agents, _ = swarm_memory(python, cwd=Path(tmp))
             show("running, a robot's venv (what lcv deploy installs)", agents, None)
     return 0
 
