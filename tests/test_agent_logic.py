@@ -177,3 +177,33 @@ def test_a_robot_refuses_an_episode_of_another_scenario(net):
     ready = [wire.decode(p, k, wire.Ready) for k, p in net.puts if k == K.ready("r0")]
     assert ready and ready[-1].error and "start_radius_m" in ready[-1].error
     assert agent.episode is None
+
+
+def test_the_real_time_world_counts_a_robot_waiting_until_it_answers_a_pose_then_stale_or_late(net):
+    """Before a robot's first command for a pose (nothing yet, or the zeros it sends while it has no
+    pose: tick -1) it is starting, not stale, however old that zero is; afterwards a command older
+    than the timeout is stale and one for an older pose than the previous tick is late."""
+    import time
+
+    from world.batch import spawns
+    from world.realtime import RealtimeRecord, RealtimeWorld
+    from world.tick import WorldState
+
+    ids = ("r0", "r1", "r2", "r3")
+    world = RealtimeWorld(MemoryBus(net), SWARM, TASK, ids, WorldState(TASK, *spawns(TASK, [0])), rate_hz=10.0)
+    robot = MemoryBus(net)
+
+    def command(rid, tick, vel=(0.1, 0.0)):
+        robot.put(K.cmd_vel(rid), wire.encode(wire.Command(id=rid, episode=world.episode, tick=tick, vel=vel,
+                                                           version=0, stamp=0.0, realtime=True)))
+
+    command("r1", -1, (0.0, 0.0))  # no pose yet
+    command("r2", 4)
+    command("r3", 2)
+    rec = RealtimeRecord(state=world.state, late=np.zeros(4, int), stale=np.zeros(4, int), waiting=np.zeros(4, int))
+    now = time.monotonic()
+    v = world._commands(rec, tick=5, now=now + 0.1, running=[-1] * 4)
+    assert rec.waiting.tolist() == [1, 1, 0, 0] and rec.late.tolist() == [0, 0, 0, 1]
+    assert v.tolist() == [[0.0, 0.0], [0.0, 0.0], [0.1, 0.0], [0.1, 0.0]]
+    v = world._commands(rec, tick=6, now=now + 5.0, running=[-1] * 4)  # long after: r1 still starting
+    assert rec.waiting.tolist() == [2, 2, 0, 0] and rec.stale.tolist() == [0, 0, 1, 1] and not v.any()

@@ -52,7 +52,7 @@ class RealtimeRecord:
     """What a real-time run recorded beyond the WorldState: versions: (tick, robot index,
     version) at each change; late: commands older than one tick when applied, per robot;
     stale: ticks a robot was held at zero for a stale command; waiting: ticks at zero before its
-    first command (it is starting); overruns; wall_s."""
+    first command for a pose (it is starting); overruns; wall_s."""
 
     state: WorldState
     versions: list = field(default_factory=list)
@@ -240,23 +240,7 @@ class RealtimeWorld:
             next_tick += dt
             tick += 1
             self._tick = tick
-            commands = np.zeros((N, 2))
-            with self._lock:
-                latest = dict(self._latest)
-            for rid, (cmd, received) in latest.items():
-                i = self.index[rid]
-                if now - received > self.cmd_timeout_s:
-                    rec.stale[i] += 1
-                    continue
-                if cmd.tick < tick - 1:  # the command for the previous pose missed its period
-                    rec.late[i] += 1
-                commands[i] = cmd.vel
-                if cmd.version != running[i]:
-                    running[i] = cmd.version
-                    rec.versions.append((cmd.tick, i, cmd.version))
-            for rid in self.ids:
-                if rid not in latest:
-                    rec.waiting[self.index[rid]] += 1
+            commands = self._commands(rec, tick, now, running)
             if self.estop:
                 commands[:] = 0.0
             self.source.step(state, commands, dt)
@@ -274,6 +258,31 @@ class RealtimeWorld:
             rec.pose_rejected = {k: dict(v) for k, v in getattr(self.source, "rejected", {}).items() if v}
             rec.rejoined = {k: list(v) for k, v in self.rejoined.items()}
         return rec
+
+    def _commands(self, rec: RealtimeRecord, tick: int, now: float, running: list[int]) -> np.ndarray:
+        """The commands (N, 2) [m/s] the robots take at ``tick``: each robot's latest, or zero,
+        counted in ``rec``. waiting: no command for a pose yet (none at all, or only the zeros a
+        robot sends while it has no pose, tick -1: it is starting); stale: its latest is older
+        than cmd_timeout_s; late: for a pose older than the previous tick. ``running``: each
+        robot's parameter version so far (changes are recorded)."""
+        commands = np.zeros((len(self.ids), 2))
+        with self._lock:
+            latest = dict(self._latest)
+        for i, rid in enumerate(self.ids):
+            cmd, received = latest.get(rid, (None, 0.0))
+            if cmd is None or cmd.tick < 0:
+                rec.waiting[i] += 1
+                continue
+            if now - received > self.cmd_timeout_s:
+                rec.stale[i] += 1
+                continue
+            if cmd.tick < tick - 1:  # the command for the previous pose missed its period
+                rec.late[i] += 1
+            commands[i] = cmd.vel
+            if cmd.version != running[i]:
+                running[i] = cmd.version
+                rec.versions.append((cmd.tick, i, cmd.version))
+        return commands
 
     def _publish(self, tick: int) -> None:
         """Every robot's pose, except those the pose source has no fresh, plausible pose for
