@@ -88,10 +88,13 @@ class WorldState:
     def move(self, J: np.ndarray, v: np.ndarray) -> None:
         """Robots J take commands v (L, |J|, 2) [m/s]: clamped to the top speed, integrated."""
         v, over = clamp_speed(np.asarray(v, dtype=float), self.task.max_speed_mps)
+        rows: slice | np.ndarray = J
+        if len(J) == len(self._all) and np.array_equal(J, self._all):
+            rows = slice(None)  # every robot in order (synchronous): in place, no gather and scatter
         if over.any():
-            self.clamped[:, J] += over
-        self.pos[:, J] += v * self.task.dt_s
-        self.vel[:, J] = v
+            self.clamped[:, rows] += over
+        self.pos[:, rows] += v * self.task.dt_s
+        self.vel[:, rows] = v
 
     def observe(self, pos: np.ndarray, vel: np.ndarray, yaw: np.ndarray | None = None) -> None:
         """Poses measured, not simulated (motion capture): pos, vel (L, N, 2), yaw (L, N)."""
