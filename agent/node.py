@@ -109,7 +109,8 @@ class Agent:
         self.roster: Roster | None = None
         self.estopped = False
         self._cells: dict[tuple[int, int], object] = {}
-        self._pose_key: str | None = None
+        self._pose_key: str | None = None  # robot/<id>/pose/<cell>: where this robot's pose goes
+        self._pose_cell: tuple[int, int] | None = None
         self._cells_at: tuple[float, float] | None = None  # where the cell set was last computed
         self._warn_once = WarnOnce(log)
         self.commands_sent = 0
@@ -407,11 +408,11 @@ class Agent:
         x, y = self.own_pose[0].pos
         R = self.task.sensing.range_m
         cell_m = R / CELLS_PER_RANGE
-        key = self.keys.robot_pose(self.id, cell_of(x, y, cell_m))
-        if key != self._pose_key:
+        cell = cell_of(x, y, cell_m)
+        if cell != self._pose_cell:  # a new cell: publish there (the key is built only then)
             if self._pose_key is not None:
                 self.bus.forget_publisher(self._pose_key)
-            self._pose_key = key
+            self._pose_cell, self._pose_key = cell, self.keys.robot_pose(self.id, cell)
         margin = CELL_MARGIN * cell_m
         if self._cells_at is not None and math.dist(self._cells_at, (x, y)) < margin:
             return
