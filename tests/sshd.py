@@ -5,7 +5,9 @@ namespace test. Both check the client's key and present a host key the test's kn
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
+import signal
 import subprocess
 import threading
 import warnings
@@ -43,6 +45,7 @@ class LoopbackSSH:
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
         self.thread.start()
         self.servers: list = []
+        self.procs: set = set()  # the sessions' shells still running
 
     def add(self, home: Path, authorized: Path) -> Server:
         home.mkdir(parents=True, exist_ok=True)
@@ -53,6 +56,7 @@ class LoopbackSSH:
             proc = await asyncio.create_subprocess_shell(
                 process.command or "true", stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
                 stderr=asyncio.subprocess.PIPE, cwd=str(home), env=env, start_new_session=True)
+            self.procs.add(proc)
 
             async def feed():
                 while data := await process.stdin.read(65536):
@@ -68,6 +72,7 @@ class LoopbackSSH:
             await asyncio.gather(drain(proc.stdout, process.stdout), drain(proc.stderr, process.stderr))
             code = await proc.wait()
             feeding.cancel()
+            self.procs.discard(proc)
             process.exit(code)
 
         async def start():
@@ -86,6 +91,12 @@ class LoopbackSSH:
             for s in self.servers:
                 s.close()
                 await s.wait_closed()
+            for proc in list(self.procs):  # a session still running: stop it and close its pipes
+                with contextlib.suppress(ProcessLookupError):  # while the loop runs (else a warning
+                    os.killpg(proc.pid, signal.SIGKILL)  # when the transport is collected later)
+                with contextlib.suppress(asyncio.TimeoutError):
+                    await asyncio.wait_for(proc.wait(), 5)
+                proc._transport.close()  # private, but the only way to close pipes a grandchild holds
         asyncio.run_coroutine_threadsafe(stop(), self.loop).result(10)
         self.loop.call_soon_threadsafe(self.loop.stop)
         self.thread.join(timeout=5)
