@@ -262,7 +262,8 @@ class RealtimeWorld:
     def _commands(self, rec: RealtimeRecord, tick: int, now: float, running: list[int]) -> np.ndarray:
         """The commands (N, 2) [m/s] the robots take at ``tick``: each robot's latest, or zero,
         counted in ``rec``. waiting: no command for a pose yet (none at all, or only the zeros a
-        robot sends while it has no pose, tick -1: it is starting); stale: its latest is older
+        robot sends while it has no pose, tick -1: it is starting, or starting again after a
+        restart, which robots_lost / robots_rejoined record); stale: its latest is older
         than cmd_timeout_s; late: for a pose older than the previous tick. ``running``: each
         robot's parameter version so far (changes are recorded)."""
         commands = np.zeros((len(self.ids), 2))
