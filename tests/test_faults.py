@@ -66,6 +66,18 @@ def lcv_up(*args, out: Path) -> subprocess.Popen:
                             cwd=ROOT)
 
 
+def wait_for_swarm(name: str, up: subprocess.Popen, out: Path, n: int = 5, timeout_s: float = 30.0) -> dict:
+    """The swarm's pids once its world and agents (n processes) are running; if they are not in
+    time, fail saying what is running, whether the launcher exited, and the end of its log."""
+    if wait_for(lambda: len(swarm_pids(name)) == n, timeout_s):
+        return swarm_pids(name)
+    log = out.parent / f"{out.name}.launcher.log"
+    tail = log.read_text(errors="replace").splitlines()[-15:] if log.exists() else ["(no launcher log)"]
+    pytest.fail(f"swarm {name}: {sorted(swarm_pids(name))} running after {timeout_s:g} s, launcher "
+                f"{'exited with ' + str(up.returncode) if up.poll() is not None else 'running'}; its log ends:\n"
+                + "\n".join(tail))
+
+
 def stop_group(p: subprocess.Popen) -> None:
     if p.poll() is None:
         os.killpg(p.pid, signal.SIGTERM)
@@ -109,7 +121,7 @@ def test_a_killed_agent_is_reported_by_id_and_time_and_lcv_up_exits_non_zero(tmp
     out = tmp_path / "up"
     up = lcv_up("antipodal", "--realtime", "--duration", "6", "--swarm", "faultkill", out=out)
     try:
-        assert wait_for(lambda: len(swarm_pids("faultkill")) == 5, 30)
+        wait_for_swarm("faultkill", up, out)
         time.sleep(2.0)
         os.kill(swarm_pids("faultkill")["r2"], signal.SIGKILL)
         up.wait(timeout=40)
@@ -128,7 +140,7 @@ def test_a_world_killed_10_s_in_leaves_a_recording_of_at_least_9_s_that_lcv_repo
     out = tmp_path / "up"
     up = lcv_up("antipodal", "--realtime", "--duration", "60", "--swarm", "faultworld", out=out)
     try:
-        assert wait_for(lambda: len(swarm_pids("faultworld")) == 5, 30)
+        wait_for_swarm("faultworld", up, out)
         assert wait_for(lambda: (out / "recording.mcap").exists(), 30)
         time.sleep(10.0)
         os.kill(swarm_pids("faultworld")["world"], signal.SIGKILL)
@@ -151,8 +163,7 @@ def test_whatever_stops_the_launcher_stops_its_world_and_agents_within_a_second(
     out = tmp_path / "up"
     up = lcv_up("antipodal", "--realtime", "--duration", "60", "--swarm", name, out=out)
     try:
-        assert wait_for(lambda: len(swarm_pids(name)) == 5, 30)
-        pids = swarm_pids(name)
+        pids = wait_for_swarm(name, up, out)
         time.sleep(1.0)
         os.kill(up.pid, sig)  # the launcher alone, not its process group
         gone = wait_for(lambda: not any(running(p) for p in pids.values()), 3.0)
