@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -66,10 +67,7 @@ def robot_venv(where: Path) -> str:
     cached = sorted(remote.WHEEL_CACHE.glob("*/*.whl"))
     links = sum((["--find-links", str(d)] for d in {w.parent for w in cached}), [])
     subprocess.run([*pip, *links, *remote.ROBOT_REQUIREMENTS], check=True)
-    wheels = where / "wheels"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w",
-                    str(wheels), str(ROOT)], check=True, capture_output=True)
-    subprocess.run([*pip, "--no-deps", *map(str, wheels.glob("lcv_swarm-*.whl"))], check=True)
+    subprocess.run([*pip, "--no-deps", str(remote.project_wheel())], check=True)  # the wheel lcv deploy ships
     return str(venv / "bin" / "python")
 
 
@@ -77,8 +75,6 @@ def swarm_memory(agent_python: str | None, cwd: Path | None = None) -> tuple[lis
     """Memory of the agents of a running swarm, started in ``cwd``: from a folder outside the
     checkout, ``python -m agent`` imports the venv's installed wheel (byte-compiled by pip, as on
     a robot), not this checkout's sources."""
-    import os
-
     from deploy.local import LocalSwarm
     from lcv import tasks
 

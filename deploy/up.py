@@ -19,7 +19,7 @@ from lcv import inventory, tasks
 from lcv.config import controller_from_dict
 from lcv.errors import EpisodeError, UserError
 from lcv.tasks.base import Trajectory
-from lcv.wire import human, write_json
+from lcv.wire import SENSING, human, write_json
 from tuner.episodes import result_from_reply
 from tuner.outputs import output_dir
 
@@ -186,7 +186,7 @@ def register(sub) -> None:
                    help="real time (poses streamed at a fixed rate) instead of one lockstep episode")
     p.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")
     p.add_argument("--rate", type=float, metavar="HZ", help="real time: world rate (default 1/dt)")
-    p.add_argument("--sensing", choices=("robots", "world"), default="robots",
+    p.add_argument("--sensing", choices=SENSING, default="robots",
                    help="real time: robots hear each other's poses (default), or the world sends every "
                         "pose in one snapshot per tick (motion-capture labs, large simulated swarms)")
     p.add_argument("--order", choices=["sequential", "synchronous"], default="sequential",

@@ -180,20 +180,13 @@ class Keys:
 
     def speaks_for(self, key: str, rid: str) -> bool:
         """Whether ``key`` is a ``robot/<rid>/...`` or ``world/<rid>/...`` key of this swarm: the
-        id a message's key names is the id in its body. ``robot_of(key) == rid``, in a few string
-        comparisons (the agent checks every neighbour pose it hears)."""
+        id a message's key names is the id in its body, in a few string comparisons (the agent
+        checks every neighbour pose it hears)."""
         for p in self._id_prefixes:
             if key.startswith(p):
                 end = len(p) + len(rid)
                 return key.startswith(rid, len(p)) and key.startswith("/", end) and "/" not in rid
         return False
-
-    def robot_of(self, key: str) -> str | None:
-        """The robot id a ``robot/<id>/...`` or ``world/<id>/...`` key of this swarm names, or None."""
-        parts = key.split("/")
-        if len(parts) >= 5 and parts[:2] == [ROOT, self.swarm] and parts[2] in ("robot", "world"):
-            return parts[3]
-        return None
 
     def parse_alive(self, key: str) -> tuple[str, str, str] | None:
         """(role, id, instance) of a liveliness key of this swarm, or None."""

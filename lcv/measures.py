@@ -192,7 +192,6 @@ class Measurements(Memo):
         return np.where(any_[..., None], vec, 0.0), np.where(any_, counter, 0.0), any_
 
 
-
 # --- the library ------------------------------------------------------------------------------
 #: What a measurement needs from its task beyond robots ('goal', 'search_points'), declared once
 #: in lcv.lean; checked when a controller is loaded for a task (Task.check_controller).

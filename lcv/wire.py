@@ -58,8 +58,6 @@ def _int(x) -> int:
 
 @_fast("type(x) is float and isfinite(x)")
 def _float(x) -> float:
-    if type(x) is float and math.isfinite(x):  # what msgpack gives for a float: the common case first
-        return x
     if isinstance(x, bool) or not isinstance(x, (int, float)):
         raise TypeError(f"expected a number, got {type(x).__name__}")
     if not math.isfinite(x):
@@ -99,8 +97,8 @@ def _stamp(x) -> float:
     return v
 
 
-@_fast("type(x) is list and len(x) == 2 and type(x[0]) is float and type(x[1]) is float "
-       "and abs(x[0]) <= MAX_POSITION_M and abs(x[1]) <= MAX_POSITION_M", "(x[0], x[1])")
+@_fast("(type(x) is list or type(x) is tuple) and len(x) == 2 and type(x[0]) is float "
+       "and type(x[1]) is float and abs(x[0]) <= MAX_POSITION_M and abs(x[1]) <= MAX_POSITION_M", "(x[0], x[1])")
 def _position(x) -> tuple[float, float]:
     p = _vec2(x)
     if max(abs(p[0]), abs(p[1])) > MAX_POSITION_M:
@@ -115,8 +113,8 @@ def _bool(x) -> bool:
     return x
 
 
-@_fast("type(x) is list and len(x) == 2 and type(x[0]) is float and type(x[1]) is float "
-       "and isfinite(x[0]) and isfinite(x[1])", "(x[0], x[1])")
+@_fast("(type(x) is list or type(x) is tuple) and len(x) == 2 and type(x[0]) is float "
+       "and type(x[1]) is float and isfinite(x[0]) and isfinite(x[1])", "(x[0], x[1])")
 def _vec2(x) -> tuple[float, float]:
     if not isinstance(x, (list, tuple)) or len(x) != 2:
         raise ValueError("expected [x, y]")
@@ -284,27 +282,20 @@ def _compile_builder(cls: type, name: str, flds: tuple, converters: dict[str, Ca
     and the instance filled without the frozen ``__init__``'s per-field ``object.__setattr__`` (a
     message has no ``__post_init__``)."""
     env: dict[str, Any] = {"WireError": WireError, "new": object.__new__, "cls": cls, "isfinite": math.isfinite,
-                           "MAX_COUNTER": MAX_COUNTER, "MAX_STAMP": MAX_STAMP, "MAX_POSITION_M": MAX_POSITION_M}
-    required = tuple(f.name for f in flds if f.default is MISSING and f.default_factory is MISSING)
-    env["required"], env["required_set"] = required, frozenset(required)
-    lines = ["def build(body, key):",
-             "    if not required_set.issubset(body):",
-             "        field = next(f for f in required if f not in body)",
-             f"        raise WireError(f\"{{key}}: {name} is missing field '{{field}}'\")",
-             "    field = None",
-             "    try:"]
+                           "MISSING": MISSING, "MAX_COUNTER": MAX_COUNTER, "MAX_STAMP": MAX_STAMP,
+                           "MAX_POSITION_M": MAX_POSITION_M}
+    lines = ["def build(body, key):", "    get = body.get", "    try:"]
     for i, f in enumerate(flds):
         env[f"c{i}"] = converters[f.name]
         fast = getattr(converters[f.name], "fast", None)
         convert = f"{fast[1]} if {fast[0]} else c{i}(x)" if fast else f"c{i}(x)"
-        lines.append(f"        field = {f.name!r}")
-        if f.name in required:
-            lines += [f"        x = body[{f.name!r}]", f"        v{i} = {convert}"]
+        if f.default is MISSING and f.default_factory is MISSING:
+            absent = f"raise WireError(f\"{{key}}: {name} is missing field '{f.name}'\")"
         else:
             env[f"d{i}"] = f.default if f.default is not MISSING else f.default_factory
-            default = f"d{i}" if f.default is not MISSING else f"d{i}()"
-            lines += [f"        if {f.name!r} in body:", f"            x = body[{f.name!r}]",
-                      f"            v{i} = {convert}", "        else:", f"            v{i} = {default}"]
+            absent = f"v{i} = d{i}" if f.default is not MISSING else f"v{i} = d{i}()"
+        lines += [f"        field, x = {f.name!r}, get({f.name!r}, MISSING)",
+                  "        if x is MISSING:", f"            {absent}", "        else:", f"            v{i} = {convert}"]
     lines += ["    except (TypeError, ValueError) as e:",
               f"        raise WireError(f\"{{key}}: {name} field '{{field}}': {{e}}\") from None",
               "    m = new(cls)",

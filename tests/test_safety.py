@@ -183,14 +183,23 @@ def test_the_ledger_is_bounded_and_ignores_robots_outside_the_swarm():
         ledger.close()
 
 
+def robot_of(keys: Keys, key: str) -> str | None:
+    """The robot id a robot/<id>/... or world/<id>/... key of a swarm names, by splitting it (the
+    reference Keys.speaks_for must agree with)."""
+    parts = key.split("/")
+    if len(parts) >= 5 and parts[:2] == keys.prefix.split("/") and parts[2] in ("robot", "world"):
+        return parts[3]
+    return None
+
+
 def test_keys_name_the_robot_they_speak_for():
     k = Keys("s")
-    assert k.robot_of(k.cmd_vel("r1")) == "r1" and k.robot_of(k.robot_pose("r2", (1, -3))) == "r2"
-    assert k.robot_of(k.world_pose("r3")) == "r3" and k.robot_of(k.params) is None
-    assert Keys("t").robot_of(k.cmd_vel("r1")) is None
+    assert k.speaks_for(k.cmd_vel("r1"), "r1") and k.speaks_for(k.robot_pose("r2", (1, -3)), "r2")
+    assert k.speaks_for(k.world_pose("r3"), "r3") and not k.speaks_for(k.params, "params")
+    assert not Keys("t").speaks_for(k.cmd_vel("r1"), "r1")
     keys = [k.cmd_vel("r1"), k.robot_pose("r1", (0, 0)), k.world_pose("r1"), k.params, k.tick, "lcv/s/robot/r1",
             "lcv/s/robot/r1/", "lcv/s/robot//pose", "lcv/s/world/r1/pose", "lcv/t/robot/r1/cmd_vel",
             "lcv/s/robotx/r1/a", "lcv/ss/robot/r1/a", "x/s/robot/r1/a", "lcv/s/robot/r10/cmd_vel"]
     for key in keys:  # the fast check answers as the parse does, for ids that would fool a prefix test
         for rid in ("r1", "r10", "r", "", "r1/pose", "r1/cmd_vel", "pose", "s", "robot"):
-            assert k.speaks_for(key, rid) == (k.robot_of(key) == rid), (key, rid)
+            assert k.speaks_for(key, rid) == (robot_of(k, key) == rid), (key, rid)

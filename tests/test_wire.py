@@ -68,6 +68,9 @@ def test_every_message_decodes_as_the_plain_field_loop_does_and_round_trips(case
     spoilt = {**body, name: data.draw(BAD)}
     assert outcome(lambda b: wire.BUILDERS[cls](b, key), spoilt) == outcome(
         lambda b: reference_build(cls, b, key), spoilt)
+    other = data.draw(st.sampled_from([f.name for f in wire.FIELDS[cls]]))  # spoilt and another dropped:
+    both = {k: v for k, v in spoilt.items() if k != other}  # the first field in order decides
+    assert outcome(lambda b: wire.BUILDERS[cls](b, key), both) == outcome(lambda b: reference_build(cls, b, key), both)
 
 
 def test_a_missing_or_bad_field_is_named_with_its_key():

@@ -52,7 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--realtime", action="store_true",
                    help="stream poses at a fixed rate instead of serving lockstep episodes")
     p.add_argument("--rate", type=float, metavar="HZ", help="real-time rate (default 1/dt of the task)")
-    p.add_argument("--sensing", choices=("robots", "world"), default="robots",
+    p.add_argument("--sensing", choices=wire.SENSING, default="robots",
                    help="real time: robots (each robot is sent its own pose and hears its neighbours', "
                         "the default) or world (the world sends every pose in one snapshot per tick: for a "
                         "motion-capture lab, where every pose comes from one place anyway, and large "

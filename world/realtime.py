@@ -288,13 +288,14 @@ class RealtimeWorld:
     def _publish(self, tick: int) -> None:
         """Every robot's pose, except those the pose source has no fresh, plausible pose for
         (motion capture): their agents' watchdogs then send zero."""
-        groups = self.task.group_of
-        pos, vel, yaw = self.state.pos[0], self.state.vel[0], self.state.yaw[0]
+        groups = self.task.group_ids
+        pos, vel = self.state.pos[0], self.state.vel[0]
+        yaw = [math.remainder(y, 2 * math.pi) for y in self.state.yaw[0].tolist()]  # (-pi, pi]
         fresh = getattr(self.source, "fresh", None)
         if self.sensing == "world":  # one message for everyone, instead of N poses and N (N-1) forwards
             self.bus.put(self.keys.world_snapshot, wire.encode(wire.Snapshot(
-                tick=tick, pos=pos, vel=vel, yaw=np.array([math.remainder(y, 2 * math.pi) for y in yaw]),
-                fresh=tuple(True for _ in self.ids) if fresh is None else tuple(bool(f) for f in fresh),
+                tick=tick, pos=pos, vel=vel, yaw=np.array(yaw),
+                fresh=(True,) * len(self.ids) if fresh is None else tuple(bool(f) for f in fresh),
                 env={k: v[0] for k, v in self.state.env.items()})), reliable=False)
             return
         for i, rid in enumerate(self.ids):
@@ -302,8 +303,7 @@ class RealtimeWorld:
                 continue
             self.bus.put(self.keys.world_pose(rid), wire.encode(wire.Pose(
                 id=rid, stamp=float(tick), pos=(float(pos[i, 0]), float(pos[i, 1])),
-                vel=(float(vel[i, 0]), float(vel[i, 1])), group=int(groups[i]),
-                yaw=float(math.remainder(yaw[i], 2 * math.pi)))), reliable=False)
+                vel=(float(vel[i, 0]), float(vel[i, 1])), group=groups[i], yaw=yaw[i])), reliable=False)
         if self.state.env:
             self.bus.put(self.keys.env, wire.encode(wire.Env(
                 stamp=float(tick), arrays={k: v[0] for k, v in self.state.env.items()})), reliable=False)
