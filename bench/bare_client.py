@@ -1,4 +1,7 @@
-"""A bare zenoh-python lockstep client: answer every tick with a 64-byte reply (no law)."""
+"""A bare zenoh-python lockstep client: answer every tick with a 64-byte reply (no law).
+
+With ``--wire``, the same loop with lcv's codec and nothing else: each tick is decoded as a
+``Tick`` (checked, as a robot does) and answered with an encoded ``Command`` (no law, no agent)."""
 
 import signal
 import sys
@@ -9,8 +12,21 @@ import zenoh
 from transport import ZenohOptions
 
 endpoint, rid = sys.argv[1], sys.argv[2]
+use_wire = "--wire" in sys.argv[3:]
+if use_wire:
+    from lcv import wire
 stop = threading.Event()
 signal.signal(signal.SIGTERM, lambda *a: stop.set())
+
+
+def reply(payload: bytes) -> bytes:
+    if not use_wire:
+        return payload[:8] + bytes(56)
+    tick = wire.decode(payload, "bare/tick", wire.Tick)
+    return wire.encode(wire.Command(id=rid, episode=tick.episode, tick=tick.tick, vel=(0.0, 0.0), version=0,
+                                    stamp=0.0, realtime=False))
+
+
 with zenoh.open(ZenohOptions(mode="client", connect=(endpoint,)).config()) as s:
     pub = s.declare_publisher(f"bare/reply/{rid}", congestion_control=zenoh.CongestionControl.BLOCK)
     ticks: list = []
@@ -28,7 +44,7 @@ with zenoh.open(ZenohOptions(mode="client", connect=(endpoint,)).config()) as s:
             cond.wait(0.2)
             todo, ticks[:] = list(ticks), []
         for t in todo:
-            pub.put(t[:8] + bytes(56))
+            pub.put(reply(t))
     tok.undeclare()
     sub.undeclare()
     pub.undeclare()

@@ -4,7 +4,9 @@
 
 1. Lockstep steps per second with one process per robot, N = 4, 15, 40, 100 (the antipodal,
    cohesion, flocking and pattern tasks), synchronous and sequential, beside a bare zenoh-python
-   lockstep loop (one tick broadcast, N 64-byte replies, no law) measured in the same run.
+   lockstep loop (one tick broadcast, N 64-byte replies, no law) measured in the same run, and
+   the same loop with lcv's codec alone (a Tick decoded and a Command encoded by every client, the
+   Commands decoded by the world): how much of the gap the wire itself is.
 2. Where the CPU of a lockstep step goes (N=4, synchronous): milliseconds of CPU per step for
    the world and per agent, split into the process's main thread, its other Python threads (zenoh's
    callback dispatch) and zenoh's own threads (rx, tx, ...), from /proc/<pid>/task/*/stat.
@@ -26,28 +28,33 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from deploy.local import LocalSwarm
-from lcv import tasks
+from lcv import tasks, wire
 from transport import ZenohOptions, free_endpoint
 
 TASK_OF_SIZE = {4: "antipodal", 15: "cohesion", 40: "flocking", 100: "pattern"}
 HERE = Path(__file__).resolve().parent
 
 
-def bare_loop(n: int, seconds: float) -> tuple[float, float]:
-    """(ticks per second, ms of CPU per tick per client) of the bare loop with n client processes."""
+def bare_loop(n: int, seconds: float, use_wire: bool = False) -> tuple[float, float]:
+    """(ticks per second, ms of CPU per tick per client) of the bare loop with n client processes.
+    use_wire: with lcv's codec and nothing else (the world encodes a Tick and decodes every
+    Command; each client decodes the Tick and encodes a Command): what the wire alone costs."""
     endpoint = free_endpoint()
     replies: queue.Queue = queue.Queue()
+    pos = np.zeros((n, 2))
     with zenoh.open(ZenohOptions(mode="router", listen=(endpoint,)).config()) as s:
         alive = set()
         tok = s.liveliness().declare_subscriber("bare/alive/*", lambda smp: alive.add(str(smp.key_expr)),
                                                 history=True)
-        sub = s.declare_subscriber("bare/reply/*", lambda smp: replies.put(1))
+        sub = s.declare_subscriber("bare/reply/*", lambda smp: replies.put(smp.payload.to_bytes()))
         pub = s.declare_publisher("bare/tick", congestion_control=zenoh.CongestionControl.BLOCK)
         env = dict(os.environ, PYTHONPATH=str(HERE.parent))
-        procs = [subprocess.Popen([sys.executable, str(HERE / "bare_client.py"), endpoint, f"c{i}"],
+        procs = [subprocess.Popen([sys.executable, str(HERE / "bare_client.py"), endpoint, f"c{i}",
+                                   *(["--wire"] if use_wire else [])],
                                   start_new_session=True, env=env) for i in range(n)]
         try:
             deadline = time.monotonic() + 60
@@ -57,9 +64,14 @@ def bare_loop(n: int, seconds: float) -> tuple[float, float]:
             cpu0 = sum(sum(thread_cpu_s(p.pid).values()) for p in procs)
             ticks, t0 = 0, time.monotonic()
             while time.monotonic() - t0 < seconds:
-                pub.put(ticks.to_bytes(8, "little") + bytes(56 + 32 * n))  # a snapshot-sized payload
-                for _ in range(n):
-                    replies.get(timeout=5)
+                if use_wire:
+                    pub.put(wire.encode(wire.Tick(episode="bare", tick=ticks, robots=None, pos=pos, vel=pos)))
+                    for _ in range(n):
+                        wire.decode(replies.get(timeout=5), "bare/reply", wire.Command)
+                else:
+                    pub.put(ticks.to_bytes(8, "little") + bytes(56 + 32 * n))  # a snapshot-sized payload
+                    for _ in range(n):
+                        replies.get(timeout=5)
                 ticks += 1
             rate = ticks / (time.monotonic() - t0)
             client_ms = 1e3 * (sum(sum(thread_cpu_s(p.pid).values()) for p in procs) - cpu0) / max(ticks, 1) / n
@@ -178,10 +190,12 @@ def main(argv=None) -> int:
     for n in args.sizes:
         bare, client_ms = bare_loop(n, args.seconds)
         ours = lockstep(n, args.seconds)
+        with_wire, wire_ms = bare_loop(n, args.seconds, use_wire=True)
         print(f"N={n:3d} ({TASK_OF_SIZE[n]:9s}) bare loop {bare:7.1f} ticks/s ({client_ms:.3f} ms CPU per "
               f"tick per client) | lcv synchronous "
               f"{ours['synchronous']:7.1f} steps/s ({100 * ours['synchronous'] / bare:5.1f} % of bare) | "
-              f"sequential {ours['sequential']:7.1f} steps/s", flush=True)
+              f"sequential {ours['sequential']:7.1f} steps/s | the bare loop with lcv's wire alone "
+              f"{with_wire:7.1f} ticks/s ({100 * with_wire / bare:5.1f} %, {wire_ms:.3f} ms per client)", flush=True)
     rate, split = cpu_split()
     for who, roles in split.items():
         parts = ", ".join(f"{role} {ms:.3f}" for role, ms in sorted(roles.items(), key=lambda kv: -kv[1])
