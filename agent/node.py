@@ -345,7 +345,8 @@ class Agent:
         self._apply_due(t.tick)
         i = roster.index(self.id)
         N = len(roster.ids)
-        bad = self._snapshot_mismatch(t.env, pos=(t.pos.shape, (N, 2)), vel=(t.vel.shape, (N, 2)))
+        fits = t.pos.shape == t.vel.shape == (N, 2) and not t.env and not self._env_shapes  # the usual case
+        bad = None if fits else self._snapshot_mismatch(t.env, pos=(t.pos.shape, (N, 2)), vel=(t.vel.shape, (N, 2)))
         if bad:
             self._warn_once("tick-snapshot", f"tick {t.tick}: dropped: {bad}")
             return
@@ -496,6 +497,8 @@ class Agent:
 
     def _apply_due(self, tick: int | None) -> None:
         """Apply pending updates whose moment has come; called only between control steps."""
+        if not self.params.pending:
+            return
         for version in self.params.due(tick, self.clock.time()):
             log.info("now running parameters v%d (%s)", version, self.params.controller.digest())
             self._ack(version, "applied", tick=tick)

@@ -18,6 +18,7 @@ from lcv.errors import UnknownNameError
 from lcv.tasks.conformance import check
 from tests.helpers import plain_episode
 from world.batch import run, run_parallel, spawns, worker_pool
+from world.tick import WorldState, run_levels
 
 SEEDS = range(6)
 
@@ -126,6 +127,37 @@ def test_batch_engine_equals_plain_per_robot_law(name, order):
     for b in range(3):
         ref = plain_episode(T, T.preset.with_P(Ps[b]), pos0[b], vel0[b], order, steps)
         np.testing.assert_allclose(res.pos[:, b], ref, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("order", ORDERS)
+@pytest.mark.parametrize("name", tasks.names())
+def test_a_tick_scored_later_is_the_tick_scored_at_once(name, order):
+    """The lockstep world scores a tick while the robots compute the next one (end_tick with
+    defer_score, then score() after the next snapshot went out): trajectory, environment, cost
+    terms and totals are bitwise those of scoring at once, and nothing moves unscored."""
+    T = tasks.get(name)
+    pos0, vel0 = spawns(T, [5])
+
+    P = T.preset.P_array[None, None]
+
+    def episode(deferred: bool) -> WorldState:
+        state = WorldState(T, pos0, vel0, record=True)
+        for tick in range(12):
+            def command(J, tick=tick):
+                if deferred and tick % 3:  # sometimes scored before the robots answer, else by move()
+                    state.score()
+                return T.command(T.preset, state.view(J), P)
+            run_levels(state, order, command, defer_score=deferred)
+        return state
+
+    now, later = episode(False), episode(True)
+    a, b = now.recorded(), later.recorded()
+    for k in ("pos", "vel"):
+        assert np.array_equal(a[k], b[k])
+    for k in ("terms", "env"):
+        assert a[k].keys() == b[k].keys() and all(np.array_equal(a[k][name], b[k][name]) for name in a[k])
+    assert {k: v.tolist() for k, v in now.totals.items()} == {k: v.tolist() for k, v in later.totals.items()}
+    assert later.ticks == now.ticks == 12 and later.score() == {}  # scored once, never twice
 
 
 def test_parallel_batch_is_identical_to_one_call():

@@ -49,7 +49,8 @@ class Bus:
             return pub
 
     def put(self, key: str, payload: bytes, reliable: bool = True) -> None:
-        self.publisher(key, reliable).put(payload)
+        pub = self._publishers.get(key)  # (a dict read is atomic: the lock guards declaring only)
+        (pub if pub is not None else self.publisher(key, reliable)).put(payload)
 
     def forget_publisher(self, key: str) -> None:
         with self._lock:

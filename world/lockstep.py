@@ -181,6 +181,7 @@ class LockstepWorld:
                 else:
                     for rid in robots:
                         self.bus.put(self.keys.robot_tick(rid), tick_msg)
+                state.score()  # the last tick's cost and record, while the robots compute
                 v = self._collect(episode, tick, J)
                 for j in J:
                     if self._last_version[j] != running[j]:
@@ -188,7 +189,7 @@ class LockstepWorld:
                         versions.append((tick, int(j), running[j]))
                 return v[None]
 
-            run_levels(state, req.order, command)
+            run_levels(state, req.order, command, defer_score=True)
         rec = state.recorded()
         return (rec["pos"][:, 0], rec["vel"][:, 0], {k: v[:, 0] for k, v in rec["env"].items()},
                 {k: [float(x) for x in v[:, 0]] for k, v in rec["terms"].items()}, tuple(versions),

@@ -9,6 +9,8 @@ environment state, the cost totals and, when recording, every tick. Within a tic
    ``move``s them with their commands (clamped to the task's top speed, then ``x += v dt``), or,
    for poses measured rather than simulated, ``observe``s them;
 3. calls ``end_tick()``: the environment is updated, the cost terms are read and recorded.
+   A world that waits for robots may score the tick later (``end_tick(defer_score=True)``, then
+   ``score()`` while the robots compute the next one); nothing moves before it is scored.
 
 So the batch engine, the lockstep world and the real-time world share every line of it.
 """
@@ -53,6 +55,7 @@ class WorldState:
     yaw: np.ndarray = field(init=False)  # (L, N) headings [rad]: 0 for simulated holonomic robots
     ticks: int = 0
     _rec: dict[str, Any] = field(default_factory=dict)
+    _unscored: bool = False  # a tick has ended and its cost terms are not read yet
 
     def __post_init__(self):
         # Rows fastest in memory (Fortran order): every array op then runs long inner loops over
@@ -78,6 +81,8 @@ class WorldState:
     # --- within a tick ----------------------------------------------------------------------------
     def levels(self, order: str) -> list[np.ndarray]:
         """Groups of robot indices that are evaluated together this tick (see update_levels)."""
+        if order == "synchronous":
+            return [self._all]  # (update_levels' answer, as the one array move() knows without comparing)
         return update_levels(self.pos, order, self.task.sensing.range_m, self.task.max_speed_mps * self.task.dt_s)
 
     def view(self, J: np.ndarray) -> LocalView:
@@ -87,9 +92,11 @@ class WorldState:
 
     def move(self, J: np.ndarray, v: np.ndarray) -> None:
         """Robots J take commands v (L, |J|, 2) [m/s]: clamped to the top speed, integrated."""
+        if self._unscored:
+            self.score()
         v, over = clamp_speed(np.asarray(v, dtype=float), self.task.max_speed_mps)
         rows: slice | np.ndarray = J
-        if len(J) == len(self._all) and np.array_equal(J, self._all):
+        if J is self._all or (len(J) == len(self._all) and np.array_equal(J, self._all)):
             rows = slice(None)  # every robot in order (synchronous): in place, no gather and scatter
         if over.any():
             self.clamped[:, rows] += over
@@ -103,11 +110,24 @@ class WorldState:
         if yaw is not None:
             self.yaw[...] = yaw
 
-    def end_tick(self) -> dict[str, np.ndarray]:
-        """Update the environment, read this tick's cost terms {term: (L,)}, record the tick."""
+    def end_tick(self, defer_score: bool = False) -> dict[str, np.ndarray]:
+        """Update the environment, read this tick's cost terms {term: (L,)}, record the tick. With
+        ``defer_score``, the terms are read and the tick recorded at the next ``score()`` (or
+        ``move``, which scores first), and {} is returned: the next tick's snapshot can go out
+        first, as it depends on the environment only."""
         task = self.task
         if task.environment is not None:
             self.env = task.environment.update(self.env, self.pos)
+        self._unscored = True
+        return {} if defer_score else self.score()
+
+    def score(self) -> dict[str, np.ndarray]:
+        """Read the cost terms {term: (L,)} of the tick that has ended and record it; {} if it
+        was scored already."""
+        if not self._unscored:
+            return {}
+        self._unscored = False
+        task = self.task
         terms = {} if task.cost is None else task.cost(task, self.pos, self.env or None)
         for name, value in terms.items():
             self.totals[name] = self.totals.get(name, 0.0) + value
@@ -125,6 +145,7 @@ class WorldState:
     # --- what was recorded ------------------------------------------------------------------------
     def recorded(self) -> dict:
         """pos, vel (T+1, L, N, 2); env {name: (T+1, L, ...)}; terms {term: (T, L)}."""
+        self.score()
         rec = self._rec
         return {"pos": np.stack(rec["pos"]), "vel": np.stack(rec["vel"]),
                 "env": {k: np.stack(v) for k, v in rec["env"].items()},
@@ -174,9 +195,10 @@ def update_levels(X: np.ndarray, order: str, range_m: float, step_m: float) -> l
     return [np.flatnonzero(level == k) for k in range(level.max() + 1)]
 
 
-def run_levels(state: WorldState, order: str, command) -> None:
+def run_levels(state: WorldState, order: str, command, defer_score: bool = False) -> None:
     """One whole tick in which ``command(J) -> v (L, |J|, 2)`` gives the commands of robots J for
-    the state as it is when their turn comes (batch: the law; lockstep: the robots' answers)."""
+    the state as it is when their turn comes (batch: the law; lockstep: the robots' answers).
+    defer_score: see ``WorldState.end_tick``."""
     for J in state.levels(order):
         state.move(J, command(J))
-    state.end_tick()
+    state.end_tick(defer_score)
