@@ -137,6 +137,11 @@ class Floats:
     def __repr__(self) -> str:
         return f"Floats(shape={self.shape}, values={self.values.tolist()})"
 
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Floats) and self.shape == other.shape and self.values == other.values
+
+    __hash__ = None  # type: ignore[assignment]  # (mutable values)
+
 
 def _array_parts(x) -> tuple[tuple[int, ...], bytes]:
     """The shape and little-endian float64 bytes of an encoded array, checked."""
@@ -163,8 +168,17 @@ def _array(x) -> np.ndarray:
     return arr
 
 
+#: For the builders' fast paths (``_fast``): the bytes of a received array are this host's floats.
+LITTLE_ENDIAN = sys.byteorder == "little"
+
+
+@_fast("type(x) is dict and len(x) == 2 and type(s := x.get('shape')) is list and len(s) == 2 "
+       "and type(s[0]) is int and type(s[1]) is int and s[0] >= 0 and s[1] >= 0 "
+       "and s[0] * s[1] <= MAX_ARRAY_ELEMENTS and type(f := x.get('f8')) is bytes and len(f) == 8 * s[0] * s[1] "
+       "and LITTLE_ENDIAN and isfinite(sum(a := array('d', f)))", "Floats((s[0], s[1]), a)")
 def _floats(x) -> Floats:
-    """An array for a robot: Floats, checked finite without numpy."""
+    """An array for a robot: Floats, checked finite without numpy. (Fast path: a 2-D array whose
+    values sum to a finite number, on a little-endian host: a snapshot's pos and vel.)"""
     shape, data = _array_parts(x)
     values = array("d", data)
     if sys.byteorder == "big":
@@ -283,7 +297,8 @@ def _compile_builder(cls: type, name: str, flds: tuple, converters: dict[str, Ca
     message has no ``__post_init__``)."""
     env: dict[str, Any] = {"WireError": WireError, "new": object.__new__, "cls": cls, "isfinite": math.isfinite,
                            "MISSING": MISSING, "MAX_COUNTER": MAX_COUNTER, "MAX_STAMP": MAX_STAMP,
-                           "MAX_POSITION_M": MAX_POSITION_M}
+                           "MAX_POSITION_M": MAX_POSITION_M, "MAX_ARRAY_ELEMENTS": MAX_ARRAY_ELEMENTS,
+                           "LITTLE_ENDIAN": LITTLE_ENDIAN, "array": array, "Floats": Floats}
     lines = ["def build(body, key):", "    get = body.get", "    try:"]
     for i, f in enumerate(flds):
         env[f"c{i}"] = converters[f.name]

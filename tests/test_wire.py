@@ -4,6 +4,7 @@ loop over the fields would, and the bytes keep their documented form."""
 from __future__ import annotations
 
 import math
+from array import array
 from dataclasses import MISSING
 
 import msgpack
@@ -124,19 +125,31 @@ FAST = sorted({c for cls in wire.MESSAGES.values() for c in wire.CONVERTERS[cls]
               key=lambda c: c.__name__)
 NUMBERS = [0.0, -0.0, 1.5, -1.0, -1.0000001, 4.0, 4.0000001, -4.0, 1e7, 1e7 + 2, -1e7, 2.0**53, 2.0**53 * 2,
            float("inf"), float("-inf"), float("nan"), 0, 1, -1, -2, 2**63 - 1, 2**63, True, False]
+
+def _arr(shape, values, **extra) -> dict:
+    return {"shape": shape, "f8": np.asarray(values, dtype="<f8").tobytes(), **extra}
+
+
+ARRAYS = [_arr([2, 2], [0.5, -1.0, 2.0, 3.0]), _arr([0, 2], []), _arr([3, 2], np.arange(6.0)), _arr([2], [1.0, 2.0]),
+          _arr([2, 2], [1.0, float("nan"), 0.0, 0.0]), _arr([1, 2], [float("inf"), 0.0]),
+          _arr([1, 2], [1e308, 1e308]),  # finite, but the sum overflows: the converter decides
+          _arr([2, 2], [1.0, 2.0]), _arr([True, 2], [1.0, 2.0]), _arr([-1, -2], [1.0, 2.0]), _arr([1.0, 2], [0.0, 0.0]),
+          _arr([1, 2], [0.0, 0.0], extra=1), {"shape": [1, 2], "f8": [0.0, 0.0]}, {"shape": (1, 2), "f8": bytes(16)},
+          {"f8": bytes(16), "shape": [1, 2]}, {"shape": [1, 2]}]
 VALUES = [*NUMBERS, "r1", "", None, b"x", [1.0, 2.0], (1.0, 2.0), [1.0], [1.0, 2.0, 3.0], [1, 2.0],
-          *([a, b] for a in NUMBERS[:16] for b in (0.5, float("nan"), 1e7 + 2))]
+          *([a, b] for a in NUMBERS[:16] for b in (0.5, float("nan"), 1e7 + 2)), *ARRAYS]
 
 
 @pytest.mark.parametrize("conv", FAST, ids=lambda c: c.__name__)
 def test_a_fast_path_accepts_only_what_its_converter_accepts_and_gives_the_same_value(conv):
     check, value = conv.fast
-    env = {"isfinite": math.isfinite, "MAX_COUNTER": wire.MAX_COUNTER, "MAX_STAMP": wire.MAX_STAMP,
-           "MAX_POSITION_M": wire.MAX_POSITION_M}
+    env = {"isfinite": math.isfinite, "array": array, **{name: getattr(wire, name) for name in (
+        "MAX_COUNTER", "MAX_STAMP", "MAX_POSITION_M", "MAX_ARRAY_ELEMENTS", "LITTLE_ENDIAN", "Floats")}}
     taken = 0
     for x in VALUES:
-        if eval(check, env, {"x": x}):  # noqa: S307 - the converter's own fast-path expression
-            fast = eval(value, env, {"x": x})  # noqa: S307
+        scope = {"x": x}
+        if eval(check, env, scope):  # noqa: S307 - the converter's own fast-path expression
+            fast = eval(value, env, scope)  # noqa: S307
             assert fast == conv(x) and type(fast) is type(conv(x)), (conv.__name__, x)
             taken += 1
     assert taken >= 2  # the fast path is taken for ordinary values
