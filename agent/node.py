@@ -329,11 +329,11 @@ class Agent:
         except LcvError as e:
             error = str(e)
             log.warning("rejected episode %s: %s", ep.episode, e)
+        if error is None and ep.realtime and ep.sensing == "robots":
+            self._follow_cells()  # before answering: the world starts when every robot has answered
         self.bus.put(self.keys.ready(self.id), wire.encode(wire.Ready(
             id=self.id, episode=ep.episode, version=self.params.version, instance=self.instance,
             error=error)))
-        if error is None and ep.realtime and ep.sensing == "robots":
-            self._follow_cells()
 
     def _on_tick(self, t: wire.Tick) -> None:
         roster = self.roster
@@ -404,9 +404,10 @@ class Agent:
         poses from beyond the range (about 1.6x the disc's area at 2 per range, 2.9x at 1) for
         more, cheaper subscriptions. The cell set is recomputed only after moving CELL_MARGIN of
         a cell: it covers the range disc grown by that margin, so it always covers the disc."""
-        if self.own_pose is None:
+        at = self._position()
+        if at is None:
             return
-        x, y = self.own_pose[0].pos
+        x, y = at
         R = self.task.sensing.range_m
         cell_m = R / CELLS_PER_RANGE
         cell = cell_of(x, y, cell_m)
@@ -424,6 +425,26 @@ class Agent:
                 self.bus.unsubscribe(self._cells.pop(cell))
         for cell in wanted - set(self._cells):
             self._cells[cell] = self.bus.subscribe_pull(self.keys.cell_poses(cell))
+
+    def _position(self) -> tuple[float, float] | None:
+        """Where this robot is [m]: its own pose; before the first, the episode's hint (its row of
+        ``Episode.pos``, if that has one row per robot of the episode); None if neither."""
+        if self.own_pose is not None:
+            return self.own_pose[0].pos
+        ep, roster = self.episode, self.roster
+        if ep is None or roster is None or ep.pos is None:
+            return None
+        if ep.pos.shape != (len(roster.ids), 2):
+            self._warn_once("episode-pos", f"episode {ep.episode}: ignored its positions of shape {ep.pos.shape}, "
+                                           f"expected {(len(roster.ids), 2)}")
+            return None
+        assert isinstance(ep.pos, wire.Floats)  # as decoded from the wire
+        i = roster.index(self.id)
+        x, y = ep.pos.values[2 * i], ep.pos.values[2 * i + 1]
+        if max(abs(x), abs(y)) > wire.MAX_POSITION_M:  # (as a Pose's position is checked)
+            self._warn_once("episode-pos", f"episode {ep.episode}: ignored its position ({x:g}, {y:g}) for {self.id}")
+            return None
+        return x, y
 
     def _pull_neighbours(self, now: float) -> None:
         """Move the neighbour poses waiting in the cell subscriptions into the table."""

@@ -369,14 +369,17 @@ def _sensing(x) -> str:
 # (a field called "order" reads to type checkers as dataclass_transform's own option)
 @message("episode", episode=_str, task=_str, order=_str, steps=_int,  # type: ignore[literal-required]
          ids=_tuple_of(_str), controller=_optional(_dict), version=_counter, realtime=_bool, rate_hz=_float,
-         scenario=_values, sensing=_sensing)
+         scenario=_values, sensing=_sensing, pos=_optional(_floats))
 class Episode:
     """An episode announced by the world. ids: robots in update order. controller: a params
     table (see lcv.config) to run, or None for each agent's launch parameters (lockstep); real
     time keeps whatever each robot runs. scenario: the task's parameter values (a robot built
     with other values refuses the episode). sensing (real time): "robots", each robot hears its
     neighbours' own poses (the default), or "world", the world sends every pose in one Snapshot
-    per tick (a motion-capture lab, where every pose comes from one place anyway)."""
+    per tick (a motion-capture lab, where every pose comes from one place anyway). pos (real
+    time, robots sensing): where the world has each robot as it announces, (N, 2) [m], or None;
+    a robot subscribes to the cells around its row before it answers, so a run does not start
+    with every robot subscribing at once. Only a hint: a robot follows its own pose."""
     episode: str
     task: str
     order: str
@@ -388,6 +391,7 @@ class Episode:
     rate_hz: float
     scenario: dict = field(default_factory=dict)
     sensing: str = "robots"
+    pos: np.ndarray | Floats | None = None
 
 
 @message("ready", id=_str, episode=_str, version=_counter, instance=_str, error=_optional(_str))

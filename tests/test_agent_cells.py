@@ -1,12 +1,16 @@
-"""The agent's range-limited subscription: the subscribed cells always cover the sensing disc."""
+"""The agent's range-limited subscription: the subscribed cells always cover the sensing disc, from
+the position the episode announces until the robot's own pose."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from agent.node import CELLS_PER_RANGE, Agent
+from agent.node import CELLS_PER_RANGE, Agent, AgentOptions
 from lcv import tasks, wire
-from lcv.keys import cells_within
+from lcv.keys import Keys, cells_within
+from transport import ManualClock
+from transport.memory import MemoryBus, MemoryNetwork
 
 
 class CellBus:
@@ -47,3 +51,65 @@ def test_subscribed_cells_cover_the_sensing_disc_along_a_path():
         assert agent._pose_key == agent.keys.robot_pose("r0", (int(np.floor(pos[0] / cell_m)),
                                                                 int(np.floor(pos[1] / cell_m))))
     assert recomputed < 400 * 0.6  # the cell set is not recomputed on every step
+
+
+def _announce(world: MemoryBus, pos) -> None:
+    T = tasks.get("pattern")
+    world.put(Keys("s").episode, wire.encode(wire.Episode(
+        episode="e1", task=T.id, order="realtime", steps=-1, ids=tuple(f"r{i}" for i in range(T.n_robots)),
+        controller=None, version=0, realtime=True, rate_hz=10.0, scenario=T.scenario.to_json(), pos=pos)))
+
+
+class ReadyAfterCells(MemoryBus):
+    """A memory bus that notes how many cells the agent had subscribed to when it answered."""
+
+    agent: Agent
+    cells_at_ready: list[int] = []
+
+    def put(self, key: str, payload: bytes, reliable: bool = True) -> None:
+        if key == Keys("s").ready("r0"):
+            self.cells_at_ready.append(len(self.agent._cells))
+        super().put(key, payload, reliable)
+
+
+def test_a_robot_subscribes_around_the_announced_position_before_it_answers_then_follows_its_pose():
+    """Real time: the episode says where the world has each robot, so every robot declares its
+    cell subscriptions while the world waits for answers, not all at once on the first tick."""
+    T = tasks.get("pattern")
+    net = MemoryNetwork()
+    bus = ReadyAfterCells(net)
+    bus.cells_at_ready = []
+    agent = bus.agent = Agent(bus, "s", "r0", T, T.preset, AgentOptions(), clock=ManualClock())
+    agent.start()
+    R = T.sensing.range_m
+    cell_m = R / CELLS_PER_RANGE
+    pos = np.zeros((T.n_robots, 2))
+    pos[0] = (31.0, -22.0)
+    _announce(MemoryBus(net), pos)
+    while not agent.inbox.empty():
+        agent.step(agent.inbox.get_nowait())
+    need = {agent.keys.cell_poses(c) for c in cells_within(31.0, -22.0, R, cell_m)}
+    assert need <= {agent.keys.cell_poses(c) for c in agent._cells}
+    assert bus.cells_at_ready and bus.cells_at_ready[0] == len(agent._cells) > 0  # subscribed, then answered
+    before = dict(agent._cells)
+    agent.own_pose = (wire.Pose(id="r0", stamp=0.0, pos=(31.1, -22.0), vel=(0.0, 0.0)), 0.0)
+    agent._follow_cells()  # its own pose, a little off the hint: the same subscriptions
+    assert agent._cells == before
+    agent.own_pose = (wire.Pose(id="r0", stamp=1.0, pos=(-40.0, 10.0), vel=(0.0, 0.0)), 0.0)
+    agent._follow_cells()  # far from the hint: its own pose decides
+    assert {agent.keys.cell_poses(c) for c in cells_within(-40.0, 10.0, R, cell_m)} <= \
+        {agent.keys.cell_poses(c) for c in agent._cells}
+
+
+@pytest.mark.parametrize("pos", [np.zeros((3, 2)), np.full((100, 2), 1e9)], ids=["wrong shape", "beyond 1e7 m"])
+def test_an_unusable_announced_position_is_ignored_with_a_warning_and_the_robot_still_answers(pos, caplog):
+    T = tasks.get("pattern")
+    net = MemoryNetwork()
+    agent = Agent(MemoryBus(net), "s", "r0", T, T.preset, AgentOptions(), clock=ManualClock())
+    agent.start()
+    _announce(MemoryBus(net), pos)
+    while not agent.inbox.empty():
+        agent.step(agent.inbox.get_nowait())
+    ready = [wire.decode(p, k, wire.Ready) for k, p in net.puts if k == Keys("s").ready("r0")]
+    assert ready and ready[-1].error is None and agent._cells == {}
+    assert "ignored its position" in caplog.text

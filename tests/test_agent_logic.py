@@ -207,3 +207,28 @@ def test_the_real_time_world_counts_a_robot_waiting_until_it_answers_a_pose_then
     assert v.tolist() == [[0.0, 0.0], [0.0, 0.0], [0.1, 0.0], [0.1, 0.0]]
     v = world._commands(rec, tick=6, now=now + 5.0, running=[-1] * 4)  # long after: r1 still starting
     assert rec.waiting.tolist() == [2, 2, 0, 0] and rec.stale.tolist() == [0, 0, 1, 1] and not v.any()
+
+
+@pytest.mark.parametrize("sensing", ["robots", "world"])
+def test_the_real_time_world_gives_each_pose_a_whole_period_and_announces_where_the_robots_are(net, sensing):
+    """Tick k starts no earlier than k periods after the start is out (tick 1 used to follow tick 0
+    at once, so every robot was counted waiting for it); with robots sensing each other, the
+    episode carries every robot's position (the hint for its cell subscriptions)."""
+    from transport import StopFlag
+    from world.batch import spawns
+    from world.realtime import RealtimeWorld
+    from world.tick import WorldState
+
+    ids = ("r0", "r1", "r2", "r3")
+    world = RealtimeWorld(MemoryBus(net), SWARM, TASK, ids, WorldState(TASK, *spawns(TASK, [0])), rate_hz=20.0,
+                          sensing=sensing)
+    world.announce()
+    episode = [wire.decode(p, k, wire.Episode) for k, p in net.puts if k == K.episode][-1]
+    if sensing == "robots":
+        assert np.asarray(episode.pos).tolist() == world.state.pos[0].tolist()
+    else:
+        assert episode.pos is None
+    times: list[tuple[int, float]] = []
+    world.run(StopFlag(), duration_s=0.3, record=lambda tick, t, state, terms: times.append((tick, t)))
+    assert times[0] == (0, 0.0) and len(times) >= 3
+    assert all(t >= k * 0.05 - 1e-6 for k, t in times[1:]), times

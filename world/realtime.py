@@ -208,7 +208,8 @@ class RealtimeWorld:
         self.bus.put(self.keys.episode, wire.encode(wire.Episode(
             episode=self.episode, task=self.task.id, order="realtime", steps=-1, ids=self.ids,
             controller=None, version=0, realtime=True, rate_hz=self.rate_hz,
-            scenario=self.task.scenario.to_json(), sensing=self.sensing)))
+            scenario=self.task.scenario.to_json(), sensing=self.sensing,
+            pos=self.state.pos[0] if self.sensing == "robots" else None)))
 
     def run(self, stop: StopFlag, duration_s: float | None, progress=None, record=None) -> RealtimeRecord:
         """Until stopped or ``duration_s``. record(tick, t_s, state, terms): called after every tick
@@ -217,13 +218,14 @@ class RealtimeWorld:
         state = self.state
         rec = RealtimeRecord(state=state, late=np.zeros(N, int), stale=np.zeros(N, int), waiting=np.zeros(N, int))
         running = [-1] * N
-        t0 = time.monotonic()
-        with self._lock:
-            self._t0 = t0
-        next_tick, next_announce, tick = t0, t0, 0
+        tick = 0
         self._publish(tick)
         if record is not None:
             record(tick, 0.0, state, {})
+        t0 = time.monotonic()  # the clock starts once the start is out (a busy router can hold it up)
+        with self._lock:
+            self._t0 = t0
+        next_tick, next_announce = t0 + dt, t0  # tick k at k dt: a whole period to answer each pose
         while not stop.is_set():
             now = time.monotonic()
             if duration_s is not None and now - t0 >= duration_s:
@@ -236,6 +238,8 @@ class RealtimeWorld:
                 continue
             if now - next_tick > dt:
                 rec.overruns += 1
+                self._warn_once("overrun", f"tick {tick + 1} started {1e3 * (now - next_tick):.0f} ms late: the world "
+                                           f"skips to now (an overrun; later ones are counted in the result)")
                 next_tick = now
             next_tick += dt
             tick += 1
