@@ -331,6 +331,8 @@ class Agent:
             log.warning("rejected episode %s: %s", ep.episode, e)
         if error is None and ep.realtime and ep.sensing == "robots":
             self._follow_cells()  # before answering: the world starts when every robot has answered
+        elif error is None:
+            self._leave_cells()  # lockstep or the world sensing: no neighbour poses needed
         self.bus.put(self.keys.ready(self.id), wire.encode(wire.Ready(
             id=self.id, episode=ep.episode, version=self.params.version, instance=self.instance,
             error=error)))
@@ -426,10 +428,18 @@ class Agent:
         for cell in wanted - set(self._cells):
             self._cells[cell] = self.bus.subscribe_pull(self.keys.cell_poses(cell))
 
+    def _leave_cells(self) -> None:
+        """Drop every cell subscription and the pose publisher (the episode needs neither)."""
+        for handle in self._cells.values():
+            self.bus.unsubscribe(handle)
+        if self._pose_key is not None:
+            self.bus.forget_publisher(self._pose_key)
+        self._cells, self._cells_at, self._pose_cell, self._pose_key = {}, None, None, None
+
     def _position(self) -> tuple[float, float] | None:
-        """Where this robot is [m]: its own pose; before the first, the episode's hint (its row of
-        ``Episode.pos``, if that has one row per robot of the episode); None if neither."""
-        if self.own_pose is not None:
+        """Where this robot is [m]: its own pose while fresh; otherwise the episode's hint (its row
+        of ``Episode.pos``, if that has one row per robot of the episode); None if neither."""
+        if self.own_pose is not None and self.clock.monotonic() - self.own_pose[1] <= self.options.stale_s:
             return self.own_pose[0].pos
         ep, roster = self.episode, self.roster
         if ep is None or roster is None or ep.pos is None:

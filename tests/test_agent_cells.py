@@ -41,7 +41,8 @@ def test_subscribed_cells_cover_the_sensing_disc_along_a_path():
     recomputed = 0
     for step in range(400):
         pos = pos + rng.normal(0.0, 0.6, 2)  # up to a few metres a step, crossing many cells
-        agent.own_pose = (wire.Pose(id="r0", stamp=float(step), pos=tuple(pos), vel=(0.0, 0.0), group=0), 0.0)
+        own = wire.Pose(id="r0", stamp=float(step), pos=tuple(pos), vel=(0.0, 0.0), group=0)
+        agent.own_pose = (own, agent.clock.monotonic())
         before = agent._cells_at
         agent._follow_cells()
         recomputed += agent._cells_at != before
@@ -92,10 +93,10 @@ def test_a_robot_subscribes_around_the_announced_position_before_it_answers_then
     assert need <= {agent.keys.cell_poses(c) for c in agent._cells}
     assert bus.cells_at_ready and bus.cells_at_ready[0] == len(agent._cells) > 0  # subscribed, then answered
     before = dict(agent._cells)
-    agent.own_pose = (wire.Pose(id="r0", stamp=0.0, pos=(31.1, -22.0), vel=(0.0, 0.0)), 0.0)
+    agent.own_pose = (wire.Pose(id="r0", stamp=0.0, pos=(31.1, -22.0), vel=(0.0, 0.0)), agent.clock.monotonic())
     agent._follow_cells()  # its own pose, a little off the hint: the same subscriptions
     assert agent._cells == before
-    agent.own_pose = (wire.Pose(id="r0", stamp=1.0, pos=(-40.0, 10.0), vel=(0.0, 0.0)), 0.0)
+    agent.own_pose = (wire.Pose(id="r0", stamp=1.0, pos=(-40.0, 10.0), vel=(0.0, 0.0)), agent.clock.monotonic())
     agent._follow_cells()  # far from the hint: its own pose decides
     assert {agent.keys.cell_poses(c) for c in cells_within(-40.0, 10.0, R, cell_m)} <= \
         {agent.keys.cell_poses(c) for c in agent._cells}
@@ -113,3 +114,43 @@ def test_an_unusable_announced_position_is_ignored_with_a_warning_and_the_robot_
     ready = [wire.decode(p, k, wire.Ready) for k, p in net.puts if k == Keys("s").ready("r0")]
     assert ready and ready[-1].error is None and agent._cells == {}
     assert "ignored its position" in caplog.text
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "world sensing"])
+def test_a_robot_drops_its_cell_subscriptions_for_an_episode_that_needs_none(mode):
+    """After a real-time episode with robots hearing each other, a lockstep episode or one where the
+    world senses leaves every cell and the pose publisher; a stale own pose is not where the robot
+    is, so the next real-time episode's hint decides where it subscribes."""
+    T = tasks.get("pattern")
+    net = MemoryNetwork()
+    world = MemoryBus(net)
+    clock = ManualClock()
+    agent = Agent(MemoryBus(net), "s", "r0", T, T.preset, AgentOptions(), clock=clock)
+    agent.start()
+
+    def run(**kw) -> None:
+        world.put(Keys("s").episode, wire.encode(wire.Episode(
+            task=T.id, ids=tuple(f"r{i}" for i in range(T.n_robots)), controller=None, version=0, rate_hz=10.0,
+            scenario=T.scenario.to_json(), **kw)))
+        while not agent.inbox.empty():
+            agent.step(agent.inbox.get_nowait())
+
+    pos = np.zeros((T.n_robots, 2))
+    run(episode="e1", order="realtime", steps=-1, realtime=True, pos=pos)
+    agent.own_pose = (wire.Pose(id="r0", stamp=0.0, pos=(0.0, 0.0), vel=(0.0, 0.0)), clock.monotonic())
+    agent._follow_cells()
+    assert agent._cells and agent._pose_key is not None
+    cells = {agent.keys.cell_poses(c) for c in agent._cells}
+    assert cells <= {h.keyexpr for h in net.handles("pull")}
+    if mode == "lockstep":
+        run(episode="e2", order="synchronous", steps=10, realtime=False)
+    else:
+        run(episode="e2", order="realtime", steps=-1, realtime=True, sensing="world")
+    assert agent._cells == {} and agent._pose_key is None
+    assert not cells & {h.keyexpr for h in net.handles("pull")}  # undeclared, not only forgotten
+    clock.advance(10.0)  # the old pose is stale: the new episode's hint decides
+    pos[0] = (60.0, 60.0)
+    run(episode="e3", order="realtime", steps=-1, realtime=True, pos=pos)
+    R = T.sensing.range_m
+    assert {agent.keys.cell_poses(c) for c in cells_within(60.0, 60.0, R, R / CELLS_PER_RANGE)} <= \
+        {agent.keys.cell_poses(c) for c in agent._cells}
