@@ -19,6 +19,7 @@ from deploy.local import LocalSwarm
 from deploy.params import robot_states
 from lcv import tasks, wire
 from tests.helpers import quiet, run_cli
+from world.recording import read
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
@@ -136,13 +137,15 @@ def test_a_killed_agent_is_reported_by_id_and_time_and_lcv_up_exits_non_zero(tmp
     assert "robot r2 LOST at" in (out / "logs" / "world.log").read_text()
 
 
-def test_a_world_killed_10_s_in_leaves_a_recording_of_at_least_9_s_that_lcv_report_reads(tmp_path):
+def test_a_world_killed_10_s_in_leaves_a_recording_of_at_least_9_s_and_its_events_that_lcv_report_reads(tmp_path):
     out = tmp_path / "up"
     up = lcv_up("antipodal", "--realtime", "--duration", "60", "--swarm", "faultworld", out=out)
     try:
         wait_for_swarm("faultworld", up, out)
         assert wait_for(lambda: (out / "recording.mcap").exists(), 30)
-        time.sleep(10.0)
+        time.sleep(3.0)
+        os.kill(swarm_pids("faultworld")["r2"], signal.SIGKILL)  # an event the run's end never writes
+        time.sleep(7.0)
         os.kill(swarm_pids("faultworld")["world"], signal.SIGKILL)
         up.wait(timeout=30)
     finally:
@@ -154,6 +157,10 @@ def test_a_world_killed_10_s_in_leaves_a_recording_of_at_least_9_s_that_lcv_repo
     rep = json.loads(r.stdout)
     assert rep["complete"] is False and rep["span_s"] >= 9.0, rep
     assert rep["ticks"] >= 90 and (tmp_path / "rep" / "trajectory.png").exists()
+    events = read(out / "recording.mcap").events  # written as they happened, not at the end
+    assert {e["robot"] for e in events if e["kind"] == "version"} == {"r0", "r1", "r2", "r3"}, events
+    (lost,) = [e for e in events if e["kind"] == "lost"]
+    assert lost["robot"] == "r2" and 1.0 < lost["t"] < 9.0 and lost["tick"] > 0, lost
     assert wait_for(lambda: not swarm_pids("faultworld"), 5), swarm_pids("faultworld")
 
 

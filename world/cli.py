@@ -174,17 +174,11 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag, secured: bool = Fals
                       fresh=getattr(source, "fresh", None))
 
     rec = None
-    try:
-        rec = world.run(stop, args.duration, record=None if recorder is None else record)
+    try:  # events go to disk as they happen (a killed world loses at most the last second of them)
+        rec = world.run(stop, args.duration, record=None if recorder is None else record,
+                        event=None if recorder is None else recorder.event)
     finally:
         if recorder is not None:
-            if rec is not None:  # what happened, with its tick (a killed world loses only these)
-                for tick, i, version in rec.versions:
-                    recorder.event("version", tick / rate, tick=int(tick), robot=ids[int(i)], version=int(version))
-                for kind, table in (("lost", rec.lost), ("rejoined", rec.rejoined)):
-                    for rid, times in table.items():
-                        for t_s, tick in times:
-                            recorder.event(kind, t_s, robot=rid, tick=int(tick))
             recorder.close()
         if source is not None:
             source.close()

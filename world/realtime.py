@@ -98,6 +98,7 @@ class RealtimeWorld:
         self._tick = 0
         self.lost: dict[str, list[tuple[float, int]]] = {}  # robot -> [(run time [s], tick)] of each loss
         self.rejoined: dict[str, list[tuple[float, int]]] = {}
+        self._events: list[tuple[str, float, dict]] = []  # (kind, run time [s], fields) not yet handed on
         bus.watch_alive(self.keys.all_alive("robot"), self._on_alive)
 
     def _on_alive(self, key: str, alive: bool) -> None:
@@ -115,6 +116,7 @@ class RealtimeWorld:
                 return  # before the run, no change, or back from a loss the run never saw
             at = (round(time.monotonic() - self._t0, 3), self._tick)
             (self.rejoined if now else self.lost).setdefault(rid, []).append(at)
+            self._events.append(("rejoined" if now else "lost", at[0], {"robot": rid, "tick": at[1]}))
         if now:
             log.warning("robot %s rejoined at %.1f s (tick %d)", rid, *at)
         else:
@@ -211,9 +213,11 @@ class RealtimeWorld:
             scenario=self.task.scenario.to_json(), sensing=self.sensing,
             pos=self.state.pos[0] if self.sensing == "robots" else None)))
 
-    def run(self, stop: StopFlag, duration_s: float | None, progress=None, record=None) -> RealtimeRecord:
+    def run(self, stop: StopFlag, duration_s: float | None, progress=None, record=None, event=None) -> RealtimeRecord:
         """Until stopped or ``duration_s``. record(tick, t_s, state, terms): called after every tick
-        (and once for the start), e.g. to stream the run to disk."""
+        (and once for the start), e.g. to stream the run to disk. event(kind, t_s, **fields): each
+        event as it happens, from this loop: "version" (robot, version, tick: a robot's first
+        command of a parameter version), "lost" and "rejoined" (robot, tick)."""
         N, dt = len(self.ids), 1.0 / self.rate_hz
         state = self.state
         rec = RealtimeRecord(state=state, late=np.zeros(N, int), stale=np.zeros(N, int), waiting=np.zeros(N, int))
@@ -252,16 +256,28 @@ class RealtimeWorld:
             self._publish(tick)
             if record is not None:
                 record(tick, now - t0, state, terms)
+            self._hand_on_events(rec, event)
             self._answer_status(rec)
             if progress is not None:
                 progress(tick, now - t0)
         rec.wall_s = time.monotonic() - t0
+        self._hand_on_events(rec, event)
         with self._lock:
             rec.rejected = dict(self.rejected)
             rec.lost = {k: list(v) for k, v in self.lost.items()}
             rec.pose_rejected = {k: dict(v) for k, v in getattr(self.source, "rejected", {}).items() if v}
             rec.rejoined = {k: list(v) for k, v in self.rejoined.items()}
         return rec
+
+    def _hand_on_events(self, rec: RealtimeRecord, event) -> None:
+        """The events since the last call, oldest first, to ``event`` (if any): losses and rejoins
+        (noted by the liveliness callback) and the parameter versions ``_commands`` recorded."""
+        with self._lock:
+            pending, self._events = self._events, []
+        if event is None:
+            return
+        for kind, t_s, fields in pending:
+            event(kind, t_s, **fields)
 
     def _commands(self, rec: RealtimeRecord, tick: int, now: float, running: list[int]) -> np.ndarray:
         """The commands (N, 2) [m/s] the robots take at ``tick``: each robot's latest, or zero,
@@ -287,6 +303,9 @@ class RealtimeWorld:
             if cmd.version != running[i]:
                 running[i] = cmd.version
                 rec.versions.append((cmd.tick, i, cmd.version))
+                with self._lock:
+                    self._events.append(("version", cmd.tick / self.rate_hz,
+                                         {"tick": cmd.tick, "robot": rid, "version": cmd.version}))
         return commands
 
     def _publish(self, tick: int) -> None:
