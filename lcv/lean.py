@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from .exact import atan2_float, power
 
@@ -346,7 +346,11 @@ def _weighted_points_unit(m: Row) -> Vec:
 class Law:
     """A controller compiled for Rows: scalars (of, gain, scale, power), vectors (of, perp), P
     as rows of floats (n_vectors x n_scalars), gain, speed rule, top speed [m/s], and the task's
-    goal tolerance [m] (a robot this close to its goal stops; None: no such rule)."""
+    goal tolerance [m] (a robot this close to its goal stops; None: no such rule).
+
+    ``command(view)`` is generated for the controller (``_generate``): the loop of
+    ``reference_command`` unrolled, the same operations in the same order, each measurement asked
+    for once; tests/test_lean.py holds the two bitwise equal."""
 
     scalars: tuple[tuple[tuple[str, ...], float, float, float], ...]
     vectors: tuple[tuple[str, bool], ...]
@@ -355,6 +359,11 @@ class Law:
     renormalise: bool
     max_speed_mps: float
     goal_tolerance_m: float | None = None
+    command: Callable[[View], Vec] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "command", _generate(self) if self.scalars and self.vectors
+                           else self.reference_command)
 
     @classmethod
     def of(cls, controller, goal_tolerance_m: float | None = None) -> Law:
@@ -386,8 +395,9 @@ class Law:
             V.append((y, -x) if perp else (x, y))
         return S, V
 
-    def command(self, view: View) -> Vec:
-        """The commanded velocity (x, y) [m/s; world frame], bitwise the batch engine's row."""
+    def reference_command(self, view: View) -> Vec:
+        """The commanded velocity (x, y) [m/s; world frame], bitwise the batch engine's row (the
+        loop ``command`` is generated from)."""
         m = Row(view)
         S, V = self.measure(m)
         vx = vy = 0.0
@@ -415,3 +425,52 @@ class Law:
         if tol is not None and view.goal is not None and m.scalar("goal_distance") <= tol:
             return 0.0, 0.0
         return vx, vy
+
+
+def _generate(law: Law) -> Callable[[View], Vec]:
+    """``law.reference_command`` as straight-line code for this controller: per scalar its product,
+    scale, power and gain; per vector its perp; each P row's sum left to right; the speed rule.
+    Constants are closure variables; measurements and helpers are looked up in this module when
+    called (a test that patches one sees it here too); each measurement is asked for once."""
+    const: list[float | None] = []
+
+    def c(value: float | None) -> str:
+        const.append(value)
+        return f"c{len(const) - 1}"
+
+    names = list(dict.fromkeys(n for of, *_ in law.scalars for n in of))
+    vnames = list(dict.fromkeys(n for n, _ in law.vectors))
+    body = ["m = Row(view)"]
+    body += [f"a{k} = SCALARS[{n!r}](m)" for k, n in enumerate(names)]
+    for i, (of, gain, scale, p) in enumerate(law.scalars):
+        body.append(f"x = {' * '.join(f'a{names.index(n)}' for n in of)}")
+        if scale != 1.0:
+            body.append(f"x = {c(scale)} * x")
+        if p < 0:
+            body.append(f"x = power(maximum(x, MIN_DISTANCE_M), {c(p)})")
+        elif p != 1.0:
+            body.append(f"x = power(x, {c(p)})")
+        body.append(f"s{i} = {c(gain)} * x" if gain != 1.0 else f"s{i} = x")
+    body += [f"b{k}x, b{k}y = VECTORS[{n!r}](m)" for k, n in enumerate(vnames)]
+    for j, ((name, perp), row) in enumerate(zip(law.vectors, law.P)):
+        b = vnames.index(name)
+        ux, uy = (f"b{b}y", f"-b{b}x") if perp else (f"b{b}x", f"b{b}y")
+        body.append("k = " + " + ".join(f"{c(w)} * s{i}" for i, w in enumerate(row)))
+        body += [f"vx, vy = k * {ux}, k * {uy}"] if j == 0 else [f"vx += k * {ux}", f"vy += k * {uy}"]
+    if law.gain != 1.0:
+        g = c(law.gain)
+        body.append(f"vx, vy = {g} * vx, {g} * vy")
+    top = c(law.max_speed_mps)
+    body += (["ux, uy = unit(vx, vy)", f"vx, vy = {top} * ux, {top} * uy"] if law.renormalise else
+             [f"f = {top} / maximum(norm(vx, vy), {top})", "vx, vy = vx * f, vy * f"])
+    body += ["vx = (vx if math.isfinite(vx) else 0.0) + 0.0", "vy = (vy if math.isfinite(vy) else 0.0) + 0.0"]
+    if law.goal_tolerance_m is not None:
+        d = f"a{names.index('goal_distance')}" if "goal_distance" in names else "m.scalar('goal_distance')"
+        body.append(f"if view.goal is not None and {d} <= {c(law.goal_tolerance_m)}:")
+        body.append("    return 0.0, 0.0")
+    body.append("return vx, vy")
+    src = "\n".join([f"def make({', '.join(f'c{k}' for k in range(len(const)))}):", "    def command(view):",
+                     *(f"        {line}" for line in body), "    return command"])
+    made: dict = {}
+    exec(src, globals(), made)  # noqa: S102 - source built above from measurement names (repr) only
+    return made["make"](*const)

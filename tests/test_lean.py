@@ -16,7 +16,7 @@ from deploy.status import world_status
 from lcv import exact, lean, measures, tasks
 from lcv.controller import Controller, ScalarSpec, VectorSpec
 from lcv.errors import ConfigError
-from lcv.tasks.conformance import lean_mismatches
+from lcv.tasks.conformance import lean_mismatches, lean_view
 from world.batch import spawns
 
 TASKS = ["antipodal", "antipodal-lab", "cohesion", "flocking", "foraging", "pattern"]
@@ -83,6 +83,24 @@ def test_lean_law_is_the_batch_row_for_presets_and_random_controllers(name):
         pos, vel, env = random_states(task, rng)
         controller = task.preset if trial == 0 else random_controller(task, rng)
         assert lean_mismatches(task, controller, pos, vel, env) == [], f"trial {trial}"
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_the_generated_command_is_the_reference_loop_bit_for_bit(name):
+    """Law.command is generated per controller (the loop unrolled); the conformance tests above
+    hold it to the batch engine, this one to the loop it is generated from."""
+    task = _small(name)
+    rng = np.random.default_rng(11)
+    for trial in range(6):
+        pos, vel, env = random_states(task, rng, B=2)
+        c = task.preset if trial == 0 else random_controller(task, rng)
+        law = lean.Law.of(c, task.goal_tolerance_m)
+        assert law.command is not law.reference_command  # the generated one is what a robot runs
+        for b in range(2):
+            for i in range(task.n_robots):
+                view = lean_view(task, b, i, pos, vel, env)
+                got, want = np.array(law.command(view)), np.array(law.reference_command(view))
+                assert got.tobytes() == want.tobytes(), (trial, b, i, got, want)
 
 
 @pytest.mark.parametrize("name", TASKS)
