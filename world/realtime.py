@@ -256,12 +256,12 @@ class RealtimeWorld:
             self._publish(tick)
             if record is not None:
                 record(tick, now - t0, state, terms)
-            self._hand_on_events(rec, event)
+            self._hand_on_events(event)
             self._answer_status(rec)
             if progress is not None:
                 progress(tick, now - t0)
         rec.wall_s = time.monotonic() - t0
-        self._hand_on_events(rec, event)
+        self._hand_on_events(event)
         with self._lock:
             rec.rejected = dict(self.rejected)
             rec.lost = {k: list(v) for k, v in self.lost.items()}
@@ -269,7 +269,7 @@ class RealtimeWorld:
             rec.rejoined = {k: list(v) for k, v in self.rejoined.items()}
         return rec
 
-    def _hand_on_events(self, rec: RealtimeRecord, event) -> None:
+    def _hand_on_events(self, event) -> None:
         """The events since the last call, oldest first, to ``event`` (if any): losses and rejoins
         (noted by the liveliness callback) and the parameter versions ``_commands`` recorded."""
         with self._lock:

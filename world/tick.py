@@ -105,6 +105,8 @@ class WorldState:
 
     def observe(self, pos: np.ndarray, vel: np.ndarray, yaw: np.ndarray | None = None) -> None:
         """Poses measured, not simulated (motion capture): pos, vel (L, N, 2), yaw (L, N)."""
+        if self._unscored:
+            self.score()
         self.pos[...] = pos
         self.vel[...] = vel
         if yaw is not None:
