@@ -204,6 +204,8 @@ class Agent:
 
     def _env_mismatch(self, arrays: dict) -> str | None:
         """Why environment arrays do not fit this task (names and shapes), or None."""
+        if not arrays and not self._env_shapes:  # a task without an environment (the usual case)
+            return None
         got = {k: v.shape for k, v in arrays.items()}
         if got != self._env_shapes:
             return f"environment arrays {got}, this task's are {self._env_shapes}"
@@ -347,8 +349,7 @@ class Agent:
         self._apply_due(t.tick)
         i = roster.index(self.id)
         N = len(roster.ids)
-        fits = t.pos.shape == t.vel.shape == (N, 2) and not t.env and not self._env_shapes  # the usual case
-        bad = None if fits else self._snapshot_mismatch(t.env, pos=(t.pos.shape, (N, 2)), vel=(t.vel.shape, (N, 2)))
+        bad = self._snapshot_mismatch(t.env, pos=(t.pos.shape, (N, 2)), vel=(t.vel.shape, (N, 2)))
         if bad:
             self._warn_once("tick-snapshot", f"tick {t.tick}: dropped: {bad}")
             return

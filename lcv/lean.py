@@ -362,8 +362,7 @@ class Law:
     command: Callable[[View], Vec] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "command", _generate(self) if self.scalars and self.vectors
-                           else self.reference_command)
+        object.__setattr__(self, "command", _generate(self))
 
     @classmethod
     def of(cls, controller, goal_tolerance_m: float | None = None) -> Law:
@@ -432,9 +431,9 @@ def _generate(law: Law) -> Callable[[View], Vec]:
     scale, power and gain; per vector its perp; each P row's sum left to right; the speed rule.
     Constants are closure variables; measurements and helpers are looked up in this module when
     called (a test that patches one sees it here too); each measurement is asked for once."""
-    const: list[float | None] = []
+    const: list[float] = []
 
-    def c(value: float | None) -> str:
+    def c(value: float) -> str:
         const.append(value)
         return f"c{len(const) - 1}"
 

@@ -181,7 +181,7 @@ def _floats(x) -> Floats:
     values sum to a finite number, on a little-endian host: a snapshot's pos and vel.)"""
     shape, data = _array_parts(x)
     values = array("d", data)
-    if sys.byteorder == "big":
+    if not LITTLE_ENDIAN:
         values.byteswap()
     if not math.isfinite(sum(values)) and not all(map(math.isfinite, values)):  # sum: one pass if all finite
         raise ValueError("array has a non-finite value")
@@ -251,7 +251,7 @@ def _default(x):
         return {"schema": SCHEMA, "type": x.TYPE, **x.__dict__}
     if isinstance(x, Floats):
         values = x.values
-        if sys.byteorder == "big":
+        if not LITTLE_ENDIAN:
             values = array("d", values)
             values.byteswap()
         return {"shape": list(x.shape), "f8": values.tobytes()}
@@ -288,6 +288,13 @@ def message(name: str, **converters: Callable) -> Callable[[type[_M]], type[_M]]
     return register
 
 
+def fast_path_names() -> dict[str, Any]:
+    """What a fast-path expression (``_fast``) may name, besides ``x``."""
+    return {"isfinite": math.isfinite, "array": array, "Floats": Floats, "LITTLE_ENDIAN": LITTLE_ENDIAN,
+            "MAX_COUNTER": MAX_COUNTER, "MAX_STAMP": MAX_STAMP, "MAX_POSITION_M": MAX_POSITION_M,
+            "MAX_ARRAY_ELEMENTS": MAX_ARRAY_ELEMENTS}
+
+
 def _compile_builder(cls: type, name: str, flds: tuple, converters: dict[str, Callable]) -> Callable:
     """``build(body, key) -> message``: each field of ``cls`` from ``body`` through its converter,
     defaults for absent optional fields, WireError naming the key and the field for a missing or
@@ -295,10 +302,8 @@ def _compile_builder(cls: type, name: str, flds: tuple, converters: dict[str, Ca
     decode runs straight-line code: no loop over fields, a converter's fast path inline (``_fast``),
     and the instance filled without the frozen ``__init__``'s per-field ``object.__setattr__`` (a
     message has no ``__post_init__``)."""
-    env: dict[str, Any] = {"WireError": WireError, "new": object.__new__, "cls": cls, "isfinite": math.isfinite,
-                           "MISSING": MISSING, "MAX_COUNTER": MAX_COUNTER, "MAX_STAMP": MAX_STAMP,
-                           "MAX_POSITION_M": MAX_POSITION_M, "MAX_ARRAY_ELEMENTS": MAX_ARRAY_ELEMENTS,
-                           "LITTLE_ENDIAN": LITTLE_ENDIAN, "array": array, "Floats": Floats}
+    env: dict[str, Any] = {"WireError": WireError, "new": object.__new__, "cls": cls, "MISSING": MISSING,
+                           **fast_path_names()}
     lines = ["def build(body, key):", "    get = body.get", "    try:"]
     for i, f in enumerate(flds):
         env[f"c{i}"] = converters[f.name]

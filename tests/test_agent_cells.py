@@ -64,11 +64,13 @@ def _announce(world: MemoryBus, pos) -> None:
 class ReadyAfterCells(MemoryBus):
     """A memory bus that notes how many cells the agent had subscribed to when it answered."""
 
-    agent: Agent
-    cells_at_ready: list[int] = []
+    def __init__(self, network: MemoryNetwork):
+        super().__init__(network)
+        self.agent: Agent | None = None
+        self.cells_at_ready: list[int] = []
 
     def put(self, key: str, payload: bytes, reliable: bool = True) -> None:
-        if key == Keys("s").ready("r0"):
+        if key == Keys("s").ready("r0") and self.agent is not None:
             self.cells_at_ready.append(len(self.agent._cells))
         super().put(key, payload, reliable)
 
@@ -79,7 +81,6 @@ def test_a_robot_subscribes_around_the_announced_position_before_it_answers_then
     T = tasks.get("pattern")
     net = MemoryNetwork()
     bus = ReadyAfterCells(net)
-    bus.cells_at_ready = []
     agent = bus.agent = Agent(bus, "s", "r0", T, T.preset, AgentOptions(), clock=ManualClock())
     agent.start()
     R = T.sensing.range_m

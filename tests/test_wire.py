@@ -3,8 +3,6 @@ loop over the fields would, and the bytes keep their documented form."""
 
 from __future__ import annotations
 
-import math
-from array import array
 from dataclasses import MISSING
 
 import msgpack
@@ -143,8 +141,7 @@ VALUES = [*NUMBERS, "r1", "", None, b"x", [1.0, 2.0], (1.0, 2.0), [1.0], [1.0, 2
 @pytest.mark.parametrize("conv", FAST, ids=lambda c: c.__name__)
 def test_a_fast_path_accepts_only_what_its_converter_accepts_and_gives_the_same_value(conv):
     check, value = conv.fast
-    env = {"isfinite": math.isfinite, "array": array, **{name: getattr(wire, name) for name in (
-        "MAX_COUNTER", "MAX_STAMP", "MAX_POSITION_M", "MAX_ARRAY_ELEMENTS", "LITTLE_ENDIAN", "Floats")}}
+    env = wire.fast_path_names()
     taken = 0
     for x in VALUES:
         scope = {"x": x}

@@ -81,8 +81,6 @@ class WorldState:
     # --- within a tick ----------------------------------------------------------------------------
     def levels(self, order: str) -> list[np.ndarray]:
         """Groups of robot indices that are evaluated together this tick (see update_levels)."""
-        if order == "synchronous":
-            return [self._all]  # (update_levels' answer, as the one array move() knows without comparing)
         return update_levels(self.pos, order, self.task.sensing.range_m, self.task.max_speed_mps * self.task.dt_s)
 
     def view(self, J: np.ndarray) -> LocalView:
@@ -91,13 +89,13 @@ class WorldState:
                               self.vel[:, None], self._not_self[J], self.env or None, robot_axis=True)
 
     def move(self, J: np.ndarray, v: np.ndarray) -> None:
-        """Robots J take commands v (L, |J|, 2) [m/s]: clamped to the top speed, integrated."""
+        """Robots J (distinct indices in increasing order, as ``levels`` gives them) take commands
+        v (L, |J|, 2) [m/s]: clamped to the top speed, integrated."""
         if self._unscored:
             self.score()
         v, over = clamp_speed(np.asarray(v, dtype=float), self.task.max_speed_mps)
-        rows: slice | np.ndarray = J
-        if J is self._all or (len(J) == len(self._all) and np.array_equal(J, self._all)):
-            rows = slice(None)  # every robot in order (synchronous): in place, no gather and scatter
+        # every robot (so in order): in place, no gather and scatter
+        rows: slice | np.ndarray = slice(None) if len(J) == len(self._all) else J
         if over.any():
             self.clamped[:, rows] += over
         self.pos[:, rows] += v * self.task.dt_s
