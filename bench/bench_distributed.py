@@ -6,7 +6,10 @@
    cohesion, flocking and pattern tasks), synchronous and sequential, beside a bare zenoh-python
    lockstep loop (one tick broadcast, N 64-byte replies, no law) measured in the same run, and
    the same loop with lcv's codec alone (a Tick decoded and a Command encoded by every client, the
-   Commands decoded by the world): how much of the gap the wire itself is.
+   Commands decoded by the world): how much of the gap the wire itself is. Each figure is the
+   median of ``--rounds`` alternating rounds (timings here drift 10-40 % run to run), with the
+   whole machine's CPU per step (all processes, the kernel's network work included) and how much
+   of the machine stood idle: what each variant costs, and whether the run was CPU-bound.
 2. Where the CPU of a lockstep step goes (N=4, synchronous): milliseconds of CPU per step for
    the world and per agent, split into the process's main thread, its other Python threads (zenoh's
    callback dispatch) and zenoh's own threads (rx, tx, ...), from /proc/<pid>/task/*/stat.
@@ -27,6 +30,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from statistics import median
 
 import numpy as np
 import zenoh
@@ -39,8 +43,23 @@ TASK_OF_SIZE = {4: "antipodal", 15: "cohesion", 40: "flocking", 100: "pattern"}
 HERE = Path(__file__).resolve().parent
 
 
-def bare_loop(n: int, seconds: float, use_wire: bool = False) -> tuple[float, float]:
-    """(ticks per second, ms of CPU per tick per client) of the bare loop with n client processes.
+def machine_cpu_s() -> tuple[float, float]:
+    """(busy, idle) CPU seconds of the whole machine so far, all cores (/proc/stat: busy is user,
+    nice, system, irq, softirq and steal, so the kernel's share of the loopback network counts)."""
+    v = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    tick = os.sysconf("SC_CLK_TCK")
+    return (sum(v) - v[3] - v[4]) / tick, (v[3] + v[4]) / tick
+
+
+def per_step(cpu0: tuple[float, float], steps: int) -> tuple[float, float]:
+    """(ms of the machine's CPU per step, % of the machine idle) since cpu0 (``machine_cpu_s``)."""
+    busy, idle = (b - a for a, b in zip(cpu0, machine_cpu_s()))
+    return 1e3 * busy / max(steps, 1), 100 * idle / max(busy + idle, 1e-9)
+
+
+def bare_loop(n: int, seconds: float, use_wire: bool = False) -> tuple[float, float, tuple[float, float]]:
+    """(ticks per second, ms of CPU per tick per client, (machine CPU ms per tick, idle %)) of the
+    bare loop with n client processes.
     use_wire: with lcv's codec and nothing else (the world encodes a Tick and decodes every
     Command; each client decodes the Tick and encodes a Command): what the wire alone costs."""
     endpoint = free_endpoint()
@@ -62,6 +81,7 @@ def bare_loop(n: int, seconds: float, use_wire: bool = False) -> tuple[float, fl
                 time.sleep(0.05)
             time.sleep(0.5)
             cpu0 = sum(sum(thread_cpu_s(p.pid).values()) for p in procs)
+            machine0 = machine_cpu_s()
             ticks, t0 = 0, time.monotonic()
             while time.monotonic() - t0 < seconds:
                 if use_wire:
@@ -74,6 +94,7 @@ def bare_loop(n: int, seconds: float, use_wire: bool = False) -> tuple[float, fl
                         replies.get(timeout=5)
                 ticks += 1
             rate = ticks / (time.monotonic() - t0)
+            machine = per_step(machine0, ticks)
             client_ms = 1e3 * (sum(sum(thread_cpu_s(p.pid).values()) for p in procs) - cpu0) / max(ticks, 1) / n
         finally:
             for p in procs:
@@ -83,22 +104,26 @@ def bare_loop(n: int, seconds: float, use_wire: bool = False) -> tuple[float, fl
             pub.undeclare()
             sub.undeclare()
             tok.undeclare()
-    return rate, client_ms
+    return rate, client_ms, machine
 
 
 def lockstep(n: int, seconds: float) -> dict:
+    """{order: steps per second}, and "machine": (machine CPU ms per step, idle %) synchronous."""
     task = tasks.get(TASK_OF_SIZE[n])
-    out = {}
+    out: dict = {}
     with LocalSwarm(task, say=lambda *a, **k: None) as swarm:
         for order in ("synchronous", "sequential"):
             swarm.run_episode(order=order, steps=3)  # warm up
             steps = 20
             while True:
+                machine0 = machine_cpu_s()
                 reply = swarm.run_episode(order=order, steps=steps)
                 if reply.wall_s > seconds or steps >= 20000:
                     break
                 steps = int(steps * max(2.0, 1.2 * seconds / max(reply.wall_s, 1e-3)))
             out[order] = steps / reply.wall_s
+            if order == "synchronous":
+                out["machine"] = per_step(machine0, steps)
     return out
 
 
@@ -185,17 +210,33 @@ def main(argv=None) -> int:
     ap.add_argument("--realtime-seconds", type=float, default=60.0)
     ap.add_argument("--sizes", type=int, nargs="*", default=[4, 15, 40, 100])
     ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="lockstep figures: rounds of (bare, lcv, wire alone), alternating order; medians shown")
     args = ap.parse_args(argv)
     print(f"machine: {os.cpu_count()} cores")
     for n in args.sizes:
-        bare, client_ms = bare_loop(n, args.seconds)
-        ours = lockstep(n, args.seconds)
-        with_wire, wire_ms = bare_loop(n, args.seconds, use_wire=True)
-        print(f"N={n:3d} ({TASK_OF_SIZE[n]:9s}) bare loop {bare:7.1f} ticks/s ({client_ms:.3f} ms CPU per "
-              f"tick per client) | lcv synchronous "
-              f"{ours['synchronous']:7.1f} steps/s ({100 * ours['synchronous'] / bare:5.1f} % of bare) | "
-              f"sequential {ours['sequential']:7.1f} steps/s | the bare loop with lcv's wire alone "
-              f"{with_wire:7.1f} ticks/s ({100 * with_wire / bare:5.1f} %, {wire_ms:.3f} ms per client)", flush=True)
+        runs: dict[str, list] = {"bare": [], "lcv": [], "wire": []}
+        for r in range(args.rounds):  # alternating, so drift between runs falls on all three alike
+            for what in (("bare", "lcv", "wire") if r % 2 == 0 else ("wire", "lcv", "bare")):
+                if what == "lcv":
+                    runs["lcv"].append(lockstep(n, args.seconds))
+                else:
+                    runs[what].append(bare_loop(n, args.seconds, use_wire=what == "wire"))
+        bare = median([x[0] for x in runs["bare"]])
+        sync = [x["synchronous"] for x in runs["lcv"]]
+        wired = [x[0] for x in runs["wire"]]
+        machine = {"bare": [x[2] for x in runs["bare"]], "lcv": [x["machine"] for x in runs["lcv"]],
+                   "wire": [x[2] for x in runs["wire"]]}
+        cpu = ", ".join(f"{k} {median([m[0] for m in v]):.2f}" for k, v in machine.items())
+        idle = ", ".join(f"{k} {median([m[1] for m in v]):.0f}" for k, v in machine.items())
+        print(f"N={n:3d} ({TASK_OF_SIZE[n]:9s}), medians of {args.rounds}: bare loop {bare:7.1f} ticks/s "
+              f"({median([x[1] for x in runs['bare']]):.3f} ms CPU per tick per client) | lcv synchronous "
+              f"{median(sync):7.1f} steps/s ({100 * median(sync) / bare:5.1f} % of bare; runs "
+              f"{', '.join(f'{x:.0f}' for x in sync)} beside bare {', '.join(f'{x[0]:.0f}' for x in runs['bare'])}) | "
+              f"sequential {median([x['sequential'] for x in runs['lcv']]):7.1f} steps/s | the bare loop with lcv's "
+              f"wire alone {median(wired):7.1f} ticks/s ({100 * median(wired) / bare:5.1f} %, "
+              f"{median([x[1] for x in runs['wire']]):.3f} ms per client) | machine CPU per step, ms: {cpu} "
+              f"(idle %: {idle})", flush=True)
     rate, split = cpu_split()
     for who, roles in split.items():
         parts = ", ".join(f"{role} {ms:.3f}" for role, ms in sorted(roles.items(), key=lambda kv: -kv[1])
