@@ -103,6 +103,10 @@ def cmd_run(args) -> int:
         print(f"  cost {cost}" + (f"  ({human(data['cost_terms'])})" if data["cost_terms"] else ""))
         for k, v in data["metrics"].items():
             print(f"  {k:32s} {human(v)}")
+        held = data.get("geofence_held")
+        if held is not None:
+            print(f"  geofence ({task.geofence_m:g} m): held {sum(held)} commands of "
+                  f"{sum(1 for n in held if n)} of {len(held)} robots at its edge")
         print(f"  wrote {out}/result.json and {data['picture']}")
     return 0
 

@@ -53,6 +53,16 @@ def test_run_other_tasks_write_metrics(tmp_path):
     d = json.loads(r.stdout)
     assert d["cost"] is None and d["steps"] == 50 and "same_group_clusters" in d["metrics"]
 
+    assert "geofence_held" not in d  # no fence in the paper's scenario
+
+
+def test_run_reports_what_the_robots_geofence_held(tmp_path):
+    fence = ("--set", "geofence=true", "--set", "arena_m=12.5")
+    d = json.loads(run_cli("run", "cohesion", *fence, "--steps", 40, "--json", "--out", tmp_path / "j").stdout)
+    assert len(d["geofence_held"]) == 15 and sum(d["geofence_held"]) > 0
+    r = run_cli("run", "cohesion", *fence, "--steps", 40, "--out", tmp_path / "t")
+    assert f"geofence (12.5 m): held {sum(d['geofence_held'])} commands of" in r.stdout
+
 
 BAD = {
     "malformed.toml": ("P = [[1, 2", "invalid TOML"),

@@ -32,6 +32,18 @@ def test_distributed_equals_batch_for_every_task_and_order(name, tmp_path):
                                        rtol=0, atol=1e-9)
 
 
+def test_robots_held_by_their_geofence_move_as_the_batch_engine_says(tmp_path):
+    """The robots' envelope holds them at the fence; the batch engine models it bit for bit (it
+    engages: see test_safety), so a fenced episode through processes is the batch engine's."""
+    task = tasks.make("cohesion", {"geofence": True, "arena_m": 12.5})
+    with LocalSwarm(task, say=quiet, log_dir=tmp_path / "logs") as swarm:
+        for order in ("sequential", "synchronous"):
+            reply = swarm.run_episode(order=order, seed=2, steps=40)
+            assert reply.ok, reply.error
+            np.testing.assert_allclose(reply.pos, batch_positions(task, order, 2, 40), rtol=0, atol=1e-9)
+            assert np.abs(reply.pos).max() <= 12.5 + 1e-12
+
+
 def test_cli_distributed_prints_the_golden_figures(tmp_path):
     for order, golden in (("sequential", 265.381), ("synchronous", 291.107)):
         r = run_cli("run", "antipodal", "--engine", "distributed", "--order", order, "--json",

@@ -16,9 +16,11 @@ from lcv.keys import Keys
 from tests.test_agent_logic import SWARM, TASK, K, commands, pose, pump, realtime_agent
 from transport import ManualClock
 from transport.memory import MemoryBus, MemoryNetwork
+from world.batch import run as batch_run
+from world.batch import spawns
 from world.ledger import MAX_UPDATES, ParamsLedger
 from world.realtime import RealtimeWorld
-from world.tick import WorldState
+from world.tick import WorldState, geofence
 
 LAB = tasks.get("antipodal-lab")
 
@@ -43,6 +45,38 @@ def test_a_robot_steered_out_of_the_geofence_stops_at_its_edge():
     assert s.apply(np.array([-0.1, 0.0]), pos) == (-0.1, 0.0)  # back in is allowed
     outside = s.apply(np.array([0.06, 0.05]), np.array([1.5, 0.0]))
     assert outside[0] == 0.0 and outside[1] == pytest.approx(0.05)
+
+
+def test_the_batch_engines_geofence_is_the_robots_bit_for_bit():
+    """world.tick.geofence (the batch engine's, vectorised) against SafetyState._fence (the robot's)
+    over random commands and positions: inside, at and beyond the edge, zero and tiny components."""
+    rng = np.random.default_rng(7)
+    for half, dt in ((1.2, 0.1), (12.5, 0.1), (0.3, 0.05)):
+        envelope = Envelope(top_speed_mps=1e6, dt_s=dt, geofence_m=half)
+        pos = rng.uniform(-1.3 * half, 1.3 * half, (400, 2))
+        pos[:40] = half * rng.choice([-1.0, 1.0], (40, 2))  # on the edge
+        v = rng.normal(0.0, 2.0 * half / dt / 10, (400, 2))
+        v[40:80, 0] = 0.0
+        v[80:120] *= 1e-13
+        out, held = geofence(v, pos, half, dt)
+        for k in range(len(v)):
+            robot = SafetyState(envelope)
+            want = robot._fence((float(v[k, 0]), float(v[k, 1])), (float(pos[k, 0]), float(pos[k, 1])))
+            assert (out[k, 0], out[k, 1]) == want, (v[k], pos[k])
+            assert bool(held[k]) == bool(robot.interventions), (v[k], pos[k])
+        assert held.any() and not held.all()  # the cases cover both
+
+
+def test_the_batch_engine_holds_robots_in_the_geofence_and_only_with_one():
+    fenced = tasks.make("cohesion", {"geofence": True, "arena_m": 12.5})
+    free = tasks.make("cohesion", {"arena_m": 12.5})
+    r = batch_run(fenced, fenced.preset, *spawns(fenced, [2]), order="sequential", steps=40, record=True)
+    r0 = batch_run(free, free.preset, *spawns(free, [2]), order="sequential", steps=40, record=True)
+    assert r.state.fenced.sum() > 0 and np.abs(r.pos).max() <= 12.5 + 1e-12
+    assert r0.state.fenced.sum() == 0 and np.abs(r0.pos).max() > 12.5  # the same flock leaves a free arena
+    lockstep = WorldState.single(fenced, r.pos[0, 0], r.vel[0, 0])
+    lockstep.move(np.arange(fenced.n_robots), np.full((1, fenced.n_robots, 2), 50.0))
+    assert lockstep.fenced.sum() == 0  # a world with robot processes leaves the fence to them
 
 
 def test_the_acceleration_limit_ramps_up_and_brakes_before_the_fence():

@@ -57,7 +57,10 @@ def batch_episode(task: Task, controller: Controller, order: str = "sequential",
         trajectory=res.trajectory(task),
         cost=None if res.cost is None else float(res.cost[0]),
         cost_terms={k: float(v[0]) for k, v in res.cost_terms.items()},
-        wall_s=time.perf_counter() - t0)
+        wall_s=time.perf_counter() - t0,
+        # per robot, commands its geofence held (as the robot's envelope would: see world.tick)
+        extra={} if task.geofence_m is None or res.state is None else
+        {"geofence_held": res.state.fenced[0].tolist()})
 
 
 def write_run(result: EpisodeResult, out: str | Path, switches=()) -> dict:

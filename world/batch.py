@@ -125,7 +125,7 @@ def run(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
         raise ValueError(f"unknown order {order!r}; choose from {ORDERS}")
     keep_freed_memory()
     steps = task.steps if steps is None else steps
-    state = WorldState(task, pos0, vel0, record=record)
+    state = WorldState(task, pos0, vel0, record=record, robots_fence=True)  # no robot applies it here
     B = state.pos.shape[0]
     shape = controller.shape
     Pb = np.asfortranarray(_batched_P(controller.P_array if P is None else P, B, shape))

@@ -7,7 +7,9 @@ environment state, the cost totals and, when recording, every tick. Within a tic
 1. asks ``levels(order)`` which robots move together (the update order),
 2. for each level builds what those robots sense (``view``) or sends it to them, and
    ``move``s them with their commands (clamped to the task's top speed, then ``x += v dt``), or,
-   for poses measured rather than simulated, ``observe``s them;
+   for poses measured rather than simulated, ``observe``s them. Where no robot process applies
+   its safety envelope (the batch engine: ``robots_fence``), ``move`` applies the envelope's
+   geofence itself, bitwise as a robot does (``geofence``);
 3. calls ``end_tick()``: the environment is updated, the cost terms are read and recorded.
    A world that waits for robots may score the tick later (``end_tick(defer_score=True)``, then
    ``score()`` while the robots compute the next one); nothing moves before it is scored.
@@ -22,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.safety import SLACK as ENVELOPE_SLACK
 from lcv.measures import LocalView, norm
 from lcv.tasks.base import Task, Trajectory
 
@@ -40,18 +43,36 @@ def clamp_speed(v: np.ndarray, top_mps: float) -> tuple[np.ndarray, np.ndarray]:
     return v * scale[..., None], over
 
 
+def geofence(v: np.ndarray, pos: np.ndarray, half_m: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The robots' geofence (``agent.safety``, without an acceleration limit) for commands v at
+    positions pos, both (..., 2) [m/s, m]: each component that would carry a robot past the edge
+    of the square of half-width half_m [m] within dt_s [s] is cut to reach the edge, one that
+    points out from beyond the edge to zero. Bitwise ``SafetyState._fence`` per robot (held to it
+    by tests/test_safety.py). Returns (v, (...,) bool: which robots were held)."""
+    room = np.maximum(np.where(v > 0, half_m - pos, half_m + pos), 0.0)  # to the edge ahead
+    allowed = room / dt_s
+    held = (v != 0) & (np.abs(v) > allowed * (1 + ENVELOPE_SLACK) + 1e-12)
+    if not held.any():
+        return v, held.any(axis=-1)
+    return np.where(held, np.copysign(allowed, v), v), held.any(axis=-1)
+
+
 @dataclass
 class WorldState:
     """L episodes of ``task``: pos, vel (L, N, 2) [m, m/s]; env {name: (L, ...)}; totals
-    {term: (L,)}; clamped (L, N): commands the world slowed to the top speed, per robot."""
+    {term: (L,)}; clamped (L, N): commands the world slowed to the top speed, per robot.
+    robots_fence: no robot process applies its envelope (the batch engine), so ``move`` applies
+    the task's geofence (if it has one); fenced (L, N): commands it held, per robot."""
 
     task: Task
     pos: np.ndarray
     vel: np.ndarray
     record: bool = False
+    robots_fence: bool = False
     env: dict[str, np.ndarray] = field(default_factory=dict)
     totals: dict[str, np.ndarray] = field(default_factory=dict)
     clamped: np.ndarray = field(init=False)
+    fenced: np.ndarray = field(init=False)
     yaw: np.ndarray = field(init=False)  # (L, N) headings [rad]: 0 for simulated holonomic robots
     ticks: int = 0
     _rec: dict[str, Any] = field(default_factory=dict)
@@ -66,6 +87,7 @@ class WorldState:
         if self.task.environment is not None and not self.env:
             self.env = self.task.environment.initial((L,))
         self.clamped = np.zeros((L, N), dtype=int)
+        self.fenced = np.zeros((L, N), dtype=int)
         self.yaw = np.zeros((L, N))
         self._not_self = ~np.eye(N, dtype=bool)
         self._all = np.arange(N)
@@ -90,7 +112,8 @@ class WorldState:
 
     def move(self, J: np.ndarray, v: np.ndarray) -> None:
         """Robots J (distinct indices in increasing order, as ``levels`` gives them) take commands
-        v (L, |J|, 2) [m/s]: clamped to the top speed, integrated."""
+        v (L, |J|, 2) [m/s]: clamped to the top speed, held inside the geofence (robots_fence
+        only: as a robot's envelope does after its top speed), integrated."""
         if self._unscored:
             self.score()
         v, over = clamp_speed(np.asarray(v, dtype=float), self.task.max_speed_mps)
@@ -98,6 +121,11 @@ class WorldState:
         rows: slice | np.ndarray = slice(None) if len(J) == len(self._all) else J
         if over.any():
             self.clamped[:, rows] += over
+        fence = self.task.geofence_m
+        if self.robots_fence and fence is not None:
+            v, held = geofence(v, self.pos[:, rows], fence, self.task.dt_s)
+            if held.any():
+                self.fenced[:, rows] += held
         self.pos[:, rows] += v * self.task.dt_s
         self.vel[:, rows] = v
 
