@@ -4,6 +4,7 @@ distributed tune launches a swarm)."""
 from __future__ import annotations
 
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -83,7 +84,8 @@ def cmd_tune(args) -> int:
         print(f"{task.id}: {summary['optimizer']} best {summary['best_cost']:.3f} after "
               f"{summary['evaluations']} evaluations (optimizer {summary['optimizer_s']:.1f} s, "
               f"episodes {summary['episode_s']:.1f} s)")
-        print(f"  best params: {summary['best_params']}  (lcv run {task.name} --params {summary['best_params']})")
+        again = shlex.join(["lcv", "run", task.name, *task.scenario.argv(), "--params", str(summary["best_params"])])
+        print(f"  best params: {summary['best_params']}  ({again})")  # the scenario it was tuned for
     return 0
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -37,6 +38,18 @@ def test_tune_json_and_best_params_reproduce_with_lcv_run(tmp_path):
     assert json.loads(again.stdout)["cost"] == pytest.approx(s["best_cost"], rel=1e-12)
     for pic in s["report"].values():
         assert os.path.getsize(pic) > 10_000
+
+
+def test_the_suggested_run_of_a_tune_is_the_scenario_it_was_tuned_for(tmp_path):
+    fenced = ("--set", "geofence=true", "--set", "arena_m=6")  # the batch engine holds the robots in
+    r = run_cli("tune", "antipodal", *fenced, "--optimizer", "random", "--calls", 6, "--no-report",
+                "--out", tmp_path / "t")
+    assert r.returncode == 0, r.stderr
+    best = json.loads((tmp_path / "t" / "summary.json").read_text())["best_cost"]
+    suggested = shlex.split(r.stdout.rsplit("(", 1)[1].rstrip().rstrip(")"))
+    assert suggested[:2] == ["lcv", "run"] and "geofence=true" in suggested
+    again = json.loads(run_cli(*suggested[1:], "--json", "--out", tmp_path / "run").stdout)
+    assert again["cost"] == best and sum(again["geofence_held"]) > 0
 
 
 @pytest.mark.parametrize("optimizer", ["random", "cmaes", "bo"])
