@@ -170,12 +170,14 @@ class Row(Memo):
         r, skip, P, V = v.sensing.range_m, v.skip, v.nb_pos, v.nb_vel
         out = []
         for k, g in enumerate(v.nb_group):
-            if k == skip:
-                continue
-            rx, ry = P[2 * k] - px, P[2 * k + 1] - py
-            d = math.sqrt(rx * rx + ry * ry)
-            if d < r:
-                out.append((rx, ry, d, V[2 * k], V[2 * k + 1], g))
+            rx = P[2 * k] - px
+            # |rx| >= r means d >= r (the rounded sqrt(rx^2 + ry^2) is never below |rx|): skipped
+            # before the square root, exactly as the range rule would
+            if -r < rx < r and k != skip:
+                ry = P[2 * k + 1] - py
+                d = math.sqrt(rx * rx + ry * ry)
+                if d < r:
+                    out.append((rx, ry, d, V[2 * k], V[2 * k + 1], g))
         return out
 
     @cached

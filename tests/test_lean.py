@@ -49,10 +49,18 @@ def degenerate_states(task: tasks.Task) -> list[tuple[str, np.ndarray, np.ndarra
     zeros = np.zeros((1, N, 2))
     ring = np.stack([np.cos(np.arange(N) * 2 * np.pi / N), np.sin(np.arange(N) * 2 * np.pi / N)], -1)[None]
     line = np.stack([np.arange(N) * R, np.zeros(N)], -1)[None]  # neighbours exactly at the range
+    # robot 0 at the origin, the others a hair inside the range along x (alternating sides) and
+    # ever further off the axis: some sensed, some (|dx| < range, distance >= range) not
+    k = np.arange(N)
+    just_inside = np.stack([np.where(k == 0, 0.0, np.nextafter(R, 0.0) * np.where(k % 2, 1.0, -1.0)),
+                            k * 1e-8 * R], -1)[None]
     out = [("all at the origin", zeros, zeros), ("all at one point", zeros + 3.25, zeros + 0.5),
            ("alone: others beyond range", line * 1.5, zeros), ("exactly at the range", line, zeros),
            ("equal distances (ties)", ring * (R / 4), -ring), ("negative zeros", -zeros, -zeros),
-           ("far away", zeros + 1e6 + line, zeros), ("tiny separations", line * 1e-9, zeros)]
+           ("far away", zeros + 1e6 + line, zeros), ("tiny separations", line * 1e-9, zeros),
+           # one axis a hair inside the range, the other nearly zero: the range rule's own cases
+           # behind the scan's |dx| < range shortcut
+           ("just inside the range", just_inside, zeros), ("just inside, leftwards", -just_inside, zeros)]
     if task.goals is not None:
         out.append(("everyone at the goal", task.goals[None].copy(), zeros))
     return out
