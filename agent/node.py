@@ -452,10 +452,11 @@ class Agent:
         assert isinstance(ep.pos, wire.Floats)  # as decoded from the wire
         i = roster.index(self.id)
         x, y = ep.pos.values[2 * i], ep.pos.values[2 * i + 1]
-        if max(abs(x), abs(y)) > wire.MAX_POSITION_M:  # (as a Pose's position is checked)
-            self._warn_once("episode-pos", f"episode {ep.episode}: ignored its position ({x:g}, {y:g}) for {self.id}")
+        try:
+            return wire.CONVERTERS[wire.Pose]["pos"]((x, y))  # the rule a Pose's position is held to
+        except ValueError as e:
+            self._warn_once("episode-pos", f"episode {ep.episode}: ignored its position for {self.id}: {e}")
             return None
-        return x, y
 
     def _pull_neighbours(self, now: float) -> None:
         """Move the neighbour poses waiting in the cell subscriptions into the table."""

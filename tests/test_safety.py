@@ -74,9 +74,15 @@ def test_the_batch_engine_holds_robots_in_the_geofence_and_only_with_one():
     r0 = batch_run(free, free.preset, *spawns(free, [2]), order="sequential", steps=40, record=True)
     assert r.state.fenced.sum() > 0 and np.abs(r.pos).max() <= 12.5 + 1e-12
     assert r0.state.fenced.sum() == 0 and np.abs(r0.pos).max() > 12.5  # the same flock leaves a free arena
-    lockstep = WorldState.single(fenced, r.pos[0, 0], r.vel[0, 0])
-    lockstep.move(np.arange(fenced.n_robots), np.full((1, fenced.n_robots, 2), 50.0))
-    assert lockstep.fenced.sum() == 0  # a world with robot processes leaves the fence to them
+    start = r.pos[-1, 0]  # where the run ended, some robots held at the edge: drive everyone outwards
+    toward_the_edge = np.sign(start)[None] * 50.0
+    lockstep = WorldState.single(fenced, start, r.vel[0, 0])
+    lockstep.move(np.arange(fenced.n_robots), toward_the_edge)
+    batch = WorldState.single(fenced, start, r.vel[0, 0])
+    batch.robots_fence = True
+    batch.move(np.arange(fenced.n_robots), toward_the_edge)
+    assert batch.fenced.sum() > 0  # the move crosses the fence...
+    assert lockstep.fenced.sum() == 0  # ...which a world with robot processes leaves to them
 
 
 def test_the_acceleration_limit_ramps_up_and_brakes_before_the_fence():

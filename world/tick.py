@@ -52,9 +52,8 @@ def geofence(v: np.ndarray, pos: np.ndarray, half_m: float, dt_s: float) -> tupl
     room = np.maximum(np.where(v > 0, half_m - pos, half_m + pos), 0.0)  # to the edge ahead
     allowed = room / dt_s
     held = (v != 0) & (np.abs(v) > allowed * (1 + ENVELOPE_SLACK) + 1e-12)
-    if not held.any():
-        return v, held.any(axis=-1)
-    return np.where(held, np.copysign(allowed, v), v), held.any(axis=-1)
+    robots = held.any(axis=-1)
+    return (np.where(held, np.copysign(allowed, v), v) if robots.any() else v), robots
 
 
 @dataclass
