@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -12,6 +13,25 @@ from lcv.tasks.base import Task
 
 # Never scout the real network from tests; every zenoh config in tests pins 127.0.0.1.
 os.environ.setdefault("LCV_TEST", "1")
+
+
+def process_running(pid) -> bool:
+    """A running process: /proc has it and it is not a zombie (exited, not yet reaped; the
+    container's init may be slow to reap). A pid that vanishes while /proc is read (ENOENT or ESRCH,
+    depending on the moment) or None is not running."""
+    try:
+        status = Path(f"/proc/{int(pid)}/status").read_text()
+    except (OSError, TypeError):
+        return False
+    return "State:\tZ" not in status
+
+
+def process_program(pid) -> str | None:
+    """argv[0] of a process, or None once it is gone (read or not, it may exit meanwhile)."""
+    try:
+        return Path(f"/proc/{int(pid)}/cmdline").read_bytes().split(b"\0")[0].decode()
+    except OSError:
+        return None
 
 
 def run_cli(*args, timeout=120, **kw) -> subprocess.CompletedProcess:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.helpers import cli
+from tests.helpers import cli, process_running
 from tests.sshd import LoopbackSSH, make_key
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "lab.toml"
@@ -110,15 +110,6 @@ def fake_install(home: Path, d: str, sha: str = "c" * 64) -> None:
     (home / d / "inventory.json").write_text("{}")
 
 
-def alive(pid) -> bool:
-    """A running process (a zombie is not: the container's init may be slow to reap)."""
-    try:
-        status = Path(f"/proc/{int(pid)}/status").read_text()
-    except (OSError, TypeError):
-        return False
-    return "State:\tZ" not in status
-
-
 @pytest.mark.slow
 def test_supervised_agents_start_restart_and_stop_cleanly(lab):
     """The agent is restarted when it dies (here: no world to reach yet, and a kill -9); stop
@@ -147,7 +138,7 @@ def test_supervised_agents_start_restart_and_stop_cleanly(lab):
     code, out, _ = cli("deploy", "stop", "--inventory", inv)
     assert code == 0 and "h1/r0: stopped" in out and "h2/r1: stopped" in out
     st = json.loads((tmp / "h1" / "lcv-h1" / "run" / "r0.json").read_text())
-    assert not alive(sup) and not alive(st.get("agent")) and st["supervisor"] is None
+    assert not process_running(sup) and not process_running(st.get("agent")) and st["supervisor"] is None
     code, out, _ = cli("deploy", "stop", "--inventory", inv)
     assert code == 0 and "h1/r0: not running" in out
 
@@ -181,7 +172,7 @@ def test_the_supervisor_restarts_a_killed_agent_and_stops_it_with_sigterm(tmp_pa
         sup.send_signal(signal.SIGTERM)
         assert sup.wait(timeout=15) == 0
         final = json.loads(state.read_text())
-        assert final["last_exit"] == 0 and not alive(second) and final["supervisor"] is None
+        assert final["last_exit"] == 0 and not process_running(second) and final["supervisor"] is None
     finally:
         if sup.poll() is None:
             os.killpg(sup.pid, signal.SIGKILL)

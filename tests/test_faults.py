@@ -18,7 +18,7 @@ import pytest
 from deploy.local import LocalSwarm
 from deploy.params import robot_states
 from lcv import tasks, wire
-from tests.helpers import quiet, run_cli
+from tests.helpers import process_running, quiet, run_cli
 from world.recording import read
 
 pytestmark = pytest.mark.slow
@@ -42,13 +42,6 @@ def swarm_pids(name: str) -> dict[str, int]:
             elif "--id" in argv:
                 out[argv[argv.index("--id") + 1]] = int(d.name)
     return out
-
-
-def running(pid: int) -> bool:
-    try:
-        return ") Z " not in Path(f"/proc/{pid}/stat").read_text()
-    except FileNotFoundError:
-        return False
 
 
 def wait_for(cond, timeout_s: float, step: float = 0.05) -> bool:
@@ -173,8 +166,8 @@ def test_whatever_stops_the_launcher_stops_its_world_and_agents_within_a_second(
         pids = wait_for_swarm(name, up, out)
         time.sleep(1.0)
         os.kill(up.pid, sig)  # the launcher alone, not its process group
-        gone = wait_for(lambda: not any(running(p) for p in pids.values()), 3.0)
-        left = {n: p for n, p in pids.items() if running(p)}
+        gone = wait_for(lambda: not any(process_running(p) for p in pids.values()), 3.0)
+        left = {n: p for n, p in pids.items() if process_running(p)}
         assert gone, f"still running after the launcher got {sig.name}: {left}"
     finally:
         stop_group(up)

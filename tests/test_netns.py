@@ -14,6 +14,7 @@ import uuid
 import pytest
 
 from lcv import tasks
+from tests.helpers import process_program
 
 pytestmark = pytest.mark.slow  # real processes (python3 -m pytest -m 'not slow' skips them)
 
@@ -249,8 +250,7 @@ def test_deploy_to_two_robot_computers_running_sshd(hosts, tmp_path):
         assert code == 0 and "h1/r0: not running" in out
         for h in ("h1", "h2"):  # only sshd is left in a robot computer, and only it listens
             pids = sh("ip", "netns", "pids", names[h]).stdout.split()
-            cmds = [Path(f"/proc/{p}/cmdline").read_bytes().split(b"\0")[0].decode() for p in pids
-                    if Path(f"/proc/{p}/cmdline").exists()]
+            cmds = [c for c in map(process_program, pids) if c is not None]
             assert all("sshd" in c for c in cmds), cmds
             listening = sh("ip", "netns", "exec", names[h], "ss", "-Htln").stdout.split("\n")
             assert [ln for ln in listening if ln.strip() and ":22 " not in ln] == [], listening

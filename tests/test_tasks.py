@@ -16,7 +16,7 @@ import pytest
 from lcv import tasks
 from lcv.errors import UnknownNameError
 from lcv.tasks.conformance import check
-from tests.helpers import plain_episode
+from tests.helpers import plain_episode, process_running
 from world.batch import run, run_parallel, spawns, worker_pool
 from world.tick import WorldState, run_levels
 
@@ -206,22 +206,14 @@ def test_batch_workers_exit_when_their_parent_is_killed(tmp_path):
         os.kill(parent.pid, signal.SIGKILL)
         parent.wait(timeout=10)
         deadline = time.monotonic() + 5
-        while time.monotonic() < deadline and any(_alive(w) for w in workers):
+        while time.monotonic() < deadline and any(process_running(w) for w in workers):
             time.sleep(0.1)
-        assert not any(_alive(w) for w in workers), "orphaned batch workers still running"
+        assert not any(process_running(w) for w in workers), "orphaned batch workers still running"
     finally:
         for pid in [parent.pid] + workers:
-            if _alive(pid):
+            if process_running(pid):
                 os.kill(pid, signal.SIGKILL)
         parent.stdout.close()
-
-
-def _alive(pid: int) -> bool:
-    """Running: /proc has it and it is not a zombie (exited, not yet reaped)."""
-    try:
-        return ") Z " not in Path(f"/proc/{pid}/stat").read_text()
-    except FileNotFoundError:
-        return False
 
 
 def test_switch_at_tick_k_equals_old_then_new():
