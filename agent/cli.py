@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import time
 
 from lcv import tasks
@@ -43,14 +44,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "from its entry (flags given here win)")
     p.add_argument("--wait-for-world", type=float, default=0.0, metavar="S",
                    help="keep trying to reach the world for S seconds (inf: until stopped; default: fail at once)")
+    p.add_argument("--cpu", type=int, metavar="K",
+                   help="run on CPU K only (a simulation with more robots than cores: each agent stays on "
+                        "one core with its zenoh threads; default: wherever the system puts it)")
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
     p.add_argument("-v", "--verbose", action="store_true")
     add_zenoh_arguments(p, mode="client")
 
 
+def pin_to_cpu(cpu: int) -> None:
+    """Run this process, and every thread it starts from now on, on CPU ``cpu`` only."""
+    if not hasattr(os, "sched_setaffinity"):
+        raise UserError(f"--cpu {cpu}: this system cannot keep a process on one CPU")
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        raise UserError(f"--cpu {cpu}: this process may run on CPUs {', '.join(map(str, allowed))} only")
+    os.sched_setaffinity(0, {cpu})
+
+
 def run(args) -> int:
     check_name(args.swarm, "swarm")
     check_name(args.rid, "robot id")
+    if args.cpu is not None:  # before the session starts zenoh's threads, so that they inherit it
+        pin_to_cpu(args.cpu)
     lab = None
     if args.inventory:  # a lab robot: its inventory and driver (an agent of a simulation needs neither)
         from lcv import inventory

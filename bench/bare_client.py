@@ -1,8 +1,10 @@
 """A bare zenoh-python lockstep client: answer every tick with a 64-byte reply (no law).
+``--cpu K``: on CPU K only, as LocalSwarm runs a lockstep agent.
 
 With ``--wire``, the same loop with lcv's codec and nothing else: each tick is decoded as a
 ``Tick`` (checked, as a robot does) and answered with an encoded ``Command`` (no law, no agent)."""
 
+import os
 import signal
 import sys
 import threading
@@ -13,6 +15,8 @@ from transport import ZenohOptions
 
 endpoint, rid = sys.argv[1], sys.argv[2]
 use_wire = "--wire" in sys.argv[3:]
+if "--cpu" in sys.argv[3:]:  # as a lockstep agent of a LocalSwarm: one core, zenoh's threads with it
+    os.sched_setaffinity(0, {int(sys.argv[sys.argv.index("--cpu") + 1])})
 if use_wire:
     from lcv import wire
 stop = threading.Event()

@@ -6,7 +6,10 @@
    cohesion, flocking and pattern tasks), synchronous and sequential, beside a bare zenoh-python
    lockstep loop (one tick broadcast, N 64-byte replies, no law) measured in the same run, and
    the same loop with lcv's codec alone (a Tick decoded and a Command encoded by every client, the
-   Commands decoded by the world): how much of the gap the wire itself is. Each figure is the
+   Commands decoded by the world): how much of the gap the wire itself is. lcv runs its agents
+   each on one CPU (LocalSwarm's lockstep default), so the bare loop runs both ways: its clients
+   placed by the scheduler (the baseline of earlier runs) and pinned as lcv's agents are (like for
+   like), and lcv runs with free agents too (what pinning gives). Each figure is the
    median of ``--rounds`` alternating rounds (timings here drift 10-40 % run to run), with the
    whole machine's CPU per step (all processes, the kernel's network work included) and how much
    of the machine stood idle: what each variant costs, and whether the run was CPU-bound.
@@ -40,6 +43,10 @@ from lcv import tasks, wire
 from transport import ZenohOptions, free_endpoint
 
 TASK_OF_SIZE = {4: "antipodal", 15: "cohesion", 40: "flocking", 100: "pattern"}
+#: the lockstep variants, each measured once a round: the bare loop with its clients free (the
+#: scheduler places them) and each kept on one CPU; lcv as LocalSwarm runs it (agents pinned) and
+#: with its agents free; the bare loop with lcv's wire alone, pinned as lcv is
+VARIANTS = ("bare free", "bare pinned", "lcv", "lcv free", "wire pinned")
 HERE = Path(__file__).resolve().parent
 
 
@@ -57,11 +64,14 @@ def per_step(cpu0: tuple[float, float], steps: int) -> tuple[float, float]:
     return 1e3 * busy / max(steps, 1), 100 * idle / max(busy + idle, 1e-9)
 
 
-def bare_loop(n: int, seconds: float, use_wire: bool = False) -> tuple[float, float, tuple[float, float]]:
+def bare_loop(n: int, seconds: float, use_wire: bool = False,
+              pin: bool = False) -> tuple[float, float, tuple[float, float]]:
     """(ticks per second, ms of CPU per tick per client, (machine CPU ms per tick, idle %)) of the
     bare loop with n client processes.
     use_wire: with lcv's codec and nothing else (the world encodes a Tick and decodes every
-    Command; each client decodes the Tick and encodes a Command): what the wire alone costs."""
+    Command; each client decodes the Tick and encodes a Command): what the wire alone costs.
+    pin: each client on one CPU, round robin, as LocalSwarm runs lockstep agents."""
+    cpus = sorted(os.sched_getaffinity(0))
     endpoint = free_endpoint()
     replies: queue.Queue = queue.Queue()
     pos = np.zeros((n, 2))
@@ -73,7 +83,8 @@ def bare_loop(n: int, seconds: float, use_wire: bool = False) -> tuple[float, fl
         pub = s.declare_publisher("bare/tick", congestion_control=zenoh.CongestionControl.BLOCK)
         env = dict(os.environ, PYTHONPATH=str(HERE.parent))
         procs = [subprocess.Popen([sys.executable, str(HERE / "bare_client.py"), endpoint, f"c{i}",
-                                   *(["--wire"] if use_wire else [])],
+                                   *(["--wire"] if use_wire else []),
+                                   *(["--cpu", str(cpus[i % len(cpus)])] if pin else [])],
                                   start_new_session=True, env=env) for i in range(n)]
         try:
             deadline = time.monotonic() + 60
@@ -107,11 +118,12 @@ def bare_loop(n: int, seconds: float, use_wire: bool = False) -> tuple[float, fl
     return rate, client_ms, machine
 
 
-def lockstep(n: int, seconds: float) -> dict:
-    """{order: steps per second}, and "machine": (machine CPU ms per step, idle %) synchronous."""
+def lockstep(n: int, seconds: float, pin: bool = True) -> dict:
+    """{order: steps per second}, and "machine": (machine CPU ms per step, idle %) synchronous.
+    pin: the agents each on one CPU (LocalSwarm's default in lockstep)."""
     task = tasks.get(TASK_OF_SIZE[n])
     out: dict = {}
-    with LocalSwarm(task, say=lambda *a, **k: None) as swarm:
+    with LocalSwarm(task, say=lambda *a, **k: None, pin_agents=pin) as swarm:
         for order in ("synchronous", "sequential"):
             swarm.run_episode(order=order, steps=3)  # warm up
             steps = 20
@@ -211,32 +223,31 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", type=int, nargs="*", default=[4, 15, 40, 100])
     ap.add_argument("--skip-realtime", action="store_true")
     ap.add_argument("--rounds", type=int, default=3,
-                    help="lockstep figures: rounds of (bare, lcv, wire alone), alternating order; medians shown")
+                    help="lockstep figures: rounds of every variant (bare free and pinned, lcv pinned and "
+                         "free, wire alone), alternating order; medians shown")
     args = ap.parse_args(argv)
     print(f"machine: {os.cpu_count()} cores")
     for n in args.sizes:
-        runs: dict[str, list] = {"bare": [], "lcv": [], "wire": []}
-        for r in range(args.rounds):  # alternating, so drift between runs falls on all three alike
-            for what in (("bare", "lcv", "wire") if r % 2 == 0 else ("wire", "lcv", "bare")):
-                if what == "lcv":
-                    runs["lcv"].append(lockstep(n, args.seconds))
+        runs = {what: [] for what in VARIANTS}
+        for r in range(args.rounds):  # alternating, so drift between runs falls on all variants alike
+            for what in (VARIANTS if r % 2 == 0 else VARIANTS[::-1]):
+                if what.startswith("lcv"):
+                    x = lockstep(n, args.seconds, pin=what == "lcv")
+                    runs[what].append((x["synchronous"], x["sequential"], x["machine"]))
                 else:
-                    runs[what].append(bare_loop(n, args.seconds, use_wire=what == "wire"))
-        bare = median([x[0] for x in runs["bare"]])
-        sync = [x["synchronous"] for x in runs["lcv"]]
-        wired = [x[0] for x in runs["wire"]]
-        machine = {"bare": [x[2] for x in runs["bare"]], "lcv": [x["machine"] for x in runs["lcv"]],
-                   "wire": [x[2] for x in runs["wire"]]}
-        cpu = ", ".join(f"{k} {median([m[0] for m in v]):.2f}" for k, v in machine.items())
-        idle = ", ".join(f"{k} {median([m[1] for m in v]):.0f}" for k, v in machine.items())
-        print(f"N={n:3d} ({TASK_OF_SIZE[n]:9s}), medians of {args.rounds}: bare loop {bare:7.1f} ticks/s "
-              f"({median([x[1] for x in runs['bare']]):.3f} ms CPU per tick per client) | lcv synchronous "
-              f"{median(sync):7.1f} steps/s ({100 * median(sync) / bare:5.1f} % of bare; runs "
-              f"{', '.join(f'{x:.0f}' for x in sync)} beside bare {', '.join(f'{x[0]:.0f}' for x in runs['bare'])}) | "
-              f"sequential {median([x['sequential'] for x in runs['lcv']]):7.1f} steps/s | the bare loop with lcv's "
-              f"wire alone {median(wired):7.1f} ticks/s ({100 * median(wired) / bare:5.1f} %, "
-              f"{median([x[1] for x in runs['wire']]):.3f} ms per client) | machine CPU per step, ms: {cpu} "
-              f"(idle %: {idle})", flush=True)
+                    rate, client_ms, machine = bare_loop(n, args.seconds, use_wire=what.startswith("wire"),
+                                                         pin=what != "bare free")
+                    runs[what].append((rate, client_ms, machine))
+        rate = {what: median(x[0] for x in v) for what, v in runs.items()}
+        print(f"N={n:3d} ({TASK_OF_SIZE[n]}), synchronous lockstep, medians of {args.rounds} rounds:", flush=True)
+        for what, v in runs.items():
+            share = ", ".join(f"{100 * rate[what] / rate[b]:.1f} % of {b}" for b in ("bare free", "bare pinned")
+                              if what != b)
+            extra = (f"; sequential {median(x[1] for x in v):.1f}" if what.startswith("lcv") else
+                     f"; {median(x[1] for x in v):.3f} ms CPU per tick per client")
+            print(f"  {what:12s} {rate[what]:8.1f} steps/s ({share}; runs {', '.join(f'{x[0]:.0f}' for x in v)})"
+                  f"{extra}; machine CPU per step {median(x[2][0] for x in v):.2f} ms, idle "
+                  f"{median(x[2][1] for x in v):.0f} %", flush=True)
     rate, split = cpu_split()
     for who, roles in split.items():
         parts = ", ".join(f"{role} {ms:.3f}" for role, ms in sorted(roles.items(), key=lambda kv: -kv[1])

@@ -59,7 +59,7 @@ class LocalSwarm:
                  agent_args: tuple = (), log_dir: Path | None = None, endpoint: str | None = None,
                  say=print, verbose: bool = False, secure: bool = True,
                  sidecars: tuple[tuple[str, list[str], Path], ...] = (), pki_dir: Path | None = None,
-                 start_agents: bool = True, agent_python: str | None = None):
+                 start_agents: bool = True, agent_python: str | None = None, pin_agents: bool | None = None):
         self.task = task
         self.swarm = check_name(swarm or f"s{uuid.uuid4().hex[:8]}", "swarm")
         self.keys = Keys(self.swarm)
@@ -75,6 +75,13 @@ class LocalSwarm:
         self.start_agents = start_agents
         #: the interpreter the agents run on (default: this one; a robot's venv, to measure one)
         self.agent_python = agent_python or sys.executable
+        #: the CPU each agent runs on (round robin over this process's CPUs), or none. pin_agents None:
+        #: in lockstep, where an agent kept on one core with its zenoh threads wakes and answers faster
+        #: (bench/bench_distributed.py measures both); not in real time, where a robot late for its
+        #: period is better off on whichever core is free (more late commands when pinned)
+        pin = not realtime if pin_agents is None else pin_agents
+        cpus = sorted(os.sched_getaffinity(0)) if pin and hasattr(os, "sched_getaffinity") else []
+        self.agent_cpu = {rid: cpus[i % len(cpus)] for i, rid in enumerate(self.ids)} if len(cpus) > 1 else {}
         endpoint = endpoint or pick_endpoint()
         self.endpoint = endpoint.replace("tcp/", "tls/", 1) if secure else endpoint
         self._temp_logs = log_dir is None  # removed after a clean stop, kept after a failure
@@ -110,6 +117,8 @@ class LocalSwarm:
         argv = ["agent", "--swarm", self.swarm, "--id", rid, "--task", self.task.id,
                 *self.task.scenario.argv(), "--connect", self.endpoint, "--parent-pid", str(os.getpid()),
                 *self._trust(robot_identity(rid)), *self.agent_args]
+        if rid in self.agent_cpu:
+            argv += ["--cpu", str(self.agent_cpu[rid])]
         if self.params:
             argv += ["--params", str(self.params)]
         return argv + (["-v"] if self.verbose else [])

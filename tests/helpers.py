@@ -34,6 +34,17 @@ def process_program(pid) -> str | None:
         return None
 
 
+def thread_cpus(pid) -> list[set[int]]:
+    """The CPUs each thread of a running process may run on."""
+    out = []
+    for tid in os.listdir(f"/proc/{int(pid)}/task"):
+        try:
+            out.append(os.sched_getaffinity(int(tid)))
+        except OSError:  # the thread ended meanwhile
+            pass
+    return out
+
+
 def run_cli(*args, timeout=120, **kw) -> subprocess.CompletedProcess:
     """Run ``lcv ARGS`` in a subprocess (its own process group), capture output."""
     return subprocess.run([sys.executable, "-m", "deploy.cli", *map(str, args)], capture_output=True,

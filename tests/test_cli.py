@@ -126,6 +126,7 @@ def test_an_earlier_run_is_never_overwritten(tmp_path):
     (("up", "antipodal", "--realtime", "--duration", -3), "--duration -3: must be greater than 0"),
     (("world", "--swarm", "x", "--task", "antipodal", "--tick-timeout", "inf"), "must be a finite number"),
     (("agent", "--swarm", "x", "--id", "r0", "--task", "antipodal", "--stale", 0), "--stale 0: must be"),
+    (("agent", "--swarm", "x", "--id", "r0", "--task", "antipodal", "--cpu", 4096), "--cpu 4096: this process may"),
     (("experiment", "foraging", "--calls", 5), "--calls must be at least 12"),
 ])
 def test_bad_numbers_on_every_command_are_one_line_exit_2(tmp_path, args, fragment):

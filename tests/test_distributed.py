@@ -4,6 +4,7 @@ and gossip off): equivalence with the batch engine, dead and restarted robots, g
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -12,7 +13,7 @@ import pytest
 from deploy.local import LocalSwarm
 from lcv import tasks, wire
 from lcv.keys import Keys
-from tests.helpers import batch_positions, quiet, run_cli
+from tests.helpers import batch_positions, quiet, run_cli, thread_cpus
 from transport import Bus
 
 pytestmark = pytest.mark.slow  # real processes (python3 -m pytest -m 'not slow' skips them)
@@ -30,6 +31,19 @@ def test_distributed_equals_batch_for_every_task_and_order(name, tmp_path):
             assert reply.ok, reply.error
             np.testing.assert_allclose(reply.pos, batch_positions(task, order, 2, STEPS[name]),
                                        rtol=0, atol=1e-9)
+        assert_agents_pinned(swarm)
+
+
+def assert_agents_pinned(swarm: LocalSwarm) -> None:
+    """Lockstep agents each keep to one CPU (round robin), their zenoh threads with them."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        assert swarm.agent_cpu == {}
+        return
+    assert [swarm.agent_cpu[rid] for rid in swarm.ids] == [cpus[i % len(cpus)] for i in range(len(swarm.ids))]
+    for rid in swarm.ids:
+        threads = thread_cpus(swarm.procs[rid].pid)
+        assert len(threads) > 3 and all(t == {swarm.agent_cpu[rid]} for t in threads), (rid, threads)
 
 
 def test_robots_held_by_their_geofence_move_as_the_batch_engine_says(tmp_path):
@@ -154,6 +168,8 @@ def test_realtime_episode_moves_robots_and_zeroes_on_estop(tmp_path, sensing):
             time.sleep(3.0)
             bus.put(swarm.keys.estop, wire.encode(wire.Estop(engaged=True, reason="test")))
             time.sleep(1.5)
+            assert swarm.agent_cpu == {}  # real time: wherever a core is free
+            assert all(t == set(os.sched_getaffinity(0)) for t in thread_cpus(swarm.procs[swarm.ids[0]].pid))
             swarm.procs["world"].wait(timeout=20)
     data = json.loads((out / "result.json").read_text())
     rec = np.load(out / "recording.npz")
