@@ -42,10 +42,10 @@ def main(argv=None) -> int:
     T = tasks.get("antipodal")
     b, m = best_of(lambda: montecarlo(T, T.preset, 10000, -1.0, 1.0, order="sequential"), args.repeat)
     print(f"montecarlo antipodal 10000 trials, sequential, engine: best {b:.3f} s, median {m:.3f} s")
-    out = tempfile.mkdtemp(prefix="lcv-bench-mc-")  # each run overwrites the last (--force)
-    cmd = [sys.executable, "-m", "deploy.cli", "montecarlo", "antipodal", "--trials", "10000",
-           "--low", "-1", "--high", "1", "--order", "sequential", "--out", out, "--force"]
-    b, m = best_of(lambda: subprocess.run(cmd, check=True, capture_output=True), args.repeat)
+    with tempfile.TemporaryDirectory(prefix="lcv-bench-mc-") as out:  # each run overwrites the last (--force)
+        cmd = [sys.executable, "-m", "deploy.cli", "montecarlo", "antipodal", "--trials", "10000",
+               "--low", "-1", "--high", "1", "--order", "sequential", "--out", out, "--force"]
+        b, m = best_of(lambda: subprocess.run(cmd, check=True, capture_output=True), args.repeat)
     print(f"lcv montecarlo antipodal --trials 10000 (whole command): best {b:.3f} s, median {m:.3f} s")
     for name in tasks.names():
         task = tasks.get(name)

@@ -27,6 +27,7 @@ import argparse
 import json
 import os
 import queue
+import shutil
 import signal
 import subprocess
 import sys
@@ -187,6 +188,13 @@ def realtime(seconds: float, sensing: str = "robots") -> dict:
     CPU per agent step and per world tick over the middle of the run; resident memory."""
     task = tasks.get("pattern")
     out_dir = Path(tempfile.mkdtemp(prefix="lcv-bench-rt-"))
+    try:
+        return _realtime(task, seconds, sensing, out_dir)
+    finally:
+        shutil.rmtree(out_dir, ignore_errors=True)  # the run's recording: only its result is reported
+
+
+def _realtime(task, seconds: float, sensing: str, out_dir: Path) -> dict:
     rate = 10.0
     with LocalSwarm(task, realtime=True, say=lambda *a, **k: None,
                     world_args=("--rate", str(rate), "--duration", str(seconds), "--out", str(out_dir),

@@ -45,7 +45,11 @@ def lockstep_rate(n: int, secure: bool, seconds: float) -> float:
 
 
 def realtime_cpu(secure: bool, seconds: float) -> dict:
-    out = Path(tempfile.mkdtemp(prefix="lcv-bench-trust-"))
+    with tempfile.TemporaryDirectory(prefix="lcv-bench-trust-") as tmp:  # the run's recording, not kept
+        return _realtime_cpu(secure, seconds, Path(tmp))
+
+
+def _realtime_cpu(secure: bool, seconds: float, out: Path) -> dict:
     task = tasks.make("antipodal", {"steps": 100000})
     with LocalSwarm(task, realtime=True, say=QUIET, secure=secure,
                     world_args=("--rate", "10", "--duration", str(seconds), "--out", str(out))) as swarm:

@@ -26,11 +26,11 @@ from tuner.tune import tune
 
 def one(task, evaluator, profile, calls, seed):
     space = full_space(task.preset, -0.8, 0.8)
-    out = Path(tempfile.mkdtemp(prefix="lcv-bench-tune-"))
-    t0 = time.perf_counter()
-    s = tune(task, space, "bo", evaluator, out, calls=calls, initial=10, seed=seed, order="sequential",
-             bo_profile=profile, show_progress=False)
-    return time.perf_counter() - t0, s
+    with tempfile.TemporaryDirectory(prefix="lcv-bench-tune-") as out:
+        t0 = time.perf_counter()
+        s = tune(task, space, "bo", evaluator, Path(out), calls=calls, initial=10, seed=seed, order="sequential",
+                 bo_profile=profile, show_progress=False)
+        return time.perf_counter() - t0, s
 
 
 def main(argv=None) -> int:

@@ -41,9 +41,10 @@ def bo_tune(task, ev, space: Space, hand: float, seed: int) -> tuple[float, np.n
     """A 100-evaluation BO tune (default profile): its best cost and P (12,), and the ARD length
     scales (unit box) of the GP fitted on all its trials (replayed into a fresh optimizer
     without a budget, so it fits the GP on every point)."""
-    out = Path(tempfile.mkdtemp(prefix="lcv-bench-"))
-    s = tune(task, space, "bo", ev, out, calls=100, initial=10, seed=seed, order="sequential", show_progress=False)
-    trials = read_trials(out / TRIALS)
+    with tempfile.TemporaryDirectory(prefix="lcv-bench-") as out:
+        s = tune(task, space, "bo", ev, Path(out), calls=100, initial=10, seed=seed, order="sequential",
+                 show_progress=False)
+        trials = read_trials(Path(out) / TRIALS)
     opt = optimizers.make("bo", space, seed, 10, reference_cost=hand)
     opt.replay([np.array([t["x"][n] for n in space.names]) for t in trials], [t["cost"] for t in trials])
     scales = np.asarray(opt.opt.models[-1].kernel_.k1.k2.length_scale)
