@@ -92,7 +92,7 @@ def cmd_run(args) -> int:
         from deploy.local import distributed_episode
 
         result = distributed_episode(task, controller, order=args.order, seed=args.seed, steps=steps,
-                                     quiet=args.json, log_dir=out / "logs")
+                                     quiet=args.json, log_dir=out / "logs", pin_agents=args.pin_agents)
     data = write_run(result, out)
     if args.json:
         print(json_text(data))
@@ -156,6 +156,13 @@ def _add_common_run(p, steps=True):
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
+def add_pin_argument(p: argparse.ArgumentParser) -> None:
+    """``--no-pin``, for every command that launches a local swarm (``LocalSwarm(pin_agents=...)``)."""
+    p.add_argument("--no-pin", dest="pin_agents", action="store_false", default=None,
+                   help="lockstep through processes: leave each agent where the scheduler puts it (default: "
+                        "each kept on one CPU, round robin, which runs faster with more robots than cores)")
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser; with ``command`` (one of ROLE_COMMANDS or a built-in), only that command's
     module is imported (each role's imports cost start-up: 0.1 s for all of them)."""
@@ -178,6 +185,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     _add_common_run(p)
     p.add_argument("--engine", choices=["batch", "distributed"], default="batch",
                    help="batch: in-process, vectorised; distributed: one OS process per robot over Zenoh")
+    add_pin_argument(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("montecarlo", help="score random parameter sets (the paper's histogram)")

@@ -163,9 +163,12 @@ class LocalSwarm:
                 self.say(f"swarm {self.swarm}: that port was taken; retrying on {self.endpoint}")
         else:
             raise EpisodeError(f"swarm {self.swarm}: no free port after {PORT_ATTEMPTS} attempts")
+        placed = (f"agents kept on one CPU each, round robin over {len(set(self.agent_cpu.values()))} "
+                  "(--no-pin leaves them free)"
+                  if self.agent_cpu and self.start_agents else "")
         self.say(f"swarm {self.swarm}: world on {self.endpoint}, {len(self.ids)} robots "
                  f"({self.task.id}); {'mutual TLS' if self.secure else 'INSECURE (plain TCP)'}; "
-                 f"logs in {self.log_dir}")
+                 f"{placed + '; ' if placed else ''}logs in {self.log_dir}")
         self.bus.watch_alive(self.keys.all_alive(), self._on_alive)
         if self.start_agents:
             for rid in self.ids:
@@ -302,10 +305,11 @@ class LocalSwarm:
 
 
 def distributed_episode(task: Task, controller: Controller, order: str = "sequential", seed: int = 0,
-                        steps: int | None = None, quiet: bool = False, log_dir: Path | None = None):
+                        steps: int | None = None, quiet: bool = False, log_dir: Path | None = None,
+                        pin_agents: bool | None = None):
     """One lockstep episode through a freshly launched local swarm."""
     say = (lambda *a, **k: None) if quiet else (lambda *a, **k: print(*a, file=sys.stderr, **k))
-    with LocalSwarm(task, say=say, log_dir=log_dir) as swarm:
+    with LocalSwarm(task, say=say, log_dir=log_dir, pin_agents=pin_agents) as swarm:
         say(f"swarm {swarm.swarm}: running one {order} lockstep episode...")
         reply = swarm.run_episode(order=order, seed=seed, steps=steps, controller=controller)
     return result_from_reply(task, controller, reply, order, seed)

@@ -8,6 +8,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from deploy.cli import add_pin_argument
 from deploy.local import LocalSwarm
 from lcv import tasks
 from lcv.config import controller_from_dict
@@ -65,7 +66,7 @@ def cmd_tune(args) -> int:
     try:
         if args.engine == "distributed":
             swarm = LocalSwarm(task, say=lambda *a, **k: print(*a, file=sys.stderr, **k),
-                               log_dir=out / "logs").start()
+                               log_dir=out / "logs", pin_agents=args.pin_agents).start()
             evaluator: Evaluator = DistributedEvaluator(swarm, base, args.order, seeds)
         else:
             evaluator = BatchEvaluator(task, base, args.order, seeds)
@@ -124,6 +125,7 @@ def register(sub) -> None:
     p.add_argument("--bounds-file", metavar="FILE.toml", help="per-entry bounds; only those entries are tuned")
     p.add_argument("--seed", type=int, default=0, help="optimizer seed (default 0)")
     p.add_argument("--engine", choices=["batch", "distributed"], default="batch")
+    add_pin_argument(p)
     p.add_argument("--order", choices=["sequential", "synchronous"], default="sequential")
     p.add_argument("--episodes", type=int, default=1,
                    help="spawns per evaluation, the same for every candidate (default 1)")

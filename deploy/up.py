@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from deploy import lab
+from deploy.cli import add_pin_argument
 from deploy.local import LocalSwarm
 from deploy.schedule import load_schedule
 from lcv import inventory, tasks
@@ -74,7 +75,7 @@ def cmd_up(args) -> int:
                        log_dir=out / "logs", verbose=args.verbose, secure=not args.insecure,
                        sidecars=tuple(sidecars), endpoint=endpoint,
                        pki_dir=inv.relative(inv.deploy.pki) if inv and args.deployed else None,
-                       start_agents=not args.deployed)
+                       start_agents=not args.deployed, pin_agents=args.pin_agents)
     interrupt_on_signals()  # SIGTERM and SIGHUP stop a launch as cleanly as Ctrl-C
     with swarm:
         print(f"swarm name: {swarm.swarm}  (lcv echo --swarm {swarm.swarm}, lcv estop engage --swarm {swarm.swarm})")
@@ -206,6 +207,7 @@ def register(sub) -> None:
     p.add_argument("--deployed", action="store_true",
                    help="with --inventory: the agents run on the robot computers (lcv deploy start); the world "
                         "listens on the inventory's world address, with the lab's identities, and waits for them")
+    add_pin_argument(p)
     p.add_argument("--insecure", action="store_true",
                    help="plain TCP and no identities (default: throwaway identities, mutual TLS)")
     p.set_defaults(func=cmd_up)

@@ -66,6 +66,13 @@ def test_cli_distributed_prints_the_golden_figures(tmp_path):
         d = json.loads(r.stdout)
         assert d["engine"] == "distributed" and d["cost"] == pytest.approx(golden, abs=1e-3)
         assert (tmp_path / order / "trajectory.png").exists()
+    # the launch says where the agents run; --no-pin leaves them to the scheduler, same figure
+    for flags, pinned in (((), len(os.sched_getaffinity(0)) > 1), (("--no-pin",), False)):
+        out = tmp_path / f"pin{len(flags)}"
+        r = run_cli("run", "antipodal", "--engine", "distributed", *flags, "--out", out, timeout=120)
+        assert r.returncode == 0, r.stderr
+        assert ("agents kept on one CPU each" in r.stderr) == pinned, r.stderr
+        assert json.loads((out / "result.json").read_text())["cost"] == pytest.approx(265.381, abs=1e-3)
 
 
 def test_killed_robot_is_reported_by_id_within_a_second_and_a_restart_rejoins(tmp_path):
