@@ -27,7 +27,6 @@ import argparse
 import json
 import os
 import queue
-import shutil
 import signal
 import subprocess
 import sys
@@ -39,7 +38,7 @@ from statistics import median
 import numpy as np
 import zenoh
 
-from deploy.local import LocalSwarm
+from deploy.local import LocalSwarm, round_robin_cpus
 from lcv import tasks, wire
 from transport import ZenohOptions, free_endpoint
 
@@ -72,7 +71,7 @@ def bare_loop(n: int, seconds: float, use_wire: bool = False,
     use_wire: with lcv's codec and nothing else (the world encodes a Tick and decodes every
     Command; each client decodes the Tick and encodes a Command): what the wire alone costs.
     pin: each client on one CPU, round robin, as LocalSwarm runs lockstep agents."""
-    cpus = sorted(os.sched_getaffinity(0))
+    cpus = round_robin_cpus(n) if pin else []
     endpoint = free_endpoint()
     replies: queue.Queue = queue.Queue()
     pos = np.zeros((n, 2))
@@ -85,7 +84,7 @@ def bare_loop(n: int, seconds: float, use_wire: bool = False,
         env = dict(os.environ, PYTHONPATH=str(HERE.parent))
         procs = [subprocess.Popen([sys.executable, str(HERE / "bare_client.py"), endpoint, f"c{i}",
                                    *(["--wire"] if use_wire else []),
-                                   *(["--cpu", str(cpus[i % len(cpus)])] if pin else [])],
+                                   *(["--cpu", str(cpus[i])] if cpus else [])],
                                   start_new_session=True, env=env) for i in range(n)]
         try:
             deadline = time.monotonic() + 60
@@ -187,11 +186,8 @@ def realtime(seconds: float, sensing: str = "robots") -> dict:
     """100 agents (pattern) at 10 Hz: lateness, stale and waiting ticks from the world's result;
     CPU per agent step and per world tick over the middle of the run; resident memory."""
     task = tasks.get("pattern")
-    out_dir = Path(tempfile.mkdtemp(prefix="lcv-bench-rt-"))
-    try:
-        return _realtime(task, seconds, sensing, out_dir)
-    finally:
-        shutil.rmtree(out_dir, ignore_errors=True)  # the run's recording: only its result is reported
+    with tempfile.TemporaryDirectory(prefix="lcv-bench-rt-") as tmp:  # the run's recording, not kept
+        return _realtime(task, seconds, sensing, Path(tmp))
 
 
 def _realtime(task, seconds: float, sensing: str, out_dir: Path) -> dict:

@@ -37,6 +37,13 @@ class PortTaken(Exception):
     """The world could not listen on its endpoint: another process has the port."""
 
 
+def round_robin_cpus(n: int) -> list[int]:
+    """A CPU for each of n lockstep agents, round robin over the CPUs this process may use; []
+    where there is nothing to choose (one CPU, or a system without CPU affinity)."""
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    return [cpus[i % len(cpus)] for i in range(n)] if len(cpus) > 1 else []
+
+
 def pick_endpoint() -> str:
     """The default endpoint if its port is free, else any free port on 127.0.0.1."""
     import socket
@@ -75,13 +82,12 @@ class LocalSwarm:
         self.start_agents = start_agents
         #: the interpreter the agents run on (default: this one; a robot's venv, to measure one)
         self.agent_python = agent_python or sys.executable
-        #: the CPU each agent runs on (round robin over this process's CPUs), or none. pin_agents None:
-        #: in lockstep, where an agent kept on one core with its zenoh threads wakes and answers faster
+        #: the CPU each agent this launcher starts runs on, or none. pin_agents None: in lockstep,
+        #: where an agent kept on one core with its zenoh threads wakes and answers faster
         #: (bench/bench_distributed.py measures both); not in real time, where a robot late for its
         #: period is better off on whichever core is free (more late commands when pinned)
-        pin = not realtime if pin_agents is None else pin_agents
-        cpus = sorted(os.sched_getaffinity(0)) if pin and hasattr(os, "sched_getaffinity") else []
-        self.agent_cpu = {rid: cpus[i % len(cpus)] for i, rid in enumerate(self.ids)} if len(cpus) > 1 else {}
+        pin = (not realtime if pin_agents is None else pin_agents) and start_agents
+        self.agent_cpu = dict(zip(self.ids, round_robin_cpus(len(self.ids)))) if pin else {}
         endpoint = endpoint or pick_endpoint()
         self.endpoint = endpoint.replace("tcp/", "tls/", 1) if secure else endpoint
         self._temp_logs = log_dir is None  # removed after a clean stop, kept after a failure
@@ -164,8 +170,7 @@ class LocalSwarm:
         else:
             raise EpisodeError(f"swarm {self.swarm}: no free port after {PORT_ATTEMPTS} attempts")
         placed = (f"agents kept on one CPU each, round robin over {len(set(self.agent_cpu.values()))} "
-                  "(--no-pin leaves them free)"
-                  if self.agent_cpu and self.start_agents else "")
+                  "(--no-pin leaves them free)" if self.agent_cpu else "")
         self.say(f"swarm {self.swarm}: world on {self.endpoint}, {len(self.ids)} robots "
                  f"({self.task.id}); {'mutual TLS' if self.secure else 'INSECURE (plain TCP)'}; "
                  f"{placed + '; ' if placed else ''}logs in {self.log_dir}")
