@@ -160,3 +160,24 @@ def test_a_world_on_motion_capture_without_its_bodies_refuses_to_start(system, f
     assert r.returncode == 1, r.stderr
     assert fragment in r.stderr and "Traceback" not in r.stderr
     assert time.monotonic() - t0 < 20
+
+
+@pytest.mark.slow
+def test_a_world_without_the_motioncapture_package_says_how_to_install_it(tmp_path):
+    """motioncapture is an optional extra (the world's computer needs it, robots do not): a world
+    asked for motion capture without it names the install command. A stand-in package that fails
+    to import as an absent one does takes the real one's place."""
+    import os
+
+    from tests.helpers import run_cli
+    from transport import free_endpoint
+
+    (tmp_path / "motioncapture").mkdir()
+    (tmp_path / "motioncapture" / "__init__.py").write_text(
+        "raise ImportError(\"No module named 'motioncapture'\", name='motioncapture')\n")
+    r = run_cli("world", "--swarm", "mc", "--task", "antipodal-lab", "--realtime", "--insecure",
+                "--listen", free_endpoint(), "--mocap", "optitrack", "--mocap-timeout", 2, "--wait", 2,
+                timeout=60, env=dict(os.environ, PYTHONPATH=str(tmp_path)))
+    assert r.returncode == 1, r.stderr
+    assert "motioncapture package is not installed" in r.stderr, r.stderr
+    assert "pip install 'lcv-swarm[mocap]'" in r.stderr and "Traceback" not in r.stderr

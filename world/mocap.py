@@ -212,7 +212,11 @@ def _client(system: str, config: dict[str, str], pipe) -> None:
     ctypes.CDLL("libc.so.6").prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG: die with the world
     try:
         import motioncapture
-
+    except ImportError:
+        pipe.send(("error", "the motioncapture package is not installed on the world's computer "
+                            "(pip install 'lcv-swarm[mocap]')"))
+        return
+    try:
         mc = motioncapture.connect(system, config)
     except Exception as e:  # the library raises RuntimeError with its own message
         pipe.send(("error", str(e)))
