@@ -1,5 +1,7 @@
 """A bare zenoh-python lockstep client: answer every tick with a 64-byte reply (no law).
-``--cpu K``: on CPU K only, as LocalSwarm runs a lockstep agent.
+``--cpu K``: on CPU K only, as LocalSwarm runs a lockstep agent. ``--identity DIR``: over mutual
+TLS with that identity, as a robot joins a secure swarm (the keys are lcv's, so the router's
+access-control rules for robots apply as they do to an agent).
 
 With ``--wire``, the same loop with lcv's codec and nothing else: each tick is decoded as a
 ``Tick`` (checked, as a robot does) and answered with an encoded ``Command`` (no law, no agent)."""
@@ -17,6 +19,11 @@ endpoint, rid = sys.argv[1], sys.argv[2]
 use_wire = "--wire" in sys.argv[3:]
 if "--cpu" in sys.argv[3:]:  # as a lockstep agent of a LocalSwarm: one core, zenoh's threads with it
     os.sched_setaffinity(0, {int(sys.argv[sys.argv.index("--cpu") + 1])})
+identity = None
+if "--identity" in sys.argv[3:]:
+    from transport.pki import Identity
+
+    identity = Identity.load(sys.argv[sys.argv.index("--identity") + 1])
 if use_wire:
     from lcv import wire
 stop = threading.Event()
@@ -26,13 +33,13 @@ signal.signal(signal.SIGTERM, lambda *a: stop.set())
 def reply(payload: bytes) -> bytes:
     if not use_wire:
         return payload[:8] + bytes(56)
-    tick = wire.decode(payload, "bare/tick", wire.Tick)
+    tick = wire.decode(payload, "lcv/bare/world/tick", wire.Tick)
     return wire.encode(wire.Command(id=rid, episode=tick.episode, tick=tick.tick, vel=(0.0, 0.0), version=0,
                                     stamp=0.0, realtime=False))
 
 
-with zenoh.open(ZenohOptions(mode="client", connect=(endpoint,)).config()) as s:
-    pub = s.declare_publisher(f"bare/reply/{rid}", congestion_control=zenoh.CongestionControl.BLOCK)
+with zenoh.open(ZenohOptions(mode="client", connect=(endpoint,), identity=identity).config()) as s:
+    pub = s.declare_publisher(f"lcv/bare/robot/{rid}/cmd_vel", congestion_control=zenoh.CongestionControl.BLOCK)
     ticks: list = []
     cond = threading.Condition()
 
@@ -41,8 +48,8 @@ with zenoh.open(ZenohOptions(mode="client", connect=(endpoint,)).config()) as s:
             ticks.append(sample.payload.to_bytes())
             cond.notify()
 
-    sub = s.declare_subscriber("bare/tick", on_tick)
-    tok = s.liveliness().declare_token(f"bare/alive/{rid}")
+    sub = s.declare_subscriber("lcv/bare/world/tick", on_tick)
+    tok = s.liveliness().declare_token(f"lcv/bare/alive/robot/{rid}/0")
     while not stop.is_set():
         with cond:
             cond.wait(0.2)

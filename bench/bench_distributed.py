@@ -6,13 +6,15 @@
    cohesion, flocking and pattern tasks), synchronous and sequential, beside a bare zenoh-python
    lockstep loop (one tick broadcast, N 64-byte replies, no law) measured in the same run, and
    the same loop with lcv's codec alone (a Tick decoded and a Command encoded by every client, the
-   Commands decoded by the world): how much of the gap the wire itself is. lcv runs its agents
-   each on one CPU (LocalSwarm's lockstep default), so the bare loop runs both ways: its clients
-   placed by the scheduler (the baseline of earlier runs) and pinned as lcv's agents are (like for
-   like), and lcv runs with free agents too (what pinning gives). Each figure is the
-   median of ``--rounds`` alternating rounds (timings here drift 10-40 % run to run), with the
-   whole machine's CPU per step (all processes, the kernel's network work included) and how much
-   of the machine stood idle: what each variant costs, and whether the run was CPU-bound.
+   Commands decoded by the world): how much of the gap the wire itself is. Like for like: lcv
+   runs as LocalSwarm does by default (each agent on one CPU, mutual TLS, the router checking
+   every put against the access-control rules), so the bare loop it is compared with is pinned
+   the same way and runs over the same TLS and rules (``bare tls``); lcv on plain TCP is compared
+   with the bare loop on plain TCP. ``--variants`` adds the processes left to the scheduler. Each
+   figure is the median of ``--rounds`` alternating rounds (timings here drift 10-40 % run to
+   run), with the whole machine's CPU per step (all processes, the kernel's network work
+   included) and how much of the machine stood idle: what each variant costs, and whether the
+   run was CPU-bound.
 2. Where the CPU of a lockstep step goes (N=4, synchronous): milliseconds of CPU per step for
    the world and per agent, split into the process's main thread, its other Python threads (zenoh's
    callback dispatch) and zenoh's own threads (rx, tx, ...), from /proc/<pid>/task/*/stat.
@@ -40,13 +42,22 @@ import zenoh
 
 from deploy.local import LocalSwarm, round_robin_cpus
 from lcv import tasks, wire
-from transport import ZenohOptions, free_endpoint
+from lcv.keys import Keys
+from transport import ZenohOptions, free_endpoint, pki, trust
+from transport.pki import Identity, robot_identity
 
 TASK_OF_SIZE = {4: "antipodal", 15: "cohesion", 40: "flocking", 100: "pattern"}
-#: the lockstep variants, each measured once a round: the bare loop with its clients free (the
-#: scheduler places them) and each kept on one CPU; lcv as LocalSwarm runs it (agents pinned) and
-#: with its agents free; the bare loop with lcv's wire alone, pinned as lcv is
-VARIANTS = ("bare free", "bare pinned", "lcv", "lcv free", "wire pinned")
+#: the lockstep variants: name -> (what runs: the bare loop, the bare loop with lcv's wire alone,
+#: or lcv's LocalSwarm; clients or agents kept on one CPU each; mutual TLS with the router's access
+#: rules, else plain TCP). "lcv" is LocalSwarm's default; each lcv variant has its like for like
+#: (LIKE_FOR_LIKE), the bare loop pinned and on the same transport.
+VARIANTS = {"bare tls": ("bare", True, True), "bare tcp": ("bare", True, False),
+            "lcv": ("lcv", True, True), "lcv tcp": ("lcv", True, False),
+            "wire tls": ("wire", True, True), "wire tcp": ("wire", True, False),
+            "bare free": ("bare", False, True), "lcv free": ("lcv", False, True)}
+DEFAULT_VARIANTS = ("bare tls", "bare tcp", "lcv", "lcv tcp", "wire tls")
+LIKE_FOR_LIKE = {"lcv": "bare tls", "lcv tcp": "bare tcp", "wire tls": "bare tls", "wire tcp": "bare tcp",
+                 "lcv free": "bare free", "bare free": "bare tls"}
 HERE = Path(__file__).resolve().parent
 
 
@@ -64,32 +75,49 @@ def per_step(cpu0: tuple[float, float], steps: int) -> tuple[float, float]:
     return 1e3 * busy / max(steps, 1), 100 * idle / max(busy + idle, 1e-9)
 
 
-def bare_loop(n: int, seconds: float, use_wire: bool = False,
-              pin: bool = False) -> tuple[float, float, tuple[float, float]]:
+def bare_loop(n: int, seconds: float, use_wire: bool = False, pin: bool = False,
+              secure: bool = False) -> tuple[float, float, tuple[float, float]]:
     """(ticks per second, ms of CPU per tick per client, (machine CPU ms per tick, idle %)) of the
     bare loop with n client processes.
     use_wire: with lcv's codec and nothing else (the world encodes a Tick and decodes every
     Command; each client decodes the Tick and encodes a Command): what the wire alone costs.
-    pin: each client on one CPU, round robin, as LocalSwarm runs lockstep agents."""
-    cpus = round_robin_cpus(n) if pin else []
-    endpoint = free_endpoint()
+    pin: each client on one CPU, round robin, as LocalSwarm runs lockstep agents.
+    secure: over mutual TLS, the router checking each client's puts against lcv's access-control
+    rules for robots, as LocalSwarm runs a swarm by default; else plain TCP."""
+    with tempfile.TemporaryDirectory(prefix="lcv-bench-pki-") as pki_dir:
+        ids = [f"c{i}" for i in range(n)]
+        if secure:
+            pki.init(pki_dir, ids)
+        return _bare_loop(n, seconds, use_wire, round_robin_cpus(n) if pin else [],
+                          Path(pki_dir) if secure else None)
+
+
+def _bare_loop(n: int, seconds: float, use_wire: bool, cpus: list[int], pki_dir: Path | None):
+    keys = Keys("bare")
+    endpoint = free_endpoint(scheme="tls" if pki_dir else "tcp")
+    world = (ZenohOptions(mode="router", listen=(endpoint,)) if pki_dir is None else
+             ZenohOptions(mode="router", listen=(endpoint,), identity=Identity.load(pki_dir / "world"),
+                          acl=trust.acl("bare", [f"c{i}" for i in range(n)])))
     replies: queue.Queue = queue.Queue()
     pos = np.zeros((n, 2))
-    with zenoh.open(ZenohOptions(mode="router", listen=(endpoint,)).config()) as s:
+    with zenoh.open(world.config()) as s:
         alive = set()
-        tok = s.liveliness().declare_subscriber("bare/alive/*", lambda smp: alive.add(str(smp.key_expr)),
+        tok = s.liveliness().declare_subscriber(keys.all_alive("robot"), lambda smp: alive.add(str(smp.key_expr)),
                                                 history=True)
-        sub = s.declare_subscriber("bare/reply/*", lambda smp: replies.put(smp.payload.to_bytes()))
-        pub = s.declare_publisher("bare/tick", congestion_control=zenoh.CongestionControl.BLOCK)
+        sub = s.declare_subscriber(keys.all_cmd_vel(), lambda smp: replies.put(smp.payload.to_bytes()))
+        pub = s.declare_publisher(keys.tick, congestion_control=zenoh.CongestionControl.BLOCK)
         env = dict(os.environ, PYTHONPATH=str(HERE.parent))
         procs = [subprocess.Popen([sys.executable, str(HERE / "bare_client.py"), endpoint, f"c{i}",
                                    *(["--wire"] if use_wire else []),
-                                   *(["--cpu", str(cpus[i])] if cpus else [])],
+                                   *(["--cpu", str(cpus[i])] if cpus else []),
+                                   *(["--identity", str(pki_dir / robot_identity(f"c{i}"))] if pki_dir else [])],
                                   start_new_session=True, env=env) for i in range(n)]
         try:
             deadline = time.monotonic() + 60
             while len(alive) < n and time.monotonic() < deadline:
                 time.sleep(0.05)
+            if len(alive) < n:
+                raise RuntimeError(f"only {len(alive)} of {n} bare clients came up within 60 s")
             time.sleep(0.5)
             cpu0 = sum(sum(thread_cpu_s(p.pid).values()) for p in procs)
             machine0 = machine_cpu_s()
@@ -98,7 +126,7 @@ def bare_loop(n: int, seconds: float, use_wire: bool = False,
                 if use_wire:
                     pub.put(wire.encode(wire.Tick(episode="bare", tick=ticks, robots=None, pos=pos, vel=pos)))
                     for _ in range(n):
-                        wire.decode(replies.get(timeout=5), "bare/reply", wire.Command)
+                        wire.decode(replies.get(timeout=5), keys.all_cmd_vel(), wire.Command)
                 else:
                     pub.put(ticks.to_bytes(8, "little") + bytes(56 + 32 * n))  # a snapshot-sized payload
                     for _ in range(n):
@@ -118,12 +146,13 @@ def bare_loop(n: int, seconds: float, use_wire: bool = False,
     return rate, client_ms, machine
 
 
-def lockstep(n: int, seconds: float, pin: bool = True) -> dict:
+def lockstep(n: int, seconds: float, pin: bool = True, secure: bool = True) -> dict:
     """{order: steps per second}, and "machine": (machine CPU ms per step, idle %) synchronous.
-    pin: the agents each on one CPU (LocalSwarm's default in lockstep)."""
+    pin: the agents each on one CPU (LocalSwarm's default in lockstep). secure: mutual TLS and
+    the access-control rules (LocalSwarm's default), else plain TCP."""
     task = tasks.get(TASK_OF_SIZE[n])
     out: dict = {}
-    with LocalSwarm(task, say=lambda *a, **k: None, pin_agents=pin) as swarm:
+    with LocalSwarm(task, say=lambda *a, **k: None, pin_agents=pin, secure=secure) as swarm:
         for order in ("synchronous", "sequential"):
             swarm.run_episode(order=order, steps=3)  # warm up
             steps = 20
@@ -227,29 +256,33 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", type=int, nargs="*", default=[4, 15, 40, 100])
     ap.add_argument("--skip-realtime", action="store_true")
     ap.add_argument("--rounds", type=int, default=3,
-                    help="lockstep figures: rounds of every variant (bare free and pinned, lcv pinned and "
-                         "free, wire alone), alternating order; medians shown")
+                    help="lockstep figures: rounds of every variant, alternating order; medians shown")
+    ap.add_argument("--variants", nargs="*", choices=list(VARIANTS), default=list(DEFAULT_VARIANTS),
+                    help="lockstep variants to measure (default: %(default)s; 'free' ones leave the "
+                         "processes to the scheduler)")
     args = ap.parse_args(argv)
     print(f"machine: {os.cpu_count()} cores")
+    chosen = tuple(args.variants)
     for n in args.sizes:
-        runs = {what: [] for what in VARIANTS}
+        runs: dict[str, list] = {what: [] for what in chosen}
         for r in range(args.rounds):  # alternating, so drift between runs falls on all variants alike
-            for what in (VARIANTS if r % 2 == 0 else VARIANTS[::-1]):
-                if what.startswith("lcv"):
-                    x = lockstep(n, args.seconds, pin=what == "lcv")
+            for what in (chosen if r % 2 == 0 else chosen[::-1]):
+                kind, pin, secure = VARIANTS[what]
+                if kind == "lcv":
+                    x = lockstep(n, args.seconds, pin=pin, secure=secure)
                     runs[what].append((x["synchronous"], x["sequential"], x["machine"]))
                 else:
-                    rate, client_ms, machine = bare_loop(n, args.seconds, use_wire=what.startswith("wire"),
-                                                         pin=what != "bare free")
+                    rate, client_ms, machine = bare_loop(n, args.seconds, use_wire=kind == "wire", pin=pin,
+                                                         secure=secure)
                     runs[what].append((rate, client_ms, machine))
         rate = {what: median(x[0] for x in v) for what, v in runs.items()}
         print(f"N={n:3d} ({TASK_OF_SIZE[n]}), synchronous lockstep, medians of {args.rounds} rounds:", flush=True)
         for what, v in runs.items():
-            share = ", ".join(f"{100 * rate[what] / rate[b]:.1f} % of {b}" for b in ("bare free", "bare pinned")
-                              if what != b)
-            extra = (f"; sequential {median(x[1] for x in v):.1f}" if what.startswith("lcv") else
+            base = LIKE_FOR_LIKE.get(what)
+            share = f"{100 * rate[what] / rate[base]:.1f} % of {base}; " if base in rate else ""
+            extra = (f"; sequential {median(x[1] for x in v):.1f}" if VARIANTS[what][0] == "lcv" else
                      f"; {median(x[1] for x in v):.3f} ms CPU per tick per client")
-            print(f"  {what:12s} {rate[what]:8.1f} steps/s ({share}; runs {', '.join(f'{x[0]:.0f}' for x in v)})"
+            print(f"  {what:13s} {rate[what]:8.1f} steps/s ({share}runs {', '.join(f'{x[0]:.0f}' for x in v)})"
                   f"{extra}; machine CPU per step {median(x[2][0] for x in v):.2f} ms, idle "
                   f"{median(x[2][1] for x in v):.0f} %", flush=True)
     rate, split = cpu_split()
