@@ -54,10 +54,14 @@ def test_robots_that_never_move_cost_about_400():
 
 
 def _episodes(name, order):
+    """(metrics, result) of each seed's episode. The seeds run as one batch, a third to a fifth
+    of the time of a run per seed: rows are independent, bitwise those of one-row runs (the
+    conformance and engine-equivalence tests hold the engine to it; for these very episodes,
+    every task and order, it was checked when the batch replaced a run per seed)."""
     T = tasks.get(name)
-    for seed in SEEDS:
-        r = run(T, T.preset, *spawns(T, [seed]), order=order, record=True)
-        yield T.metrics(r.trajectory(T)), r
+    r = run(T, T.preset, *spawns(T, list(SEEDS)), order=order, record=True)
+    for b in range(len(SEEDS)):
+        yield T.metrics(r.trajectory(T, b)), r
 
 
 # Thresholds were picked from measured values over seeds 0-5, both orders (see the issue note):
