@@ -49,8 +49,8 @@ from transport.pki import Identity, robot_identity
 TASK_OF_SIZE = {4: "antipodal", 15: "cohesion", 40: "flocking", 100: "pattern"}
 #: the lockstep variants: name -> (what runs: the bare loop, the bare loop with lcv's wire alone,
 #: or lcv's LocalSwarm; clients or agents kept on one CPU each; mutual TLS with the router's access
-#: rules, else plain TCP). "lcv" is LocalSwarm's default; each lcv variant has its like for like
-#: (LIKE_FOR_LIKE), the bare loop pinned and on the same transport.
+#: rules, else plain TCP). "lcv" is LocalSwarm's default. LIKE_FOR_LIKE: the variant each one is
+#: shown as a share of; for lcv and the wire alone, the bare loop pinned alike on the same transport.
 VARIANTS = {"bare tls": ("bare", True, True), "bare tcp": ("bare", True, False),
             "lcv": ("lcv", True, True), "lcv tcp": ("lcv", True, False),
             "wire tls": ("wire", True, True), "wire tcp": ("wire", True, False),
@@ -88,16 +88,17 @@ def bare_loop(n: int, seconds: float, use_wire: bool = False, pin: bool = False,
         ids = [f"c{i}" for i in range(n)]
         if secure:
             pki.init(pki_dir, ids)
-        return _bare_loop(n, seconds, use_wire, round_robin_cpus(n) if pin else [],
+        return _bare_loop(ids, seconds, use_wire, round_robin_cpus(n) if pin else [],
                           Path(pki_dir) if secure else None)
 
 
-def _bare_loop(n: int, seconds: float, use_wire: bool, cpus: list[int], pki_dir: Path | None):
+def _bare_loop(ids: list[str], seconds: float, use_wire: bool, cpus: list[int], pki_dir: Path | None):
+    n = len(ids)
     keys = Keys("bare")
     endpoint = free_endpoint(scheme="tls" if pki_dir else "tcp")
     world = (ZenohOptions(mode="router", listen=(endpoint,)) if pki_dir is None else
              ZenohOptions(mode="router", listen=(endpoint,), identity=Identity.load(pki_dir / "world"),
-                          acl=trust.acl("bare", [f"c{i}" for i in range(n)])))
+                          acl=trust.acl("bare", ids)))
     replies: queue.Queue = queue.Queue()
     pos = np.zeros((n, 2))
     with zenoh.open(world.config()) as s:
@@ -107,10 +108,10 @@ def _bare_loop(n: int, seconds: float, use_wire: bool, cpus: list[int], pki_dir:
         sub = s.declare_subscriber(keys.all_cmd_vel(), lambda smp: replies.put(smp.payload.to_bytes()))
         pub = s.declare_publisher(keys.tick, congestion_control=zenoh.CongestionControl.BLOCK)
         env = dict(os.environ, PYTHONPATH=str(HERE.parent))
-        procs = [subprocess.Popen([sys.executable, str(HERE / "bare_client.py"), endpoint, f"c{i}",
+        procs = [subprocess.Popen([sys.executable, str(HERE / "bare_client.py"), endpoint, ids[i],
                                    *(["--wire"] if use_wire else []),
                                    *(["--cpu", str(cpus[i])] if cpus else []),
-                                   *(["--identity", str(pki_dir / robot_identity(f"c{i}"))] if pki_dir else [])],
+                                   *(["--identity", str(pki_dir / robot_identity(ids[i]))] if pki_dir else [])],
                                   start_new_session=True, env=env) for i in range(n)]
         try:
             deadline = time.monotonic() + 60
