@@ -54,8 +54,8 @@ def test_robots_that_never_move_cost_about_400():
 
 
 def _episodes(name, order):
-    """(metrics, result) of each seed's episode. The seeds run as one batch, a third to a fifth
-    of the time of a run per seed: rows are independent, bitwise those of one-row runs (the
+    """(metrics, result) of each seed's episode. The seeds run as one batch, in a seventh to two
+    thirds of the time of a run per seed: rows are independent, bitwise those of one-row runs (the
     conformance and engine-equivalence tests hold the engine to it; for these very episodes,
     every task and order, it was checked when the batch replaced a run per seed)."""
     T = tasks.get(name)
