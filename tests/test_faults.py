@@ -148,12 +148,15 @@ def test_a_world_killed_10_s_in_leaves_a_recording_of_at_least_9_s_and_its_event
     r = run_cli("report", out / "recording.mcap", "--json", "--out", tmp_path / "rep")
     assert r.returncode == 0, r.stderr
     rep = json.loads(r.stdout)
-    assert rep["complete"] is False and rep["span_s"] >= 9.0, rep
-    assert rep["ticks"] >= 90 and (tmp_path / "rep" / "trajectory.png").exists()
     events = read(out / "recording.mcap").events  # written as they happened, not at the end
     assert {e["robot"] for e in events if e["kind"] == "version"} == {"r0", "r1", "r2", "r3"}, events
     (lost,) = [e for e in events if e["kind"] == "lost"]
     assert lost["robot"] == "r2" and 1.0 < lost["t"] < 9.0 and lost["tick"] > 0, lost
+    # the world died 7 s after r2, on the run's own clock (lost["t"]): at most its last second is lost
+    # (measured from the run's start, not from the file's creation: a slower host starts later)
+    min_span = lost["t"] + 7.0 - 1.0
+    assert rep["complete"] is False and rep["span_s"] >= min_span, (min_span, rep)
+    assert rep["ticks"] >= int(10 * min_span) and (tmp_path / "rep" / "trajectory.png").exists()
     assert wait_for(lambda: not swarm_pids("faultworld"), 5), swarm_pids("faultworld")
 
 

@@ -4,8 +4,9 @@ Channels: ``/lcv/world/tick`` (msgpack, one per tick: tick, time, pos, vel, yaw,
 cost terms); ``/lcv/scene`` (Foxglove's ``SceneUpdate``, protobuf: what Foxglove draws, the same
 scene as ``lcv view``); ``/lcv/world/events`` (msgpack: parameter versions with their ticks, the
 e-stop, losses); and, for ``lcv record``, one channel per wire key with the samples as they were
-on the wire. The writer flushes a chunk to disk (and fsyncs it) at least every ``flush_s`` seconds,
-so a killed process loses at most the last second: MCAP's stream reader recovers every chunk
+on the wire. The writer flushes a chunk to disk (and fsyncs it) with the first record after
+``flush_s`` (0.5 s), so a killed process loses at most the last second, a slow disk or a late tick
+included (at 1 s, a slower host lost more than a second): MCAP's stream reader recovers every chunk
 before the torn end (``read``). The run's metadata (task, scenario, seed, robot ids, rate,
 identities, lcv version) is the first record after the header; a closed file also has
 ``lcv.summary`` metadata (what was written, what was dropped).
@@ -40,7 +41,7 @@ def lcv_version() -> str:
 class Recorder:
     """Writes a run into an MCAP file as it happens. task and ids: draw the scene too."""
 
-    def __init__(self, path: str | Path, metadata: dict, flush_s: float = 1.0, task=None, ids=None):
+    def __init__(self, path: str | Path, metadata: dict, flush_s: float = 0.5, task=None, ids=None):
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
