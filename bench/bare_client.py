@@ -13,6 +13,7 @@ import threading
 
 import zenoh
 
+from lcv.keys import Keys
 from transport import ZenohOptions
 
 endpoint, rid = sys.argv[1], sys.argv[2]
@@ -26,6 +27,7 @@ if "--identity" in sys.argv[3:]:
     identity = Identity.load(sys.argv[sys.argv.index("--identity") + 1])
 if use_wire:
     from lcv import wire
+keys = Keys("bare")  # lcv's keys, as bench_distributed's router uses them
 stop = threading.Event()
 signal.signal(signal.SIGTERM, lambda *a: stop.set())
 
@@ -33,13 +35,13 @@ signal.signal(signal.SIGTERM, lambda *a: stop.set())
 def reply(payload: bytes) -> bytes:
     if not use_wire:
         return payload[:8] + bytes(56)
-    tick = wire.decode(payload, "lcv/bare/world/tick", wire.Tick)
+    tick = wire.decode(payload, keys.tick, wire.Tick)
     return wire.encode(wire.Command(id=rid, episode=tick.episode, tick=tick.tick, vel=(0.0, 0.0), version=0,
                                     stamp=0.0, realtime=False))
 
 
 with zenoh.open(ZenohOptions(mode="client", connect=(endpoint,), identity=identity).config()) as s:
-    pub = s.declare_publisher(f"lcv/bare/robot/{rid}/cmd_vel", congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = s.declare_publisher(keys.cmd_vel(rid), congestion_control=zenoh.CongestionControl.BLOCK)
     ticks: list = []
     cond = threading.Condition()
 
@@ -48,8 +50,8 @@ with zenoh.open(ZenohOptions(mode="client", connect=(endpoint,), identity=identi
             ticks.append(sample.payload.to_bytes())
             cond.notify()
 
-    sub = s.declare_subscriber("lcv/bare/world/tick", on_tick)
-    tok = s.liveliness().declare_token(f"lcv/bare/alive/robot/{rid}/0")
+    sub = s.declare_subscriber(keys.tick, on_tick)
+    tok = s.liveliness().declare_token(keys.alive("robot", rid, "0"))
     while not stop.is_set():
         with cond:
             cond.wait(0.2)

@@ -96,16 +96,17 @@ def _bare_loop(ids: list[str], seconds: float, use_wire: bool, cpus: list[int], 
     n = len(ids)
     keys = Keys("bare")
     endpoint = free_endpoint(scheme="tls" if pki_dir else "tcp")
-    world = (ZenohOptions(mode="router", listen=(endpoint,)) if pki_dir is None else
-             ZenohOptions(mode="router", listen=(endpoint,), identity=Identity.load(pki_dir / "world"),
-                          acl=trust.acl("bare", ids)))
+    world = ZenohOptions(mode="router", listen=(endpoint,),
+                         identity=Identity.load(pki_dir / "world") if pki_dir else None,
+                         acl=trust.acl("bare", ids) if pki_dir else None)
+    cmd_keys = keys.all_cmd_vel()
     replies: queue.Queue = queue.Queue()
     pos = np.zeros((n, 2))
     with zenoh.open(world.config()) as s:
         alive = set()
         tok = s.liveliness().declare_subscriber(keys.all_alive("robot"), lambda smp: alive.add(str(smp.key_expr)),
                                                 history=True)
-        sub = s.declare_subscriber(keys.all_cmd_vel(), lambda smp: replies.put(smp.payload.to_bytes()))
+        sub = s.declare_subscriber(cmd_keys, lambda smp: replies.put(smp.payload.to_bytes()))
         pub = s.declare_publisher(keys.tick, congestion_control=zenoh.CongestionControl.BLOCK)
         env = dict(os.environ, PYTHONPATH=str(HERE.parent))
         procs = [subprocess.Popen([sys.executable, str(HERE / "bare_client.py"), endpoint, ids[i],
@@ -127,7 +128,7 @@ def _bare_loop(ids: list[str], seconds: float, use_wire: bool, cpus: list[int], 
                 if use_wire:
                     pub.put(wire.encode(wire.Tick(episode="bare", tick=ticks, robots=None, pos=pos, vel=pos)))
                     for _ in range(n):
-                        wire.decode(replies.get(timeout=5), keys.all_cmd_vel(), wire.Command)
+                        wire.decode(replies.get(timeout=5), cmd_keys, wire.Command)
                 else:
                     pub.put(ticks.to_bytes(8, "little") + bytes(56 + 32 * n))  # a snapshot-sized payload
                     for _ in range(n):

@@ -130,7 +130,7 @@ def test_a_killed_agent_is_reported_by_id_and_time_and_lcv_up_exits_non_zero(tmp
     assert "robot r2 LOST at" in (out / "logs" / "world.log").read_text()
 
 
-def test_a_world_killed_10_s_in_leaves_a_recording_of_at_least_9_s_and_its_events_that_lcv_report_reads(tmp_path):
+def test_a_killed_world_leaves_a_recording_of_all_but_its_last_second_and_its_events_that_lcv_report_reads(tmp_path):
     out = tmp_path / "up"
     up = lcv_up("antipodal", "--realtime", "--duration", "60", "--swarm", "faultworld", out=out)
     try:

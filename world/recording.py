@@ -5,8 +5,8 @@ cost terms); ``/lcv/scene`` (Foxglove's ``SceneUpdate``, protobuf: what Foxglove
 scene as ``lcv view``); ``/lcv/world/events`` (msgpack: parameter versions with their ticks, the
 e-stop, losses); and, for ``lcv record``, one channel per wire key with the samples as they were
 on the wire. The writer flushes a chunk to disk (and fsyncs it) with the first record after
-``flush_s`` (0.5 s), so a killed process loses at most the last second, a slow disk or a late tick
-included (at 1 s, a slower host lost more than a second): MCAP's stream reader recovers every chunk
+``flush_s`` (0.5 s), so a killed process loses at most the last second, a late tick and a slow
+fsync included: MCAP's stream reader recovers every chunk
 before the torn end (``read``). The run's metadata (task, scenario, seed, robot ids, rate,
 identities, lcv version) is the first record after the header; a closed file also has
 ``lcv.summary`` metadata (what was written, what was dropped).
