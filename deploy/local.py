@@ -25,7 +25,7 @@ from lcv.keys import Keys, check_name
 from lcv.tasks.base import Task
 from transport import DEFAULT_ENDPOINT, Bus, ZenohOptions, free_endpoint, pki
 from transport.pki import Identity, robot_identity
-from transport.trust import swarm_dir
+from transport.trust import claim_swarm, release_swarm, swarm_dir
 from tuner.episodes import result_from_reply
 from world.cli import robot_ids
 
@@ -99,6 +99,8 @@ class LocalSwarm:
         self.procs: dict[str, subprocess.Popen] = {}
         self.bus: Bus | None = None
         self._alive: dict[str, set[str]] = {}
+        #: this launcher's hold on the swarm's name on this machine (claim_swarm), while it runs
+        self._claim: int | None = None
 
     # --- processes --------------------------------------------------------------------------------
     def _spawn(self, name: str, argv: list[str], python: str = sys.executable) -> subprocess.Popen:
@@ -154,8 +156,9 @@ class LocalSwarm:
 
     def start(self, timeout_s: float = 60.0) -> LocalSwarm:
         t0 = time.monotonic()
+        self._claim = claim_swarm(self.swarm)  # empties what a dead launcher of this name left
         if self.pki is not None and not self.own_pki:
-            pki.init(self.pki, self.ids)
+            pki.init(self.pki, self.ids)  # throwaway identities, made afresh for every launch
         for name, argv, ready in self.sidecars:
             self._start_sidecar(name, argv, ready, deadline=t0 + timeout_s)
         for _ in range(PORT_ATTEMPTS):
@@ -278,7 +281,9 @@ class LocalSwarm:
                 if self.procs[name].poll() is None:
                     self.kill(name, signal.SIGKILL)
                     self.procs[name].wait(timeout=5)
-        shutil.rmtree(swarm_dir(self.swarm), ignore_errors=True)  # the registry entry, throwaway keys
+        if self._claim is not None:  # never another launcher's: only the folder this one holds
+            release_swarm(self.swarm, self._claim)  # the registry entry, throwaway keys
+            self._claim = None
 
     def __enter__(self):
         try:

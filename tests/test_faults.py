@@ -19,6 +19,7 @@ from deploy.local import LocalSwarm
 from deploy.params import robot_states
 from lcv import tasks, wire
 from tests.helpers import process_running, quiet, run_cli
+from transport.trust import state_dir, swarm_dir
 from world.recording import read
 
 pytestmark = pytest.mark.slow
@@ -191,6 +192,42 @@ def test_two_launches_at_the_same_moment_both_run_and_are_found_by_name(tmp_path
     for i, up in enumerate(ups):
         assert up.returncode == 0, (tmp_path / f"up{i}.launcher.log").read_text()
         assert json.loads((tmp_path / f"up{i}" / "result.json").read_text())["steps"] == 30
+
+
+def test_what_a_killed_launcher_left_under_a_swarm_name_does_not_stop_the_next_launch(tmp_path):
+    """A launcher killed while removing its state folder left half of its throwaway authority
+    (CI: "has one of ca.pem and ca.key but not the other", and that name could never run again);
+    the next launch starts afresh, and sweeps what other killed launchers left."""
+    d = swarm_dir("leftover")
+    (d / "pki").mkdir(parents=True)
+    (d / "pki" / "ca.pem").write_text("half of an authority")
+    (d / "swarm.json").write_text(json.dumps({"swarm": "leftover", "endpoint": "tls/127.0.0.1:1", "pki": None,
+                                              "pid": 2**22 + 1}))  # above pid_max: never a live process
+    aside = state_dir() / ".removed-0123"  # renamed aside by a launcher killed before it removed it
+    (aside / "pki").mkdir(parents=True)
+    other = swarm_dir("otherdead")  # another killed launcher's throwaway keys
+    (other / "pki" / "robot-r0").mkdir(parents=True)
+    up = lcv_up("antipodal", "--set", "steps=30", "--swarm", "leftover", out=tmp_path / "up")
+    try:
+        up.wait(timeout=90)
+    finally:
+        stop_group(up)
+    assert up.returncode == 0, (tmp_path / "up.launcher.log").read_text()
+    assert json.loads((tmp_path / "up" / "result.json").read_text())["steps"] == 30
+    assert not d.exists() and not aside.exists() and not other.exists()
+
+
+def test_a_second_launch_under_a_running_swarms_name_is_refused_and_the_first_runs_on(tmp_path):
+    task = tasks.get("antipodal")
+    with LocalSwarm(task, say=quiet, swarm="twice", log_dir=tmp_path / "logs") as swarm:
+        held = sorted(p.name for p in swarm.pki.iterdir())
+        r = run_cli("up", "antipodal", "--set", "steps=5", "--swarm", "twice", "--out", tmp_path / "second")
+        assert r.returncode == 2, r.stdout + r.stderr
+        assert "swarm 'twice' is already running on this machine" in r.stderr, r.stderr
+        assert sorted(p.name for p in swarm.pki.iterdir()) == held  # the refused launch removed nothing
+        reply = swarm.run_episode(steps=5)
+        assert reply.ok and reply.pos.shape[0] == 6, reply.error
+    assert not swarm_dir("twice").exists()
 
 
 def test_a_swarm_is_found_by_name_and_a_missing_one_is_named(tmp_path):

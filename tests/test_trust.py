@@ -5,6 +5,7 @@ stop forged ids, speeds out of range, huge versions and controllers smuggled in 
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 
@@ -188,6 +189,48 @@ def test_pki_init_makes_keys_only_their_owner_reads_and_is_idempotent(tmp_path):
     (tmp_path / "p" / "robot-r0" / "key.pem").chmod(0o644)
     with pytest.raises(Exception, match="readable by others"):
         Identity.load(tmp_path / "p" / "robot-r0")
+
+
+def test_a_second_process_advertising_a_live_swarms_name_is_refused(tmp_path):
+    """Two worlds (or a world and a replay) of one name on one machine: the second is refused,
+    and the first stays found."""
+    from transport.trust import find_swarm, register_swarm
+    first = register_swarm("advertised", "tcp/127.0.0.1:1", None, os.getpid())
+    try:
+        with pytest.raises(UserError, match="swarm 'advertised' is already running on this machine"):
+            register_swarm("advertised", "tcp/127.0.0.1:2", None, os.getppid())
+        assert find_swarm("advertised")["endpoint"] == "tcp/127.0.0.1:1"
+    finally:
+        first.unlink()
+
+
+class Killed(Exception):
+    """Stands for a SIGKILL landing in pki.init."""
+
+
+def test_a_pki_init_killed_before_any_file_is_completed_by_the_next(tmp_path, monkeypatch):
+    """Every file is written whole and renamed into place, a certificate after its key and
+    authority: whichever write a kill stops, the next init makes every identity whole."""
+    real_stage = pki._stage
+    names = sorted([*pki.ROLES, "robot-r0", "robot-r1"])
+    for kill_at in range(2 + 3 * len(names)):  # the authority's pair, then key, ca, cert of each
+        staged: list = []
+
+        def dying(path, data, mode=0o644, staged=staged, kill_at=kill_at):
+            if len(staged) == kill_at:
+                raise Killed(path)
+            staged.append(path)
+            return real_stage(path, data, mode)
+
+        folder = tmp_path / f"killed-at-{kill_at}"
+        monkeypatch.setattr(pki, "_stage", dying)
+        with pytest.raises(Killed):
+            pki.init(folder, ["r0", "r1"])
+        monkeypatch.setattr(pki, "_stage", real_stage)
+        pki.init(folder, ["r0", "r1"])
+        assert pki.identities(folder) == names, kill_at
+        for name in names:
+            assert Identity.load(folder / name).name == name, (kill_at, name)
 
 
 def test_a_certificates_name_is_read_as_cryptography_reads_it(tmp_path):

@@ -116,11 +116,19 @@ def der_common_name(der: bytes) -> str:
     raise ValueError("the subject has no common name")
 
 
-def _write_private(path: Path, data: bytes) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+def _stage(path: Path, data: bytes, mode: int = 0o644) -> Path:
+    """Write ``data`` to a hidden sibling of ``path`` (``os.replace`` it into place)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
     with os.fdopen(fd, "wb") as f:
         f.write(data)
-    os.chmod(path, 0o600)
+    os.chmod(tmp, mode)
+    return tmp
+
+
+def _write(path: Path, data: bytes, mode: int = 0o644) -> None:
+    """Write a file whole or not at all: a killed ``init`` leaves no torn key or certificate."""
+    os.replace(_stage(path, data, mode), path)
 
 
 def _private_dir(path: Path) -> Path:
@@ -149,7 +157,8 @@ def init(folder: str | Path, robots: list[str] | tuple[str, ...], days: int = 36
     ca_cert_file, ca_key_file = folder / "ca.pem", folder / "ca.key"
     made = []
     if ca_cert_file.exists() != ca_key_file.exists():
-        raise UserError(f"{folder}: has one of ca.pem and ca.key but not the other")
+        raise UserError(f"{folder}: has one of ca.pem and ca.key but not the other (removed by hand?); if no "
+                        "robot holds an identity from it, remove the folder and run lcv pki init again")
     if not ca_cert_file.exists():
         new_key = ec.generate_private_key(ec.SECP256R1())
         authority = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "lcv-swarm authority")])
@@ -163,9 +172,11 @@ def init(folder: str | Path, robots: list[str] | tuple[str, ...], days: int = 36
                                            data_encipherment=False, key_agreement=False, encipher_only=False,
                                            decipher_only=False), critical=True)
               .sign(new_key, hashes.SHA256()))
-        _write_private(ca_key_file, new_key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
-                                                          serialization.NoEncryption()))
-        ca_cert_file.write_bytes(ca.public_bytes(pem))
+        staged = [(_stage(ca_key_file, new_key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
+                                                             serialization.NoEncryption()), 0o600), ca_key_file),
+                  (_stage(ca_cert_file, ca.public_bytes(pem)), ca_cert_file)]
+        for tmp, path in staged:  # back to back: the pair is torn only by a kill between two renames
+            os.replace(tmp, path)
         made.append("ca")
     ca = x509.load_pem_x509_certificate(ca_cert_file.read_bytes())
     ca_key = serialization.load_pem_private_key(ca_key_file.read_bytes(), password=None)
@@ -196,10 +207,10 @@ def init(folder: str | Path, robots: list[str] | tuple[str, ...], days: int = 36
         builder = builder.add_extension(x509.SubjectAlternativeName(sans if name == "world" else own_name),
                                         critical=False)
         cert = builder.sign(ca_key, hashes.SHA256())
-        _write_private(d / "key.pem", key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
-                                                        serialization.NoEncryption()))
-        (d / "cert.pem").write_bytes(cert.public_bytes(pem))
-        (d / "ca.pem").write_bytes(ca_cert_file.read_bytes())
+        _write(d / "key.pem", key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
+                                                        serialization.NoEncryption()), 0o600)
+        _write(d / "ca.pem", ca_cert_file.read_bytes())
+        _write(d / "cert.pem", cert.public_bytes(pem))  # last: an identity is whole once it has one
         made.append(name)
     return made
 

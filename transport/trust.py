@@ -21,11 +21,15 @@ around the router's rules).
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import shutil
+import uuid
 from pathlib import Path
 
-from lcv.keys import Keys
+from lcv.errors import UserError
+from lcv.keys import NAME_RE, Keys
 
 from .pki import robot_identity
 
@@ -78,8 +82,95 @@ def swarm_dir(swarm: str) -> Path:
     return state_dir() / Keys(swarm).swarm
 
 
+def already_running(swarm: str, by: str) -> UserError:
+    """The error for a second swarm of a name on one machine; ``by``: what runs the first."""
+    return UserError(f"swarm {swarm!r} is already running on this machine ({by}); stop it first (lcv status "
+                     f"--swarm {swarm} shows it), or pick another name with --swarm")
+
+
+def claim_swarm(swarm: str) -> int:
+    """Hold ``swarm``'s name on this machine for as long as the returned descriptor stays open (an
+    exclusive lock on its state folder; the kernel lets go when the holder dies, however it dies).
+    What the folder holds then is a dead launcher's leftovers (throwaway keys, a stale registry
+    entry, perhaps half removed), so it is emptied. UserError if another launcher holds the name,
+    or a live process without one advertises it."""
+    sweep_removed()
+    for _ in range(3):
+        d = swarm_dir(swarm)
+        d.mkdir(mode=0o700, exist_ok=True)
+        try:
+            fd = os.open(d, os.O_RDONLY | os.O_DIRECTORY)
+        except FileNotFoundError:  # swept away between the two calls
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise already_running(swarm, "another launcher holds its name") from None
+        try:
+            same = os.stat(d).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:  # not a folder its last holder removed while we waited to open it
+            entry = find_swarm(swarm)
+            if entry is not None:  # a world started by hand (lcv world), or a replay: no launcher
+                os.close(fd)
+                raise already_running(swarm, f"pid {entry['pid']} serves it")
+            os.chmod(d, 0o700)
+            for leftover in d.iterdir():
+                if leftover.is_dir() and not leftover.is_symlink():
+                    shutil.rmtree(leftover)
+                else:
+                    leftover.unlink()
+            return fd
+        os.close(fd)
+    raise UserError(f"swarm {swarm!r}: its state folder {swarm_dir(swarm)} keeps changing; is another launcher "
+                    "starting and stopping it?")
+
+
+def release_swarm(swarm: str, claim: int) -> None:
+    """Remove a claimed swarm's state folder (its registry entry, throwaway keys), then let go of
+    its name. The folder is first renamed aside, at once, so a launcher killed while removing it
+    leaves no half of it under the swarm's name (``sweep_removed`` finishes the job later)."""
+    aside = state_dir() / f".removed-{uuid.uuid4().hex}"
+    try:
+        os.rename(swarm_dir(swarm), aside)
+        shutil.rmtree(aside, ignore_errors=True)
+    except FileNotFoundError:
+        pass
+    finally:
+        os.close(claim)
+
+
+def sweep_removed() -> None:
+    """Remove what killed launchers left in the state folder: throwaway keys of swarms nobody
+    holds, and folders renamed aside but not yet removed."""
+    for d in state_dir().iterdir():
+        if d.name.startswith(".removed-"):
+            shutil.rmtree(d, ignore_errors=True)
+        elif NAME_RE.match(d.name) and (d / "pki").is_dir():
+            try:
+                fd = os.open(d, os.O_RDONLY | os.O_DIRECTORY)
+            except OSError:
+                continue  # removed meanwhile
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                if find_swarm(d.name) is None:
+                    aside = state_dir() / f".removed-{uuid.uuid4().hex}"
+                    os.rename(d, aside)
+                    shutil.rmtree(aside, ignore_errors=True)
+            except OSError:  # held by a live launcher (BlockingIOError), or removed meanwhile
+                pass
+            finally:
+                os.close(fd)
+
+
 def register_swarm(swarm: str, endpoint: str, pki: Path | None, pid: int) -> Path:
-    """Advertise a swarm to the tools on this machine (``swarm.json`` in its state folder)."""
+    """Advertise a swarm to the tools on this machine (``swarm.json`` in its state folder).
+    UserError if another live process already advertises one of that name."""
+    other = find_swarm(swarm)
+    if other is not None and other.get("pid") != pid:
+        raise already_running(swarm, f"pid {other['pid']} serves it")
     d = swarm_dir(swarm)
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)
@@ -108,4 +199,5 @@ def find_swarm(swarm: str) -> dict | None:
 
 def running_swarms() -> list[str]:
     """Names of the swarms whose launchers are alive on this machine."""
-    return sorted(d.name for d in state_dir().iterdir() if d.is_dir() and find_swarm(d.name) is not None)
+    return sorted(d.name for d in state_dir().iterdir()
+                  if d.is_dir() and NAME_RE.match(d.name) and find_swarm(d.name) is not None)
