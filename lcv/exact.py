@@ -130,17 +130,22 @@ def atan2_float(y: float, x: float) -> float:
 
 
 def _atan_array(t):
-    """atan(t) for arrays t >= 0 (or NaN): _atan_float's branches, element by element."""
+    """atan(t) for arrays t >= 0 (or NaN): _atan_float's branches, element by element (np.where
+    and np.choose pick each element's branch: the same bits as the float version, at a third of
+    np.select's cost on small arrays)."""
     import numpy as np
 
-    b = [(t >= 0.4375) & (t < 0.6875), (t >= 0.6875) & (t < 1.1875), (t >= 1.1875) & (t < 2.4375),
-         (t >= 2.4375) & (t < _HUGE)]
-    x = np.select(b, [(2.0 * t - 1.0) / (2.0 + t), (t - 1.0) / (t + 1.0), (t - 1.5) / (1.0 + 1.5 * t), -1.0 / t], t)
-    i = np.select(b, [0, 1, 2, 3], 0)
+    i = (t >= 0.6875).astype(np.intp) + (t >= 1.1875) + (t >= 2.4375)  # the branch, where t is reduced
+    x = np.choose(i, [(2.0 * t - 1.0) / (2.0 + t), (t - 1.0) / (t + 1.0), (t - 1.5) / (1.0 + 1.5 * t), -1.0 / t])
     reduced = np.asarray(_ATAN_HI)[i] - ((x * _poly(x) - np.asarray(_ATAN_LO)[i]) - x)
     small = np.where(t < _TINY, t, t - t * _poly(t))
-    out = np.where(b[0] | b[1] | b[2] | b[3], reduced, small)
+    out = np.where((t >= 0.4375) & (t < _HUGE), reduced, small)
     return np.where(t >= _HUGE, _ATAN_HI[3] + _ATAN_LO[3], out)
+
+
+#: up to this many elements, atan2_array calls atan2_float per element: the same bits, and faster
+#: than some forty numpy calls (on 12 elements, 26 us against 260; the same at about 130)
+FLOATS_UP_TO = 96
 
 
 def atan2_array(y, x):
@@ -148,14 +153,19 @@ def atan2_array(y, x):
     import numpy as np
 
     y, x = np.broadcast_arrays(np.asarray(y, dtype=float), np.asarray(x, dtype=float))
+    if y.size <= FLOATS_UP_TO:
+        return np.array([atan2_float(a, b) for a, b in zip(y.ravel().tolist(), x.ravel().tolist())],
+                        dtype=float).reshape(y.shape)
     with np.errstate(all="ignore"):
         z = _atan_array(np.abs(y / x))
         general = np.where(x > 0.0, np.where(y > 0.0, z, -z),
                            np.where(y > 0.0, PI - (z - _PI_LO), (z - _PI_LO) - PI))
+        half_pi = np.copysign(_PI_2, y)
         x_inf = np.where(np.isinf(y), np.copysign(np.where(x > 0.0, _PI_4, _PI3_4), y),
                          np.copysign(np.where(x > 0.0, 0.0, PI), y))
-        return np.select(
-            [np.isnan(x) | np.isnan(y), y == 0.0, x == 0.0, np.isinf(x), np.isinf(y)],
-            [x + y, np.where(np.signbit(x), np.copysign(PI, y), y), np.copysign(_PI_2, y), x_inf,
-             np.copysign(_PI_2, y)],
-            general)
+        # atan2_float's special cases, first match wins (a chain of np.where, as np.select would)
+        out = np.where(np.isinf(y), half_pi, general)
+        out = np.where(np.isinf(x), x_inf, out)
+        out = np.where(x == 0.0, half_pi, out)
+        out = np.where(y == 0.0, np.where(np.signbit(x), np.copysign(PI, y), y), out)
+        return np.where(np.isnan(x) | np.isnan(y), x + y, out)

@@ -272,8 +272,9 @@ def _nn_origin_distance_gap(m: Measurements) -> np.ndarray:
 def _nn_bearing_gap(m: Measurements) -> np.ndarray:
     """Angle of (origin -> nearest neighbour) minus angle of (origin -> self), wrapped to
     (-pi, pi] [rad]; 0 if no neighbour."""
-    nn_pos = m.nn_pos
-    a = atan2_array(nn_pos[..., 1], nn_pos[..., 0]) - atan2_array(m.v.pos[..., 1], m.v.pos[..., 0])
+    both = np.stack(np.broadcast_arrays(m.nn_pos, m.v.pos))  # one atan2 call for the two angles
+    angle = atan2_array(both[..., 1], both[..., 0])
+    a = angle[0] - angle[1]
     wrapped = np.pi - np.mod(np.pi - a, 2.0 * np.pi)  # in (-pi, pi]
     return np.where(m.has_nb, wrapped, 0.0)
 

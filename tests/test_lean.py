@@ -194,6 +194,11 @@ def test_atan2_is_the_same_for_floats_and_arrays_and_within_an_ulp_of_libm():
     nan = np.isnan(arr)
     assert np.array_equal(nan, np.isnan(flt))
     assert np.array_equal(arr[~nan].view(np.int64), flt[~nan].view(np.int64))  # signed zeros too
+    small = exact.FLOATS_UP_TO  # small arrays go element by element: the same bits as large ones
+    pieces = np.concatenate([exact.atan2_array(y[i:i + small], x[i:i + small]) for i in range(0, len(y), small)])
+    assert len(y) > small and np.array_equal(np.isnan(pieces), nan)
+    assert np.array_equal(pieces[~nan].view(np.int64), arr[~nan].view(np.int64))
+    assert exact.atan2_array(y[:6].reshape(2, 3), 1.0).shape == (2, 3)  # broadcast, shaped as numpy's
     ref = np.array([math.atan2(a, b) for a, b in zip(y.tolist(), x.tolist())])
     assert np.array_equal(np.isnan(ref), nan)
     assert np.all(np.abs(arr[~nan] - ref[~nan]) <= np.spacing(np.abs(ref[~nan])))
