@@ -657,21 +657,34 @@ def json_text(data, indent: int | None = None) -> str:
     return json.dumps(to_builtin(data), indent=indent)
 
 
-def write_text_atomic(path, text: str) -> None:
-    """Write a file so that a reader, a crash or a second writer never sees half of it: write a
-    uniquely named file beside it, fsync, then rename over."""
+def stage_file(path, data: bytes | str, mode: int | None = None) -> Path:
+    """``data`` written whole and fsynced to a uniquely named hidden file beside ``path``, with
+    ``mode`` (default 0600); ``os.replace`` it over ``path``. A crash leaves at most a hidden file."""
     import tempfile  # here: tempfile (and shutil, bz2, lzma with it) is 0.8 MB of a robot's memory
 
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
+        if mode is not None:
+            os.fchmod(fd, mode)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode("utf-8") if isinstance(data, str) else data)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
+        raise
+    return Path(tmp)
+
+
+def write_text_atomic(path, text: str | bytes, mode: int | None = None) -> None:
+    """Write a file so that a reader, a crash or a second writer never sees half of it: write a
+    uniquely named file beside it, fsync, then rename over."""
+    tmp = stage_file(path, text, mode)
+    try:
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
         raise
 
 

@@ -211,22 +211,24 @@ class Killed(Exception):
 def test_a_pki_init_killed_before_any_file_is_completed_by_the_next(tmp_path, monkeypatch):
     """Every file is written whole and renamed into place, a certificate after its key and
     authority: whichever write a kill stops, the next init makes every identity whole."""
-    real_stage = pki._stage
+    from lcv import wire
+
+    real_stage = wire.stage_file
     names = sorted([*pki.ROLES, "robot-r0", "robot-r1"])
     for kill_at in range(2 + 3 * len(names)):  # the authority's pair, then key, ca, cert of each
         staged: list = []
 
-        def dying(path, data, mode=0o644, staged=staged, kill_at=kill_at):
+        def dying(path, data, mode=None, staged=staged, kill_at=kill_at):
             if len(staged) == kill_at:
                 raise Killed(path)
             staged.append(path)
             return real_stage(path, data, mode)
 
         folder = tmp_path / f"killed-at-{kill_at}"
-        monkeypatch.setattr(pki, "_stage", dying)
+        monkeypatch.setattr(wire, "stage_file", dying)
         with pytest.raises(Killed):
             pki.init(folder, ["r0", "r1"])
-        monkeypatch.setattr(pki, "_stage", real_stage)
+        monkeypatch.setattr(wire, "stage_file", real_stage)
         pki.init(folder, ["r0", "r1"])
         assert pki.identities(folder) == names, kill_at
         for name in names:

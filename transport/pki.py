@@ -19,6 +19,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from lcv import wire
 from lcv.errors import ConfigError, UserError
 from lcv.keys import check_name
 
@@ -116,21 +117,6 @@ def der_common_name(der: bytes) -> str:
     raise ValueError("the subject has no common name")
 
 
-def _stage(path: Path, data: bytes, mode: int = 0o644) -> Path:
-    """Write ``data`` to a hidden sibling of ``path`` (``os.replace`` it into place)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode)
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.chmod(tmp, mode)
-    return tmp
-
-
-def _write(path: Path, data: bytes, mode: int = 0o644) -> None:
-    """Write a file whole or not at all: a killed ``init`` leaves no torn key or certificate."""
-    os.replace(_stage(path, data, mode), path)
-
-
 def _private_dir(path: Path) -> Path:
     path.mkdir(parents=True, exist_ok=True)
     os.chmod(path, 0o700)
@@ -172,9 +158,9 @@ def init(folder: str | Path, robots: list[str] | tuple[str, ...], days: int = 36
                                            data_encipherment=False, key_agreement=False, encipher_only=False,
                                            decipher_only=False), critical=True)
               .sign(new_key, hashes.SHA256()))
-        staged = [(_stage(ca_key_file, new_key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
-                                                             serialization.NoEncryption()), 0o600), ca_key_file),
-                  (_stage(ca_cert_file, ca.public_bytes(pem)), ca_cert_file)]
+        key_pem = new_key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+        staged = [(wire.stage_file(ca_key_file, key_pem, 0o600), ca_key_file),
+                  (wire.stage_file(ca_cert_file, ca.public_bytes(pem), 0o644), ca_cert_file)]
         for tmp, path in staged:  # back to back: the pair is torn only by a kill between two renames
             os.replace(tmp, path)
         made.append("ca")
@@ -207,10 +193,11 @@ def init(folder: str | Path, robots: list[str] | tuple[str, ...], days: int = 36
         builder = builder.add_extension(x509.SubjectAlternativeName(sans if name == "world" else own_name),
                                         critical=False)
         cert = builder.sign(ca_key, hashes.SHA256())
-        _write(d / "key.pem", key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
-                                                        serialization.NoEncryption()), 0o600)
-        _write(d / "ca.pem", ca_cert_file.read_bytes())
-        _write(d / "cert.pem", cert.public_bytes(pem))  # last: an identity is whole once it has one
+        # each file whole (a killed init tears none); the certificate last: an identity is whole once it has one
+        wire.write_text_atomic(d / "key.pem", key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
+                                                                serialization.NoEncryption()), 0o600)
+        wire.write_text_atomic(d / "ca.pem", ca_cert_file.read_bytes(), 0o644)
+        wire.write_text_atomic(d / "cert.pem", cert.public_bytes(pem), 0o644)
         made.append(name)
     return made
 

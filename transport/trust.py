@@ -30,6 +30,7 @@ from pathlib import Path
 
 from lcv.errors import UserError
 from lcv.keys import NAME_RE, Keys
+from lcv.wire import write_text_atomic
 
 from .pki import robot_identity
 
@@ -175,10 +176,8 @@ def register_swarm(swarm: str, endpoint: str, pki: Path | None, pid: int) -> Pat
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)
     f = d / "swarm.json"
-    tmp = d / f".swarm.json.{os.getpid()}"
-    tmp.write_text(json.dumps({"swarm": swarm, "endpoint": endpoint, "pki": None if pki is None else str(pki),
-                               "pid": pid}))
-    tmp.replace(f)
+    write_text_atomic(f, json.dumps({"swarm": swarm, "endpoint": endpoint, "pki": None if pki is None else str(pki),
+                                     "pid": pid}))
     return f
 
 
