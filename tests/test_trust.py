@@ -204,6 +204,24 @@ def test_a_second_process_advertising_a_live_swarms_name_is_refused(tmp_path):
         first.unlink()
 
 
+def test_a_state_folder_that_cannot_be_locked_still_launches_and_says_so(monkeypatch, caplog):
+    """Some NFS homes have no locks (ENOLCK): the launch goes on, with a warning."""
+    import errno
+    import fcntl
+
+    from transport.trust import claim_swarm, release_swarm, swarm_dir
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(fcntl, "flock", no_locks)
+    with caplog.at_level("WARNING", logger="lcv.transport"):
+        claim = claim_swarm("nolocks")
+    assert "a second launch of swarm 'nolocks' would not be refused" in caplog.text
+    release_swarm("nolocks", claim)
+    assert not swarm_dir("nolocks").exists()
+
+
 class Killed(Exception):
     """Stands for a SIGKILL landing in pki.init."""
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import logging
 import os
 import shutil
 import uuid
@@ -34,6 +35,7 @@ from lcv.wire import write_text_atomic
 
 from .pki import robot_identity
 
+log = logging.getLogger("lcv.transport")
 READ = ["put", "delete", "reply", "query", "liveliness_token", "declare_subscriber", "declare_queryable"]
 
 
@@ -108,6 +110,8 @@ def claim_swarm(swarm: str) -> int:
         except BlockingIOError:
             os.close(fd)
             raise already_running(swarm, "another launcher holds its name") from None
+        except OSError as e:  # a file system without locks (some NFS homes): run, unguarded
+            log.warning("cannot lock %s (%s): a second launch of swarm %r would not be refused", d, e, swarm)
         try:
             same = os.stat(d).st_ino == os.fstat(fd).st_ino
         except FileNotFoundError:
