@@ -97,7 +97,7 @@ def claim_swarm(swarm: str) -> int:
     What the folder holds then is a dead launcher's leftovers (throwaway keys, a stale registry
     entry, perhaps half removed), so it is emptied. UserError if another launcher holds the name,
     or a live process without one advertises it."""
-    sweep_removed()
+    sweep_leftovers()
     for _ in range(3):
         d = swarm_dir(swarm)
         d.mkdir(mode=0o700, exist_ok=True)
@@ -136,18 +136,20 @@ def claim_swarm(swarm: str) -> int:
 def release_swarm(swarm: str, claim: int) -> None:
     """Remove a claimed swarm's state folder (its registry entry, throwaway keys), then let go of
     its name. The folder is first renamed aside, at once, so a launcher killed while removing it
-    leaves no half of it under the swarm's name (``sweep_removed`` finishes the job later)."""
+    leaves no half of it under the swarm's name (``sweep_leftovers`` finishes the job later)."""
     aside = state_dir() / f".removed-{uuid.uuid4().hex}"
     try:
         os.rename(swarm_dir(swarm), aside)
         shutil.rmtree(aside, ignore_errors=True)
     except FileNotFoundError:
         pass
+    except OSError as e:  # the run is over whatever happens here: say so, stop as planned
+        log.warning("could not remove swarm %r's state folder %s: %s", swarm, swarm_dir(swarm), e)
     finally:
         os.close(claim)
 
 
-def sweep_removed() -> None:
+def sweep_leftovers() -> None:
     """Remove what killed launchers left in the state folder: throwaway keys of swarms nobody
     holds, and folders renamed aside but not yet removed."""
     for d in state_dir().iterdir():
