@@ -29,11 +29,13 @@ def test_wheel_installs_and_runs_commands_that_read_packaged_files(tmp_path):
     for data in ("lcv/tasks/antipodal.toml", "lcv/tasks/antipodal-lab.toml", "lcv/tasks/foraging-bounds.toml"):
         assert data in names, f"{data} is not in the wheel"
     venv = tmp_path / "venv"
-    # The dependencies come from this interpreter's site-packages; lcv itself only from the wheel.
-    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True, timeout=120)
+    # The dependencies come from this interpreter's site-packages; lcv itself only from the wheel,
+    # installed by this interpreter's pip into the venv (pip --python: no pip of its own to set up)
+    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)], check=True,
+                   timeout=120)
     py = venv / "bin" / "python"
-    subprocess.run([str(py), "-m", "pip", "install", "--no-deps", "-q", str(wheel)], check=True,
-                   capture_output=True, timeout=300)
+    subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "install", "--no-deps", "-q", str(wheel)],
+                   check=True, capture_output=True, timeout=300)
     work = tmp_path / "elsewhere"
     work.mkdir()
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH",)}
