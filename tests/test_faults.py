@@ -207,6 +207,13 @@ def test_what_a_killed_launcher_left_under_a_swarm_name_does_not_stop_the_next_l
     (aside / "pki").mkdir(parents=True)
     other = swarm_dir("otherdead")  # another killed launcher's throwaway keys
     (other / "pki" / "robot-r0").mkdir(parents=True)
+    stale = swarm_dir("deadworld")  # the registry entry of a world killed by hand
+    stale.mkdir()
+    (stale / "swarm.json").write_text((d / "swarm.json").read_text().replace("leftover", "deadworld"))
+    live = swarm_dir("liveworld")  # a live world's (this process stands in for it): kept
+    live.mkdir()
+    (live / "swarm.json").write_text(json.dumps({"swarm": "liveworld", "endpoint": "tls/127.0.0.1:1", "pki": None,
+                                                 "pid": os.getpid()}))
     up = lcv_up("antipodal", "--set", "steps=30", "--swarm", "leftover", out=tmp_path / "up")
     try:
         up.wait(timeout=90)
@@ -214,7 +221,10 @@ def test_what_a_killed_launcher_left_under_a_swarm_name_does_not_stop_the_next_l
         stop_group(up)
     assert up.returncode == 0, (tmp_path / "up.launcher.log").read_text()
     assert json.loads((tmp_path / "up" / "result.json").read_text())["steps"] == 30
-    assert not d.exists() and not aside.exists() and not other.exists()
+    assert not d.exists() and not aside.exists() and not other.exists() and not stale.exists()
+    assert (live / "swarm.json").exists()
+    (live / "swarm.json").unlink()
+    live.rmdir()
 
 
 def test_a_second_launch_under_a_running_swarms_name_is_refused_and_the_first_runs_on(tmp_path):

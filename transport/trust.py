@@ -150,12 +150,13 @@ def release_swarm(swarm: str, claim: int) -> None:
 
 
 def sweep_leftovers() -> None:
-    """Remove what killed launchers left in the state folder: throwaway keys of swarms nobody
-    holds, and folders renamed aside but not yet removed."""
+    """Remove what killed launchers and worlds left in the state folder: throwaway keys and
+    registry entries of swarms nobody holds or serves, and folders renamed aside but not yet
+    removed (a folder with neither is left alone: it may be one being made)."""
     for d in state_dir().iterdir():
         if d.name.startswith(".removed-"):
             shutil.rmtree(d, ignore_errors=True)
-        elif NAME_RE.match(d.name) and (d / "pki").is_dir():
+        elif NAME_RE.match(d.name) and ((d / "pki").is_dir() or (d / "swarm.json").is_file()):
             try:
                 fd = os.open(d, os.O_RDONLY | os.O_DIRECTORY)
             except OSError:
