@@ -20,7 +20,7 @@ from lcv import wire
 from lcv.errors import UserError
 from lcv.keys import Keys, check_name
 from transport import Bus, StopFlag, ZenohOptions, free_endpoint, setup_logging
-from transport.trust import register_swarm
+from transport.trust import register_swarm, unregister_swarm
 
 log = logging.getLogger("lcv.replay")
 
@@ -105,7 +105,7 @@ def cmd_replay(args) -> int:
                 stop.wait(args.wait)  # time for viewers to join before the first message
             sent = replay(bus, messages, old, new, args.speed, stop)
         finally:
-            registry.unlink(missing_ok=True)
+            unregister_swarm(registry)
     print(f"replayed {sent} of {len(messages)} messages")
     return 0
 

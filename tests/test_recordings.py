@@ -14,6 +14,7 @@ from deploy.local import LocalSwarm
 from deploy.replay import wire_messages
 from lcv import tasks, wire
 from tests.helpers import run_cli
+from transport.trust import swarm_dir
 from world.recording import SUMMARY_NAME, read
 
 pytestmark = pytest.mark.slow
@@ -59,6 +60,7 @@ def test_record_a_swarm_then_replay_its_poses(tmp_path):
                             "--out", str(tmp_path / "again.mcap")], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stdout + r.stderr
         assert replay.wait(timeout=30) == 0
+        assert not swarm_dir("again").exists()  # its registry entry and folder went with it
     finally:
         if replay.poll() is None:
             replay.kill()

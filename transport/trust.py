@@ -188,6 +188,16 @@ def register_swarm(swarm: str, endpoint: str, pki: Path | None, pid: int) -> Pat
     return f
 
 
+def unregister_swarm(entry: Path) -> None:
+    """Take back ``register_swarm``'s entry; its folder too when nothing else is in it (a
+    launcher's folder still holds its keys: the launcher removes it)."""
+    entry.unlink(missing_ok=True)
+    try:
+        entry.parent.rmdir()
+    except OSError:
+        pass  # not empty, or gone
+
+
 def find_swarm(swarm: str) -> dict | None:
     """A running swarm's registry entry ({swarm, endpoint, pki, pid}), or None (none, or its
     launcher is gone)."""

@@ -27,7 +27,7 @@ from transport import (
     watch_parent,
 )
 from transport.bus import robot_states
-from transport.trust import acl, register_swarm
+from transport.trust import acl, register_swarm, unregister_swarm
 
 from .batch import spawns
 from .ledger import ParamsLedger
@@ -290,7 +290,7 @@ def run(args) -> int:
         finally:
             ledger.close()
             if registry is not None:
-                registry.unlink(missing_ok=True)
+                unregister_swarm(registry)
 
 
 def advertise(swarm: str, options) -> Path | None:
