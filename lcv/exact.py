@@ -130,9 +130,9 @@ def atan2_float(y: float, x: float) -> float:
 
 
 def _atan_array(t):
-    """atan(t) for arrays t >= 0 (or NaN): _atan_float's branches, element by element (np.where
-    and np.choose pick each element's branch: the same bits as the float version, at a third of
-    np.select's cost on small arrays)."""
+    """atan(t) for arrays t >= 0 (or NaN): _atan_float's branches, element by element (np.choose
+    and np.where pick each element's branch: the same bits as the float version; with atan2_array,
+    1.5 times as fast as np.select on 600 elements)."""
     import numpy as np
 
     i = (t >= 0.6875).astype(np.intp) + (t >= 1.1875) + (t >= 2.4375)  # the branch, where t is reduced

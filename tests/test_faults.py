@@ -19,7 +19,7 @@ from deploy.local import LocalSwarm
 from deploy.params import robot_states
 from lcv import tasks, wire
 from tests.helpers import process_running, quiet, run_cli
-from transport.trust import state_dir, swarm_dir
+from transport.trust import register_swarm, state_dir, swarm_dir, unregister_swarm
 from world.recording import read
 
 pytestmark = pytest.mark.slow
@@ -210,21 +210,17 @@ def test_what_a_killed_launcher_left_under_a_swarm_name_does_not_stop_the_next_l
     stale = swarm_dir("deadworld")  # the registry entry of a world killed by hand
     stale.mkdir()
     (stale / "swarm.json").write_text((d / "swarm.json").read_text().replace("leftover", "deadworld"))
-    live = swarm_dir("liveworld")  # a live world's (this process stands in for it): kept
-    live.mkdir()
-    (live / "swarm.json").write_text(json.dumps({"swarm": "liveworld", "endpoint": "tls/127.0.0.1:1", "pki": None,
-                                                 "pid": os.getpid()}))
+    live = register_swarm("liveworld", "tls/127.0.0.1:1", None, os.getpid())  # this process stands in for a world
     up = lcv_up("antipodal", "--set", "steps=30", "--swarm", "leftover", out=tmp_path / "up")
     try:
         up.wait(timeout=90)
+        assert up.returncode == 0, (tmp_path / "up.launcher.log").read_text()
+        assert json.loads((tmp_path / "up" / "result.json").read_text())["steps"] == 30
+        assert not d.exists() and not aside.exists() and not other.exists() and not stale.exists()
+        assert live.exists()  # a live world's entry is kept
     finally:
         stop_group(up)
-    assert up.returncode == 0, (tmp_path / "up.launcher.log").read_text()
-    assert json.loads((tmp_path / "up" / "result.json").read_text())["steps"] == 30
-    assert not d.exists() and not aside.exists() and not other.exists() and not stale.exists()
-    assert (live / "swarm.json").exists()
-    (live / "swarm.json").unlink()
-    live.rmdir()
+        unregister_swarm(live)
 
 
 def test_a_second_launch_under_a_running_swarms_name_is_refused_and_the_first_runs_on(tmp_path):

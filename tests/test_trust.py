@@ -194,14 +194,15 @@ def test_pki_init_makes_keys_only_their_owner_reads_and_is_idempotent(tmp_path):
 def test_a_second_process_advertising_a_live_swarms_name_is_refused(tmp_path):
     """Two worlds (or a world and a replay) of one name on one machine: the second is refused,
     and the first stays found."""
-    from transport.trust import find_swarm, register_swarm
+    from transport.trust import find_swarm, register_swarm, swarm_dir, unregister_swarm
     first = register_swarm("advertised", "tcp/127.0.0.1:1", None, os.getpid())
     try:
         with pytest.raises(UserError, match="swarm 'advertised' is already running on this machine"):
             register_swarm("advertised", "tcp/127.0.0.1:2", None, os.getppid())
         assert find_swarm("advertised")["endpoint"] == "tcp/127.0.0.1:1"
     finally:
-        first.unlink()
+        unregister_swarm(first)
+    assert not swarm_dir("advertised").exists()
 
 
 def test_a_state_folder_that_cannot_be_locked_still_launches_and_says_so(monkeypatch, caplog):
@@ -246,6 +247,7 @@ def test_a_pki_init_killed_before_any_file_is_completed_by_the_next(tmp_path, mo
         monkeypatch.setattr(wire, "stage_file", dying)
         with pytest.raises(Killed):
             pki.init(folder, ["r0", "r1"])
+        assert not list(folder.rglob(".*.tmp")), kill_at  # no stray copy of a key where a write stopped
         monkeypatch.setattr(wire, "stage_file", real_stage)
         pki.init(folder, ["r0", "r1"])
         assert pki.identities(folder) == names, kill_at

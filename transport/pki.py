@@ -159,10 +159,14 @@ def init(folder: str | Path, robots: list[str] | tuple[str, ...], days: int = 36
                                            decipher_only=False), critical=True)
               .sign(new_key, hashes.SHA256()))
         key_pem = new_key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
-        staged = [(wire.stage_file(ca_key_file, key_pem, 0o600), ca_key_file),
-                  (wire.stage_file(ca_cert_file, ca.public_bytes(pem), 0o644), ca_cert_file)]
-        for tmp, path in staged:  # back to back: the pair is torn only by a kill between two renames
-            os.replace(tmp, path)
+        key_tmp = wire.stage_file(ca_key_file, key_pem, 0o600)
+        try:
+            cert_tmp = wire.stage_file(ca_cert_file, ca.public_bytes(pem), 0o644)
+        except BaseException:
+            key_tmp.unlink(missing_ok=True)  # no stray copy of the authority's key
+            raise
+        os.replace(key_tmp, ca_key_file)  # back to back: only a kill between the two renames tears the pair
+        os.replace(cert_tmp, ca_cert_file)
         made.append("ca")
     ca = x509.load_pem_x509_certificate(ca_cert_file.read_bytes())
     ca_key = serialization.load_pem_private_key(ca_key_file.read_bytes(), password=None)

@@ -135,18 +135,23 @@ def claim_swarm(swarm: str) -> int:
 
 def release_swarm(swarm: str, claim: int) -> None:
     """Remove a claimed swarm's state folder (its registry entry, throwaway keys), then let go of
-    its name. The folder is first renamed aside, at once, so a launcher killed while removing it
-    leaves no half of it under the swarm's name (``sweep_leftovers`` finishes the job later)."""
-    aside = state_dir() / f".removed-{uuid.uuid4().hex}"
+    its name (``_remove``: a launcher killed while removing it leaves no half of it)."""
     try:
-        os.rename(swarm_dir(swarm), aside)
-        shutil.rmtree(aside, ignore_errors=True)
+        _remove(swarm_dir(swarm))
     except FileNotFoundError:
         pass
     except OSError as e:  # the run is over whatever happens here: say so, stop as planned
         log.warning("could not remove swarm %r's state folder %s: %s", swarm, swarm_dir(swarm), e)
     finally:
         os.close(claim)
+
+
+def _remove(folder: Path) -> None:
+    """Rename ``folder`` aside at once (``.removed-<uuid>``), then remove it: a kill meanwhile
+    leaves nothing under its name, and ``sweep_leftovers`` finishes the job."""
+    aside = state_dir() / f".removed-{uuid.uuid4().hex}"
+    os.rename(folder, aside)
+    shutil.rmtree(aside, ignore_errors=True)
 
 
 def sweep_leftovers() -> None:
@@ -164,9 +169,7 @@ def sweep_leftovers() -> None:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 if find_swarm(d.name) is None:
-                    aside = state_dir() / f".removed-{uuid.uuid4().hex}"
-                    os.rename(d, aside)
-                    shutil.rmtree(aside, ignore_errors=True)
+                    _remove(d)
             except OSError:  # held by a live launcher (BlockingIOError), or removed meanwhile
                 pass
             finally:
@@ -199,8 +202,8 @@ def unregister_swarm(entry: Path) -> None:
 
 
 def find_swarm(swarm: str) -> dict | None:
-    """A running swarm's registry entry ({swarm, endpoint, pki, pid}), or None (none, or its
-    launcher is gone)."""
+    """A running swarm's registry entry ({swarm, endpoint, pki, pid}), or None (none, or the
+    process that registered it, its world or a replay, is gone)."""
     f = swarm_dir(swarm) / "swarm.json"
     try:
         entry = json.loads(f.read_text())
@@ -209,7 +212,7 @@ def find_swarm(swarm: str) -> dict | None:
     try:
         os.kill(int(entry["pid"]), 0)
     except (OSError, KeyError, ValueError, TypeError):
-        return None  # a stale entry of a launcher that died
+        return None  # a stale entry of a world that died
     return entry
 
 
