@@ -13,10 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lcv import tasks
+from lcv import kernel, tasks
 from lcv.errors import UnknownNameError
 from lcv.tasks.conformance import check
 from tests.helpers import plain_episode, process_running
+from world import batch
 from world.batch import run, run_parallel, spawns, worker_pool
 from world.tick import WorldState, run_levels
 
@@ -164,8 +165,15 @@ def test_a_tick_scored_later_is_the_tick_scored_at_once(name, order):
     assert later.ticks == now.ticks == 12 and later.score() == {}  # scored once, never twice
 
 
-def test_parallel_batch_is_identical_to_one_call():
+@pytest.mark.parametrize("law", ["c", "numpy"])
+def test_parallel_batch_is_identical_to_one_call(monkeypatch, law):
+    """Rows split over threads (the C kernel) or worker processes (numpy): the same costs."""
+    if law == "numpy":
+        monkeypatch.setattr(kernel, "library", lambda: None)
+    else:  # threads: no worker process is asked for
+        monkeypatch.setattr(batch, "worker_pool", lambda n: pytest.fail("the C kernel's rows went to processes"))
     T = tasks.get("antipodal")
+    assert (kernel.for_task(T, T.preset) is None) == (law == "numpy")
     P = np.random.default_rng(0).uniform(-1, 1, (2400,) + T.preset.shape)
     pos0, vel0 = spawns(T, [0] * 2400)
     a = run(T, T.preset, pos0, vel0, P=P).cost
@@ -174,7 +182,8 @@ def test_parallel_batch_is_identical_to_one_call():
 
 
 @pytest.mark.slow
-def test_parallel_batch_survives_a_killed_worker():
+def test_parallel_batch_survives_a_killed_worker(monkeypatch):
+    monkeypatch.setattr(kernel, "library", lambda: None)  # numpy's law: rows go to worker processes
     T = tasks.get("antipodal")
     P = np.random.default_rng(1).uniform(-1, 1, (2000,) + T.preset.shape)
     pos0, vel0 = spawns(T, [0] * 2000)

@@ -1,7 +1,8 @@
 """The batch engine: holonomic kinematics ``x += v dt`` for B parameter sets x N robots at once.
 
-The same law and measurement code as the agent process, vectorised over the batch. Two update
-orders (EXPERIMENTS.md):
+The law is the agent's, bitwise: lcv.law vectorised over the batch with numpy, or, where this
+machine has a C compiler, the same law row by row in C (lcv.kernel, several times faster; both
+held to lcv.lean by tests). Two update orders (EXPERIMENTS.md):
 
 - ``sequential`` (the authors'): within a tick robot 0 measures, computes and moves, then robot 1
   measures the *new* position of robot 0, and so on.
@@ -21,12 +22,13 @@ import os
 import threading
 import time
 from collections.abc import Mapping
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 import numpy as np
 
+from lcv import kernel
 from lcv.controller import Controller
 from lcv.tasks.base import Task, Trajectory, total_cost
 
@@ -130,10 +132,18 @@ def run(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
     shape = controller.shape
     Pb = np.asfortranarray(_batched_P(controller.P_array if P is None else P, B, shape))
     switches = {int(k): np.asfortranarray(_batched_P(v, B, shape)) for k, v in (switches or {}).items()}
+    compiled = kernel.for_task(task, controller)  # the same commands, row by row in C (lcv.kernel)
+
+    def commands(J: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """Commands (B, |J|, 2) [m/s] of robots J for the state as it is now, with P (B, m, n)."""
+        if compiled is None:
+            return task.command(controller, state.view(J), P[:, None])
+        return compiled(state.pos, state.vel, state.env or None, J, P)
+
     for tick in range(steps):
         if tick in switches:
             Pb = switches[tick]
-        run_levels(state, order, lambda J, P=Pb: task.command(controller, state.view(J), P[:, None]))
+        run_levels(state, order, lambda J, P=Pb: commands(J, P))
     result = BatchResult(cost=total_cost(state.totals), cost_terms=state.totals, state=state if record else None)
     return result
 
@@ -191,24 +201,35 @@ def shutdown_workers() -> None:
 def run_parallel(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
                  P: np.ndarray | None = None, workers: int | None = None,
                  min_rows_per_worker: int = 1000, **kw) -> BatchResult:
-    """``run`` with the rows split over worker processes; rows are independent, so the result is
-    bitwise that of one ``run`` call. Small batches run in the calling process. If the workers
-    died (killed, out of memory), their rows are rerun here with a warning, and the next call
-    starts new ones. Workers are spawned, so a script calling this needs the usual
+    """``run`` with the rows split over ``workers`` (default: one per core); rows are independent,
+    so the result is bitwise that of one ``run`` call. Small batches run in the calling thread.
+
+    Where the C kernel serves the law (lcv.kernel), the shares run in threads of this process:
+    the kernel computes without the GIL, and threads start at once. Otherwise they run in worker
+    processes (numpy's short calls hold the GIL too often for threads to help), started once and
+    reused; if those died (killed, out of memory), their rows are rerun here with a warning, and
+    the next call starts new ones. Workers are spawned, so a script calling this needs the usual
     ``if __name__ == "__main__":`` guard."""
     B = pos0.shape[0]
     workers = default_workers() if workers is None else workers
     chunks = min(workers, max(1, B // min_rows_per_worker))
     if chunks == 1:
         return run(task, controller, pos0, vel0, P=P, **kw)
+    rows_P = np.asarray(P) if P is not None and np.ndim(P) == 3 else None  # one P per row: split too
+
+    def shares(bounds: list[int]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+        return [(pos0[a:b], vel0[a:b], P if rows_P is None else rows_P[a:b]) for a, b in zip(bounds, bounds[1:])]
+
+    if kernel.for_task(task, controller) is not None:
+        with ThreadPoolExecutor(chunks, thread_name_prefix="lcv-batch") as threads:
+            return _concat(list(threads.map(lambda rows: run(task, controller, rows[0], rows[1], P=rows[2], **kw),
+                                            shares([round(k * B / chunks) for k in range(chunks + 1)]))))
     pool, cold = worker_pool(chunks)
     # a cold pool's workers start late: the caller takes COLD_SHARE of the rows instead of 1/chunks
     share = max(1.0 / chunks, COLD_SHARE) if cold else 1.0 / chunks
     here = round(B * share)
-    bounds = [0, here] + [here + round(k * (B - here) / (chunks - 1)) for k in range(1, chunks)]
-    rows_P = np.asarray(P) if P is not None and np.ndim(P) == 3 else None  # one P per row: split too
-    (pos_here, vel_here, P_here), *theirs = [
-        (pos0[a:b], vel0[a:b], P if rows_P is None else rows_P[a:b]) for a, b in zip(bounds, bounds[1:])]
+    (pos_here, vel_here, P_here), *theirs = shares(
+        [0, here] + [here + round(k * (B - here) / (chunks - 1)) for k in range(1, chunks)])
     futures: list = []
     try:
         futures = [pool.submit(run, task, controller, a, v, P=p, **kw) for a, v, p in theirs]

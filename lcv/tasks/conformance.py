@@ -139,3 +139,35 @@ def lean_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: np
                 if len(out) >= limit:
                     return out
     return out
+
+
+# --- the compiled law (lcv.kernel) against the batch engine's rows --------------------------------
+def kernel_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: np.ndarray,
+                      env: dict[str, np.ndarray] | None = None, lib=None, limit: int = 10) -> list[str]:
+    """Where the C kernel's commands differ (bit for bit) from the numpy law's, for the state
+    pos, vel (B, N, 2) (env: {name: (B, ...)}), in the synchronous layout and the sequential one.
+    ``lib``: a kernel library other than this machine's build. Empty when they agree; a
+    ConformanceError if the kernel cannot serve this task and controller."""
+    from .. import kernel
+
+    compiled = kernel.for_task(task, controller, lib)
+    _require(compiled is not None, task, "the C kernel cannot serve this controller")
+    assert compiled is not None
+    B, N, _ = pos.shape
+    everyone, not_self = np.arange(N), ~np.eye(N, dtype=bool)
+    env = None if env is None else {k: np.asarray(v, dtype=float) for k, v in env.items()}
+    P = np.broadcast_to(controller.P_array, (B,) + controller.shape)
+    out: list[str] = []
+    for layout, J in [("synchronous", everyone)] + [("sequential", np.array([i])) for i in range(N)]:
+        view = task.view(J, pos[:, J], vel[:, J], everyone, pos[:, None], vel[:, None], not_self[J], env,
+                         robot_axis=True)
+        want = task.command(controller, view, P[:, None])
+        got = compiled(pos, vel, env, J, P)
+        for b in range(B):
+            for col, i in enumerate(J):
+                if got[b, col].tobytes() != np.ascontiguousarray(want[b, col]).tobytes():
+                    out.append(f"{layout} row {b} robot {i}: command: numpy {want[b, col].tolist()}, "
+                               f"C {got[b, col].tolist()}")
+                    if len(out) >= limit:
+                        return out
+    return out

@@ -1,0 +1,441 @@
+/* The law for many rows in C: lcv.lean's Row and Law.reference_command, line for line.
+ *
+ * The batch engine's numpy law (lcv.law, lcv.measures) makes some hundred numpy calls per update
+ * level whatever the batch size; this file computes the same commands row by row, in the same IEEE
+ * operations in the same order as lcv.lean (sums left to right, lcv.exact's powers and atan2, the
+ * same guards), so every row is bitwise the lean law's and so the numpy law's.
+ * tests/test_kernel.py holds the three equal over random and degenerate states, and fails if one
+ * measure changes here alone. Built by lcv/kernel.py with -std=c99 -ffp-contract=off (no fused
+ * multiply-add, no fast math): + - * / and sqrt then round as IEEE 754 says on every machine.
+ *
+ * Units: metres, metres per second, radians; world frame. Arrays are addressed by element strides.
+ */
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* The measurement names, in the order of the enums below: lcv/kernel.py reads them from here. */
+const char lcv_scalar_names[] =
+    "one neighbour_count same_group_count other_group_count origin_distance goal_distance speed "
+    "closest_point_counter nn_distance other_centroid_distance mean_neighbour_speed "
+    "nn_origin_distance_gap nn_bearing_gap";
+const char lcv_vector_names[] =
+    "nn_unit centroid_unit same_centroid_unit other_centroid_unit origin_unit goal_unit velocity "
+    "closest_point_unit heading_unit neighbour_velocity_unit weighted_points_unit";
+
+enum { S_ONE, S_NEIGHBOUR_COUNT, S_SAME_GROUP_COUNT, S_OTHER_GROUP_COUNT, S_ORIGIN_DISTANCE,
+       S_GOAL_DISTANCE, S_SPEED, S_CLOSEST_POINT_COUNTER, S_NN_DISTANCE, S_OTHER_CENTROID_DISTANCE,
+       S_MEAN_NEIGHBOUR_SPEED, S_NN_ORIGIN_DISTANCE_GAP, S_NN_BEARING_GAP };
+enum { V_NN_UNIT, V_CENTROID_UNIT, V_SAME_CENTROID_UNIT, V_OTHER_CENTROID_UNIT, V_ORIGIN_UNIT,
+       V_GOAL_UNIT, V_VELOCITY, V_CLOSEST_POINT_UNIT, V_HEADING_UNIT, V_NEIGHBOUR_VELOCITY_UNIT,
+       V_WEIGHTED_POINTS_UNIT };
+
+#define MIN_DISTANCE_M 1e-6 /* lcv.lean.MIN_DISTANCE_M */
+#define MAX_TERMS 64        /* scalars and vectors per controller (lcv/kernel.py checks) */
+
+typedef struct { double x, y; } vec;
+
+/* --- lcv.lean's helpers ------------------------------------------------------------------------- */
+static double norm(double x, double y) { return sqrt(x * x + y * y); }
+
+static vec unit(double x, double y) {
+    double n = norm(x, y);
+    double d = n > 0.0 ? n : 1.0;
+    vec u = {x / d, y / d};
+    return u;
+}
+
+/* numpy's maximum of a value and a floor: NaN stays NaN */
+static double maximum(double x, double floor) { return (x != x || x > floor) ? x : floor; }
+
+/* Python's float %: fmod, then the sign of the divisor (numpy's mod is the same, bit for bit) */
+static double py_mod(double a, double b) {
+    double m = fmod(a, b);
+    if (m != 0.0) { /* NaN too, as Python's "if mod" */
+        if ((b < 0) != (m < 0)) m += b;
+    } else {
+        m = copysign(0.0, b);
+    }
+    return m;
+}
+
+/* --- lcv.exact: powers as products and a square root; fdlibm's atan2 ---------------------------- */
+static double ipow(double x, int k) { /* k >= 1, repeated squaring as lcv.exact._ipow */
+    double result = 0.0;
+    int have = 0;
+    for (;;) {
+        if (k & 1) {
+            result = have ? result * x : x;
+            have = 1;
+        }
+        k >>= 1;
+        if (!k) return result;
+        x = x * x;
+    }
+}
+
+static double sqrt_float(double x) { return x >= 0.0 ? sqrt(x) : NAN; }
+
+static double power(double x, int k, int half, int negative) {
+    double r = 0.0;
+    int have = 0;
+    if (k) { r = ipow(x, k); have = 1; }
+    if (half) {
+        double s = sqrt_float(x);
+        r = have ? r * s : s;
+    }
+    return negative ? 1.0 / r : r;
+}
+
+static const double ATAN_HI[4] = {4.63647609000806093515e-01, 7.85398163397448278999e-01,
+                                  9.82793723247329054082e-01, 1.57079632679489655800e+00};
+static const double ATAN_LO[4] = {2.26987774529616870924e-17, 3.06161699786838301793e-17,
+                                  1.39033110312309984516e-17, 6.12323399573676603587e-17};
+static const double AT[11] = {3.33333333333329318027e-01, -1.99999999998764832476e-01,
+                              1.42857142725034663711e-01, -1.11111104054623557880e-01,
+                              9.09088713343650656196e-02, -7.69187620504482999495e-02,
+                              6.66107313738753120669e-02, -5.83357013379057348645e-02,
+                              4.97687799461593236017e-02, -3.65315727442169155270e-02,
+                              1.62858201153657823623e-02};
+#define PI_ 3.1415926535897931160e+00
+#define PI_LO 1.2246467991473531772e-16
+#define PI_2 1.5707963267948965580e+00
+#define PI_4 7.8539816339744827900e-01
+#define PI3_4 2.3561944901923448370e+00
+#define HUGE_T 0x1p66  /* beyond it, atan(t) is pi/2 to the last bit */
+#define TINY_T 0x1p-29 /* below it, atan(t) is t to the last bit */
+
+static double poly(double x) {
+    double z = x * x, w = z * z;
+    double s1 = z * (AT[0] + w * (AT[2] + w * (AT[4] + w * (AT[6] + w * (AT[8] + w * AT[10])))));
+    double s2 = w * (AT[1] + w * (AT[3] + w * (AT[5] + w * (AT[7] + w * AT[9]))));
+    return s1 + s2;
+}
+
+static double atan_pos(double t) { /* t >= 0 or NaN */
+    int i;
+    double x;
+    if (t != t) return t;
+    if (t >= HUGE_T) return ATAN_HI[3] + ATAN_LO[3];
+    if (t < 0.4375) return t < TINY_T ? t : t - t * poly(t);
+    if (t < 0.6875) { i = 0; x = (2.0 * t - 1.0) / (2.0 + t); }
+    else if (t < 1.1875) { i = 1; x = (t - 1.0) / (t + 1.0); }
+    else if (t < 2.4375) { i = 2; x = (t - 1.5) / (1.0 + 1.5 * t); }
+    else { i = 3; x = -1.0 / t; }
+    return ATAN_HI[i] - ((x * poly(x) - ATAN_LO[i]) - x);
+}
+
+static double atan2_exact(double y, double x) {
+    double z;
+    if (x != x || y != y) return x + y;
+    if (y == 0.0) return copysign(1.0, x) < 0.0 ? copysign(PI_, y) : y;
+    if (x == 0.0) return copysign(PI_2, y);
+    if (isinf(x)) {
+        if (isinf(y)) return copysign(x > 0.0 ? PI_4 : PI3_4, y);
+        return copysign(x > 0.0 ? 0.0 : PI_, y);
+    }
+    if (isinf(y)) return copysign(PI_2, y);
+    z = atan_pos(fabs(y / x));
+    if (x > 0.0) return y > 0.0 ? z : -z;
+    return y > 0.0 ? PI_ - (z - PI_LO) : (z - PI_LO) - PI_;
+}
+
+/* --- one row: lcv.lean.Row ---------------------------------------------------------------------- */
+typedef struct { double rx, ry, d, vx, vy; long g; } sensed_t;
+
+typedef struct {
+    double px, py, vx, vy;          /* own position [m], velocity [m/s] */
+    long group;
+    int has_goal;
+    double gx, gy;                  /* goal [m] */
+    double range, nn_default, no_other;
+    const sensed_t *sensed;         /* sensed neighbours, in robot order */
+    long n_sensed;
+    const sensed_t *nearest;        /* the first nearest, NULL if none */
+    long M;                         /* search points (x, y) and their counters */
+    const double *points, *counters;
+    long counter_stride;
+} row_t;
+
+typedef struct { vec rel; long count; } centroid_t;
+
+static centroid_t centroid(const row_t *m, int which) { /* which: 0 all, 1 same group, 2 other */
+    double tx = 0.0, ty = 0.0;
+    long count = 0, k;
+    centroid_t c;
+    for (k = 0; k < m->n_sensed; k++) {
+        const sensed_t *s = &m->sensed[k];
+        if (which == 0 || (which == 1) == (s->g == m->group)) {
+            tx += s->rx;
+            ty += s->ry;
+            count++;
+        }
+    }
+    c.rel.x = tx / (double)(count > 1 ? count : 1);
+    c.rel.y = ty / (double)(count > 1 ? count : 1);
+    c.count = count;
+    return c;
+}
+
+static vec nn_rel(const row_t *m) {
+    vec r = {0.0, 0.0};
+    if (m->nearest) { r.x = m->nearest->rx; r.y = m->nearest->ry; }
+    return r;
+}
+
+static vec nn_pos(const row_t *m) {
+    vec r = nn_rel(m), p = {m->px + r.x, m->py + r.y};
+    return p;
+}
+
+typedef struct { vec rel; double counter; int any; } closest_t;
+
+static closest_t closest_point(const row_t *m) {
+    double best_d = INFINITY;
+    long k, best = -1;
+    vec best_rel = {0.0, 0.0};
+    closest_t c = {{0.0, 0.0}, 0.0, 0};
+    for (k = 0; k < m->M; k++) {
+        double rx = m->points[2 * k] - m->px, ry = m->points[2 * k + 1] - m->py;
+        double d = norm(rx, ry);
+        if (d < m->range && d < best_d) { best_d = d; best = k; best_rel.x = rx; best_rel.y = ry; }
+    }
+    if (best >= 0) { c.rel = best_rel; c.counter = m->counters[best * m->counter_stride]; c.any = 1; }
+    return c;
+}
+
+static double mean_neighbour_speed(const row_t *m) {
+    double total = 0.0;
+    long k;
+    for (k = 0; k < m->n_sensed; k++) total += norm(m->sensed[k].vx, m->sensed[k].vy);
+    return total / (double)(m->n_sensed > 1 ? m->n_sensed : 1);
+}
+
+static double nn_bearing_gap(const row_t *m) {
+    vec n = nn_pos(m);
+    double a = atan2_exact(n.y, n.x) - atan2_exact(m->py, m->px);
+    return PI_ - py_mod(PI_ - a, 2.0 * PI_);
+}
+
+static double other_centroid_distance(const row_t *m) {
+    centroid_t c = centroid(m, 2);
+    return c.count > 0 ? norm(c.rel.x, c.rel.y) : m->no_other;
+}
+
+static double nn_origin_distance_gap(const row_t *m) {
+    vec n = nn_pos(m);
+    return norm(m->px, m->py) - norm(n.x, n.y);
+}
+
+static vec heading_unit(const row_t *m) {
+    vec own = unit(m->vx, m->vy);
+    double sx = 0.0, sy = 0.0;
+    long k;
+    for (k = 0; k < m->n_sensed; k++) {
+        vec u = unit(m->sensed[k].vx, m->sensed[k].vy);
+        sx += u.x;
+        sy += u.y;
+    }
+    return unit(own.x + sx, own.y + sy);
+}
+
+static vec neighbour_velocity_unit(const row_t *m) {
+    double sx = 0.0, sy = 0.0;
+    long k;
+    for (k = 0; k < m->n_sensed; k++) { sx += m->sensed[k].vx; sy += m->sensed[k].vy; }
+    return unit(sx, sy);
+}
+
+static vec weighted_points_unit(const row_t *m) {
+    double sx = 0.0, sy = 0.0;
+    long k;
+    for (k = 0; k < m->M; k++) {
+        double rx = m->points[2 * k] - m->px, ry = m->points[2 * k + 1] - m->py;
+        double c = m->counters[k * m->counter_stride];
+        if (norm(rx, ry) < m->range) { sx += rx * c; sy += ry * c; }
+    }
+    return unit(sx, sy);
+}
+
+/* One scalar measurement of a row; one line per measurement (tests/test_kernel.py edits them). */
+static double scalar(int id, const row_t *m) {
+    switch (id) {
+    case S_ONE: return 1.0;
+    case S_NEIGHBOUR_COUNT: return (double)m->n_sensed;
+    case S_SAME_GROUP_COUNT: return (double)centroid(m, 1).count;
+    case S_OTHER_GROUP_COUNT: return (double)centroid(m, 2).count;
+    case S_ORIGIN_DISTANCE: return norm(m->px, m->py);
+    case S_GOAL_DISTANCE: return norm(m->gx - m->px, m->gy - m->py);
+    case S_SPEED: return norm(m->vx, m->vy);
+    case S_CLOSEST_POINT_COUNTER: return closest_point(m).counter;
+    case S_NN_DISTANCE: return m->nearest ? m->nearest->d : m->nn_default;
+    case S_OTHER_CENTROID_DISTANCE: return other_centroid_distance(m);
+    case S_MEAN_NEIGHBOUR_SPEED: return mean_neighbour_speed(m);
+    case S_NN_ORIGIN_DISTANCE_GAP: return m->nearest ? nn_origin_distance_gap(m) : 0.0;
+    case S_NN_BEARING_GAP: return m->nearest ? nn_bearing_gap(m) : 0.0;
+    }
+    return NAN;
+}
+
+/* One vector measurement of a row; one line per measurement (tests/test_kernel.py edits them). */
+static vec vector(int id, const row_t *m) {
+    vec nan = {NAN, NAN};
+    switch (id) {
+    case V_NN_UNIT: return unit(nn_rel(m).x, nn_rel(m).y);
+    case V_CENTROID_UNIT: return unit(centroid(m, 0).rel.x, centroid(m, 0).rel.y);
+    case V_SAME_CENTROID_UNIT: return unit(centroid(m, 1).rel.x, centroid(m, 1).rel.y);
+    case V_OTHER_CENTROID_UNIT: return unit(centroid(m, 2).rel.x, centroid(m, 2).rel.y);
+    case V_ORIGIN_UNIT: return unit(-m->px, -m->py);
+    case V_GOAL_UNIT: return unit(m->gx - m->px, m->gy - m->py);
+    case V_VELOCITY: return (vec){m->vx, m->vy};
+    case V_CLOSEST_POINT_UNIT: return unit(closest_point(m).rel.x, closest_point(m).rel.y);
+    case V_HEADING_UNIT: return heading_unit(m);
+    case V_NEIGHBOUR_VELOCITY_UNIT: return neighbour_velocity_unit(m);
+    case V_WEIGHTED_POINTS_UNIT: return weighted_points_unit(m);
+    }
+    return nan;
+}
+
+/* --- the law: lcv.lean.Law.reference_command ---------------------------------------------------- */
+typedef struct {
+    int n_scalars, n_vectors;
+    const int *of_start;       /* (n_scalars + 1): scalar i multiplies of[of_start[i]:of_start[i+1]] */
+    const int *of;             /* scalar measurement ids */
+    const double *gain, *scale;
+    const int *kind;           /* 0: no power, 1: clamped inverse power, 2: power */
+    const int *pw_k, *pw_half, *pw_negative;
+    const int *vector_of, *perp;
+    double law_gain, top;      /* the controller's gain; top speed [m/s] */
+    int renormalise;
+    int goal_stop;             /* stop within goal_tolerance [m] of the goal */
+    double goal_tolerance;
+} law_t;
+
+/* Each measurement of a row, computed at most once (as lcv.lean's Row caches them). */
+#define N_SCALAR_IDS (S_NN_BEARING_GAP + 1)
+#define N_VECTOR_IDS (V_WEIGHTED_POINTS_UNIT + 1)
+typedef struct {
+    double s[N_SCALAR_IDS];
+    vec v[N_VECTOR_IDS];
+    unsigned char have_s[N_SCALAR_IDS], have_v[N_VECTOR_IDS];
+} memo_t;
+
+static double scalar_of(int id, const row_t *m, memo_t *memo) {
+    if (!memo->have_s[id]) { memo->s[id] = scalar(id, m); memo->have_s[id] = 1; }
+    return memo->s[id];
+}
+
+static vec vector_of(int id, const row_t *m, memo_t *memo) {
+    if (!memo->have_v[id]) { memo->v[id] = vector(id, m); memo->have_v[id] = 1; }
+    return memo->v[id];
+}
+
+static vec command(const law_t *law, const row_t *m, const double *P, long Ps_i, long Ps_k) {
+    double S[MAX_TERMS], vx = 0.0, vy = 0.0;
+    int i, j, k;
+    memo_t memo;
+    memset(memo.have_s, 0, sizeof memo.have_s);
+    memset(memo.have_v, 0, sizeof memo.have_v);
+    for (i = 0; i < law->n_scalars; i++) {
+        double x = scalar_of(law->of[law->of_start[i]], m, &memo);
+        for (k = law->of_start[i] + 1; k < law->of_start[i + 1]; k++) x = x * scalar_of(law->of[k], m, &memo);
+        if (law->scale[i] != 1.0) x = law->scale[i] * x;
+        if (law->kind[i] == 1)
+            x = power(maximum(x, MIN_DISTANCE_M), law->pw_k[i], law->pw_half[i], law->pw_negative[i]);
+        else if (law->kind[i] == 2)
+            x = power(x, law->pw_k[i], law->pw_half[i], law->pw_negative[i]);
+        S[i] = law->gain[i] != 1.0 ? law->gain[i] * x : x;
+    }
+    for (j = 0; j < law->n_vectors; j++) {
+        vec u = vector_of(law->vector_of[j], m, &memo);
+        double ux = law->perp[j] ? u.y : u.x, uy = law->perp[j] ? -u.x : u.y;
+        double c = P[j * Ps_i] * S[0];
+        for (k = 1; k < law->n_scalars; k++) c += P[j * Ps_i + k * Ps_k] * S[k];
+        if (j == 0) { vx = c * ux; vy = c * uy; }
+        else { vx += c * ux; vy += c * uy; }
+    }
+    if (law->law_gain != 1.0) { vx = law->law_gain * vx; vy = law->law_gain * vy; }
+    if (law->renormalise) {
+        vec u = unit(vx, vy);
+        vx = law->top * u.x;
+        vy = law->top * u.y;
+    } else {
+        double f = law->top / maximum(norm(vx, vy), law->top);
+        vx = vx * f;
+        vy = vy * f;
+    }
+    {
+        vec v = {(isfinite(vx) ? vx : 0.0) + 0.0, (isfinite(vy) ? vy : 0.0) + 0.0};
+        if (law->goal_stop && m->has_goal && scalar_of(S_GOAL_DISTANCE, m, &memo) <= law->goal_tolerance) {
+            v.x = 0.0;
+            v.y = 0.0;
+        }
+        return v;
+    }
+}
+
+/* The commands of robots J in every row of a state, as the batch engine's view has them: every
+ * other robot a candidate, in robot order.
+ *   pos, vel: (B, N, 2) with element strides s[3]; group: (N,); goals: (N, 2) C order or NULL;
+ *   points: (M, 2) C order; counters: (B, M) with strides cs[2] (M = 0: none);
+ *   P: (B, n_vectors, n_scalars) with strides Ps[3] (0 to share one);
+ *   out: (B, nJ, 2) C order [m/s].
+ * Returns 0, or -1 if out of memory (nothing is written then). */
+int lcv_commands(const law_t *law, long B, long N, const long *J, long nJ,
+                 const double *pos, const long *s, const double *vel, const long *vs,
+                 const long *group, const double *goals, double range, double nn_default,
+                 double no_other, long M, const double *points, const double *counters,
+                 const long *cs, const double *P, const long *Ps, double *out) {
+    sensed_t *sensed = malloc(sizeof(sensed_t) * (size_t)(N > 0 ? N : 1));
+    long b, jj, k;
+    if (!sensed) return -1;
+    for (b = 0; b < B; b++) {
+        const double *pb = pos + b * s[0], *vb = vel + b * vs[0];
+        for (jj = 0; jj < nJ; jj++) {
+            long i = J[jj], n = 0;
+            row_t m;
+            vec v;
+            m.px = pb[i * s[1]];
+            m.py = pb[i * s[1] + s[2]];
+            m.vx = vb[i * vs[1]];
+            m.vy = vb[i * vs[1] + vs[2]];
+            m.group = group[i];
+            m.has_goal = goals != NULL;
+            m.gx = goals ? goals[2 * i] : 0.0;
+            m.gy = goals ? goals[2 * i + 1] : 0.0;
+            m.range = range;
+            m.nn_default = nn_default;
+            m.no_other = no_other;
+            m.nearest = NULL;
+            for (k = 0; k < N; k++) { /* lcv.lean.Row.sensed */
+                double rx = pb[k * s[1]] - m.px;
+                if (-range < rx && rx < range && k != i) {
+                    double ry = pb[k * s[1] + s[2]] - m.py;
+                    double d = sqrt(rx * rx + ry * ry);
+                    if (d < range) {
+                        sensed_t *t = &sensed[n++];
+                        t->rx = rx;
+                        t->ry = ry;
+                        t->d = d;
+                        t->vx = vb[k * vs[1]];
+                        t->vy = vb[k * vs[1] + vs[2]];
+                        t->g = group[k];
+                    }
+                }
+            }
+            m.sensed = sensed;
+            m.n_sensed = n;
+            for (k = 0; k < n; k++) /* lcv.lean.Row.nearest: the first on ties */
+                if (!m.nearest || sensed[k].d < m.nearest->d) m.nearest = &sensed[k];
+            m.M = M;
+            m.points = points;
+            m.counters = M ? counters + b * cs[0] : NULL;
+            m.counter_stride = M ? cs[1] : 0;
+            v = command(law, &m, P + b * Ps[0], Ps[1], Ps[2]);
+            out[2 * (b * nJ + jj)] = v.x;
+            out[2 * (b * nJ + jj) + 1] = v.y;
+        }
+    }
+    free(sensed);
+    return 0;
+}

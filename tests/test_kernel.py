@@ -1,0 +1,161 @@
+"""The batch engine's C kernel (lcv.kernel) gives bitwise the numpy law's commands, and so the lean
+law's (tests/test_lean.py); the batch engine gives the same episodes with it and without it."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lcv import kernel, measures, tasks
+from lcv.controller import Controller, ScalarSpec, VectorSpec
+from lcv.tasks.conformance import kernel_mismatches
+from tests.test_lean import TASKS, _small, _task_for, degenerate_states, random_controller, random_states
+from world import batch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def lib():
+    """This machine's build: the suite needs a C compiler (cc), as the README says."""
+    built = kernel.library()
+    assert built is not None, "the C kernel did not build: is a C compiler (cc) installed?"
+    return built
+
+
+def test_the_kernel_knows_every_measurement_of_the_library(lib):
+    scalars, vectors = kernel.names(lib)
+    assert sorted(scalars) == sorted(measures.SCALARS) and len(set(scalars)) == len(scalars)
+    assert sorted(vectors) == sorted(measures.VECTORS) and len(set(vectors)) == len(vectors)
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_the_kernel_is_the_numpy_law_for_presets_and_random_controllers(lib, name):
+    task = _small(name)
+    rng = np.random.default_rng(abs(hash(name)) % 2**32)
+    for trial in range(12):
+        pos, vel, env = random_states(task, rng, B=8)
+        controller = task.preset if trial == 0 else random_controller(task, rng)
+        assert kernel_mismatches(task, controller, pos, vel, env, lib) == [], f"trial {trial}"
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_the_kernel_is_the_numpy_law_in_degenerate_states(lib, name):
+    task = _small(name)
+    rng = np.random.default_rng(7)
+    controllers = [task.preset] + [random_controller(task, rng) for _ in range(4)]
+    env = None if task.environment is None else task.environment.initial((1,))
+    for label, pos, vel in degenerate_states(task):
+        for c in controllers:
+            assert kernel_mismatches(task, c, pos, vel, env, lib) == [], label
+    if env is not None:  # counters at zero: the weighted centroid vanishes
+        pos, vel, _ = random_states(task, rng, B=1)
+        assert kernel_mismatches(task, controllers[1], pos, vel, {k: 0 * v for k, v in env.items()}, lib) == []
+
+
+def _one_measure_controller(task: tasks.Task, name: str) -> Controller:
+    """A controller whose command moves with measurement ``name`` (and is never clipped)."""
+    if name in measures.SCALARS:
+        scalars, vectors = (ScalarSpec("x", (name,)),), (VectorSpec("u", "velocity"),)
+    else:
+        scalars, vectors = (ScalarSpec("x", ("one",)),), (VectorSpec("u", name),)
+    return Controller(scalars=scalars, vectors=vectors, P=[[1e-6]], max_speed_mps=task.max_speed_mps)
+
+
+def _nudged_source(name: str) -> bytes:
+    """kernel.c with measurement ``name`` (its one ``case`` line) off by 1e-9."""
+    source = kernel.SOURCE.read_text()
+    case = ("S_" if name in measures.SCALARS else "V_") + name.upper()
+    line = re.compile(rf"(case {case}: )return (.*);$", re.M)
+    assert len(line.findall(source)) == 1, f"no single case line for {name}"
+    if name in measures.SCALARS:
+        edited = line.sub(r"\1return (\2) + 1e-9;", source)
+    else:
+        edited = line.sub(r"\1{ vec t = \2; t.x += 1e-9; t.y += 1e-9; return t; }", source)
+    return edited.encode()
+
+
+@pytest.mark.parametrize("name", sorted({*measures.SCALARS, *measures.VECTORS}))
+def test_a_measure_changed_in_the_kernel_only_is_caught(lib, tmp_path, name):
+    """Nudge one measurement in kernel.c by 1e-9: the conformance check finds the commands that
+    differ; the unchanged source on the same states agrees."""
+    task = _task_for(name)
+    controller = _one_measure_controller(task, name)
+    pos, vel, env = random_states(task, np.random.default_rng(3), B=4)
+    assert kernel_mismatches(task, controller, pos, vel, env, lib) == []
+    nudged = kernel.load(kernel.build(_nudged_source(name), tmp_path))
+    found = kernel_mismatches(task, controller, pos, vel, env, nudged, limit=10_000)
+    assert found and all("command" in line for line in found), name
+
+
+@pytest.mark.parametrize("order", batch.ORDERS)
+@pytest.mark.parametrize("name", TASKS)
+def test_the_batch_engine_gives_the_same_episodes_with_and_without_the_kernel(monkeypatch, lib, name, order):
+    task = _small(name)
+    rng = np.random.default_rng(5)
+    B = 6
+    pos0, vel0 = batch.spawns(task, range(B))
+    P = np.asarray(task.preset.P_array) * rng.uniform(0.5, 1.5, (B,) + task.preset.shape)
+    steps = min(task.steps, 60)
+    assert kernel.for_task(task, task.preset) is not None
+    compiled = batch.run(task, task.preset, pos0, vel0, P=P, order=order, steps=steps, record=True)
+    monkeypatch.setattr(kernel, "library", lambda: None)
+    assert kernel.for_task(task, task.preset) is None
+    numpy = batch.run(task, task.preset, pos0, vel0, P=P, order=order, steps=steps, record=True)
+    assert compiled.pos.tobytes() == numpy.pos.tobytes() and compiled.vel.tobytes() == numpy.vel.tobytes()
+    if task.cost is not None:
+        assert compiled.costs.tobytes() == numpy.costs.tobytes()
+
+
+def test_what_the_kernel_cannot_serve_goes_to_numpy(lib, monkeypatch):
+    task = tasks.get("antipodal")
+    assert kernel.for_task(task, task.preset, lib) is not None
+    from lcv import lean
+
+    for library in (lean, measures):  # a measurement added by a plugin, in both Python paths
+        monkeypatch.setitem(library.SCALARS, "brand_new", lambda m: m.scalar("one"))
+    unknown = Controller(scalars=(ScalarSpec("x", ("brand_new",)),), vectors=(VectorSpec("u", "goal_unit"),),
+                         P=[[1.0]], max_speed_mps=1.0)
+    assert kernel.for_task(task, unknown, lib) is None
+    monkeypatch.setenv(kernel.ENV, "numpy")
+    kernel.library.cache_clear()
+    try:
+        assert kernel.library() is None and kernel.for_task(task, task.preset) is None
+    finally:
+        monkeypatch.delenv(kernel.ENV)
+        kernel.library.cache_clear()
+    assert kernel.library() is not None
+
+
+def test_a_failed_build_leaves_nothing_behind(tmp_path):
+    with pytest.raises(subprocess.CalledProcessError):
+        kernel.build(b"this is not C", tmp_path)
+    assert list(tmp_path.iterdir()) == []
+    good = kernel.build(kernel.SOURCE.read_bytes(), tmp_path)
+    assert [p.name for p in tmp_path.iterdir()] == [good.name]
+    assert kernel.build(kernel.SOURCE.read_bytes(), tmp_path) == good  # built once
+
+
+def test_without_a_compiler_the_monte_carlo_says_so_and_gives_the_same_costs(tmp_path):
+    """No cc: one warning, the numpy law, the same summary as with the kernel."""
+    out: dict[str, dict] = {}
+    for label, extra in [("compiled", {}), ("numpy", {"CC": str(tmp_path / "no-such-cc")})]:
+        env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / f"cache-{label}"), **extra)
+        r = subprocess.run([sys.executable, "-m", "deploy.cli", "montecarlo", "antipodal", "--trials", "300",
+                            "--out", str(tmp_path / label), "--json"], cwd=ROOT, env=env, capture_output=True,
+                           text=True, timeout=120, stdin=subprocess.DEVNULL)
+        assert r.returncode == 0, r.stderr
+        warned = "the C kernel could not be built" in r.stderr
+        assert warned == (label == "numpy"), r.stderr
+        out[label] = json.loads(r.stdout)
+        assert (tmp_path / label / "histogram.png").is_file()
+    assert r.stderr.count("the C kernel could not be built") == 1
+    for k in ("min", "median", "mean", "max", "percentiles", "best_P", "preset_cost"):
+        assert out["compiled"][k] == out["numpy"][k], k
