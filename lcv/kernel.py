@@ -8,9 +8,9 @@ measurement or environment the C file does not know, a task that overrides how i
 commands, or ``LCV_KERNEL=numpy`` in the environment.
 
 The library is built once per source and compiler flags into ``$XDG_CACHE_HOME/lcv`` (default
-``~/.cache/lcv``), under a name with the source's hash, and renamed into place whole, so processes
-building at once never load half a file. Only the batch engine uses it: a robot's own process runs
-lcv.lean and needs no compiler.
+``~/.cache/lcv``), under a name with the source's hash, renamed into place whole and checked
+against its own recorded hash before it is loaded, so no process loads half a file. Only the
+batch engine uses it: a robot's own process runs lcv.lean and needs no compiler.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import hashlib
 import logging
 import os
 import platform
+import shlex
 import subprocess
 import tempfile
 from collections.abc import Callable
@@ -30,6 +31,7 @@ import numpy as np
 
 from .controller import Controller
 from .exact import power_steps
+from .wire import write_text_atomic
 
 log = logging.getLogger("lcv.kernel")
 SOURCE = Path(__file__).with_name("kernel.c")
@@ -59,25 +61,41 @@ def cache_dir() -> Path:
 
 
 def build(source: bytes, where: Path) -> Path:
-    """Compile ``source`` (C) into ``where``/kernel-<hash>.so unless it is there; its path. Builds
-    of other sources stay (24 kB each: two versions of lcv may run side by side). A
+    """Compile ``source`` (C) into ``where``/kernel-<hash>.so unless a whole build is there; its
+    path. Beside it, ``.sha256`` holds the build's own hash, written first: a build that does not
+    match it (torn by a crash, say; loading one could crash the process) is built again. Builds of
+    other sources stay (24 kB each: two versions of lcv may run side by side). A
     CalledProcessError or OSError if the compiler fails or is missing (nothing is left behind)."""
-    cc = os.environ.get("CC", "cc")
-    key = hashlib.sha256(b"\0".join([source, cc.encode(), platform.machine().encode(), *map(str.encode, FLAGS)]))
+    cc = shlex.split(os.environ.get("CC") or "cc")  # e.g. CC="ccache gcc"
+    key = hashlib.sha256(b"\0".join([source, *map(str.encode, cc), platform.machine().encode(),
+                                      *map(str.encode, FLAGS)]))
     path = where / f"kernel-{key.hexdigest()[:20]}.so"
-    if path.is_file():
+    if _whole(path):
         return path
     where.mkdir(mode=0o700, parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".kernel-", suffix=".so.tmp", dir=where)
     os.close(fd)
     try:
-        subprocess.run([cc, *FLAGS, "-o", tmp, "-x", "c", "-", "-lm"], input=source, check=True,
+        subprocess.run([*cc, *FLAGS, "-o", tmp, "-x", "c", "-", "-lm"], input=source, check=True,
                        capture_output=True, timeout=120)
-        os.replace(tmp, path)
+        built = Path(tmp).read_bytes()
+        write_text_atomic(_digest_file(path), hashlib.sha256(built).hexdigest())
+        write_text_atomic(path, built)  # fsynced, then renamed into place
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        Path(tmp).unlink(missing_ok=True)
     return path
+
+
+def _digest_file(path: Path) -> Path:
+    return path.with_name(path.name + ".sha256")
+
+
+def _whole(path: Path) -> bool:
+    """The build at ``path`` is there and is the one its digest file names."""
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest() == _digest_file(path).read_text().strip()
+    except OSError:
+        return False
 
 
 def load(path: Path) -> ctypes.CDLL:
@@ -103,11 +121,10 @@ def library() -> ctypes.CDLL | None:
         return None
     try:
         return load(build(SOURCE.read_bytes(), cache_dir()))
-    except (OSError, subprocess.SubprocessError) as e:
+    except (OSError, AttributeError, subprocess.SubprocessError) as e:
         detail = getattr(e, "stderr", None) or str(e)
         if isinstance(detail, bytes):
-            detail = detail.decode(errors="replace").strip().splitlines()[-1:] or [""]
-            detail = detail[0]
+            detail = (detail.decode(errors="replace").strip().splitlines() or [""])[-1]
         log.warning("the batch engine runs its law on numpy, several times slower: the C kernel could not be "
                     "built (%s); install a C compiler (cc) to speed it up", detail)
         return None

@@ -139,7 +139,7 @@ def test_a_failed_build_leaves_nothing_behind(tmp_path):
         kernel.build(b"this is not C", tmp_path)
     assert list(tmp_path.iterdir()) == []
     good = kernel.build(kernel.SOURCE.read_bytes(), tmp_path)
-    assert [p.name for p in tmp_path.iterdir()] == [good.name]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [good.name, good.name + ".sha256"]
     assert kernel.build(kernel.SOURCE.read_bytes(), tmp_path) == good  # built once
 
 
@@ -159,3 +159,22 @@ def test_without_a_compiler_the_monte_carlo_says_so_and_gives_the_same_costs(tmp
     assert r.stderr.count("the C kernel could not be built") == 1
     for k in ("min", "median", "mean", "max", "percentiles", "best_P", "preset_cost"):
         assert out["compiled"][k] == out["numpy"][k], k
+
+
+@pytest.mark.parametrize("damage", ["torn", "no digest"])
+def test_a_damaged_build_in_the_cache_is_built_again_not_loaded(monkeypatch, tmp_path, damage):
+    """Loading a torn shared library can kill the process (SIGBUS): it is checked first."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    path = kernel.build(kernel.SOURCE.read_bytes(), kernel.cache_dir())
+    whole = path.read_bytes()
+    if damage == "torn":  # a crash after the rename, before the data reached the disk, say
+        path.write_bytes(whole[:1000])
+    else:
+        path.with_name(path.name + ".sha256").unlink()
+    kernel.library.cache_clear()
+    try:
+        lib = kernel.library()
+        assert lib is not None and kernel.names(lib)[0]
+        assert path.read_bytes() == whole
+    finally:
+        kernel.library.cache_clear()
