@@ -142,7 +142,7 @@ def for_task(task, controller: Controller, lib: ctypes.CDLL | None = None) -> Co
     if lib is None:
         return None
     env = task.environment
-    if (env is not None and not isinstance(env, SearchPoints)) or type(task).view is not Task.view \
+    if (env is not None and type(env) is not SearchPoints) or type(task).view is not Task.view \
             or type(task).command is not Task.command:
         return None
     scalar_ids, vector_ids = ({n: i for i, n in enumerate(ns)} for ns in names(lib))
