@@ -158,7 +158,7 @@ class _Commands:
 
     def __init__(self, lib: ctypes.CDLL, task, controller: Controller, scalar_ids: dict[str, int],
                  vector_ids: dict[str, int]) -> None:
-        self.lib, self.task = lib, task
+        self.lib, self.task, self.shape = lib, task, controller.shape
         sc, vc = controller.scalars, controller.vectors
         steps: list[tuple[int, bool, bool]] = []
         for s in sc:
@@ -195,13 +195,18 @@ class _Commands:
         """Commands (B, |J|, 2) [m/s] of robots J (indices) in every row of the state pos, vel
         (B, N, 2) [m, m/s], env {name: (B, ...)} (None: the initial one), with P (B, m, n); any
         strides (the batch engine's arrays are in Fortran order)."""
-        B, N, _ = pos.shape
+        B, N = pos.shape[:2]
         J = np.ascontiguousarray(J, dtype=np.int_)
-        counters = None
-        if self.points.shape[0]:
-            counters = (env or self.task.environment.initial((B,)))["counters"]
-        if counters is None:
-            counters = np.zeros((B, 0))
+        M = self.points.shape[0]
+        counters = (env or self.task.environment.initial((B,)))["counters"] if M else np.zeros((B, 0))
+        # the C reads what these shapes promise: checked here, never past an array's end
+        want = {"pos": (pos.shape, (B, self.group.shape[0], 2)), "vel": (vel.shape, pos.shape),
+                "P": (P.shape, (B,) + self.shape), "counters": (counters.shape, (B, M))}
+        for name, (got, expected) in want.items():
+            if got != expected:
+                raise ValueError(f"the C kernel got {name} of shape {got}, expected {expected}")
+        if len(J) and not (0 <= J.min() and J.max() < N):
+            raise ValueError(f"robot indices {J.tolist()} out of range for {N} robots")
         sensing = self.task.sensing
         out = np.empty((B, len(J), 2))
         s_pos, s_vel, s_counters, s_P = (_strides(a) for a in (pos, vel, counters, P))  # alive for the call

@@ -16,7 +16,7 @@ import pytest
 from lcv import kernel, measures, tasks
 from lcv.controller import Controller, ScalarSpec, VectorSpec
 from lcv.tasks.conformance import kernel_mismatches
-from tests.test_lean import TASKS, _small, _task_for, degenerate_states, random_controller, random_states
+from tests.test_lean import TASKS, _small, _task_for, degenerate_cases, random_controller, random_states
 from world import batch
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,15 +49,8 @@ def test_the_kernel_is_the_numpy_law_for_presets_and_random_controllers(lib, nam
 @pytest.mark.parametrize("name", TASKS)
 def test_the_kernel_is_the_numpy_law_in_degenerate_states(lib, name):
     task = _small(name)
-    rng = np.random.default_rng(7)
-    controllers = [task.preset] + [random_controller(task, rng) for _ in range(4)]
-    env = None if task.environment is None else task.environment.initial((1,))
-    for label, pos, vel in degenerate_states(task):
-        for c in controllers:
-            assert kernel_mismatches(task, c, pos, vel, env, lib) == [], label
-    if env is not None:  # counters at zero: the weighted centroid vanishes
-        pos, vel, _ = random_states(task, rng, B=1)
-        assert kernel_mismatches(task, controllers[1], pos, vel, {k: 0 * v for k, v in env.items()}, lib) == []
+    for label, c, pos, vel, env in degenerate_cases(task, 4):
+        assert kernel_mismatches(task, c, pos, vel, env, lib) == [], label
 
 
 def _one_measure_controller(task: tasks.Task, name: str) -> Controller:
@@ -178,3 +171,19 @@ def test_a_damaged_build_in_the_cache_is_built_again_not_loaded(monkeypatch, tmp
         assert path.read_bytes() == whole
     finally:
         kernel.library.cache_clear()
+
+
+def test_arrays_of_the_wrong_shape_are_refused_before_the_c_reads_them(lib):
+    task = _small("foraging")
+    compiled = kernel.for_task(task, task.preset, lib)
+    assert compiled is not None
+    pos, vel, env = random_states(task, np.random.default_rng(1), B=3)
+    P = np.broadcast_to(task.preset.P_array, (3,) + task.preset.shape)
+    J = np.arange(task.n_robots)
+    assert compiled(pos, vel, env, J, P).shape == (3, task.n_robots, 2)
+    short = {k: v[:, :-1] for k, v in env.items()}
+    for args, what in [((pos[:, :-1], vel[:, :-1], env, J[:-1], P), "pos"), ((pos, vel[:2], env, J, P), "vel"),
+                       ((pos, vel, env, J, P[:, :, :-1]), "P"), ((pos, vel, short, J, P), "counters"),
+                       ((pos, vel, env, J + 1, P), "robot indices")]:
+        with pytest.raises(ValueError, match=what):
+            compiled(*args)

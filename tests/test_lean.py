@@ -111,18 +111,26 @@ def test_the_generated_command_is_the_reference_loop_bit_for_bit(name):
                 assert got.tobytes() == want.tobytes(), (trial, b, i, got, want)
 
 
-@pytest.mark.parametrize("name", TASKS)
-def test_lean_law_is_the_batch_row_in_degenerate_states(name):
-    task = _small(name)
+def degenerate_cases(task: tasks.Task, random_controllers: int):
+    """(label, controller, pos, vel, env) for every degenerate state with the preset and some
+    random controllers; for a task with search points, also counters at zero (the weighted
+    centroid vanishes)."""
     rng = np.random.default_rng(7)
-    controllers = [task.preset] + [random_controller(task, rng) for _ in range(3)]
+    controllers = [task.preset] + [random_controller(task, rng) for _ in range(random_controllers)]
     env = None if task.environment is None else task.environment.initial((1,))
     for label, pos, vel in degenerate_states(task):
         for c in controllers:
-            assert lean_mismatches(task, c, pos, vel, env) == [], label
-    if env is not None:  # counters at zero: the weighted centroid vanishes
+            yield label, c, pos, vel, env
+    if env is not None:
         pos, vel, _ = random_states(task, rng, B=1)
-        assert lean_mismatches(task, controllers[1], pos, vel, {k: 0 * v for k, v in env.items()}) == []
+        yield "counters at zero", controllers[1], pos, vel, {k: 0 * v for k, v in env.items()}
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_lean_law_is_the_batch_row_in_degenerate_states(name):
+    task = _small(name)
+    for label, c, pos, vel, env in degenerate_cases(task, 3):
+        assert lean_mismatches(task, c, pos, vel, env) == [], label
 
 
 def test_both_paths_know_the_same_measurements():
