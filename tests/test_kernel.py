@@ -6,8 +6,10 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -187,3 +189,25 @@ def test_arrays_of_the_wrong_shape_are_refused_before_the_c_reads_them(lib):
                        ((pos, vel, env, J + 1, P), "robot indices")]:
         with pytest.raises(ValueError, match=what):
             compiled(*args)
+
+
+def test_ctrl_c_stops_a_large_monte_carlo_split_over_threads_at_once(tmp_path):
+    """The rows' threads end within a tick of a Ctrl-C, not when their shares are done (400k
+    trials take about 16 s here; before the stop flag, the command exited 15.7 s after SIGINT)."""
+    p = subprocess.Popen([sys.executable, "-m", "deploy.cli", "montecarlo", "antipodal", "--trials", "400000",
+                          "--out", str(tmp_path / "mc")], cwd=ROOT, stdin=subprocess.DEVNULL,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        time.sleep(2.5)  # started (0.4 s) and computing
+        assert p.poll() is None
+        p.send_signal(signal.SIGINT)
+        t0 = time.monotonic()
+        _, err = p.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=10)
+    assert p.returncode == 130 and "interrupted" in err, err
+    assert took < 5.0, f"exited {took:.1f} s after Ctrl-C"
+    assert not (tmp_path / "mc" / "summary.json").exists()

@@ -115,13 +115,20 @@ def _batched_P(P: np.ndarray, B: int, shape: tuple[int, int]) -> np.ndarray:
     return P
 
 
+class Stopped(Exception):
+    """A run ended early because its ``stop`` event was set."""
+
+
 def run(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
         P: np.ndarray | None = None, order: str = "sequential", steps: int | None = None,
-        record: bool = False, switches: Mapping[int, np.ndarray] | None = None) -> BatchResult:
+        record: bool = False, switches: Mapping[int, np.ndarray] | None = None,
+        stop: threading.Event | None = None) -> BatchResult:
     """Run B episodes in lockstep.
 
     pos0, vel0 (B, N, 2): initial states. P: None (the controller's), (m, n) shared, or (B, m, n)
     one per row. switches: {tick k: P} replaces P from tick k on (a hot-swap, as in the world).
+    stop: once set, the run raises Stopped at its next tick (run_parallel's threads: a Ctrl-C or
+    a failure in one ends the others within a tick).
     """
     if order not in ORDERS:
         raise ValueError(f"unknown order {order!r}; choose from {ORDERS}")
@@ -141,6 +148,8 @@ def run(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
         return compiled(state.pos, state.vel, state.env or None, J, P)
 
     for tick in range(steps):
+        if stop is not None and stop.is_set():
+            raise Stopped(f"stopped at tick {tick}")
         if tick in switches:
             Pb = switches[tick]
         run_levels(state, order, lambda J, P=Pb: commands(J, P))
@@ -221,9 +230,16 @@ def run_parallel(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.
         return [(pos0[a:b], vel0[a:b], P if rows_P is None else rows_P[a:b]) for a, b in zip(bounds, bounds[1:])]
 
     if kernel.for_task(task, controller) is not None:
-        with ThreadPoolExecutor(chunks, thread_name_prefix="lcv-batch") as threads:
-            return _concat(list(threads.map(lambda rows: run(task, controller, rows[0], rows[1], P=rows[2], **kw),
-                                            shares([round(k * B / chunks) for k in range(chunks + 1)]))))
+        (a, v, p), *theirs = shares([round(k * B / chunks) for k in range(chunks + 1)])
+        stop = threading.Event()
+        with ThreadPoolExecutor(chunks - 1, thread_name_prefix="lcv-batch") as threads:
+            try:
+                running = [threads.submit(run, task, controller, *rows, stop=stop, **kw) for rows in theirs]
+                here = run(task, controller, a, v, P=p, **kw)  # this thread's share: a Ctrl-C lands here
+                return _concat([here] + [f.result() for f in running])
+            except BaseException:
+                stop.set()  # the other threads end at their next tick, not at the end of their rows
+                raise
     pool, cold = worker_pool(chunks)
     # a cold pool's workers start late: the caller takes COLD_SHARE of the rows instead of 1/chunks
     share = max(1.0 / chunks, COLD_SHARE) if cold else 1.0 / chunks
