@@ -199,13 +199,14 @@ class Row(Memo):
         rx, ry = self.nn_rel
         return self.v.pos[0] + rx, self.v.pos[1] + ry
 
-    def centroid_rel(self, which: Callable[[int], bool] | None) -> tuple[Vec, int]:
-        """Vector to the centroid of the sensed neighbours whose group passes ``which`` (all: None),
-        zero if none, and their count."""
+    def centroid_rel(self, group: int | None = None, same: bool = True) -> tuple[Vec, int]:
+        """Vector to the centroid of the sensed neighbours (group None: all of them; else those of
+        ``group``, or with ``same`` False those of every other group), zero if none, and their
+        count."""
         tx = ty = 0.0
         count = 0
         for rx, ry, _, _, _, g in self.sensed:
-            if which is None or which(g):
+            if group is None or (g == group) is same:
                 tx += rx
                 ty += ry
                 count += 1
@@ -214,13 +215,11 @@ class Row(Memo):
 
     @cached
     def same(self) -> tuple[Vec, int]:
-        g = self.v.group
-        return self.centroid_rel(lambda h: h == g)
+        return self.centroid_rel(self.v.group, True)
 
     @cached
     def other(self) -> tuple[Vec, int]:
-        g = self.v.group
-        return self.centroid_rel(lambda h: h != g)
+        return self.centroid_rel(self.v.group, False)
 
     @cached
     def closest_point(self) -> tuple[Vec, float, bool]:
@@ -230,7 +229,7 @@ class Row(Memo):
         best_d, best = math.inf, None
         for k, (x, y) in enumerate(self._points):
             rx, ry = x - px, y - py
-            d = norm(rx, ry)
+            d = math.sqrt(rx * rx + ry * ry)  # norm(rx, ry), without the call
             if d < r and d < best_d:
                 best_d, best = d, (rx, ry, k)
         if best is None:
@@ -301,7 +300,7 @@ def _nn_bearing_gap(m: Row) -> float:
 
 
 _vector("nn_unit")(lambda m: unit(*m.nn_rel))
-_vector("centroid_unit")(lambda m: unit(*m.centroid_rel(None)[0]))
+_vector("centroid_unit")(lambda m: unit(*m.centroid_rel()[0]))
 _vector("same_centroid_unit")(lambda m: unit(*m.same[0]))
 _vector("other_centroid_unit")(lambda m: unit(*m.other[0]))
 _vector("origin_unit")(lambda m: unit(-m.v.pos[0], -m.v.pos[1]))
@@ -337,7 +336,7 @@ def _weighted_points_unit(m: Row) -> Vec:
     sx = sy = 0.0
     for (x, y), c in zip(m._points, m._counters):
         rx, ry = x - px, y - py
-        if norm(rx, ry) < r:
+        if math.sqrt(rx * rx + ry * ry) < r:  # norm(rx, ry), without the call
             sx += rx * c
             sy += ry * c
     return unit(sx, sy)
