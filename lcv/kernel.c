@@ -31,7 +31,8 @@ enum { V_NN_UNIT, V_CENTROID_UNIT, V_SAME_CENTROID_UNIT, V_OTHER_CENTROID_UNIT, 
        V_WEIGHTED_POINTS_UNIT };
 
 #define MIN_DISTANCE_M 1e-6 /* lcv.lean.MIN_DISTANCE_M */
-#define MAX_TERMS 64        /* scalars and vectors per controller (lcv/kernel.py checks) */
+#define MAX_TERMS 64        /* scalars and vectors per controller */
+const int lcv_max_terms = MAX_TERMS; /* lcv/kernel.py reads it and checks each controller */
 
 typedef struct { double x, y; } vec;
 

@@ -38,7 +38,6 @@ SOURCE = Path(__file__).with_name("kernel.c")
 #: ISO C (so no contraction into fused multiply-adds, on any machine), no fast math: + - * / and
 #: sqrt round as IEEE 754 says, as numpy's and Python's do.
 FLAGS = ("-O2", "-std=c99", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared")
-MAX_TERMS = 64  # kernel.c's MAX_TERMS: scalars and vectors per controller
 ENV = "LCV_KERNEL"
 
 _int_p = ctypes.POINTER(ctypes.c_int)
@@ -73,16 +72,13 @@ def build(source: bytes, where: Path) -> Path:
     if _whole(path):
         return path
     where.mkdir(mode=0o700, parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".kernel-", suffix=".so.tmp", dir=where)
-    os.close(fd)
-    try:
-        subprocess.run([*cc, *FLAGS, "-o", tmp, "-x", "c", "-", "-lm"], input=source, check=True,
+    with tempfile.TemporaryDirectory(prefix=".kernel-", dir=where) as tmp:
+        out = Path(tmp) / "kernel.so"
+        subprocess.run([*cc, *FLAGS, "-o", str(out), "-x", "c", "-", "-lm"], input=source, check=True,
                        capture_output=True, timeout=120)
-        built = Path(tmp).read_bytes()
-        write_text_atomic(_digest_file(path), hashlib.sha256(built).hexdigest())
-        write_text_atomic(path, built)  # fsynced, then renamed into place
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+        built = out.read_bytes()
+    write_text_atomic(_digest_file(path), hashlib.sha256(built).hexdigest())
+    write_text_atomic(path, built)  # fsynced, then renamed into place
     return path
 
 
@@ -111,6 +107,14 @@ def names(lib: ctypes.CDLL) -> tuple[list[str], list[str]]:
     """The scalar and vector measurement names the library knows, in its ids' order."""
     return tuple(ctypes.string_at(ctypes.addressof(ctypes.c_char.in_dll(lib, symbol))).decode().split()
                  for symbol in ("lcv_scalar_names", "lcv_vector_names"))  # type: ignore[return-value]
+
+
+@functools.cache
+def _layout(lib: ctypes.CDLL) -> tuple[dict[str, int], dict[str, int], int]:
+    """The library's scalar and vector ids by name, and its most scalars or vectors per controller
+    (read once per library)."""
+    scalars, vectors = ({n: i for i, n in enumerate(ns)} for ns in names(lib))
+    return scalars, vectors, ctypes.c_int.in_dll(lib, "lcv_max_terms").value
 
 
 @functools.cache
@@ -145,8 +149,8 @@ def for_task(task, controller: Controller, lib: ctypes.CDLL | None = None) -> Co
     if (env is not None and type(env) is not SearchPoints) or type(task).view is not Task.view \
             or type(task).command is not Task.command:
         return None
-    scalar_ids, vector_ids = ({n: i for i, n in enumerate(ns)} for ns in names(lib))
-    if not (1 <= len(controller.scalars) <= MAX_TERMS and len(controller.vectors) <= MAX_TERMS) \
+    scalar_ids, vector_ids, max_terms = _layout(lib)
+    if not (1 <= len(controller.scalars) <= max_terms and len(controller.vectors) <= max_terms) \
             or any(n not in scalar_ids for s in controller.scalars for n in s.of) \
             or any(v.of not in vector_ids for v in controller.vectors):
         return None
@@ -185,6 +189,11 @@ class _Commands:
         self.goals = None if task.goals is None else np.ascontiguousarray(task.goals, dtype=float)
         env = task.environment
         self.points = np.ascontiguousarray(env.points_array if env is not None else np.zeros((0, 2)), dtype=float)
+        # the addresses kernel.c is given at every call (the arrays are kept alive here)
+        self._law_ref = ctypes.byref(self.law)
+        self._group_at = self.group.ctypes.data
+        self._goals_at = None if self.goals is None else self.goals.ctypes.data
+        self._points_at = self.points.ctypes.data
 
     def _ptr(self, name: str):
         a = self._keep[name]
@@ -194,36 +203,40 @@ class _Commands:
                  P: np.ndarray) -> np.ndarray:
         """Commands (B, |J|, 2) [m/s] of robots J (indices) in every row of the state pos, vel
         (B, N, 2) [m, m/s], env {name: (B, ...)} (None: the initial one), with P (B, m, n); any
-        strides (the batch engine's arrays are in Fortran order)."""
+        strides (the batch engine's arrays are in Fortran order). Called once per update level:
+        what does not change between calls (the law, groups, goals, points) is laid out once."""
         B, N = pos.shape[:2]
-        J = np.ascontiguousarray(J, dtype=np.int_)
+        robots = [int(j) for j in J]
         M = self.points.shape[0]
-        counters = (env or self.task.environment.initial((B,)))["counters"] if M else np.zeros((B, 0))
+        counters = (env or self.task.environment.initial((B,)))["counters"] if M else None
         # the C reads what these shapes promise: checked here, never past an array's end
-        want = {"pos": (pos.shape, (B, self.group.shape[0], 2)), "vel": (vel.shape, pos.shape),
-                "P": (P.shape, (B,) + self.shape), "counters": (counters.shape, (B, M))}
-        for name, (got, expected) in want.items():
+        for name, got, expected in (("pos", pos.shape, (B, self.group.shape[0], 2)), ("vel", vel.shape, pos.shape),
+                                    ("P", P.shape, (B,) + self.shape),
+                                    ("counters", (B, M) if counters is None else counters.shape, (B, M))):
             if got != expected:
                 raise ValueError(f"the C kernel got {name} of shape {got}, expected {expected}")
-        if len(J) and not (0 <= J.min() and J.max() < N):
-            raise ValueError(f"robot indices {J.tolist()} out of range for {N} robots")
+        if robots and not (0 <= min(robots) and max(robots) < N):
+            raise ValueError(f"robot indices {robots} out of range for {N} robots")
         sensing = self.task.sensing
-        out = np.empty((B, len(J), 2))
-        s_pos, s_vel, s_counters, s_P = (_strides(a) for a in (pos, vel, counters, P))  # alive for the call
+        out = np.empty((B, len(robots), 2))
         rc = self.lib.lcv_commands(
-            ctypes.byref(self.law), B, N, J.ctypes.data, len(J), pos.ctypes.data, s_pos.ctypes.data,
-            vel.ctypes.data, s_vel.ctypes.data, self.group.ctypes.data,
-            None if self.goals is None else self.goals.ctypes.data, float(sensing.range_m),
-            float(sensing.nn_default_m), float(sensing.no_other_group_distance_m), self.points.shape[0],
-            self.points.ctypes.data, counters.ctypes.data, s_counters.ctypes.data, P.ctypes.data, s_P.ctypes.data,
-            out.ctypes.data)
+            self._law_ref, B, N, (ctypes.c_long * len(robots))(*robots), len(robots), pos.ctypes.data, _strides(pos),
+            vel.ctypes.data, _strides(vel), self._group_at, self._goals_at, float(sensing.range_m),
+            float(sensing.nn_default_m), float(sensing.no_other_group_distance_m), M, self._points_at,
+            None if counters is None else counters.ctypes.data, None if counters is None else _strides(counters),
+            P.ctypes.data, _strides(P), out.ctypes.data)
         if rc != 0:
             raise MemoryError("the batch engine's C kernel ran out of memory")
         return out
 
 
-def _strides(a: np.ndarray) -> np.ndarray:
-    """An array's strides in elements, for kernel.c's ``const long *``."""
+def _strides(a: np.ndarray):
+    """An array's strides in elements, as kernel.c's ``const long *`` (one per layout, reused)."""
     if a.dtype != np.float64:
         raise TypeError(f"the C kernel takes float64 arrays, got {a.dtype}")
-    return np.array(a.strides, dtype=np.int_) // a.itemsize
+    return _element_strides(a.strides)
+
+
+@functools.lru_cache(maxsize=256)
+def _element_strides(strides: tuple[int, ...]):
+    return (ctypes.c_long * len(strides))(*(s // 8 for s in strides))

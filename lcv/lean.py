@@ -206,7 +206,7 @@ class Row(Memo):
         tx = ty = 0.0
         count = 0
         for rx, ry, _, _, _, g in self.sensed:
-            if group is None or (g == group) is same:
+            if group is None or (g == group) == same:
                 tx += rx
                 ty += ry
                 count += 1

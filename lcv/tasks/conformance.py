@@ -91,6 +91,16 @@ def lean_view(task: Task, b: int, i: int, pos: np.ndarray, vel: np.ndarray,
                      **fields)
 
 
+def _layouts(task: Task, pos: np.ndarray, vel: np.ndarray, env: dict[str, np.ndarray] | None):
+    """(layout, J, the batch engine's view of robots J) for the state pos, vel (B, N, 2): the
+    synchronous layout (every robot, (B, N)) and the sequential one (each robot alone, (B, 1))."""
+    N = pos.shape[1]
+    everyone, not_self = np.arange(N), ~np.eye(N, dtype=bool)
+    for layout, J in [("synchronous", everyone)] + [("sequential", np.array([i])) for i in range(N)]:
+        yield layout, J, task.view(J, pos[:, J], vel[:, J], everyone, pos[:, None], vel[:, None], not_self[J],
+                                   env, robot_axis=True)
+
+
 def _differs(a: float, b: float) -> bool:
     return not (a == b or (a != a and b != b))
 
@@ -101,15 +111,11 @@ def lean_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: np
     state pos, vel (B, N, 2) (env: {name: (B, ...)}): every measurement the task provides (by
     value), the controller's S and V (by value), and the command (bit for bit), both in the
     synchronous layout (B, N) and the sequential one (B, 1). Empty when they agree."""
-    B, N, _ = pos.shape
-    everyone, not_self = np.arange(N), ~np.eye(N, dtype=bool)
+    B = pos.shape[0]
     provided = [n for names in task.measurements() for n in names]
     law = lean.Law.of(controller, task.goal_tolerance_m)
     out: list[str] = []
-    layouts = [("synchronous", everyone)] + [("sequential", np.array([i])) for i in range(N)]
-    for layout, J in layouts:
-        view = task.view(J, pos[:, J], vel[:, J], everyone, pos[:, None], vel[:, None], not_self[J],
-                         env, robot_axis=True)
+    for layout, J, view in _layouts(task, pos, vel, env):
         m = Measurements(view)
         S, V = measure(controller, m)
         cmd = task.command(controller, view)
@@ -153,14 +159,11 @@ def kernel_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: 
     compiled = kernel.for_task(task, controller, lib)
     _require(compiled is not None, task, "the C kernel cannot serve this controller")
     assert compiled is not None
-    B, N, _ = pos.shape
-    everyone, not_self = np.arange(N), ~np.eye(N, dtype=bool)
+    B = pos.shape[0]
     env = None if env is None else {k: np.asarray(v, dtype=float) for k, v in env.items()}
     P = np.broadcast_to(controller.P_array, (B,) + controller.shape)
     out: list[str] = []
-    for layout, J in [("synchronous", everyone)] + [("sequential", np.array([i])) for i in range(N)]:
-        view = task.view(J, pos[:, J], vel[:, J], everyone, pos[:, None], vel[:, None], not_self[J], env,
-                         robot_axis=True)
+    for layout, J, view in _layouts(task, pos, vel, env):
         want = task.command(controller, view, P[:, None])
         got = compiled(pos, vel, env, J, P)
         for b in range(B):
