@@ -6,6 +6,7 @@ a running swarm and a recorded one alike. The frame is the task's, ``task``; met
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 
@@ -16,7 +17,9 @@ SCENE_TOPIC = "/lcv/scene"
 TRAIL_TICKS = 50
 
 
+@functools.cache
 def _fx():
+    """foxglove.messages, imported once (quietly: it warns about its own deprecations)."""
     import warnings
 
     with warnings.catch_warnings():
@@ -46,13 +49,29 @@ def _color(i: int, n: int, alpha: float = 1.0):
 
 
 class SceneBuilder:
-    """Turns ticks of one task into SceneUpdates; keeps each robot's trail."""
+    """Turns ticks of one task into SceneUpdates; keeps each robot's trail. What does not change
+    from tick to tick (sizes, colours, goals, search points) is built once, and each trail point
+    once, when the robot passes it: a tick of 100 robots builds some 1500 objects, not 9000."""
 
     def __init__(self, task, ids):
+        m = _fx()
         self.task, self.ids = task, tuple(ids)
-        self.radius = task.robot_radius_m or 0.02 * task.arena_m
-        self.trails = [deque(maxlen=TRAIL_TICKS) for _ in self.ids]
+        self.radius = r = task.robot_radius_m or 0.02 * task.arena_m
+        R = task.sensing.range_m
+        self.trails = [deque(maxlen=TRAIL_TICKS) for _ in self.ids]  # of Point3
         self._colors = [(_color(i, len(self.ids)), _color(i, len(self.ids), 0.08)) for i in range(len(self.ids))]
+        self._grey = m.Color(r=0.6, g=0.6, b=0.6, a=1.0)
+        self._origin = pose_msg(0, 0)
+        self._body = m.Vector3(x=2 * r, y=2 * r, z=0.02)
+        self._range = m.Vector3(x=2 * R, y=2 * R, z=0.001)
+        tol = task.goal_tolerance_m or r
+        self._goals = None if task.goals is None else [
+            m.CubePrimitive(pose=pose_msg(g[0], g[1]), size=m.Vector3(x=2 * tol, y=2 * tol, z=0.005),
+                            color=self._colors[i][1]) for i, g in enumerate(task.goals)]
+        points = getattr(task.environment, "points", None)
+        self._points = None if points is None else [
+            m.SpherePrimitive(pose=pose_msg(p[0], p[1]), size=m.Vector3(x=0.5 * r, y=0.5 * r, z=0.5 * r),
+                              color=m.Color(r=0.9, g=0.4, b=0.1, a=0.8)) for p in np.asarray(points)]
 
     def update(self, t_s: float, pos: np.ndarray, yaw: np.ndarray | None = None, env: dict | None = None,
                estop: bool = False, fresh: np.ndarray | None = None):
@@ -60,41 +79,33 @@ class SceneBuilder:
         environment arrays; fresh (N,) False: a robot without a current pose (drawn grey)."""
         m = _fx()
         stamp = timestamp(t_s)
-        yaw = np.zeros(len(self.ids)) if yaw is None else yaw
-        R = self.task.sensing.range_m
+        yaws = [0.0] * len(self.ids) if yaw is None else [float(v) for v in yaw]
+        r = self.radius
         entities = []
         for i, rid in enumerate(self.ids):
             x, y = float(pos[i][0]), float(pos[i][1])
-            self.trails[i].append((x, y))
+            trail = self.trails[i]
+            trail.append(m.Point3(x=x, y=y, z=0.0))
             solid, faint = self._colors[i]
             if fresh is not None and not fresh[i]:
-                solid = m.Color(r=0.6, g=0.6, b=0.6, a=1.0)
-            r = self.radius
+                solid = self._grey
             entities.append(m.SceneEntity(
                 timestamp=stamp, frame_id=FRAME, id=f"robot/{rid}",
-                cylinders=[m.CylinderPrimitive(pose=pose_msg(x, y, z=0.01), size=m.Vector3(x=2 * r, y=2 * r, z=0.02),
+                cylinders=[m.CylinderPrimitive(pose=pose_msg(x, y, z=0.01), size=self._body,
                                                bottom_scale=1.0, top_scale=1.0, color=solid),
-                           m.CylinderPrimitive(pose=pose_msg(x, y), size=m.Vector3(x=2 * R, y=2 * R, z=0.001),
+                           m.CylinderPrimitive(pose=pose_msg(x, y), size=self._range,
                                                bottom_scale=1.0, top_scale=1.0, color=faint)],
-                arrows=[m.ArrowPrimitive(pose=pose_msg(x, y, float(yaw[i]), 0.03), shaft_length=1.5 * r,
+                arrows=[m.ArrowPrimitive(pose=pose_msg(x, y, yaws[i], 0.03), shaft_length=1.5 * r,
                                          shaft_diameter=0.3 * r, head_length=0.6 * r, head_diameter=0.6 * r,
                                          color=solid)],
-                lines=[m.LinePrimitive(type=m.LinePrimitiveLineType.LineStrip, pose=pose_msg(0, 0), thickness=2.0,
-                                       scale_invariant=True, color=solid,
-                                       points=[m.Point3(x=a, y=b, z=0.0) for a, b in self.trails[i]])],
+                lines=[m.LinePrimitive(type=m.LinePrimitiveLineType.LineStrip, pose=self._origin, thickness=2.0,
+                                       scale_invariant=True, color=solid, points=list(trail))],
                 texts=[m.TextPrimitive(pose=pose_msg(x, y + 1.5 * r, z=0.05), billboard=True, font_size=12.0,
                                        scale_invariant=True, color=solid, text=rid)]))
-        if self.task.goals is not None:
-            tol = self.task.goal_tolerance_m or self.radius
-            entities.append(m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="goals", cubes=[
-                m.CubePrimitive(pose=pose_msg(g[0], g[1]), size=m.Vector3(x=2 * tol, y=2 * tol, z=0.005),
-                                color=self._colors[i][1]) for i, g in enumerate(self.task.goals)]))
-        points = getattr(self.task.environment, "points", None)
-        if points is not None:
-            entities.append(m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="search_points", spheres=[
-                m.SpherePrimitive(pose=pose_msg(p[0], p[1]), size=m.Vector3(x=0.5 * self.radius, y=0.5 * self.radius,
-                                                                             z=0.5 * self.radius),
-                                  color=m.Color(r=0.9, g=0.4, b=0.1, a=0.8)) for p in np.asarray(points)]))
+        if self._goals is not None:
+            entities.append(m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="goals", cubes=self._goals))
+        if self._points is not None:
+            entities.append(m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="search_points", spheres=self._points))
         a = self.task.arena_m
         entities.append(m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="status", texts=[
             m.TextPrimitive(pose=pose_msg(-a, a, z=0.1), billboard=True, font_size=16.0, scale_invariant=True,
