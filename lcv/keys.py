@@ -26,6 +26,7 @@ Names (swarm, robot ids) are validated: letters, digits, '_' and '-' only.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from dataclasses import dataclass
@@ -62,6 +63,16 @@ def cells_within(x: float, y: float, radius_m: float, cell_m: float) -> list[tup
             if dx * dx + dy * dy < radius_m * radius_m:
                 out.append((cx, cy))
     return out
+
+
+@functools.lru_cache(maxsize=4096)
+def _speaker(prefixes: tuple[str, ...], key: str) -> str | None:
+    """The chunk after the first of ``prefixes`` that ``key`` starts with, if a '/' follows it."""
+    for p in prefixes:
+        if key.startswith(p):
+            end = key.find("/", len(p))
+            return key[len(p):end] if end >= 0 else None
+    return None
 
 
 @dataclass(frozen=True)
@@ -178,15 +189,17 @@ class Keys:
     def _id_prefixes(self) -> tuple[str, str]:
         return f"{self.prefix}/robot/", f"{self.prefix}/world/"
 
+    def speaker(self, key: str) -> str | None:
+        """The robot id a ``robot/<id>/...`` or ``world/<id>/...`` key of this swarm names, else
+        None. Remembered per key (the agent checks every neighbour pose it hears, the world
+        every command: the same few hundred keys again and again)."""
+        return _speaker(self._id_prefixes, key)
+
     def speaks_for(self, key: str, rid: str) -> bool:
         """Whether ``key`` is a ``robot/<rid>/...`` or ``world/<rid>/...`` key of this swarm: the
-        id a message's key names is the id in its body, in a few string comparisons (the agent
-        checks every neighbour pose it hears)."""
-        for p in self._id_prefixes:
-            if key.startswith(p):
-                end = len(p) + len(rid)
-                return key.startswith(rid, len(p)) and key.startswith("/", end) and "/" not in rid
-        return False
+        id a message's key names is the id in its body."""
+        who = _speaker(self._id_prefixes, key)
+        return who is not None and who == rid
 
     def parse_alive(self, key: str) -> tuple[str, str, str] | None:
         """(role, id, instance) of a liveliness key of this swarm, or None."""

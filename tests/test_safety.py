@@ -241,5 +241,7 @@ def test_keys_name_the_robot_they_speak_for():
             "lcv/s/robot/r1/", "lcv/s/robot//pose", "lcv/s/world/r1/pose", "lcv/t/robot/r1/cmd_vel",
             "lcv/s/robotx/r1/a", "lcv/ss/robot/r1/a", "x/s/robot/r1/a", "lcv/s/robot/r10/cmd_vel"]
     for key in keys:  # the fast check answers as the parse does, for ids that would fool a prefix test
+        assert k.speaker(key) == robot_of(k, key), key
+        assert not k.speaks_for(key, None)  # type: ignore[arg-type]  # a key naming no robot speaks for no one
         for rid in ("r1", "r10", "r", "", "r1/pose", "r1/cmd_vel", "pose", "s", "robot"):
             assert k.speaks_for(key, rid) == (robot_of(k, key) == rid), (key, rid)
