@@ -7,6 +7,7 @@ sensing-range rule.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from lcv import lean
@@ -43,9 +44,12 @@ class NeighbourTable:
         self.stale_s = stale_s
         self._latest: dict[str, tuple[Pose, float]] = {}
 
-    def update(self, pose: Pose, now: float) -> None:
-        if pose.id != self.own_id:
-            self._latest[pose.id] = (pose, now)
+    def update(self, poses: Iterable[Pose], now: float) -> None:
+        """Each pose (received at ``now``) replaces its robot's entry; this robot's own is ignored."""
+        own, latest = self.own_id, self._latest
+        for pose in poses:
+            if pose.id != own:
+                latest[pose.id] = (pose, now)
 
     def fresh(self, now: float) -> dict[str, Pose]:
         """Poses younger than stale_s; older entries are dropped."""

@@ -459,12 +459,23 @@ class Agent:
             return None
 
     def _pull_neighbours(self, now: float) -> None:
-        """Move the neighbour poses waiting in the cell subscriptions into the table."""
+        """Move the neighbour poses waiting in the cell subscriptions into the table, each
+        robot's newest only. Per key only the last payload is decoded (a ring holds a key's
+        poses oldest first): an agent that fell behind decodes one pose per robot, not its
+        backlog, and catches up. A robot that changed cells has a pose under each cell's key;
+        the higher stamp wins."""
+        latest: dict[str, bytes] = {}
         for sub in self._cells.values():
-            for key, payload in self.bus.drain(sub):
-                pose = decode_or_warn(payload, key, wire.Pose, self._warn_once)
-                if pose is not None and self._id_matches(key, pose.id):
-                    self.table.update(pose, now)
+            latest.update(self.bus.drain(sub))  # a key's later payload replaces its earlier one
+        newest: dict[str, wire.Pose] = {}
+        for key, payload in latest.items():
+            pose = decode_or_warn(payload, key, wire.Pose, self._warn_once)
+            if pose is None or not self._id_matches(key, pose.id):
+                continue
+            seen = newest.get(pose.id)
+            if seen is None or pose.stamp >= seen.stamp:
+                newest[pose.id] = pose
+        self.table.update(newest.values(), now)
 
     # --- the law and its output -------------------------------------------------------------------
     def _command(self, view: lean.View) -> tuple[float, float]:

@@ -155,3 +155,40 @@ def test_a_robot_drops_its_cell_subscriptions_for_an_episode_that_needs_none(mod
     R = T.sensing.range_m
     assert {agent.keys.cell_poses(c) for c in cells_within(60.0, 60.0, R, R / CELLS_PER_RANGE)} <= \
         {agent.keys.cell_poses(c) for c in agent._cells}
+
+
+def test_a_robot_that_fell_behind_decodes_only_each_neighbours_newest_pose(monkeypatch):
+    """Poses waiting in the cell subscriptions: per key only the last is decoded (a backlog costs
+    no decoding), and of a neighbour heard in two cells (it crossed from one to the other) the
+    pose with the higher stamp is the one the robot uses, whichever cell is read first."""
+    import agent.node as node
+
+    T = tasks.get("pattern")
+    net = MemoryNetwork()
+    world = MemoryBus(net)
+    agent = Agent(MemoryBus(net), "s", "r0", T, T.preset, AgentOptions(), clock=ManualClock())
+    agent.start()
+    _announce(world, np.zeros((T.n_robots, 2)))
+    while not agent.inbox.empty():
+        agent.step(agent.inbox.get_nowait())
+    k = Keys("s")
+    a, b = (0, 0), (-1, 0)
+    assert {k.cell_poses(a), k.cell_poses(b)} <= {k.cell_poses(c) for c in agent._cells}
+
+    def pose(rid: str, stamp: float, cell) -> None:
+        world.put(k.robot_pose(rid, cell), wire.encode(wire.Pose(id=rid, stamp=stamp, pos=(-0.1, 0.5 + stamp / 100),
+                                                                 vel=(0.0, 0.0), group=0)))
+
+    for stamp in range(1, 31):  # 30 periods of r1 in cell a, unread
+        pose("r1", float(stamp), a)
+    pose("r1", 29.5, b)  # an older pose of r1's, in the other cell
+    pose("r2", 5.0, a)
+    pose("r2", 6.0, b)  # r2 moved from a to b: its newer pose is in b
+    decoded = []
+    real = node.decode_or_warn
+    monkeypatch.setattr(node, "decode_or_warn", lambda p, key, *a: decoded.append(key) or real(p, key, *a))
+    agent._pull_neighbours(agent.clock.monotonic())
+    fresh = agent.table.fresh(agent.clock.monotonic())
+    assert (fresh["r1"].stamp, fresh["r2"].stamp) == (30.0, 6.0)
+    assert fresh["r1"].pos == (-0.1, 0.8)
+    assert sorted(decoded) == sorted({k.robot_pose(r, c) for r in ("r1", "r2") for c in (a, b)})  # 4, not 33

@@ -14,7 +14,7 @@ from lcv import wire
 from lcv.errors import TransportError, WireError
 
 from .config import ZenohOptions
-from .faults import Faults, guard
+from .faults import MAX_MESSAGE_BYTES, Faults, guard
 
 
 class Bus:
@@ -85,13 +85,14 @@ class Bus:
     def drain(self, sub, limit: int = 10_000) -> list[tuple[str, bytes]]:
         """Every (key, payload) waiting in a pull subscriber, oldest first (oversized ones dropped)."""
         out = []
+        fits = self.faults.fits
         for _ in range(limit):
             sample = sub.try_recv()
             if sample is None:
                 break
-            key = str(sample.key_expr)
-            if self.faults.fits(key, len(sample.payload)):
-                out.append((key, sample.payload.to_bytes()))
+            key, payload = str(sample.key_expr), sample.payload
+            if len(payload) <= MAX_MESSAGE_BYTES or fits(key, len(payload)):  # fits() logs a drop
+                out.append((key, payload.to_bytes()))
         return out
 
     def subscribe_queue(self, keyexpr: str, q: queue.SimpleQueue | queue.Queue) -> object:
