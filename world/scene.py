@@ -31,8 +31,16 @@ def _fx():
 def pose_msg(x: float, y: float, yaw: float = 0.0, z: float = 0.0):
     """A Foxglove Pose at (x, y, z) [m] with heading yaw [rad] about z."""
     m = _fx()
+    level = yaw == 0.0 and math.copysign(1.0, yaw) > 0  # -0.0 turns z to -0.0, which protobuf keeps
     return m.Pose(position=m.Vector3(x=float(x), y=float(y), z=z),
-                  orientation=m.Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)))
+                  orientation=_level() if level else m.Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2),
+                                                                   w=math.cos(yaw / 2)))
+
+
+@functools.cache
+def _level():
+    """The orientation of heading 0: most poses of a scene have it."""
+    return _fx().Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
 
 
 def timestamp(t_s: float):
