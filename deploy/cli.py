@@ -12,7 +12,7 @@ from pathlib import Path
 from lcv import measures, tasks
 from lcv.config import dumps_controller, dumps_P
 from lcv.errors import UserError, exit_code
-from lcv.wire import human, json_text, write_json
+from lcv.files import human, json_text, write_json
 from tuner.outputs import output_dir
 from world.batch import ORDERS
 

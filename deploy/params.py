@@ -14,7 +14,7 @@ import sys
 import time
 from typing import Any
 
-from lcv import wire
+from lcv import files, wire
 from lcv.config import read_toml
 from lcv.errors import EpisodeError, UserError
 from lcv.keys import Keys, check_name
@@ -167,7 +167,7 @@ def cmd_get(args) -> int:
         require_swarm(bus, Keys(args.swarm), ", ".join(options.connect))
         states = robot_states(bus, Keys(args.swarm))
     if args.json:
-        print(json.dumps({rid: wire.to_builtin(vars(st)) for rid, st in sorted(states.items())}))
+        print(json.dumps({rid: files.to_builtin(vars(st)) for rid, st in sorted(states.items())}))
         return 0
     if not states:
         print(f"no robot of swarm '{args.swarm}' answered", file=sys.stderr)

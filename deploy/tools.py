@@ -7,7 +7,7 @@ import queue
 import sys
 import time
 
-from lcv import wire
+from lcv import files, wire
 from lcv.errors import WireError
 from lcv.keys import Keys
 from transport import Bus, StopFlag, add_zenoh_arguments, options_from_args
@@ -20,7 +20,7 @@ def summarize(msg) -> dict:
         if hasattr(v, "shape") and getattr(v, "size", 0) > 8:
             out[k] = f"<array {'x'.join(map(str, v.shape))}>"
         else:
-            out[k] = wire.to_builtin(v)
+            out[k] = files.to_builtin(v)
     return out
 
 

@@ -13,7 +13,7 @@ from deploy.local import LocalSwarm
 from lcv import tasks
 from lcv.config import controller_from_dict
 from lcv.errors import UserError, unknown
-from lcv.wire import json_text
+from lcv.files import json_text
 from tuner import optimizers
 from tuner.outputs import output_dir
 from tuner.space import full_space, space_from_bounds, space_from_file

@@ -19,8 +19,9 @@ from deploy.schedule import load_schedule
 from lcv import inventory, tasks
 from lcv.config import controller_from_dict
 from lcv.errors import EpisodeError, UserError
+from lcv.files import human, write_json
 from lcv.tasks.base import Trajectory
-from lcv.wire import SENSING, human, write_json
+from lcv.wire import SENSING
 from tuner.episodes import result_from_reply
 from tuner.outputs import output_dir
 

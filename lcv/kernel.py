@@ -31,7 +31,7 @@ import numpy as np
 
 from .controller import Controller
 from .exact import power_steps
-from .wire import write_text_atomic
+from .files import write_text_atomic
 
 log = logging.getLogger("lcv.kernel")
 SOURCE = Path(__file__).with_name("kernel.c")

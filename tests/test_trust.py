@@ -230,9 +230,9 @@ class Killed(Exception):
 def test_a_pki_init_killed_before_any_file_is_completed_by_the_next(tmp_path, monkeypatch):
     """Every file is written whole and renamed into place, a certificate after its key and
     authority: whichever write a kill stops, the next init makes every identity whole."""
-    from lcv import wire
+    from lcv import files
 
-    real_stage = wire.stage_file
+    real_stage = files.stage_file
     names = sorted([*pki.ROLES, "robot-r0", "robot-r1"])
     for kill_at in range(2 + 3 * len(names)):  # the authority's pair, then key, ca, cert of each
         staged: list = []
@@ -244,11 +244,11 @@ def test_a_pki_init_killed_before_any_file_is_completed_by_the_next(tmp_path, mo
             return real_stage(path, data, mode)
 
         folder = tmp_path / f"killed-at-{kill_at}"
-        monkeypatch.setattr(wire, "stage_file", dying)
+        monkeypatch.setattr(files, "stage_file", dying)
         with pytest.raises(Killed):
             pki.init(folder, ["r0", "r1"])
         assert not list(folder.rglob(".*.tmp")), kill_at  # no stray copy of a key where a write stopped
-        monkeypatch.setattr(wire, "stage_file", real_stage)
+        monkeypatch.setattr(files, "stage_file", real_stage)
         pki.init(folder, ["r0", "r1"])
         assert pki.identities(folder) == names, kill_at
         for name in names:

@@ -11,7 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from lcv import wire
+from lcv import files, wire
 from lcv.errors import WireError
 
 from .test_fuzz_handlers import ANY_TYPE, body_of
@@ -34,7 +34,7 @@ def reference_build(cls, body: dict, key: str):
 
 def plain(msg) -> dict:
     """A message's fields as plain data (Floats and arrays as lists), to compare two messages."""
-    return {f.name: wire.to_builtin(getattr(msg, f.name)) for f in wire.FIELDS[type(msg)]}
+    return {f.name: files.to_builtin(getattr(msg, f.name)) for f in wire.FIELDS[type(msg)]}
 
 
 def outcome(build, body):

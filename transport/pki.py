@@ -19,7 +19,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from lcv import wire
+from lcv import files
 from lcv.errors import ConfigError, UserError
 from lcv.keys import check_name
 
@@ -159,9 +159,9 @@ def init(folder: str | Path, robots: list[str] | tuple[str, ...], days: int = 36
                                            decipher_only=False), critical=True)
               .sign(new_key, hashes.SHA256()))
         key_pem = new_key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
-        key_tmp = wire.stage_file(ca_key_file, key_pem, 0o600)
+        key_tmp = files.stage_file(ca_key_file, key_pem, 0o600)
         try:
-            cert_tmp = wire.stage_file(ca_cert_file, ca.public_bytes(pem), 0o644)
+            cert_tmp = files.stage_file(ca_cert_file, ca.public_bytes(pem), 0o644)
         except BaseException:
             key_tmp.unlink(missing_ok=True)  # no stray copy of the authority's key
             raise
@@ -198,10 +198,10 @@ def init(folder: str | Path, robots: list[str] | tuple[str, ...], days: int = 36
                                         critical=False)
         cert = builder.sign(ca_key, hashes.SHA256())
         # each file whole (a killed init tears none); the certificate last: an identity is whole once it has one
-        wire.write_text_atomic(d / "key.pem", key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
+        files.write_text_atomic(d / "key.pem", key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
                                                                 serialization.NoEncryption()), 0o600)
-        wire.write_text_atomic(d / "ca.pem", ca_cert_file.read_bytes(), 0o644)
-        wire.write_text_atomic(d / "cert.pem", cert.public_bytes(pem), 0o644)
+        files.write_text_atomic(d / "ca.pem", ca_cert_file.read_bytes(), 0o644)
+        files.write_text_atomic(d / "cert.pem", cert.public_bytes(pem), 0o644)
         made.append(name)
     return made
 

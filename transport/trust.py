@@ -30,8 +30,8 @@ import uuid
 from pathlib import Path
 
 from lcv.errors import UserError
+from lcv.files import write_text_atomic
 from lcv.keys import NAME_RE, Keys
-from lcv.wire import write_text_atomic
 
 from .pki import robot_identity
 

@@ -15,8 +15,8 @@ import numpy as np
 from lcv import wire
 from lcv.controller import Controller
 from lcv.errors import EpisodeError
+from lcv.files import to_builtin, write_json
 from lcv.tasks.base import Task, Trajectory, sum_over_ticks, total_cost
-from lcv.wire import to_builtin, write_json
 from world import batch
 
 

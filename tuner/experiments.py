@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from lcv.errors import UserError
-from lcv.wire import json_text, write_json
+from lcv.files import json_text, write_json
 
 from .outputs import output_dir
 

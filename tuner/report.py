@@ -16,7 +16,7 @@ import numpy as np
 from lcv import tasks
 from lcv.config import load_controller
 from lcv.errors import UserError
-from lcv.wire import write_json, write_text_atomic
+from lcv.files import write_json, write_text_atomic
 
 from .episodes import batch_episode
 from .histogram import histogram_png

@@ -25,8 +25,8 @@ import numpy as np
 
 from lcv.config import controller_to_dict, dumps_controller
 from lcv.errors import UserError
+from lcv.files import json_text, write_json, write_text_atomic
 from lcv.tasks.base import Task
-from lcv.wire import json_text, write_json, write_text_atomic
 
 from . import optimizers
 from .evaluate import Evaluator

@@ -13,9 +13,9 @@ import numpy as np
 
 from lcv import tasks, wire
 from lcv.errors import UserError, WireError, exit_code
+from lcv.files import write_json
 from lcv.keys import Keys, check_name
 from lcv.tasks.base import sum_over_ticks, total_cost
-from lcv.wire import write_json
 from transport import (
     Bus,
     StopFlag,

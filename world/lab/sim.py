@@ -28,8 +28,8 @@ import zenoh
 
 from lcv import tasks
 from lcv.errors import WireError
+from lcv.files import write_json
 from lcv.inventory import Inventory, LabSimSpec, RobotSpec
-from lcv.wire import write_json
 from transport import StopFlag, ZenohOptions, ros2
 from world.mocap import FrameTransform
 
