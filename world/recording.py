@@ -4,9 +4,9 @@ Channels: ``/lcv/world/tick`` (msgpack, one per tick: tick, time, pos, vel, yaw,
 cost terms); ``/lcv/scene`` (Foxglove's ``SceneUpdate``, protobuf: what Foxglove draws, the same
 scene as ``lcv view``); ``/lcv/world/events`` (msgpack: parameter versions with their ticks, the
 e-stop, losses); and, for ``lcv record``, one channel per wire key with the samples as they were
-on the wire. The writer flushes a chunk to disk (and fsyncs it) with the first record after
-``flush_s`` (0.5 s), so a killed process loses at most the last second, a late tick and a slow
-fsync included: MCAP's stream reader recovers every chunk
+on the wire. The writer flushes a chunk to the file with the first record after ``flush_s``
+(0.5 s), and a thread of its own fsyncs it (a slow disk holds up no tick), so a killed process
+loses at most the last second, a late tick included: MCAP's stream reader recovers every chunk
 before the torn end (``read``). The run's metadata (task, scenario, seed, robot ids, rate,
 identities, lcv version) is the first record after the header; a closed file also has
 ``lcv.summary`` metadata (what was written, what was dropped).
@@ -15,7 +15,9 @@ identities, lcv version) is the first record after the header; a closed file als
 from __future__ import annotations
 
 import json
+import logging
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +27,7 @@ import numpy as np
 
 TICK_TOPIC = "/lcv/world/tick"
 EVENT_TOPIC = "/lcv/world/events"
+log = logging.getLogger("lcv.world")
 METADATA_NAME = "lcv.run"
 SUMMARY_NAME = "lcv.summary"
 
@@ -64,6 +67,9 @@ class Recorder:
         self.flush_s = flush_s
         self._last_flush = time.monotonic()
         self._sequence = 0
+        self._sync_due, self._sync_stop, self._sync_failed = threading.Event(), False, False
+        self._syncer = threading.Thread(target=self._sync_loop, name="recording-fsync", daemon=True)
+        self._syncer.start()
         self._flush()
 
     def _put(self, topic: str, data: bytes, log_ns: int) -> None:
@@ -109,15 +115,36 @@ class Recorder:
             self._flush()
 
     def _flush(self) -> None:
-        self._writer.flush()
-        os.fsync(self._file.fileno())
+        """The chunk so far to the file (the OS has it: a killed process loses none of it), then
+        to the disk on the syncer's thread, so a slow disk holds up no tick."""
+        self._writer.flush()  # finishes the chunk and flushes the stream
+        self._sync_due.set()
         self._last_flush = time.monotonic()
+
+    def _sync_loop(self) -> None:
+        """fsync whenever a flush asks (requests made meanwhile are served by the next one)."""
+        fd = self._file.fileno()
+        while True:
+            self._sync_due.wait()
+            self._sync_due.clear()
+            if self._sync_stop:
+                return
+            try:
+                os.fsync(fd)
+            except OSError as e:
+                if not self._sync_failed:
+                    log.warning("recording %s: fsync failed (%s): the file may lose its last chunks on a power "
+                                "loss", self.path, e)
+                self._sync_failed = True
 
     def close(self, summary: dict | None = None) -> None:
         if summary is not None:
             self._writer.add_metadata(SUMMARY_NAME, {k: _text(v) for k, v in summary.items()})
         self._writer.finish()
         self._file.flush()
+        self._sync_stop = True
+        self._sync_due.set()
+        self._syncer.join()  # its fsync done before the file closes
         os.fsync(self._file.fileno())
         self._file.close()
 
