@@ -198,7 +198,7 @@ class Keys:
     def speaks_for(self, key: str, rid: str) -> bool:
         """Whether ``key`` is a ``robot/<rid>/...`` or ``world/<rid>/...`` key of this swarm: the
         id a message's key names is the id in its body."""
-        who = _speaker(self._id_prefixes, key)
+        who = self.speaker(key)
         return who is not None and who == rid
 
     def parse_alive(self, key: str) -> tuple[str, str, str] | None:

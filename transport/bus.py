@@ -14,7 +14,7 @@ from lcv import wire
 from lcv.errors import TransportError, WireError
 
 from .config import ZenohOptions
-from .faults import MAX_MESSAGE_BYTES, Faults, guard
+from .faults import Faults, guard
 
 
 class Bus:
@@ -85,13 +85,12 @@ class Bus:
     def drain(self, sub, limit: int = 10_000) -> list[tuple[str, bytes]]:
         """Every (key, payload) waiting in a pull subscriber, oldest first (oversized ones dropped)."""
         out = []
-        fits = self.faults.fits
         for _ in range(limit):
             sample = sub.try_recv()
             if sample is None:
                 break
             key, payload = str(sample.key_expr), sample.payload
-            if len(payload) <= MAX_MESSAGE_BYTES or fits(key, len(payload)):  # fits() logs a drop
+            if self.faults.fits(key, len(payload)):  # judged before the payload is copied
                 out.append((key, payload.to_bytes()))
         return out
 
