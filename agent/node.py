@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Protocol
 
-from lcv import lean, tasks, wire
+from lcv import kernel, lean, tasks, wire
 from lcv.config import controller_from_dict, controller_to_dict
 from lcv.controller import Controller
 from lcv.errors import ConfigError, LcvError, WireError
@@ -119,7 +119,8 @@ class Agent:
         self.heard: set[str] = set()  # robots whose pose this robot has received
         env = task.environment
         self._env_shapes = {} if env is None else env.shapes()
-        self._law: tuple[Controller, lean.Law] | None = None  # the running controller, compiled
+        self._law: tuple[Controller, lean.Law | kernel.ViewLaw] | None = None  # the running controller, compiled
+        self._law_runs_on = ""  # what computes it (logged when it changes)
         self._handlers: dict[type, Callable] = {wire.Tick: self._on_tick, wire.Episode: self._on_episode,
                                                 wire.ParamsUpdate: self._on_params, wire.Estop: self._on_estop}
         self._next_step = self.clock.monotonic()  # timer mode: when the next control step is due
@@ -478,16 +479,32 @@ class Agent:
         self.table.update(newest.values(), now)
 
     # --- the law and its output -------------------------------------------------------------------
+    def _compile(self, c: Controller) -> lean.Law | kernel.ViewLaw:
+        """The law of controller c for this robot: the C kernel's where this machine has a build
+        that serves it (lcv.kernel), else lcv.lean; the two give bitwise the same commands. Says
+        which, when that changes."""
+        law: lean.Law | kernel.ViewLaw | None = kernel.view_law(self.task, c)
+        if law is not None:
+            which = "the C kernel"
+        else:
+            law = lean.Law.of(c, self.task.goal_tolerance_m)
+            which = "lcv.lean (" + ("no build of the C kernel here: python -m lcv.kernel makes one)"
+                                    if kernel.prebuilt() is None else "the C kernel does not serve this controller)")
+        if which != self._law_runs_on:
+            log.info("the law runs on %s", which)
+            self._law_runs_on = which
+        return law
+
     def _command(self, view: lean.View) -> tuple[float, float]:
-        """The law's command for a view (lcv.lean: bitwise the batch engine's), through the safety
-        envelope; zero while e-stopped or if the law fails (logged with its error, counted)."""
+        """The law's command for a view (bitwise the batch engine's), through the safety envelope;
+        zero while e-stopped or if the law fails (logged with its error, counted)."""
         if self.estopped:
             self.safety.stop()
             return 0.0, 0.0
         try:
             c = self.params.controller
             if self._law is None or self._law[0] is not c:
-                self._law = (c, lean.Law.of(c, self.task.goal_tolerance_m))
+                self._law = (c, self._compile(c))
             v = self._law[1].command(view)
         except Exception as e:  # a bug in a measure or a controller must stop this robot, loudly
             self._warn_once("law-error", f"the law failed ({type(e).__name__}: {e}): sending zero")

@@ -161,6 +161,8 @@ def install(inv: Inventory, hosts: list[str], args) -> list[rm.Outcome]:
         pip = f"{p['python']} -m pip install -q --disable-pip-version-check --no-index --find-links {p['wheels']}"
         await r.run(f"{pip} {' '.join(shlex.quote(q) for q in reqs)}")
         await r.run(f"{pip} --no-deps --force-reinstall {p['wheels']}/{own.name}")
+        # the law in C for the agents, built with the robot's own compiler (none: they run lcv.lean)
+        kernel = (await r.run(f"{p['python']} -m lcv.kernel 2>&1", check=False)).strip().splitlines()
         await r.run(f"cat > {p['inventory']}", input=inv_text)
         for robot in inv.robots_on()[host]:
             ident = f"{p['identity']}/robot-{robot.id}"
@@ -170,12 +172,13 @@ def install(inv: Inventory, hosts: list[str], args) -> list[rm.Outcome]:
             await r.run(f"chmod 600 {ident}/key.pem")
         version = (await r.run(f"{p['python']} -c 'import importlib.metadata as m; print(m.version(\"lcv-swarm\"))'"))
         info: dict[str, Any] = {"version": version.strip(), "wheel": own.name, "sha256": rm.sha256(own),
-                                "platform": plat.key, "requirements": reqs, "installed_at": time.time()}
+                                "platform": plat.key, "requirements": reqs, "installed_at": time.time(),
+                                "kernel": kernel[-1] if kernel else "no C kernel"}
         await r.run(f"cat > {p['installed']}", input=json.dumps(info))
         size = (await r.run(f"du -sm {p['dir']} | cut -f1")).strip()
         out.lines.append(f"{host}: installed lcv-swarm {info['version']} ({info['sha256'][:12]}) for "
                          f"{', '.join(r_.id for r_ in inv.robots_on()[host])}: {size} MB in {p['dir']}, "
-                         f"{time.monotonic() - t0:.1f} s")
+                         f"{time.monotonic() - t0:.1f} s; {info['kernel']}")
         out.data.update(info=info, megabytes=int(size))
 
     installed = run(inv, [o.host for o in ready], work, args)

@@ -17,7 +17,7 @@ import time
 import uuid
 from pathlib import Path
 
-from lcv import wire
+from lcv import kernel, wire
 from lcv.config import controller_to_dict
 from lcv.controller import Controller
 from lcv.errors import EpisodeError, UserError
@@ -179,6 +179,7 @@ class LocalSwarm:
                  f"{placed + '; ' if placed else ''}logs in {self.log_dir}")
         self.bus.watch_alive(self.keys.all_alive(), self._on_alive)
         if self.start_agents:
+            kernel.library()  # the agents load this machine's build of the C law (none: lcv.lean)
             for rid in self.ids:
                 self.start_agent(rid)
         else:

@@ -375,6 +375,37 @@ static vec command(const law_t *law, const row_t *m, const double *P, long Ps_i,
     }
 }
 
+/* Fill a row's sensed neighbours and its nearest: of the n candidates (positions cp, velocities cv
+ * with element strides (c1, c2) and (v1, v2) between candidates and coordinates, groups cg), every
+ * one but ``skip`` (-1: none) strictly within range, in candidate order (lcv.lean.Row.sensed and
+ * Row.nearest). ``buf`` holds n entries. */
+static void sense(row_t *m, sensed_t *buf, long n, const double *cp, long c1, long c2, const double *cv,
+                  long v1, long v2, const long *cg, long skip) {
+    long k, count = 0;
+    double range = m->range;
+    for (k = 0; k < n; k++) { /* lcv.lean.Row.sensed */
+        double rx = cp[k * c1] - m->px;
+        if (-range < rx && rx < range && k != skip) {
+            double ry = cp[k * c1 + c2] - m->py;
+            double d = sqrt(rx * rx + ry * ry);
+            if (d < range) {
+                sensed_t *t = &buf[count++];
+                t->rx = rx;
+                t->ry = ry;
+                t->d = d;
+                t->vx = cv[k * v1];
+                t->vy = cv[k * v1 + v2];
+                t->g = cg[k];
+            }
+        }
+    }
+    m->sensed = buf;
+    m->n_sensed = count;
+    m->nearest = NULL;
+    for (k = 0; k < count; k++) /* lcv.lean.Row.nearest: the first on ties */
+        if (!m->nearest || buf[k].d < m->nearest->d) m->nearest = &buf[k];
+}
+
 /* The commands of robots J in every row of a state, as the batch engine's view has them: every
  * other robot a candidate, in robot order.
  *   pos, vel: (B, N, 2) with element strides s[3]; group: (N,); goals: (N, 2) C order or NULL;
@@ -388,12 +419,12 @@ int lcv_commands(const law_t *law, long B, long N, const long *J, long nJ,
                  double no_other, long M, const double *points, const double *counters,
                  const long *cs, const double *P, const long *Ps, double *out) {
     sensed_t *sensed = malloc(sizeof(sensed_t) * (size_t)(N > 0 ? N : 1));
-    long b, jj, k;
+    long b, jj;
     if (!sensed) return -1;
     for (b = 0; b < B; b++) {
         const double *pb = pos + b * s[0], *vb = vel + b * vs[0];
         for (jj = 0; jj < nJ; jj++) {
-            long i = J[jj], n = 0;
+            long i = J[jj];
             row_t m;
             vec v;
             m.px = pb[i * s[1]];
@@ -407,27 +438,7 @@ int lcv_commands(const law_t *law, long B, long N, const long *J, long nJ,
             m.range = range;
             m.nn_default = nn_default;
             m.no_other = no_other;
-            m.nearest = NULL;
-            for (k = 0; k < N; k++) { /* lcv.lean.Row.sensed */
-                double rx = pb[k * s[1]] - m.px;
-                if (-range < rx && rx < range && k != i) {
-                    double ry = pb[k * s[1] + s[2]] - m.py;
-                    double d = sqrt(rx * rx + ry * ry);
-                    if (d < range) {
-                        sensed_t *t = &sensed[n++];
-                        t->rx = rx;
-                        t->ry = ry;
-                        t->d = d;
-                        t->vx = vb[k * vs[1]];
-                        t->vy = vb[k * vs[1] + vs[2]];
-                        t->g = group[k];
-                    }
-                }
-            }
-            m.sensed = sensed;
-            m.n_sensed = n;
-            for (k = 0; k < n; k++) /* lcv.lean.Row.nearest: the first on ties */
-                if (!m.nearest || sensed[k].d < m.nearest->d) m.nearest = &sensed[k];
+            sense(&m, sensed, N, pb, s[1], s[2], vb, vs[1], vs[2], group, i);
             m.M = M;
             m.points = points;
             m.counters = M ? counters + b * cs[0] : NULL;
@@ -438,5 +449,43 @@ int lcv_commands(const law_t *law, long B, long N, const long *J, long nJ,
         }
     }
     free(sensed);
+    return 0;
+}
+
+/* The command of one robot from what it senses: lcv.lean.Law.command of an lcv.lean.View.
+ *   px, py, vx, vy: its position [m] and velocity [m/s]; group: its group; its goal (gx, gy) [m]
+ *   if has_goal; n candidates: nb_pos, nb_vel (n, 2) C order, nb_group (n,); skip: the candidate
+ *   to leave out (the robot itself in a whole snapshot), -1 for none;
+ *   points: (M, 2) C order, counters (M,) (M = 0: none); P: (n_vectors, n_scalars) C order;
+ *   out: (2,) [m/s].
+ * Returns 0, or -1 if out of memory (nothing is written then). */
+int lcv_command_view(const law_t *law, double px, double py, double vx, double vy, long group, int has_goal,
+                     double gx, double gy, long n, const double *nb_pos, const double *nb_vel,
+                     const long *nb_group, long skip, double range, double nn_default, double no_other,
+                     long M, const double *points, const double *counters, const double *P, double *out) {
+    sensed_t stack[128], *sensed = n <= 128 ? stack : malloc(sizeof(sensed_t) * (size_t)n);
+    row_t m;
+    vec v;
+    if (!sensed) return -1;
+    m.px = px;
+    m.py = py;
+    m.vx = vx;
+    m.vy = vy;
+    m.group = group;
+    m.has_goal = has_goal;
+    m.gx = has_goal ? gx : 0.0;
+    m.gy = has_goal ? gy : 0.0;
+    m.range = range;
+    m.nn_default = nn_default;
+    m.no_other = no_other;
+    sense(&m, sensed, n, nb_pos, 2, 1, nb_vel, 2, 1, nb_group, skip);
+    m.M = M;
+    m.points = points;
+    m.counters = M ? counters : NULL;
+    m.counter_stride = M ? 1 : 0;
+    v = command(law, &m, P, law->n_scalars, 1);
+    out[0] = v.x;
+    out[1] = v.y;
+    if (sensed != stack) free(sensed);
     return 0;
 }

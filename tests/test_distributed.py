@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from deploy.local import LocalSwarm
-from lcv import tasks, wire
+from lcv import kernel, tasks, wire
 from lcv.keys import Keys
 from tests.helpers import batch_positions, quiet, run_cli, thread_cpus
 from transport import Bus
@@ -22,16 +22,23 @@ pytestmark = pytest.mark.slow  # real processes (python3 -m pytest -m 'not slow'
 STEPS = {"antipodal": 100, "foraging": 60, "cohesion": 40, "flocking": 15, "pattern": 6, "antipodal-lab": 200}
 
 
+@pytest.mark.parametrize("law", ["the C kernel", "lcv.lean"])
 @pytest.mark.parametrize("name", tasks.names())
-def test_distributed_equals_batch_for_every_task_and_order(name, tmp_path):
+def test_distributed_equals_batch_for_every_task_and_order(name, law, tmp_path, monkeypatch):
+    """The agents run the law on this machine's C kernel (LocalSwarm builds it), or on lcv.lean
+    (LCV_KERNEL=numpy, as on a robot without a compiler): the batch engine's episodes either way."""
     task = tasks.get(name)
-    with LocalSwarm(task, say=quiet, log_dir=tmp_path / "logs") as swarm:
+    if law == "lcv.lean":
+        monkeypatch.setenv(kernel.ENV, "numpy")  # inherited by the agents
+    with LocalSwarm(task, say=quiet, log_dir=tmp_path / "logs", verbose=True) as swarm:
         for order in ("sequential", "synchronous"):
             reply = swarm.run_episode(order=order, seed=2, steps=STEPS[name])
             assert reply.ok, reply.error
             np.testing.assert_allclose(reply.pos, batch_positions(task, order, 2, STEPS[name]),
                                        rtol=0, atol=1e-9)
         assert_agents_pinned(swarm)
+    for rid in swarm.ids:
+        assert f"the law runs on {law}" in (tmp_path / "logs" / f"{rid}.log").read_text(), rid
 
 
 def assert_agents_pinned(swarm: LocalSwarm) -> None:

@@ -1,8 +1,10 @@
-"""The batch engine's C kernel (lcv.kernel) gives bitwise the numpy law's commands, and so the lean
-law's (tests/test_lean.py); the batch engine gives the same episodes with it and without it."""
+"""The C kernel (lcv.kernel) gives bitwise the numpy law's commands, and so the lean law's
+(tests/test_lean.py), through the batch engine's entry and a robot's; the batch engine gives the
+same episodes with it and without it, and so does a robot's agent."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -15,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lcv import kernel, measures, tasks
+from lcv import kernel, lean, measures, tasks
 from lcv.controller import Controller, ScalarSpec, VectorSpec
-from lcv.tasks.conformance import kernel_mismatches
+from lcv.tasks.conformance import kernel_mismatches, lean_view
 from tests.test_lean import TASKS, _small, _task_for, degenerate_cases, random_controller, random_states
 from world import batch
 
@@ -53,6 +55,71 @@ def test_the_kernel_is_the_numpy_law_in_degenerate_states(lib, name):
     task = _small(name)
     for label, c, pos, vel, env in degenerate_cases(task, 4):
         assert kernel_mismatches(task, c, pos, vel, env, lib) == [], label
+
+
+def _partial(view: lean.View, keep: list[int], g: tuple[int, ...]) -> lean.View:
+    """The view a robot builds from its neighbour table (or a world snapshot with stale rows):
+    candidates ``keep`` only, as lists, nobody to skip."""
+    return dataclasses.replace(view, nb_pos=[view.nb_pos[k] for j in keep for k in (2 * j, 2 * j + 1)],
+                               nb_vel=[view.nb_vel[k] for j in keep for k in (2 * j, 2 * j + 1)],
+                               nb_group=[g[j] for j in keep], skip=-1)
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_a_robots_c_law_is_the_lean_law_on_every_view_it_builds(lib, name):
+    """Whole snapshots (lockstep), some candidates only (real time), no candidate at all, and the
+    degenerate states: the C law for one robot gives lean's command bit for bit."""
+    task = _small(name)
+    rng = np.random.default_rng(abs(hash(name)) % 2**32 + 1)
+    g = task.group_ids
+    cases = [("random", c, *random_states(task, rng, B=2)) for c in
+             [task.preset, *(random_controller(task, rng) for _ in range(6))]]
+    cases += list(degenerate_cases(task, 2))
+    checked = 0
+    for label, c, pos, vel, env in cases:
+        one, ref = kernel.view_law(task, c, lib), lean.Law.of(c, task.goal_tolerance_m)
+        assert one is not None, label
+        for b in range(pos.shape[0]):
+            for i in range(task.n_robots):
+                whole = lean_view(task, b, i, pos, vel, env)
+                others = [j for j in range(task.n_robots) if j != i]
+                for view in (whole, _partial(whole, [j for j in others if rng.random() < 0.6], g),
+                             _partial(whole, [], g)):
+                    got, want = np.array(one.command(view)), np.array(ref.command(view))
+                    assert got.tobytes() == want.tobytes(), (label, b, i, view.skip, got, want)
+                    checked += 1
+    assert checked >= 3 * task.n_robots * len(cases)
+
+
+def test_a_view_whose_sequences_disagree_is_refused_before_the_c_reads_them(lib):
+    task = _small("foraging")
+    one = kernel.view_law(task, task.preset, lib)
+    assert one is not None
+    pos, vel, env = random_states(task, np.random.default_rng(2), B=1)
+    view = lean_view(task, 0, 1, pos, vel, env)
+    assert np.isfinite(one.command(view)).all()
+    for bad, what in [(dict(nb_pos=view.nb_pos[:-2]), "position"), (dict(nb_vel=view.nb_vel[:-1]), "velocity"),
+                      (dict(counters=list(view.counters)[:-1]), "counters")]:
+        with pytest.raises(ValueError, match=what):
+            one.command(dataclasses.replace(view, **bad))
+
+
+def test_a_robot_without_a_build_runs_lean_and_never_compiles(monkeypatch, tmp_path):
+    """prebuilt() loads a whole build or gives None: an empty cache stays empty (no compiler is
+    run on a robot); a launcher's library() builds, and then prebuilt() finds it."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    kernel.prebuilt.cache_clear()
+    kernel.library.cache_clear()
+    task = tasks.get("antipodal")
+    try:
+        assert kernel.prebuilt() is None and kernel.view_law(task, task.preset) is None
+        assert not (tmp_path / "lcv").exists()
+        kernel.prebuilt.cache_clear()
+        assert kernel.library() is not None
+        assert kernel.prebuilt() is not None and kernel.view_law(task, task.preset) is not None
+    finally:
+        kernel.prebuilt.cache_clear()
+        kernel.library.cache_clear()
 
 
 def _one_measure_controller(task: tasks.Task, name: str) -> Controller:

@@ -13,7 +13,7 @@ import pytest
 
 from deploy.local import LocalSwarm
 from deploy.status import world_status
-from lcv import exact, lean, measures, tasks
+from lcv import exact, kernel, lean, measures, tasks
 from lcv.controller import Controller, ScalarSpec, VectorSpec
 from lcv.errors import ConfigError
 from lcv.tasks.conformance import lean_mismatches, lean_view
@@ -262,7 +262,9 @@ def test_a_running_agent_loads_neither_numpy_nor_cryptography(realtime):
             assert reply.ok and np.asarray(reply.pos).shape == (21, task.n_robots, 2)
         world = swarm.procs["world"].pid
         assert _mapped(world, "_multiarray_umath")  # the check can see numpy where it is
+        build = kernel.build_path(kernel.SOURCE.read_bytes(), kernel.cache_dir()).name
         for rid in swarm.ids:
             pid = swarm.procs[rid].pid
             assert not _mapped(pid, "_multiarray_umath"), f"{rid} loaded numpy"
             assert not _mapped(pid, "cryptography"), f"{rid} loaded cryptography"
+            assert _mapped(pid, build), f"{rid} runs its law without the C kernel (built by LocalSwarm)"

@@ -151,14 +151,16 @@ def lean_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: np
 def kernel_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: np.ndarray,
                       env: dict[str, np.ndarray] | None = None, lib=None, limit: int = 10) -> list[str]:
     """Where the C kernel's commands differ (bit for bit) from the numpy law's, for the state
-    pos, vel (B, N, 2) (env: {name: (B, ...)}), in the synchronous layout and the sequential one.
-    ``lib``: a kernel library other than this machine's build. Empty when they agree; a
-    ConformanceError if the kernel cannot serve this task and controller."""
+    pos, vel (B, N, 2) (env: {name: (B, ...)}), in the synchronous layout and the sequential one:
+    the batch engine's entry (``for_task``) on the whole state, and a robot's (``view_law``) on
+    each robot's lean View. ``lib``: a kernel library other than this machine's build. Empty when
+    they agree; a ConformanceError if the kernel cannot serve this task and controller."""
     from .. import kernel
 
-    compiled = kernel.for_task(task, controller, lib)
-    _require(compiled is not None, task, "the C kernel cannot serve this controller")
-    assert compiled is not None
+    lib = kernel.library() if lib is None else lib
+    compiled, one = kernel.for_task(task, controller, lib), kernel.view_law(task, controller, lib)
+    _require(compiled is not None and one is not None, task, "the C kernel cannot serve this controller")
+    assert compiled is not None and one is not None
     B = pos.shape[0]
     env = None if env is None else {k: np.asarray(v, dtype=float) for k, v in env.items()}
     P = np.broadcast_to(controller.P_array, (B,) + controller.shape)
@@ -168,9 +170,12 @@ def kernel_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: 
         got = compiled(pos, vel, env, J, P)
         for b in range(B):
             for col, i in enumerate(J):
-                if got[b, col].tobytes() != np.ascontiguousarray(want[b, col]).tobytes():
-                    out.append(f"{layout} row {b} robot {i}: command: numpy {want[b, col].tolist()}, "
-                               f"C {got[b, col].tolist()}")
-                    if len(out) >= limit:
-                        return out
+                expected = np.ascontiguousarray(want[b, col]).tobytes()
+                robot = np.array(one.command(lean_view(task, b, int(i), pos, vel, env)))
+                for entry, v in (("C", got[b, col]), ("C for one robot", robot)):
+                    if v.tobytes() != expected:
+                        out.append(f"{layout} row {b} robot {i}: command: numpy {want[b, col].tolist()}, "
+                                   f"{entry} {v.tolist()}")
+                if len(out) >= limit:
+                    return out
     return out
