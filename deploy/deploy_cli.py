@@ -50,7 +50,10 @@ def layout(inv: Inventory, host: str) -> dict[str, str]:
 
 def agent_command(inv: Inventory, host: str, rid: str) -> str:
     p = layout(inv, host)
-    agent = [p["python"], "-m", "agent", "--swarm", inv.deploy.swarm, "--id", rid, "--task", inv.task,
+    # the task by id, resolved here: a bare name would have every robot scan its installed
+    # packages' entry points for newer versions (3.2 MB of an agent's memory for importlib.metadata)
+    task = tasks.definition(inv.task).id
+    agent = [p["python"], "-m", "agent", "--swarm", inv.deploy.swarm, "--id", rid, "--task", task,
              "--inventory", p["inventory"], "--connect", f"tls/{inv.world_address}:{inv.world_port}",
              "--identity", f"{p['identity']}/robot-{rid}", "--wait-for-world", "inf", "-v"]
     sup = [p["python"], "-m", "deploy.supervise", "--daemon", "--state", f"{p['run']}/{rid}.json",

@@ -21,8 +21,6 @@ import ctypes
 import functools
 import logging
 import os
-import platform
-import shlex
 import sys
 from array import array
 from collections.abc import Callable
@@ -61,12 +59,19 @@ def cache_dir() -> Path:
 
 def build_path(source: bytes, where: Path) -> Path:
     """Where ``build`` puts (or has put) the build of ``source`` with this machine's compiler."""
-    key = sha256(b"\0".join([source, *map(str.encode, _cc()), platform.machine().encode(), *map(str.encode, FLAGS)]))
+    key = sha256(b"\0".join([source, *map(str.encode, _cc()), os.uname().machine.encode(),  # (platform.machine())
+                              *map(str.encode, FLAGS)]))
     return where / f"kernel-{key.hexdigest()[:20]}.so"
 
 
 def _cc() -> list[str]:
-    return shlex.split(os.environ.get("CC") or "cc")  # e.g. CC="ccache gcc"
+    """The C compiler's command: $CC (e.g. "ccache gcc"), else cc."""
+    cc = os.environ.get("CC")
+    if not cc:
+        return ["cc"]
+    import shlex  # here: an agent does not otherwise load it
+
+    return shlex.split(cc)
 
 
 def build(source: bytes, where: Path) -> Path:

@@ -196,6 +196,7 @@ def test_install_start_the_swap_a_killed_agent_and_stop(lab):
     code, out, err = cli("deploy", "install", "--inventory", inv, "--lab-sim")
     assert code == 0, out + err
     assert "h1: installed lcv-swarm" in out and "h2: installed lcv-swarm" in out
+    assert out.count("; C kernel: ") == 2, out  # built on each robot with its own compiler
     venv = tmp / "h1" / "lcv-h1" / "venv"
     site = subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "list", "--format=json"], capture_output=True,
                           text=True, check=True)
@@ -224,6 +225,8 @@ def test_install_start_the_swap_a_killed_agent_and_stop(lab):
             code, out, err = cli("params", "set", "--swarm", f"t{os.getpid()}", str(params), "--wait")
             assert code == 0, out + err
             st = json.loads((tmp / "h2" / "lcv-h2" / "run" / "r1.json").read_text())
+            argv = Path(f"/proc/{st['agent']}/cmdline").read_bytes().split(b"\0")
+            assert argv[argv.index(b"--task") + 1] == b"antipodal-lab-v0"  # by id: no entry-point scan
             os.kill(st["agent"], signal.SIGKILL)  # the robot's agent dies mid-swap
             text, _ = up.communicate(timeout=120)
         finally:
@@ -242,6 +245,7 @@ def test_install_start_the_swap_a_killed_agent_and_stop(lab):
         assert "the agent exited with -9; restarting" in out
         after = out.split("exited with -9")[1]  # the restarted agent took v1 before its first command
         assert "now running parameters v1" in after and "robot r1 LOST" not in after
+        assert "the law runs on the C kernel" in after
     finally:
         code, out, _ = cli("deploy", "stop", "--inventory", inv)
     assert code == 0 and "h1/r0: stopped" in out and "h2/r1: stopped" in out
