@@ -11,7 +11,7 @@ import time
 from lcv import tasks
 from lcv.errors import TransportError, UserError, exit_code
 from lcv.keys import Keys, check_name
-from transport import Bus, StopFlag, add_zenoh_arguments, options_from_args, release_free_heap, setup_logging
+from transport import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
 from transport.pki import robot_identity
 
 from .node import Agent, AgentOptions, VelocityOutput, WireOutput
@@ -99,7 +99,6 @@ def run(args) -> int:
         agent = Agent(bus, args.swarm, args.rid, task, controller, options, outputs=outputs)
         try:
             agent.start()
-            release_free_heap()
             return agent.run(stop)
         finally:
             agent.close_outputs()  # again if run() did: closing twice is harmless

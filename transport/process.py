@@ -35,23 +35,6 @@ class StopFlag:
         self.event.set()
 
 
-def release_free_heap() -> bool:
-    """Hand the heap that start-up used and freed (imports, parsing, the TLS handshake, in the
-    interpreter's and zenoh's threads) back to the OS: glibc's malloc_trim, once a process is up.
-    0.5 MB of a robot's agent (bench/bench_memory.py). False where the C library has none."""
-    import ctypes  # (loaded already in an agent: lcv.kernel)
-    import gc
-
-    gc.collect()
-    try:
-        trim = ctypes.CDLL(None).malloc_trim
-    except (AttributeError, OSError):  # not glibc (musl, macOS)
-        return False
-    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
-    trim(0)
-    return True
-
-
 def instance_id() -> str:
     """A short id telling one run of a process from a restart of the same robot."""
     return os.urandom(6).hex()  # (not uuid: 0.3 MB of an agent's memory for 12 hex digits)
