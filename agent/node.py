@@ -125,6 +125,8 @@ class Agent:
                                                 wire.ParamsUpdate: self._on_params, wire.Estop: self._on_estop}
         self._next_step = self.clock.monotonic()  # timer mode: when the next control step is due
         self._last_stamp: float | None = None  # stamp of the own pose the last step used
+        self._tick_key = self.keys.tick  # lockstep ticks to every robot (_answer_tick)
+        self._episode_utf8 = b""
 
     # --- wiring ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -298,6 +300,8 @@ class Agent:
                 q.drop()
 
     def _handle(self, key: str, payload: bytes) -> None:
+        if key == self._tick_key and self._answer_tick(payload):
+            return
         msg = decode_or_warn(payload, key, None, self._warn_once)
         if msg is None:
             return
@@ -329,6 +333,7 @@ class Agent:
                 self.params.limits.check(c)
                 self.params.set(c, ep.version)
             self.episode, self.roster = ep, Roster(ids=ep.ids, task=self.task)
+            self._episode_utf8 = ep.episode.encode()
         except LcvError as e:
             error = str(e)
             log.warning("rejected episode %s: %s", ep.episode, e)
@@ -339,6 +344,28 @@ class Agent:
         self.bus.put(self.keys.ready(self.id), wire.encode(wire.Ready(
             id=self.id, episode=ep.episode, version=self.params.version, instance=self.instance,
             error=error)))
+
+    def _answer_tick(self, payload: bytes) -> bool:
+        """A lockstep tick to every robot answered in one call into the C kernel (lcv.kernel's
+        answer_tick: read, checked and computed as decoding it and ``_on_tick`` would), where
+        nothing else needs Python: the kernel runs the law, the task has no environment, no
+        parameter update is pending and the e-stop is off. The command still goes through the
+        safety envelope and out as any other. False: decode the payload as any message."""
+        ep, roster = self.episode, self.roster
+        if ep is None or ep.realtime or roster is None or self.estopped or self.params.pending or self._env_shapes:
+            return False
+        c = self.params.controller
+        if self._law is None or self._law[0] is not c:
+            self._law = (c, self._compile(c))
+        law = self._law[1]
+        if not isinstance(law, kernel.ViewLaw):
+            return False
+        answer = law.answer_tick(payload, self._episode_utf8, len(roster.ids), roster.index(self.id))
+        if answer is None:
+            return False
+        tick, v, pos = answer
+        self._send(self.safety.apply(v, pos), tick=tick)
+        return True
 
     def _on_tick(self, t: wire.Tick) -> None:
         roster = self.roster

@@ -489,3 +489,120 @@ int lcv_command_view(const law_t *law, double px, double py, double vx, double v
     if (sensed != stack) free(sensed);
     return 0;
 }
+
+/* --- one lockstep tick, read and answered: lcv.wire's decode of a Tick, then the law ---------------
+ * A reader of the msgpack bytes lcv.wire.encode writes for a Tick to every robot (robots: nil, no
+ * environment arrays): {"schema": 3, "type": "tick", "episode": str, "tick": uint,
+ * "robots": nil, "pos": {"shape": [N, 2], "f8": bin}, "vel": {...}, "env": {}}, in that order.
+ * It accepts less than lcv.wire.decode, never more: any other layout, type, size, a value that
+ * is not finite, trailing bytes, another episode or another robot count is "not read here", and
+ * the agent decodes the payload in Python (which names what is wrong). tests/test_kernel.py holds
+ * the two to the same answers over mutated payloads. */
+typedef struct { const unsigned char *p, *end; } reader_t;
+
+static int rd_byte(reader_t *r, unsigned *b) {
+    if (r->p >= r->end) return 0;
+    *b = *r->p++;
+    return 1;
+}
+
+static int rd_be(reader_t *r, int n, unsigned long long *v) { /* n big-endian bytes */
+    int k;
+    if (r->end - r->p < n) return 0;
+    for (*v = 0, k = 0; k < n; k++) *v = (*v << 8) | r->p[k];
+    r->p += n;
+    return 1;
+}
+
+static int rd_str(reader_t *r, const unsigned char **s, long *n) { /* fixstr, str8/16/32 */
+    unsigned b;
+    unsigned long long len;
+    if (!rd_byte(r, &b)) return 0;
+    if ((b & 0xe0) == 0xa0) len = b & 0x1f;
+    else if (b == 0xd9) { if (!rd_be(r, 1, &len)) return 0; }
+    else if (b == 0xda) { if (!rd_be(r, 2, &len)) return 0; }
+    else if (b == 0xdb) { if (!rd_be(r, 4, &len)) return 0; }
+    else return 0;
+    if ((unsigned long long)(r->end - r->p) < len) return 0;
+    *s = r->p;
+    *n = (long)len;
+    r->p += len;
+    return 1;
+}
+
+static int rd_is(reader_t *r, const char *want, long want_len) { /* a str equal to want */
+    const unsigned char *s;
+    long n;
+    return rd_str(r, &s, &n) && n == want_len && memcmp(s, want, (size_t)n) == 0;
+}
+
+#define RD_KEY(r, k) rd_is(r, k, (long)sizeof(k) - 1)
+
+static int rd_uint(reader_t *r, unsigned long long *v) { /* positive fixint, uint8..64 */
+    unsigned b;
+    if (!rd_byte(r, &b)) return 0;
+    if (b <= 0x7f) { *v = b; return 1; }
+    if (b >= 0xcc && b <= 0xcf) return rd_be(r, 1 << (b - 0xcc), v);
+    return 0;
+}
+
+/* {"shape": [N, 2], "f8": bin of 16 N bytes}: the N x 2 values, little-endian, into out. */
+static int rd_array(reader_t *r, long N, double *out) {
+    unsigned b;
+    unsigned long long s0, s1, len;
+    long k;
+    if (!rd_byte(r, &b) || b != 0x82 || !RD_KEY(r, "shape") || !rd_byte(r, &b) || b != 0x92) return 0;
+    if (!rd_uint(r, &s0) || !rd_uint(r, &s1) || s0 != (unsigned long long)N || s1 != 2) return 0;
+    if (!RD_KEY(r, "f8") || !rd_byte(r, &b)) return 0;
+    if (b == 0xc4) { if (!rd_be(r, 1, &len)) return 0; }
+    else if (b == 0xc5) { if (!rd_be(r, 2, &len)) return 0; }
+    else if (b == 0xc6) { if (!rd_be(r, 4, &len)) return 0; }
+    else return 0;
+    if (len != 16 * (unsigned long long)N || (unsigned long long)(r->end - r->p) < len) return 0;
+    for (k = 0; k < 2 * N; k++) {
+        unsigned long long bits = 0;
+        int j;
+        double x;
+        for (j = 7; j >= 0; j--) bits = (bits << 8) | r->p[8 * k + j];
+        memcpy(&x, &bits, sizeof x);
+        if (!isfinite(x)) return 0;
+        out[k] = x;
+    }
+    r->p += len;
+    return 1;
+}
+
+/* The command of robot ``self`` (of N) for one lockstep tick of ``episode``, from the payload's
+ * bytes: what lcv.wire.decode then lcv.lean's law of its snapshot view give. goals: (N, 2) or
+ * NULL. out: (vx, vy) [m/s], then the robot's position (px, py) [m]; *tick: the tick.
+ * Returns 0 (answered), 1 (not read here: decode it in Python), or -1 if out of memory. */
+int lcv_lockstep_tick(const unsigned char *payload, long size, const char *episode, long episode_len, long N,
+                      long self, const law_t *law, const long *group, const double *goals, double range,
+                      double nn_default, double no_other, const double *P, double *out,
+                      unsigned long long *tick) {
+    reader_t r = {payload, payload + size};
+    unsigned b;
+    unsigned long long schema;
+    double stack[4 * 128], *pv = N <= 128 ? stack : malloc(sizeof(double) * 4 * (size_t)(N > 0 ? N : 1));
+    int ok, rc = 1;
+    if (!pv) return -1;
+    ok = N >= 1 && self >= 0 && self < N && rd_byte(&r, &b) && b == 0x88
+         && RD_KEY(&r, "schema") && rd_uint(&r, &schema) && schema == 3
+         && RD_KEY(&r, "type") && RD_KEY(&r, "tick")
+         && RD_KEY(&r, "episode") && rd_is(&r, episode, episode_len)
+         && RD_KEY(&r, "tick") && rd_uint(&r, tick) && *tick <= 0x7fffffffffffffffULL
+         && RD_KEY(&r, "robots") && rd_byte(&r, &b) && b == 0xc0
+         && RD_KEY(&r, "pos") && rd_array(&r, N, pv)
+         && RD_KEY(&r, "vel") && rd_array(&r, N, pv + 2 * N)
+         && RD_KEY(&r, "env") && rd_byte(&r, &b) && b == 0x80 && r.p == r.end;
+    if (ok) {
+        const double *p = pv, *v = pv + 2 * N;
+        rc = lcv_command_view(law, p[2 * self], p[2 * self + 1], v[2 * self], v[2 * self + 1], group[self],
+                              goals != NULL, goals ? goals[2 * self] : 0.0, goals ? goals[2 * self + 1] : 0.0,
+                              N, p, v, group, self, range, nn_default, no_other, 0, NULL, NULL, P, out);
+        out[2] = p[2 * self];
+        out[3] = p[2 * self + 1];
+    }
+    if (pv != stack) free(pv);
+    return rc;
+}

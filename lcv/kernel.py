@@ -30,6 +30,7 @@ from .controller import Controller
 from .exact import power_steps
 from .files import write_text_atomic
 from .lazy import np, sha256
+from .lean import Vec
 
 log = logging.getLogger("lcv.kernel")
 SOURCE = Path(__file__).with_name("kernel.c")
@@ -118,6 +119,9 @@ def load(path: Path) -> ctypes.CDLL:
     lib.lcv_command_view.argtypes = [ctypes.POINTER(_Law), d, d, d, d, n, i, d, d, n, p, p, p, n, d, d, d, n, p, p,
                                      p, p]
     lib.lcv_command_view.restype = i
+    lib.lcv_lockstep_tick.argtypes = [ctypes.c_char_p, n, ctypes.c_char_p, n, n, n, ctypes.POINTER(_Law), p, p, d, d,
+                                      d, p, p, ctypes.POINTER(ctypes.c_ulonglong)]
+    lib.lcv_lockstep_tick.restype = i
     return lib
 
 
@@ -333,6 +337,16 @@ class ViewLaw:
         s = task.sensing
         self._sensing = (float(s.range_m), float(s.nn_default_m), float(s.no_other_group_distance_m))
         self._sensing_of = s
+        # a lockstep tick read in C (answer_tick): the task's goals, the answer and its tick
+        goals = task.goal_points
+        self._goals = None if goals is None else array("d", [float(c) for g in goals for c in g])
+        self._tick_f = lib.lcv_lockstep_tick
+        self._tick_args = (self._ref, self._groups.buffer_info()[0],
+                           None if self._goals is None else self._goals.buffer_info()[0], *self._sensing, self._P)
+        self._answer = array("d", (0.0,) * 4)
+        self._answer_at = self._answer.buffer_info()[0]
+        self._tick = ctypes.c_ulonglong()
+        self._tick_ref = ctypes.byref(self._tick)
 
     def command(self, view) -> tuple[float, float]:
         """The commanded velocity (x, y) [m/s; world frame] of a lean View (ValueError if its
@@ -362,6 +376,24 @@ class ViewLaw:
             raise MemoryError("the C kernel ran out of memory")
         out = self._out
         return out[0], out[1]
+
+
+    def answer_tick(self, payload: bytes, episode: bytes, n: int, i: int) -> tuple[int, Vec, Vec] | None:
+        """Robot i's answer to a lockstep Tick of ``episode`` (its UTF-8) for every robot of an
+        n-robot episode, read from the payload's bytes in C: (tick, command (vx, vy) [m/s], the
+        robot's position (x, y) [m]), what ``command`` gives for the snapshot view of the Tick
+        lcv.wire decodes. None where the C does not read it (another layout, episode or count, a
+        value that is not finite, ...): decode the payload with lcv.wire, which says what is wrong."""
+        if n != len(self._groups):
+            return None
+        rc = self._tick_f(payload, len(payload), episode, len(episode), n, i, *self._tick_args, self._answer_at,
+                          self._tick_ref)
+        if rc == 1:
+            return None
+        if rc != 0:
+            raise MemoryError("the C kernel ran out of memory")
+        a = self._answer
+        return self._tick.value, (a[0], a[1]), (a[2], a[3])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -232,3 +232,50 @@ def test_the_real_time_world_gives_each_pose_a_whole_period_and_announces_where_
     world.run(StopFlag(), duration_s=0.3, record=lambda tick, t, state, terms: times.append((tick, t)))
     assert times[0] == (0, 0.0) and len(times) >= 3
     assert all(t >= k * 0.05 - 1e-6 for k, t in times[1:]), times
+
+
+def test_a_lockstep_tick_answered_in_c_is_the_python_paths_answer_and_the_envelope_holds(net, monkeypatch):
+    """With the C kernel, a tick to every robot is read and answered in one call into C: the same
+    command as the Python path (decode, checks, lean law) gives another robot, through the same
+    envelope (here its acceleration limit); an e-stop or a pending parameter update sends the tick
+    to the Python path, which stops the robot or applies the update first."""
+    from lcv import kernel
+
+    assert kernel.library() is not None  # the suite needs a C compiler (cc)
+    calls: list = []
+    answer = kernel.ViewLaw.answer_tick
+    monkeypatch.setattr(kernel.ViewLaw, "answer_tick", lambda self, *a: calls.append(answer(self, *a)) or calls[-1])
+    ids = ("r0", "r1", "r2", "r3")
+    gentle = AgentOptions(max_accel_mps2=2.0)  # 0.2 m/s more per tick of 0.1 s at most
+    agents, worlds, nets = [], [], [net, MemoryNetwork()]
+    for n in nets:
+        worlds.append(MemoryBus(n))
+        agents.append(Agent(MemoryBus(n), SWARM, "r0", TASK, TASK.preset, gentle, clock=ManualClock()))
+        agents[-1].start()
+        worlds[-1].put(K.episode, wire.encode(wire.Episode(
+            episode="e1", task=TASK.id, order="synchronous", steps=10, ids=ids, controller=None, version=0,
+            realtime=False, rate_hz=10.0, scenario=TASK.scenario.to_json())))
+        pump(agents[-1])
+
+    def tick(k: int, who: int = 0, pos=STARTS * 0.5) -> wire.Command:
+        worlds[who].put(K.tick, wire.encode(wire.Tick(episode="e1", tick=k, robots=None, pos=pos,
+                                                      vel=np.zeros((4, 2)))))
+        pump(agents[who])
+        return commands(nets[who])[-1]
+
+    fast = [tick(k) for k in (1, 2)]
+    assert len(calls) == 2 and None not in calls
+    python_law = agents[1]._compile(TASK.preset)
+    agents[1]._law = (TASK.preset, python_law)
+    python_law.answer_tick = lambda *a: None  # type: ignore[method-assign]  # this robot: the Python path
+    python = [tick(k, who=1) for k in (1, 2)]
+    assert len(calls) == 2 and [c.vel for c in fast] == [c.vel for c in python]
+    assert [np.hypot(*c.vel) for c in fast] == pytest.approx([0.2, 0.4])  # the envelope, not the law's 5 m/s
+    worlds[0].put(K.params, wire.encode(wire.ParamsUpdate(version=1, controller={"max_speed_mps": 0.1}, at_tick=3)))
+    pump(agents[0])
+    assert np.hypot(*tick(3).vel) == pytest.approx(0.2) and agents[0].params.version == 1  # 0.4 - 0.2
+    assert len(calls) == 2  # the update went the Python way, and applied before the command
+    assert np.hypot(*tick(4).vel) == pytest.approx(0.1) and len(calls) == 3  # the new top speed, from C
+    worlds[0].put(K.estop, wire.encode(wire.Estop(engaged=True, reason="test")))
+    pump(agents[0])
+    assert tick(5).vel == (0.0, 0.0) and len(calls) == 3

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lcv import kernel, lean, measures, tasks
+from lcv import kernel, lean, measures, tasks, wire
 from lcv.controller import Controller, ScalarSpec, VectorSpec
 from lcv.tasks.conformance import kernel_mismatches, lean_view
 from tests.test_lean import TASKS, _small, _task_for, degenerate_cases, random_controller, random_states
@@ -120,6 +120,100 @@ def test_a_robot_without_a_build_runs_lean_and_never_compiles(monkeypatch, tmp_p
     finally:
         kernel.prebuilt.cache_clear()
         kernel.library.cache_clear()
+
+
+LOCKSTEP_TASKS = [n for n in TASKS if tasks.get(n).environment is None]  # what answer_tick reads
+
+
+def _tick_answer(task, one, payload: bytes, episode: str, i: int):
+    """What the agent's Python path answers to a lockstep tick, or None where it answers nothing:
+    lcv.wire's decode, the agent's checks (_on_tick) and the lean law of its snapshot view."""
+    from agent.neighbours import snapshot_view
+    from lcv.errors import WireError
+
+    try:
+        t = wire.decode(payload, "s/tick", wire.Tick)
+    except WireError:
+        return None
+    N = task.n_robots
+    if t.episode != episode or t.robots is not None or t.pos.shape != (N, 2) or t.vel.shape != (N, 2) or t.env:
+        return None
+    view = snapshot_view(task, i, t.pos, t.vel, None)
+    return t.tick, lean.Law.of(one, task.goal_tolerance_m).command(view), view.pos
+
+
+def _bits(answer) -> bytes:
+    tick, v, pos = answer
+    return tick.to_bytes(8, "little") + np.array([*v, *pos]).tobytes()
+
+
+@pytest.mark.parametrize("name", LOCKSTEP_TASKS)
+def test_a_lockstep_tick_read_in_c_is_the_wire_decode_and_the_lean_law(lib, name):
+    """Ticks as the world encodes them (random states and controllers, episodes of any text,
+    ticks up to 2^63 - 1): the C reader's answer is lcv.wire's decode and lean's command, bit for
+    bit, for every robot."""
+    task = _small(name)
+    rng = np.random.default_rng(abs(hash(name)) % 2**32 + 2)
+    N = task.n_robots
+    for trial in range(8):
+        pos, vel, _ = random_states(task, rng, B=1)
+        c = task.preset if trial == 0 else random_controller(task, rng)
+        one = kernel.view_law(task, c, lib)
+        assert one is not None
+        episode = ["e1", "épisode-ü", "x" * 40, uuid_like(rng)][trial % 4]
+        tick = int([0, 127, 128, 2**16, 2**40, 2**63 - 1, 5, 70000][trial])
+        payload = wire.encode(wire.Tick(episode=episode, tick=tick, robots=None, pos=pos[0], vel=vel[0]))
+        for i in range(N):
+            got = one.answer_tick(payload, episode.encode(), N, i)
+            want = _tick_answer(task, c, payload, episode, i)
+            assert got is not None and want is not None and _bits(got) == _bits(want), (trial, i, got, want)
+
+
+def uuid_like(rng) -> str:
+    return bytes(rng.integers(0, 256, 6, dtype=np.uint8)).hex()
+
+
+def test_the_c_tick_reader_reads_less_than_the_wire_never_more(lib):
+    """Every byte of a tick set to other values, the tick cut short or lengthened, and ticks the
+    agent must not answer (another episode or robot count, a NaN, robots listed, an environment,
+    a tick beyond 2^63 - 1): wherever the C answers, the Python path gives that same answer;
+    everything else is left to the Python path (None)."""
+    task = tasks.get("antipodal")
+    N, episode = task.n_robots, "e1"
+    one = kernel.view_law(task, task.preset, lib)
+    assert one is not None
+    rng = np.random.default_rng(9)
+    pos, vel, _ = random_states(task, rng, B=1)
+    base = wire.encode(wire.Tick(episode=episode, tick=300, robots=None, pos=pos[0], vel=vel[0]))
+    variants = [base[:k] for k in range(len(base))] + [base + b"\x00", base + b"\xc0"]
+    for k in range(len(base)):
+        for b in {0x00, 0x01, 0x7f, 0x80, 0xc0, 0xff, base[k] ^ 0x01, base[k] ^ 0x10, base[k] ^ 0x80}:
+            if b != base[k]:
+                variants.append(base[:k] + bytes([b]) + base[k + 1:])
+    answered = agreed = 0
+    for payload in variants:
+        for i in (0, N - 1):
+            got, want = one.answer_tick(payload, episode.encode(), N, i), _tick_answer(task, task.preset, payload,
+                                                                                        episode, i)
+            if got is not None:
+                answered += 1
+                assert want is not None and _bits(got) == _bits(want), payload.hex()
+            agreed += got is None and want is None
+    assert answered > 1000 and agreed > 1000  # both kinds of mutation were met (float bytes, structure)
+    refused = {
+        "another episode": wire.Tick(episode="e2", tick=1, robots=None, pos=pos[0], vel=vel[0]),
+        "another robot count": wire.Tick(episode=episode, tick=1, robots=None, pos=pos[0, :-1], vel=vel[0, :-1]),
+        "a NaN": wire.Tick(episode=episode, tick=1, robots=None, pos=np.where(pos[0] > 0, np.nan, pos[0]),
+                           vel=vel[0]),
+        "robots listed": wire.Tick(episode=episode, tick=1, robots=("r0",), pos=pos[0], vel=vel[0]),
+        "an environment": wire.Tick(episode=episode, tick=1, robots=None, pos=pos[0], vel=vel[0],
+                                    env={"counters": np.zeros(3)}),
+    }
+    for what, t in refused.items():
+        assert one.answer_tick(wire.encode(t), episode.encode(), N, 0) is None, what
+    too_late = base.replace(b"\xa4tick\xcd\x01\x2c", b"\xa4tick\xcf" + (2**63).to_bytes(8, "big"))
+    assert too_late != base and one.answer_tick(too_late, episode.encode(), N, 0) is None
+    assert _tick_answer(task, task.preset, too_late, episode, 0) is None  # the wire refuses it too
 
 
 def _one_measure_controller(task: tasks.Task, name: str) -> Controller:
