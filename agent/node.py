@@ -126,7 +126,9 @@ class Agent:
         self._next_step = self.clock.monotonic()  # timer mode: when the next control step is due
         self._last_stamp: float | None = None  # stamp of the own pose the last step used
         self._tick_key = self.keys.tick  # lockstep ticks to every robot (_answer_tick)
-        self._episode_utf8 = b""
+        self._episode_utf8, self._id_utf8 = b"", rid.encode()
+        self._cmd_key = self.keys.cmd_vel(rid)
+        self._wire_only = len(self.outputs) == 1 and type(self.outputs[0]) is WireOutput
 
     # --- wiring ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -349,8 +351,10 @@ class Agent:
         """A lockstep tick to every robot answered in one call into the C kernel (lcv.kernel's
         answer_tick: read, checked and computed as decoding it and ``_on_tick`` would), where
         nothing else needs Python: the kernel runs the law, the task has no environment, no
-        parameter update is pending and the e-stop is off. The command still goes through the
-        safety envelope and out as any other. False: decode the payload as any message."""
+        parameter update is pending and the e-stop is off. The command goes through the safety
+        envelope; the C's encoding of it is sent when the envelope left it as it was and the
+        wire is the only output, else ``_send`` encodes it. False: decode the payload as any
+        message."""
         ep, roster = self.episode, self.roster
         if ep is None or ep.realtime or roster is None or self.estopped or self.params.pending or self._env_shapes:
             return False
@@ -360,11 +364,17 @@ class Agent:
         law = self._law[1]
         if not isinstance(law, kernel.ViewLaw):
             return False
-        answer = law.answer_tick(payload, self._episode_utf8, len(roster.ids), roster.index(self.id))
+        answer = law.answer_tick(payload, self.clock.time(), self._episode_utf8, self._id_utf8, len(roster.ids),
+                                 roster.index(self.id), self.params.version)
         if answer is None:
             return False
-        tick, v, pos = answer
-        self._send(self.safety.apply(v, pos), tick=tick)
+        tick, v, pos, encoded = answer
+        safe = self.safety.apply(v, pos)
+        if safe[0] is v[0] and safe[1] is v[1] and self._wire_only:  # untouched (the same float objects)
+            self.bus.put(self._cmd_key, encoded)
+            self.commands_sent += 1
+        else:
+            self._send(safe, tick=tick)
         return True
 
     def _on_tick(self, t: wire.Tick) -> None:

@@ -572,36 +572,109 @@ static int rd_array(reader_t *r, long N, double *out) {
     return 1;
 }
 
-/* The command of robot ``self`` (of N) for one lockstep tick of ``episode``, from the payload's
- * bytes: what lcv.wire.decode then lcv.lean's law of its snapshot view give. goals: (N, 2) or
- * NULL. out: (vx, vy) [m/s], then the robot's position (px, py) [m]; *tick: the tick.
- * Returns 0 (answered), 1 (not read here: decode it in Python), or -1 if out of memory. */
-int lcv_lockstep_tick(const unsigned char *payload, long size, const char *episode, long episode_len, long N,
-                      long self, const law_t *law, const long *group, const double *goals, double range,
-                      double nn_default, double no_other, const double *P, double *out,
-                      unsigned long long *tick) {
+/* --- the answer, written as lcv.wire.encode writes a Command (msgpack-python's choices) ----------- */
+typedef struct { unsigned char *p, *end; } writer_t;
+
+static int wr_bytes(writer_t *w, const void *b, long n) {
+    if (w->end - w->p < n) return 0;
+    memcpy(w->p, b, (size_t)n);
+    w->p += n;
+    return 1;
+}
+
+static int wr_be(writer_t *w, unsigned head, int n, unsigned long long v) { /* a head byte, n big-endian bytes */
+    unsigned char b[9];
+    int k;
+    b[0] = (unsigned char)head;
+    for (k = 0; k < n; k++) b[1 + k] = (unsigned char)(v >> (8 * (n - 1 - k)));
+    return wr_bytes(w, b, 1 + n);
+}
+
+static int wr_str(writer_t *w, const char *s, long n) { /* fixstr, str8, str16, str32 */
+    int ok = n < 32 ? wr_be(w, 0xa0 | (unsigned)n, 0, 0) : n < 256 ? wr_be(w, 0xd9, 1, (unsigned long long)n)
+             : n < 65536 ? wr_be(w, 0xda, 2, (unsigned long long)n) : wr_be(w, 0xdb, 4, (unsigned long long)n);
+    return ok && wr_bytes(w, s, n);
+}
+
+#define WR_KEY(w, k) wr_str(w, k, (long)sizeof(k) - 1)
+
+static int wr_uint(writer_t *w, unsigned long long v) { /* the smallest of fixint, uint8..64 */
+    return v < 128 ? wr_be(w, (unsigned)v, 0, 0) : v < 256 ? wr_be(w, 0xcc, 1, v) : v < 65536 ? wr_be(w, 0xcd, 2, v)
+           : v < 4294967296ULL ? wr_be(w, 0xce, 4, v) : wr_be(w, 0xcf, 8, v);
+}
+
+static int wr_f64(writer_t *w, double x) {
+    unsigned long long bits;
+    memcpy(&bits, &x, sizeof bits);
+    return wr_be(w, 0xcb, 8, bits);
+}
+
+/* One robot's lockstep: what it answers every tick with, laid out once per episode and
+ * controller by lcv/kernel.py (its ctypes twin, _TickContext, lists the same fields). */
+typedef struct {
+    const law_t *law;
+    const long *group;        /* (N,) */
+    const double *goals;      /* (N, 2) or NULL */
+    const double *P;          /* (n_vectors, n_scalars) C order */
+    double range, nn_default, no_other;
+    long N, self;
+    const char *episode;      /* the episode (UTF-8): the ticks' and the commands' */
+    long episode_len;
+    const char *id;           /* the robot's id (UTF-8) */
+    long id_len;
+    unsigned long long version; /* the parameter version its commands report */
+    unsigned char *command;   /* where the Command's bytes go, command_cap of them */
+    long command_cap;
+    /* the answer */
+    double vx, vy, px, py;    /* the law's command [m/s], the robot's position [m] */
+    unsigned long long tick;
+    long command_len;         /* the Command for (vx, vy), encoded */
+} tick_ctx_t;
+
+/* Robot c->self's answer to one lockstep tick, from the payload's bytes: what lcv.wire.decode
+ * then lcv.lean's law of its snapshot view give, and the Command lcv.wire.encode would write for
+ * it with ``stamp`` [s] (the agent sends those bytes when the safety envelope leaves the command
+ * as it is, and encodes its own otherwise). Returns 0 (answered), 1 (not read here: decode it in
+ * Python), or -1 if out of memory. */
+int lcv_answer_tick(tick_ctx_t *c, const unsigned char *payload, long size, double stamp) {
     reader_t r = {payload, payload + size};
+    writer_t w = {c->command, c->command + c->command_cap};
     unsigned b;
     unsigned long long schema;
+    long N = c->N, self = c->self;
     double stack[4 * 128], *pv = N <= 128 ? stack : malloc(sizeof(double) * 4 * (size_t)(N > 0 ? N : 1));
+    double out[2];
     int ok, rc = 1;
     if (!pv) return -1;
     ok = N >= 1 && self >= 0 && self < N && rd_byte(&r, &b) && b == 0x88
          && RD_KEY(&r, "schema") && rd_uint(&r, &schema) && schema == 3
          && RD_KEY(&r, "type") && RD_KEY(&r, "tick")
-         && RD_KEY(&r, "episode") && rd_is(&r, episode, episode_len)
-         && RD_KEY(&r, "tick") && rd_uint(&r, tick) && *tick <= 0x7fffffffffffffffULL
+         && RD_KEY(&r, "episode") && rd_is(&r, c->episode, c->episode_len)
+         && RD_KEY(&r, "tick") && rd_uint(&r, &c->tick) && c->tick <= 0x7fffffffffffffffULL
          && RD_KEY(&r, "robots") && rd_byte(&r, &b) && b == 0xc0
          && RD_KEY(&r, "pos") && rd_array(&r, N, pv)
          && RD_KEY(&r, "vel") && rd_array(&r, N, pv + 2 * N)
          && RD_KEY(&r, "env") && rd_byte(&r, &b) && b == 0x80 && r.p == r.end;
     if (ok) {
         const double *p = pv, *v = pv + 2 * N;
-        rc = lcv_command_view(law, p[2 * self], p[2 * self + 1], v[2 * self], v[2 * self + 1], group[self],
-                              goals != NULL, goals ? goals[2 * self] : 0.0, goals ? goals[2 * self + 1] : 0.0,
-                              N, p, v, group, self, range, nn_default, no_other, 0, NULL, NULL, P, out);
-        out[2] = p[2 * self];
-        out[3] = p[2 * self + 1];
+        rc = lcv_command_view(c->law, p[2 * self], p[2 * self + 1], v[2 * self], v[2 * self + 1], c->group[self],
+                              c->goals != NULL, c->goals ? c->goals[2 * self] : 0.0,
+                              c->goals ? c->goals[2 * self + 1] : 0.0, N, p, v, c->group, self, c->range,
+                              c->nn_default, c->no_other, 0, NULL, NULL, c->P, out);
+        c->vx = out[0];
+        c->vy = out[1];
+        c->px = p[2 * self];
+        c->py = p[2 * self + 1];
+        /* {"schema": 3, "type": "command", "id", "episode", "tick", "vel", "version", "stamp",
+           "realtime": false}: lcv.wire.Command's fields in order */
+        ok = wr_be(&w, 0x89, 0, 0) && WR_KEY(&w, "schema") && wr_uint(&w, 3) && WR_KEY(&w, "type")
+             && WR_KEY(&w, "command") && WR_KEY(&w, "id") && wr_str(&w, c->id, c->id_len)
+             && WR_KEY(&w, "episode") && wr_str(&w, c->episode, c->episode_len)
+             && WR_KEY(&w, "tick") && wr_uint(&w, c->tick) && WR_KEY(&w, "vel") && wr_be(&w, 0x92, 0, 0)
+             && wr_f64(&w, out[0]) && wr_f64(&w, out[1]) && WR_KEY(&w, "version") && wr_uint(&w, c->version)
+             && WR_KEY(&w, "stamp") && wr_f64(&w, stamp) && WR_KEY(&w, "realtime") && wr_be(&w, 0xc2, 0, 0);
+        c->command_len = ok ? (long)(w.p - c->command) : 0;
+        if (rc == 0 && !ok) rc = 1; /* no room for the command (it never happens: the buffer fits) */
     }
     if (pv != stack) free(pv);
     return rc;

@@ -53,6 +53,19 @@ class _Law(ctypes.Structure):
                 ("goal_tolerance", ctypes.c_double)]
 
 
+class _TickContext(ctypes.Structure):
+    """kernel.c's tick_ctx_t: one robot's lockstep, laid out for lcv_answer_tick."""
+
+    _fields_ = [("law", ctypes.POINTER(_Law)), ("group", ctypes.c_void_p), ("goals", ctypes.c_void_p),
+                ("P", ctypes.c_void_p), ("range", ctypes.c_double), ("nn_default", ctypes.c_double),
+                ("no_other", ctypes.c_double), ("N", ctypes.c_long), ("self", ctypes.c_long),
+                ("episode", ctypes.c_char_p), ("episode_len", ctypes.c_long), ("id", ctypes.c_char_p),
+                ("id_len", ctypes.c_long), ("version", ctypes.c_ulonglong), ("command", ctypes.c_void_p),
+                ("command_cap", ctypes.c_long), ("vx", ctypes.c_double), ("vy", ctypes.c_double),
+                ("px", ctypes.c_double), ("py", ctypes.c_double), ("tick", ctypes.c_ulonglong),
+                ("command_len", ctypes.c_long)]
+
+
 def cache_dir() -> Path:
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return Path(base) / "lcv"
@@ -119,9 +132,8 @@ def load(path: Path) -> ctypes.CDLL:
     lib.lcv_command_view.argtypes = [ctypes.POINTER(_Law), d, d, d, d, n, i, d, d, n, p, p, p, n, d, d, d, n, p, p,
                                      p, p]
     lib.lcv_command_view.restype = i
-    lib.lcv_lockstep_tick.argtypes = [ctypes.c_char_p, n, ctypes.c_char_p, n, n, n, ctypes.POINTER(_Law), p, p, d, d,
-                                      d, p, p, ctypes.POINTER(ctypes.c_ulonglong)]
-    lib.lcv_lockstep_tick.restype = i
+    lib.lcv_answer_tick.argtypes = [ctypes.POINTER(_TickContext), ctypes.c_char_p, n, d]
+    lib.lcv_answer_tick.restype = i
     return lib
 
 
@@ -337,16 +349,18 @@ class ViewLaw:
         s = task.sensing
         self._sensing = (float(s.range_m), float(s.nn_default_m), float(s.no_other_group_distance_m))
         self._sensing_of = s
-        # a lockstep tick read in C (answer_tick): the task's goals, the answer and its tick
+        # a lockstep tick read in C (answer_tick): the task's goals, and one robot's context
         goals = task.goal_points
         self._goals = None if goals is None else array("d", [float(c) for g in goals for c in g])
-        self._tick_f = lib.lcv_lockstep_tick
-        self._tick_args = (self._ref, self._groups.buffer_info()[0],
-                           None if self._goals is None else self._goals.buffer_info()[0], *self._sensing, self._P)
-        self._answer = array("d", (0.0,) * 4)
-        self._answer_at = self._answer.buffer_info()[0]
-        self._tick = ctypes.c_ulonglong()
-        self._tick_ref = ctypes.byref(self._tick)
+        self._tick_f = lib.lcv_answer_tick
+        self._ctx = _TickContext()
+        self._ctx.law = ctypes.pointer(self._law.law)  # (self._law keeps the law_t alive)
+        self._ctx.group, self._ctx.P = self._groups.buffer_info()[0], self._P
+        self._ctx.goals = None if self._goals is None else self._goals.buffer_info()[0]
+        self._ctx.range, self._ctx.nn_default, self._ctx.no_other = self._sensing
+        self._ctx_ref = ctypes.byref(self._ctx)
+        self._ctx_for: tuple = ()  # (episode, robot id, n, i, version) the context is laid out for
+        self._keep_ctx: tuple = ()  # the strings and the buffer it points into
 
     def command(self, view) -> tuple[float, float]:
         """The commanded velocity (x, y) [m/s; world frame] of a lean View (ValueError if its
@@ -378,22 +392,31 @@ class ViewLaw:
         return out[0], out[1]
 
 
-    def answer_tick(self, payload: bytes, episode: bytes, n: int, i: int) -> tuple[int, Vec, Vec] | None:
+    def answer_tick(self, payload: bytes, stamp: float, episode: bytes, rid: bytes, n: int, i: int,
+                    version: int) -> tuple[int, Vec, Vec, bytes] | None:
         """Robot i's answer to a lockstep Tick of ``episode`` (its UTF-8) for every robot of an
         n-robot episode, read from the payload's bytes in C: (tick, command (vx, vy) [m/s], the
-        robot's position (x, y) [m]), what ``command`` gives for the snapshot view of the Tick
-        lcv.wire decodes. None where the C does not read it (another layout, episode or count, a
-        value that is not finite, ...): decode the payload with lcv.wire, which says what is wrong."""
+        robot's position (x, y) [m], the bytes of the Command lcv.wire.encode writes for robot
+        ``rid`` with that command, parameter version ``version`` and wall time ``stamp`` [s]). The
+        command is what ``command`` gives for the snapshot view of the Tick lcv.wire decodes. None
+        where the C does not read it (another layout, episode or count, a value that is not
+        finite, ...): decode the payload with lcv.wire, which says what is wrong."""
         if n != len(self._groups):
             return None
-        rc = self._tick_f(payload, len(payload), episode, len(episode), n, i, *self._tick_args, self._answer_at,
-                          self._tick_ref)
+        ctx = self._ctx
+        if self._ctx_for != (episode, rid, n, i, version):
+            self._ctx_for = (episode, rid, n, i, version)
+            buf = ctypes.create_string_buffer(160 + len(episode) + len(rid))  # the fields' keys and values fit
+            self._keep_ctx = (episode, rid, buf)
+            ctx.episode, ctx.episode_len, ctx.id, ctx.id_len = episode, len(episode), rid, len(rid)
+            ctx.N, ctx.self, ctx.version = n, i, version
+            ctx.command, ctx.command_cap = ctypes.addressof(buf), len(buf)
+        rc = self._tick_f(self._ctx_ref, payload, len(payload), stamp)
         if rc == 1:
             return None
         if rc != 0:
             raise MemoryError("the C kernel ran out of memory")
-        a = self._answer
-        return self._tick.value, (a[0], a[1]), (a[2], a[3])
+        return ctx.tick, (ctx.vx, ctx.vy), (ctx.px, ctx.py), ctypes.string_at(ctx.command, ctx.command_len)
 
 
 def main(argv: list[str] | None = None) -> int:

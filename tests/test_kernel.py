@@ -125,9 +125,17 @@ def test_a_robot_without_a_build_runs_lean_and_never_compiles(monkeypatch, tmp_p
 LOCKSTEP_TASKS = [n for n in TASKS if tasks.get(n).environment is None]  # what answer_tick reads
 
 
+STAMP, VERSION = 1.7e9 + 0.125, 3  # the answers' wall time [s] and parameter version
+
+
+def _answer(one, payload: bytes, episode: str, n: int, i: int):
+    return one.answer_tick(payload, STAMP, episode.encode(), f"r{i}".encode(), n, i, VERSION)
+
+
 def _tick_answer(task, one, payload: bytes, episode: str, i: int):
     """What the agent's Python path answers to a lockstep tick, or None where it answers nothing:
-    lcv.wire's decode, the agent's checks (_on_tick) and the lean law of its snapshot view."""
+    lcv.wire's decode, the agent's checks (_on_tick), the lean law of its snapshot view, and the
+    Command lcv.wire encodes for it."""
     from agent.neighbours import snapshot_view
     from lcv.errors import WireError
 
@@ -139,19 +147,22 @@ def _tick_answer(task, one, payload: bytes, episode: str, i: int):
     if t.episode != episode or t.robots is not None or t.pos.shape != (N, 2) or t.vel.shape != (N, 2) or t.env:
         return None
     view = snapshot_view(task, i, t.pos, t.vel, None)
-    return t.tick, lean.Law.of(one, task.goal_tolerance_m).command(view), view.pos
+    v = lean.Law.of(one, task.goal_tolerance_m).command(view)
+    command = wire.encode(wire.Command(id=f"r{i}", episode=episode, tick=t.tick, vel=v, version=VERSION, stamp=STAMP))
+    return t.tick, v, view.pos, command
 
 
 def _bits(answer) -> bytes:
-    tick, v, pos = answer
-    return tick.to_bytes(8, "little") + np.array([*v, *pos]).tobytes()
+    tick, v, pos, command = answer
+    return tick.to_bytes(8, "little") + np.array([*v, *pos]).tobytes() + command
 
 
 @pytest.mark.parametrize("name", LOCKSTEP_TASKS)
 def test_a_lockstep_tick_read_in_c_is_the_wire_decode_and_the_lean_law(lib, name):
-    """Ticks as the world encodes them (random states and controllers, episodes of any text,
-    ticks up to 2^63 - 1): the C reader's answer is lcv.wire's decode and lean's command, bit for
-    bit, for every robot."""
+    """Ticks as the world encodes them (random states and controllers, episodes of any text and
+    length, ticks up to 2^63 - 1): the C reader's answer is lcv.wire's decode and lean's command,
+    bit for bit, and the Command it writes is lcv.wire's encoding of it, byte for byte, for every
+    robot."""
     task = _small(name)
     rng = np.random.default_rng(abs(hash(name)) % 2**32 + 2)
     N = task.n_robots
@@ -160,11 +171,11 @@ def test_a_lockstep_tick_read_in_c_is_the_wire_decode_and_the_lean_law(lib, name
         c = task.preset if trial == 0 else random_controller(task, rng)
         one = kernel.view_law(task, c, lib)
         assert one is not None
-        episode = ["e1", "épisode-ü", "x" * 40, uuid_like(rng)][trial % 4]
+        episode = ["e1", "épisode-ü", "x" * 40, uuid_like(rng), "y" * 300][trial % 5]
         tick = int([0, 127, 128, 2**16, 2**40, 2**63 - 1, 5, 70000][trial])
         payload = wire.encode(wire.Tick(episode=episode, tick=tick, robots=None, pos=pos[0], vel=vel[0]))
         for i in range(N):
-            got = one.answer_tick(payload, episode.encode(), N, i)
+            got = _answer(one, payload, episode, N, i)
             want = _tick_answer(task, c, payload, episode, i)
             assert got is not None and want is not None and _bits(got) == _bits(want), (trial, i, got, want)
 
@@ -193,8 +204,7 @@ def test_the_c_tick_reader_reads_less_than_the_wire_never_more(lib):
     answered = agreed = 0
     for payload in variants:
         for i in (0, N - 1):
-            got, want = one.answer_tick(payload, episode.encode(), N, i), _tick_answer(task, task.preset, payload,
-                                                                                        episode, i)
+            got, want = _answer(one, payload, episode, N, i), _tick_answer(task, task.preset, payload, episode, i)
             if got is not None:
                 answered += 1
                 assert want is not None and _bits(got) == _bits(want), payload.hex()
@@ -210,9 +220,9 @@ def test_the_c_tick_reader_reads_less_than_the_wire_never_more(lib):
                                     env={"counters": np.zeros(3)}),
     }
     for what, t in refused.items():
-        assert one.answer_tick(wire.encode(t), episode.encode(), N, 0) is None, what
+        assert _answer(one, wire.encode(t), episode, N, 0) is None, what
     too_late = base.replace(b"\xa4tick\xcd\x01\x2c", b"\xa4tick\xcf" + (2**63).to_bytes(8, "big"))
-    assert too_late != base and one.answer_tick(too_late, episode.encode(), N, 0) is None
+    assert too_late != base and _answer(one, too_late, episode, N, 0) is None
     assert _tick_answer(task, task.preset, too_late, episode, 0) is None  # the wire refuses it too
 
 
