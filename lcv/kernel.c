@@ -1,4 +1,6 @@
-/* The law for many rows in C: lcv.lean's Row and Law.reference_command, line for line.
+/* The law in C: lcv.lean's Row and Law.reference_command, line for line, for the batch engine's
+ * rows (lcv_commands), one robot's view (lcv_command_view) and one robot's lockstep tick, read
+ * from its bytes and answered with the Command's (lcv_answer_tick).
  *
  * The batch engine's numpy law (lcv.law, lcv.measures) makes some hundred numpy calls per update
  * level whatever the batch size; this file computes the same commands row by row, in the same IEEE

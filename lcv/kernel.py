@@ -3,8 +3,10 @@
 ``for_task(task, controller)`` gives the batch engine a function ``commands(pos, vel, env, J, P) ->
 v (B, |J|, 2)`` [m/s] that computes, row by row in C, bitwise what ``task.command`` computes with
 numpy for the view of robots J. ``view_law(task, controller)`` gives a robot's own process the
-same C behind lcv.lean.Law's ``command(view)``, on the lean View it builds (no numpy). The three
-laws are held bitwise equal by tests/test_kernel.py and tests/test_lean.py. Either is None, and
+same C behind lcv.lean.Law's ``command(view)``, on the lean View it builds (no numpy), and
+``answer_tick``: a lockstep Tick's bytes read, answered and the Command written in one call. The
+three laws are held bitwise equal by tests/test_kernel.py and tests/test_lean.py, the tick reader
+and the Command writer to lcv.wire. Either is None, and
 numpy (batch) or lcv.lean (a robot) serves, when the kernel cannot: no build (no C compiler,
 ``cc`` or ``$CC``; a robot never compiles, it loads the build ``python -m lcv.kernel`` or a
 launcher made), a measurement or environment the C file does not know, a task that overrides how
@@ -165,7 +167,9 @@ def library() -> ctypes.CDLL | None:
     if _disabled():
         return None
     try:
-        return load(build(SOURCE.read_bytes(), cache_dir()))
+        lib = load(build(SOURCE.read_bytes(), cache_dir()))
+        prebuilt.cache_clear()  # (it may have found no build before this one)
+        return lib
     except (OSError, AttributeError, subprocess.SubprocessError) as e:
         detail = getattr(e, "stderr", None) or str(e)
         if isinstance(detail, bytes):
