@@ -395,7 +395,6 @@ class ViewLaw:
         out = self._out
         return out[0], out[1]
 
-
     def answer_tick(self, payload: bytes, stamp: float, episode: bytes, rid: bytes, n: int, i: int,
                     version: int) -> tuple[int, Vec, Vec, bytes] | None:
         """Robot i's answer to a lockstep Tick of ``episode`` (its UTF-8) for every robot of an
