@@ -358,10 +358,7 @@ class Agent:
         ep, roster = self.episode, self.roster
         if ep is None or ep.realtime or roster is None or self.estopped or self.params.pending or self._env_shapes:
             return False
-        c = self.params.controller
-        if self._law is None or self._law[0] is not c:
-            self._law = (c, self._compile(c))
-        law = self._law[1]
+        law = self._running_law()
         if not isinstance(law, kernel.ViewLaw):
             return False
         answer = law.answer_tick(payload, self.clock.time(), self._episode_utf8, self._id_utf8, len(roster.ids),
@@ -516,6 +513,13 @@ class Agent:
         self.table.update(newest.values(), now)
 
     # --- the law and its output -------------------------------------------------------------------
+    def _running_law(self) -> lean.Law | kernel.ViewLaw:
+        """The law of the controller in force, compiled when the controller changes."""
+        c = self.params.controller
+        if self._law is None or self._law[0] is not c:
+            self._law = (c, self._compile(c))
+        return self._law[1]
+
     def _compile(self, c: Controller) -> lean.Law | kernel.ViewLaw:
         """The law of controller c for this robot: the C kernel's where this machine has a build
         that serves it (lcv.kernel), else lcv.lean; the two give bitwise the same commands. Says
@@ -539,10 +543,7 @@ class Agent:
             self.safety.stop()
             return 0.0, 0.0
         try:
-            c = self.params.controller
-            if self._law is None or self._law[0] is not c:
-                self._law = (c, self._compile(c))
-            v = self._law[1].command(view)
+            v = self._running_law().command(view)
         except Exception as e:  # a bug in a measure or a controller must stop this robot, loudly
             self._warn_once("law-error", f"the law failed ({type(e).__name__}: {e}): sending zero")
             self.safety.count("law error: zero")

@@ -516,16 +516,21 @@ static int rd_be(reader_t *r, int n, unsigned long long *v) { /* n big-endian by
     return 1;
 }
 
+/* The length after head byte b of a str8/16/32 (first = 0xd9) or bin8/16/32 (first = 0xc4), if
+ * the payload holds that many bytes more. */
+static int rd_len(reader_t *r, unsigned b, unsigned first, unsigned long long *len) {
+    return b >= first && b < first + 3 && rd_be(r, 1 << (b - first), len)
+           && (unsigned long long)(r->end - r->p) >= *len;
+}
+
 static int rd_str(reader_t *r, const unsigned char **s, long *n) { /* fixstr, str8/16/32 */
     unsigned b;
     unsigned long long len;
     if (!rd_byte(r, &b)) return 0;
-    if ((b & 0xe0) == 0xa0) len = b & 0x1f;
-    else if (b == 0xd9) { if (!rd_be(r, 1, &len)) return 0; }
-    else if (b == 0xda) { if (!rd_be(r, 2, &len)) return 0; }
-    else if (b == 0xdb) { if (!rd_be(r, 4, &len)) return 0; }
-    else return 0;
-    if ((unsigned long long)(r->end - r->p) < len) return 0;
+    if ((b & 0xe0) == 0xa0) {
+        len = b & 0x1f;
+        if ((unsigned long long)(r->end - r->p) < len) return 0;
+    } else if (!rd_len(r, b, 0xd9, &len)) return 0;
     *s = r->p;
     *n = (long)len;
     r->p += len;
@@ -555,12 +560,8 @@ static int rd_array(reader_t *r, long N, double *out) {
     long k;
     if (!rd_byte(r, &b) || b != 0x82 || !RD_KEY(r, "shape") || !rd_byte(r, &b) || b != 0x92) return 0;
     if (!rd_uint(r, &s0) || !rd_uint(r, &s1) || s0 != (unsigned long long)N || s1 != 2) return 0;
-    if (!RD_KEY(r, "f8") || !rd_byte(r, &b)) return 0;
-    if (b == 0xc4) { if (!rd_be(r, 1, &len)) return 0; }
-    else if (b == 0xc5) { if (!rd_be(r, 2, &len)) return 0; }
-    else if (b == 0xc6) { if (!rd_be(r, 4, &len)) return 0; }
-    else return 0;
-    if (len != 16 * (unsigned long long)N || (unsigned long long)(r->end - r->p) < len) return 0;
+    if (!RD_KEY(r, "f8") || !rd_byte(r, &b) || !rd_len(r, b, 0xc4, &len) || len != 16 * (unsigned long long)N)
+        return 0;
     for (k = 0; k < 2 * N; k++) {
         unsigned long long bits = 0;
         int j;
@@ -663,10 +664,12 @@ int lcv_answer_tick(tick_ctx_t *c, const unsigned char *payload, long size, doub
                               c->goals != NULL, c->goals ? c->goals[2 * self] : 0.0,
                               c->goals ? c->goals[2 * self + 1] : 0.0, N, p, v, c->group, self, c->range,
                               c->nn_default, c->no_other, 0, NULL, NULL, c->P, out);
+    }
+    if (ok && rc == 0) {
         c->vx = out[0];
         c->vy = out[1];
-        c->px = p[2 * self];
-        c->py = p[2 * self + 1];
+        c->px = pv[2 * self];
+        c->py = pv[2 * self + 1];
         /* {"schema": 3, "type": "command", "id", "episode", "tick", "vel", "version", "stamp",
            "realtime": false}: lcv.wire.Command's fields in order */
         ok = wr_be(&w, 0x89, 0, 0) && WR_KEY(&w, "schema") && wr_uint(&w, 3) && WR_KEY(&w, "type")
@@ -676,7 +679,7 @@ int lcv_answer_tick(tick_ctx_t *c, const unsigned char *payload, long size, doub
              && wr_f64(&w, out[0]) && wr_f64(&w, out[1]) && WR_KEY(&w, "version") && wr_uint(&w, c->version)
              && WR_KEY(&w, "stamp") && wr_f64(&w, stamp) && WR_KEY(&w, "realtime") && wr_be(&w, 0xc2, 0, 0);
         c->command_len = ok ? (long)(w.p - c->command) : 0;
-        if (rc == 0 && !ok) rc = 1; /* no room for the command (it never happens: the buffer fits) */
+        if (!ok) rc = 1; /* no room for the command (it never happens: the buffer fits) */
     }
     if (pv != stack) free(pv);
     return rc;

@@ -198,8 +198,8 @@ def prebuilt() -> ctypes.CDLL | None:
 
 def _serves(lib: ctypes.CDLL, task, controller: Controller) -> bool:
     """Whether kernel.c computes this task's law for this controller: a task that senses and
-    commands as tasks.base.Task does, with no environment or search points, and measurements
-    it knows."""
+    commands as tasks.base.Task does, whose environment is none or search points, and
+    measurements it knows."""
     from .tasks.base import SearchPoints, Task
 
     env = task.environment
