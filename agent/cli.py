@@ -9,6 +9,7 @@ import os
 import time
 
 from lcv import tasks
+from lcv.cliargs import HelpFormatter
 from lcv.errors import TransportError, UserError, exit_code
 from lcv.keys import Keys, check_name
 from transport import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
@@ -130,6 +131,7 @@ def register(sub) -> None:
 
 def main(argv=None) -> int:
     """``python -m agent``: the same as ``lcv agent``."""
-    p = argparse.ArgumentParser(prog="python -m agent", description="lcv-swarm agent process")
+    p = argparse.ArgumentParser(prog="python -m agent", description="lcv-swarm agent process",
+                                formatter_class=HelpFormatter)
     add_arguments(p)
     return exit_code(run, p.parse_args(argv))

@@ -2,11 +2,15 @@
 
 argparse converts ``--seed -1`` or ``--rate nan`` without complaint; ``check_numbers`` applies one
 rule per option name, whichever command it belongs to, so a new command inherits the checks.
+``HelpFormatter`` is argparse's, for the processes that run on robots (see its docstring).
 """
 
 from __future__ import annotations
 
+import argparse
 import math
+import os
+import sys
 from collections.abc import Callable
 
 from .errors import UserError
@@ -46,3 +50,30 @@ def check_numbers(args) -> None:
             ok, why = RULES.get(dest, ANY)
             if not ok(v):
                 raise UserError(f"{flag} {v:g}: {why}")
+
+
+def terminal_columns() -> int:
+    """``shutil.get_terminal_size().columns``: $COLUMNS if a positive number, else the width of
+    the terminal on standard output, else 80."""
+    try:
+        columns = int(os.environ.get("COLUMNS", "0"))
+    except ValueError:
+        columns = 0
+    if columns <= 0:
+        out = sys.__stdout__  # None without a standard output
+        try:
+            columns = os.get_terminal_size(out.fileno()).columns if out is not None else 0
+        except (ValueError, OSError):  # not a terminal, or closed
+            columns = 0
+    return columns if columns > 0 else 80
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """argparse's help formatter, told the terminal's width. argparse asks shutil for it, on every
+    ``add_argument``, and shutil loads zlib, bz2 and lzma with it: 0.5 MB of an agent's memory for
+    one number (``bench/bench_memory.py``)."""
+
+    def __init__(self, prog: str, indent_increment: int = 2, max_help_position: int = 24,
+                 width: int | None = None) -> None:
+        super().__init__(prog, indent_increment, max_help_position,
+                         terminal_columns() - 2 if width is None else width)  # argparse's own margin

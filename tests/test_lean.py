@@ -4,6 +4,11 @@ arithmetic is the same for floats and arrays, and close to the C library's."""
 from __future__ import annotations
 
 import math
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -13,7 +18,7 @@ import pytest
 
 from deploy.local import LocalSwarm
 from deploy.status import world_status
-from lcv import exact, kernel, lean, measures, tasks
+from lcv import cliargs, exact, kernel, lean, measures, tasks
 from lcv.controller import Controller, ScalarSpec, VectorSpec
 from lcv.errors import ConfigError
 from lcv.tasks.conformance import lean_mismatches, lean_view
@@ -268,3 +273,35 @@ def test_a_running_agent_loads_neither_numpy_nor_cryptography(realtime):
             assert not _mapped(pid, "_multiarray_umath"), f"{rid} loaded numpy"
             assert not _mapped(pid, "cryptography"), f"{rid} loaded cryptography"
             assert _mapped(pid, build), f"{rid} runs its law without the C kernel (built by LocalSwarm)"
+
+
+@pytest.mark.parametrize("columns", [None, "123", "1", "0", "-5", "wide"])
+def test_the_agents_help_is_as_wide_as_argparse_makes_it(monkeypatch, columns):
+    """cliargs.terminal_columns is shutil.get_terminal_size().columns, $COLUMNS good, bad or unset."""
+    if columns is None:
+        monkeypatch.delenv("COLUMNS", raising=False)
+    else:
+        monkeypatch.setenv("COLUMNS", columns)
+    assert cliargs.terminal_columns() == shutil.get_terminal_size().columns
+    assert cliargs.HelpFormatter("x")._width == shutil.get_terminal_size().columns - 2
+    assert cliargs.HelpFormatter("x", width=40)._width == 40
+
+
+def test_an_agent_process_does_not_load_shutil_for_its_command_line():
+    """argparse asks shutil for the terminal's width at every add_argument, and shutil loads zlib,
+    bz2 and lzma: 0.5 MB of a robot's memory. The agent's command line, its --help and a usage
+    error, in an interpreter without site (an editable install's import hook loads shutil itself;
+    a robot's wheel has none): none of them. argparse's own formatter there does, so the check can
+    see it."""
+    paths = [str(Path(__file__).resolve().parents[1])] + sorted({sysconfig.get_path("purelib"),
+                                                                 sysconfig.get_path("platlib")})
+    code = ("import sys\nfrom agent.cli import main\n"
+            "for argv in (['--help'], ['--swarm', 's']):\n"
+            "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
+            "print('AGENT', sorted({'shutil', 'zlib', 'bz2', 'lzma'} & set(sys.modules)))\n"
+            "import argparse\nargparse.ArgumentParser().add_argument('--x')\n"
+            "print('ARGPARSE', 'shutil' in sys.modules)\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(paths))
+    r = subprocess.run([sys.executable, "-S", "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    assert "usage: python -m agent" in r.stdout and "the following arguments are required" in r.stderr, r.stderr
+    assert "AGENT []" in r.stdout and "ARGPARSE True" in r.stdout, r.stdout + r.stderr
