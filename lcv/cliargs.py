@@ -70,7 +70,7 @@ def terminal_columns() -> int:
 
 class HelpFormatter(argparse.HelpFormatter):
     """argparse's help formatter, told the terminal's width. argparse asks shutil for it, on every
-    ``add_argument``, and shutil loads zlib, bz2 and lzma with it: 0.5 MB of an agent's memory for
+    ``add_argument``, and shutil loads zlib, bz2 and lzma with it: about 0.6 MB of an agent's memory for
     one number (``bench/bench_memory.py``)."""
 
     def __init__(self, prog: str, indent_increment: int = 2, max_help_position: int = 24,

@@ -289,7 +289,7 @@ def test_the_agents_help_is_as_wide_as_argparse_makes_it(monkeypatch, columns):
 
 def test_an_agent_process_does_not_load_shutil_for_its_command_line():
     """argparse asks shutil for the terminal's width at every add_argument, and shutil loads zlib,
-    bz2 and lzma: 0.5 MB of a robot's memory. The agent's command line, its --help and a usage
+    bz2 and lzma: about 0.6 MB of a robot's memory. The agent's command line, its --help and a usage
     error, in an interpreter without site (an editable install's import hook loads shutil itself;
     a robot's wheel has none): none of them. argparse's own formatter there does, so the check can
     see it."""
