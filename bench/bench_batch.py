@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import subprocess
 import sys
 import tempfile
 import time
 
+import host
 import numpy as np
 
 from lcv import kernel, tasks
@@ -47,8 +47,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args(argv)
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"python {platform.python_version()}, numpy {np.__version__}")
+    print(f"{host.describe()}; numpy {np.__version__}", flush=True)
     T = tasks.get("antipodal")
     for law in ("c", "numpy"):
         with_law(law)

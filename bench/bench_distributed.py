@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 from statistics import median
 
+import host
 import numpy as np
 import zenoh
 
@@ -263,7 +264,7 @@ def main(argv=None) -> int:
                     help="lockstep variants to measure (default: %(default)s; 'free' ones leave the "
                          "processes to the scheduler)")
     args = ap.parse_args(argv)
-    print(f"machine: {os.cpu_count()} cores")
+    print(host.describe(), flush=True)
     chosen = tuple(args.variants)
     for n in args.sizes:
         runs: dict[str, list] = {what: [] for what in chosen}
@@ -295,8 +296,10 @@ def main(argv=None) -> int:
               f"{' (each)' if who == 'agent' else ''}: {sum(roles.values()):.3f} ms = {parts}", flush=True)
     if not args.skip_realtime:
         for sensing in ("robots", "world"):
+            print(f"before the real-time run: {host.speed()}", flush=True)
             r = realtime(args.realtime_seconds, sensing)
             print(f"real time, 100 agents at 10 Hz for {args.realtime_seconds:g} s, sensing {sensing}: {r}", flush=True)
+    print(f"at the end: {host.speed()}")
     return 0
 
 

@@ -23,6 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import host
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
@@ -99,6 +101,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--no-venv", action="store_true", help="skip the robot-venv measurement")
     args = ap.parse_args(argv)
+    print(host.describe(), flush=True)
     print(f"bare zenoh client session (the baseline)          {rss_after(sys.executable, BARE_CLIENT):6.1f} MB")
     prev = 0.0
     for k in range(len(STEPS)):

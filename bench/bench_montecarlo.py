@@ -22,6 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import host
+
 ROOT = Path(__file__).resolve().parent.parent
 COMMAND = ["montecarlo", "antipodal", "--trials", "10000", "--low", "-1", "--high", "1", "--order", "sequential"]
 
@@ -55,7 +57,7 @@ def main(argv=None) -> int:
                            check=True, capture_output=True)
             trees[f"baseline {args.baseline_rev}"] = base
         try:
-            print(f"machine: {os.cpu_count()} cores; lcv {' '.join(COMMAND)}")
+            print(f"{host.describe()}; lcv {' '.join(COMMAND)}", flush=True)
             for cache in (True, False):
                 for tree in trees.values():
                     if cache:  # writes the bytecode cache
@@ -69,6 +71,7 @@ def main(argv=None) -> int:
                 for name, ts in times.items():
                     print(f"  {label:26s} {name:22s} median {statistics.median(ts):.3f} s over {len(ts)} "
                           f"runs (min {min(ts):.3f}, max {max(ts):.3f})")
+            print(f"at the end: {host.speed()}")
         finally:
             if args.baseline_rev:
                 subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(Path(tmp) / "baseline")],

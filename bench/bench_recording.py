@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import host  # noqa: E402
 from bench_distributed import TASK_OF_SIZE  # noqa: E402
 
 from deploy.local import LocalSwarm  # noqa: E402
@@ -81,6 +82,7 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[15, 100])
     ap.add_argument("--seconds", type=float, default=20.0)
     args = ap.parse_args()
+    print(host.describe(), flush=True)
     for n in args.sizes:
         mb, ms = world_recording(n)
         print(f"world recording.mcap, N = {n}: {mb:.3f} MB per robot-minute, {ms:.2f} ms of CPU per tick")

@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import host  # noqa: E402
 from bench_distributed import TASK_OF_SIZE, thread_cpu_s  # noqa: E402
 
 from deploy.local import LocalSwarm  # noqa: E402
@@ -72,7 +72,7 @@ def main(argv=None) -> int:
     ap.add_argument("--realtime-seconds", type=float, default=20.0)
     ap.add_argument("--sizes", type=int, nargs="*", default=[4, 15])
     args = ap.parse_args(argv)
-    print(f"machine: {os.cpu_count()} cores")
+    print(host.describe(), flush=True)
     for n in args.sizes:
         s = {sec: start_time(n, sec) for sec in (True, False)}
         print(f"N={n:3d} start: secured {s[True]:.2f} s (identities made in it), insecure {s[False]:.2f} s", flush=True)

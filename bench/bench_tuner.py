@@ -11,11 +11,12 @@ drop with the overhead).
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+import host
 
 from lcv import tasks
 from tuner import optimizers
@@ -39,7 +40,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="*", default=[0, 1, 2])
     ap.add_argument("--skip-distributed", action="store_true")
     args = ap.parse_args(argv)
-    print(f"machine: {os.cpu_count()} cores")
+    print(host.describe(), flush=True)
     task = tasks.get("antipodal")
     batch = BatchEvaluator(task, task.preset, "sequential", [0])
     for profile in optimizers.BO_PROFILES:

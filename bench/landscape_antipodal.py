@@ -15,11 +15,11 @@ Why 100 cold BO evaluations rarely beat the best of the 10,000-trial Monte Carlo
 from __future__ import annotations
 
 import argparse
-import os
 import tempfile
 import time
 from pathlib import Path
 
+import host
 import numpy as np
 
 from lcv import tasks
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cmaes-runs", type=int, default=6)
     ap.add_argument("--generations", type=int, default=400)
     args = ap.parse_args(argv)
-    print(f"machine: {os.cpu_count()} cores")
+    print(host.describe(), flush=True)
     task = tasks.get("antipodal")
     ev = BatchEvaluator(task, task.preset, "sequential", [0])
     space = full_space(task.preset, LOW, HIGH)
