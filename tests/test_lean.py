@@ -8,7 +8,6 @@ import os
 import shutil
 import subprocess
 import sys
-import sysconfig
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -291,10 +290,9 @@ def test_an_agent_process_does_not_load_shutil_for_its_command_line():
     """argparse asks shutil for the terminal's width at every add_argument, and shutil loads zlib,
     bz2 and lzma: about 0.6 MB of a robot's memory. The agent's command line, its --help and a usage
     error, in an interpreter without site (an editable install's import hook loads shutil itself;
-    a robot's wheel has none): none of them. argparse's own formatter there does, so the check can
-    see it."""
-    paths = [str(Path(__file__).resolve().parents[1])] + sorted({sysconfig.get_path("purelib"),
-                                                                 sysconfig.get_path("platlib")})
+    a robot's wheel has none; the packages come from this interpreter's path, a venv's and the
+    system's): none of them. argparse's own formatter there does, so the check can see it."""
+    paths = [str(Path(__file__).resolve().parents[1])] + [p for p in sys.path if p and os.path.isdir(p)]
     code = ("import sys\nfrom agent.cli import main\n"
             "for argv in (['--help'], ['--swarm', 's']):\n"
             "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
