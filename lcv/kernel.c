@@ -494,7 +494,7 @@ int lcv_command_view(const law_t *law, double px, double py, double vx, double v
 
 /* --- one lockstep tick, read and answered: lcv.wire's decode of a Tick, then the law ---------------
  * A reader of the msgpack bytes lcv.wire.encode writes for a Tick to every robot (robots: nil, no
- * environment arrays): {"schema": 3, "type": "tick", "episode": str, "tick": uint,
+ * environment arrays): {"schema": lcv.wire.SCHEMA, "type": "tick", "episode": str, "tick": uint,
  * "robots": nil, "pos": {"shape": [N, 2], "f8": bin}, "vel": {...}, "env": {}}, in that order.
  * It accepts less than lcv.wire.decode, never more: any other layout, type, size, a value that
  * is not finite, trailing bytes, another episode or another robot count is "not read here", and
@@ -626,6 +626,7 @@ typedef struct {
     const char *id;           /* the robot's id (UTF-8) */
     long id_len;
     unsigned long long version; /* the parameter version its commands report */
+    unsigned long long schema;  /* lcv.wire.SCHEMA: the ticks' it reads, the commands' it writes */
     unsigned char *command;   /* where the Command's bytes go, command_cap of them */
     long command_cap;
     /* the answer */
@@ -650,7 +651,7 @@ int lcv_answer_tick(tick_ctx_t *c, const unsigned char *payload, long size, doub
     int ok, rc = 1;
     if (!pv) return -1;
     ok = N >= 1 && self >= 0 && self < N && rd_byte(&r, &b) && b == 0x88
-         && RD_KEY(&r, "schema") && rd_uint(&r, &schema) && schema == 3
+         && RD_KEY(&r, "schema") && rd_uint(&r, &schema) && schema == c->schema
          && RD_KEY(&r, "type") && RD_KEY(&r, "tick")
          && RD_KEY(&r, "episode") && rd_is(&r, c->episode, c->episode_len)
          && RD_KEY(&r, "tick") && rd_uint(&r, &c->tick) && c->tick <= 0x7fffffffffffffffULL
@@ -670,9 +671,9 @@ int lcv_answer_tick(tick_ctx_t *c, const unsigned char *payload, long size, doub
         c->vy = out[1];
         c->px = pv[2 * self];
         c->py = pv[2 * self + 1];
-        /* {"schema": 3, "type": "command", "id", "episode", "tick", "vel", "version", "stamp",
+        /* {"schema": lcv.wire.SCHEMA, "type": "command", "id", "episode", "tick", "vel", "version", "stamp",
            "realtime": false}: lcv.wire.Command's fields in order */
-        ok = wr_be(&w, 0x89, 0, 0) && WR_KEY(&w, "schema") && wr_uint(&w, 3) && WR_KEY(&w, "type")
+        ok = wr_be(&w, 0x89, 0, 0) && WR_KEY(&w, "schema") && wr_uint(&w, c->schema) && WR_KEY(&w, "type")
              && WR_KEY(&w, "command") && WR_KEY(&w, "id") && wr_str(&w, c->id, c->id_len)
              && WR_KEY(&w, "episode") && wr_str(&w, c->episode, c->episode_len)
              && WR_KEY(&w, "tick") && wr_uint(&w, c->tick) && WR_KEY(&w, "vel") && wr_be(&w, 0x92, 0, 0)

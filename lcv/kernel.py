@@ -62,10 +62,10 @@ class _TickContext(ctypes.Structure):
                 ("P", ctypes.c_void_p), ("range", ctypes.c_double), ("nn_default", ctypes.c_double),
                 ("no_other", ctypes.c_double), ("N", ctypes.c_long), ("self", ctypes.c_long),
                 ("episode", ctypes.c_char_p), ("episode_len", ctypes.c_long), ("id", ctypes.c_char_p),
-                ("id_len", ctypes.c_long), ("version", ctypes.c_ulonglong), ("command", ctypes.c_void_p),
-                ("command_cap", ctypes.c_long), ("vx", ctypes.c_double), ("vy", ctypes.c_double),
-                ("px", ctypes.c_double), ("py", ctypes.c_double), ("tick", ctypes.c_ulonglong),
-                ("command_len", ctypes.c_long)]
+                ("id_len", ctypes.c_long), ("version", ctypes.c_ulonglong), ("schema", ctypes.c_ulonglong),
+                ("command", ctypes.c_void_p), ("command_cap", ctypes.c_long), ("vx", ctypes.c_double),
+                ("vy", ctypes.c_double), ("px", ctypes.c_double), ("py", ctypes.c_double),
+                ("tick", ctypes.c_ulonglong), ("command_len", ctypes.c_long)]
 
 
 def cache_dir() -> Path:
@@ -161,22 +161,22 @@ def _disabled() -> bool:
 def library() -> ctypes.CDLL | None:
     """This machine's build of kernel.c, built now if it is not there yet (the batch engine and
     the launchers), or None (with one warning saying why) if it cannot be built; None without a
-    word under LCV_KERNEL=numpy."""
+    word under LCV_KERNEL=numpy. Loaded as a robot loads it (``prebuilt``)."""
     import subprocess
 
     if _disabled():
         return None
     try:
-        lib = load(build(SOURCE.read_bytes(), cache_dir()))
-        prebuilt.cache_clear()  # (it may have found no build before this one)
-        return lib
-    except (OSError, AttributeError, subprocess.SubprocessError) as e:
+        build(SOURCE.read_bytes(), cache_dir())
+    except (OSError, subprocess.SubprocessError) as e:
         detail = getattr(e, "stderr", None) or str(e)
         if isinstance(detail, bytes):
             detail = (detail.decode(errors="replace").strip().splitlines() or [""])[-1]
         log.warning("the law runs on numpy in the batch engine and on lcv.lean in robots, several times slower: "
                     "the C kernel could not be built (%s); install a C compiler (cc) to speed it up", detail)
         return None
+    prebuilt.cache_clear()  # (it may have found no build before this one)
+    return prebuilt()
 
 
 @functools.cache
@@ -192,7 +192,8 @@ def prebuilt() -> ctypes.CDLL | None:
     try:
         return load(path)
     except (OSError, AttributeError) as e:  # not loadable here (another machine's build, say)
-        log.warning("the C kernel at %s could not be loaded (%s): running lcv.lean", path, e)
+        log.warning("the C kernel at %s could not be loaded (%s): the law runs on numpy in the batch engine "
+                    "and on lcv.lean in robots", path, e)
         return None
 
 
@@ -362,6 +363,9 @@ class ViewLaw:
         self._ctx.group, self._ctx.P = self._groups.buffer_info()[0], self._P
         self._ctx.goals = None if self._goals is None else self._goals.buffer_info()[0]
         self._ctx.range, self._ctx.nn_default, self._ctx.no_other = self._sensing
+        from . import wire  # here: the batch engine needs no codec
+
+        self._ctx.schema = wire.SCHEMA  # the ticks' it reads and the commands' it writes
         self._ctx_ref = ctypes.byref(self._ctx)
         self._ctx_for: tuple = ()  # (episode, robot id, n, i, version) the context is laid out for
         self._keep_ctx: tuple = ()  # the strings and the buffer it points into

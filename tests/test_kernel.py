@@ -129,7 +129,7 @@ def _answer(one, payload: bytes, episode: str, n: int, i: int):
     return one.answer_tick(payload, STAMP, episode.encode(), f"r{i}".encode(), n, i, VERSION)
 
 
-def _tick_answer(task, one, payload: bytes, episode: str, i: int):
+def _tick_answer(task, controller: Controller, payload: bytes, episode: str, i: int):
     """What the agent's Python path answers to a lockstep tick, or None where it answers nothing:
     lcv.wire's decode, the agent's checks (_on_tick), the lean law of its snapshot view, and the
     Command lcv.wire encodes for it."""
@@ -144,7 +144,7 @@ def _tick_answer(task, one, payload: bytes, episode: str, i: int):
     if t.episode != episode or t.robots is not None or t.pos.shape != (N, 2) or t.vel.shape != (N, 2) or t.env:
         return None
     view = snapshot_view(task, i, t.pos, t.vel, None)
-    v = lean.Law.of(one, task.goal_tolerance_m).command(view)
+    v = lean.Law.of(controller, task.goal_tolerance_m).command(view)
     command = wire.encode(wire.Command(id=f"r{i}", episode=episode, tick=t.tick, vel=v, version=VERSION, stamp=STAMP))
     return t.tick, v, view.pos, command
 
