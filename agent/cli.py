@@ -12,8 +12,8 @@ from lcv import tasks
 from lcv.cliargs import HelpFormatter
 from lcv.errors import TransportError, UserError, exit_code
 from lcv.keys import Keys, check_name
-from transport import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
-from transport.pki import robot_identity
+from lcv.transport import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
+from lcv.transport.pki import robot_identity
 
 from .node import Agent, AgentOptions, VelocityOutput, WireOutput
 from .params import SafetyLimits
@@ -130,8 +130,8 @@ def register(sub) -> None:
 
 
 def main(argv=None) -> int:
-    """``python -m agent``: the same as ``lcv agent``."""
-    p = argparse.ArgumentParser(prog="python -m agent", description="lcv-swarm agent process",
+    """``python -m lcv.agent``: the same as ``lcv agent``."""
+    p = argparse.ArgumentParser(prog="python -m lcv.agent", description="lcv-swarm agent process",
                                 formatter_class=HelpFormatter)
     add_arguments(p)
     return exit_code(run, p.parse_args(argv))

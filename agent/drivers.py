@@ -22,7 +22,7 @@ import time
 from lcv import wire
 from lcv.errors import ConfigError, WireError
 from lcv.inventory import DriverSpec
-from transport import Bus, ZenohOptions, ros2
+from lcv.transport import Bus, ZenohOptions, ros2
 
 log = logging.getLogger("lcv.driver")
 CLOSE_REPEATS = 3

@@ -25,7 +25,17 @@ from lcv.controller import Controller
 from lcv.errors import ConfigError, LcvError, WireError
 from lcv.keys import Keys, cell_of, cells_within
 from lcv.tasks.base import Task
-from transport import Bus, Clock, StopFlag, SystemClock, WarnOnce, answers, decode_or_warn, instance_id, watch_parent
+from lcv.transport import (
+    Bus,
+    Clock,
+    StopFlag,
+    SystemClock,
+    WarnOnce,
+    answers,
+    decode_or_warn,
+    instance_id,
+    watch_parent,
+)
 
 from .neighbours import NeighbourTable, Roster, sensed_view, snapshot_view, table_view
 from .params import ParamsState, SafetyLimits, targets

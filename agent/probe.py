@@ -1,4 +1,4 @@
-"""``python -m agent.probe --inventory LAB.json --id R``: is this robot's driver reachable from
+"""``python -m lcv.agent.probe --inventory LAB.json --id R``: is this robot's driver reachable from
 here? One line (``lcv deploy check`` runs it on the robot computer)."""
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def probe(inv: inventory.Inventory, rid: str) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m agent.probe", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m lcv.agent.probe", description=__doc__.split("\n\n")[0])
     p.add_argument("--inventory", required=True)
     p.add_argument("--id", required=True, dest="rid")
     args = p.parse_args(argv)

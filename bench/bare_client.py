@@ -14,7 +14,7 @@ import threading
 import zenoh
 
 from lcv.keys import Keys
-from transport import ZenohOptions
+from lcv.transport import ZenohOptions
 
 endpoint, rid = sys.argv[1], sys.argv[2]
 use_wire = "--wire" in sys.argv[3:]
@@ -22,7 +22,7 @@ if "--cpu" in sys.argv[3:]:  # as a lockstep agent of a LocalSwarm: one core, ze
     os.sched_setaffinity(0, {int(sys.argv[sys.argv.index("--cpu") + 1])})
 identity = None
 if "--identity" in sys.argv[3:]:
-    from transport.pki import Identity
+    from lcv.transport.pki import Identity
 
     identity = Identity.load(sys.argv[sys.argv.index("--identity") + 1])
 if use_wire:

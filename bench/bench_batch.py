@@ -22,8 +22,8 @@ import host
 import numpy as np
 
 from lcv import kernel, tasks
-from tuner.montecarlo import montecarlo
-from world.batch import run, spawns
+from lcv.tuner.montecarlo import montecarlo
+from lcv.world.batch import run, spawns
 
 
 def with_law(law: str) -> None:
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
         print(f"[{law:5s}] montecarlo antipodal 10000 trials, sequential, engine: best {b:.3f} s, median {m:.3f} s")
     for law in ("c", "numpy"):
         with tempfile.TemporaryDirectory(prefix="lcv-bench-mc-") as out:  # each run overwrites the last (--force)
-            cmd = [sys.executable, "-m", "deploy.cli", "montecarlo", "antipodal", "--trials", "10000",
+            cmd = [sys.executable, "-m", "lcv", "montecarlo", "antipodal", "--trials", "10000",
                    "--low", "-1", "--high", "1", "--order", "sequential", "--out", out, "--force"]
             env = dict(os.environ, **{kernel.ENV: law})
             b, m = best_of(lambda c=cmd, e=env: subprocess.run(c, check=True, capture_output=True, env=e), args.repeat)

@@ -41,11 +41,11 @@ import host
 import numpy as np
 import zenoh
 
-from deploy.local import LocalSwarm, round_robin_cpus
 from lcv import tasks, wire
+from lcv.deploy.local import LocalSwarm, round_robin_cpus
 from lcv.keys import Keys
-from transport import ZenohOptions, free_endpoint, pki, trust
-from transport.pki import Identity, robot_identity
+from lcv.transport import ZenohOptions, free_endpoint, pki, trust
+from lcv.transport.pki import Identity, robot_identity
 
 TASK_OF_SIZE = {4: "antipodal", 15: "cohesion", 40: "flocking", 100: "pattern"}
 #: the lockstep variants: name -> (what runs: the bare loop, the bare loop with lcv's wire alone,

@@ -61,7 +61,7 @@ def rss_after(python: str, code: str) -> float:
 
 def robot_venv(where: Path) -> str:
     """A venv with only what ``lcv deploy`` puts on a robot without a ROS or Crazyflie driver."""
-    from deploy import remote
+    from lcv.deploy import remote
 
     venv = where / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
@@ -75,10 +75,10 @@ def robot_venv(where: Path) -> str:
 
 def swarm_memory(agent_python: str | None, cwd: Path | None = None) -> tuple[list[dict], dict]:
     """Memory of the agents of a running swarm, started in ``cwd``: from a folder outside the
-    checkout, ``python -m agent`` imports the venv's installed wheel (byte-compiled by pip, as on
+    checkout, ``python -m lcv.agent`` imports the venv's installed wheel (byte-compiled by pip, as on
     a robot), not this checkout's sources."""
-    from deploy.local import LocalSwarm
     from lcv import tasks
+    from lcv.deploy.local import LocalSwarm
 
     here = os.getcwd()
     os.chdir(cwd or here)

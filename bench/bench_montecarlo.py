@@ -36,7 +36,7 @@ def one_run(tree: Path, out: Path, bytecode_cache: bool) -> float:
     else:
         env["PYTHONDONTWRITEBYTECODE"] = "1"
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "deploy.cli", *COMMAND, "--out", str(out), "--force"], cwd=tree,
+    subprocess.run([sys.executable, "-m", "lcv", *COMMAND, "--out", str(out), "--force"], cwd=tree,
                    env=env, check=True, stdout=subprocess.DEVNULL, timeout=120)
     wall = time.perf_counter() - t0
     if not (out / "histogram.png").is_file():

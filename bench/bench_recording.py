@@ -23,10 +23,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import host  # noqa: E402
 from bench_distributed import TASK_OF_SIZE  # noqa: E402
 
-from deploy.local import LocalSwarm  # noqa: E402
 from lcv import tasks  # noqa: E402
-from tuner.episodes import batch_episode  # noqa: E402
-from world.recording import Recorder  # noqa: E402
+from lcv.deploy.local import LocalSwarm  # noqa: E402
+from lcv.tuner.episodes import batch_episode  # noqa: E402
+from lcv.world.recording import Recorder  # noqa: E402
 
 QUIET = lambda *a, **k: None  # noqa: E731
 
@@ -60,7 +60,7 @@ def wire_recording(n: int, seconds: float) -> dict:
     with tempfile.TemporaryDirectory() as d, LocalSwarm(task, realtime=True, say=QUIET,
                                                          world_args=("--duration", str(seconds + 30))) as swarm:
         out = Path(d) / "wire.mcap"
-        p = subprocess.Popen([sys.executable, "-m", "deploy.cli", "record", "--swarm", swarm.swarm, "--duration",
+        p = subprocess.Popen([sys.executable, "-m", "lcv", "record", "--swarm", swarm.swarm, "--duration",
                               str(seconds), "--out", str(out)], stdout=subprocess.PIPE, text=True)
         time.sleep(1.0)
         c0, t0 = cpu_s(p.pid), time.monotonic()

@@ -21,8 +21,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import host  # noqa: E402
 from bench_distributed import TASK_OF_SIZE, thread_cpu_s  # noqa: E402
 
-from deploy.local import LocalSwarm  # noqa: E402
 from lcv import tasks  # noqa: E402
+from lcv.deploy.local import LocalSwarm  # noqa: E402
 
 QUIET = lambda *a, **k: None  # noqa: E731
 

@@ -19,10 +19,10 @@ from pathlib import Path
 import host
 
 from lcv import tasks
-from tuner import optimizers
-from tuner.evaluate import BatchEvaluator, DistributedEvaluator
-from tuner.space import full_space
-from tuner.tune import tune
+from lcv.tuner import optimizers
+from lcv.tuner.evaluate import BatchEvaluator, DistributedEvaluator
+from lcv.tuner.space import full_space
+from lcv.tuner.tune import tune
 
 
 def one(task, evaluator, profile, calls, seed):
@@ -50,7 +50,7 @@ def main(argv=None) -> int:
                   f"(optimizer {s['optimizer_s']:6.1f} s, episodes {s['episode_s']:5.2f} s), best {s['best_cost']:.3f}",
                   flush=True)
     if not args.skip_distributed:
-        from deploy.local import LocalSwarm
+        from lcv.deploy.local import LocalSwarm
 
         with LocalSwarm(task, say=lambda *a, **k: None) as swarm:
             dist = DistributedEvaluator(swarm, task.preset, "sequential", [0])

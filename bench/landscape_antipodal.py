@@ -23,11 +23,11 @@ import host
 import numpy as np
 
 from lcv import tasks
-from tuner import optimizers
-from tuner.evaluate import BatchEvaluator
-from tuner.montecarlo import montecarlo
-from tuner.space import Space, full_space
-from tuner.tune import TRIALS, read_trials, tune
+from lcv.tuner import optimizers
+from lcv.tuner.evaluate import BatchEvaluator
+from lcv.tuner.montecarlo import montecarlo
+from lcv.tuner.space import Space, full_space
+from lcv.tuner.tune import TRIALS, read_trials, tune
 
 LOW, HIGH = -0.8, 0.8
 

@@ -13,8 +13,8 @@ from lcv import measures, tasks
 from lcv.config import dumps_controller, dumps_P
 from lcv.errors import UserError, exit_code
 from lcv.files import human, json_text, write_json
-from tuner.outputs import output_dir
-from world.batch import ORDERS
+from lcv.tuner.outputs import output_dir
+from lcv.world.batch import ORDERS
 
 
 def _task_and_controller(args):
@@ -81,7 +81,7 @@ def cmd_tasks(args) -> int:
 
 # --- lcv run --------------------------------------------------------------------------------------
 def cmd_run(args) -> int:
-    from tuner.episodes import batch_episode, write_run
+    from lcv.tuner.episodes import batch_episode, write_run
 
     task, controller = _task_and_controller(args)
     steps = args.steps
@@ -89,7 +89,7 @@ def cmd_run(args) -> int:
     if args.engine == "batch":
         result = batch_episode(task, controller, order=args.order, seed=args.seed, steps=steps)
     else:
-        from deploy.local import distributed_episode
+        from lcv.deploy.local import distributed_episode
 
         result = distributed_episode(task, controller, order=args.order, seed=args.seed, steps=steps,
                                      quiet=args.json, log_dir=out / "logs", pin_agents=args.pin_agents)
@@ -113,8 +113,8 @@ def cmd_run(args) -> int:
 
 # --- lcv montecarlo -------------------------------------------------------------------------------
 def cmd_montecarlo(args) -> int:
-    from tuner.histogram import histogram_png
-    from tuner.montecarlo import montecarlo
+    from lcv.tuner.histogram import histogram_png
+    from lcv.tuner.montecarlo import montecarlo
 
     task, controller = _task_and_controller(args)
     if task.cost is None:
@@ -204,11 +204,13 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 #: The module that adds each role's subcommand (each has ``register(subparsers)``).
 ROLE_COMMANDS: dict[str, str] = {
-    "agent": "agent.cli", "world": "world.cli", "up": "deploy.up", "params": "deploy.params",
-    "estop": "deploy.estop", "status": "deploy.status", "pki": "deploy.pki_cli", "echo": "deploy.tools",
-    "tune": "deploy.tune_cli", "report": "deploy.tune_cli", "deploy": "deploy.deploy_cli",
-    "record": "deploy.record", "replay": "deploy.replay", "view": "deploy.view", "lab-sim": "world.lab.cli",
-    "experiment": "tuner.experiments"}
+    "agent": "lcv.agent.cli", "world": "lcv.world.cli", "up": "lcv.deploy.up", "params": "lcv.deploy.params",
+    "estop": "lcv.deploy.estop", "status": "lcv.deploy.status", "pki": "lcv.deploy.pki_cli",
+    "echo": "lcv.deploy.tools",
+    "tune": "lcv.deploy.tune_cli", "report": "lcv.deploy.tune_cli", "deploy": "lcv.deploy.deploy_cli",
+    "record": "lcv.deploy.record", "replay": "lcv.deploy.replay", "view": "lcv.deploy.view",
+    "lab-sim": "lcv.world.lab.cli",
+    "experiment": "lcv.tuner.experiments"}
 BUILT_IN = ("tasks", "run", "montecarlo")
 
 

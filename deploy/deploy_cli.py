@@ -53,10 +53,10 @@ def agent_command(inv: Inventory, host: str, rid: str) -> str:
     # the task by id, resolved here: a bare name would have every robot scan its installed
     # packages' entry points for newer versions (3.2 MB of an agent's memory for importlib.metadata)
     task = tasks.definition(inv.task).id
-    agent = [p["python"], "-m", "agent", "--swarm", inv.deploy.swarm, "--id", rid, "--task", task,
+    agent = [p["python"], "-m", "lcv.agent", "--swarm", inv.deploy.swarm, "--id", rid, "--task", task,
              "--inventory", p["inventory"], "--connect", f"tls/{inv.world_address}:{inv.world_port}",
              "--identity", f"{p['identity']}/robot-{rid}", "--wait-for-world", "inf", "-v"]
-    sup = [p["python"], "-m", "deploy.supervise", "--daemon", "--state", f"{p['run']}/{rid}.json",
+    sup = [p["python"], "-m", "lcv.deploy.supervise", "--daemon", "--state", f"{p['run']}/{rid}.json",
            "--log", f"{p['log']}/{rid}.log", "--"]
     return " ".join(map(shlex.quote, sup + agent))
 
@@ -93,16 +93,29 @@ def check(inv: Inventory, hosts: list[str], args) -> list[rm.Outcome]:
                          f"{offset * 1000:+.1f} ms{warn}")
         out.data.update(platform=plat, offset_s=offset, free_mb=free_mb)
         installed = await read_json(r, p["installed"])
+        if installed is not None and not await has_one_import_root(r, p["python"]):
+            out.ok = False
+            out.lines.append(f"  {out.host}: the install in {p['venv']} predates lcv's single import package "
+                             f"(no lcv.agent): run 'lcv deploy install' again")
+            return
         for robot in inv.robots_on()[out.host]:
             if installed is None:
                 out.lines.append(f"  {robot.id}: driver {robot.driver.kind}: not checked (not installed yet)")
                 continue
-            probe = await r.run(f"{shlex.quote(p['python'])} -m agent.probe --inventory {shlex.quote(p['inventory'])} "
+            probe = await r.run(f"{shlex.quote(p['python'])} -m lcv.agent.probe "
+                                f"--inventory {shlex.quote(p['inventory'])} "
                                 f"--id {shlex.quote(robot.id)}", check=False)
             out.lines.append(f"  {robot.id}: {probe.strip() or 'the probe printed nothing'}")
             out.ok &= "not reachable" not in probe
 
     return run(inv, hosts, work, args)
+
+
+async def has_one_import_root(r: rm.Remote, python: str) -> bool:
+    """Whether a robot's install has the roles inside ``lcv`` (``lcv.agent``), as installs since
+    0.2 do; earlier ones put ``agent``, ``world``, ... at the top of site-packages."""
+    code = "import importlib.util as u; print(u.find_spec('lcv.agent') is not None)"
+    return (await r.run(f"{shlex.quote(python)} -c {shlex.quote(code)}", check=False)).strip() == "True"
 
 
 async def free_space_mb(r: rm.Remote, path: str) -> float:
@@ -190,7 +203,7 @@ def install(inv: Inventory, hosts: list[str], args) -> list[rm.Outcome]:
 
 def ensure_pki(inv: Inventory) -> Path:
     """The lab's identities (made here when absent: a CA, the world naming its address, one per robot)."""
-    from transport import pki
+    from lcv.transport import pki
 
     folder = inv.relative(inv.deploy.pki)
     missing = [rid for rid in inv.ids if not (folder / f"robot-{rid}" / "key.pem").is_file()]

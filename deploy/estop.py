@@ -15,7 +15,7 @@ import time
 from lcv import wire
 from lcv.errors import EpisodeError
 from lcv.keys import Keys, check_name
-from transport import Bus, add_zenoh_arguments, answers, options_from_args
+from lcv.transport import Bus, add_zenoh_arguments, answers, options_from_args
 
 from .params import _warn_once, require_swarm, robot_states
 

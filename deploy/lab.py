@@ -75,7 +75,7 @@ def _free_port(kind: int) -> int:
 def reference(task: Task, controller: Controller) -> dict:
     """The batch engine's episode of the same task (synchronous order: every robot acts on the
     same snapshot, as in real time)."""
-    from tuner.episodes import batch_episode
+    from lcv.tuner.episodes import batch_episode
 
     res = batch_episode(task, controller, order="synchronous")
     return task.metrics(res.trajectory)

@@ -23,11 +23,11 @@ from lcv.controller import Controller
 from lcv.errors import EpisodeError, UserError
 from lcv.keys import Keys, check_name
 from lcv.tasks.base import Task
-from transport import DEFAULT_ENDPOINT, Bus, ZenohOptions, free_endpoint, pki
-from transport.pki import Identity, robot_identity
-from transport.trust import claim_swarm, release_swarm, swarm_dir
-from tuner.episodes import result_from_reply
-from world.cli import robot_ids
+from lcv.transport import DEFAULT_ENDPOINT, Bus, ZenohOptions, free_endpoint, pki
+from lcv.transport.pki import Identity, robot_identity
+from lcv.transport.trust import claim_swarm, release_swarm, swarm_dir
+from lcv.tuner.episodes import result_from_reply
+from lcv.world.cli import robot_ids
 
 GRACE_S = 3.0
 PORT_ATTEMPTS = 5
@@ -114,7 +114,7 @@ class LocalSwarm:
         return proc
 
     def world_argv(self) -> list[str]:
-        argv = ["world", "--swarm", self.swarm, "--task", self.task.id, *self.task.scenario.argv(),
+        argv = ["lcv.world", "--swarm", self.swarm, "--task", self.task.id, *self.task.scenario.argv(),
                 "--ids", ",".join(self.ids), "--listen", self.endpoint, "--parent-pid", str(os.getpid()),
                 *self._trust("world"), *self.world_args]
         if self.realtime:
@@ -122,7 +122,7 @@ class LocalSwarm:
         return argv + (["-v"] if self.verbose else [])
 
     def agent_argv(self, rid: str) -> list[str]:
-        argv = ["agent", "--swarm", self.swarm, "--id", rid, "--task", self.task.id,
+        argv = ["lcv.agent", "--swarm", self.swarm, "--id", rid, "--task", self.task.id,
                 *self.task.scenario.argv(), "--connect", self.endpoint, "--parent-pid", str(os.getpid()),
                 *self._trust(robot_identity(rid)), *self.agent_args]
         if rid in self.agent_cpu:

@@ -18,8 +18,8 @@ from lcv import files, wire
 from lcv.config import read_toml
 from lcv.errors import EpisodeError, UserError
 from lcv.keys import Keys, check_name
-from transport import Bus, WarnOnce, add_zenoh_arguments, answers, decode_or_warn, options_from_args
-from transport.bus import robot_states as bus_robot_states
+from lcv.transport import Bus, WarnOnce, add_zenoh_arguments, answers, decode_or_warn, options_from_args
+from lcv.transport.bus import robot_states as bus_robot_states
 
 log = logging.getLogger("lcv.params")
 _warn_once = WarnOnce(log)  # a bad answer is logged once per key, then dropped
@@ -30,7 +30,7 @@ def require_swarm(bus: Bus, keys: Keys, where: str) -> None:
     router without that swarm says so, rather than that no robot answered)."""
     if bus.alive_now(keys.all_alive("world")):
         return
-    from transport.trust import running_swarms
+    from lcv.transport.trust import running_swarms
 
     others = [s for s in running_swarms() if s != keys.swarm]
     raise EpisodeError(f"no swarm '{keys.swarm}' at {where}: its world is not there"
@@ -41,8 +41,8 @@ def require_swarm(bus: Bus, keys: Keys, where: str) -> None:
 def check_update(table: dict, st: wire.Status, where: str) -> None:
     """Refuse here what robot ``st`` would refuse (a UserError naming the file and the robot):
     the update over the controller it runs, its task's measurements, its limits."""
-    from agent.params import SafetyLimits
     from lcv import tasks
+    from lcv.agent.params import SafetyLimits
     from lcv.config import controller_from_dict
 
     if not st.controller:

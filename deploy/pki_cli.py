@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from lcv.keys import check_name
-from transport import pki
+from lcv.transport import pki
 
 
 def cmd_pki(args) -> int:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from lcv.errors import UserError
 from lcv.keys import Keys, check_name
-from transport import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
+from lcv.transport import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
 
 log = logging.getLogger("lcv.record")
 MAX_BACKLOG = 100_000
@@ -29,7 +29,7 @@ class WireRecorder:
     """Queues every sample of a key expression from a zenoh thread; writes them on its own thread."""
 
     def __init__(self, bus: Bus, keyexpr: str, path: Path, metadata: dict):
-        from world.recording import Recorder
+        from lcv.world.recording import Recorder
 
         self.recorder = Recorder(path, metadata)
         self.samples: queue.Queue = queue.Queue(maxsize=MAX_BACKLOG)
@@ -65,7 +65,7 @@ class WireRecorder:
 
 
 def cmd_record(args) -> int:
-    from world.recording import lcv_version
+    from lcv.world.recording import lcv_version
 
     check_name(args.swarm, "swarm")
     setup_logging("record", args.verbose)

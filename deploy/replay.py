@@ -19,8 +19,8 @@ from pathlib import Path
 from lcv import wire
 from lcv.errors import UserError
 from lcv.keys import Keys, check_name
-from transport import Bus, StopFlag, ZenohOptions, free_endpoint, setup_logging
-from transport.trust import register_swarm, unregister_swarm
+from lcv.transport import Bus, StopFlag, ZenohOptions, free_endpoint, setup_logging
+from lcv.transport.trust import register_swarm, unregister_swarm
 
 log = logging.getLogger("lcv.replay")
 
@@ -37,7 +37,7 @@ def wire_messages(path: Path) -> tuple[list[tuple[str, bytes, int]], dict]:
     except OSError as e:
         raise UserError(f"{path}: cannot read ({e.strerror or e})") from None
     except Exception as e:  # a torn file: replay what the stream reader recovers
-        from world.recording import read
+        from lcv.world.recording import read
 
         log.warning("%s: %s; replaying the ticks recovered from it", path, e)
         rec = read(path)
@@ -78,7 +78,7 @@ def plan(path: Path) -> tuple[list[tuple[str, bytes, int]], str]:
     on_wire = [m for m in messages if m[0].startswith("lcv/")]
     if on_wire:
         return on_wire, str(run.get("swarm") or on_wire[0][0].split("/")[1])
-    from world.recording import read
+    from lcv.world.recording import read
 
     rec = read(path)
     if len(rec.tick) == 0 or "task" not in rec.metadata:

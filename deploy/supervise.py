@@ -1,7 +1,7 @@
-"""``python -m deploy.supervise``: keep one agent running on a robot computer (standard library
+"""``python -m lcv.deploy.supervise``: keep one agent running on a robot computer (standard library
 only: it runs in the robot's trimmed install).
 
-    python -m deploy.supervise --state S.json --log A.log [--daemon] -- PYTHON -m agent ...
+    python -m lcv.deploy.supervise --state S.json --log A.log [--daemon] -- PYTHON -m lcv.agent ...
 
 Starts the command, restarts it when it fails (exit code not 0, or killed) after a backoff of
 1, 2, 4, ... 30 s (back to 1 s once it has run for 60 s), and stops it on SIGTERM: the agent gets
@@ -116,7 +116,7 @@ def daemonize() -> None:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m deploy.supervise", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m lcv.deploy.supervise", description=__doc__.split("\n\n")[0])
     p.add_argument("--state", required=True, help="the state file (JSON)")
     p.add_argument("--log", required=True, help="the agent's log (appended)")
     p.add_argument("--daemon", action="store_true", help="detach from the terminal / SSH session")

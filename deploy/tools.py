@@ -10,7 +10,7 @@ import time
 from lcv import files, wire
 from lcv.errors import WireError
 from lcv.keys import Keys
-from transport import Bus, StopFlag, add_zenoh_arguments, options_from_args
+from lcv.transport import Bus, StopFlag, add_zenoh_arguments, options_from_args
 
 
 def summarize(msg) -> dict:

@@ -8,15 +8,15 @@ import shlex
 import sys
 from pathlib import Path
 
-from deploy.cli import add_pin_argument
-from deploy.local import LocalSwarm
 from lcv import tasks
 from lcv.config import controller_from_dict
+from lcv.deploy.cli import add_pin_argument
+from lcv.deploy.local import LocalSwarm
 from lcv.errors import UserError, unknown
 from lcv.files import json_text
-from tuner import optimizers
-from tuner.outputs import output_dir
-from tuner.space import full_space, space_from_bounds, space_from_file
+from lcv.tuner import optimizers
+from lcv.tuner.outputs import output_dir
+from lcv.tuner.space import full_space, space_from_bounds, space_from_file
 
 
 def episode_seeds(task, episodes: int, base: int) -> list[int]:
@@ -28,9 +28,9 @@ def episode_seeds(task, episodes: int, base: int) -> list[int]:
 
 
 def cmd_tune(args) -> int:
-    from tuner.evaluate import BatchEvaluator, DistributedEvaluator, Evaluator
-    from tuner.report import report
-    from tuner.tune import tune
+    from lcv.tuner.evaluate import BatchEvaluator, DistributedEvaluator, Evaluator
+    from lcv.tuner.report import report
+    from lcv.tuner.tune import tune
 
     if not args.resume and not args.task:
         raise UserError("name a task to tune (e.g. lcv tune antipodal), or --resume DIR")
@@ -91,7 +91,7 @@ def cmd_tune(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from tuner.report import recording_path, report, report_recording
+    from lcv.tuner.report import recording_path, report, report_recording
 
     first = Path(args.dirs[0])
     recording = recording_path(first)

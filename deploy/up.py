@@ -12,22 +12,22 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy import lab
-from deploy.cli import add_pin_argument
-from deploy.local import LocalSwarm
-from deploy.schedule import load_schedule
 from lcv import inventory, tasks
 from lcv.config import controller_from_dict
+from lcv.deploy import lab
+from lcv.deploy.cli import add_pin_argument
+from lcv.deploy.local import LocalSwarm
+from lcv.deploy.schedule import load_schedule
 from lcv.errors import EpisodeError, UserError
 from lcv.files import human, write_json
 from lcv.tasks.base import Trajectory
+from lcv.tuner.episodes import result_from_reply
+from lcv.tuner.outputs import output_dir
 from lcv.wire import SENSING
-from tuner.episodes import result_from_reply
-from tuner.outputs import output_dir
 
 
 def cmd_up(args) -> int:
-    from tuner.episodes import write_run
+    from lcv.tuner.episodes import write_run
 
     inv = inventory.load(args.inventory) if args.inventory else None
     if (args.lab_sim or args.deployed) and inv is None:
@@ -69,7 +69,7 @@ def cmd_up(args) -> int:
         world_args += ["--inventory", str(resolved)]
         agent_args += ["--inventory", str(resolved)]
         if args.lab_sim:
-            sidecars.append(("lab", ["world.lab", "--inventory", str(resolved), "--out", str(out)],
+            sidecars.append(("lab", ["lcv.world.lab", "--inventory", str(resolved), "--out", str(out)],
                              out / "lab.ready"))
     swarm = LocalSwarm(task, swarm=swarm_name, ids=inv.ids if inv else None, params=args.params,
                        realtime=args.realtime, world_args=tuple(world_args), agent_args=tuple(agent_args),
@@ -109,7 +109,7 @@ def interrupt_on_signals() -> None:
 
 def _send_schedule(swarm: LocalSwarm, schedule) -> None:
     """Hand every switch to the robots up front, each to apply at its world tick."""
-    from deploy.params import send_update
+    from lcv.deploy.params import send_update
 
     for s in schedule:
         r = send_update(swarm.client, swarm.swarm, s.table, at_tick=s.tick, until="accepted", timeout_s=10)
@@ -121,8 +121,8 @@ def _send_schedule(swarm: LocalSwarm, schedule) -> None:
 
 def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
     """Wait for the real-time world to finish (duration or Ctrl-C), then draw the picture."""
-    from tuner.pictures import trajectory_png
-    from tuner.report import realtime_title
+    from lcv.tuner.pictures import trajectory_png
+    from lcv.tuner.report import realtime_title
 
     world = swarm.procs["world"]
     until = "Ctrl-C" if not args.duration else f"{args.duration:g} s"
@@ -150,7 +150,7 @@ def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
 
 def _world_died(swarm: LocalSwarm, out: Path) -> dict:
     """The world ended without a result (killed): report what its streamed recording holds."""
-    from tuner.report import report_recording
+    from lcv.tuner.report import report_recording
 
     code = swarm.procs["world"].returncode
     recording = out / "recording.mcap"

@@ -21,8 +21,8 @@ import numpy as np
 from lcv import tasks, wire
 from lcv.errors import LcvError
 from lcv.keys import Keys, check_name
-from transport import Bus, StopFlag, WarnOnce, add_zenoh_arguments, decode_or_warn, options_from_args, setup_logging
-from world.scene import FRAME, SCENE_TOPIC, SceneBuilder, pose_msg, timestamp
+from lcv.transport import Bus, StopFlag, WarnOnce, add_zenoh_arguments, decode_or_warn, options_from_args, setup_logging
+from lcv.world.scene import FRAME, SCENE_TOPIC, SceneBuilder, pose_msg, timestamp
 
 log = logging.getLogger("lcv.view")
 POSES_TOPIC = "/lcv/poses"

@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from world.batch import shutdown_workers
+from lcv.world.batch import shutdown_workers
 
 
 @pytest.fixture(scope="session", autouse=True)

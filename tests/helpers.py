@@ -47,7 +47,7 @@ def thread_cpus(pid) -> list[set[int]]:
 
 def run_cli(*args, timeout=120, **kw) -> subprocess.CompletedProcess:
     """Run ``lcv ARGS`` in a subprocess (its own process group), capture output."""
-    return subprocess.run([sys.executable, "-m", "deploy.cli", *map(str, args)], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "lcv", *map(str, args)], capture_output=True,
                           text=True, timeout=timeout, start_new_session=True, **kw)
 
 
@@ -88,7 +88,7 @@ def cli(*args, cwd=None) -> tuple[int, str, str]:
     import contextlib
     import io
 
-    from deploy.cli import main
+    from lcv.deploy.cli import main
 
     out, err = io.StringIO(), io.StringIO()
     old = os.getcwd()
@@ -108,7 +108,7 @@ def quiet(*args, **kwargs):
 
 def batch_positions(task, order: str, seed: int, steps: int, controller=None, switches=None):
     """pos (T+1, N, 2) of one batch-engine episode."""
-    from world.batch import run, spawns
+    from lcv.world.batch import run, spawns
 
     controller = controller or task.preset
     r = run(task, controller, *spawns(task, [seed]), order=order, steps=steps, record=True,

@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.node import CELLS_PER_RANGE, Agent, AgentOptions
 from lcv import tasks, wire
+from lcv.agent.node import CELLS_PER_RANGE, Agent, AgentOptions
 from lcv.keys import Keys, cells_within
-from transport import ManualClock
-from transport.memory import MemoryBus, MemoryNetwork
+from lcv.transport import ManualClock
+from lcv.transport.memory import MemoryBus, MemoryNetwork
 
 
 class CellBus:
@@ -161,7 +161,7 @@ def test_a_robot_that_fell_behind_decodes_only_each_neighbours_newest_pose(monke
     """Poses waiting in the cell subscriptions: per key only the last is decoded (a backlog costs
     no decoding), and of a neighbour heard in two cells (it crossed from one to the other) the
     pose with the higher stamp is the one the robot uses, whichever cell is read first."""
-    import agent.node as node
+    import lcv.agent.node as node
 
     T = tasks.get("pattern")
     net = MemoryNetwork()

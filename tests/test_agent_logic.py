@@ -9,13 +9,13 @@ import queue
 import numpy as np
 import pytest
 
-from agent.node import Agent, AgentOptions
 from lcv import tasks, wire
+from lcv.agent.node import Agent, AgentOptions
 from lcv.keys import Keys
-from transport import ManualClock
-from transport.memory import MemoryBus, MemoryNetwork
-from world.ledger import ParamsLedger
-from world.lockstep import LockstepWorld
+from lcv.transport import ManualClock
+from lcv.transport.memory import MemoryBus, MemoryNetwork
+from lcv.world.ledger import ParamsLedger
+from lcv.world.lockstep import LockstepWorld
 
 TASK = tasks.get("antipodal")
 SWARM = "t"
@@ -82,7 +82,7 @@ def test_with_the_world_sensing_a_robot_drives_from_its_row_of_the_snapshot(net)
     """Its own pose is its row, the other rows what it senses: the command is the batch engine's
     row bit for bit; a snapshot of the wrong shape is dropped; a row that is not fresh makes its
     own pose stale (zero); it publishes no pose of its own."""
-    from world.tick import WorldState
+    from lcv.world.tick import WorldState
 
     clock = ManualClock()
     world = MemoryBus(net)
@@ -185,9 +185,9 @@ def test_the_real_time_world_counts_a_robot_waiting_until_it_answers_a_pose_then
     than the timeout is stale and one for an older pose than the previous tick is late."""
     import time
 
-    from world.batch import spawns
-    from world.realtime import RealtimeRecord, RealtimeWorld
-    from world.tick import WorldState
+    from lcv.world.batch import spawns
+    from lcv.world.realtime import RealtimeRecord, RealtimeWorld
+    from lcv.world.tick import WorldState
 
     ids = ("r0", "r1", "r2", "r3")
     world = RealtimeWorld(MemoryBus(net), SWARM, TASK, ids, WorldState(TASK, *spawns(TASK, [0])), rate_hz=10.0)
@@ -214,10 +214,10 @@ def test_the_real_time_world_gives_each_pose_a_whole_period_and_announces_where_
     """Tick k starts no earlier than k periods after the start is out (tick 1 used to follow tick 0
     at once, so every robot was counted waiting for it); with robots sensing each other, the
     episode carries every robot's position (the hint for its cell subscriptions)."""
-    from transport import StopFlag
-    from world.batch import spawns
-    from world.realtime import RealtimeWorld
-    from world.tick import WorldState
+    from lcv.transport import StopFlag
+    from lcv.world.batch import spawns
+    from lcv.world.realtime import RealtimeWorld
+    from lcv.world.tick import WorldState
 
     ids = ("r0", "r1", "r2", "r3")
     world = RealtimeWorld(MemoryBus(net), SWARM, TASK, ids, WorldState(TASK, *spawns(TASK, [0])), rate_hz=20.0,

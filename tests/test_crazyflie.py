@@ -12,8 +12,8 @@ from cflib.crazyflie.high_level_commander import HighLevelCommander
 from cflib.crazyflie.supervisor import Supervisor
 from cflib.crtp.crtpstack import CRTPPort
 
-from agent.drivers import CrazyflieDriver
 from lcv import wire
+from lcv.agent.drivers import CrazyflieDriver
 from lcv.inventory import DriverSpec
 
 TYPE_VELOCITY_WORLD = 8  # the generic commander's velocity-world setpoint (CRTP protocol 9 and later)

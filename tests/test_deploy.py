@@ -102,12 +102,31 @@ def test_a_full_disk_is_named_before_anything_is_copied(lab):
         subprocess.run(["umount", str(small)], check=False)
 
 
-def fake_install(home: Path, d: str, sha: str = "c" * 64) -> None:
-    """An install without wheels: the venv's python is this interpreter (which has lcv-swarm)."""
+def fake_install(home: Path, d: str, sha: str = "c" * 64, python: str = f'exec {sys.executable} "$@"') -> None:
+    """An install without wheels: the venv's python runs this interpreter (which has lcv-swarm). A
+    script, not a symlink: a link to a virtualenv's python elsewhere loses the virtualenv."""
     (home / d / "venv" / "bin").mkdir(parents=True)
-    (home / d / "venv" / "bin" / "python").symlink_to(sys.executable)
+    exe = home / d / "venv" / "bin" / "python"
+    exe.write_text(f"#!/bin/sh\n{python}\n")
+    exe.chmod(0o755)
     (home / d / "installed.json").write_text(json.dumps({"version": "0.1.0", "sha256": sha}))
     (home / d / "inventory.json").write_text("{}")
+
+
+def test_check_names_an_install_from_before_the_single_import_package(lab):
+    """An install whose site-packages has agent/, world/ ... beside a bare lcv/ (as before 0.2)."""
+    inventory, servers, tmp = lab
+    old = tmp / "old-site"
+    for pkg in ("lcv", "agent", "world"):
+        (old / pkg).mkdir(parents=True)
+        (old / pkg / "__init__.py").write_text("")
+    fake_install(tmp / "h1", "lcv-h1", python=f'PYTHONPATH={old} exec {sys.executable} -S "$@"')
+    fake_install(tmp / "h2", "lcv-h2")
+    code, out, err = cli("deploy", "check", "--inventory", inventory())
+    assert code == 1, out + err
+    assert "h1: the install in lcv-h1/venv predates lcv's single import package (no lcv.agent): " \
+           "run 'lcv deploy install' again" in out
+    assert "predates" not in "".join(x for x in out.splitlines() if "h2" in x)
 
 
 @pytest.mark.slow
@@ -149,7 +168,7 @@ def test_the_supervisor_restarts_a_killed_agent_and_stops_it_with_sigterm(tmp_pa
     marks = tmp_path / "marks"  # one line per start, once the child's SIGTERM handler is in place
     child = [sys.executable, "-c", "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(0)); "
              f"open({str(marks)!r}, 'a').write('up\\n'); time.sleep(60)"]
-    sup = subprocess.Popen([sys.executable, "-m", "deploy.supervise", "--state", str(state), "--log", str(log),
+    sup = subprocess.Popen([sys.executable, "-m", "lcv.deploy.supervise", "--state", str(state), "--log", str(log),
                             "--", *child], start_new_session=True)
     try:
         deadline = time.monotonic() + 10
@@ -212,7 +231,7 @@ def test_install_start_the_swap_a_killed_agent_and_stop(lab):
     assert code == 0, out + err
     try:
         run = tmp / "up"
-        up = subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", "antipodal-lab", "--inventory", str(inv),
+        up = subprocess.Popen([sys.executable, "-m", "lcv", "up", "antipodal-lab", "--inventory", str(inv),
                                "--deployed", "--lab-sim", "--out", str(run)], stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True, start_new_session=True)
         try:
@@ -257,7 +276,7 @@ def test_install_start_the_swap_a_killed_agent_and_stop(lab):
 
 
 def test_a_long_agent_log_is_rotated_at_a_restart(tmp_path, monkeypatch):
-    from deploy import supervise
+    from lcv.deploy import supervise
 
     log = tmp_path / "r0.log"
     monkeypatch.setattr(supervise, "LOG_ROTATE_BYTES", 1000)

@@ -10,11 +10,11 @@ import time
 import numpy as np
 import pytest
 
-from deploy.local import LocalSwarm
 from lcv import kernel, tasks, wire
+from lcv.deploy.local import LocalSwarm
 from lcv.keys import Keys
+from lcv.transport import Bus
 from tests.helpers import batch_positions, quiet, run_cli, thread_cpus
-from transport import Bus
 
 pytestmark = pytest.mark.slow  # real processes (python3 -m pytest -m 'not slow' skips them)
 

@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.local import LocalSwarm
-from deploy.params import robot_states
 from lcv import tasks, wire
+from lcv.deploy.local import LocalSwarm
+from lcv.deploy.params import robot_states
+from lcv.transport.trust import register_swarm, state_dir, swarm_dir, unregister_swarm
+from lcv.world.recording import read
 from tests.helpers import process_running, quiet, run_cli
-from transport.trust import register_swarm, state_dir, swarm_dir, unregister_swarm
-from world.recording import read
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,7 +56,7 @@ def wait_for(cond, timeout_s: float, step: float = 0.05) -> bool:
 
 def lcv_up(*args, out: Path) -> subprocess.Popen:
     log = open(out.parent / f"{out.name}.launcher.log", "wb")
-    return subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", *map(str, args), "--out", str(out)],
+    return subprocess.Popen([sys.executable, "-m", "lcv", "up", *map(str, args), "--out", str(out)],
                             stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
                             cwd=ROOT)
 

@@ -9,16 +9,16 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from agent.node import Agent, AgentOptions
 from lcv import tasks, wire
+from lcv.agent.node import Agent, AgentOptions
 from lcv.keys import Keys
+from lcv.transport import ManualClock
+from lcv.transport.memory import MemoryBus, MemoryNetwork
+from lcv.world.batch import spawns
+from lcv.world.ledger import ParamsLedger
+from lcv.world.realtime import RealtimeWorld
+from lcv.world.tick import WorldState
 from tests.test_agent_logic import pump
-from transport import ManualClock
-from transport.memory import MemoryBus, MemoryNetwork
-from world.batch import spawns
-from world.ledger import ParamsLedger
-from world.realtime import RealtimeWorld
-from world.tick import WorldState
 
 TASK = tasks.get("foraging")  # has an environment: counters travel too
 IDS = tuple(f"r{i}" for i in range(TASK.n_robots))

@@ -9,12 +9,12 @@ import time
 import numpy as np
 import pytest
 
-from deploy.local import LocalSwarm
-from deploy.params import robot_states, send_update
 from lcv import tasks, wire
+from lcv.deploy.local import LocalSwarm
+from lcv.deploy.params import robot_states, send_update
 from lcv.errors import UserError
+from lcv.transport import Bus
 from tests.helpers import batch_positions, quiet, run_cli
-from transport import Bus
 
 pytestmark = pytest.mark.slow  # real processes (python3 -m pytest -m 'not slow' skips them)
 
@@ -150,7 +150,7 @@ def test_up_with_a_schedule_switches_at_the_tick_and_matches_batch(tmp_path):
     assert r.returncode == 0, r.stderr
     d = json.loads((tmp_path / "o" / "result.json").read_text())
     assert sorted((t, i) for t, i, v in d["versions"] if t > 0) == [(30, i) for i in range(4)]
-    from world.batch import run, spawns
+    from lcv.world.batch import run, spawns
 
     expected = run(TASK, TASK.preset, *spawns(TASK, [0]), switches={30: np.array(NEW_P)}).cost[0]
     assert d["cost"] == pytest.approx(expected, abs=1e-9)

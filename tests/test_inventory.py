@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from deploy import lab
 from lcv import inventory, tasks
+from lcv.deploy import lab
 from lcv.errors import ConfigError
 from tests.helpers import cli
 

@@ -20,8 +20,8 @@ import pytest
 from lcv import kernel, lean, measures, tasks, wire
 from lcv.controller import Controller, ScalarSpec, VectorSpec
 from lcv.tasks.conformance import kernel_mismatches, lean_view
+from lcv.world import batch
 from tests.test_lean import TASKS, _small, _task_for, degenerate_cases, random_controller, random_states
-from world import batch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -133,7 +133,7 @@ def _tick_answer(task, controller: Controller, payload: bytes, episode: str, i: 
     """What the agent's Python path answers to a lockstep tick, or None where it answers nothing:
     lcv.wire's decode, the agent's checks (_on_tick), the lean law of its snapshot view, and the
     Command lcv.wire encodes for it."""
-    from agent.neighbours import snapshot_view
+    from lcv.agent.neighbours import snapshot_view
     from lcv.errors import WireError
 
     try:
@@ -311,7 +311,7 @@ def test_without_a_compiler_the_monte_carlo_says_so_and_gives_the_same_costs(tmp
     out: dict[str, dict] = {}
     for label, extra in [("compiled", {}), ("numpy", {"CC": str(tmp_path / "no-such-cc")})]:
         env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / f"cache-{label}"), **extra)
-        r = subprocess.run([sys.executable, "-m", "deploy.cli", "montecarlo", "antipodal", "--trials", "300",
+        r = subprocess.run([sys.executable, "-m", "lcv", "montecarlo", "antipodal", "--trials", "300",
                             "--out", str(tmp_path / label), "--json"], cwd=ROOT, env=env, capture_output=True,
                            text=True, timeout=120, stdin=subprocess.DEVNULL)
         assert r.returncode == 0, r.stderr
@@ -362,7 +362,7 @@ def test_arrays_of_the_wrong_shape_are_refused_before_the_c_reads_them(lib):
 def test_ctrl_c_stops_a_large_monte_carlo_split_over_threads_at_once(tmp_path):
     """The rows' threads end within a tick of a Ctrl-C, not when their shares are done (400k
     trials take about 16 s here; before the stop flag, the command exited 15.7 s after SIGINT)."""
-    p = subprocess.Popen([sys.executable, "-m", "deploy.cli", "montecarlo", "antipodal", "--trials", "400000",
+    p = subprocess.Popen([sys.executable, "-m", "lcv", "montecarlo", "antipodal", "--trials", "400000",
                           "--out", str(tmp_path / "mc")], cwd=ROOT, stdin=subprocess.DEVNULL,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from deploy import lab
-from deploy.estop import set_estop
-from deploy.local import LocalSwarm
 from lcv import inventory, tasks
+from lcv.deploy import lab
+from lcv.deploy.estop import set_estop
+from lcv.deploy.local import LocalSwarm
 from lcv.inventory import LabEvent
 from tests.helpers import run_cli
 
@@ -74,7 +74,7 @@ def test_occlusion_freeze_jump_estop_and_a_killed_agent(tmp_path):
     swarm = LocalSwarm(task, ids=inv.ids, realtime=True, log_dir=out / "logs",
                        world_args=("--inventory", str(resolved), "--duration", "30", "--out", str(out)),
                        agent_args=("--inventory", str(resolved)), say=lambda *a, **k: None,
-                       sidecars=(("lab", ["world.lab", "--inventory", str(resolved), "--out", str(out)],
+                       sidecars=(("lab", ["lcv.world.lab", "--inventory", str(resolved), "--out", str(out)],
                                   out / "lab.ready"),))
     with swarm:
         deadline = time.monotonic() + 30

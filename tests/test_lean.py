@@ -15,13 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.local import LocalSwarm
-from deploy.status import world_status
 from lcv import cliargs, exact, kernel, lean, measures, tasks
 from lcv.controller import Controller, ScalarSpec, VectorSpec
+from lcv.deploy.local import LocalSwarm
+from lcv.deploy.status import world_status
 from lcv.errors import ConfigError
 from lcv.tasks.conformance import lean_mismatches, lean_view
-from world.batch import spawns
+from lcv.world.batch import spawns
 
 TASKS = ["antipodal", "antipodal-lab", "cohesion", "flocking", "foraging", "pattern"]
 POWERS = (-3.0, -2.0, -1.5, -1.0, -0.5, 0.5, 1.0, 2.0, 2.5, 3.0, 6.0)
@@ -301,5 +301,5 @@ def test_an_agent_process_does_not_load_shutil_for_its_command_line():
             "print('ARGPARSE', 'shutil' in sys.modules)\n")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(paths))
     r = subprocess.run([sys.executable, "-S", "-c", code], env=env, capture_output=True, text=True, timeout=60)
-    assert "usage: python -m agent" in r.stdout and "the following arguments are required" in r.stderr, r.stderr
+    assert "usage: python -m lcv.agent" in r.stdout and "the following arguments are required" in r.stderr, r.stderr
     assert "AGENT []" in r.stdout and "ARGPARSE True" in r.stdout, r.stdout + r.stderr

@@ -11,11 +11,11 @@ import pytest
 
 from lcv import tasks, wire
 from lcv.errors import EpisodeError
-from transport.memory import MemoryBus, MemoryNetwork
-from world.batch import spawns
-from world.mocap import FrameTransform, MocapReader, MocapSource, Plausibility
-from world.realtime import RealtimeWorld
-from world.tick import WorldState
+from lcv.transport.memory import MemoryBus, MemoryNetwork
+from lcv.world.batch import spawns
+from lcv.world.mocap import FrameTransform, MocapReader, MocapSource, Plausibility
+from lcv.world.realtime import RealtimeWorld
+from lcv.world.tick import WorldState
 
 LAB = tasks.get("antipodal-lab")
 
@@ -151,8 +151,8 @@ def test_vrpn_without_a_server_gives_empty_frames_and_every_robot_reads_as_unsee
 def test_a_world_on_motion_capture_without_its_bodies_refuses_to_start(system, fragment):
     """A real world process: no episode starts until every robot has a fresh, plausible pose,
     and an absent server is a clear error within the timeout, not a hang."""
+    from lcv.transport import free_endpoint
     from tests.helpers import run_cli
-    from transport import free_endpoint
 
     t0 = time.monotonic()
     r = run_cli("world", "--swarm", "mc", "--task", "antipodal-lab", "--realtime", "--insecure",
@@ -169,8 +169,8 @@ def test_a_world_without_the_motioncapture_package_says_how_to_install_it(tmp_pa
     to import as an absent one does takes the real one's place."""
     import os
 
+    from lcv.transport import free_endpoint
     from tests.helpers import run_cli
-    from transport import free_endpoint
 
     (tmp_path / "motioncapture").mkdir()
     (tmp_path / "motioncapture" / "__init__.py").write_text(

@@ -72,7 +72,7 @@ def stop(procs):
 
 def test_agents_on_two_hosts_find_the_world_and_each_other(hosts, tmp_path):
     """Mutual TLS across the hosts: the world's certificate names its two addresses."""
-    from transport import pki
+    from lcv.transport import pki
 
     names, addr = hosts
     swarm = f"net{uuid.uuid4().hex[:6]}"
@@ -83,13 +83,13 @@ def test_agents_on_two_hosts_find_the_world_and_each_other(hosts, tmp_path):
     procs = []
     try:
         procs.append(spawn(names["world"], [
-            "world", "--swarm", swarm, "--task", "antipodal", "--realtime", "--duration", "14",
+            "lcv.world", "--swarm", swarm, "--task", "antipodal", "--realtime", "--duration", "14",
             "--out", str(out), "--listen", f"tls/{addr['h1']}:7447", "--listen", f"tls/{addr['h2']}:7447",
             "--identity", str(tmp_path / "pki" / "world"), "-v"], logs["world"]))
         time.sleep(1.0)
         for rid, host in (("r0", "h1"), ("r1", "h1"), ("r2", "h2"), ("r3", "h2")):
             procs.append(spawn(names[host], [
-                "agent", "--swarm", swarm, "--id", rid, "--task", "antipodal",
+                "lcv.agent", "--swarm", swarm, "--id", rid, "--task", "antipodal",
                 "--connect", f"tls/{addr[host]}:7447", "--identity", str(tmp_path / "pki" / f"robot-{rid}"),
                 "-v"], logs[rid]))
         procs[0].wait(timeout=40)
@@ -118,9 +118,9 @@ def test_the_hardware_swap_with_agents_on_two_robot_hosts(hosts, tmp_path):
     from dataclasses import replace
     from pathlib import Path
 
-    from deploy import lab
     from lcv import inventory
-    from transport import pki
+    from lcv.deploy import lab
+    from lcv.transport import pki
 
     names, addr = hosts
     swarm = f"lab{uuid.uuid4().hex[:6]}"
@@ -135,21 +135,21 @@ def test_the_hardware_swap_with_agents_on_two_robot_hosts(hosts, tmp_path):
     logs = {k: open(tmp_path / f"{k}.log", "wb") for k in ("lab", "world", "r0", "r1")}
     procs = []
     try:
-        procs.append(spawn(names["world"], ["world.lab", "--inventory", str(resolved), "--out", str(out),
+        procs.append(spawn(names["world"], ["lcv.world.lab", "--inventory", str(resolved), "--out", str(out),
                                             "--ready", str(out / "lab.ready")], logs["lab"]))
         deadline = time.monotonic() + 20
         while not (out / "lab.ready").exists():
             assert procs[0].poll() is None and time.monotonic() < deadline, (tmp_path / "lab.log").read_text()
             time.sleep(0.1)
         procs.append(spawn(names["world"], [
-            "world", "--swarm", swarm, "--task", "antipodal-lab", "--realtime", "--duration", "22",
+            "lcv.world", "--swarm", swarm, "--task", "antipodal-lab", "--realtime", "--duration", "22",
             "--out", str(out), "--inventory", str(resolved), "--ids", "r0,r1",
             "--listen", f"tls/{addr['h1']}:7448", "--listen", f"tls/{addr['h2']}:7448",
             "--identity", str(tmp_path / "pki" / "world"), "-v"], logs["world"]))
         time.sleep(1.0)
         for rid, host in host_of.items():
             procs.append(spawn(names[host], [
-                "agent", "--swarm", swarm, "--id", rid, "--task", "antipodal-lab", "--inventory", str(resolved),
+                "lcv.agent", "--swarm", swarm, "--id", rid, "--task", "antipodal-lab", "--inventory", str(resolved),
                 "--connect", f"tls/{addr[host]}:7448", "--identity", str(tmp_path / "pki" / f"robot-{rid}"),
                 "-v"], logs[rid]))
         procs[1].wait(timeout=60)
@@ -176,8 +176,8 @@ def test_deploy_to_two_robot_computers_running_sshd(hosts, tmp_path):
     import shutil
     from pathlib import Path
 
-    from deploy import remote
     from lcv import inventory
+    from lcv.deploy import remote
     from tests.sshd import make_key, sshd_config
 
     if not Path("/usr/sbin/sshd").exists():
@@ -216,7 +216,7 @@ def test_deploy_to_two_robot_computers_running_sshd(hosts, tmp_path):
         remote.dependency_wheels(plat, remote.robot_requirements(inv, "h1"), print)  # the base's cache, online
 
         def deploy(*args, timeout=300):
-            r = subprocess.run(["ip", "netns", "exec", names["world"], sys.executable, "-m", "deploy.cli", "deploy",
+            r = subprocess.run(["ip", "netns", "exec", names["world"], sys.executable, "-m", "lcv", "deploy",
                                 *args, "--inventory", str(inv_file)], capture_output=True, text=True, timeout=timeout)
             return r.returncode, r.stdout + r.stderr
 
@@ -235,7 +235,7 @@ def test_deploy_to_two_robot_computers_running_sshd(hosts, tmp_path):
         code, out = deploy("check")
         assert "r0: driver ros2: not reachable" in out  # no lab yet: the check names it
         run = tmp_path / "up"
-        up = subprocess.run(["ip", "netns", "exec", names["world"], sys.executable, "-m", "deploy.cli", "up",
+        up = subprocess.run(["ip", "netns", "exec", names["world"], sys.executable, "-m", "lcv", "up",
                              "antipodal-lab", "--inventory", str(inv_file), "--deployed", "--lab-sim", "--out",
                              str(run)], capture_output=True, text=True, timeout=150)
         assert up.returncode == 0, up.stdout + up.stderr

@@ -8,8 +8,8 @@ import threading
 
 import numpy as np
 
-from world import recording
-from world.recording import Recorder, read
+from lcv.world import recording
+from lcv.world.recording import Recorder, read
 
 
 def test_a_slow_fsync_holds_up_no_tick_and_close_syncs_everything(tmp_path, monkeypatch):

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
 
-from agent.drivers import Ros2Twist, body_velocity, unicycle
 from lcv import wire
+from lcv.agent.drivers import Ros2Twist, body_velocity, unicycle
 from lcv.errors import WireError
 from lcv.inventory import DriverSpec, LabSimSpec, RobotSpec
-from transport import free_endpoint, ros2
-from world.lab.sim import RobotEndpoint, SimBase
+from lcv.transport import free_endpoint, ros2
+from lcv.world.lab.sim import RobotEndpoint, SimBase
 
 # geometry_msgs/msg/Twist's type hash as `ros2 topic info -v` prints it on Jazzy (ROS's golden value)
 TWIST_HASH = "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a"
@@ -126,7 +126,7 @@ STRAY = "@ros2_lv/0/ab/1/2/MS/%/%/rogue/%omni1%cmd_vel/NotAType/x/::,:,:,:,,"
 def test_a_stray_token_does_not_stop_the_driver_finding_the_robot():
     import zenoh
 
-    from transport import ZenohOptions
+    from lcv.transport import ZenohOptions
 
     spec = DriverSpec(kind="ros2", router=free_endpoint(), topic="/omni1/cmd_vel")
     router = zenoh.open(ZenohOptions(mode="router", listen=(spec.router,)).config())
@@ -164,7 +164,7 @@ def test_the_driver_finds_the_robots_subscriber_and_drives_it_byte_exact(distro,
     attachment as rmw_zenoh would; the bytes equal the ROS serialization; stale and close send zero."""
     import zenoh
 
-    from transport import ZenohOptions
+    from lcv.transport import ZenohOptions
 
     robot, spec = lab_robot(distro, message, drive)
     captured: list = []

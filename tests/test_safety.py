@@ -8,19 +8,19 @@ import math
 import numpy as np
 import pytest
 
-from agent.node import Agent, AgentOptions
-from agent.safety import Envelope, SafetyState
 from lcv import tasks, wire
+from lcv.agent.node import Agent, AgentOptions
+from lcv.agent.safety import Envelope, SafetyState
 from lcv.errors import WireError
 from lcv.keys import Keys
+from lcv.transport import ManualClock
+from lcv.transport.memory import MemoryBus, MemoryNetwork
+from lcv.world.batch import run as batch_run
+from lcv.world.batch import spawns
+from lcv.world.ledger import MAX_UPDATES, ParamsLedger
+from lcv.world.realtime import RealtimeWorld
+from lcv.world.tick import WorldState, geofence
 from tests.test_agent_logic import SWARM, TASK, K, commands, pose, pump, realtime_agent
-from transport import ManualClock
-from transport.memory import MemoryBus, MemoryNetwork
-from world.batch import run as batch_run
-from world.batch import spawns
-from world.ledger import MAX_UPDATES, ParamsLedger
-from world.realtime import RealtimeWorld
-from world.tick import WorldState, geofence
 
 LAB = tasks.get("antipodal-lab")
 
@@ -180,7 +180,7 @@ def test_the_world_drops_forged_and_too_fast_commands():
 
 
 def _spawn():
-    from world.batch import spawns
+    from lcv.world.batch import spawns
 
     return spawns(TASK, [0])
 

@@ -12,8 +12,8 @@ import pytest
 from lcv import tasks
 from lcv.errors import ConfigError
 from lcv.tasks.conformance import check
+from lcv.world.batch import run, spawns
 from tests.helpers import cli, plain_episode, quiet, run_cli
-from world.batch import run, spawns
 
 #: A robot count other than each task's default, and extra settings (the issue's list).
 SIZES = {
@@ -105,7 +105,7 @@ def test_grid_spawn_is_deterministic_and_fills_the_square():
 @pytest.mark.parametrize("name", sorted(SIZES))
 def test_distributed_equals_batch_at_other_sizes(name, tmp_path):
     """Through real robot processes, both orders, at a robot count other than the default."""
-    from deploy.local import LocalSwarm
+    from lcv.deploy.local import LocalSwarm
 
     T = tasks.make(name, SIZES[name])
     with LocalSwarm(T, say=quiet, log_dir=tmp_path / "logs") as swarm:

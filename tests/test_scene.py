@@ -8,7 +8,7 @@ import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from lcv import tasks
-from world.scene import TRAIL_TICKS, SceneBuilder, scene_schema
+from lcv.world.scene import TRAIL_TICKS, SceneBuilder, scene_schema
 
 
 def scene_class():

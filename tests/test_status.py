@@ -7,11 +7,11 @@ import time
 
 import pytest
 
-from deploy.estop import set_estop
-from deploy.local import LocalSwarm
 from lcv import tasks
+from lcv.deploy.estop import set_estop
+from lcv.deploy.local import LocalSwarm
+from lcv.transport import Bus
 from tests.helpers import quiet, run_cli
-from transport import Bus
 
 pytestmark = pytest.mark.slow
 

@@ -16,10 +16,10 @@ import pytest
 from lcv import kernel, tasks
 from lcv.errors import UnknownNameError
 from lcv.tasks.conformance import check
+from lcv.world import batch
+from lcv.world.batch import run, run_parallel, spawns, worker_pool
+from lcv.world.tick import WorldState, run_levels
 from tests.helpers import plain_episode, process_running
-from world import batch
-from world.batch import run, run_parallel, spawns, worker_pool
-from world.tick import WorldState, run_levels
 
 SEEDS = range(6)
 

@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 import zenoh
 
-from deploy.estop import set_estop
-from deploy.local import LocalSwarm
-from deploy.params import robot_states
 from lcv import tasks, wire
+from lcv.deploy.estop import set_estop
+from lcv.deploy.local import LocalSwarm
+from lcv.deploy.params import robot_states
 from lcv.errors import UserError
+from lcv.transport import Bus, ZenohOptions, pki
+from lcv.transport.pki import Identity
 from tests.helpers import batch_positions, quiet, run_cli
-from transport import Bus, ZenohOptions, pki
-from transport.pki import Identity
 
 pytestmark = pytest.mark.slow
 TASK = tasks.get("antipodal")
@@ -194,7 +194,7 @@ def test_pki_init_makes_keys_only_their_owner_reads_and_is_idempotent(tmp_path):
 def test_a_second_process_advertising_a_live_swarms_name_is_refused(tmp_path):
     """Two worlds (or a world and a replay) of one name on one machine: the second is refused,
     and the first stays found."""
-    from transport.trust import find_swarm, register_swarm, swarm_dir, unregister_swarm
+    from lcv.transport.trust import find_swarm, register_swarm, swarm_dir, unregister_swarm
     first = register_swarm("advertised", "tcp/127.0.0.1:1", None, os.getpid())
     try:
         with pytest.raises(UserError, match="swarm 'advertised' is already running on this machine"):
@@ -210,7 +210,7 @@ def test_a_state_folder_that_cannot_be_locked_still_launches_and_says_so(monkeyp
     import errno
     import fcntl
 
-    from transport.trust import claim_swarm, release_swarm, swarm_dir
+    from lcv.transport.trust import claim_swarm, release_swarm, swarm_dir
 
     def no_locks(fd, op):
         raise OSError(errno.ENOLCK, "No locks available")
@@ -283,7 +283,7 @@ def test_a_pose_stream_that_stops_zeroes_the_robot_within_stale_s(tmp_path):
     import sys
 
     from lcv.keys import Keys
-    from transport import free_endpoint
+    from lcv.transport import free_endpoint
 
     stale = 0.3
     endpoint = free_endpoint()
@@ -294,7 +294,8 @@ def test_a_pose_stream_that_stops_zeroes_the_robot_within_stale_s(tmp_path):
         got: list[tuple[float, wire.Command]] = []
         world.subscribe(k.cmd_vel("r0"), lambda key, p: got.append((time.monotonic(), wire.decode(p, key))))
         log = open(tmp_path / "agent.log", "wb")
-        agent = subprocess.Popen([sys.executable, "-m", "agent", "--swarm", "wd", "--id", "r0", "--task", "antipodal",
+        agent = subprocess.Popen([sys.executable, "-m", "lcv.agent", "--swarm", "wd", "--id", "r0",
+                                  "--task", "antipodal",
                                   "--connect", endpoint, "--insecure", "--stale", str(stale), "-v"],
                                  stdout=log, stderr=log, stdin=subprocess.DEVNULL, start_new_session=True)
         try:

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 from lcv import tasks
+from lcv.tuner.evaluate import BatchEvaluator, DistributedEvaluator
+from lcv.tuner.space import full_space, space_from_file
+from lcv.tuner.tune import read_trials
 from tests.helpers import quiet, run_cli
-from tuner.evaluate import BatchEvaluator, DistributedEvaluator
-from tuner.space import full_space, space_from_file
-from tuner.tune import read_trials
 
 
 @pytest.mark.slow
@@ -54,7 +54,7 @@ def test_the_suggested_run_of_a_tune_is_the_scenario_it_was_tuned_for(tmp_path):
 
 @pytest.mark.parametrize("optimizer", ["random", "cmaes", "bo"])
 def test_every_optimizer_spends_the_budget_inside_the_bounds(optimizer, tmp_path):
-    from tuner.tune import tune
+    from lcv.tuner.tune import tune
 
     T = tasks.get("antipodal")
     space = full_space(T.preset, -0.5, 0.5)
@@ -70,7 +70,7 @@ def test_every_optimizer_spends_the_budget_inside_the_bounds(optimizer, tmp_path
 @pytest.mark.slow
 def test_a_killed_tune_resumes_with_every_evaluation_exactly_once(tmp_path):
     out = tmp_path / "t"
-    cmd = [sys.executable, "-m", "deploy.cli", "tune", "antipodal", "--calls", 40, "--initial", 5,
+    cmd = [sys.executable, "-m", "lcv", "tune", "antipodal", "--calls", 40, "--initial", 5,
            "--seed", 2, "--out", out, "--json", "--no-report"]
     proc = subprocess.Popen(list(map(str, cmd)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
@@ -98,7 +98,7 @@ def test_a_killed_tune_resumes_with_every_evaluation_exactly_once(tmp_path):
 
 
 def test_torn_last_line_is_ignored_on_resume(tmp_path):
-    from tuner.tune import tune
+    from lcv.tuner.tune import tune
 
     T = tasks.get("antipodal")
     space = full_space(T.preset, -1, 1)
@@ -111,7 +111,7 @@ def test_torn_last_line_is_ignored_on_resume(tmp_path):
 
 @pytest.mark.slow
 def test_distributed_evaluation_keeps_the_processes_up_and_matches_batch(tmp_path):
-    from deploy.local import LocalSwarm
+    from lcv.deploy.local import LocalSwarm
 
     T = tasks.get("antipodal")
     rng = np.random.default_rng(5)
@@ -165,8 +165,8 @@ def test_experiment_with_no_seeds_is_one_line_exit_2(tmp_path):
 
 
 def test_report_over_several_tunes(tmp_path):
-    from tuner.report import report
-    from tuner.tune import tune
+    from lcv.tuner.report import report
+    from lcv.tuner.tune import tune
 
     T = tasks.get("antipodal")
     space = full_space(T.preset, -1, 1)
@@ -200,9 +200,9 @@ def test_foraging_bo_beats_the_hand_tuned_P_on_held_out_spawns(tmp_path):
     """The authors' BO scored each candidate on one random spawn and did not beat the hand-tuned P;
     scored on 5 fixed spawns (common random numbers) and warm-started, it does on 20 fresh ones."""
     from lcv.config import load_controller
-    from tuner.experiments import FORAGING_BOUNDS
-    from tuner.report import held_out
-    from tuner.tune import tune
+    from lcv.tuner.experiments import FORAGING_BOUNDS
+    from lcv.tuner.report import held_out
+    from lcv.tuner.tune import tune
 
     T = tasks.get("foraging")
     space = space_from_file(T.preset, FORAGING_BOUNDS)
@@ -220,7 +220,7 @@ def test_warm_started_bo_improves_on_the_hand_tuned_antipodal_P_within_the_autho
     """30 evaluations in [-0.8, 0.8], started from the hand-tuned P (265.381): BO with the local
     candidates, then refinement from evaluation 18, finds a cheaper P (seeds 0-19 all do; seed 0:
     248.8)."""
-    from tuner.tune import tune
+    from lcv.tuner.tune import tune
 
     T = tasks.get("antipodal")
     ev = BatchEvaluator(T, T.preset, "sequential", [0])
@@ -232,7 +232,7 @@ def test_warm_started_bo_improves_on_the_hand_tuned_antipodal_P_within_the_autho
 
 
 def _bowl_space(d: int):
-    from tuner.space import Space
+    from lcv.tuner.space import Space
 
     return Space(base=tasks.get("antipodal").preset, names=tuple(f"x{i}" for i in range(d)),
                  low=np.full(d, -1.0), high=np.full(d, 1.0),
@@ -244,7 +244,7 @@ def test_local_candidates_refine_where_uniform_sampling_does_not():
     """On a 6-d bowl (minimum 1), EI over uniform points (the "lean" profile) keeps exploring
     (1.02-1.06 after 40 calls, seeds 0-2); with perturbations of the best points ("local") BO
     homes in (1.002-1.006). Pure optimizer logic, no episodes."""
-    from tuner.optimizers import BayesOpt
+    from lcv.tuner.optimizers import BayesOpt
 
     d = 6
     centre = np.linspace(-0.5, 0.5, d)
@@ -269,7 +269,7 @@ def test_a_resumed_bo_asks_the_points_the_uninterrupted_one_would_have(calls):
     """After the initial design, BO's next point depends only on the points told (replayed from
     trials.jsonl on --resume), not on how many asks the process made before; so does the
     refinement's step (calls=14: refining from point 8 on). Pure logic."""
-    from tuner.optimizers import BayesOpt
+    from lcv.tuner.optimizers import BayesOpt
 
     space = _bowl_space(4)
 
@@ -295,7 +295,7 @@ def test_late_in_the_budget_bo_refines_the_best_point():
     asks small Gaussian steps from the best point (first 0.005 of the width, then by the 1/5
     success rule) and stops fitting the GP; while no point is that good it keeps using the GP.
     Pure logic."""
-    from tuner.optimizers import REFINE_STEP0, BayesOpt
+    from lcv.tuner.optimizers import REFINE_STEP0, BayesOpt
 
     space = _bowl_space(6)
     width = space.high - space.low

@@ -18,8 +18,8 @@ import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from websockets.sync.client import connect
 
-from deploy.local import LocalSwarm
 from lcv import tasks
+from lcv.deploy.local import LocalSwarm
 
 pytestmark = pytest.mark.slow
 
@@ -37,7 +37,7 @@ def test_a_foxglove_client_receives_the_running_swarms_poses(tmp_path):
     task = tasks.get("antipodal")
     with LocalSwarm(task, realtime=True, world_args=("--duration", "40"), log_dir=tmp_path / "logs",
                     say=lambda *a, **k: None) as swarm:
-        view = subprocess.Popen([sys.executable, "-m", "deploy.cli", "view", "--swarm", swarm.swarm, "--port", "0",
+        view = subprocess.Popen([sys.executable, "-m", "lcv", "view", "--swarm", swarm.swarm, "--port", "0",
                                  "--duration", "30"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                 start_new_session=True)
         try:

@@ -17,7 +17,7 @@ from lcv.controller import Controller
 from lcv.errors import EpisodeError
 from lcv.files import to_builtin, write_json
 from lcv.tasks.base import Task, Trajectory, sum_over_ticks, total_cost
-from world import batch
+from lcv.world import batch
 
 
 @dataclass
@@ -67,7 +67,7 @@ def write_run(result: EpisodeResult, out: str | Path, switches=()) -> dict:
     """Write result.json, trajectory.png, trajectory.npz and recording.mcap (the run with its
     scene, for Foxglove and ``lcv report``) into ``out``; return the JSON."""
     from lcv.config import controller_to_dict
-    from world.recording import lcv_version, write_trajectory
+    from lcv.world.recording import lcv_version, write_trajectory
 
     from .pictures import trajectory_png
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from lcv.controller import Controller
 from lcv.tasks.base import Task
-from world import batch
+from lcv.world import batch
 
 from .episodes import result_from_reply
 

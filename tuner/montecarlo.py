@@ -9,7 +9,7 @@ import numpy as np
 from lcv.controller import Controller
 from lcv.errors import UserError
 from lcv.tasks.base import Task
-from world import batch
+from lcv.world import batch
 
 PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
 

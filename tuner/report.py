@@ -94,7 +94,7 @@ def report(dirs: list[Path], out: Path, mc_trials: int = 2000, mc_low: float = -
 
 def held_out(task, controllers: dict, seeds, order: str) -> dict:
     """Mean and spread of each controller's cost on the given spawns (batch engine)."""
-    from world import batch
+    from lcv.world import batch
 
     pos0, vel0 = batch.spawns(task, seeds)
     out = {}
@@ -130,7 +130,7 @@ def recording_switches(rec) -> list[int]:
 def report_recording(path: Path, out: Path, animate: str | None = None) -> dict:
     """Metrics, cost and a picture from a recording, complete or recovered from a killed world."""
     from lcv.tasks.base import Trajectory, sum_over_ticks, total_cost
-    from world.recording import read
+    from lcv.world.recording import read
 
     rec = read(path)
     meta = rec.metadata

@@ -1,5 +1,5 @@
 import sys
 
-from world.cli import main
+from lcv.world.cli import main
 
 sys.exit(main())

@@ -16,7 +16,7 @@ from lcv.errors import UserError, WireError, exit_code
 from lcv.files import write_json
 from lcv.keys import Keys, check_name
 from lcv.tasks.base import sum_over_ticks, total_cost
-from transport import (
+from lcv.transport import (
     Bus,
     StopFlag,
     WarnOnce,
@@ -26,8 +26,8 @@ from transport import (
     setup_logging,
     watch_parent,
 )
-from transport.bus import robot_states
-from transport.trust import acl, register_swarm, unregister_swarm
+from lcv.transport.bus import robot_states
+from lcv.transport.trust import acl, register_swarm, unregister_swarm
 
 from .batch import spawns
 from .ledger import ParamsLedger
@@ -312,7 +312,7 @@ def register(sub) -> None:
 
 
 def main(argv=None) -> int:
-    """``python -m world``: the same as ``lcv world``."""
-    p = argparse.ArgumentParser(prog="python -m world", description="lcv-swarm world process")
+    """``python -m lcv.world``: the same as ``lcv world``."""
+    p = argparse.ArgumentParser(prog="python -m lcv.world", description="lcv-swarm world process")
     add_arguments(p)
     return exit_code(run, p.parse_args(argv))

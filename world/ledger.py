@@ -20,7 +20,7 @@ import threading
 
 from lcv import wire
 from lcv.keys import Keys
-from transport import Bus, WarnOnce, decode_or_warn
+from lcv.transport import Bus, WarnOnce, decode_or_warn
 
 log = logging.getLogger("lcv.world")
 MAX_UPDATES = 64

@@ -23,7 +23,7 @@ from lcv.config import controller_from_dict, controller_to_dict
 from lcv.errors import LcvError
 from lcv.keys import Keys
 from lcv.tasks.base import Task
-from transport import Bus, WarnOnce, decode_or_warn
+from lcv.transport import Bus, WarnOnce, decode_or_warn
 
 from .batch import spawns
 from .tick import WorldState, run_levels

@@ -26,7 +26,7 @@ from lcv import wire
 from lcv.errors import EpisodeError
 from lcv.keys import Keys
 from lcv.tasks.base import Task
-from transport import Bus, StopFlag, WarnOnce, decode_or_warn
+from lcv.transport import Bus, StopFlag, WarnOnce, decode_or_warn
 
 from .tick import SPEED_SLACK, WorldState
 

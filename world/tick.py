@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from agent.safety import SLACK as ENVELOPE_SLACK
+from lcv.agent.safety import SLACK as ENVELOPE_SLACK
 from lcv.measures import LocalView, norm
 from lcv.tasks.base import Task, Trajectory
 

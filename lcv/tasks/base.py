@@ -405,12 +405,19 @@ def _pair_tables(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def components(pos: np.ndarray, link_m: float) -> int:
     """Number of connected components of robots (N, 2) linked when strictly closer than link_m."""
-    from scipy.sparse.csgraph import connected_components  # lazy: 0.2 s import, metrics only
-
-    if len(pos) == 0:
+    n = len(pos)
+    if n == 0:
         return 0
     adj = pairwise(pos) < link_m
-    return int(connected_components(adj, directed=False)[0])
+    # Each robot takes the smallest label among itself and its links until nothing changes: at most
+    # the graph's diameter rounds of (N, N) work (no scipy in a robot computer's install)
+    labels = np.arange(n)
+    for _ in range(n):
+        nxt = np.where(adj, labels[None, :], n).min(axis=1).clip(max=labels)
+        if np.array_equal(nxt, labels):
+            break
+        labels = nxt
+    return int(len(np.unique(labels)))
 
 
 def min_separation(pos_traj: np.ndarray) -> float:

@@ -1,5 +1,5 @@
 import sys
 
-from world.lab.cli import main
+from lcv.world.lab.cli import main
 
 sys.exit(main())

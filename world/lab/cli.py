@@ -9,7 +9,7 @@ from pathlib import Path
 
 from lcv import inventory
 from lcv.errors import exit_code
-from transport import StopFlag, setup_logging, watch_parent
+from lcv.transport import StopFlag, setup_logging, watch_parent
 
 log = logging.getLogger("lcv.lab")
 
@@ -47,6 +47,6 @@ def register(sub) -> None:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m world.lab", description="lcv-swarm lab in a box")
+    p = argparse.ArgumentParser(prog="python -m lcv.world.lab", description="lcv-swarm lab in a box")
     add_arguments(p)
     return exit_code(run, p.parse_args(argv))

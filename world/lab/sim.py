@@ -30,8 +30,8 @@ from lcv import tasks
 from lcv.errors import WireError
 from lcv.files import write_json
 from lcv.inventory import Inventory, LabSimSpec, RobotSpec
-from transport import StopFlag, ZenohOptions, ros2
-from world.mocap import FrameTransform
+from lcv.transport import StopFlag, ZenohOptions, ros2
+from lcv.world.mocap import FrameTransform
 
 from .natnet import BodyFrame, NatNetServer
 
