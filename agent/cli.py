@@ -9,8 +9,8 @@ import os
 import time
 
 from lcv import tasks
-from lcv.cliargs import HelpFormatter
-from lcv.errors import TransportError, UserError, exit_code
+from lcv.cliargs import HelpFormatter, exit_code
+from lcv.errors import TransportError, UserError
 from lcv.keys import Keys, check_name
 from lcv.transport import Bus, StopFlag, add_zenoh_arguments, options_from_args, setup_logging
 from lcv.transport.pki import robot_identity

@@ -263,12 +263,13 @@ class CrazyflieDriver(StreamingDriver):
 
 def connect_crazyflie(uri: str):
     """A linked cflib Crazyflie (needs ``pip install 'lcv-swarm[crazyflie]'`` and a radio)."""
-    try:
-        import cflib.crtp
-        from cflib.crazyflie import Crazyflie
-        from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
-    except ImportError:
-        raise ConfigError("the crazyflie driver needs cflib: pip install 'lcv-swarm[crazyflie]'") from None
+    from lcv.extras import require
+
+    require("crazyflie", what="the crazyflie driver")
+    import cflib.crtp
+    from cflib.crazyflie import Crazyflie
+    from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
+
     cflib.crtp.init_drivers()
     scf = SyncCrazyflie(uri, cf=Crazyflie(rw_cache="/tmp/lcv-cf-cache"))
     try:

@@ -10,8 +10,9 @@ import sys
 from pathlib import Path
 
 from lcv import measures, tasks
+from lcv.cliargs import exit_code
 from lcv.config import dumps_controller, dumps_P
-from lcv.errors import UserError, exit_code
+from lcv.errors import UserError
 from lcv.files import human, json_text, write_json
 from lcv.tuner.outputs import output_dir
 from lcv.world.batch import ORDERS
@@ -186,7 +187,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--engine", choices=["batch", "distributed"], default="batch",
                    help="batch: in-process, vectorised; distributed: one OS process per robot over Zenoh")
     add_pin_argument(p)
-    p.set_defaults(func=cmd_run)
+    p.set_defaults(func=cmd_run, needs=("viz",))
 
     p = sub.add_parser("montecarlo", help="score random parameter sets (the paper's histogram)")
     _add_common_run(p, steps=False)
@@ -196,7 +197,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--threshold", type=float,
                    help="report the fraction of trials below this cost (default: the preset's cost)")
     p.add_argument("--mark", type=float, help="mark this cost on the histogram (e.g. a tuned result)")
-    p.set_defaults(func=cmd_montecarlo)
+    p.set_defaults(func=cmd_montecarlo, needs=("viz",))
 
     _register_roles(sub, command)
     return ap

@@ -346,4 +346,4 @@ def register(sub) -> None:
     p.add_argument("--allow-mixed", action="store_true", help="start: even if the robots run different versions")
     p.add_argument("--fail-fast", action="store_true", help="stop at the first host that fails")
     p.add_argument("--lines", type=int, default=40, help="logs: how many lines per robot (default 40)")
-    p.set_defaults(func=cmd_deploy)
+    p.set_defaults(func=cmd_deploy, needs=("deploy",))

@@ -34,6 +34,18 @@ def check_inventory(inv: Inventory, task: Task) -> None:
                           f"{task.n_robots} (set scenario.robots in the inventory)")
 
 
+#: a driver kind -> the extra its agent needs
+DRIVER_EXTRAS = {"ros2": "ros2", "crazyflie": "crazyflie"}
+
+
+def inventory_needs(inv: Inventory, deployed: bool) -> tuple[str, ...]:
+    """The extras a lab run of ``inv`` needs on this computer: the motion capture client (the lab in
+    a box's stand-in speaks to it too), and the drivers of agents that run here (not deployed)."""
+    drivers = () if deployed else tuple(DRIVER_EXTRAS[r.driver.kind] for r in inv.robots
+                                        if r.driver.kind in DRIVER_EXTRAS)
+    return tuple(dict.fromkeys(("mocap", *drivers)))
+
+
 def resolve(inv: Inventory, lab_sim: bool, deployed: bool = False) -> Inventory:
     """The inventory a run's processes read. For a lab in a box the mocap is this machine's (an
     OptiTrack stand-in on loopback), and so are the robots' ROS routers: with the agents here too,

@@ -98,4 +98,4 @@ def register(sub) -> None:
     p.add_argument("--force", action="store_true", help="overwrite --out")
     p.add_argument("-v", "--verbose", action="store_true")
     add_zenoh_arguments(p, mode="client")
-    p.set_defaults(func=cmd_record)
+    p.set_defaults(func=cmd_record, needs=("record",))

@@ -134,4 +134,4 @@ def register(sub) -> None:
     p.add_argument("--listen", metavar="ENDPOINT", help="where (default a free port on 127.0.0.1)")
     p.add_argument("--wait", type=float, default=0.0, metavar="S", help="wait S seconds before the first message")
     p.add_argument("-v", "--verbose", action="store_true")
-    p.set_defaults(func=cmd_replay)
+    p.set_defaults(func=cmd_replay, needs=("record",))

@@ -113,6 +113,13 @@ def cmd_report(args) -> int:
     return 0
 
 
+def _report_needs(args) -> tuple[str, ...]:
+    """Pictures; and a recording's reader when what is reported is a run's recording."""
+    from lcv.tuner.report import recording_path
+
+    return ("viz", "record") if args.dirs and recording_path(Path(args.dirs[0])) is not None else ("viz",)
+
+
 def register(sub) -> None:
     p = sub.add_parser("tune", help="tune P by Bayesian optimization (or random search, CMA-ES)")
     p.add_argument("task", nargs="?", help="task name or id (with a cost: antipodal, foraging)")
@@ -143,7 +150,7 @@ def register(sub) -> None:
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
     p.add_argument("--report-mc-trials", type=int, default=2000, help="Monte Carlo trials in the report")
     p.add_argument("--json", action="store_true")
-    p.set_defaults(func=cmd_tune)
+    p.set_defaults(func=cmd_tune, needs=("tune", "viz"))
 
     r = sub.add_parser("report", help="tunes: convergence, Monte Carlo histogram, best trajectory; "
                                       "a run: metrics and picture from its recording")
@@ -157,4 +164,4 @@ def register(sub) -> None:
     r.add_argument("--animate", choices=["gif", "mp4"],
                    help="a run or recording: also an animation (mp4 needs ffmpeg; else a gif)")
     r.add_argument("--json", action="store_true")
-    r.set_defaults(func=cmd_report)
+    r.set_defaults(func=cmd_report, needs=_report_needs)

@@ -19,6 +19,7 @@ from lcv.deploy.cli import add_pin_argument
 from lcv.deploy.local import LocalSwarm
 from lcv.deploy.schedule import load_schedule
 from lcv.errors import EpisodeError, UserError
+from lcv.extras import require
 from lcv.files import human, write_json
 from lcv.tasks.base import Trajectory
 from lcv.tuner.episodes import result_from_reply
@@ -37,6 +38,7 @@ def cmd_up(args) -> int:
     controller = tasks.load_task_controller(task, args.params)
     if inv is not None:
         lab.check_inventory(inv, task)
+        require(*lab.inventory_needs(inv, args.deployed), what=f"the lab run of {inv.source}")
         args.realtime = True  # robots, or their stand-ins, move in real time
         args.duration = args.duration or task.steps * task.dt_s
         args.rate = args.rate or inv.rate_hz
@@ -180,6 +182,12 @@ def _print_summary(data: dict, out: Path) -> None:
     print(f"wrote {out}/result.json and {data['picture']}")
 
 
+def up_needs(args) -> tuple[str, ...]:
+    """The picture always; the world's recording in real time and on a lab (the inventory's own
+    mocap and drivers are checked with it, by lab.check_inventory)."""
+    return ("viz", "record") if args.realtime or args.inventory else ("viz",)
+
+
 def register(sub) -> None:
     p = sub.add_parser("up", help="launch the world and one process per robot on this machine")
     p.add_argument("task", help="task name or id")
@@ -211,4 +219,4 @@ def register(sub) -> None:
     add_pin_argument(p)
     p.add_argument("--insecure", action="store_true",
                    help="plain TCP and no identities (default: throwaway identities, mutual TLS)")
-    p.set_defaults(func=cmd_up)
+    p.set_defaults(func=cmd_up, needs=up_needs)

@@ -137,4 +137,4 @@ def register(sub) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: Ctrl-C)")
     p.add_argument("-v", "--verbose", action="store_true")
     add_zenoh_arguments(p, mode="client")
-    p.set_defaults(func=cmd_view)
+    p.set_defaults(func=cmd_view, needs=("record",))

@@ -13,7 +13,7 @@ import os
 import sys
 from collections.abc import Callable
 
-from .errors import UserError
+from .errors import LcvError, UserError
 
 Rule = tuple[Callable[[float], bool], str]
 POSITIVE: Rule = (lambda v: v > 0, "must be greater than 0")
@@ -77,3 +77,31 @@ class HelpFormatter(argparse.HelpFormatter):
                  width: int | None = None) -> None:
         super().__init__(prog, indent_increment, max_help_position,
                          terminal_columns() - 2 if width is None else width)  # argparse's own margin
+
+
+def exit_code(func, args, prog: str = "lcv") -> int:
+    """Run a command function; user errors are one line on stderr and exit code 2, other
+    deliberate errors exit code 1, Ctrl-C 130. Never a traceback for user error.
+
+    Before the function: every number is checked (``check_numbers``) and the extras the command
+    needs are installed (``args.needs``: extra names, or a function of args giving them)."""
+    try:
+        check_numbers(args)
+        needs = getattr(args, "needs", ())
+        if needs:
+            from .extras import require
+
+            what = f"{prog} {getattr(args, 'command', '')}".strip()
+            require(*(needs(args) if callable(needs) else needs), what=what)
+        return int(func(args) or 0)
+    except UserError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except LcvError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 1
+    except BrokenPipeError:  # the reader went away (| head): nothing more to say
+        return 0
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130

@@ -4,7 +4,6 @@ exits with code 2."""
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Iterable
 
 
@@ -51,24 +50,3 @@ def unknown(kind: str, name: str, choices: Iterable[str], where: str = "") -> Un
     """Build the standard 'unknown <kind>' error with a suggestion."""
     prefix = f"{where}: " if where else ""
     return UnknownNameError(f"{prefix}unknown {kind} '{name}'{did_you_mean(name, choices)}")
-
-
-def exit_code(func, args, prog: str = "lcv") -> int:
-    """Run a command function; user errors are one line on stderr and exit code 2, other
-    deliberate errors exit code 1, Ctrl-C 130. Never a traceback for user error."""
-    from .cliargs import check_numbers
-
-    try:
-        check_numbers(args)
-        return int(func(args) or 0)
-    except UserError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 2
-    except LcvError as e:
-        print(f"{prog}: {type(e).__name__}: {e}", file=sys.stderr)
-        return 1
-    except BrokenPipeError:  # the reader went away (| head): nothing more to say
-        return 0
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
-        return 130

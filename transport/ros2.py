@@ -179,10 +179,11 @@ DISTROS = ("humble", "jazzy", "kilted", "rolling")
 @lru_cache(maxsize=1)
 def _typestore():
     """rosbags' ROS 2 message definitions (Twist and TwistStamped are the same in every distribution)."""
-    try:
-        from rosbags.typesys import Stores, get_typestore
-    except ImportError:  # pragma: no cover - a base install has it; a trimmed robot install may not
-        raise ConfigError("the ROS 2 driver needs the 'rosbags' package: pip install 'lcv-swarm[ros]'") from None
+    from lcv.extras import require
+
+    require("ros2", what="the ROS 2 driver")
+    from rosbags.typesys import Stores, get_typestore
+
     return get_typestore(Stores.ROS2_JAZZY)
 
 

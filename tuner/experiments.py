@@ -159,4 +159,4 @@ def register(sub) -> None:
     p.add_argument("--calls", type=int, metavar="N",
                    help="foraging: evaluations per tune (default 60); antipodal runs its fixed budgets")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.set_defaults(func=cmd_experiment)
+    p.set_defaults(func=cmd_experiment, needs=("tune", "viz"))

@@ -12,7 +12,8 @@ from typing import Any
 import numpy as np
 
 from lcv import tasks, wire
-from lcv.errors import UserError, WireError, exit_code
+from lcv.cliargs import exit_code
+from lcv.errors import UserError, WireError
 from lcv.files import write_json
 from lcv.keys import Keys, check_name
 from lcv.tasks.base import sum_over_ticks, total_cost
@@ -83,6 +84,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
     p.add_argument("-v", "--verbose", action="store_true")
     add_zenoh_arguments(p, mode="router")
+
+
+def world_needs(args) -> tuple[str, ...]:
+    """A real-time world records (--out) and may replay a recording or read motion capture."""
+    needs = ("record",) if args.out or args.replay else ()
+    return (*needs, "mocap") if args.mocap or args.inventory else needs
 
 
 def ids_from_args(args, task) -> tuple[str, ...]:
@@ -308,7 +315,7 @@ def advertise(swarm: str, options) -> Path | None:
 def register(sub) -> None:
     p = sub.add_parser("world", help="run the world process (router, simulator, recorder)")
     add_arguments(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, needs=world_needs)
 
 
 def main(argv=None) -> int:

@@ -8,7 +8,7 @@ import logging
 from pathlib import Path
 
 from lcv import inventory
-from lcv.errors import exit_code
+from lcv.cliargs import exit_code
 from lcv.transport import StopFlag, setup_logging, watch_parent
 
 log = logging.getLogger("lcv.lab")
