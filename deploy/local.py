@@ -20,7 +20,7 @@ from pathlib import Path
 from lcv import kernel, wire
 from lcv.config import controller_to_dict
 from lcv.controller import Controller
-from lcv.errors import EpisodeError, UserError
+from lcv.errors import EpisodeError, TransportError, UserError
 from lcv.keys import Keys, check_name
 from lcv.tasks.base import Task
 from lcv.transport import DEFAULT_ENDPOINT, Bus, ZenohOptions, free_endpoint, pki
@@ -33,7 +33,7 @@ GRACE_S = 3.0
 PORT_ATTEMPTS = 5
 
 
-class PortTaken(Exception):
+class PortTaken(TransportError):
     """The world could not listen on its endpoint: another process has the port."""
 
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from lcv.errors import UserError
+from lcv.errors import LcvError, UserError
 from lcv.inventory import HostSpec, Inventory
 
 #: what an agent process imports (checked by running one in a venv with only these: tests/test_deploy).
@@ -44,7 +44,7 @@ def robot_requirements(inv: Inventory, host: str) -> list[str]:
     return reqs
 
 
-class HostError(Exception):
+class HostError(LcvError):
     """A host failed: the message is one line that names it."""
 
 

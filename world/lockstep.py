@@ -20,7 +20,7 @@ import numpy as np
 
 from lcv import wire
 from lcv.config import controller_from_dict, controller_to_dict
-from lcv.errors import LcvError
+from lcv.errors import EpisodeError, LcvError
 from lcv.keys import Keys
 from lcv.tasks.base import Task
 from lcv.transport import Bus, WarnOnce, decode_or_warn
@@ -31,7 +31,7 @@ from .tick import WorldState, run_levels
 log = logging.getLogger("lcv.world")
 
 
-class RobotFailure(Exception):
+class RobotFailure(EpisodeError):
     def __init__(self, robot: str, message: str):
         super().__init__(message)
         self.robot = robot

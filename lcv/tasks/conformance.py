@@ -13,7 +13,7 @@ from ..controller import Controller
 from ..errors import LcvError
 from ..law import measure
 from ..measures import LocalView, Measurements
-from .base import Task, Trajectory
+from .base import Task, TaskDef, Trajectory
 
 
 class ConformanceError(LcvError):
@@ -32,8 +32,11 @@ def lone_view(task: Task, i: int, pos: np.ndarray, vel: np.ndarray, others: np.n
     return task.view(i, pos, vel, nb, others.reshape(K, 2), np.zeros((K, 2)), np.ones(K, dtype=bool))
 
 
-def check(task: Task, seeds=(0, 1, 2)) -> None:
-    """Raise ConformanceError unless ``task`` satisfies the task contract."""
+def check(task: Task | TaskDef, seeds=(0, 1, 2)) -> None:
+    """Raise ConformanceError unless ``task`` satisfies the task contract. A TaskDef (what
+    ``lcv.register_task`` takes) is checked as its default scenario."""
+    if isinstance(task, TaskDef):
+        task = task.default
     N = task.n_robots
     _require(np.shape(task.preset.P) == task.preset.shape, task, "preset P has the wrong shape")
     _require(task.dt_s > 0 and task.steps > 0 and N >= 1, task, "dt, steps and robots must be positive")
