@@ -35,8 +35,8 @@ STEPS = [
     ("+ msgpack", "import msgpack"),
     ("+ zenoh (module)", "import zenoh"),
     ("+ lcv.tasks (every built-in task)", "import lcv.tasks"),
-    ("+ agent.cli (the agent's code)", "import agent.cli"),
-    ("+ a zenoh session", "import transport\ns = transport.Bus(transport.ZenohOptions(mode='peer'))"),
+    ("+ lcv.agent.cli (the agent's code)", "import lcv.agent.cli"),
+    ("+ a zenoh session", "import lcv.transport as transport\ns = transport.Bus(transport.ZenohOptions(mode='peer'))"),
 ]
 
 

@@ -187,7 +187,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--engine", choices=["batch", "distributed"], default="batch",
                    help="batch: in-process, vectorised; distributed: one OS process per robot over Zenoh")
     add_pin_argument(p)
-    p.set_defaults(func=cmd_run, needs=("viz",))
+    p.set_defaults(func=cmd_run, needs=("viz", "record"))
 
     p = sub.add_parser("montecarlo", help="score random parameter sets (the paper's histogram)")
     _add_common_run(p, steps=False)

@@ -182,12 +182,6 @@ def _print_summary(data: dict, out: Path) -> None:
     print(f"wrote {out}/result.json and {data['picture']}")
 
 
-def up_needs(args) -> tuple[str, ...]:
-    """The picture always; the world's recording in real time and on a lab (the inventory's own
-    mocap and drivers are checked with it, by lab.check_inventory)."""
-    return ("viz", "record") if args.realtime or args.inventory else ("viz",)
-
-
 def register(sub) -> None:
     p = sub.add_parser("up", help="launch the world and one process per robot on this machine")
     p.add_argument("task", help="task name or id")
@@ -219,4 +213,4 @@ def register(sub) -> None:
     add_pin_argument(p)
     p.add_argument("--insecure", action="store_true",
                    help="plain TCP and no identities (default: throwaway identities, mutual TLS)")
-    p.set_defaults(func=cmd_up, needs=up_needs)
+    p.set_defaults(func=cmd_up, needs=("viz", "record"))  # the picture, the recording

@@ -38,7 +38,7 @@ def swarm_pids(name: str) -> dict[str, int]:
             continue
         argv = [a.decode(errors="replace") for a in argv]
         if "--swarm" in argv and argv[argv.index("--swarm") + 1:argv.index("--swarm") + 2] == [name]:
-            if "world" in argv:
+            if "lcv.world" in argv:
                 out["world"] = int(d.name)
             elif "--id" in argv:
                 out[argv[argv.index("--id") + 1]] = int(d.name)

@@ -293,7 +293,7 @@ def test_an_agent_process_does_not_load_shutil_for_its_command_line():
     a robot's wheel has none; the packages come from this interpreter's path, a venv's and the
     system's): none of them. argparse's own formatter there does, so the check can see it."""
     paths = [str(Path(__file__).resolve().parents[1])] + [p for p in sys.path if p and os.path.isdir(p)]
-    code = ("import sys\nfrom agent.cli import main\n"
+    code = ("import sys\nfrom lcv.agent.cli import main\n"
             "for argv in (['--help'], ['--swarm', 's']):\n"
             "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
             "print('AGENT', sorted({'shutil', 'zlib', 'bz2', 'lzma'} & set(sys.modules)))\n"

@@ -205,7 +205,7 @@ def test_batch_workers_exit_when_their_parent_is_killed(tmp_path):
     script = tmp_path / "parent.py"
     script.write_text(
         "import multiprocessing, time\n"
-        "from world.batch import worker_pool\n"
+        "from lcv.world.batch import worker_pool\n"
         "if __name__ == '__main__':\n"
         "    worker_pool(2)[0].submit(int).result(timeout=60)\n"
         "    print(*[p.pid for p in multiprocessing.active_children()], flush=True)\n"

@@ -18,13 +18,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+from lcv import tasks
 from lcv.errors import UserError
 from lcv.files import json_text, write_json
 
 from .outputs import output_dir
 
 #: Per-entry bounds of the foraging controller, shipped beside the task (in the wheel too).
-FORAGING_BOUNDS = Path(__file__).resolve().parent.parent / "lcv" / "tasks" / "foraging-bounds.toml"
+FORAGING_BOUNDS = Path(tasks.__file__).resolve().parent / "foraging-bounds.toml"  # shipped beside the tasks
 
 
 def _say(msg: str) -> None:
@@ -32,7 +33,6 @@ def _say(msg: str) -> None:
 
 
 def antipodal(out: Path, seeds=range(5), budgets=(30, 100), initial: int = 10) -> dict:
-    from lcv import tasks
 
     from .evaluate import BatchEvaluator
     from .report import report
@@ -71,7 +71,6 @@ def antipodal(out: Path, seeds=range(5), budgets=(30, 100), initial: int = 10) -
 
 
 def foraging(out: Path, seeds=range(3), calls: int = 60, episodes: int = 5, held_out_n: int = 20) -> dict:
-    from lcv import tasks
     from lcv.config import load_controller
 
     from .evaluate import BatchEvaluator
