@@ -27,27 +27,56 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", required=True, help="task name or id (see 'lcv tasks')")
     tasks.add_scenario_arguments(p)
     p.add_argument("--params", metavar="FILE.toml", help="params file over the task's preset")
-    p.add_argument("--stale", type=float, default=0.5, metavar="S",
-                   help="own pose / neighbour age beyond which they are not used (default 0.5 s)")
+    p.add_argument(
+        "--stale",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="own pose / neighbour age beyond which they are not used (default 0.5 s)",
+    )
     p.add_argument("--rate", type=float, metavar="HZ", help="real-time control rate (default: the world's)")
-    p.add_argument("--max-abs-param", type=float, default=1000.0,
-                   help="reject parameter updates with any |P| above this (default 1000)")
+    p.add_argument(
+        "--max-abs-param",
+        type=float,
+        default=1000.0,
+        help="reject parameter updates with any |P| above this (default 1000)",
+    )
     s = p.add_argument_group("safety envelope (no message can raise these)")
-    s.add_argument("--max-speed", type=float, metavar="M/S",
-                   help="this robot's top speed (default: the task's); commands are limited to it and "
-                        "controllers faster than it are refused")
+    s.add_argument(
+        "--max-speed",
+        type=float,
+        metavar="M/S",
+        help="this robot's top speed (default: the task's); commands are limited to it and "
+        "controllers faster than it are refused",
+    )
     s.add_argument("--max-accel", type=float, metavar="M/S2", help="acceleration limit (default: none)")
-    s.add_argument("--geofence", type=float, metavar="M",
-                   help="stop at the edge of the square [-M, M]^2 (default: the task's arena when the "
-                        "scenario sets geofence=true, else none)")
-    p.add_argument("--inventory", metavar="LAB.toml",
-                   help="a lab inventory: this robot's driver, top speed and the arena's geofence come "
-                        "from its entry (flags given here win)")
-    p.add_argument("--wait-for-world", type=float, default=0.0, metavar="S",
-                   help="keep trying to reach the world for S seconds (inf: until stopped; default: fail at once)")
-    p.add_argument("--cpu", type=int, metavar="K",
-                   help="run on CPU K only (a simulation with more robots than cores: each agent stays on "
-                        "one core with its zenoh threads; default: wherever the system puts it)")
+    s.add_argument(
+        "--geofence",
+        type=float,
+        metavar="M",
+        help="stop at the edge of the square [-M, M]^2 (default: the task's arena when the "
+        "scenario sets geofence=true, else none)",
+    )
+    p.add_argument(
+        "--inventory",
+        metavar="LAB.toml",
+        help="a lab inventory: this robot's driver, top speed and the arena's geofence come "
+        "from its entry (flags given here win)",
+    )
+    p.add_argument(
+        "--wait-for-world",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="keep trying to reach the world for S seconds (inf: until stopped; default: fail at once)",
+    )
+    p.add_argument(
+        "--cpu",
+        type=int,
+        metavar="K",
+        help="run on CPU K only (a simulation with more robots than cores: each agent stays on "
+        "one core with its zenoh threads; default: wherever the system puts it)",
+    )
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
     p.add_argument("-v", "--verbose", action="store_true")
     add_zenoh_arguments(p, mode="client")
@@ -80,9 +109,14 @@ def run(args) -> int:
     geofence = args.geofence if args.geofence is not None else (lab.geofence_m if lab else None)
     setup_logging(f"agent[{args.rid}]", args.verbose)
     stop = StopFlag().install()
-    options = AgentOptions(stale_s=args.stale, rate_hz=args.rate, parent_pid=args.parent_pid,
-                           limits=SafetyLimits(max_abs_P=args.max_abs_param, max_speed_mps=max_speed),
-                           max_accel_mps2=args.max_accel, geofence_m=geofence)
+    options = AgentOptions(
+        stale_s=args.stale,
+        rate_hz=args.rate,
+        parent_pid=args.parent_pid,
+        limits=SafetyLimits(max_abs_P=args.max_abs_param, max_speed_mps=max_speed),
+        max_accel_mps2=args.max_accel,
+        geofence_m=geofence,
+    )
     zenoh_options = options_from_args(args, require_trust=True)
     if zenoh_options.identity is not None and zenoh_options.identity.name != robot_identity(args.rid):
         raise UserError(f"--identity {args.identity}: is {zenoh_options.identity.name}, not {robot_identity(args.rid)}")
@@ -131,7 +165,8 @@ def register(sub) -> None:
 
 def main(argv=None) -> int:
     """``python -m lcv.agent``: the same as ``lcv agent``."""
-    p = argparse.ArgumentParser(prog="python -m lcv.agent", description="lcv-swarm agent process",
-                                formatter_class=HelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m lcv.agent", description="lcv-swarm agent process", formatter_class=HelpFormatter
+    )
     add_arguments(p)
     return exit_code(run, p.parse_args(argv))

@@ -156,8 +156,9 @@ class Ros2Twist(StreamingDriver):
 
     def _use(self, dds: str, type_hash: str) -> None:
         """Publish on the topic with this type and hash; declare our node and publisher tokens."""
-        node, pub = ros2.node_with("MP", self.spec.domain, self.zid, f"lcv_agent_{self.rid}", self.spec.topic,
-                                   dds, type_hash)
+        node, pub = ros2.node_with(
+            "MP", self.spec.domain, self.zid, f"lcv_agent_{self.rid}", self.spec.topic, dds, type_hash
+        )
         self.key, self.gid = pub.key, ros2.gid_for(pub.token(), ros2.gid_size(type_hash))
         self._tokens = [self.bus.token(node.token()), self.bus.token(pub.token())]
         log.info("robot %s: ROS 2 %s on %s via %s", self.rid, self.spec.message, self.key, self.spec.router)
@@ -174,8 +175,9 @@ class Ros2Twist(StreamingDriver):
                 continue
             if kind is not None:
                 if kind != self.ros_type:
-                    raise ConfigError(f"robot {self.rid}: {self.spec.topic} takes {kind}, "
-                                      f"the inventory says {self.ros_type}")
+                    raise ConfigError(
+                        f"robot {self.rid}: {self.spec.topic} takes {kind}, the inventory says {self.ros_type}"
+                    )
                 return ep
         return None
 
@@ -189,8 +191,12 @@ class Ros2Twist(StreamingDriver):
             ep = self.discover()
             if ep is None:
                 if not self._waiting_logged:
-                    log.warning("robot %s: no ROS 2 subscriber on %s via %s yet: not driving",
-                                self.rid, self.spec.topic, self.spec.router)
+                    log.warning(
+                        "robot %s: no ROS 2 subscriber on %s via %s yet: not driving",
+                        self.rid,
+                        self.spec.topic,
+                        self.spec.router,
+                    )
                     self._waiting_logged = True
                 raise WireError("no subscriber yet")
             self._use(ep.dds_type, ep.type_hash)
@@ -205,7 +211,8 @@ class Ros2Twist(StreamingDriver):
         self.sequence += 1
         assert self.key is not None
         self.bus.publisher(self.key, reliable=True).put(
-            payload, attachment=ros2.attachment(self.sequence, now_ns, self.gid))
+            payload, attachment=ros2.attachment(self.sequence, now_ns, self.gid)
+        )
 
     def hand_back(self) -> None:
         if self.key is not None:  # a robot that was never reached has nothing to zero

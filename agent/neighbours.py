@@ -60,8 +60,11 @@ class NeighbourTable:
 
 
 def _view(task: Task, i: int, pos: Vec, vel: Vec, env: dict[str, Floats] | None, **nb) -> lean.View:
-    fields = {} if task.environment is None else task.environment.robot_fields(
-        None if env is None else {k: v.values for k, v in env.items()})
+    fields = (
+        {}
+        if task.environment is None
+        else task.environment.robot_fields(None if env is None else {k: v.values for k, v in env.items()})
+    )
     goal = None if task.goal_points is None else task.goal_points[i]
     return lean.View(pos=pos, vel=vel, group=task.group_ids[i], sensing=task.sensing, goal=goal, **nb, **fields)
 
@@ -70,8 +73,17 @@ def snapshot_view(task: Task, i: int, pos: Floats, vel: Floats, env: dict[str, F
     """Robot i's view of a lockstep snapshot pos, vel (N, 2): every other robot is a candidate,
     in roster order (so nearest-neighbour ties resolve as in the batch engine); nothing copied."""
     p, v = pos.values, vel.values
-    return _view(task, i, (p[2 * i], p[2 * i + 1]), (v[2 * i], v[2 * i + 1]), env,
-                 nb_pos=p, nb_vel=v, nb_group=task.group_ids, skip=i)
+    return _view(
+        task,
+        i,
+        (p[2 * i], p[2 * i + 1]),
+        (v[2 * i], v[2 * i + 1]),
+        env,
+        nb_pos=p,
+        nb_vel=v,
+        nb_group=task.group_ids,
+        skip=i,
+    )
 
 
 def sensed_view(task: Task, i: int, own: Pose, snap: Snapshot) -> lean.View:
@@ -82,16 +94,32 @@ def sensed_view(task: Task, i: int, own: Pose, snap: Snapshot) -> lean.View:
         return snapshot_view(task, i, snap.pos, snap.vel, env)  # type: ignore[arg-type]  # Floats
     p, v, g = snap.pos.values, snap.vel.values, task.group_ids  # type: ignore[union-attr]
     keep = [j for j, fresh in enumerate(snap.fresh) if fresh and j != i]
-    return _view(task, i, own.pos, own.vel, env, nb_pos=[p[k] for j in keep for k in (2 * j, 2 * j + 1)],
-                 nb_vel=[v[k] for j in keep for k in (2 * j, 2 * j + 1)], nb_group=[g[j] for j in keep])
+    return _view(
+        task,
+        i,
+        own.pos,
+        own.vel,
+        env,
+        nb_pos=[p[k] for j in keep for k in (2 * j, 2 * j + 1)],
+        nb_vel=[v[k] for j in keep for k in (2 * j, 2 * j + 1)],
+        nb_group=[g[j] for j in keep],
+    )
 
 
-def table_view(task: Task, roster: Roster, i: int, own: Pose, neighbours: dict[str, Pose],
-               env: dict[str, Floats] | None) -> lean.View:
+def table_view(
+    task: Task, roster: Roster, i: int, own: Pose, neighbours: dict[str, Pose], env: dict[str, Floats] | None
+) -> lean.View:
     """Robot i's view in real time from its own pose and the fresh neighbour poses (roster order;
     robots outside the roster are ignored)."""
     g = task.group_ids
-    known = sorted((j, p) for k, p in neighbours.items()
-                   if k != own.id and (j := roster.get(k)) is not None)
-    return _view(task, i, own.pos, own.vel, env, nb_pos=[c for _, p in known for c in p.pos],
-                 nb_vel=[c for _, p in known for c in p.vel], nb_group=[g[j] for j, _ in known])
+    known = sorted((j, p) for k, p in neighbours.items() if k != own.id and (j := roster.get(k)) is not None)
+    return _view(
+        task,
+        i,
+        own.pos,
+        own.vel,
+        env,
+        nb_pos=[c for _, p in known for c in p.pos],
+        nb_vel=[c for _, p in known for c in p.vel],
+        nb_group=[g[j] for j, _ in known],
+    )

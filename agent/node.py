@@ -93,9 +93,17 @@ class AgentOptions:
 
 
 class Agent:
-    def __init__(self, bus: Bus, swarm: str, rid: str, task: Task, controller: Controller,
-                 options: AgentOptions = AgentOptions(), outputs: list[VelocityOutput] | None = None,
-                 clock: Clock | None = None):
+    def __init__(
+        self,
+        bus: Bus,
+        swarm: str,
+        rid: str,
+        task: Task,
+        controller: Controller,
+        options: AgentOptions = AgentOptions(),
+        outputs: list[VelocityOutput] | None = None,
+        clock: Clock | None = None,
+    ):
         self.bus, self.keys, self.id, self.task = bus, Keys(swarm), rid, task
         self.clock = clock or SystemClock()
         self.options = options
@@ -103,9 +111,15 @@ class Agent:
         limits = replace(options.limits, max_speed_mps=top)
         self.params = ParamsState(controller=controller, limits=limits)
         limits.check(controller)  # a launch controller faster than the robot is a launch error
-        self.safety = SafetyState(Envelope(
-            top_speed_mps=top, dt_s=task.dt_s, max_accel_mps2=options.max_accel_mps2,
-            geofence_m=options.geofence_m if options.geofence_m is not None else task.geofence_m), robot=rid)
+        self.safety = SafetyState(
+            Envelope(
+                top_speed_mps=top,
+                dt_s=task.dt_s,
+                max_accel_mps2=options.max_accel_mps2,
+                geofence_m=options.geofence_m if options.geofence_m is not None else task.geofence_m,
+            ),
+            robot=rid,
+        )
         self.launch_controller = controller  # from --params (or the task preset)
         self.outputs = outputs if outputs is not None else [WireOutput(bus, self.keys, rid)]
         self.instance = instance_id()
@@ -131,8 +145,12 @@ class Agent:
         self._env_shapes = {} if env is None else env.shapes()
         self._law: tuple[Controller, lean.Law | kernel.ViewLaw] | None = None  # the running controller, compiled
         self._law_runs_on = ""  # what computes it (logged when it changes)
-        self._handlers: dict[type, Callable] = {wire.Tick: self._on_tick, wire.Episode: self._on_episode,
-                                                wire.ParamsUpdate: self._on_params, wire.Estop: self._on_estop}
+        self._handlers: dict[type, Callable] = {
+            wire.Tick: self._on_tick,
+            wire.Episode: self._on_episode,
+            wire.ParamsUpdate: self._on_params,
+            wire.Estop: self._on_estop,
+        }
         self._next_step = self.clock.monotonic()  # timer mode: when the next control step is due
         self._last_stamp: float | None = None  # stamp of the own pose the last step used
         self._tick_key = self.keys.tick  # lockstep ticks to every robot (_answer_tick)
@@ -177,13 +195,21 @@ class Agent:
         if snap is None:
             return
         N = len(roster.ids)
-        bad = self._snapshot_mismatch(snap.env, pos=(snap.pos.shape, (N, 2)), vel=(snap.vel.shape, (N, 2)),
-                                      yaw=(snap.yaw.shape, (N,)), fresh=((len(snap.fresh),), (N,)))
+        bad = self._snapshot_mismatch(
+            snap.env,
+            pos=(snap.pos.shape, (N, 2)),
+            vel=(snap.vel.shape, (N, 2)),
+            yaw=(snap.yaw.shape, (N,)),
+            fresh=((len(snap.fresh),), (N,)),
+        )
         if bad:
             self._warn_once(key + "snapshot", f"{key}: dropped a snapshot: {bad}")
             return
-        assert isinstance(snap.pos, wire.Floats) and isinstance(snap.vel, wire.Floats) \
-            and isinstance(snap.yaw, wire.Floats)  # as decoded from the wire
+        assert (
+            isinstance(snap.pos, wire.Floats)
+            and isinstance(snap.vel, wire.Floats)
+            and isinstance(snap.yaw, wire.Floats)
+        )  # as decoded from the wire
         now = self.clock.monotonic()
         self.snapshot = (snap, now)
         i = roster.index(self.id)
@@ -191,8 +217,16 @@ class Agent:
             return  # no pose for this robot: its own pose turns stale, the watchdog sends zero
         p, v = snap.pos.values, snap.vel.values
         try:
-            pose = wire.checked(wire.Pose, key, id=self.id, stamp=float(snap.tick), pos=(p[2 * i], p[2 * i + 1]),
-                                vel=(v[2 * i], v[2 * i + 1]), group=self._group(), yaw=snap.yaw.values[i])
+            pose = wire.checked(
+                wire.Pose,
+                key,
+                id=self.id,
+                stamp=float(snap.tick),
+                pos=(p[2 * i], p[2 * i + 1]),
+                vel=(v[2 * i], v[2 * i + 1]),
+                group=self._group(),
+                yaw=snap.yaw.values[i],
+            )
         except WireError as e:
             self._warn_once(key + "pose", f"dropped a snapshot: {e}")
             return
@@ -294,14 +328,19 @@ class Agent:
                 self._guarded_step()  # new pose, or the watchdog (no pose for a while)
 
     def status(self) -> wire.Status:
-        return wire.Status(id=self.id, instance=self.instance, task=self.task.id,
-                           group=self._group(), version=self.params.version,
-                           digest=self.params.controller.digest(),
-                           episode=self.episode.episode if self.episode else None, estopped=self.estopped,
-                           interventions=dict(self.safety.interventions),
-                           controller=controller_to_dict(self.params.controller),
-                           limits={"max_abs_P": self.params.limits.max_abs_P,
-                                   "max_speed_mps": self.params.limits.max_speed_mps})
+        return wire.Status(
+            id=self.id,
+            instance=self.instance,
+            task=self.task.id,
+            group=self._group(),
+            version=self.params.version,
+            digest=self.params.controller.digest(),
+            episode=self.episode.episode if self.episode else None,
+            estopped=self.estopped,
+            interventions=dict(self.safety.interventions),
+            controller=controller_to_dict(self.params.controller),
+            limits={"max_abs_P": self.params.limits.max_abs_P, "max_speed_mps": self.params.limits.max_speed_mps},
+        )
 
     def _answer_queries(self) -> None:
         while not self.queries.empty():  # only this thread takes from it
@@ -330,8 +369,10 @@ class Agent:
         error = None
         try:
             if len(ep.ids) != self.task.n_robots or len(set(ep.ids)) != len(ep.ids):
-                raise ConfigError(f"episode names {len(ep.ids)} robots ({len(set(ep.ids))} distinct); "
-                                  f"this robot's scenario has {self.task.n_robots}")
+                raise ConfigError(
+                    f"episode names {len(ep.ids)} robots ({len(set(ep.ids))} distinct); "
+                    f"this robot's scenario has {self.task.n_robots}"
+                )
             if tasks.definition(ep.task).id != self.task.id:
                 raise ConfigError(f"episode is for task {ep.task}, this robot runs {self.task.id}")
             mine = self.task.scenario.to_json()
@@ -339,8 +380,11 @@ class Agent:
                 diff = sorted(k for k in set(mine) | set(ep.scenario) if ep.scenario.get(k) != mine.get(k))
                 raise ConfigError(f"episode's scenario differs from this robot's in {', '.join(diff)}")
             if not ep.realtime:  # a lockstep episode starts from a known state: its own, or launch's
-                c = self.launch_controller if ep.controller is None else controller_from_dict(
-                    ep.controller, base=self.task.preset, where=f"episode {ep.episode}")
+                c = (
+                    self.launch_controller
+                    if ep.controller is None
+                    else controller_from_dict(ep.controller, base=self.task.preset, where=f"episode {ep.episode}")
+                )
                 self.task.check_controller(c, f"episode {ep.episode}")
                 self.params.limits.check(c)
                 self.params.set(c, ep.version)
@@ -353,9 +397,14 @@ class Agent:
             self._follow_cells()  # before answering: the world starts when every robot has answered
         elif error is None:
             self._leave_cells()  # lockstep or the world sensing: no neighbour poses needed
-        self.bus.put(self.keys.ready(self.id), wire.encode(wire.Ready(
-            id=self.id, episode=ep.episode, version=self.params.version, instance=self.instance,
-            error=error)))
+        self.bus.put(
+            self.keys.ready(self.id),
+            wire.encode(
+                wire.Ready(
+                    id=self.id, episode=ep.episode, version=self.params.version, instance=self.instance, error=error
+                )
+            ),
+        )
 
     def _answer_tick(self, payload: bytes) -> bool:
         """A lockstep tick to every robot answered in one call into the C kernel (lcv.kernel's
@@ -371,8 +420,15 @@ class Agent:
         law = self._running_law()
         if not isinstance(law, kernel.ViewLaw):
             return False
-        answer = law.answer_tick(payload, self.clock.time(), self._episode_utf8, self._id_utf8, len(roster.ids),
-                                 roster.index(self.id), self.params.version)
+        answer = law.answer_tick(
+            payload,
+            self.clock.time(),
+            self._episode_utf8,
+            self._id_utf8,
+            len(roster.ids),
+            roster.index(self.id),
+            self.params.version,
+        )
         if answer is None:
             return False
         tick, v, pos, encoded = answer
@@ -491,8 +547,10 @@ class Agent:
         if ep is None or roster is None or ep.pos is None:
             return None
         if ep.pos.shape != (len(roster.ids), 2):
-            self._warn_once("episode-pos", f"episode {ep.episode}: ignored its positions of shape {ep.pos.shape}, "
-                                           f"expected {(len(roster.ids), 2)}")
+            self._warn_once(
+                "episode-pos",
+                f"episode {ep.episode}: ignored its positions of shape {ep.pos.shape}, expected {(len(roster.ids), 2)}",
+            )
             return None
         assert isinstance(ep.pos, wire.Floats)  # as decoded from the wire
         i = roster.index(self.id)
@@ -539,8 +597,11 @@ class Agent:
             which = "the C kernel"
         else:
             law = lean.Law.of(c, self.task.goal_tolerance_m)
-            which = "lcv.lean (" + ("no build of the C kernel here: python -m lcv.kernel makes one)"
-                                    if kernel.prebuilt() is None else "the C kernel does not serve this controller)")
+            which = "lcv.lean (" + (
+                "no build of the C kernel here: python -m lcv.kernel makes one)"
+                if kernel.prebuilt() is None
+                else "the C kernel does not serve this controller)"
+            )
         if which != self._law_runs_on:
             log.info("the law runs on %s", which)
             self._law_runs_on = which
@@ -562,9 +623,15 @@ class Agent:
         return self.safety.apply(v, view.pos)
 
     def _send(self, v: tuple[float, float], tick: int) -> None:
-        cmd = wire.Command(id=self.id, episode=self.episode.episode if self.episode else "", tick=tick,
-                           vel=(float(v[0]), float(v[1])), version=self.params.version,
-                           stamp=self.clock.time(), realtime=bool(self.episode and self.episode.realtime))
+        cmd = wire.Command(
+            id=self.id,
+            episode=self.episode.episode if self.episode else "",
+            tick=tick,
+            vel=(float(v[0]), float(v[1])),
+            version=self.params.version,
+            stamp=self.clock.time(),
+            realtime=bool(self.episode and self.episode.realtime),
+        )
         yaw = self.own_pose[0].yaw if self.own_pose is not None and cmd.realtime else None
         for out in self.outputs:
             out.send(cmd, yaw)
@@ -613,9 +680,20 @@ class Agent:
             self._ack(version, "applied", tick=tick)
 
     def _ack(self, version: int, state: str, reason: str | None = None, tick: int | None = None) -> None:
-        self.bus.put(self.keys.ack(self.id), wire.encode(wire.Ack(
-            id=self.id, version=version, state=state, reason=reason,
-            running=self.params.version, digest=self.params.controller.digest(), tick=tick)))
+        self.bus.put(
+            self.keys.ack(self.id),
+            wire.encode(
+                wire.Ack(
+                    id=self.id,
+                    version=version,
+                    state=state,
+                    reason=reason,
+                    running=self.params.version,
+                    digest=self.params.controller.digest(),
+                    tick=tick,
+                )
+            ),
+        )
 
     def _group(self) -> int:
         """This robot's group in the current episode (-1 before the first episode)."""

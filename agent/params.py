@@ -27,11 +27,12 @@ class SafetyLimits:
         for r, row in enumerate(c.P):
             for k, x in enumerate(row):
                 if abs(x) > self.max_abs_P:
-                    raise ConfigError(f"P[{c.vector_names[r]},{c.scalar_names[k]}] = {x:g} is outside "
-                                      f"this robot's bound |P| <= {self.max_abs_P:g}")
+                    raise ConfigError(
+                        f"P[{c.vector_names[r]},{c.scalar_names[k]}] = {x:g} is outside "
+                        f"this robot's bound |P| <= {self.max_abs_P:g}"
+                    )
         if self.max_speed_mps is not None and c.max_speed_mps > self.max_speed_mps:
-            raise ConfigError(f"max_speed_mps {c.max_speed_mps:g} exceeds this robot's limit "
-                              f"{self.max_speed_mps:g}")
+            raise ConfigError(f"max_speed_mps {c.max_speed_mps:g} exceeds this robot's limit {self.max_speed_mps:g}")
 
 
 def targets(update: ParamsUpdate, rid: str, group: int) -> bool:
@@ -73,9 +74,11 @@ class ParamsState:
         applied = []
         keep = []
         for u, c in self.pending:
-            ready = ((u.at_tick is None and u.at_time is None)
-                     or (u.at_tick is not None and tick is not None and tick >= u.at_tick)
-                     or (u.at_time is not None and now >= u.at_time))
+            ready = (
+                (u.at_tick is None and u.at_time is None)
+                or (u.at_tick is not None and tick is not None and tick >= u.at_tick)
+                or (u.at_time is not None and now >= u.at_time)
+            )
             if ready and u.version > self.version:
                 self.controller, self.version = c, u.version
                 applied.append(u.version)

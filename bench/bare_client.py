@@ -36,8 +36,9 @@ def reply(payload: bytes) -> bytes:
     if not use_wire:
         return payload[:8] + bytes(56)
     tick = wire.decode(payload, keys.tick, wire.Tick)
-    return wire.encode(wire.Command(id=rid, episode=tick.episode, tick=tick.tick, vel=(0.0, 0.0), version=0,
-                                    stamp=0.0, realtime=False))
+    return wire.encode(
+        wire.Command(id=rid, episode=tick.episode, tick=tick.tick, vel=(0.0, 0.0), version=0, stamp=0.0, realtime=False)
+    )
 
 
 with zenoh.open(ZenohOptions(mode="client", connect=(endpoint,), identity=identity).config()) as s:

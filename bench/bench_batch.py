@@ -55,8 +55,24 @@ def main(argv=None) -> int:
         print(f"[{law:5s}] montecarlo antipodal 10000 trials, sequential, engine: best {b:.3f} s, median {m:.3f} s")
     for law in ("c", "numpy"):
         with tempfile.TemporaryDirectory(prefix="lcv-bench-mc-") as out:  # each run overwrites the last (--force)
-            cmd = [sys.executable, "-m", "lcv", "montecarlo", "antipodal", "--trials", "10000",
-                   "--low", "-1", "--high", "1", "--order", "sequential", "--out", out, "--force"]
+            cmd = [
+                sys.executable,
+                "-m",
+                "lcv",
+                "montecarlo",
+                "antipodal",
+                "--trials",
+                "10000",
+                "--low",
+                "-1",
+                "--high",
+                "1",
+                "--order",
+                "sequential",
+                "--out",
+                out,
+                "--force",
+            ]
             env = dict(os.environ, **{kernel.ENV: law})
             b, m = best_of(lambda c=cmd, e=env: subprocess.run(c, check=True, capture_output=True, env=e), args.repeat)
         print(f"[{law:5s}] lcv montecarlo antipodal --trials 10000 (whole command): best {b:.3f} s, median {m:.3f} s")
@@ -67,8 +83,10 @@ def main(argv=None) -> int:
             for law in ("c", "numpy"):
                 with_law(law)
                 b, m = best_of(lambda t=task, p=pos0, v=vel0, o=order: run(t, t.preset, p, v, order=o), args.repeat)
-                print(f"[{law:5s}] {task.id:13s} N={task.n_robots:3d} {task.steps:5d} steps {order:11s}: "
-                      f"best {b:.3f} s, median {m:.3f} s")
+                print(
+                    f"[{law:5s}] {task.id:13s} N={task.n_robots:3d} {task.steps:5d} steps {order:11s}: "
+                    f"best {b:.3f} s, median {m:.3f} s"
+                )
     return 0
 
 

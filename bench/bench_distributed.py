@@ -52,13 +52,25 @@ TASK_OF_SIZE = {4: "antipodal", 15: "cohesion", 40: "flocking", 100: "pattern"}
 #: or lcv's LocalSwarm; clients or agents kept on one CPU each; mutual TLS with the router's access
 #: rules, else plain TCP). "lcv" is LocalSwarm's default. LIKE_FOR_LIKE: the variant each one is
 #: shown as a share of; for lcv and the wire alone, the bare loop pinned alike on the same transport.
-VARIANTS = {"bare tls": ("bare", True, True), "bare tcp": ("bare", True, False),
-            "lcv": ("lcv", True, True), "lcv tcp": ("lcv", True, False),
-            "wire tls": ("wire", True, True), "wire tcp": ("wire", True, False),
-            "bare free": ("bare", False, True), "lcv free": ("lcv", False, True)}
+VARIANTS = {
+    "bare tls": ("bare", True, True),
+    "bare tcp": ("bare", True, False),
+    "lcv": ("lcv", True, True),
+    "lcv tcp": ("lcv", True, False),
+    "wire tls": ("wire", True, True),
+    "wire tcp": ("wire", True, False),
+    "bare free": ("bare", False, True),
+    "lcv free": ("lcv", False, True),
+}
 DEFAULT_VARIANTS = ("bare tls", "bare tcp", "lcv", "lcv tcp", "wire tls")
-LIKE_FOR_LIKE = {"lcv": "bare tls", "lcv tcp": "bare tcp", "wire tls": "bare tls", "wire tcp": "bare tcp",
-                 "lcv free": "bare free", "bare free": "bare tls"}
+LIKE_FOR_LIKE = {
+    "lcv": "bare tls",
+    "lcv tcp": "bare tcp",
+    "wire tls": "bare tls",
+    "wire tcp": "bare tcp",
+    "lcv free": "bare free",
+    "bare free": "bare tls",
+}
 HERE = Path(__file__).resolve().parent
 
 
@@ -76,8 +88,9 @@ def per_step(cpu0: tuple[float, float], steps: int) -> tuple[float, float]:
     return 1e3 * busy / max(steps, 1), 100 * idle / max(busy + idle, 1e-9)
 
 
-def bare_loop(n: int, seconds: float, use_wire: bool = False, pin: bool = False,
-              secure: bool = False) -> tuple[float, float, tuple[float, float]]:
+def bare_loop(
+    n: int, seconds: float, use_wire: bool = False, pin: bool = False, secure: bool = False
+) -> tuple[float, float, tuple[float, float]]:
     """(ticks per second, ms of CPU per tick per client, (machine CPU ms per tick, idle %)) of the
     bare loop with n client processes.
     use_wire: with lcv's codec and nothing else (the world encodes a Tick and decodes every
@@ -89,32 +102,46 @@ def bare_loop(n: int, seconds: float, use_wire: bool = False, pin: bool = False,
         ids = [f"c{i}" for i in range(n)]
         if secure:
             pki.init(pki_dir, ids)
-        return _bare_loop(ids, seconds, use_wire, round_robin_cpus(n) if pin else [],
-                          Path(pki_dir) if secure else None)
+        return _bare_loop(ids, seconds, use_wire, round_robin_cpus(n) if pin else [], Path(pki_dir) if secure else None)
 
 
 def _bare_loop(ids: list[str], seconds: float, use_wire: bool, cpus: list[int], pki_dir: Path | None):
     n = len(ids)
     keys = Keys("bare")
     endpoint = free_endpoint(scheme="tls" if pki_dir else "tcp")
-    world = ZenohOptions(mode="router", listen=(endpoint,),
-                         identity=Identity.load(pki_dir / "world") if pki_dir else None,
-                         acl=trust.acl("bare", ids) if pki_dir else None)
+    world = ZenohOptions(
+        mode="router",
+        listen=(endpoint,),
+        identity=Identity.load(pki_dir / "world") if pki_dir else None,
+        acl=trust.acl("bare", ids) if pki_dir else None,
+    )
     cmd_keys = keys.all_cmd_vel()
     replies: queue.Queue = queue.Queue()
     pos = np.zeros((n, 2))
     with zenoh.open(world.config()) as s:
         alive = set()
-        tok = s.liveliness().declare_subscriber(keys.all_alive("robot"), lambda smp: alive.add(str(smp.key_expr)),
-                                                history=True)
+        tok = s.liveliness().declare_subscriber(
+            keys.all_alive("robot"), lambda smp: alive.add(str(smp.key_expr)), history=True
+        )
         sub = s.declare_subscriber(cmd_keys, lambda smp: replies.put(smp.payload.to_bytes()))
         pub = s.declare_publisher(keys.tick, congestion_control=zenoh.CongestionControl.BLOCK)
         env = dict(os.environ, PYTHONPATH=str(HERE.parent))
-        procs = [subprocess.Popen([sys.executable, str(HERE / "bare_client.py"), endpoint, ids[i],
-                                   *(["--wire"] if use_wire else []),
-                                   *(["--cpu", str(cpus[i])] if cpus else []),
-                                   *(["--identity", str(pki_dir / robot_identity(ids[i]))] if pki_dir else [])],
-                                  start_new_session=True, env=env) for i in range(n)]
+        procs = [
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    str(HERE / "bare_client.py"),
+                    endpoint,
+                    ids[i],
+                    *(["--wire"] if use_wire else []),
+                    *(["--cpu", str(cpus[i])] if cpus else []),
+                    *(["--identity", str(pki_dir / robot_identity(ids[i]))] if pki_dir else []),
+                ],
+                start_new_session=True,
+                env=env,
+            )
+            for i in range(n)
+        ]
         try:
             deadline = time.monotonic() + 60
             while len(alive) < n and time.monotonic() < deadline:
@@ -181,7 +208,7 @@ def thread_cpu_s(pid: int) -> dict[str, float]:
             stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
         except FileNotFoundError:  # the thread ended meanwhile
             continue
-        name = stat[stat.index("(") + 1:stat.rindex(")")]
+        name = stat[stat.index("(") + 1 : stat.rindex(")")]
         fields = stat.rsplit(")", 1)[1].split()
         role = ("main" if tid == str(pid) else "python") if name.startswith("python") else name.rstrip("0123456789-")
         out[role] = out.get(role, 0.0) + (int(fields[11]) + int(fields[12])) / tick
@@ -224,9 +251,12 @@ def realtime(seconds: float, sensing: str = "robots") -> dict:
 
 def _realtime(task, seconds: float, sensing: str, out_dir: Path) -> dict:
     rate = 10.0
-    with LocalSwarm(task, realtime=True, say=lambda *a, **k: None,
-                    world_args=("--rate", str(rate), "--duration", str(seconds), "--out", str(out_dir),
-                                "--sensing", sensing)) as swarm:
+    with LocalSwarm(
+        task,
+        realtime=True,
+        say=lambda *a, **k: None,
+        world_args=("--rate", str(rate), "--duration", str(seconds), "--out", str(out_dir), "--sensing", sensing),
+    ) as swarm:
         warm = min(10.0, seconds / 4)
         time.sleep(warm)
         agents = [p.pid for name, p in swarm.procs.items() if name != "world"]
@@ -241,15 +271,19 @@ def _realtime(task, seconds: float, sensing: str, out_dir: Path) -> dict:
         swarm.procs["world"].wait(timeout=seconds + 120)
     data = json.loads((out_dir / "result.json").read_text())
     agent_ms = sorted(1e3 * (cpu1[p] - cpu0[p]) / ticks for p in agents)
-    return {"ticks": data["steps"], "missed_deadline_fraction": data["missed_deadline_fraction"],
-            "world_overruns": data["world_overruns"],
-            "stale_ticks_total": sum(data["stale_ticks"].values()),
-            "waiting_ticks_total (before a robot's first command)": sum(data.get("waiting_ticks", {}).values()),
-            "agent_cpu_ms_per_step_median": round(agent_ms[len(agent_ms) // 2], 3),
-            "agent_cpu_ms_per_step_max": round(agent_ms[-1], 3),
-            "world_cpu_ms_per_tick": round(1e3 * (cpu1[world] - cpu0[world]) / ticks, 3),
-            "agent_rss_mb_median": round(sorted(rss)[len(rss) // 2], 1), "agent_rss_mb_max": round(max(rss), 1),
-            "world_rss_mb": round(world_rss, 1)}
+    return {
+        "ticks": data["steps"],
+        "missed_deadline_fraction": data["missed_deadline_fraction"],
+        "world_overruns": data["world_overruns"],
+        "stale_ticks_total": sum(data["stale_ticks"].values()),
+        "waiting_ticks_total (before a robot's first command)": sum(data.get("waiting_ticks", {}).values()),
+        "agent_cpu_ms_per_step_median": round(agent_ms[len(agent_ms) // 2], 3),
+        "agent_cpu_ms_per_step_max": round(agent_ms[-1], 3),
+        "world_cpu_ms_per_tick": round(1e3 * (cpu1[world] - cpu0[world]) / ticks, 3),
+        "agent_rss_mb_median": round(sorted(rss)[len(rss) // 2], 1),
+        "agent_rss_mb_max": round(max(rss), 1),
+        "world_rss_mb": round(world_rss, 1),
+    }
 
 
 def main(argv=None) -> int:
@@ -258,42 +292,61 @@ def main(argv=None) -> int:
     ap.add_argument("--realtime-seconds", type=float, default=60.0)
     ap.add_argument("--sizes", type=int, nargs="*", default=[4, 15, 40, 100])
     ap.add_argument("--skip-realtime", action="store_true")
-    ap.add_argument("--rounds", type=int, default=3,
-                    help="lockstep figures: rounds of every variant, alternating order; medians shown")
-    ap.add_argument("--variants", nargs="*", choices=list(VARIANTS), default=list(DEFAULT_VARIANTS),
-                    help="lockstep variants to measure (default: %(default)s; 'free' ones leave the "
-                         "processes to the scheduler)")
+    ap.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="lockstep figures: rounds of every variant, alternating order; medians shown",
+    )
+    ap.add_argument(
+        "--variants",
+        nargs="*",
+        choices=list(VARIANTS),
+        default=list(DEFAULT_VARIANTS),
+        help="lockstep variants to measure (default: %(default)s; 'free' ones leave the processes to the scheduler)",
+    )
     args = ap.parse_args(argv)
     print(host.describe(), flush=True)
     chosen = tuple(args.variants)
     for n in args.sizes:
         runs: dict[str, list] = {what: [] for what in chosen}
         for r in range(args.rounds):  # alternating, so drift between runs falls on all variants alike
-            for what in (chosen if r % 2 == 0 else chosen[::-1]):
+            for what in chosen if r % 2 == 0 else chosen[::-1]:
                 kind, pin, secure = VARIANTS[what]
                 if kind == "lcv":
                     x = lockstep(n, args.seconds, pin=pin, secure=secure)
                     runs[what].append((x["synchronous"], x["sequential"], x["machine"]))
                 else:
-                    rate, client_ms, machine = bare_loop(n, args.seconds, use_wire=kind == "wire", pin=pin,
-                                                         secure=secure)
+                    rate, client_ms, machine = bare_loop(
+                        n, args.seconds, use_wire=kind == "wire", pin=pin, secure=secure
+                    )
                     runs[what].append((rate, client_ms, machine))
         rate = {what: median(x[0] for x in v) for what, v in runs.items()}
         print(f"N={n:3d} ({TASK_OF_SIZE[n]}), synchronous lockstep, medians of {args.rounds} rounds:", flush=True)
         for what, v in runs.items():
             base = LIKE_FOR_LIKE.get(what)
             share = f"{100 * rate[what] / rate[base]:.1f} % of {base}; " if base in rate else ""
-            extra = (f"; sequential {median(x[1] for x in v):.1f}" if VARIANTS[what][0] == "lcv" else
-                     f"; {median(x[1] for x in v):.3f} ms CPU per tick per client")
-            print(f"  {what:13s} {rate[what]:8.1f} steps/s ({share}runs {', '.join(f'{x[0]:.0f}' for x in v)})"
-                  f"{extra}; machine CPU per step {median(x[2][0] for x in v):.2f} ms, idle "
-                  f"{median(x[2][1] for x in v):.0f} %", flush=True)
+            extra = (
+                f"; sequential {median(x[1] for x in v):.1f}"
+                if VARIANTS[what][0] == "lcv"
+                else f"; {median(x[1] for x in v):.3f} ms CPU per tick per client"
+            )
+            print(
+                f"  {what:13s} {rate[what]:8.1f} steps/s ({share}runs {', '.join(f'{x[0]:.0f}' for x in v)})"
+                f"{extra}; machine CPU per step {median(x[2][0] for x in v):.2f} ms, idle "
+                f"{median(x[2][1] for x in v):.0f} %",
+                flush=True,
+            )
     rate, split = cpu_split()
     for who, roles in split.items():
-        parts = ", ".join(f"{role} {ms:.3f}" for role, ms in sorted(roles.items(), key=lambda kv: -kv[1])
-                          if ms >= 0.005)
-        print(f"CPU per lockstep step, N=4 synchronous ({rate:.0f} steps/s), {who}"
-              f"{' (each)' if who == 'agent' else ''}: {sum(roles.values()):.3f} ms = {parts}", flush=True)
+        parts = ", ".join(
+            f"{role} {ms:.3f}" for role, ms in sorted(roles.items(), key=lambda kv: -kv[1]) if ms >= 0.005
+        )
+        print(
+            f"CPU per lockstep step, N=4 synchronous ({rate:.0f} steps/s), {who}"
+            f"{' (each)' if who == 'agent' else ''}: {sum(roles.values()):.3f} ms = {parts}",
+            flush=True,
+        )
     if not args.skip_realtime:
         for sensing in ("robots", "world"):
             print(f"before the real-time run: {host.speed()}", flush=True)

@@ -28,8 +28,10 @@ import host
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-BARE_CLIENT = ("import zenoh\nc = zenoh.Config()\nc.insert_json5('scouting/multicast/enabled', 'false')\n"
-               "c.insert_json5('transport/shared_memory/enabled', 'false')\ns = zenoh.open(c)")
+BARE_CLIENT = (
+    "import zenoh\nc = zenoh.Config()\nc.insert_json5('scouting/multicast/enabled', 'false')\n"
+    "c.insert_json5('transport/shared_memory/enabled', 'false')\ns = zenoh.open(c)"
+)
 STEPS = [
     ("python", "pass"),
     ("+ msgpack", "import msgpack"),
@@ -83,8 +85,13 @@ def swarm_memory(agent_python: str | None, cwd: Path | None = None) -> tuple[lis
     here = os.getcwd()
     os.chdir(cwd or here)
     try:
-        with LocalSwarm(tasks.get("antipodal"), realtime=True, world_args=("--duration", "30"),
-                        say=lambda *a, **k: None, agent_python=agent_python) as swarm:
+        with LocalSwarm(
+            tasks.get("antipodal"),
+            realtime=True,
+            world_args=("--duration", "30"),
+            say=lambda *a, **k: None,
+            agent_python=agent_python,
+        ) as swarm:
             time.sleep(6.0)
             return [memory_mb(swarm.procs[rid].pid) for rid in swarm.ids], memory_mb(swarm.procs["world"].pid)
     finally:
@@ -93,8 +100,10 @@ def swarm_memory(agent_python: str | None, cwd: Path | None = None) -> tuple[lis
 
 def show(label: str, agents: list[dict], world: dict | None) -> None:
     each = ", ".join(f"{a['rss']:.1f}" for a in agents)
-    print(f"{label}: agents RSS {each} MB (PSS {agents[0]['pss']:.1f}, private {agents[0]['private']:.1f})"
-          + (f"; world RSS {world['rss']:.1f} MB" if world else ""))
+    print(
+        f"{label}: agents RSS {each} MB (PSS {agents[0]['pss']:.1f}, private {agents[0]['private']:.1f})"
+        + (f"; world RSS {world['rss']:.1f} MB" if world else "")
+    )
 
 
 def main(argv=None) -> int:
@@ -105,7 +114,7 @@ def main(argv=None) -> int:
     print(f"bare zenoh client session (the baseline)          {rss_after(sys.executable, BARE_CLIENT):6.1f} MB")
     prev = 0.0
     for k in range(len(STEPS)):
-        mb = rss_after(sys.executable, "\n".join(code for _, code in STEPS[:k + 1]))
+        mb = rss_after(sys.executable, "\n".join(code for _, code in STEPS[: k + 1]))
         print(f"{STEPS[k][0]:50s} {mb:6.1f} MB  ({mb - prev:+.1f})")
         prev = mb
     show("running, this interpreter (antipodal, real time, TLS)", *swarm_memory(None))

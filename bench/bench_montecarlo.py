@@ -36,8 +36,14 @@ def one_run(tree: Path, out: Path, bytecode_cache: bool) -> float:
     else:
         env["PYTHONDONTWRITEBYTECODE"] = "1"
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "lcv", *COMMAND, "--out", str(out), "--force"], cwd=tree,
-                   env=env, check=True, stdout=subprocess.DEVNULL, timeout=120)
+    subprocess.run(
+        [sys.executable, "-m", "lcv", *COMMAND, "--out", str(out), "--force"],
+        cwd=tree,
+        env=env,
+        check=True,
+        stdout=subprocess.DEVNULL,
+        timeout=120,
+    )
     wall = time.perf_counter() - t0
     if not (out / "histogram.png").is_file():
         raise SystemExit(f"{tree}: no histogram written")
@@ -53,8 +59,11 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="lcv-bench-mc-") as tmp:
         if args.baseline_rev:
             base = Path(tmp) / "baseline"
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(base), args.baseline_rev],
-                           check=True, capture_output=True)
+            subprocess.run(
+                ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(base), args.baseline_rev],
+                check=True,
+                capture_output=True,
+            )
             trees[f"baseline {args.baseline_rev}"] = base
         try:
             print(f"{host.describe()}; lcv {' '.join(COMMAND)}", flush=True)
@@ -69,13 +78,17 @@ def main(argv=None) -> int:
                         times[name].append(one_run(tree, Path(tmp) / name.replace(" ", "_"), cache))
                 label = "with the bytecode cache" if cache else "PYTHONDONTWRITEBYTECODE=1"
                 for name, ts in times.items():
-                    print(f"  {label:26s} {name:22s} median {statistics.median(ts):.3f} s over {len(ts)} "
-                          f"runs (min {min(ts):.3f}, max {max(ts):.3f})")
+                    print(
+                        f"  {label:26s} {name:22s} median {statistics.median(ts):.3f} s over {len(ts)} "
+                        f"runs (min {min(ts):.3f}, max {max(ts):.3f})"
+                    )
             print(f"at the end: {host.speed()}")
         finally:
             if args.baseline_rev:
-                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(Path(tmp) / "baseline")],
-                               capture_output=True)
+                subprocess.run(
+                    ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(Path(tmp) / "baseline")],
+                    capture_output=True,
+                )
     return 0
 
 

@@ -57,11 +57,27 @@ def cpu_s(pid: int) -> float:
 def wire_recording(n: int, seconds: float) -> dict:
     """lcv record on a running swarm of n agents: CPU share, MB per robot-minute, drops."""
     task = tasks.get(TASK_OF_SIZE[n])
-    with tempfile.TemporaryDirectory() as d, LocalSwarm(task, realtime=True, say=QUIET,
-                                                         world_args=("--duration", str(seconds + 30))) as swarm:
+    with (
+        tempfile.TemporaryDirectory() as d,
+        LocalSwarm(task, realtime=True, say=QUIET, world_args=("--duration", str(seconds + 30))) as swarm,
+    ):
         out = Path(d) / "wire.mcap"
-        p = subprocess.Popen([sys.executable, "-m", "lcv", "record", "--swarm", swarm.swarm, "--duration",
-                              str(seconds), "--out", str(out)], stdout=subprocess.PIPE, text=True)
+        p = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "lcv",
+                "record",
+                "--swarm",
+                swarm.swarm,
+                "--duration",
+                str(seconds),
+                "--out",
+                str(out),
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         time.sleep(1.0)
         c0, t0 = cpu_s(p.pid), time.monotonic()
         text = ""
@@ -73,8 +89,11 @@ def wire_recording(n: int, seconds: float) -> dict:
             time.sleep(0.2)
         text = p.communicate()[0]
         mb = out.stat().st_size / 2**20
-    return {"cpu_share": (c1 - c0) / max(1e-9, t1 - t0), "mb_per_robot_min": mb / (n * seconds / 60),
-            "summary": text.strip().splitlines()[-1]}
+    return {
+        "cpu_share": (c1 - c0) / max(1e-9, t1 - t0),
+        "mb_per_robot_min": mb / (n * seconds / 60),
+        "summary": text.strip().splitlines()[-1],
+    }
 
 
 def main() -> None:
@@ -88,8 +107,10 @@ def main() -> None:
         print(f"world recording.mcap, N = {n}: {mb:.3f} MB per robot-minute, {ms:.2f} ms of CPU per tick")
     for n in args.sizes:
         r = wire_recording(n, args.seconds)
-        print(f"lcv record, N = {n} agents at 10 Hz for {args.seconds:g} s: {r['cpu_share']:.1%} of a core, "
-              f"{r['mb_per_robot_min']:.2f} MB per robot-minute; {r['summary']}")
+        print(
+            f"lcv record, N = {n} agents at 10 Hz for {args.seconds:g} s: {r['cpu_share']:.1%} of a core, "
+            f"{r['mb_per_robot_min']:.2f} MB per robot-minute; {r['summary']}"
+        )
 
 
 if __name__ == "__main__":

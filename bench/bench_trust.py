@@ -51,8 +51,13 @@ def realtime_cpu(secure: bool, seconds: float) -> dict:
 
 def _realtime_cpu(secure: bool, seconds: float, out: Path) -> dict:
     task = tasks.make("antipodal", {"steps": 100000})
-    with LocalSwarm(task, realtime=True, say=QUIET, secure=secure,
-                    world_args=("--rate", "10", "--duration", str(seconds), "--out", str(out))) as swarm:
+    with LocalSwarm(
+        task,
+        realtime=True,
+        say=QUIET,
+        secure=secure,
+        world_args=("--rate", "10", "--duration", str(seconds), "--out", str(out)),
+    ) as swarm:
         time.sleep(2.0)
         pids = {name: p.pid for name, p in swarm.procs.items()}
         before = {name: sum(thread_cpu_s(pid).values()) for name, pid in pids.items()}
@@ -77,11 +82,16 @@ def main(argv=None) -> int:
         s = {sec: start_time(n, sec) for sec in (True, False)}
         print(f"N={n:3d} start: secured {s[True]:.2f} s (identities made in it), insecure {s[False]:.2f} s", flush=True)
         r = {sec: lockstep_rate(n, sec, args.seconds) for sec in (True, False)}
-        print(f"N={n:3d} lockstep synchronous: secured {r[True]:.1f} steps/s, insecure {r[False]:.1f} steps/s "
-              f"({100 * r[True] / r[False]:.0f} %)", flush=True)
+        print(
+            f"N={n:3d} lockstep synchronous: secured {r[True]:.1f} steps/s, insecure {r[False]:.1f} steps/s "
+            f"({100 * r[True] / r[False]:.0f} %)",
+            flush=True,
+        )
     rt = {sec: realtime_cpu(sec, args.realtime_seconds) for sec in (True, False)}
-    print(f"real time, 4 agents at 10 Hz: CPU per agent step secured {rt[True]['agent_ms_per_step']:.3f} ms, "
-          f"insecure {rt[False]['agent_ms_per_step']:.3f} ms")
+    print(
+        f"real time, 4 agents at 10 Hz: CPU per agent step secured {rt[True]['agent_ms_per_step']:.3f} ms, "
+        f"insecure {rt[False]['agent_ms_per_step']:.3f} ms"
+    )
     return 0
 
 

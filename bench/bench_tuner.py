@@ -29,8 +29,19 @@ def one(task, evaluator, profile, calls, seed):
     space = full_space(task.preset, -0.8, 0.8)
     with tempfile.TemporaryDirectory(prefix="lcv-bench-tune-") as out:
         t0 = time.perf_counter()
-        s = tune(task, space, "bo", evaluator, Path(out), calls=calls, initial=10, seed=seed, order="sequential",
-                 bo_profile=profile, show_progress=False)
+        s = tune(
+            task,
+            space,
+            "bo",
+            evaluator,
+            Path(out),
+            calls=calls,
+            initial=10,
+            seed=seed,
+            order="sequential",
+            bo_profile=profile,
+            show_progress=False,
+        )
         return time.perf_counter() - t0, s
 
 
@@ -46,18 +57,22 @@ def main(argv=None) -> int:
     for profile in optimizers.BO_PROFILES:
         for seed in args.seeds:
             wall, s = one(task, batch, profile, args.calls, seed)
-            print(f"batch       BO {profile:7s} seed {seed}: {args.calls} evaluations in {wall:6.1f} s "
-                  f"(optimizer {s['optimizer_s']:6.1f} s, episodes {s['episode_s']:5.2f} s), best {s['best_cost']:.3f}",
-                  flush=True)
+            print(
+                f"batch       BO {profile:7s} seed {seed}: {args.calls} evaluations in {wall:6.1f} s "
+                f"(optimizer {s['optimizer_s']:6.1f} s, episodes {s['episode_s']:5.2f} s), best {s['best_cost']:.3f}",
+                flush=True,
+            )
     if not args.skip_distributed:
         from lcv.deploy.local import LocalSwarm
 
         with LocalSwarm(task, say=lambda *a, **k: None) as swarm:
             dist = DistributedEvaluator(swarm, task.preset, "sequential", [0])
             wall, s = one(task, dist, optimizers.DEFAULT_BO_PROFILE, args.calls, args.seeds[0])
-        print(f"distributed BO {optimizers.DEFAULT_BO_PROFILE:7s} seed {args.seeds[0]}: "
-              f"{args.calls} evaluations in {wall:6.1f} s "
-              f"(optimizer {s['optimizer_s']:6.1f} s, episodes {s['episode_s']:5.2f} s), best {s['best_cost']:.3f}")
+        print(
+            f"distributed BO {optimizers.DEFAULT_BO_PROFILE:7s} seed {args.seeds[0]}: "
+            f"{args.calls} evaluations in {wall:6.1f} s "
+            f"(optimizer {s['optimizer_s']:6.1f} s, episodes {s['episode_s']:5.2f} s), best {s['best_cost']:.3f}"
+        )
     return 0
 
 

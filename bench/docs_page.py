@@ -22,30 +22,46 @@ import host  # noqa: E402
 
 #: (title, what it measures and against what, script and arguments, quick arguments)
 BENCHES = [
-    ("The batch engine",
-     "Wall times of each task's preset episode in both orders and of the 10,000-trial antipodal Monte "
-     "Carlo, with the law compiled (lcv.kernel) beside numpy's law (the baseline), in the same run.",
-     ["bench_batch.py", "--repeat", "3"], ["bench_batch.py", "--repeat", "1"]),
-    ("The Monte Carlo command, whole",
-     "`lcv montecarlo antipodal --trials 10000` as a user runs it (a fresh interpreter, the histogram "
-     "written): median and range, with and without the bytecode cache.",
-     ["bench_montecarlo.py", "--runs", "5"], ["bench_montecarlo.py", "--runs", "2"]),
-    ("Lockstep through robot processes",
-     "Steps per second with one OS process per robot, beside a bare zenoh-python lockstep loop over the "
-     "same mutual TLS and access rules (the baseline), rounds alternating.",
-     ["bench_distributed.py", "--seconds", "5", "--skip-realtime"],
-     ["bench_distributed.py", "--seconds", "2", "--sizes", "4", "15", "--rounds", "1", "--skip-realtime"]),
-    ("Memory of an agent process",
-     "Resident memory of each agent of a real-time swarm in a robot's venv as `lcv deploy` installs it, "
-     "beside a bare zenoh client session.",
-     ["bench_memory.py"], ["bench_memory.py"]),
+    (
+        "The batch engine",
+        "Wall times of each task's preset episode in both orders and of the 10,000-trial antipodal Monte "
+        "Carlo, with the law compiled (lcv.kernel) beside numpy's law (the baseline), in the same run.",
+        ["bench_batch.py", "--repeat", "3"],
+        ["bench_batch.py", "--repeat", "1"],
+    ),
+    (
+        "The Monte Carlo command, whole",
+        "`lcv montecarlo antipodal --trials 10000` as a user runs it (a fresh interpreter, the histogram "
+        "written): median and range, with and without the bytecode cache.",
+        ["bench_montecarlo.py", "--runs", "5"],
+        ["bench_montecarlo.py", "--runs", "2"],
+    ),
+    (
+        "Lockstep through robot processes",
+        "Steps per second with one OS process per robot, beside a bare zenoh-python lockstep loop over the "
+        "same mutual TLS and access rules (the baseline), rounds alternating.",
+        ["bench_distributed.py", "--seconds", "5", "--skip-realtime"],
+        ["bench_distributed.py", "--seconds", "2", "--sizes", "4", "15", "--rounds", "1", "--skip-realtime"],
+    ),
+    (
+        "Memory of an agent process",
+        "Resident memory of each agent of a real-time swarm in a robot's venv as `lcv deploy` installs it, "
+        "beside a bare zenoh client session.",
+        ["bench_memory.py"],
+        ["bench_memory.py"],
+    ),
 ]
 
 
 def run(args: list[str], timeout_s: float) -> tuple[str, float]:
     t0 = time.monotonic()
-    r = subprocess.run([sys.executable, str(HERE / args[0]), *args[1:]], capture_output=True, text=True,
-                       timeout=timeout_s, stdin=subprocess.DEVNULL)
+    r = subprocess.run(
+        [sys.executable, str(HERE / args[0]), *args[1:]],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        stdin=subprocess.DEVNULL,
+    )
     text = r.stdout.rstrip()
     if r.returncode != 0:
         text += f"\n(exit code {r.returncode})\n" + r.stderr.strip()[-2000:]
@@ -58,17 +74,34 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer rounds and sizes")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds for each benchmark at most")
     args = ap.parse_args(argv)
-    lines = ["# Benchmarks", "",
-             f"One run of `python3 bench/docs_page.py{' --quick' if args.quick else ''}` on "
-             f"{time.strftime('%Y-%m-%d')}, on this machine:", "", f"    {host.describe()}", "",
-             "A shared or virtual host's speed changes while it runs, so each benchmark prints the host's "
-             "speed and measures its baseline in the same run: compare a figure with the one beside it, "
-             "not with a figure of another run. Run the script again to replace this page.", ""]
+    lines = [
+        "# Benchmarks",
+        "",
+        f"One run of `python3 bench/docs_page.py{' --quick' if args.quick else ''}` on "
+        f"{time.strftime('%Y-%m-%d')}, on this machine:",
+        "",
+        f"    {host.describe()}",
+        "",
+        "A shared or virtual host's speed changes while it runs, so each benchmark prints the host's "
+        "speed and measures its baseline in the same run: compare a figure with the one beside it, "
+        "not with a figure of another run. Run the script again to replace this page.",
+        "",
+    ]
     for title, what, full, quick in BENCHES:
         print(f"{title} ...", file=sys.stderr, flush=True)
         text, took = run(quick if args.quick else full, args.timeout)
-        lines += [f"## {title}", "", what, "", f"`python3 bench/{' '.join(quick if args.quick else full)}` "
-                  f"({took:.0f} s):", "", "```text", text, "```", ""]
+        lines += [
+            f"## {title}",
+            "",
+            what,
+            "",
+            f"`python3 bench/{' '.join(quick if args.quick else full)}` ({took:.0f} s):",
+            "",
+            "```text",
+            text,
+            "```",
+            "",
+        ]
     Path(args.out).write_text("\n".join(lines))
     print(f"wrote {args.out}", file=sys.stderr)
     return 0

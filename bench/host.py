@@ -61,8 +61,7 @@ def speed() -> str:
 
 def describe() -> str:
     """The machine and its speed now, one line (``machine: ...``)."""
-    return (f"machine: {cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
-            f"{speed()}")
+    return f"machine: {cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()}; {speed()}"
 
 
 if __name__ == "__main__":

@@ -42,8 +42,9 @@ def bo_tune(task, ev, space: Space, hand: float, seed: int) -> tuple[float, np.n
     scales (unit box) of the GP fitted on all its trials (replayed into a fresh optimizer
     without a budget, so it fits the GP on every point)."""
     with tempfile.TemporaryDirectory(prefix="lcv-bench-") as out:
-        s = tune(task, space, "bo", ev, Path(out), calls=100, initial=10, seed=seed, order="sequential",
-                 show_progress=False)
+        s = tune(
+            task, space, "bo", ev, Path(out), calls=100, initial=10, seed=seed, order="sequential", show_progress=False
+        )
         trials = read_trials(Path(out) / TRIALS)
     opt = optimizers.make("bo", space, seed, 10, reference_cost=hand)
     opt.replay([np.array([t["x"][n] for n in space.names]) for t in trials], [t["cost"] for t in trials])
@@ -56,8 +57,10 @@ def valley(ev, space: Space, label: str, cost: float, x: np.ndarray, mc_best: fl
     rng = np.random.default_rng(1)
     for step in (0.005, 0.01, 0.02, 0.05, 0.1):
         y = costs(ev, space, x + rng.normal(0.0, step * (HIGH - LOW), (200, len(x))))
-        print(f"  step {step:5.3f} of the width: median {np.median(y):7.2f}, 10th percentile "
-              f"{np.percentile(y, 10):7.2f}, below {mc_best:.3f}: {np.mean(y < mc_best):5.1%}")
+        print(
+            f"  step {step:5.3f} of the width: median {np.median(y):7.2f}, 10th percentile "
+            f"{np.percentile(y, 10):7.2f}, below {mc_best:.3f}: {np.mean(y < mc_best):5.1%}"
+        )
 
 
 def main(argv=None) -> int:
@@ -79,8 +82,13 @@ def main(argv=None) -> int:
     c = montecarlo(task, task.preset, args.samples, LOW, HIGH)[1]
     cap = optimizers.COST_CAP_FACTOR * hand
     print(f"{args.samples} uniform P in [{LOW}, {HIGH}]^12: median {np.median(c):.1f}")
-    for label, q in [("the Monte Carlo's best", mc_best), ("hand-tuned", hand), ("", 300.0),
-                     ("BO's cost cap", cap), ("the plateau's top", 410.0)]:
+    for label, q in [
+        ("the Monte Carlo's best", mc_best),
+        ("hand-tuned", hand),
+        ("", 300.0),
+        ("BO's cost cap", cap),
+        ("the plateau's top", 410.0),
+    ]:
         print(f"  below {q:8.3f} {label:22s}: {np.mean(c < q):7.2%}")
 
     best, best_x = np.inf, None
@@ -95,8 +103,11 @@ def main(argv=None) -> int:
             es.tell(list(X), list(y))
             if y.min() < run_best:
                 run_best, run_x = y.min(), X[np.argmin(y)]
-        print(f"CMA-ES run {run}: best {run_best:.3f} after {40 * args.generations} evaluations "
-              f"({time.perf_counter() - t0:.0f} s)", flush=True)
+        print(
+            f"CMA-ES run {run}: best {run_best:.3f} after {40 * args.generations} evaluations "
+            f"({time.perf_counter() - t0:.0f} s)",
+            flush=True,
+        )
         if run_best < best:
             best, best_x = run_best, run_x
 

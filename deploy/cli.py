@@ -55,8 +55,10 @@ def cmd_tasks(args) -> int:
     d = tasks.definition(args.show)
     c = t.preset
     print(f"{t.id}: {t.summary}")
-    print(f"  robots {t.n_robots}, dt {t.dt_s:g} s, {t.steps} steps, sensing {t.sensing.range_m:g} m "
-          f"(no neighbour: {t.sensing.nn_default_m:g} m)")
+    print(
+        f"  robots {t.n_robots}, dt {t.dt_s:g} s, {t.steps} steps, sensing {t.sensing.range_m:g} m "
+        f"(no neighbour: {t.sensing.nn_default_m:g} m)"
+    )
     print(f"  speed: {c.speed_rule} to {c.max_speed_mps:g} m/s; v = {c.gain:g} * sum_j (P @ S)_j V_j")
     if t.goal_tolerance_m is not None:
         print(f"  a robot within {t.goal_tolerance_m:g} m of its goal stops")
@@ -92,22 +94,34 @@ def cmd_run(args) -> int:
     else:
         from lcv.deploy.local import distributed_episode
 
-        result = distributed_episode(task, controller, order=args.order, seed=args.seed, steps=steps,
-                                     quiet=args.json, log_dir=out / "logs", pin_agents=args.pin_agents)
+        result = distributed_episode(
+            task,
+            controller,
+            order=args.order,
+            seed=args.seed,
+            steps=steps,
+            quiet=args.json,
+            log_dir=out / "logs",
+            pin_agents=args.pin_agents,
+        )
     data = write_run(result, out)
     if args.json:
         print(json_text(data))
     else:
         cost = "n/a (task has no cost)" if data["cost"] is None else f"{data['cost']:.3f}"
-        print(f"{task.id}: {args.engine} engine, {args.order} order, seed {args.seed}, "
-              f"{data['steps']} steps in {data['wall_s']:.2f} s")
+        print(
+            f"{task.id}: {args.engine} engine, {args.order} order, seed {args.seed}, "
+            f"{data['steps']} steps in {data['wall_s']:.2f} s"
+        )
         print(f"  cost {cost}" + (f"  ({human(data['cost_terms'])})" if data["cost_terms"] else ""))
         for k, v in data["metrics"].items():
             print(f"  {k:32s} {human(v)}")
         held = data.get("geofence_held")
         if held is not None:
-            print(f"  geofence ({task.geofence_m:g} m): held {sum(held)} commands of "
-                  f"{sum(1 for n in held if n)} of {len(held)} robots at its edge")
+            print(
+                f"  geofence ({task.geofence_m:g} m): held {sum(held)} commands of "
+                f"{sum(1 for n in held if n)} of {len(held)} robots at its edge"
+            )
         print(f"  wrote {out}/result.json and {data['picture']}")
     return 0
 
@@ -123,21 +137,25 @@ def cmd_montecarlo(args) -> int:
     if not args.low < args.high:
         raise UserError(f"bounds: low ({args.low:g}) must be below high ({args.high:g})")
     out = output_dir(args.out, _default_out(task.name, "montecarlo", args.order, f"s{args.seed}"), args.force)
-    summary, costs = montecarlo(task, controller, args.trials, args.low, args.high, seed=args.seed,
-                                order=args.order, threshold=args.threshold)
+    summary, costs = montecarlo(
+        task, controller, args.trials, args.low, args.high, seed=args.seed, order=args.order, threshold=args.threshold
+    )
     marks = {"hand-tuned": summary["preset_cost"]}
     if args.mark is not None:
         marks["marked"] = args.mark
-    title = (f"{task.id}: {args.trials} random P in [{args.low:g}, {args.high:g}] "
-             f"({args.order}); min {summary['min']:.1f}")
+    title = (
+        f"{task.id}: {args.trials} random P in [{args.low:g}, {args.high:g}] ({args.order}); min {summary['min']:.1f}"
+    )
     summary["picture"] = str(histogram_png(costs, out / "histogram.png", title, marks))
     write_json(out / "summary.json", summary)
     if args.json:
         print(json_text(summary))
     else:
-        print(f"{task.id}: {args.trials} trials in {summary['wall_s']:.2f} s; min {summary['min']:.3f}, "
-              f"median {summary['median']:.3f}, {100 * summary['fraction_below_threshold']:.2f}% below "
-              f"{summary['threshold']:.3f}")
+        print(
+            f"{task.id}: {args.trials} trials in {summary['wall_s']:.2f} s; min {summary['min']:.3f}, "
+            f"median {summary['median']:.3f}, {100 * summary['fraction_below_threshold']:.2f}% below "
+            f"{summary['threshold']:.3f}"
+        )
         print(f"  wrote {out}/summary.json and {summary['picture']}")
     return 0
 
@@ -147,8 +165,12 @@ def _add_common_run(p, steps=True):
     p.add_argument("task", help="task name or id (see 'lcv tasks')")
     tasks.add_scenario_arguments(p)
     p.add_argument("--params", metavar="FILE.toml", help="params file over the task's preset")
-    p.add_argument("--order", choices=ORDERS, default="sequential",
-                   help="update order within a tick (default: sequential, as the authors ran it)")
+    p.add_argument(
+        "--order",
+        choices=ORDERS,
+        default="sequential",
+        help="update order within a tick (default: sequential, as the authors ran it)",
+    )
     p.add_argument("--seed", type=int, default=0, help="spawn seed (default 0)")
     if steps:
         p.add_argument("--steps", type=int, help="ticks to run (default: the task's)")
@@ -159,20 +181,34 @@ def _add_common_run(p, steps=True):
 
 def add_pin_argument(p: argparse.ArgumentParser) -> None:
     """``--no-pin``, for every command that launches a local swarm (``LocalSwarm(pin_agents=...)``)."""
-    p.add_argument("--no-pin", dest="pin_agents", action="store_false", default=None,
-                   help="lockstep through processes: leave each agent where the scheduler puts it (default: "
-                        "each kept on one CPU, round robin, which runs faster with more robots than cores)")
+    p.add_argument(
+        "--no-pin",
+        dest="pin_agents",
+        action="store_false",
+        default=None,
+        help="lockstep through processes: leave each agent where the scheduler puts it (default: "
+        "each kept on one CPU, round robin, which runs faster with more robots than cores)",
+    )
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser; with ``command`` (one of ROLE_COMMANDS or a built-in), only that command's
     module is imported (each role's imports cost start-up: 0.1 s for all of them)."""
-    ap = argparse.ArgumentParser(prog="lcv", description=(
-        "lcv-swarm: decentralised multi-robot control with v = sum_j (P @ S)_j V_j. "
-        "Each role (agent, world, tuner) is a subcommand."))
-    ap.add_argument("--task-module", action="append", default=[], metavar="MODULE",
-                    help="import MODULE, which registers tasks of its own (repeatable; also "
-                         f"${tasks.MODULES_ENV}, comma-separated)")
+    ap = argparse.ArgumentParser(
+        prog="lcv",
+        description=(
+            "lcv-swarm: decentralised multi-robot control with v = sum_j (P @ S)_j V_j. "
+            "Each role (agent, world, tuner) is a subcommand."
+        ),
+    )
+    ap.add_argument(
+        "--task-module",
+        action="append",
+        default=[],
+        metavar="MODULE",
+        help="import MODULE, which registers tasks of its own (repeatable; also "
+        f"${tasks.MODULES_ENV}, comma-separated)",
+    )
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("tasks", help="list tasks, or show one's measurements, P and cost")
@@ -184,8 +220,12 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="run one episode and write its picture and metrics")
     _add_common_run(p)
-    p.add_argument("--engine", choices=["batch", "distributed"], default="batch",
-                   help="batch: in-process, vectorised; distributed: one OS process per robot over Zenoh")
+    p.add_argument(
+        "--engine",
+        choices=["batch", "distributed"],
+        default="batch",
+        help="batch: in-process, vectorised; distributed: one OS process per robot over Zenoh",
+    )
     add_pin_argument(p)
     p.set_defaults(func=cmd_run, needs=("viz", "record"))
 
@@ -194,8 +234,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--trials", type=int, default=10000, help="random parameter sets (default 10000)")
     p.add_argument("--low", type=float, default=-1.0, help="lower bound of every entry (default -1)")
     p.add_argument("--high", type=float, default=1.0, help="upper bound of every entry (default 1)")
-    p.add_argument("--threshold", type=float,
-                   help="report the fraction of trials below this cost (default: the preset's cost)")
+    p.add_argument(
+        "--threshold", type=float, help="report the fraction of trials below this cost (default: the preset's cost)"
+    )
     p.add_argument("--mark", type=float, help="mark this cost on the histogram (e.g. a tuned result)")
     p.set_defaults(func=cmd_montecarlo, needs=("viz",))
 
@@ -205,13 +246,23 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 #: The module that adds each role's subcommand (each has ``register(subparsers)``).
 ROLE_COMMANDS: dict[str, str] = {
-    "agent": "lcv.agent.cli", "world": "lcv.world.cli", "up": "lcv.deploy.up", "params": "lcv.deploy.params",
-    "estop": "lcv.deploy.estop", "status": "lcv.deploy.status", "pki": "lcv.deploy.pki_cli",
+    "agent": "lcv.agent.cli",
+    "world": "lcv.world.cli",
+    "up": "lcv.deploy.up",
+    "params": "lcv.deploy.params",
+    "estop": "lcv.deploy.estop",
+    "status": "lcv.deploy.status",
+    "pki": "lcv.deploy.pki_cli",
     "echo": "lcv.deploy.tools",
-    "tune": "lcv.deploy.tune_cli", "report": "lcv.deploy.tune_cli", "deploy": "lcv.deploy.deploy_cli",
-    "record": "lcv.deploy.record", "replay": "lcv.deploy.replay", "view": "lcv.deploy.view",
+    "tune": "lcv.deploy.tune_cli",
+    "report": "lcv.deploy.tune_cli",
+    "deploy": "lcv.deploy.deploy_cli",
+    "record": "lcv.deploy.record",
+    "replay": "lcv.deploy.replay",
+    "view": "lcv.deploy.view",
     "lab-sim": "lcv.world.lab.cli",
-    "experiment": "lcv.tuner.experiments"}
+    "experiment": "lcv.tuner.experiments",
+}
 BUILT_IN = ("tasks", "run", "montecarlo")
 
 

@@ -43,9 +43,17 @@ def say(msg: str) -> None:
 
 def layout(inv: Inventory, host: str) -> dict[str, str]:
     d = inv.host(host).dir.rstrip("/")
-    return {"dir": d, "venv": f"{d}/venv", "python": f"{d}/venv/bin/python", "wheels": f"{d}/wheels",
-            "inventory": f"{d}/inventory.json", "identity": f"{d}/identity", "installed": f"{d}/installed.json",
-            "run": f"{d}/run", "log": f"{d}/log"}
+    return {
+        "dir": d,
+        "venv": f"{d}/venv",
+        "python": f"{d}/venv/bin/python",
+        "wheels": f"{d}/wheels",
+        "inventory": f"{d}/inventory.json",
+        "identity": f"{d}/identity",
+        "installed": f"{d}/installed.json",
+        "run": f"{d}/run",
+        "log": f"{d}/log",
+    }
 
 
 def agent_command(inv: Inventory, host: str, rid: str) -> str:
@@ -53,11 +61,37 @@ def agent_command(inv: Inventory, host: str, rid: str) -> str:
     # the task by id, resolved here: a bare name would have every robot scan its installed
     # packages' entry points for newer versions (3.2 MB of an agent's memory for importlib.metadata)
     task = tasks.definition(inv.task).id
-    agent = [p["python"], "-m", "lcv.agent", "--swarm", inv.deploy.swarm, "--id", rid, "--task", task,
-             "--inventory", p["inventory"], "--connect", f"tls/{inv.world_address}:{inv.world_port}",
-             "--identity", f"{p['identity']}/robot-{rid}", "--wait-for-world", "inf", "-v"]
-    sup = [p["python"], "-m", "lcv.deploy.supervise", "--daemon", "--state", f"{p['run']}/{rid}.json",
-           "--log", f"{p['log']}/{rid}.log", "--"]
+    agent = [
+        p["python"],
+        "-m",
+        "lcv.agent",
+        "--swarm",
+        inv.deploy.swarm,
+        "--id",
+        rid,
+        "--task",
+        task,
+        "--inventory",
+        p["inventory"],
+        "--connect",
+        f"tls/{inv.world_address}:{inv.world_port}",
+        "--identity",
+        f"{p['identity']}/robot-{rid}",
+        "--wait-for-world",
+        "inf",
+        "-v",
+    ]
+    sup = [
+        p["python"],
+        "-m",
+        "lcv.deploy.supervise",
+        "--daemon",
+        "--state",
+        f"{p['run']}/{rid}.json",
+        "--log",
+        f"{p['log']}/{rid}.log",
+        "--",
+    ]
     return " ".join(map(shlex.quote, sup + agent))
 
 
@@ -88,23 +122,30 @@ def check(inv: Inventory, hosts: list[str], args) -> list[rm.Outcome]:
             raise rm.HostError(f"Python {plat.python[0]}.{plat.python[1]} at {r.host.python}; lcv-swarm needs 3.11+")
         free_mb = await free_space_mb(r, p["dir"])
         warn = "  WARNING: beyond 10 ms, sync the clocks (chrony)" if abs(offset) > CLOCK_WARN_S else ""
-        out.lines.append(f"{out.host}: Python {plat.python[0]}.{plat.python[1]} {plat.machine} "
-                         f"glibc {plat.glibc[0]}.{plat.glibc[1]}, {free_mb:,.0f} MB free, clock offset "
-                         f"{offset * 1000:+.1f} ms{warn}")
+        out.lines.append(
+            f"{out.host}: Python {plat.python[0]}.{plat.python[1]} {plat.machine} "
+            f"glibc {plat.glibc[0]}.{plat.glibc[1]}, {free_mb:,.0f} MB free, clock offset "
+            f"{offset * 1000:+.1f} ms{warn}"
+        )
         out.data.update(platform=plat, offset_s=offset, free_mb=free_mb)
         installed = await read_json(r, p["installed"])
         if installed is not None and not await has_one_import_root(r, p["python"]):
             out.ok = False
-            out.lines.append(f"  {out.host}: the install in {p['venv']} predates lcv's single import package "
-                             f"(no lcv.agent): run 'lcv deploy install' again")
+            out.lines.append(
+                f"  {out.host}: the install in {p['venv']} predates lcv's single import package "
+                f"(no lcv.agent): run 'lcv deploy install' again"
+            )
             return
         for robot in inv.robots_on()[out.host]:
             if installed is None:
                 out.lines.append(f"  {robot.id}: driver {robot.driver.kind}: not checked (not installed yet)")
                 continue
-            probe = await r.run(f"{shlex.quote(p['python'])} -m lcv.agent.probe "
-                                f"--inventory {shlex.quote(p['inventory'])} "
-                                f"--id {shlex.quote(robot.id)}", check=False)
+            probe = await r.run(
+                f"{shlex.quote(p['python'])} -m lcv.agent.probe "
+                f"--inventory {shlex.quote(p['inventory'])} "
+                f"--id {shlex.quote(robot.id)}",
+                check=False,
+            )
             out.lines.append(f"  {robot.id}: {probe.strip() or 'the probe printed nothing'}")
             out.ok &= "not reachable" not in probe
 
@@ -121,8 +162,7 @@ async def has_one_import_root(r: rm.Remote, python: str) -> bool:
 async def free_space_mb(r: rm.Remote, path: str) -> float:
     """Free space [MB] where ``path`` is (or its nearest existing parent)."""
     q = shlex.quote(path)
-    out = await r.run(f"p={q}; while [ ! -e \"$p\" ] && [ \"$p\" != . ]; do p=$(dirname \"$p\"); done; "
-                      f"df -Pk \"$p\" | tail -1")
+    out = await r.run(f'p={q}; while [ ! -e "$p" ] && [ "$p" != . ]; do p=$(dirname "$p"); done; df -Pk "$p" | tail -1')
     return int(out.split()[3]) / 1024
 
 
@@ -151,8 +191,9 @@ def install(inv: Inventory, hosts: list[str], args) -> list[rm.Outcome]:
     for o in ready:
         plat = o.data["platform"]
         if plat.key not in wheels:
-            reqs = sorted({q for h in ready if h.data["platform"].key == plat.key
-                           for q in rm.robot_requirements(inv, h.host)})
+            reqs = sorted(
+                {q for h in ready if h.data["platform"].key == plat.key for q in rm.robot_requirements(inv, h.host)}
+            )
             say(f"wheels for {plat.key} ...")
             wheels[plat.key] = rm.dependency_wheels(plat, reqs, say) + [own]
 
@@ -186,15 +227,23 @@ def install(inv: Inventory, hosts: list[str], args) -> list[rm.Outcome]:
             for f in ("cert.pem", "ca.pem", "key.pem"):
                 await r.put(pki_dir / f"robot-{robot.id}" / f, f"{ident}/{f}")
             await r.run(f"chmod 600 {ident}/key.pem")
-        version = (await r.run(f"{p['python']} -c 'import importlib.metadata as m; print(m.version(\"lcv-swarm\"))'"))
-        info: dict[str, Any] = {"version": version.strip(), "wheel": own.name, "sha256": rm.sha256(own),
-                                "platform": plat.key, "requirements": reqs, "installed_at": time.time(),
-                                "kernel": kernel[-1] if kernel else "no C kernel"}
+        version = await r.run(f"{p['python']} -c 'import importlib.metadata as m; print(m.version(\"lcv-swarm\"))'")
+        info: dict[str, Any] = {
+            "version": version.strip(),
+            "wheel": own.name,
+            "sha256": rm.sha256(own),
+            "platform": plat.key,
+            "requirements": reqs,
+            "installed_at": time.time(),
+            "kernel": kernel[-1] if kernel else "no C kernel",
+        }
         await r.run(f"cat > {p['installed']}", input=json.dumps(info))
         size = (await r.run(f"du -sm {p['dir']} | cut -f1")).strip()
-        out.lines.append(f"{host}: installed lcv-swarm {info['version']} ({info['sha256'][:12]}) for "
-                         f"{', '.join(r_.id for r_ in inv.robots_on()[host])}: {size} MB in {p['dir']}, "
-                         f"{time.monotonic() - t0:.1f} s; {info['kernel']}")
+        out.lines.append(
+            f"{host}: installed lcv-swarm {info['version']} ({info['sha256'][:12]}) for "
+            f"{', '.join(r_.id for r_ in inv.robots_on()[host])}: {size} MB in {p['dir']}, "
+            f"{time.monotonic() - t0:.1f} s; {info['kernel']}"
+        )
         out.data.update(info=info, megabytes=int(size))
 
     installed = run(inv, [o.host for o in ready], work, args)
@@ -209,8 +258,10 @@ def ensure_pki(inv: Inventory) -> Path:
     missing = [rid for rid in inv.ids if not (folder / f"robot-{rid}" / "key.pem").is_file()]
     if missing:
         if (folder / "ca" / "key.pem").is_file() or (folder / "ca.pem").is_file():
-            raise UserError(f"{folder}: has no identity for {', '.join(missing)}; make the lab's PKI again "
-                            f"(lcv pki init {folder} --robots {','.join(inv.ids)} --world-host {inv.world_address})")
+            raise UserError(
+                f"{folder}: has no identity for {', '.join(missing)}; make the lab's PKI again "
+                f"(lcv pki init {folder} --robots {','.join(inv.ids)} --world-host {inv.world_address})"
+            )
         say(f"making the lab's identities in {folder} (world host {inv.world_address}) ...")
         pki.init(folder, list(inv.ids), hosts=(inv.world_address,))
     return folder
@@ -232,8 +283,10 @@ def status(inv: Inventory, hosts: list[str], args) -> list[rm.Outcome]:
             else:
                 up = time.time() - (st.get("started_at") or time.time())
                 agent = st.get("agent") or "restarting"
-                out.lines.append(f"{out.host}/{robot.id}: running (supervisor {st['supervisor']}, agent {agent}, "
-                                 f"up {up:.0f} s, started {st['starts']}x); {version}")
+                out.lines.append(
+                    f"{out.host}/{robot.id}: running (supervisor {st['supervisor']}, agent {agent}, "
+                    f"up {up:.0f} s, started {st['starts']}x); {version}"
+                )
                 out.data.setdefault("running", {})[robot.id] = True
 
     return run(inv, hosts, work, args)
@@ -300,8 +353,9 @@ def logs(inv: Inventory, hosts: list[str], args) -> list[rm.Outcome]:
         for robot in inv.robots_on()[out.host]:
             if args.robot and robot.id != args.robot:
                 continue
-            text = await r.run(f"tail -n {int(args.lines)} {p['log']}/{robot.id}.log 2>/dev/null || "
-                               f"echo '(no log yet)'", check=False)
+            text = await r.run(
+                f"tail -n {int(args.lines)} {p['log']}/{robot.id}.log 2>/dev/null || echo '(no log yet)'", check=False
+            )
             out.lines += [f"--- {out.host}/{robot.id}"] + text.rstrip("\n").splitlines()
 
     return run(inv, hosts, work, args)
@@ -336,13 +390,20 @@ def cmd_deploy(args) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("deploy", help="install, start and watch a lab's agents on its robot computers (SSH)",
-                       description=__doc__, formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "deploy",
+        help="install, start and watch a lab's agents on its robot computers (SSH)",
+        description=__doc__,
+        formatter_class=__import__("argparse").RawDescriptionHelpFormatter,
+    )
     p.add_argument("verb", choices=VERBS)
     p.add_argument("robot", nargs="?", help="only this robot (and its host)")
     p.add_argument("--inventory", required=True, metavar="LAB.toml", help="the lab inventory ([hosts.NAME] tables)")
-    p.add_argument("--lab-sim", action="store_true",
-                   help="install: point the drivers at the lab in a box on the base station (fixed ports 7450+)")
+    p.add_argument(
+        "--lab-sim",
+        action="store_true",
+        help="install: point the drivers at the lab in a box on the base station (fixed ports 7450+)",
+    )
     p.add_argument("--allow-mixed", action="store_true", help="start: even if the robots run different versions")
     p.add_argument("--fail-fast", action="store_true", help="stop at the first host that fails")
     p.add_argument("--lines", type=int, default=40, help="logs: how many lines per robot (default 40)")

@@ -39,8 +39,7 @@ def set_estop(bus: Bus, swarm: str, engaged: bool, reason: str, timeout_s: float
         for rid, st in robot_states(bus, keys, timeout_s=0.5).items():
             if st.estopped == engaged and rid not in confirmed:
                 confirmed[rid] = round(time.monotonic() - sent, 3)
-    return {"robots": sorted(robots), "confirmed": confirmed,
-            "silent": sorted(set(robots) - set(confirmed))}
+    return {"robots": sorted(robots), "confirmed": confirmed, "silent": sorted(set(robots) - set(confirmed))}
 
 
 def cmd_estop(args) -> int:
@@ -53,11 +52,23 @@ def cmd_estop(args) -> int:
             ledger = ledger_estop(bus, keys)
             stopped = {rid: st.estopped for rid, st in sorted(robot_states(bus, keys).items())}
             if args.json:
-                print(json.dumps({"ledger": None if ledger is None else
-                                  {"engaged": ledger.engaged, "reason": ledger.reason}, "robots": stopped}))
+                print(
+                    json.dumps(
+                        {
+                            "ledger": None if ledger is None else {"engaged": ledger.engaged, "reason": ledger.reason},
+                            "robots": stopped,
+                        }
+                    )
+                )
             else:
-                print("world ledger: " + ("no answer" if ledger is None else
-                                          ("ENGAGED" if ledger.engaged else "released") + f" ({ledger.reason})"))
+                print(
+                    "world ledger: "
+                    + (
+                        "no answer"
+                        if ledger is None
+                        else ("ENGAGED" if ledger.engaged else "released") + f" ({ledger.reason})"
+                    )
+                )
                 for rid, s in stopped.items():
                     print(f"  {rid:10s} {'STOPPED' if s else 'running'}")
             return 0
@@ -83,9 +94,13 @@ def register(sub) -> None:
     p.add_argument("action", choices=["engage", "release", "status"])
     p.add_argument("--swarm", required=True)
     p.add_argument("--reason", help="recorded with the e-stop (default: the command)")
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S",
-                   help="wait this long for every robot to confirm (default 5 s)")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="wait this long for every robot to confirm (default 5 s)",
+    )
     p.add_argument("--json", action="store_true")
     add_zenoh_arguments(p, mode="client")
     p.set_defaults(func=cmd_estop)
-

@@ -30,8 +30,10 @@ def check_inventory(inv: Inventory, task: Task) -> None:
     if tasks.definition(inv.task).id != task.id:
         raise ConfigError(f"{inv.source}: is the inventory of task {inv.task}, not {task.id}")
     if len(inv.robots) != task.n_robots:
-        raise ConfigError(f"{inv.source}: names {len(inv.robots)} robots; the scenario has robots = "
-                          f"{task.n_robots} (set scenario.robots in the inventory)")
+        raise ConfigError(
+            f"{inv.source}: names {len(inv.robots)} robots; the scenario has robots = "
+            f"{task.n_robots} (set scenario.robots in the inventory)"
+        )
 
 
 #: a driver kind -> the extra its agent needs
@@ -41,8 +43,9 @@ DRIVER_EXTRAS = {"ros2": "ros2", "crazyflie": "crazyflie"}
 def inventory_needs(inv: Inventory, deployed: bool) -> tuple[str, ...]:
     """The extras a lab run of ``inv`` needs on this computer: the motion capture client (the lab in
     a box's stand-in speaks to it too), and the drivers of agents that run here (not deployed)."""
-    drivers = () if deployed else tuple(DRIVER_EXTRAS[r.driver.kind] for r in inv.robots
-                                        if r.driver.kind in DRIVER_EXTRAS)
+    drivers = (
+        () if deployed else tuple(DRIVER_EXTRAS[r.driver.kind] for r in inv.robots if r.driver.kind in DRIVER_EXTRAS)
+    )
     return tuple(dict.fromkeys(("mocap", *drivers)))
 
 
@@ -104,11 +107,12 @@ def verdict(task: Task, inv: Inventory, data: dict, batch: dict, lab: dict | Non
     clear = sep is None or sep >= touch
     t_run, t_ref = m.get("time_to_complete_s"), batch.get("time_to_complete_s")
     in_time = t_run is not None and t_ref is not None and abs(t_run - t_ref) <= TIME_MARGIN * t_ref
-    lines = [f"  {'SWAPPED' if swapped else 'NOT SWAPPED'}: worst final distance to goal "
-             f"{_m(err)} (tolerance {_m(tol)})",
-             f"  {'clear' if clear else 'TOUCHED'}: minimum separation {_m(sep)} (two radii {touch:.3f} m)",
-             f"  {'in time' if in_time else 'OFF TIME'}: done at {_s(t_run)}; the batch engine's episode at "
-             f"{_s(t_ref)} ({'within' if in_time else 'beyond'} {TIME_MARGIN:.0%})"]
+    lines = [
+        f"  {'SWAPPED' if swapped else 'NOT SWAPPED'}: worst final distance to goal {_m(err)} (tolerance {_m(tol)})",
+        f"  {'clear' if clear else 'TOUCHED'}: minimum separation {_m(sep)} (two radii {touch:.3f} m)",
+        f"  {'in time' if in_time else 'OFF TIME'}: done at {_s(t_run)}; the batch engine's episode at "
+        f"{_s(t_ref)} ({'within' if in_time else 'beyond'} {TIME_MARGIN:.0%})",
+    ]
     interventions = _interventions(data, lab)
     lines += ["  safety: " + (", ".join(interventions) if interventions else "no intervention")]
     return swapped and clear and in_time, lines
@@ -146,4 +150,3 @@ def _m(v) -> str:
 
 def _s(v) -> str:
     return "never" if v is None else f"{v:.1f} s"
-

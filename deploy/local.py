@@ -61,12 +61,26 @@ def pick_endpoint() -> str:
 class LocalSwarm:
     """A world and its agents as processes on this machine (a context manager)."""
 
-    def __init__(self, task: Task, swarm: str | None = None, ids: tuple[str, ...] | None = None,
-                 params: str | None = None, realtime: bool = False, world_args: tuple = (),
-                 agent_args: tuple = (), log_dir: Path | None = None, endpoint: str | None = None,
-                 say=print, verbose: bool = False, secure: bool = True,
-                 sidecars: tuple[tuple[str, list[str], Path], ...] = (), pki_dir: Path | None = None,
-                 start_agents: bool = True, agent_python: str | None = None, pin_agents: bool | None = None):
+    def __init__(
+        self,
+        task: Task,
+        swarm: str | None = None,
+        ids: tuple[str, ...] | None = None,
+        params: str | None = None,
+        realtime: bool = False,
+        world_args: tuple = (),
+        agent_args: tuple = (),
+        log_dir: Path | None = None,
+        endpoint: str | None = None,
+        say=print,
+        verbose: bool = False,
+        secure: bool = True,
+        sidecars: tuple[tuple[str, list[str], Path], ...] = (),
+        pki_dir: Path | None = None,
+        start_agents: bool = True,
+        agent_python: str | None = None,
+        pin_agents: bool | None = None,
+    ):
         self.task = task
         self.swarm = check_name(swarm or f"s{uuid.uuid4().hex[:8]}", "swarm")
         self.keys = Keys(self.swarm)
@@ -107,24 +121,51 @@ class LocalSwarm:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log = open(self.log_dir / f"{name}.log", "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        proc = subprocess.Popen([python, "-m", *argv], stdin=subprocess.DEVNULL,
-                                stdout=log, stderr=log, start_new_session=True, env=env)
+        proc = subprocess.Popen(
+            [python, "-m", *argv], stdin=subprocess.DEVNULL, stdout=log, stderr=log, start_new_session=True, env=env
+        )
         log.close()
         self.procs[name] = proc
         return proc
 
     def world_argv(self) -> list[str]:
-        argv = ["lcv.world", "--swarm", self.swarm, "--task", self.task.id, *self.task.scenario.argv(),
-                "--ids", ",".join(self.ids), "--listen", self.endpoint, "--parent-pid", str(os.getpid()),
-                *self._trust("world"), *self.world_args]
+        argv = [
+            "lcv.world",
+            "--swarm",
+            self.swarm,
+            "--task",
+            self.task.id,
+            *self.task.scenario.argv(),
+            "--ids",
+            ",".join(self.ids),
+            "--listen",
+            self.endpoint,
+            "--parent-pid",
+            str(os.getpid()),
+            *self._trust("world"),
+            *self.world_args,
+        ]
         if self.realtime:
             argv.append("--realtime")
         return argv + (["-v"] if self.verbose else [])
 
     def agent_argv(self, rid: str) -> list[str]:
-        argv = ["lcv.agent", "--swarm", self.swarm, "--id", rid, "--task", self.task.id,
-                *self.task.scenario.argv(), "--connect", self.endpoint, "--parent-pid", str(os.getpid()),
-                *self._trust(robot_identity(rid)), *self.agent_args]
+        argv = [
+            "lcv.agent",
+            "--swarm",
+            self.swarm,
+            "--id",
+            rid,
+            "--task",
+            self.task.id,
+            *self.task.scenario.argv(),
+            "--connect",
+            self.endpoint,
+            "--parent-pid",
+            str(os.getpid()),
+            *self._trust(robot_identity(rid)),
+            *self.agent_args,
+        ]
         if rid in self.agent_cpu:
             argv += ["--cpu", str(self.agent_cpu[rid])]
         if self.params:
@@ -172,11 +213,17 @@ class LocalSwarm:
                 self.say(f"swarm {self.swarm}: that port was taken; retrying on {self.endpoint}")
         else:
             raise EpisodeError(f"swarm {self.swarm}: no free port after {PORT_ATTEMPTS} attempts")
-        placed = (f"agents kept on one CPU each, round robin over {len(set(self.agent_cpu.values()))} "
-                  "(--no-pin leaves them free)" if self.agent_cpu else "")
-        self.say(f"swarm {self.swarm}: world on {self.endpoint}, {len(self.ids)} robots "
-                 f"({self.task.id}); {'mutual TLS' if self.secure else 'INSECURE (plain TCP)'}; "
-                 f"{placed + '; ' if placed else ''}logs in {self.log_dir}")
+        placed = (
+            f"agents kept on one CPU each, round robin over {len(set(self.agent_cpu.values()))} "
+            "(--no-pin leaves them free)"
+            if self.agent_cpu
+            else ""
+        )
+        self.say(
+            f"swarm {self.swarm}: world on {self.endpoint}, {len(self.ids)} robots "
+            f"({self.task.id}); {'mutual TLS' if self.secure else 'INSECURE (plain TCP)'}; "
+            f"{placed + '; ' if placed else ''}logs in {self.log_dir}"
+        )
         self.bus.watch_alive(self.keys.all_alive(), self._on_alive)
         if self.start_agents:
             kernel.library()  # the agents load this machine's build of the C law (none: lcv.lean)
@@ -253,8 +300,9 @@ class LocalSwarm:
             for n in names:
                 p = self.procs.get(n)
                 if p is not None and p.poll() is not None:
-                    raise EpisodeError(f"process {n} exited with code {p.returncode} while starting; "
-                                       f"see {self.log_dir / (n + '.log')}")
+                    raise EpisodeError(
+                        f"process {n} exited with code {p.returncode} while starting; see {self.log_dir / (n + '.log')}"
+                    )
             if time.monotonic() > deadline:
                 missing = [n for n in names if not self.is_alive(n)]
                 raise EpisodeError(f"not up in time: {', '.join(missing[:10])}")
@@ -299,13 +347,25 @@ class LocalSwarm:
             shutil.rmtree(self.log_dir, ignore_errors=True)
 
     # --- lockstep episodes ------------------------------------------------------------------------
-    def run_episode(self, order: str = "sequential", seed: int = 0, steps: int | None = None,
-                    controller: Controller | None = None, switches=(), timeout_s: float = 600.0) -> wire.RunReply:
+    def run_episode(
+        self,
+        order: str = "sequential",
+        seed: int = 0,
+        steps: int | None = None,
+        controller: Controller | None = None,
+        switches=(),
+        timeout_s: float = 600.0,
+    ) -> wire.RunReply:
         """Ask the world to run one lockstep episode through the robot processes."""
-        req = wire.RunRequest(task=self.task.id, order=order, seed=seed, steps=steps,
-                              controller=None if controller is None else controller_to_dict(controller),
-                              timeout_s=timeout_s,
-                              switches=tuple((int(k), controller_to_dict(c)) for k, c in switches))
+        req = wire.RunRequest(
+            task=self.task.id,
+            order=order,
+            seed=seed,
+            steps=steps,
+            controller=None if controller is None else controller_to_dict(controller),
+            timeout_s=timeout_s,
+            switches=tuple((int(k), controller_to_dict(c)) for k, c in switches),
+        )
         replies = self.client.query(self.keys.run, wire.encode(req), timeout_s=timeout_s)
         for key, payload, err in replies:
             if payload is None:
@@ -315,9 +375,16 @@ class LocalSwarm:
         raise EpisodeError(f"the world did not answer the episode request within {timeout_s:g} s")
 
 
-def distributed_episode(task: Task, controller: Controller, order: str = "sequential", seed: int = 0,
-                        steps: int | None = None, quiet: bool = False, log_dir: Path | None = None,
-                        pin_agents: bool | None = None):
+def distributed_episode(
+    task: Task,
+    controller: Controller,
+    order: str = "sequential",
+    seed: int = 0,
+    steps: int | None = None,
+    quiet: bool = False,
+    log_dir: Path | None = None,
+    pin_agents: bool | None = None,
+):
     """One lockstep episode through a freshly launched local swarm."""
     say = (lambda *a, **k: None) if quiet else (lambda *a, **k: print(*a, file=sys.stderr, **k))
     with LocalSwarm(task, say=say, log_dir=log_dir, pin_agents=pin_agents) as swarm:

@@ -33,9 +33,14 @@ def require_swarm(bus: Bus, keys: Keys, where: str) -> None:
     from lcv.transport.trust import running_swarms
 
     others = [s for s in running_swarms() if s != keys.swarm]
-    raise EpisodeError(f"no swarm '{keys.swarm}' at {where}: its world is not there"
-                       + (f" (swarms running on this machine: {', '.join(others)})" if others else
-                          " (no swarm is registered on this machine; pass --connect for one elsewhere)"))
+    raise EpisodeError(
+        f"no swarm '{keys.swarm}' at {where}: its world is not there"
+        + (
+            f" (swarms running on this machine: {', '.join(others)})"
+            if others
+            else " (no swarm is registered on this machine; pass --connect for one elsewhere)"
+        )
+    )
 
 
 def check_update(table: dict, st: wire.Status, where: str) -> None:
@@ -54,8 +59,9 @@ def check_update(table: dict, st: wire.Status, where: str) -> None:
     except UserError as e:
         raise UserError(f"{e} (for robot {st.id}; nothing was sent)") from None
     try:
-        SafetyLimits(max_abs_P=float(st.limits.get("max_abs_P", 1000.0)),
-                     max_speed_mps=st.limits.get("max_speed_mps")).check(c)
+        SafetyLimits(
+            max_abs_P=float(st.limits.get("max_abs_P", 1000.0)), max_speed_mps=st.limits.get("max_speed_mps")
+        ).check(c)
     except UserError as e:
         raise UserError(f"{where}: {e} (for robot {st.id}; nothing was sent)") from None
 
@@ -67,14 +73,31 @@ def robot_states(bus: Bus, keys: Keys, timeout_s: float = 2.0) -> dict[str, wire
 
 def ledger_version(bus: Bus, keys: Keys) -> int:
     """The newest version the world's ledger has seen (0 if none, or no world)."""
-    return max((u.version for _, state in answers(bus, keys.params_state, wire.ParamsState, _warn_once)
-                for u in state.updates), default=0)
+    return max(
+        (
+            u.version
+            for _, state in answers(bus, keys.params_state, wire.ParamsState, _warn_once)
+            for u in state.updates
+        ),
+        default=0,
+    )
 
 
-def send_update(bus: Bus, swarm: str, table: dict, robots: tuple[str, ...] | None = None,
-                group: int | None = None, at_tick: int | None = None, at_time: float | None = None,
-                wait: bool = True, timeout_s: float = 10.0, states: dict | None = None,
-                until: str = "applied", where: str = "update", check: bool = True) -> dict:
+def send_update(
+    bus: Bus,
+    swarm: str,
+    table: dict,
+    robots: tuple[str, ...] | None = None,
+    group: int | None = None,
+    at_tick: int | None = None,
+    at_time: float | None = None,
+    wait: bool = True,
+    timeout_s: float = 10.0,
+    states: dict | None = None,
+    until: str = "applied",
+    where: str = "update",
+    check: bool = True,
+) -> dict:
     """Publish an update and (with ``wait``) collect every targeted robot's answer, until each
     one applied it (``until="applied"``) or at least accepted it (``until="accepted"``).
     ``check``: first refuse here what a targeted robot would refuse (nothing is sent then).
@@ -91,22 +114,31 @@ def send_update(bus: Bus, swarm: str, table: dict, robots: tuple[str, ...] | Non
         unknown = [r for r in robots if r not in states]
         if unknown:
             raise UserError(f"--robots: {', '.join(unknown)} not running (live: {', '.join(sorted(states))})")
-    targets = [rid for rid, st in states.items()
-               if (robots is None or rid in robots) and (group is None or st.group == group)]
+    targets = [
+        rid for rid, st in states.items() if (robots is None or rid in robots) and (group is None or st.group == group)
+    ]
     if not targets:
         raise UserError(f"no live robot matches the target (group {group})")
     for rid in targets if check else ():
         check_update(table, states[rid], where)
     acks: queue.Queue = queue.Queue()
     sub = bus.subscribe(keys.all_acks(), lambda k, p: acks.put((k, p, time.monotonic())))
-    update = wire.ParamsUpdate(version=version, controller=table, robots=robots, group=group,
-                               at_tick=at_tick, at_time=at_time)
+    update = wire.ParamsUpdate(
+        version=version, controller=table, robots=robots, group=group, at_tick=at_tick, at_time=at_time
+    )
     # No wait for the ack subscription: this session declared it before the update, and the router
     # handles one session's messages in order, so it routes every ack sent in reply to us.
     sent = time.monotonic()
     bus.put(keys.params, wire.encode(update))
-    result: dict[str, Any] = {"version": version, "targets": sorted(targets), "applied": {}, "scheduled": {},
-              "rejected": {}, "silent": [], "latency_s": {}}
+    result: dict[str, Any] = {
+        "version": version,
+        "targets": sorted(targets),
+        "applied": {},
+        "scheduled": {},
+        "rejected": {},
+        "silent": [],
+        "latency_s": {},
+    }
     pending = set(targets)
     deadline = sent + timeout_s
     try:
@@ -143,16 +175,29 @@ def cmd_set(args) -> int:
     options = options_from_args(args, role="operator")
     with Bus(options) as bus:
         require_swarm(bus, Keys(args.swarm), ", ".join(options.connect))
-        r = send_update(bus, args.swarm, table, robots=robots, group=args.group, at_tick=args.at_tick,
-                        at_time=args.at_time, wait=args.wait, timeout_s=args.timeout, where=str(args.file),
-                        check=not args.no_local_check)
+        r = send_update(
+            bus,
+            args.swarm,
+            table,
+            robots=robots,
+            group=args.group,
+            at_tick=args.at_tick,
+            at_time=args.at_time,
+            wait=args.wait,
+            timeout_s=args.timeout,
+            where=str(args.file),
+            check=not args.no_local_check,
+        )
     if args.json:
         print(json.dumps(r))
     else:
         print(f"version {r['version']} sent to {len(r['targets'])} robot(s)")
         for rid, tick in sorted(r["applied"].items()):
-            print(f"  {rid}: applied" + (f" at tick {tick}" if tick is not None else "")
-                  + f" ({1000 * r['latency_s'][rid]:.0f} ms)")
+            print(
+                f"  {rid}: applied"
+                + (f" at tick {tick}" if tick is not None else "")
+                + f" ({1000 * r['latency_s'][rid]:.0f} ms)"
+            )
         for rid, reason in sorted(r["rejected"].items()):
             print(f"  {rid}: REJECTED: {reason}")
         for rid in r["silent"]:
@@ -173,8 +218,10 @@ def cmd_get(args) -> int:
         print(f"no robot of swarm '{args.swarm}' answered", file=sys.stderr)
         return 1
     for rid, st in sorted(states.items()):
-        print(f"{rid:10s} v{st.version:<4d} {st.digest}  group {st.group}  {st.task}"
-              + ("  E-STOP" if st.estopped else ""))
+        print(
+            f"{rid:10s} v{st.version:<4d} {st.digest}  group {st.group}  {st.task}"
+            + ("  E-STOP" if st.estopped else "")
+        )
     return 0
 
 
@@ -190,11 +237,17 @@ def register(sub) -> None:
     w = s.add_mutually_exclusive_group()
     w.add_argument("--at-tick", type=int, metavar="K", help="apply at world tick K (all robots together)")
     w.add_argument("--at-time", type=float, metavar="T", help="apply at wall time T (seconds since the epoch)")
-    s.add_argument("--wait", action="store_true",
-                   help="exit 0 once every targeted robot applied it; non-zero with rejections or silence")
+    s.add_argument(
+        "--wait",
+        action="store_true",
+        help="exit 0 once every targeted robot applied it; non-zero with rejections or silence",
+    )
     s.add_argument("--timeout", type=float, default=10.0, metavar="S", help="with --wait (default 10 s)")
-    s.add_argument("--no-local-check", action="store_true",
-                   help="send even what this tool would refuse (each robot checks it again anyway)")
+    s.add_argument(
+        "--no-local-check",
+        action="store_true",
+        help="send even what this tool would refuse (each robot checks it again anyway)",
+    )
     s.add_argument("--json", action="store_true")
     add_zenoh_arguments(s, mode="client")
     s.set_defaults(func=cmd_set)

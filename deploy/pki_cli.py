@@ -22,7 +22,11 @@ def register(sub) -> None:
     i = psub.add_parser("init", help="make (or complete) the identities of a swarm in DIR")
     i.add_argument("dir", metavar="DIR")
     i.add_argument("--robots", required=True, metavar="IDS", help="comma-separated robot ids, e.g. r0,r1")
-    i.add_argument("--world-host", default="localhost,127.0.0.1", metavar="HOSTS",
-                   help="names and addresses the world is reached at (default localhost,127.0.0.1)")
+    i.add_argument(
+        "--world-host",
+        default="localhost,127.0.0.1",
+        metavar="HOSTS",
+        help="names and addresses the world is reached at (default localhost,127.0.0.1)",
+    )
     i.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
     i.set_defaults(func=cmd_pki)

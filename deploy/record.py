@@ -75,9 +75,18 @@ def cmd_record(args) -> int:
         raise UserError(f"--out {out}: exists (--force to overwrite)")
     stop = StopFlag().install()
     with Bus(options) as bus:
-        rec = WireRecorder(bus, f"{Keys(args.swarm).prefix}/**", out, {
-            "kind": "wire", "swarm": args.swarm, "lcv": lcv_version(), "started": time.time(),
-            "identity": options.identity.name if options.identity else "insecure"})
+        rec = WireRecorder(
+            bus,
+            f"{Keys(args.swarm).prefix}/**",
+            out,
+            {
+                "kind": "wire",
+                "swarm": args.swarm,
+                "lcv": lcv_version(),
+                "started": time.time(),
+                "identity": options.identity.name if options.identity else "insecure",
+            },
+        )
         print(f"recording swarm {args.swarm} into {out} (Ctrl-C to stop) ...", flush=True)
         t0 = time.monotonic()
         while not stop.wait(1.0):
@@ -85,8 +94,10 @@ def cmd_record(args) -> int:
                 break
         summary = rec.close()
     mb = out.stat().st_size / 2**20
-    print(f"wrote {out}: {summary['written']} messages, {mb:.2f} MB over {time.monotonic() - t0:.1f} s"
-          + (f"; DROPPED {summary['dropped']} (the writer fell behind)" if summary["dropped"] else "; none dropped"))
+    print(
+        f"wrote {out}: {summary['written']} messages, {mb:.2f} MB over {time.monotonic() - t0:.1f} s"
+        + (f"; DROPPED {summary['dropped']} (the writer fell behind)" if summary["dropped"] else "; none dropped")
+    )
     return 1 if summary["dropped"] else 0
 
 

@@ -65,16 +65,29 @@ class Platform:
         tags = [f"manylinux_2_{m}_{self.machine}" for m in range(17, self.glibc[1] + 1)]
         tags += [f"manylinux2014_{self.machine}", f"linux_{self.machine}"]
         v = f"{self.python[0]}{self.python[1]}"
-        out = ["--only-binary=:all:", "--implementation", "cp", "--python-version",
-               f"{self.python[0]}.{self.python[1]}", "--abi", f"cp{v}", "--abi", "abi3", "--abi", "none"]
+        out = [
+            "--only-binary=:all:",
+            "--implementation",
+            "cp",
+            "--python-version",
+            f"{self.python[0]}.{self.python[1]}",
+            "--abi",
+            f"cp{v}",
+            "--abi",
+            "abi3",
+            "--abi",
+            "none",
+        ]
         for t in tags:
             out += ["--platform", t]
         return out
 
 
-PROBE = ("import sys, platform, json, time; v = platform.libc_ver()[1] or '0.0'; "
-         "print(json.dumps({'python': list(sys.version_info[:2]), 'machine': platform.machine(), "
-         "'glibc': [int(x) for x in v.split('.')[:2]], 'time': time.time()}))")
+PROBE = (
+    "import sys, platform, json, time; v = platform.libc_ver()[1] or '0.0'; "
+    "print(json.dumps({'python': list(sys.version_info[:2]), 'machine': platform.machine(), "
+    "'glibc': [int(x) for x in v.split('.')[:2]], 'time': time.time()}))"
+)
 
 
 def _asyncssh():
@@ -94,8 +107,10 @@ def host_error(host: HostSpec, e: BaseException, known_hosts: str = "") -> str:
     if isinstance(e, asyncssh.PermissionDenied):
         return f"{where}: the SSH key {host.key} was refused (permission denied)"
     if isinstance(e, asyncssh.HostKeyNotVerifiable):
-        return (f"{where}: its host key is not the one in {known_hosts}: check it (ssh-keyscan -p {host.port} "
-                f"{host.address}) and add it there")
+        return (
+            f"{where}: its host key is not the one in {known_hosts}: check it (ssh-keyscan -p {host.port} "
+            f"{host.address}) and add it there"
+        )
     if isinstance(e, (asyncio.TimeoutError, TimeoutError)):
         return f"{where}: unreachable (no answer within {CONNECT_TIMEOUT_S:g} s)"
     if isinstance(e, OSError):
@@ -121,8 +136,15 @@ class Remote:
         if not known.is_file():
             raise HostError(f"known-hosts file {known} does not exist (host keys are always checked)")
         self.conn = await asyncssh.connect(
-            self.host.address, port=self.host.port, username=self.host.user, client_keys=[str(key)],
-            known_hosts=str(known), agent_path=None, config=None, connect_timeout=CONNECT_TIMEOUT_S)
+            self.host.address,
+            port=self.host.port,
+            username=self.host.user,
+            client_keys=[str(key)],
+            known_hosts=str(known),
+            agent_path=None,
+            config=None,
+            connect_timeout=CONNECT_TIMEOUT_S,
+        )
         return self
 
     async def __aexit__(self, *exc) -> None:
@@ -208,16 +230,20 @@ async def on_hosts(inv: Inventory, hosts: list[str], work, say, fail_fast: bool 
         for t in tasks:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
-        return [t.result() if t.done() and not t.cancelled() and t.exception() is None else Outcome(h, ok=False)
-                for h, t in zip(hosts, tasks)]
+        return [
+            t.result() if t.done() and not t.cancelled() and t.exception() is None else Outcome(h, ok=False)
+            for h, t in zip(hosts, tasks)
+        ]
 
 
 # --- wheels ---------------------------------------------------------------------------------------
 def project_root() -> Path:
     root = Path(__file__).resolve().parent.parent
     if not (root / "pyproject.toml").is_file():
-        raise UserError("lcv deploy install builds the robots' wheel from a source checkout of lcv-swarm "
-                        f"(no pyproject.toml beside {root})")
+        raise UserError(
+            "lcv deploy install builds the robots' wheel from a source checkout of lcv-swarm "
+            f"(no pyproject.toml beside {root})"
+        )
     return root
 
 
@@ -235,8 +261,17 @@ def dependency_wheels(plat: Platform, requirements: list[str], say) -> list[Path
     cache.mkdir(parents=True, exist_ok=True)
     where = f"wheels for {plat.key}"
     try:
-        _pip("download", "--no-index", "--find-links", str(cache), "-d", str(cache), *plat.pip_args(),
-             *requirements, where=where)
+        _pip(
+            "download",
+            "--no-index",
+            "--find-links",
+            str(cache),
+            "-d",
+            str(cache),
+            *plat.pip_args(),
+            *requirements,
+            where=where,
+        )
     except UserError:
         say(f"downloading {where} (once per platform) ...")
         _pip("download", "-d", str(cache), *plat.pip_args(), *requirements, where=where)
@@ -249,8 +284,17 @@ def project_wheel() -> Path:
     project = WHEEL_CACHE / "project"
     for old in project.glob("lcv_swarm-*.whl"):
         old.unlink()
-    _pip("wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(project), str(project_root()),
-         where="building the lcv-swarm wheel", env=dict(os.environ, SOURCE_DATE_EPOCH="315532800"))
+    _pip(
+        "wheel",
+        "--no-deps",
+        "--no-build-isolation",
+        "-q",
+        "-w",
+        str(project),
+        str(project_root()),
+        where="building the lcv-swarm wheel",
+        env=dict(os.environ, SOURCE_DATE_EPOCH="315532800"),
+    )
     (own,) = project.glob("lcv_swarm-*.whl")
     return own
 

@@ -54,9 +54,20 @@ def ticks_as_wire(rec) -> list[tuple[str, bytes, int]]:
     task = tasks.make(meta["task"], meta.get("scenario") or None)
     rate = float(meta.get("rate_hz") or 1.0 / task.dt_s)
     keys = Keys("recorded")
-    episode = wire.encode(wire.Episode(episode="replay", task=task.id, order="realtime", steps=-1, ids=tuple(ids),
-                                       controller=None, version=0, realtime=True, rate_hz=rate,
-                                       scenario=task.scenario.to_json()))
+    episode = wire.encode(
+        wire.Episode(
+            episode="replay",
+            task=task.id,
+            order="realtime",
+            steps=-1,
+            ids=tuple(ids),
+            controller=None,
+            version=0,
+            realtime=True,
+            rate_hz=rate,
+            scenario=task.scenario.to_json(),
+        )
+    )
     yaw = rec.yaw if rec.yaw is not None else None
     out = []
     for k in range(len(rec.tick)):
@@ -64,9 +75,13 @@ def ticks_as_wire(rec) -> list[tuple[str, bytes, int]]:
         if k % max(1, int(rate)) == 0:
             out.append((keys.episode, episode, t_ns))
         for i, rid in enumerate(ids):
-            pose = wire.Pose(id=rid, stamp=float(rec.tick[k]), pos=(float(rec.pos[k][i][0]), float(rec.pos[k][i][1])),
-                             vel=(float(rec.vel[k][i][0]), float(rec.vel[k][i][1])),
-                             yaw=0.0 if yaw is None else float(yaw[k][i]))
+            pose = wire.Pose(
+                id=rid,
+                stamp=float(rec.tick[k]),
+                pos=(float(rec.pos[k][i][0]), float(rec.pos[k][i][1])),
+                vel=(float(rec.vel[k][i][0]), float(rec.vel[k][i][1])),
+                yaw=0.0 if yaw is None else float(yaw[k][i]),
+            )
             out.append((keys.world_pose(rid), wire.encode(pose), t_ns))
     return out
 
@@ -99,8 +114,11 @@ def cmd_replay(args) -> int:
     with Bus(ZenohOptions(mode="router", listen=(endpoint,))) as bus:
         registry = register_swarm(name, endpoint, None, os.getpid())
         try:
-            print(f"replaying {path} ({len(messages)} messages) as swarm {name} on {endpoint} at x{args.speed:g} "
-                  f"(lcv view --swarm {name}) ...", flush=True)
+            print(
+                f"replaying {path} ({len(messages)} messages) as swarm {name} on {endpoint} at x{args.speed:g} "
+                f"(lcv view --swarm {name}) ...",
+                flush=True,
+            )
             if args.wait:
                 stop.wait(args.wait)  # time for viewers to join before the first message
             sent = replay(bus, messages, old, new, args.speed, stop)
@@ -122,7 +140,7 @@ def replay(bus: Bus, messages, old: str, new: str, speed: float, stop: StopFlag)
             return n
         if stop.is_set():
             return n
-        bus.put(new + key[len(old):] if key.startswith(old) else key, payload, reliable=True)
+        bus.put(new + key[len(old) :] if key.startswith(old) else key, payload, reliable=True)
     return len(messages)
 
 

@@ -32,33 +32,53 @@ def snapshot(bus: Bus, keys: Keys) -> dict:
     rows = {}
     for rid in ids:
         st, w = robots.get(rid), (world.robots.get(rid, {}) if world else {})
-        rows[rid] = {"alive": bool(w.get("alive", st is not None)), "version": None if st is None else st.version,
-                     "digest": None if st is None else st.digest, "estopped": None if st is None else st.estopped,
-                     "interventions": {} if st is None else dict(st.interventions), **{
-                         k: w.get(k) for k in ("command_age_s", "speed_mps", "late", "stale", "rejected", "lost")}}
-    return {"swarm": keys.swarm, "robots": rows,
-            "world": None if world is None else {k: getattr(world, k) for k in
-                                                 ("task", "tick", "rate_hz", "elapsed_s", "overruns", "estop")},
-            "estop_ledger": None if ledger is None else ledger.engaged}
+        rows[rid] = {
+            "alive": bool(w.get("alive", st is not None)),
+            "version": None if st is None else st.version,
+            "digest": None if st is None else st.digest,
+            "estopped": None if st is None else st.estopped,
+            "interventions": {} if st is None else dict(st.interventions),
+            **{k: w.get(k) for k in ("command_age_s", "speed_mps", "late", "stale", "rejected", "lost")},
+        }
+    return {
+        "swarm": keys.swarm,
+        "robots": rows,
+        "world": None
+        if world is None
+        else {k: getattr(world, k) for k in ("task", "tick", "rate_hz", "elapsed_s", "overruns", "estop")},
+        "estop_ledger": None if ledger is None else ledger.engaged,
+    }
 
 
 def table(s: dict) -> str:
     w = s["world"]
-    head = (f"swarm {s['swarm']}: " + (f"{w['task']} tick {w['tick']} at {w['rate_hz']:g} Hz, {w['elapsed_s']:.1f} s, "
-                                       f"{w['overruns']} overruns" if w else "world: no live status (lockstep?)")
-            + ("  E-STOP ENGAGED" if s["estop_ledger"] else ""))
-    lines = [head, f"  {'robot':8s} {'alive':5s} {'ver':>4s} {'digest':12s} {'estop':5s} {'cmd age':>8s} "
-                   f"{'speed':>7s} {'late':>5s} {'stale':>5s} {'refused':>7s} {'lost':>4s}  interventions"]
+    head = (
+        f"swarm {s['swarm']}: "
+        + (
+            f"{w['task']} tick {w['tick']} at {w['rate_hz']:g} Hz, {w['elapsed_s']:.1f} s, {w['overruns']} overruns"
+            if w
+            else "world: no live status (lockstep?)"
+        )
+        + ("  E-STOP ENGAGED" if s["estop_ledger"] else "")
+    )
+    lines = [
+        head,
+        f"  {'robot':8s} {'alive':5s} {'ver':>4s} {'digest':12s} {'estop':5s} {'cmd age':>8s} "
+        f"{'speed':>7s} {'late':>5s} {'stale':>5s} {'refused':>7s} {'lost':>4s}  interventions",
+    ]
+
     def num(r: dict, k: str, fmt: str) -> str:
         return "-" if r.get(k) is None or r.get(k) == -1.0 else format(r[k], fmt)
 
     for rid, r in s["robots"].items():
-        lines.append(f"  {rid:8s} {'yes' if r['alive'] else 'NO':5s} {num(r, 'version', 'd'):>4s} "
-                     f"{r['digest'] or '-':12s} "
-                     f"{'STOP' if r['estopped'] else '-':5s} {num(r, 'command_age_s', '.2f'):>8s} "
-                     f"{num(r, 'speed_mps', '.3f'):>7s} {num(r, 'late', 'd'):>5s} {num(r, 'stale', 'd'):>5s} "
-                     f"{num(r, 'rejected', 'd'):>7s} {num(r, 'lost', 'd'):>4s}  "
-                     + (", ".join(f"{k}: {v}" for k, v in r["interventions"].items()) or "-"))
+        lines.append(
+            f"  {rid:8s} {'yes' if r['alive'] else 'NO':5s} {num(r, 'version', 'd'):>4s} "
+            f"{r['digest'] or '-':12s} "
+            f"{'STOP' if r['estopped'] else '-':5s} {num(r, 'command_age_s', '.2f'):>8s} "
+            f"{num(r, 'speed_mps', '.3f'):>7s} {num(r, 'late', 'd'):>5s} {num(r, 'stale', 'd'):>5s} "
+            f"{num(r, 'rejected', 'd'):>7s} {num(r, 'lost', 'd'):>4s}  "
+            + (", ".join(f"{k}: {v}" for k, v in r["interventions"].items()) or "-")
+        )
     return "\n".join(lines)
 
 

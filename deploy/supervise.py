@@ -71,16 +71,24 @@ def supervise(cmd: list[str], state_path: str, log_path: str) -> int:
 
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_term)
-    state: dict[str, Any] = {"supervisor": os.getpid(), "agent": None, "starts": 0, "last_exit": None,
-                             "started_at": None, "cmd": cmd, "stopping": False}
+    state: dict[str, Any] = {
+        "supervisor": os.getpid(),
+        "agent": None,
+        "starts": 0,
+        "last_exit": None,
+        "started_at": None,
+        "cmd": cmd,
+        "stopping": False,
+    }
     failures = 0
     while not stopping:
         rotate(log_path)
         with open(log_path, "ab") as log:
             log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} supervisor: starting the agent\n".encode())
             log.flush()
-            child = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     start_new_session=True)
+            child = subprocess.Popen(
+                cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True
+            )
         if stopping:  # SIGTERM came while it was being started
             child.send_signal(signal.SIGTERM)
         started = time.monotonic()

@@ -48,8 +48,10 @@ def cmd_tune(args) -> int:
         seeds = conf["episode_seeds"]
     task = tasks.make(args.task, conf.get("scenario")) if args.resume else tasks.task_from_args(args)
     if task.cost is None:
-        raise UserError(f"task '{task.id}' has no cost to tune (tasks with a cost: "
-                        f"{', '.join(t.name for t in tasks.definitions() if t.default.cost)})")
+        raise UserError(
+            f"task '{task.id}' has no cost to tune (tasks with a cost: "
+            f"{', '.join(t.name for t in tasks.definitions() if t.default.cost)})"
+        )
     if args.optimizer not in optimizers.OPTIMIZERS:
         raise unknown("optimizer", args.optimizer, optimizers.OPTIMIZERS)
     args.calls = args.calls or 30
@@ -65,14 +67,30 @@ def cmd_tune(args) -> int:
     swarm = None
     try:
         if args.engine == "distributed":
-            swarm = LocalSwarm(task, say=lambda *a, **k: print(*a, file=sys.stderr, **k),
-                               log_dir=out / "logs", pin_agents=args.pin_agents).start()
+            swarm = LocalSwarm(
+                task,
+                say=lambda *a, **k: print(*a, file=sys.stderr, **k),
+                log_dir=out / "logs",
+                pin_agents=args.pin_agents,
+            ).start()
             evaluator: Evaluator = DistributedEvaluator(swarm, base, args.order, seeds)
         else:
             evaluator = BatchEvaluator(task, base, args.order, seeds)
-        summary = tune(task, space, args.optimizer, evaluator, out, calls=args.calls, initial=args.initial,
-                       seed=args.seed, order=args.order, bo_profile=args.bo_profile, resume=bool(args.resume),
-                       show_progress=not args.json, warm_start=args.warm_start)
+        summary = tune(
+            task,
+            space,
+            args.optimizer,
+            evaluator,
+            out,
+            calls=args.calls,
+            initial=args.initial,
+            seed=args.seed,
+            order=args.order,
+            bo_profile=args.bo_profile,
+            resume=bool(args.resume),
+            show_progress=not args.json,
+            warm_start=args.warm_start,
+        )
     finally:
         if swarm is not None:
             swarm.stop()
@@ -82,9 +100,11 @@ def cmd_tune(args) -> int:
     if args.json:
         print(json_text(summary))
     else:
-        print(f"{task.id}: {summary['optimizer']} best {summary['best_cost']:.3f} after "
-              f"{summary['evaluations']} evaluations (optimizer {summary['optimizer_s']:.1f} s, "
-              f"episodes {summary['episode_s']:.1f} s)")
+        print(
+            f"{task.id}: {summary['optimizer']} best {summary['best_cost']:.3f} after "
+            f"{summary['evaluations']} evaluations (optimizer {summary['optimizer_s']:.1f} s, "
+            f"episodes {summary['episode_s']:.1f} s)"
+        )
         again = shlex.join(["lcv", "run", task.name, *task.scenario.argv(), "--params", str(summary["best_params"])])
         print(f"  best params: {summary['best_params']}  ({again})")  # the scenario it was tuned for
     return 0
@@ -103,8 +123,7 @@ def cmd_report(args) -> int:
         print(json_text(rep) if args.json else "\n".join(rep["text"] + [f"wrote {rep['picture']}"]))
         return 0
     out = output_dir(args.out, first / "report", args.force)
-    rep = report([Path(d) for d in args.dirs], out, mc_trials=args.mc_trials, mc_low=args.mc_low,
-                 mc_high=args.mc_high)
+    rep = report([Path(d) for d in args.dirs], out, mc_trials=args.mc_trials, mc_low=args.mc_low, mc_high=args.mc_high)
     if args.json:
         print(json_text(rep))
     else:
@@ -127,24 +146,39 @@ def register(sub) -> None:
     tasks.add_scenario_arguments(p)
     p.add_argument("--calls", type=int, help="evaluations in all (default 30)")
     p.add_argument("--initial", type=int, default=10, help="BO's random initial design (default 10)")
-    p.add_argument("--bounds", type=float, nargs=2, metavar=("LOW", "HIGH"), default=(-1.0, 1.0),
-                   help="bounds of every entry of P (default -1 1)")
+    p.add_argument(
+        "--bounds",
+        type=float,
+        nargs=2,
+        metavar=("LOW", "HIGH"),
+        default=(-1.0, 1.0),
+        help="bounds of every entry of P (default -1 1)",
+    )
     p.add_argument("--bounds-file", metavar="FILE.toml", help="per-entry bounds; only those entries are tuned")
     p.add_argument("--seed", type=int, default=0, help="optimizer seed (default 0)")
     p.add_argument("--engine", choices=["batch", "distributed"], default="batch")
     add_pin_argument(p)
     p.add_argument("--order", choices=["sequential", "synchronous"], default="sequential")
-    p.add_argument("--episodes", type=int, default=1,
-                   help="spawns per evaluation, the same for every candidate (default 1)")
+    p.add_argument(
+        "--episodes", type=int, default=1, help="spawns per evaluation, the same for every candidate (default 1)"
+    )
     p.add_argument("--episode-seed", type=int, default=0, help="first spawn seed (default 0)")
     p.add_argument("--params", metavar="FILE.toml", help="base controller (untuned entries, structure)")
-    p.add_argument("--warm-start", action="store_true",
-                   help="evaluate the base controller's P first (the hand-tuned preset unless --params); "
-                        "BO then refines from a good basin: better tunes, see README (Tuning)")
-    p.add_argument("--bo-profile", default=optimizers.DEFAULT_BO_PROFILE, choices=sorted(optimizers.BO_PROFILES),
-                   help=f"scikit-optimize settings (default {optimizers.DEFAULT_BO_PROFILE}; see tuner/optimizers.py)")
-    p.add_argument("--out", metavar="DIR",
-                   help="output folder (default out/tune-<task>-<optimizer>-s<seed>, a fresh one per tune)")
+    p.add_argument(
+        "--warm-start",
+        action="store_true",
+        help="evaluate the base controller's P first (the hand-tuned preset unless --params); "
+        "BO then refines from a good basin: better tunes, see README (Tuning)",
+    )
+    p.add_argument(
+        "--bo-profile",
+        default=optimizers.DEFAULT_BO_PROFILE,
+        choices=sorted(optimizers.BO_PROFILES),
+        help=f"scikit-optimize settings (default {optimizers.DEFAULT_BO_PROFILE}; see tuner/optimizers.py)",
+    )
+    p.add_argument(
+        "--out", metavar="DIR", help="output folder (default out/tune-<task>-<optimizer>-s<seed>, a fresh one per tune)"
+    )
     p.add_argument("--force", action="store_true", help="write into --out even if it holds an earlier run")
     p.add_argument("--resume", metavar="DIR", help="continue the tune in DIR")
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
@@ -152,16 +186,24 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_tune, needs=("tune", "viz"))
 
-    r = sub.add_parser("report", help="tunes: convergence, Monte Carlo histogram, best trajectory; "
-                                      "a run: metrics and picture from its recording")
-    r.add_argument("dirs", nargs="+", metavar="DIR",
-                   help="tune folders (same task), or one run folder / recording.mcap (also a partial one)")
+    r = sub.add_parser(
+        "report",
+        help="tunes: convergence, Monte Carlo histogram, best trajectory; "
+        "a run: metrics and picture from its recording",
+    )
+    r.add_argument(
+        "dirs",
+        nargs="+",
+        metavar="DIR",
+        help="tune folders (same task), or one run folder / recording.mcap (also a partial one)",
+    )
     r.add_argument("--out", metavar="DIR", help="where to write (default DIR/report, a fresh one per report)")
     r.add_argument("--force", action="store_true", help="write into --out even if it holds an earlier report")
     r.add_argument("--mc-trials", type=int, default=10000, help="Monte Carlo baseline trials (0: none)")
     r.add_argument("--mc-low", type=float, default=-1.0)
     r.add_argument("--mc-high", type=float, default=1.0)
-    r.add_argument("--animate", choices=["gif", "mp4"],
-                   help="a run or recording: also an animation (mp4 needs ffmpeg; else a gif)")
+    r.add_argument(
+        "--animate", choices=["gif", "mp4"], help="a run or recording: also an animation (mp4 needs ffmpeg; else a gif)"
+    )
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=cmd_report, needs=_report_needs)

@@ -44,15 +44,20 @@ def cmd_up(args) -> int:
         args.rate = args.rate or inv.rate_hz
     rate = args.rate or 1.0 / task.dt_s
     schedule = load_schedule(args.schedule, 1.0 / rate if args.realtime else task.dt_s) if args.schedule else []
-    switches = [(s.tick, task.check_controller(controller_from_dict(s.table, base=controller, where=s.source),
-                                               s.source)) for s in schedule]
+    switches = [
+        (s.tick, task.check_controller(controller_from_dict(s.table, base=controller, where=s.source), s.source))
+        for s in schedule
+    ]
     swarm_name = args.swarm or (inv.deploy.swarm if inv and args.deployed else f"{task.name}-{uuid.uuid4().hex[:6]}")
     out = output_dir(args.out, Path("out") / f"up-{swarm_name}", args.force)
     if schedule and args.realtime and args.duration:
         late = [s for s in schedule if s.tick * (1.0 / rate) >= args.duration]
         for s in late:
-            print(f"warning: the switch at tick {s.tick} ({s.source}) comes after --duration "
-                  f"{args.duration:g} s and will not happen", file=sys.stderr)
+            print(
+                f"warning: the switch at tick {s.tick} ({s.source}) comes after --duration "
+                f"{args.duration:g} s and will not happen",
+                file=sys.stderr,
+            )
     world_args = ["--seed", str(args.seed)]
     if args.realtime:
         world_args += ["--out", str(out)] + (["--duration", str(args.duration)] if args.duration else [])
@@ -71,21 +76,32 @@ def cmd_up(args) -> int:
         world_args += ["--inventory", str(resolved)]
         agent_args += ["--inventory", str(resolved)]
         if args.lab_sim:
-            sidecars.append(("lab", ["lcv.world.lab", "--inventory", str(resolved), "--out", str(out)],
-                             out / "lab.ready"))
-    swarm = LocalSwarm(task, swarm=swarm_name, ids=inv.ids if inv else None, params=args.params,
-                       realtime=args.realtime, world_args=tuple(world_args), agent_args=tuple(agent_args),
-                       log_dir=out / "logs", verbose=args.verbose, secure=not args.insecure,
-                       sidecars=tuple(sidecars), endpoint=endpoint,
-                       pki_dir=inv.relative(inv.deploy.pki) if inv and args.deployed else None,
-                       start_agents=not args.deployed, pin_agents=args.pin_agents)
+            sidecars.append(
+                ("lab", ["lcv.world.lab", "--inventory", str(resolved), "--out", str(out)], out / "lab.ready")
+            )
+    swarm = LocalSwarm(
+        task,
+        swarm=swarm_name,
+        ids=inv.ids if inv else None,
+        params=args.params,
+        realtime=args.realtime,
+        world_args=tuple(world_args),
+        agent_args=tuple(agent_args),
+        log_dir=out / "logs",
+        verbose=args.verbose,
+        secure=not args.insecure,
+        sidecars=tuple(sidecars),
+        endpoint=endpoint,
+        pki_dir=inv.relative(inv.deploy.pki) if inv and args.deployed else None,
+        start_agents=not args.deployed,
+        pin_agents=args.pin_agents,
+    )
     interrupt_on_signals()  # SIGTERM and SIGHUP stop a launch as cleanly as Ctrl-C
     with swarm:
         print(f"swarm name: {swarm.swarm}  (lcv echo --swarm {swarm.swarm}, lcv estop engage --swarm {swarm.swarm})")
         if not args.realtime:
             print(f"running one {args.order} lockstep episode of {task.id} through {len(swarm.ids)} robot processes...")
-            reply = swarm.run_episode(order=args.order, seed=args.seed, controller=controller,
-                                      switches=switches)
+            reply = swarm.run_episode(order=args.order, seed=args.seed, controller=controller, switches=switches)
             result = result_from_reply(task, controller, reply, args.order, args.seed)
             data = write_run(result, out, switches=[k for k, _ in switches])
         else:
@@ -105,6 +121,7 @@ def cmd_up(args) -> int:
 def interrupt_on_signals() -> None:
     def interrupt(signum, frame):
         raise KeyboardInterrupt
+
     signal.signal(signal.SIGTERM, interrupt)
     signal.signal(signal.SIGHUP, interrupt)
 
@@ -116,8 +133,10 @@ def _send_schedule(swarm: LocalSwarm, schedule) -> None:
     for s in schedule:
         r = send_update(swarm.client, swarm.swarm, s.table, at_tick=s.tick, until="accepted", timeout_s=10)
         if r["rejected"] or r["silent"]:
-            raise EpisodeError(f"schedule switch at tick {s.tick} ({s.source}): rejected by "
-                               f"{r['rejected'] or ''} silent {r['silent'] or ''}")
+            raise EpisodeError(
+                f"schedule switch at tick {s.tick} ({s.source}): rejected by "
+                f"{r['rejected'] or ''} silent {r['silent'] or ''}"
+            )
         print(f"  scheduled v{r['version']} at tick {s.tick}: {s.source}")
 
 
@@ -141,11 +160,15 @@ def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
         return _world_died(swarm, out)
     data = json.loads(result_file.read_text())
     rec = np.load(out / "recording.npz")
-    traj = Trajectory(task=swarm.task, pos=rec["pos"], vel=rec["vel"],
-                      env={k[4:]: rec[k] for k in rec.files if k.startswith("env_")})
+    traj = Trajectory(
+        task=swarm.task, pos=rec["pos"], vel=rec["vel"], env={k[4:]: rec[k] for k in rec.files if k.startswith("env_")}
+    )
     switches = sorted({int(v[0]) for v in rec["versions"] if v[2] > 0}) if len(rec["versions"]) else []
-    data["picture"] = str(trajectory_png(traj, out / "trajectory.png",
-                                         realtime_title(swarm.task.id, data["steps"], data["cost"]), switches))
+    data["picture"] = str(
+        trajectory_png(
+            traj, out / "trajectory.png", realtime_title(swarm.task.id, data["steps"], data["cost"]), switches
+        )
+    )
     write_json(result_file, data)
     return data
 
@@ -157,18 +180,22 @@ def _world_died(swarm: LocalSwarm, out: Path) -> dict:
     code = swarm.procs["world"].returncode
     recording = out / "recording.mcap"
     if not recording.exists():
-        raise EpisodeError(f"the world exited ({code}) before recording anything; "
-                           f"see {swarm.log_dir / 'world.log'}")
+        raise EpisodeError(f"the world exited ({code}) before recording anything; see {swarm.log_dir / 'world.log'}")
     rep = report_recording(recording, out)
-    raise EpisodeError(f"the world exited ({code}) before the end: {rep['ticks']} ticks over {rep['span_s']:g} s "
-                       f"were recovered from {recording} (picture: {rep['picture']}); "
-                       f"see {swarm.log_dir / 'world.log'}")
+    raise EpisodeError(
+        f"the world exited ({code}) before the end: {rep['ticks']} ticks over {rep['span_s']:g} s "
+        f"were recovered from {recording} (picture: {rep['picture']}); "
+        f"see {swarm.log_dir / 'world.log'}"
+    )
 
 
 def _print_summary(data: dict, out: Path) -> None:
     cost = "n/a" if data.get("cost") is None else f"{data['cost']:.3f}"
-    how = (f"real time at {data['rate_hz']:g} Hz" if data["engine"] == "realtime"
-           else f"lockstep through robot processes, {data['order']} order")
+    how = (
+        f"real time at {data['rate_hz']:g} Hz"
+        if data["engine"] == "realtime"
+        else f"lockstep through robot processes, {data['order']} order"
+    )
     print(f"{data['task']}: {how}, {data['steps']} ticks, cost {cost}")
     for k, v in data.get("metrics", {}).items():
         print(f"  {k:32s} {human(v)}")
@@ -177,8 +204,10 @@ def _print_summary(data: dict, out: Path) -> None:
     for rid, losses in sorted(data.get("robots_lost", {}).items()):
         back = data.get("robots_rejoined", {}).get(rid, [])
         when = ", ".join(f"{t:g} s (tick {k})" for t, k in losses)
-        print(f"  ROBOT LOST: {rid} at {when}" + (f"; rejoined at {', '.join(f'{t:g} s' for t, _ in back)}"
-                                                   if back else ""))
+        print(
+            f"  ROBOT LOST: {rid} at {when}"
+            + (f"; rejoined at {', '.join(f'{t:g} s' for t, _ in back)}" if back else "")
+        )
     print(f"wrote {out}/result.json and {data['picture']}")
 
 
@@ -186,15 +215,26 @@ def register(sub) -> None:
     p = sub.add_parser("up", help="launch the world and one process per robot on this machine")
     p.add_argument("task", help="task name or id")
     tasks.add_scenario_arguments(p)
-    p.add_argument("--realtime", action="store_true",
-                   help="real time (poses streamed at a fixed rate) instead of one lockstep episode")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="real time (poses streamed at a fixed rate) instead of one lockstep episode",
+    )
     p.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")
     p.add_argument("--rate", type=float, metavar="HZ", help="real time: world rate (default 1/dt)")
-    p.add_argument("--sensing", choices=SENSING, default="robots",
-                   help="real time: robots hear each other's poses (default), or the world sends every "
-                        "pose in one snapshot per tick (motion-capture labs, large simulated swarms)")
-    p.add_argument("--order", choices=["sequential", "synchronous"], default="sequential",
-                   help="lockstep update order (default sequential)")
+    p.add_argument(
+        "--sensing",
+        choices=SENSING,
+        default="robots",
+        help="real time: robots hear each other's poses (default), or the world sends every "
+        "pose in one snapshot per tick (motion-capture labs, large simulated swarms)",
+    )
+    p.add_argument(
+        "--order",
+        choices=["sequential", "synchronous"],
+        default="sequential",
+        help="lockstep update order (default sequential)",
+    )
     p.add_argument("--params", metavar="FILE.toml", help="params file over the task's preset")
     p.add_argument("--seed", type=int, default=0, help="spawn seed (default 0)")
     p.add_argument("--schedule", metavar="FILE.toml", help="timed parameter switches (see deploy/schedule.py)")
@@ -202,15 +242,27 @@ def register(sub) -> None:
     p.add_argument("--out", metavar="DIR", help="output folder (default out/up-<swarm>, a fresh one per run)")
     p.add_argument("--force", action="store_true", help="write into --out even if it holds an earlier run")
     p.add_argument("-v", "--verbose", action="store_true", help="verbose child logs")
-    p.add_argument("--inventory", metavar="LAB.toml",
-                   help="run on the robots of a lab inventory (real time, motion capture, drivers); "
-                        "see README 'Running on robots'")
-    p.add_argument("--lab-sim", action="store_true",
-                   help="with --inventory: play the lab in a box instead of the real robots and mocap")
-    p.add_argument("--deployed", action="store_true",
-                   help="with --inventory: the agents run on the robot computers (lcv deploy start); the world "
-                        "listens on the inventory's world address, with the lab's identities, and waits for them")
+    p.add_argument(
+        "--inventory",
+        metavar="LAB.toml",
+        help="run on the robots of a lab inventory (real time, motion capture, drivers); "
+        "see README 'Running on robots'",
+    )
+    p.add_argument(
+        "--lab-sim",
+        action="store_true",
+        help="with --inventory: play the lab in a box instead of the real robots and mocap",
+    )
+    p.add_argument(
+        "--deployed",
+        action="store_true",
+        help="with --inventory: the agents run on the robot computers (lcv deploy start); the world "
+        "listens on the inventory's world address, with the lab's identities, and waits for them",
+    )
     add_pin_argument(p)
-    p.add_argument("--insecure", action="store_true",
-                   help="plain TCP and no identities (default: throwaway identities, mutual TLS)")
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="plain TCP and no identities (default: throwaway identities, mutual TLS)",
+    )
     p.set_defaults(func=cmd_up, needs=("viz", "record"))  # the picture, the recording

@@ -93,8 +93,11 @@ class LiveScene:
                 pos[i], yaw[i], fresh[i] = p.pos, p.yaw, now - at <= stale_s
                 t = max(t, p.stamp / ep.rate_hz if ep.rate_hz else 0.0)
         scene = builder.update(t, pos, yaw, env, self.estop, fresh)
-        poses_msg = m.PosesInFrame(timestamp=timestamp(t), frame_id=FRAME,
-                                   poses=[pose_msg(pos[i][0], pos[i][1], float(yaw[i])) for i in range(n)])
+        poses_msg = m.PosesInFrame(
+            timestamp=timestamp(t),
+            frame_id=FRAME,
+            poses=[pose_msg(pos[i][0], pos[i][1], float(yaw[i])) for i in range(n)],
+        )
         return scene, poses_msg
 
 

@@ -62,8 +62,14 @@ def scenario_reference() -> str:
 
     out = []
     for d in sorted(tasks.definitions(), key=lambda d: d.id):
-        out += [f"### {d.name} (`{d.id}`)", "", d.summary, "", "| parameter | kind | default | allowed | meaning |",
-                "| --- | --- | --- | --- | --- |"]
+        out += [
+            f"### {d.name} (`{d.id}`)",
+            "",
+            d.summary,
+            "",
+            "| parameter | kind | default | allowed | meaning |",
+            "| --- | --- | --- | --- | --- |",
+        ]
         for p in d.params:
             allowed = []
             if p.choices:
@@ -96,9 +102,13 @@ def changelog() -> str:
     return (ROOT / "CHANGELOG.md").read_text()
 
 
-MARKERS = {"<!-- lcv:changelog -->": changelog, "<!-- lcv:cli -->": cli_reference,
-           "<!-- lcv:scenarios -->": scenario_reference, "<!-- lcv:inventory -->": inventory_reference,
-           "<!-- lcv:extras -->": extras_reference}
+MARKERS = {
+    "<!-- lcv:changelog -->": changelog,
+    "<!-- lcv:cli -->": cli_reference,
+    "<!-- lcv:scenarios -->": scenario_reference,
+    "<!-- lcv:inventory -->": inventory_reference,
+    "<!-- lcv:extras -->": extras_reference,
+}
 
 
 def render(markdown: str) -> str:

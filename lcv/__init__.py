@@ -29,27 +29,56 @@ from .errors import ConfigError, EpisodeError, LcvError, TransportError, Unknown
 #: public name -> the module that defines it (loaded when the name is first read)
 _LAZY = {
     # tasks and controllers
-    "task": "lcv.api", "list_tasks": "lcv.api", "load_controller": "lcv.api", "Task": "lcv.api", "TaskDef": "lcv.api",
-    "Controller": "lcv.api", "register_task": "lcv.tasks",
+    "task": "lcv.api",
+    "list_tasks": "lcv.api",
+    "load_controller": "lcv.api",
+    "Task": "lcv.api",
+    "TaskDef": "lcv.api",
+    "Controller": "lcv.api",
+    "register_task": "lcv.tasks",
     # running
-    "run_episode": "lcv.api", "monte_carlo": "lcv.api", "Swarm": "lcv.api",
+    "run_episode": "lcv.api",
+    "monte_carlo": "lcv.api",
+    "Swarm": "lcv.api",
     # tuning
-    "tune": "lcv.api", "Tuner": "lcv.api",
+    "tune": "lcv.api",
+    "Tuner": "lcv.api",
     # results
-    "Episode": "lcv.api", "MonteCarlo": "lcv.api", "Tuned": "lcv.api", "Trajectory": "lcv.tasks.base",
+    "Episode": "lcv.api",
+    "MonteCarlo": "lcv.api",
+    "Tuned": "lcv.api",
+    "Trajectory": "lcv.tasks.base",
 }
 
 __all__ = [
     # tasks and controllers
-    "task", "list_tasks", "load_controller", "Task", "TaskDef", "Controller", "register_task",
+    "task",
+    "list_tasks",
+    "load_controller",
+    "Task",
+    "TaskDef",
+    "Controller",
+    "register_task",
     # running: one episode (either engine), Monte Carlo, a swarm of processes
-    "run_episode", "monte_carlo", "Swarm",
+    "run_episode",
+    "monte_carlo",
+    "Swarm",
     # tuning: to a budget, or ask/tell
-    "tune", "Tuner",
+    "tune",
+    "Tuner",
     # results
-    "Episode", "MonteCarlo", "Tuned", "Trajectory",
+    "Episode",
+    "MonteCarlo",
+    "Tuned",
+    "Trajectory",
     # errors: every one raised on purpose is an LcvError; a UserError is bad input (exit code 2)
-    "LcvError", "UserError", "ConfigError", "UnknownNameError", "EpisodeError", "TransportError", "WireError",
+    "LcvError",
+    "UserError",
+    "ConfigError",
+    "UnknownNameError",
+    "EpisodeError",
+    "TransportError",
+    "WireError",
     "__version__",
 ]
 

@@ -96,15 +96,30 @@ class Episode:
 
 
 def _episode(result) -> Episode:
-    return Episode(task=result.task, controller=result.controller, engine=result.engine, order=result.order,
-                   seed=result.seed, cost=result.cost, cost_terms=dict(result.cost_terms),
-                   metrics=result.task.metrics(result.trajectory), trajectory=result.trajectory,
-                   wall_s=result.wall_s, _result=result)
+    return Episode(
+        task=result.task,
+        controller=result.controller,
+        engine=result.engine,
+        order=result.order,
+        seed=result.seed,
+        cost=result.cost,
+        cost_terms=dict(result.cost_terms),
+        metrics=result.task.metrics(result.trajectory),
+        trajectory=result.trajectory,
+        wall_s=result.wall_s,
+        _result=result,
+    )
 
 
-def run_episode(task: Task | str, controller: Controller | Mapping | str | Path | None = None, *,
-                engine: str = "batch", order: str = "sequential", seed: int = 0,
-                steps: int | None = None) -> Episode:
+def run_episode(
+    task: Task | str,
+    controller: Controller | Mapping | str | Path | None = None,
+    *,
+    engine: str = "batch",
+    order: str = "sequential",
+    seed: int = 0,
+    steps: int | None = None,
+) -> Episode:
     """One episode of ``task`` under ``controller`` (default: the task's preset).
 
     engine: "batch" (in this process, vectorised) or "distributed" (a world and one OS process
@@ -145,8 +160,16 @@ class MonteCarlo:
         return float(np.median(self.costs))
 
 
-def monte_carlo(task: Task | str, trials: int = 10000, low: float = -1.0, high: float = 1.0, *,
-                controller: Controller | None = None, seed: int = 0, order: str = "sequential") -> MonteCarlo:
+def monte_carlo(
+    task: Task | str,
+    trials: int = 10000,
+    low: float = -1.0,
+    high: float = 1.0,
+    *,
+    controller: Controller | None = None,
+    seed: int = 0,
+    order: str = "sequential",
+) -> MonteCarlo:
     """``trials`` random P, every entry uniform in [low, high], each scored on the spawn of
     ``seed`` (the paper's baseline: antipodal, 10000 trials in [-1, 1])."""
     from .tuner.montecarlo import montecarlo
@@ -154,8 +177,14 @@ def monte_carlo(task: Task | str, trials: int = 10000, low: float = -1.0, high: 
     _check_choice(order, ORDERS, "order")
     t = _resolve(task)
     summary, costs = montecarlo(t, _with(t, controller), trials, low, high, seed=seed, order=order)
-    return MonteCarlo(task=t, costs=costs, best_P=np.array(summary["best_P"]), percentiles=summary["percentiles"],
-                      preset_cost=summary["preset_cost"], summary=summary)
+    return MonteCarlo(
+        task=t,
+        costs=costs,
+        best_P=np.array(summary["best_P"]),
+        percentiles=summary["percentiles"],
+        preset_cost=summary["preset_cost"],
+        summary=summary,
+    )
 
 
 # --- tuning ----------------------------------------------------------------------------------------
@@ -186,9 +215,18 @@ class Tuner:
     initial design; controller: the base (default the task's preset), whose P starts the search
     when ``warm_start``."""
 
-    def __init__(self, task: Task | str, *, optimizer: str = "bo", bounds: tuple[float, float] = (-1.0, 1.0),
-                 calls: int = 30, initial: int = 10, seed: int = 0, controller: Controller | None = None,
-                 warm_start: bool = False):
+    def __init__(
+        self,
+        task: Task | str,
+        *,
+        optimizer: str = "bo",
+        bounds: tuple[float, float] = (-1.0, 1.0),
+        calls: int = 30,
+        initial: int = 10,
+        seed: int = 0,
+        controller: Controller | None = None,
+        warm_start: bool = False,
+    ):
         require("tune", what="lcv.Tuner")
         from .tuner import optimizers
         from .tuner.space import full_space
@@ -196,8 +234,14 @@ class Tuner:
         self.task = _resolve(task)
         self.space = full_space(_with(self.task, controller), *bounds)
         optimizers.check_budget(optimizer, calls, initial)
-        self._opt = optimizers.make(optimizer, self.space, seed, initial, x0=self.space.from_P(self.space.base.P)
-                                    if warm_start else None, calls=calls)
+        self._opt = optimizers.make(
+            optimizer,
+            self.space,
+            seed,
+            initial,
+            x0=self.space.from_P(self.space.base.P) if warm_start else None,
+            calls=calls,
+        )
         self.told: list[tuple[Controller, float]] = []
 
     def ask(self, n: int = 1) -> list[Controller]:
@@ -220,10 +264,21 @@ class Tuner:
         return min(self.told, key=lambda t: t[1])
 
 
-def tune(task: Task | str, *, optimizer: str = "bo", calls: int = 30, initial: int = 10,
-         bounds: tuple[float, float] = (-1.0, 1.0), episodes: int = 1, seed: int = 0, order: str = "sequential",
-         controller: Controller | None = None, warm_start: bool = False, out: str | Path | None = None,
-         progress: bool = False) -> Tuned:
+def tune(
+    task: Task | str,
+    *,
+    optimizer: str = "bo",
+    calls: int = 30,
+    initial: int = 10,
+    bounds: tuple[float, float] = (-1.0, 1.0),
+    episodes: int = 1,
+    seed: int = 0,
+    order: str = "sequential",
+    controller: Controller | None = None,
+    warm_start: bool = False,
+    out: str | Path | None = None,
+    progress: bool = False,
+) -> Tuned:
     """Tune P to a budget of ``calls`` evaluations in the batch engine, each the mean cost over
     ``episodes`` spawns (seeds 0..episodes-1). Writes tune.json, trials.jsonl and best.toml into
     ``out`` (default: a fresh folder under out/), as ``lcv tune`` does; resumable with the CLI."""
@@ -240,10 +295,27 @@ def tune(task: Task | str, *, optimizer: str = "bo", calls: int = 30, initial: i
     base = _with(t, controller)
     folder = output_dir(None if out is None else str(out), Path(f"out/tune-{t.name}-{optimizer}-s{seed}"), False)
     evaluator = BatchEvaluator(t, base, order, episode_seeds(t, episodes, 0))
-    summary = run_tune(t, full_space(base, *bounds), optimizer, evaluator, folder, calls=calls, initial=initial,
-                       seed=seed, order=order, show_progress=progress, warm_start=warm_start)
-    return Tuned(task=t, best=base.with_P(summary["best_P"]), best_cost=summary["best_cost"],
-                 trials=read_trials(Path(summary["trials"])), out=folder, summary=summary)
+    summary = run_tune(
+        t,
+        full_space(base, *bounds),
+        optimizer,
+        evaluator,
+        folder,
+        calls=calls,
+        initial=initial,
+        seed=seed,
+        order=order,
+        show_progress=progress,
+        warm_start=warm_start,
+    )
+    return Tuned(
+        task=t,
+        best=base.with_P(summary["best_P"]),
+        best_cost=summary["best_cost"],
+        trials=read_trials(Path(summary["trials"])),
+        out=folder,
+        summary=summary,
+    )
 
 
 # --- a swarm of processes --------------------------------------------------------------------------
@@ -259,9 +331,18 @@ class Swarm:
     realtime: the world streams poses at 1/dt (or ``rate_hz``) instead of serving episodes, for
     ``duration_s`` (None: until the swarm stops)."""
 
-    def __init__(self, task: Task | str, controller: Controller | None = None, *, realtime: bool = False,
-                 rate_hz: float | None = None, duration_s: float | None = None, secure: bool = True,
-                 log_dir: str | Path | None = None, out: str | Path | None = None):
+    def __init__(
+        self,
+        task: Task | str,
+        controller: Controller | None = None,
+        *,
+        realtime: bool = False,
+        rate_hz: float | None = None,
+        duration_s: float | None = None,
+        secure: bool = True,
+        log_dir: str | Path | None = None,
+        out: str | Path | None = None,
+    ):
         from .deploy.local import LocalSwarm
 
         self.task = _resolve(task)
@@ -283,9 +364,15 @@ class Swarm:
             self._params_file.write(dumps_controller(self.controller))
             self._params_file.close()
             params = self._params_file.name
-        self._swarm = LocalSwarm(self.task, params=params, realtime=realtime, world_args=tuple(world_args),
-                                 secure=secure, log_dir=None if log_dir is None else Path(log_dir),
-                                 say=lambda *a, **k: None)
+        self._swarm = LocalSwarm(
+            self.task,
+            params=params,
+            realtime=realtime,
+            world_args=tuple(world_args),
+            secure=secure,
+            log_dir=None if log_dir is None else Path(log_dir),
+            say=lambda *a, **k: None,
+        )
 
     @property
     def name(self) -> str:
@@ -317,8 +404,9 @@ class Swarm:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    def run_episode(self, order: str = "sequential", seed: int = 0, steps: int | None = None,
-                    controller: Controller | None = None) -> Episode:
+    def run_episode(
+        self, order: str = "sequential", seed: int = 0, steps: int | None = None, controller: Controller | None = None
+    ) -> Episode:
         """One lockstep episode through the robot processes (not in real time)."""
         from .tuner.episodes import result_from_reply
 
@@ -329,8 +417,14 @@ class Swarm:
         reply = self._swarm.run_episode(order=order, seed=seed, steps=steps, controller=c)
         return _episode(result_from_reply(self.task, c, reply, order, seed))
 
-    def set_params(self, params: Controller | Mapping, robots: Sequence[str] | None = None,
-                   group: int | None = None, at_tick: int | None = None, timeout_s: float = 10.0) -> dict:
+    def set_params(
+        self,
+        params: Controller | Mapping,
+        robots: Sequence[str] | None = None,
+        group: int | None = None,
+        at_tick: int | None = None,
+        timeout_s: float = 10.0,
+    ) -> dict:
         """Hot-swap P (``{"P": [[...]]}``), any part of the controller, or a whole Controller on the
         running robots (all, or ``robots`` / ``group``; now, or ``at_tick``). Returns who applied it
         ({"version", "applied": {id: tick}, "rejected": {id: reason}, "silent": [ids], ...})."""
@@ -338,9 +432,16 @@ class Swarm:
         from .deploy.params import send_update
 
         table = controller_to_dict(params) if isinstance(params, Controller) else dict(params)
-        return send_update(self._swarm.client, self.name, table, robots=None if robots is None else tuple(robots),
-                           group=group, at_tick=at_tick, timeout_s=timeout_s,
-                           until="accepted" if at_tick is not None else "applied")
+        return send_update(
+            self._swarm.client,
+            self.name,
+            table,
+            robots=None if robots is None else tuple(robots),
+            group=group,
+            at_tick=at_tick,
+            timeout_s=timeout_s,
+            until="accepted" if at_tick is not None else "applied",
+        )
 
     def estop(self, reason: str = "lcv.Swarm.estop") -> dict:
         """Engage the latching e-stop: every robot commands zero until ``release``. Returns
@@ -372,5 +473,19 @@ class Swarm:
         return states[rid]
 
 
-__all__ = ["Controller", "Episode", "MonteCarlo", "Swarm", "Task", "TaskDef", "Tuned", "Tuner",
-           "list_tasks", "load_controller", "monte_carlo", "run_episode", "task", "tune"]
+__all__ = [
+    "Controller",
+    "Episode",
+    "MonteCarlo",
+    "Swarm",
+    "Task",
+    "TaskDef",
+    "Tuned",
+    "Tuner",
+    "list_tasks",
+    "load_controller",
+    "monte_carlo",
+    "run_episode",
+    "task",
+    "tune",
+]

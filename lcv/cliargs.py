@@ -23,15 +23,39 @@ ANY: Rule = (lambda v: True, "")
 
 #: argparse dest -> rule. Options not listed need only be finite.
 RULES: dict[str, Rule] = {
-    "seed": NON_NEGATIVE, "episode_seed": NON_NEGATIVE, "at_tick": NON_NEGATIVE, "group": ANY,
-    "steps": AT_LEAST_1, "calls": AT_LEAST_1, "trials": AT_LEAST_1, "episodes": AT_LEAST_1,
-    "initial": AT_LEAST_1, "seeds": AT_LEAST_1, "repeat": AT_LEAST_1, "count": AT_LEAST_1,
-    "mc_trials": NON_NEGATIVE, "report_mc_trials": NON_NEGATIVE,
-    "rate": POSITIVE, "duration": POSITIVE, "stale": POSITIVE, "max_speed": POSITIVE,
-    "max_accel": POSITIVE, "geofence": POSITIVE, "mocap_timeout": POSITIVE,
-    "max_abs_param": POSITIVE, "cmd_timeout": POSITIVE, "tick_timeout": POSITIVE, "timeout": POSITIVE,
-    "wait": NON_NEGATIVE, "at_time": NON_NEGATIVE, "seconds": POSITIVE, "days": AT_LEAST_1,
-    "watch": POSITIVE, "wait_for_world": NON_NEGATIVE, "lines": AT_LEAST_1, "speed": POSITIVE,
+    "seed": NON_NEGATIVE,
+    "episode_seed": NON_NEGATIVE,
+    "at_tick": NON_NEGATIVE,
+    "group": ANY,
+    "steps": AT_LEAST_1,
+    "calls": AT_LEAST_1,
+    "trials": AT_LEAST_1,
+    "episodes": AT_LEAST_1,
+    "initial": AT_LEAST_1,
+    "seeds": AT_LEAST_1,
+    "repeat": AT_LEAST_1,
+    "count": AT_LEAST_1,
+    "mc_trials": NON_NEGATIVE,
+    "report_mc_trials": NON_NEGATIVE,
+    "rate": POSITIVE,
+    "duration": POSITIVE,
+    "stale": POSITIVE,
+    "max_speed": POSITIVE,
+    "max_accel": POSITIVE,
+    "geofence": POSITIVE,
+    "mocap_timeout": POSITIVE,
+    "max_abs_param": POSITIVE,
+    "cmd_timeout": POSITIVE,
+    "tick_timeout": POSITIVE,
+    "timeout": POSITIVE,
+    "wait": NON_NEGATIVE,
+    "at_time": NON_NEGATIVE,
+    "seconds": POSITIVE,
+    "days": AT_LEAST_1,
+    "watch": POSITIVE,
+    "wait_for_world": NON_NEGATIVE,
+    "lines": AT_LEAST_1,
+    "speed": POSITIVE,
 }
 #: options where "inf" means "for ever"
 UNBOUNDED = {"wait_for_world"}
@@ -73,10 +97,12 @@ class HelpFormatter(argparse.HelpFormatter):
     ``add_argument``, and shutil loads zlib, bz2 and lzma with it: about 0.6 MB of an agent's memory for
     one number (``bench/bench_memory.py``)."""
 
-    def __init__(self, prog: str, indent_increment: int = 2, max_help_position: int = 24,
-                 width: int | None = None) -> None:
-        super().__init__(prog, indent_increment, max_help_position,
-                         terminal_columns() - 2 if width is None else width)  # argparse's own margin
+    def __init__(
+        self, prog: str, indent_increment: int = 2, max_help_position: int = 24, width: int | None = None
+    ) -> None:
+        super().__init__(
+            prog, indent_increment, max_help_position, terminal_columns() - 2 if width is None else width
+        )  # argparse's own margin
 
 
 def exit_code(func, args, prog: str = "lcv") -> int:

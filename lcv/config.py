@@ -78,7 +78,7 @@ def _name(value, where: str) -> str:
 
 def _scalar(d, where: str) -> ScalarSpec:
     if not isinstance(d, dict):
-        raise ConfigError(f"{where}: must be a table like {{ name = \"bias\", of = \"one\" }}")
+        raise ConfigError(f'{where}: must be a table like {{ name = "bias", of = "one" }}')
     check_keys(d, SCALAR_KEYS, where)
     if "of" not in d:
         raise ConfigError(f"{where}: missing 'of' (the measurement, or a list of them to multiply)")
@@ -92,7 +92,7 @@ def _scalar(d, where: str) -> ScalarSpec:
 
 def _vector(d, where: str) -> VectorSpec:
     if not isinstance(d, dict):
-        raise ConfigError(f"{where}: must be a table like {{ name = \"to_goal\", of = \"goal_unit\" }}")
+        raise ConfigError(f'{where}: must be a table like {{ name = "to_goal", of = "goal_unit" }}')
     check_keys(d, VECTOR_KEYS, where)
     if "of" not in d:
         raise ConfigError(f"{where}: missing 'of' (the vector measurement)")
@@ -132,22 +132,33 @@ def controller_from_dict(d: dict, base: Controller | None = None, where: str = "
     for key in ("scalars", "vectors"):
         if key in d and not isinstance(d[key], list):
             raise ConfigError(f"{where}.{key}: must be a list of tables")
-    scalars = (tuple(_scalar(s, f"{where}.scalars[{i}]") for i, s in enumerate(d["scalars"]))
-               if "scalars" in d or base is None else base.scalars)
-    vectors = (tuple(_vector(v, f"{where}.vectors[{i}]") for i, v in enumerate(d["vectors"]))
-               if "vectors" in d or base is None else base.vectors)
+    scalars = (
+        tuple(_scalar(s, f"{where}.scalars[{i}]") for i, s in enumerate(d["scalars"]))
+        if "scalars" in d or base is None
+        else base.scalars
+    )
+    vectors = (
+        tuple(_vector(v, f"{where}.vectors[{i}]") for i, v in enumerate(d["vectors"]))
+        if "vectors" in d or base is None
+        else base.vectors
+    )
     rows, cols = [v.name for v in vectors], [s.name for s in scalars]
     P = _matrix(d["P"], rows, cols, f"{where}: P") if "P" in d or base is None else base.P
     speed_rule = d.get("speed_rule", base.speed_rule if base else "clip")
     if not isinstance(speed_rule, str):
-        raise ConfigError(f"{where}.speed_rule: must be \"clip\" or \"renormalise\"")
+        raise ConfigError(f'{where}.speed_rule: must be "clip" or "renormalise"')
     try:
         return Controller(
-            scalars=scalars, vectors=vectors, P=P,
+            scalars=scalars,
+            vectors=vectors,
+            P=P,
             gain=_number(d["gain"], f"{where}.gain") if "gain" in d else (base.gain if base else 1.0),
             speed_rule=speed_rule,  # type: ignore[arg-type]  # validated by Controller
-            max_speed_mps=(_number(d["max_speed_mps"], f"{where}.max_speed_mps")
-                           if "max_speed_mps" in d else (base.max_speed_mps if base else 1.0)),
+            max_speed_mps=(
+                _number(d["max_speed_mps"], f"{where}.max_speed_mps")
+                if "max_speed_mps" in d
+                else (base.max_speed_mps if base else 1.0)
+            ),
         )
     except ConfigError as e:
         raise ConfigError(f"{where}: {e}") from None
@@ -182,12 +193,15 @@ def dumps_P(P) -> str:
 
 def dumps_controller(c: Controller, meta: dict | None = None) -> str:
     """A complete, self-describing controller file with named rows and columns (lossless)."""
-    lines = [f"gain = {_fmt(c.gain)}", f'speed_rule = "{c.speed_rule}"',
-             f"max_speed_mps = {_fmt(c.max_speed_mps)}", "scalars = ["]
+    lines = [
+        f"gain = {_fmt(c.gain)}",
+        f'speed_rule = "{c.speed_rule}"',
+        f"max_speed_mps = {_fmt(c.max_speed_mps)}",
+        "scalars = [",
+    ]
     for s in c.scalars:
         of = _toml_value(list(s.of)) if len(s.of) > 1 else _toml_value(s.of[0])
-        extra = "".join(f", {k} = {_fmt(getattr(s, k))}" for k in ("gain", "scale", "power")
-                        if getattr(s, k) != 1.0)
+        extra = "".join(f", {k} = {_fmt(getattr(s, k))}" for k in ("gain", "scale", "power") if getattr(s, k) != 1.0)
         lines.append(f'  {{ name = "{s.name}", of = {of}{extra} }},')
     lines += ["]", "vectors = ["]
     for v in c.vectors:
@@ -210,5 +224,11 @@ def controller_to_dict(c: Controller) -> dict:
         d.update({k: float(getattr(s, k)) for k in ("gain", "scale", "power") if getattr(s, k) != 1.0})
         scalars.append(d)
     vectors = [{"name": v.name, "of": v.of, **({"perp": True} if v.perp else {})} for v in c.vectors]
-    return {"gain": float(c.gain), "speed_rule": c.speed_rule, "max_speed_mps": float(c.max_speed_mps),
-            "scalars": scalars, "vectors": vectors, "P": [list(row) for row in c.P]}
+    return {
+        "gain": float(c.gain),
+        "speed_rule": c.speed_rule,
+        "max_speed_mps": float(c.max_speed_mps),
+        "scalars": scalars,
+        "vectors": vectors,
+        "P": [list(row) for row in c.P],
+    }

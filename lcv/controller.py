@@ -99,12 +99,18 @@ class Controller:
     def structure_equals(self, other: Controller) -> bool:
         """Same measurements, gain and speed rule (P may differ)."""
         return (self.scalars, self.vectors, self.gain, self.speed_rule, self.max_speed_mps) == (
-            other.scalars, other.vectors, other.gain, other.speed_rule, other.max_speed_mps)
+            other.scalars,
+            other.vectors,
+            other.gain,
+            other.speed_rule,
+            other.max_speed_mps,
+        )
 
     def digest(self) -> str:
         """A short stable digest of structure and P, to tell parameter versions apart."""
-        h = sha256(repr((self.scalars, self.vectors, float(self.gain), self.speed_rule,
-                         float(self.max_speed_mps))).encode())
+        h = sha256(
+            repr((self.scalars, self.vectors, float(self.gain), self.speed_rule, float(self.max_speed_mps))).encode()
+        )
         flat = [x for row in self.P for x in row]
         h.update(struct.pack(f"<{len(flat)}d", *flat))  # the bytes of P as little-endian float64
         return h.hexdigest()[:12]
@@ -129,11 +135,14 @@ def as_matrix(P, shape: tuple[int, int], where: str = "P") -> tuple[tuple[float,
     rows = P.tolist() if hasattr(P, "tolist") else P  # a numpy array
     got = _shape_of(rows)
     if got is None:
-        raise ConfigError(f"{where}: must be a {shape[0]} x {shape[1]} matrix of numbers "
-                          f"(rows = vectors, columns = scalars)")
+        raise ConfigError(
+            f"{where}: must be a {shape[0]} x {shape[1]} matrix of numbers (rows = vectors, columns = scalars)"
+        )
     if got != shape:
-        raise ConfigError(f"{where}: has shape {'x'.join(map(str, got)) or 'scalar'}, "
-                          f"expected {shape[0]} x {shape[1]} (rows = vectors, columns = scalars)")
+        raise ConfigError(
+            f"{where}: has shape {'x'.join(map(str, got)) or 'scalar'}, "
+            f"expected {shape[0]} x {shape[1]} (rows = vectors, columns = scalars)"
+        )
     out = tuple(tuple(float(v) for v in row) for row in rows)
     for r, row in enumerate(out):
         for c, v in enumerate(row):
@@ -174,9 +183,11 @@ def validate(c: Controller) -> None:
             if not math.isfinite(getattr(s, attr)):
                 raise ConfigError(f"scalars[{i}] '{s.name}'.{attr}: must be a finite number")
         if power_steps(s.power) is None:
-            raise ConfigError(f"scalars[{i}] '{s.name}'.power: {s.power:g} is not a non-zero multiple of 1/2 "
-                              f"between -{MAX_POWER} and {MAX_POWER} (e.g. -3, -1, 0.5, 6; for a constant, "
-                              f"measure 'one')")
+            raise ConfigError(
+                f"scalars[{i}] '{s.name}'.power: {s.power:g} is not a non-zero multiple of 1/2 "
+                f"between -{MAX_POWER} and {MAX_POWER} (e.g. -3, -1, 0.5, 6; for a constant, "
+                f"measure 'one')"
+            )
     for i, v in enumerate(c.vectors):
         vector_measure(v.of, where=f"vectors[{i}] '{v.name}'")
     if c.speed_rule not in SPEED_RULES:

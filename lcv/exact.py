@@ -64,19 +64,36 @@ def power(x: Any, p: float, sqrt=sqrt_float) -> Any:
 
 
 # --- atan2: fdlibm's, in IEEE operations only ------------------------------------------------------
-_ATAN_HI = (4.63647609000806093515e-01, 7.85398163397448278999e-01,
-            9.82793723247329054082e-01, 1.57079632679489655800e+00)
-_ATAN_LO = (2.26987774529616870924e-17, 3.06161699786838301793e-17,
-            1.39033110312309984516e-17, 6.12323399573676603587e-17)
-_AT = (3.33333333333329318027e-01, -1.99999999998764832476e-01, 1.42857142725034663711e-01,
-       -1.11111104054623557880e-01, 9.09088713343650656196e-02, -7.69187620504482999495e-02,
-       6.66107313738753120669e-02, -5.83357013379057348645e-02, 4.97687799461593236017e-02,
-       -3.65315727442169155270e-02, 1.62858201153657823623e-02)
-PI = 3.1415926535897931160e+00
+_ATAN_HI = (
+    4.63647609000806093515e-01,
+    7.85398163397448278999e-01,
+    9.82793723247329054082e-01,
+    1.57079632679489655800e00,
+)
+_ATAN_LO = (
+    2.26987774529616870924e-17,
+    3.06161699786838301793e-17,
+    1.39033110312309984516e-17,
+    6.12323399573676603587e-17,
+)
+_AT = (
+    3.33333333333329318027e-01,
+    -1.99999999998764832476e-01,
+    1.42857142725034663711e-01,
+    -1.11111104054623557880e-01,
+    9.09088713343650656196e-02,
+    -7.69187620504482999495e-02,
+    6.66107313738753120669e-02,
+    -5.83357013379057348645e-02,
+    4.97687799461593236017e-02,
+    -3.65315727442169155270e-02,
+    1.62858201153657823623e-02,
+)
+PI = 3.1415926535897931160e00
 _PI_LO = 1.2246467991473531772e-16
-_PI_2 = 1.5707963267948965580e+00
+_PI_2 = 1.5707963267948965580e00
 _PI_4 = 7.8539816339744827900e-01
-_PI3_4 = 2.3561944901923448370e+00
+_PI3_4 = 2.3561944901923448370e00
 _HUGE = 2.0**66  # beyond it, atan(t) is pi/2 to the last bit
 _TINY = 2.0**-29  # below it, atan(t) is t to the last bit
 
@@ -154,15 +171,16 @@ def atan2_array(y, x):
 
     y, x = np.broadcast_arrays(np.asarray(y, dtype=float), np.asarray(x, dtype=float))
     if y.size <= FLOATS_UP_TO:
-        return np.array([atan2_float(a, b) for a, b in zip(y.ravel().tolist(), x.ravel().tolist())],
-                        dtype=float).reshape(y.shape)
+        return np.array(
+            [atan2_float(a, b) for a, b in zip(y.ravel().tolist(), x.ravel().tolist())], dtype=float
+        ).reshape(y.shape)
     with np.errstate(all="ignore"):
         z = _atan_array(np.abs(y / x))
-        general = np.where(x > 0.0, np.where(y > 0.0, z, -z),
-                           np.where(y > 0.0, PI - (z - _PI_LO), (z - _PI_LO) - PI))
+        general = np.where(x > 0.0, np.where(y > 0.0, z, -z), np.where(y > 0.0, PI - (z - _PI_LO), (z - _PI_LO) - PI))
         half_pi = np.copysign(_PI_2, y)
-        x_inf = np.where(np.isinf(y), np.copysign(np.where(x > 0.0, _PI_4, _PI3_4), y),
-                         np.copysign(np.where(x > 0.0, 0.0, PI), y))
+        x_inf = np.where(
+            np.isinf(y), np.copysign(np.where(x > 0.0, _PI_4, _PI3_4), y), np.copysign(np.where(x > 0.0, 0.0, PI), y)
+        )
         # atan2_float's special cases, first match wins (a chain of np.where, as np.select would)
         out = np.where(np.isinf(y), half_pi, general)
         out = np.where(np.isinf(x), x_inf, out)

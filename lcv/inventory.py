@@ -88,22 +88,43 @@ class DriverSpec:
     takeoff_s: float = 2.0
     land_s: float = 2.0
 
-    KEYS = ("kind", "rate_hz", "router", "domain", "topic", "message", "drive", "offset_m", "distro",
-            "frame_id", "uri", "height_m", "takeoff_s", "land_s")
+    KEYS = (
+        "kind",
+        "rate_hz",
+        "router",
+        "domain",
+        "topic",
+        "message",
+        "drive",
+        "offset_m",
+        "distro",
+        "frame_id",
+        "uri",
+        "height_m",
+        "takeoff_s",
+        "land_s",
+    )
 
     @classmethod
     def parse(cls, t: dict, where: str, body: str) -> DriverSpec:
         check_keys(t, cls.KEYS, where)
         kind = _choice(t, "kind", DRIVERS, "none", where)
-        d = cls(kind=kind, rate_hz=_positive(t, "rate_hz", 20.0, where),
-                router=_get(t, "router", str, ROS_ROUTER, where), domain=_get(t, "domain", int, 0, where),
-                topic=_get(t, "topic", str, f"/{body}/cmd_vel", where),
-                message=_choice(t, "message", ("Twist", "TwistStamped"), "Twist", where),
-                drive=_choice(t, "drive", DRIVES, "omni", where), offset_m=_positive(t, "offset_m", 0.05, where),
-                distro=_choice(t, "distro", ("auto", "humble", "jazzy", "kilted", "rolling"), "auto", where),
-                frame_id=_get(t, "frame_id", str, "", where), uri=_get(t, "uri", str, "", where),
-                height_m=_positive(t, "height_m", 0.5, where), takeoff_s=_positive(t, "takeoff_s", 2.0, where),
-                land_s=_positive(t, "land_s", 2.0, where))
+        d = cls(
+            kind=kind,
+            rate_hz=_positive(t, "rate_hz", 20.0, where),
+            router=_get(t, "router", str, ROS_ROUTER, where),
+            domain=_get(t, "domain", int, 0, where),
+            topic=_get(t, "topic", str, f"/{body}/cmd_vel", where),
+            message=_choice(t, "message", ("Twist", "TwistStamped"), "Twist", where),
+            drive=_choice(t, "drive", DRIVES, "omni", where),
+            offset_m=_positive(t, "offset_m", 0.05, where),
+            distro=_choice(t, "distro", ("auto", "humble", "jazzy", "kilted", "rolling"), "auto", where),
+            frame_id=_get(t, "frame_id", str, "", where),
+            uri=_get(t, "uri", str, "", where),
+            height_m=_positive(t, "height_m", 0.5, where),
+            takeoff_s=_positive(t, "takeoff_s", 2.0, where),
+            land_s=_positive(t, "land_s", 2.0, where),
+        )
         if kind == "ros2" and not d.router.startswith(("tcp/", "udp/", "tls/", "quic/", "unixsock-stream/")):
             raise ConfigError(f"{where}.router: {d.router!r} is not a Zenoh endpoint (e.g. {ROS_ROUTER})")
         if kind == "ros2" and not d.topic.startswith("/"):
@@ -140,15 +161,21 @@ class RobotSpec:
         check_name(rid, f"{where}.id")
         body = _get(t, "body", str, rid, where)
         start = _get(t, "start", list, None, where)
-        if start is not None and (len(start) not in (2, 3) or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) for v in start)):
+        if start is not None and (
+            len(start) not in (2, 3) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in start)
+        ):
             raise ConfigError(f"{where}.start: expected [x, y] or [x, y, yaw], got {start!r}")
-        return cls(id=rid, body=body, host=_get(t, "host", str, "localhost", where),
-                   max_speed_mps=_positive(t, "max_speed_mps", None, where),
-                   radius_m=_positive(t, "radius_m", None, where),
-                   driver=DriverSpec.parse(_get(t, "driver", dict, {}, where), f"{where}.driver", body),
-                   start=None if start is None else (float(start[0]), float(start[1]),
-                                                     float(start[2]) if len(start) == 3 else 0.0))
+        return cls(
+            id=rid,
+            body=body,
+            host=_get(t, "host", str, "localhost", where),
+            max_speed_mps=_positive(t, "max_speed_mps", None, where),
+            radius_m=_positive(t, "radius_m", None, where),
+            driver=DriverSpec.parse(_get(t, "driver", dict, {}, where), f"{where}.driver", body),
+            start=None
+            if start is None
+            else (float(start[0]), float(start[1]), float(start[2]) if len(start) == 3 else 0.0),
+        )
 
 
 @dataclass(frozen=True)
@@ -176,12 +203,16 @@ class MocapSpec:
         if len(origin) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in origin):
             raise ConfigError(f"{where}.origin_m: expected [x, y] in metres, got {origin!r}")
         settings = _get(t, "settings", dict, {}, where)
-        return cls(system=_get(t, "system", str, "optitrack", where),
-                   hostname=_get(t, "hostname", str, "127.0.0.1", where),
-                   settings={str(k): str(v) for k, v in settings.items()}, flip=flip,
-                   rotation_deg=float(_get(t, "rotation_deg", (int, float), 0.0, where)),
-                   origin_m=(float(origin[0]), float(origin[1])),
-                   stale_s=_positive(t, "stale_s", 0.2, where), timeout_s=_positive(t, "timeout_s", 5.0, where))
+        return cls(
+            system=_get(t, "system", str, "optitrack", where),
+            hostname=_get(t, "hostname", str, "127.0.0.1", where),
+            settings={str(k): str(v) for k, v in settings.items()},
+            flip=flip,
+            rotation_deg=float(_get(t, "rotation_deg", (int, float), 0.0, where)),
+            origin_m=(float(origin[0]), float(origin[1])),
+            stale_s=_positive(t, "stale_s", 0.2, where),
+            timeout_s=_positive(t, "timeout_s", 5.0, where),
+        )
 
     def config(self) -> dict[str, str]:
         """The motioncapture.connect settings."""
@@ -214,8 +245,7 @@ class LabSimSpec:
     events: tuple[LabEvent, ...] = ()
     seed: int = 0
 
-    KEYS = ("latency_s", "noise_m", "noise_yaw_rad", "accel_mps2", "cmd_timeout_s", "mocap_rate_hz", "events",
-            "seed")
+    KEYS = ("latency_s", "noise_m", "noise_yaw_rad", "accel_mps2", "cmd_timeout_s", "mocap_rate_hz", "events", "seed")
 
     @classmethod
     def parse(cls, t: dict, where: str, ids) -> LabSimSpec:
@@ -229,16 +259,25 @@ class LabSimSpec:
             robot = _get(e, "robot", str, "", w)
             if robot not in ids:
                 raise ConfigError(f"{w}.robot: {robot!r} is not a robot of this inventory ({', '.join(ids)})")
-            events.append(LabEvent(at_s=_positive(e, "at_s", 0.0, w, allow_zero=True), robot=robot,
-                                   kind=_choice(e, "kind", EVENTS, "", w), for_s=_positive(e, "for_s", 1.0, w),
-                                   jump_m=_positive(e, "jump_m", 0.5, w)))
-        return cls(latency_s=_positive(t, "latency_s", 0.02, where, allow_zero=True),
-                   noise_m=_positive(t, "noise_m", 0.0005, where, allow_zero=True),
-                   noise_yaw_rad=_positive(t, "noise_yaw_rad", 0.002, where, allow_zero=True),
-                   accel_mps2=_positive(t, "accel_mps2", 1.0, where),
-                   cmd_timeout_s=_positive(t, "cmd_timeout_s", 0.5, where),
-                   mocap_rate_hz=_positive(t, "mocap_rate_hz", 100.0, where),
-                   events=tuple(events), seed=_get(t, "seed", int, 0, where))
+            events.append(
+                LabEvent(
+                    at_s=_positive(e, "at_s", 0.0, w, allow_zero=True),
+                    robot=robot,
+                    kind=_choice(e, "kind", EVENTS, "", w),
+                    for_s=_positive(e, "for_s", 1.0, w),
+                    jump_m=_positive(e, "jump_m", 0.5, w),
+                )
+            )
+        return cls(
+            latency_s=_positive(t, "latency_s", 0.02, where, allow_zero=True),
+            noise_m=_positive(t, "noise_m", 0.0005, where, allow_zero=True),
+            noise_yaw_rad=_positive(t, "noise_yaw_rad", 0.002, where, allow_zero=True),
+            accel_mps2=_positive(t, "accel_mps2", 1.0, where),
+            cmd_timeout_s=_positive(t, "cmd_timeout_s", 0.5, where),
+            mocap_rate_hz=_positive(t, "mocap_rate_hz", 100.0, where),
+            events=tuple(events),
+            seed=_get(t, "seed", int, 0, where),
+        )
 
 
 @dataclass(frozen=True)
@@ -262,9 +301,15 @@ class HostSpec:
         port = _get(t, "port", int, 22, where)
         if not 0 < port < 65536:
             raise ConfigError(f"{where}.port: {port} is not a TCP port")
-        spec = cls(name=name, address=_get(t, "address", str, name, where), port=port,
-                   user=_get(t, "user", str, "root", where), key=_get(t, "key", str, "~/.ssh/id_ed25519", where),
-                   python=_get(t, "python", str, "python3", where), dir=_get(t, "dir", str, "lcv-swarm", where))
+        spec = cls(
+            name=name,
+            address=_get(t, "address", str, name, where),
+            port=port,
+            user=_get(t, "user", str, "root", where),
+            key=_get(t, "key", str, "~/.ssh/id_ed25519", where),
+            python=_get(t, "python", str, "python3", where),
+            dir=_get(t, "dir", str, "lcv-swarm", where),
+        )
         for key in ("dir", "python"):  # they go into the robot's shell: plain paths only
             value = getattr(spec, key)
             if not value or not set(value) <= PATH_CHARS or value.startswith("-"):
@@ -289,8 +334,11 @@ class DeploySpec:
         check_keys(t, cls.KEYS, where)
         swarm = _get(t, "swarm", str, "lab", where)
         check_name(swarm, f"{where}.swarm")
-        return cls(swarm=swarm, pki=_get(t, "pki", str, "lab-pki", where),
-                   known_hosts=_get(t, "known_hosts", str, "~/.ssh/known_hosts", where))
+        return cls(
+            swarm=swarm,
+            pki=_get(t, "pki", str, "lab-pki", where),
+            known_hosts=_get(t, "known_hosts", str, "~/.ssh/known_hosts", where),
+        )
 
 
 @dataclass(frozen=True)
@@ -334,8 +382,10 @@ class Inventory:
         robots_t = _get(d, "robots", list, [], where)
         if not robots_t:
             raise ConfigError(f"{where}: no [[robots]]: an inventory names at least one robot")
-        robots = tuple(RobotSpec.parse(r if isinstance(r, dict) else {"?": r}, f"{where}: robots[{i}]")
-                       for i, r in enumerate(robots_t))
+        robots = tuple(
+            RobotSpec.parse(r if isinstance(r, dict) else {"?": r}, f"{where}: robots[{i}]")
+            for i, r in enumerate(robots_t)
+        )
         for what in ("id", "body"):
             values = [getattr(r, what) for r in robots]
             dup = sorted({v for v in values if values.count(v) > 1})
@@ -358,16 +408,21 @@ class Inventory:
         port = listen.rsplit(":", 1)[-1]
         if not port.isdigit() or not 0 < int(port) < 65536:
             raise ConfigError(f"{where}: world.listen {listen!r}: expected an endpoint tls/HOST:PORT")
-        return cls(task=_get(d, "task", str, "antipodal-lab", where), robots=robots,
-                   mocap=MocapSpec.parse(_get(d, "mocap", dict, {}, where), f"{where}: mocap"),
-                   world_listen=listen,
-                   world_host=_get(world, "host", str, "localhost", f"{where}: world"),
-                   rate_hz=_positive(world, "rate_hz", None, f"{where}: world"),
-                   geofence_m=_positive(arena, "geofence_m", None, f"{where}: arena"),
-                   lab_sim=LabSimSpec.parse(_get(d, "lab_sim", dict, {}, where), f"{where}: lab_sim", ids),
-                   scenario=dict(scenario), world_address=_get(world, "address", str, "127.0.0.1", f"{where}: world"),
-                   hosts=hosts, deploy=DeploySpec.parse(_get(d, "deploy", dict, {}, where), f"{where}: deploy"),
-                   source=where)
+        return cls(
+            task=_get(d, "task", str, "antipodal-lab", where),
+            robots=robots,
+            mocap=MocapSpec.parse(_get(d, "mocap", dict, {}, where), f"{where}: mocap"),
+            world_listen=listen,
+            world_host=_get(world, "host", str, "localhost", f"{where}: world"),
+            rate_hz=_positive(world, "rate_hz", None, f"{where}: world"),
+            geofence_m=_positive(arena, "geofence_m", None, f"{where}: arena"),
+            lab_sim=LabSimSpec.parse(_get(d, "lab_sim", dict, {}, where), f"{where}: lab_sim", ids),
+            scenario=dict(scenario),
+            world_address=_get(world, "address", str, "127.0.0.1", f"{where}: world"),
+            hosts=hosts,
+            deploy=DeploySpec.parse(_get(d, "deploy", dict, {}, where), f"{where}: deploy"),
+            source=where,
+        )
 
     def to_json(self) -> str:
         """The resolved inventory as JSON (what a run's processes read; ``load`` reads it back)."""
@@ -379,9 +434,16 @@ class Inventory:
     def from_json(cls, text: str, where: str) -> Inventory:
         try:
             d = json.loads(text)
-            robots = tuple(RobotSpec(**{**r, "driver": DriverSpec(**r["driver"]),
-                                        "start": None if r["start"] is None else tuple(r["start"])})
-                           for r in d.pop("robots"))
+            robots = tuple(
+                RobotSpec(
+                    **{
+                        **r,
+                        "driver": DriverSpec(**r["driver"]),
+                        "start": None if r["start"] is None else tuple(r["start"]),
+                    }
+                )
+                for r in d.pop("robots")
+            )
             lab = d.pop("lab_sim")
             lab = LabSimSpec(**{**lab, "events": tuple(LabEvent(**e) for e in lab["events"])})
             mocap = d.pop("mocap")

@@ -48,24 +48,55 @@ _dbl_p = ctypes.POINTER(ctypes.c_double)
 class _Law(ctypes.Structure):
     """kernel.c's law_t."""
 
-    _fields_ = [("n_scalars", ctypes.c_int), ("n_vectors", ctypes.c_int), ("of_start", _int_p), ("of", _int_p),
-                ("gain", _dbl_p), ("scale", _dbl_p), ("kind", _int_p), ("pw_k", _int_p), ("pw_half", _int_p),
-                ("pw_negative", _int_p), ("vector_of", _int_p), ("perp", _int_p), ("law_gain", ctypes.c_double),
-                ("top", ctypes.c_double), ("renormalise", ctypes.c_int), ("goal_stop", ctypes.c_int),
-                ("goal_tolerance", ctypes.c_double)]
+    _fields_ = [
+        ("n_scalars", ctypes.c_int),
+        ("n_vectors", ctypes.c_int),
+        ("of_start", _int_p),
+        ("of", _int_p),
+        ("gain", _dbl_p),
+        ("scale", _dbl_p),
+        ("kind", _int_p),
+        ("pw_k", _int_p),
+        ("pw_half", _int_p),
+        ("pw_negative", _int_p),
+        ("vector_of", _int_p),
+        ("perp", _int_p),
+        ("law_gain", ctypes.c_double),
+        ("top", ctypes.c_double),
+        ("renormalise", ctypes.c_int),
+        ("goal_stop", ctypes.c_int),
+        ("goal_tolerance", ctypes.c_double),
+    ]
 
 
 class _TickContext(ctypes.Structure):
     """kernel.c's tick_ctx_t: one robot's lockstep, laid out for lcv_answer_tick."""
 
-    _fields_ = [("law", ctypes.POINTER(_Law)), ("group", ctypes.c_void_p), ("goals", ctypes.c_void_p),
-                ("P", ctypes.c_void_p), ("range", ctypes.c_double), ("nn_default", ctypes.c_double),
-                ("no_other", ctypes.c_double), ("N", ctypes.c_long), ("self", ctypes.c_long),
-                ("episode", ctypes.c_char_p), ("episode_len", ctypes.c_long), ("id", ctypes.c_char_p),
-                ("id_len", ctypes.c_long), ("version", ctypes.c_ulonglong), ("schema", ctypes.c_ulonglong),
-                ("command", ctypes.c_void_p), ("command_cap", ctypes.c_long), ("vx", ctypes.c_double),
-                ("vy", ctypes.c_double), ("px", ctypes.c_double), ("py", ctypes.c_double),
-                ("tick", ctypes.c_ulonglong), ("command_len", ctypes.c_long)]
+    _fields_ = [
+        ("law", ctypes.POINTER(_Law)),
+        ("group", ctypes.c_void_p),
+        ("goals", ctypes.c_void_p),
+        ("P", ctypes.c_void_p),
+        ("range", ctypes.c_double),
+        ("nn_default", ctypes.c_double),
+        ("no_other", ctypes.c_double),
+        ("N", ctypes.c_long),
+        ("self", ctypes.c_long),
+        ("episode", ctypes.c_char_p),
+        ("episode_len", ctypes.c_long),
+        ("id", ctypes.c_char_p),
+        ("id_len", ctypes.c_long),
+        ("version", ctypes.c_ulonglong),
+        ("schema", ctypes.c_ulonglong),
+        ("command", ctypes.c_void_p),
+        ("command_cap", ctypes.c_long),
+        ("vx", ctypes.c_double),
+        ("vy", ctypes.c_double),
+        ("px", ctypes.c_double),
+        ("py", ctypes.c_double),
+        ("tick", ctypes.c_ulonglong),
+        ("command_len", ctypes.c_long),
+    ]
 
 
 def cache_dir() -> Path:
@@ -75,8 +106,16 @@ def cache_dir() -> Path:
 
 def build_path(source: bytes, where: Path) -> Path:
     """Where ``build`` puts (or has put) the build of ``source`` with this machine's compiler."""
-    key = sha256(b"\0".join([source, *map(str.encode, _cc()), os.uname().machine.encode(),  # (platform.machine())
-                              *map(str.encode, FLAGS)]))
+    key = sha256(
+        b"\0".join(
+            [
+                source,
+                *map(str.encode, _cc()),
+                os.uname().machine.encode(),  # (platform.machine())
+                *map(str.encode, FLAGS),
+            ]
+        )
+    )
     return where / f"kernel-{key.hexdigest()[:20]}.so"
 
 
@@ -105,8 +144,13 @@ def build(source: bytes, where: Path) -> Path:
     where.mkdir(mode=0o700, parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=".kernel-", dir=where) as tmp:
         out = Path(tmp) / "kernel.so"
-        subprocess.run([*_cc(), *FLAGS, "-o", str(out), "-x", "c", "-", "-lm"], input=source, check=True,
-                       capture_output=True, timeout=120)
+        subprocess.run(
+            [*_cc(), *FLAGS, "-o", str(out), "-x", "c", "-", "-lm"],
+            input=source,
+            check=True,
+            capture_output=True,
+            timeout=120,
+        )
         built = out.read_bytes()
     write_text_atomic(_digest_file(path), sha256(built).hexdigest())
     write_text_atomic(path, built)  # fsynced, then renamed into place
@@ -131,8 +175,30 @@ def load(path: Path) -> ctypes.CDLL:
     p, n, d, i = ctypes.c_void_p, ctypes.c_long, ctypes.c_double, ctypes.c_int
     lib.lcv_commands.argtypes = [ctypes.POINTER(_Law), n, n, p, n, p, p, p, p, p, p, d, d, d, n, p, p, p, p, p, p]
     lib.lcv_commands.restype = i
-    lib.lcv_command_view.argtypes = [ctypes.POINTER(_Law), d, d, d, d, n, i, d, d, n, p, p, p, n, d, d, d, n, p, p,
-                                     p, p]
+    lib.lcv_command_view.argtypes = [
+        ctypes.POINTER(_Law),
+        d,
+        d,
+        d,
+        d,
+        n,
+        i,
+        d,
+        d,
+        n,
+        p,
+        p,
+        p,
+        n,
+        d,
+        d,
+        d,
+        n,
+        p,
+        p,
+        p,
+        p,
+    ]
     lib.lcv_command_view.restype = i
     lib.lcv_answer_tick.argtypes = [ctypes.POINTER(_TickContext), ctypes.c_char_p, n, d]
     lib.lcv_answer_tick.restype = i
@@ -141,8 +207,10 @@ def load(path: Path) -> ctypes.CDLL:
 
 def names(lib: ctypes.CDLL) -> tuple[list[str], list[str]]:
     """The scalar and vector measurement names the library knows, in its ids' order."""
-    return tuple(ctypes.string_at(ctypes.addressof(ctypes.c_char.in_dll(lib, symbol))).decode().split()
-                 for symbol in ("lcv_scalar_names", "lcv_vector_names"))  # type: ignore[return-value]
+    return tuple(
+        ctypes.string_at(ctypes.addressof(ctypes.c_char.in_dll(lib, symbol))).decode().split()
+        for symbol in ("lcv_scalar_names", "lcv_vector_names")
+    )  # type: ignore[return-value]
 
 
 @functools.cache
@@ -172,8 +240,11 @@ def library() -> ctypes.CDLL | None:
         detail = getattr(e, "stderr", None) or str(e)
         if isinstance(detail, bytes):
             detail = (detail.decode(errors="replace").strip().splitlines() or [""])[-1]
-        log.warning("the law runs on numpy in the batch engine and on lcv.lean in robots, several times slower: "
-                    "the C kernel could not be built (%s); install a C compiler (cc) to speed it up", detail)
+        log.warning(
+            "the law runs on numpy in the batch engine and on lcv.lean in robots, several times slower: "
+            "the C kernel could not be built (%s); install a C compiler (cc) to speed it up",
+            detail,
+        )
         return None
     prebuilt.cache_clear()  # (it may have found no build before this one)
     return prebuilt()
@@ -192,8 +263,12 @@ def prebuilt() -> ctypes.CDLL | None:
     try:
         return load(path)
     except (OSError, AttributeError) as e:  # not loadable here (another machine's build, say)
-        log.warning("the C kernel at %s could not be loaded (%s): the law runs on numpy in the batch engine "
-                    "and on lcv.lean in robots", path, e)
+        log.warning(
+            "the C kernel at %s could not be loaded (%s): the law runs on numpy in the batch engine "
+            "and on lcv.lean in robots",
+            path,
+            e,
+        )
         return None
 
 
@@ -204,13 +279,19 @@ def _serves(lib: ctypes.CDLL, task, controller: Controller) -> bool:
     from .tasks.base import SearchPoints, Task
 
     env = task.environment
-    if (env is not None and type(env) is not SearchPoints) or type(task).view is not Task.view \
-            or type(task).command is not Task.command:
+    if (
+        (env is not None and type(env) is not SearchPoints)
+        or type(task).view is not Task.view
+        or type(task).command is not Task.command
+    ):
         return False
     scalar_ids, vector_ids, max_terms = _layout(lib)
-    return 1 <= len(controller.scalars) <= max_terms and len(controller.vectors) <= max_terms \
-        and all(n in scalar_ids for s in controller.scalars for n in s.of) \
+    return (
+        1 <= len(controller.scalars) <= max_terms
+        and len(controller.vectors) <= max_terms
+        and all(n in scalar_ids for s in controller.scalars for n in s.of)
         and all(v.of in vector_ids for v in controller.vectors)
+    )
 
 
 class _LawStruct:
@@ -228,20 +309,45 @@ class _LawStruct:
         of_start = [0]
         for s in sc:
             of_start.append(of_start[-1] + len(s.of))
-        ints = {"of_start": of_start, "of": [scalar_ids[n] for s in sc for n in s.of],
-                "kind": [1 if s.power < 0 else 2 if s.power != 1.0 else 0 for s in sc],
-                "pw_k": [st[0] for st in steps], "pw_half": [int(st[1]) for st in steps],
-                "pw_negative": [int(st[2]) for st in steps],
-                "vector_of": [vector_ids[v.of] for v in vc] or [0], "perp": [int(v.perp) for v in vc] or [0]}
+        ints = {
+            "of_start": of_start,
+            "of": [scalar_ids[n] for s in sc for n in s.of],
+            "kind": [1 if s.power < 0 else 2 if s.power != 1.0 else 0 for s in sc],
+            "pw_k": [st[0] for st in steps],
+            "pw_half": [int(st[1]) for st in steps],
+            "pw_negative": [int(st[2]) for st in steps],
+            "vector_of": [vector_ids[v.of] for v in vc] or [0],
+            "perp": [int(v.perp) for v in vc] or [0],
+        }
         self._keep: dict[str, array] = {k: array("i", v) for k, v in ints.items()}
-        self._keep.update({"gain": array("d", [float(s.gain) for s in sc]),
-                           "scale": array("d", [float(s.scale) for s in sc])})
+        self._keep.update(
+            {"gain": array("d", [float(s.gain) for s in sc]), "scale": array("d", [float(s.scale) for s in sc])}
+        )
         tol = task.goal_tolerance_m
-        self.law = _Law(len(sc), len(vc), *(self._ptr(k) for k in ("of_start", "of", "gain", "scale", "kind", "pw_k",
-                                                                  "pw_half", "pw_negative", "vector_of", "perp")),
-                        float(controller.gain), float(controller.max_speed_mps),
-                        int(controller.speed_rule == "renormalise"), int(tol is not None and task.goals is not None),
-                        float(tol) if tol is not None else 0.0)
+        self.law = _Law(
+            len(sc),
+            len(vc),
+            *(
+                self._ptr(k)
+                for k in (
+                    "of_start",
+                    "of",
+                    "gain",
+                    "scale",
+                    "kind",
+                    "pw_k",
+                    "pw_half",
+                    "pw_negative",
+                    "vector_of",
+                    "perp",
+                )
+            ),
+            float(controller.gain),
+            float(controller.max_speed_mps),
+            int(controller.speed_rule == "renormalise"),
+            int(tol is not None and task.goals is not None),
+            float(tol) if tol is not None else 0.0,
+        )
         self.ref = ctypes.byref(self.law)
         self.P = array("d", [float(x) for row in controller.P for x in row])
 
@@ -277,8 +383,9 @@ class _Commands:
         self._goals_at = None if self.goals is None else self.goals.ctypes.data
         self._points_at = self.points.ctypes.data
 
-    def __call__(self, pos: np.ndarray, vel: np.ndarray, env: dict[str, np.ndarray] | None, J: np.ndarray,
-                 P: np.ndarray) -> np.ndarray:
+    def __call__(
+        self, pos: np.ndarray, vel: np.ndarray, env: dict[str, np.ndarray] | None, J: np.ndarray, P: np.ndarray
+    ) -> np.ndarray:
         """Commands (B, |J|, 2) [m/s] of robots J (indices) in every row of the state pos, vel
         (B, N, 2) [m, m/s], env {name: (B, ...)} (None: the initial one), with P (B, m, n); any
         strides (the batch engine's arrays are in Fortran order). Called once per update level:
@@ -288,9 +395,12 @@ class _Commands:
         M = self.points.shape[0]
         counters = (env or self.task.environment.initial((B,)))["counters"] if M else None
         # the C reads what these shapes promise: checked here, never past an array's end
-        for name, got, expected in (("pos", pos.shape, (B, self.group.shape[0], 2)), ("vel", vel.shape, pos.shape),
-                                    ("P", P.shape, (B,) + self.shape),
-                                    ("counters", (B, M) if counters is None else counters.shape, (B, M))):
+        for name, got, expected in (
+            ("pos", pos.shape, (B, self.group.shape[0], 2)),
+            ("vel", vel.shape, pos.shape),
+            ("P", P.shape, (B,) + self.shape),
+            ("counters", (B, M) if counters is None else counters.shape, (B, M)),
+        ):
             if got != expected:
                 raise ValueError(f"the C kernel got {name} of shape {got}, expected {expected}")
         if robots and not (0 <= min(robots) and max(robots) < N):
@@ -298,11 +408,28 @@ class _Commands:
         sensing = self.task.sensing
         out = np.empty((B, len(robots), 2))
         rc = self.lib.lcv_commands(
-            self._law.ref, B, N, (ctypes.c_long * len(robots))(*robots), len(robots), pos.ctypes.data, _strides(pos),
-            vel.ctypes.data, _strides(vel), self._group_at, self._goals_at, float(sensing.range_m),
-            float(sensing.nn_default_m), float(sensing.no_other_group_distance_m), M, self._points_at,
-            None if counters is None else counters.ctypes.data, None if counters is None else _strides(counters),
-            P.ctypes.data, _strides(P), out.ctypes.data)
+            self._law.ref,
+            B,
+            N,
+            (ctypes.c_long * len(robots))(*robots),
+            len(robots),
+            pos.ctypes.data,
+            _strides(pos),
+            vel.ctypes.data,
+            _strides(vel),
+            self._group_at,
+            self._goals_at,
+            float(sensing.range_m),
+            float(sensing.nn_default_m),
+            float(sensing.no_other_group_distance_m),
+            M,
+            self._points_at,
+            None if counters is None else counters.ctypes.data,
+            None if counters is None else _strides(counters),
+            P.ctypes.data,
+            _strides(P),
+            out.ctypes.data,
+        )
         if rc != 0:
             raise MemoryError("the batch engine's C kernel ran out of memory")
         return out
@@ -379,28 +506,54 @@ class ViewLaw:
         n = len(groups)
         if len(nb_pos) != 2 * n or len(nb_vel) != 2 * n:
             raise ValueError(f"a view of {n} candidates has {len(nb_pos)} position and {len(nb_vel)} velocity values")
-        points = self._points if view.points is self._task_points else array(
-            "d", [] if view.points is None else [c for pt in view.points for c in pt])
+        points = (
+            self._points
+            if view.points is self._task_points
+            else array("d", [] if view.points is None else [c for pt in view.points for c in pt])
+        )
         M = len(points) // 2
         counters = _doubles(view.counters) if M else None
         if counters is not None and len(counters) != M:
             raise ValueError(f"a view of {M} search points has {len(counters)} counters")
         s = view.sensing
-        rng, nn_default, no_other = self._sensing if s is self._sensing_of else (
-            float(s.range_m), float(s.nn_default_m), float(s.no_other_group_distance_m))
+        rng, nn_default, no_other = (
+            self._sensing
+            if s is self._sensing_of
+            else (float(s.range_m), float(s.nn_default_m), float(s.no_other_group_distance_m))
+        )
         goal = view.goal
         (px, py), (vx, vy) = view.pos, view.vel
-        rc = self._f(self._ref, px, py, vx, vy, view.group, goal is not None, *(goal or (0.0, 0.0)), n,
-                     nb_pos.buffer_info()[0], nb_vel.buffer_info()[0], groups.buffer_info()[0], view.skip,
-                     rng, nn_default, no_other, M, points.buffer_info()[0],
-                     None if counters is None else counters.buffer_info()[0], self._P, self._out_at)
+        rc = self._f(
+            self._ref,
+            px,
+            py,
+            vx,
+            vy,
+            view.group,
+            goal is not None,
+            *(goal or (0.0, 0.0)),
+            n,
+            nb_pos.buffer_info()[0],
+            nb_vel.buffer_info()[0],
+            groups.buffer_info()[0],
+            view.skip,
+            rng,
+            nn_default,
+            no_other,
+            M,
+            points.buffer_info()[0],
+            None if counters is None else counters.buffer_info()[0],
+            self._P,
+            self._out_at,
+        )
         if rc != 0:
             raise MemoryError("the C kernel ran out of memory")
         out = self._out
         return out[0], out[1]
 
-    def answer_tick(self, payload: bytes, stamp: float, episode: bytes, rid: bytes, n: int, i: int,
-                    version: int) -> tuple[int, Vec, Vec, bytes] | None:
+    def answer_tick(
+        self, payload: bytes, stamp: float, episode: bytes, rid: bytes, n: int, i: int, version: int
+    ) -> tuple[int, Vec, Vec, bytes] | None:
         """Robot i's answer to a lockstep Tick of ``episode`` (its UTF-8) for every robot of an
         n-robot episode, read from the payload's bytes in C: (tick, command (vx, vy) [m/s], the
         robot's position (x, y) [m], the bytes of the Command lcv.wire.encode writes for robot

@@ -71,7 +71,7 @@ def _speaker(prefixes: tuple[str, ...], key: str) -> str | None:
     for p in prefixes:
         if key.startswith(p):
             end = key.find("/", len(p))
-            return key[len(p):end] if end >= 0 else None
+            return key[len(p) : end] if end >= 0 else None
     return None
 
 

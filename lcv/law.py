@@ -69,8 +69,7 @@ def weighted_sum(w: np.ndarray, x: np.ndarray, axis: int) -> np.ndarray:
     return total
 
 
-def velocity(c: Controller, view: LocalView, P: np.ndarray | None = None,
-             m: Measurements | None = None) -> np.ndarray:
+def velocity(c: Controller, view: LocalView, P: np.ndarray | None = None, m: Measurements | None = None) -> np.ndarray:
     """Commanded velocity (L, 2) [m/s; world frame] for a view with leading shape L.
 
     P: None for the controller's own, or an array (..., m, n) broadcasting against L (the batch

@@ -25,8 +25,10 @@ class _Missing(ModuleType):
     when it is first used, not when the modules naming it are imported."""
 
     def __getattr__(self, attr: str):
-        raise ImportError(f"{self.__name__} is not installed, and this part of lcv-swarm needs it "
-                          f"(a robot's agent does not): pip install {self.__name__}")
+        raise ImportError(
+            f"{self.__name__} is not installed, and this part of lcv-swarm needs it "
+            f"(a robot's agent does not): pip install {self.__name__}"
+        )
 
 
 def lazy_module(name: str) -> ModuleType:

@@ -241,13 +241,16 @@ def registrar(registry: dict[str, Callable], needs: dict[str, str] | None = None
     """A decorator ``@named(name, what=None)`` that files a measurement's function under ``name``
     in ``registry``, and what it needs from its task ('goal', 'search_points') in ``needs`` (the
     lean library declares that once, for both libraries)."""
+
     def named(name: str, what: str | None = None) -> Callable:
         def register(fn):
             registry[name] = fn
             if what and needs is not None:
                 needs[name] = what
             return fn
+
         return register
+
     return named
 
 
@@ -368,12 +371,15 @@ class Law:
     @classmethod
     def of(cls, controller, goal_tolerance_m: float | None = None) -> Law:
         """Compile an lcv.controller.Controller (its P is read once, as floats)."""
-        return cls(scalars=tuple((tuple(s.of), float(s.gain), float(s.scale), float(s.power))
-                                 for s in controller.scalars),
-                   vectors=tuple((v.of, bool(v.perp)) for v in controller.vectors),
-                   P=tuple(tuple(float(x) for x in row) for row in controller.P),
-                   gain=float(controller.gain), renormalise=controller.speed_rule == "renormalise",
-                   max_speed_mps=float(controller.max_speed_mps), goal_tolerance_m=goal_tolerance_m)
+        return cls(
+            scalars=tuple((tuple(s.of), float(s.gain), float(s.scale), float(s.power)) for s in controller.scalars),
+            vectors=tuple((v.of, bool(v.perp)) for v in controller.vectors),
+            P=tuple(tuple(float(x) for x in row) for row in controller.P),
+            gain=float(controller.gain),
+            renormalise=controller.speed_rule == "renormalise",
+            max_speed_mps=float(controller.max_speed_mps),
+            goal_tolerance_m=goal_tolerance_m,
+        )
 
     def measure(self, m: Row) -> tuple[list[float], list[Vec]]:
         """S (n floats) and V (m pairs), as lcv.law.measure computes one row of them."""
@@ -461,16 +467,25 @@ def _generate(law: Law) -> Callable[[View], Vec]:
         g = c(law.gain)
         body.append(f"vx, vy = {g} * vx, {g} * vy")
     top = c(law.max_speed_mps)
-    body += (["ux, uy = unit(vx, vy)", f"vx, vy = {top} * ux, {top} * uy"] if law.renormalise else
-             [f"f = {top} / maximum(norm(vx, vy), {top})", "vx, vy = vx * f, vy * f"])
+    body += (
+        ["ux, uy = unit(vx, vy)", f"vx, vy = {top} * ux, {top} * uy"]
+        if law.renormalise
+        else [f"f = {top} / maximum(norm(vx, vy), {top})", "vx, vy = vx * f, vy * f"]
+    )
     body += ["vx = (vx if math.isfinite(vx) else 0.0) + 0.0", "vy = (vy if math.isfinite(vy) else 0.0) + 0.0"]
     if law.goal_tolerance_m is not None:
         d = f"a{names.index('goal_distance')}" if "goal_distance" in names else "m.scalar('goal_distance')"
         body.append(f"if view.goal is not None and {d} <= {c(law.goal_tolerance_m)}:")
         body.append("    return 0.0, 0.0")
     body.append("return vx, vy")
-    src = "\n".join([f"def make({', '.join(f'c{k}' for k in range(len(const)))}):", "    def command(view):",
-                     *(f"        {line}" for line in body), "    return command"])
+    src = "\n".join(
+        [
+            f"def make({', '.join(f'c{k}' for k in range(len(const)))}):",
+            "    def command(view):",
+            *(f"        {line}" for line in body),
+            "    return command",
+        ]
+    )
     made: dict = {}
     exec(src, globals(), made)  # noqa: S102 - source built above from measurement names (repr) only
     return made["make"](*const)

@@ -53,8 +53,8 @@ def ordered_sum(a: np.ndarray, axis: int) -> np.ndarray:
 def gather(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """``a[..., idx, ...]`` per leading index: a (L, K, *rest), idx (L,) ints -> (L, *rest)."""
     lead = idx.shape
-    flat = a.reshape((-1,) + a.shape[len(lead):])
-    return flat[np.arange(flat.shape[0]), idx.ravel()].reshape(lead + a.shape[len(lead) + 1:])
+    flat = a.reshape((-1,) + a.shape[len(lead) :])
+    return flat[np.arange(flat.shape[0]), idx.ravel()].reshape(lead + a.shape[len(lead) + 1 :])
 
 
 @dataclass(frozen=True)

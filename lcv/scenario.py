@@ -109,8 +109,7 @@ class Scenario:
         return out
 
 
-def resolve(params: tuple[Param, ...], settings: Mapping[str, Any], where: Mapping[str, str],
-            task_id: str) -> Scenario:
+def resolve(params: tuple[Param, ...], settings: Mapping[str, Any], where: Mapping[str, str], task_id: str) -> Scenario:
     """Every parameter's value: explicit settings first, then (derived) defaults in declaration
     order. ``where[name]`` says where a setting came from (for errors)."""
     by_name = {p.name: p for p in params}

@@ -33,9 +33,11 @@ def _fast(check: str, value: str = "x") -> Callable[[Callable], Callable]:
     (an expression on x) and is not called; anything else goes through the converter, which
     decides (and names what is wrong). A fast path may accept less than its converter, never more
     (tests/test_wire.py holds every builder to the plain converters)."""
+
     def attach(conv: Callable) -> Callable:
         conv.fast = (check, value)  # type: ignore[attr-defined]
         return conv
+
     return attach
 
 
@@ -94,8 +96,11 @@ def _stamp(x) -> float:
     return v
 
 
-@_fast("(type(x) is list or type(x) is tuple) and len(x) == 2 and type(x[0]) is float "
-       "and type(x[1]) is float and abs(x[0]) <= MAX_POSITION_M and abs(x[1]) <= MAX_POSITION_M", "(x[0], x[1])")
+@_fast(
+    "(type(x) is list or type(x) is tuple) and len(x) == 2 and type(x[0]) is float "
+    "and type(x[1]) is float and abs(x[0]) <= MAX_POSITION_M and abs(x[1]) <= MAX_POSITION_M",
+    "(x[0], x[1])",
+)
 def _position(x) -> tuple[float, float]:
     p = _vec2(x)
     if max(abs(p[0]), abs(p[1])) > MAX_POSITION_M:
@@ -110,8 +115,11 @@ def _bool(x) -> bool:
     return x
 
 
-@_fast("(type(x) is list or type(x) is tuple) and len(x) == 2 and type(x[0]) is float "
-       "and type(x[1]) is float and isfinite(x[0]) and isfinite(x[1])", "(x[0], x[1])")
+@_fast(
+    "(type(x) is list or type(x) is tuple) and len(x) == 2 and type(x[0]) is float "
+    "and type(x[1]) is float and isfinite(x[0]) and isfinite(x[1])",
+    "(x[0], x[1])",
+)
 def _vec2(x) -> tuple[float, float]:
     if not isinstance(x, (list, tuple)) or len(x) != 2:
         raise ValueError("expected [x, y]")
@@ -169,10 +177,13 @@ def _array(x) -> np.ndarray:
 LITTLE_ENDIAN = sys.byteorder == "little"
 
 
-@_fast("type(x) is dict and len(x) == 2 and type(s := x.get('shape')) is list and len(s) == 2 "
-       "and type(s[0]) is int and type(s[1]) is int and s[0] >= 0 and s[1] >= 0 "
-       "and s[0] * s[1] <= MAX_ARRAY_ELEMENTS and type(f := x.get('f8')) is bytes and len(f) == 8 * s[0] * s[1] "
-       "and LITTLE_ENDIAN and isfinite(sum(a := array('d', f)))", "Floats((s[0], s[1]), a)")
+@_fast(
+    "type(x) is dict and len(x) == 2 and type(s := x.get('shape')) is list and len(s) == 2 "
+    "and type(s[0]) is int and type(s[1]) is int and s[0] >= 0 and s[1] >= 0 "
+    "and s[0] * s[1] <= MAX_ARRAY_ELEMENTS and type(f := x.get('f8')) is bytes and len(f) == 8 * s[0] * s[1] "
+    "and LITTLE_ENDIAN and isfinite(sum(a := array('d', f)))",
+    "Floats((s[0], s[1]), a)",
+)
 def _floats(x) -> Floats:
     """An array for a robot: Floats, checked finite without numpy. (Fast path: a 2-D array whose
     values sum to a finite number, on a little-endian host: a snapshot's pos and vel.)"""
@@ -190,6 +201,7 @@ def _named(conv: Callable) -> Callable:
         if not isinstance(x, dict) or not all(isinstance(k, str) for k in x):
             raise TypeError("expected a map of named arrays")
         return {k: conv(v) for k, v in x.items()}
+
     convert.__name__ = f"named_{conv.__name__}"
     return convert
 
@@ -221,6 +233,7 @@ def _dict(x) -> dict:
 def _optional(conv: Callable) -> Callable:
     def convert(x):
         return None if x is None else conv(x)
+
     convert.__name__ = f"optional_{conv.__name__}"
     convert.inner = conv  # type: ignore[attr-defined]  # (for property-based tests)
     return convert
@@ -231,6 +244,7 @@ def _tuple_of(conv: Callable) -> Callable:
         if not isinstance(x, (list, tuple)):
             raise TypeError("expected a list")
         return tuple(conv(v) for v in x)
+
     convert.__name__ = f"tuple_of_{conv.__name__}"
     convert.inner = conv  # type: ignore[attr-defined]
     return convert
@@ -266,6 +280,7 @@ BUILDERS: dict[type, Callable[[dict, str], Any]] = {}  # compiled per message (_
 @dataclass_transform(frozen_default=True, field_specifiers=(field,))
 def message(name: str, **converters: Callable) -> Callable[[type[_M]], type[_M]]:
     """Register a dataclass as a wire message with a converter per field."""
+
     def register(cls: type[_M]) -> type[_M]:
         cls = dataclass(frozen=True)(cls)
         missing = {f.name for f in fields(cls)} ^ set(converters)  # type: ignore[arg-type]
@@ -279,14 +294,22 @@ def message(name: str, **converters: Callable) -> Callable[[type[_M]], type[_M]]
         FIELDS[cls] = fields(cls)  # type: ignore[arg-type]
         BUILDERS[cls] = _compile_builder(cls, name, FIELDS[cls], converters)
         return cls
+
     return register
 
 
 def fast_path_names() -> dict[str, Any]:
     """What a fast-path expression (``_fast``) may name, besides ``x``."""
-    return {"isfinite": math.isfinite, "array": array, "Floats": Floats, "LITTLE_ENDIAN": LITTLE_ENDIAN,
-            "MAX_COUNTER": MAX_COUNTER, "MAX_STAMP": MAX_STAMP, "MAX_POSITION_M": MAX_POSITION_M,
-            "MAX_ARRAY_ELEMENTS": MAX_ARRAY_ELEMENTS}
+    return {
+        "isfinite": math.isfinite,
+        "array": array,
+        "Floats": Floats,
+        "LITTLE_ENDIAN": LITTLE_ENDIAN,
+        "MAX_COUNTER": MAX_COUNTER,
+        "MAX_STAMP": MAX_STAMP,
+        "MAX_POSITION_M": MAX_POSITION_M,
+        "MAX_ARRAY_ELEMENTS": MAX_ARRAY_ELEMENTS,
+    }
 
 
 def _compile_builder(cls: type, name: str, flds: tuple, converters: dict[str, Callable]) -> Callable:
@@ -296,8 +319,13 @@ def _compile_builder(cls: type, name: str, flds: tuple, converters: dict[str, Ca
     decode runs straight-line code: no loop over fields, a converter's fast path inline (``_fast``),
     and the instance filled without the frozen ``__init__``'s per-field ``object.__setattr__`` (a
     message has no ``__post_init__``)."""
-    env: dict[str, Any] = {"WireError": WireError, "new": object.__new__, "cls": cls, "MISSING": MISSING,
-                           **fast_path_names()}
+    env: dict[str, Any] = {
+        "WireError": WireError,
+        "new": object.__new__,
+        "cls": cls,
+        "MISSING": MISSING,
+        **fast_path_names(),
+    }
     lines = ["def build(body, key):", "    get = body.get", "    try:"]
     for i, f in enumerate(flds):
         env[f"c{i}"] = converters[f.name]
@@ -308,13 +336,20 @@ def _compile_builder(cls: type, name: str, flds: tuple, converters: dict[str, Ca
         else:
             env[f"d{i}"] = f.default if f.default is not MISSING else f.default_factory
             absent = f"v{i} = d{i}" if f.default is not MISSING else f"v{i} = d{i}()"
-        lines += [f"        field, x = {f.name!r}, get({f.name!r}, MISSING)",
-                  "        if x is MISSING:", f"            {absent}", "        else:", f"            v{i} = {convert}"]
-    lines += ["    except (TypeError, ValueError) as e:",
-              f"        raise WireError(f\"{{key}}: {name} field '{{field}}': {{e}}\") from None",
-              "    m = new(cls)",
-              "    m.__dict__.update(" + ", ".join(f"{f.name}=v{i}" for i, f in enumerate(flds)) + ")",
-              "    return m"]
+        lines += [
+            f"        field, x = {f.name!r}, get({f.name!r}, MISSING)",
+            "        if x is MISSING:",
+            f"            {absent}",
+            "        else:",
+            f"            v{i} = {convert}",
+        ]
+    lines += [
+        "    except (TypeError, ValueError) as e:",
+        f"        raise WireError(f\"{{key}}: {name} field '{{field}}': {{e}}\") from None",
+        "    m = new(cls)",
+        "    m.__dict__.update(" + ", ".join(f"{f.name}=v{i}" for i, f in enumerate(flds)) + ")",
+        "    return m",
+    ]
     exec("\n".join(lines), env)  # noqa: S102 - source built above from field names only
     return env["build"]
 
@@ -333,6 +368,7 @@ class Pose:
     """A robot's pose [world frame]. stamp: the world tick it belongs to. pos [m], vel [m/s],
     yaw: heading [rad, (-pi, pi], counter-clockwise from +x] (0 for simulated holonomic robots,
     which have none; motion capture measures it)."""
+
     id: str
     stamp: float
     pos: tuple[float, float]
@@ -341,12 +377,12 @@ class Pose:
     yaw: float = 0.0
 
 
-@message("command", id=_str, episode=_str, tick=_tick, vel=_vec2, version=_counter, stamp=_float,
-         realtime=_bool)
+@message("command", id=_str, episode=_str, tick=_tick, vel=_vec2, version=_counter, stamp=_float, realtime=_bool)
 class Command:
     """A robot's commanded velocity [m/s; world frame] for ``tick`` of ``episode`` (lockstep: the
     tick asked for; real time: the world tick of the pose it used, -1 if none), computed with
     parameter version ``version`` at wall time ``stamp`` [s]."""
+
     id: str
     episode: str
     tick: int
@@ -366,9 +402,21 @@ def _sensing(x) -> str:
 
 
 # (a field called "order" reads to type checkers as dataclass_transform's own option)
-@message("episode", episode=_str, task=_str, order=_str, steps=_int,  # type: ignore[literal-required]
-         ids=_tuple_of(_str), controller=_optional(_dict), version=_counter, realtime=_bool, rate_hz=_float,
-         scenario=_values, sensing=_sensing, pos=_optional(_floats))
+@message(
+    "episode",
+    episode=_str,
+    task=_str,
+    order=_str,  # type: ignore[literal-required]
+    steps=_int,
+    ids=_tuple_of(_str),
+    controller=_optional(_dict),
+    version=_counter,
+    realtime=_bool,
+    rate_hz=_float,
+    scenario=_values,
+    sensing=_sensing,
+    pos=_optional(_floats),
+)
 class Episode:
     """An episode announced by the world. ids: robots in update order. controller: a params
     table (see lcv.config) to run, or None for each agent's launch parameters (lockstep); real
@@ -379,6 +427,7 @@ class Episode:
     time, robots sensing): where the world has each robot as it announces, (N, 2) [m], or None;
     a robot subscribes to the cells around its row before it answers, so a run does not start
     with every robot subscribing at once. Only a hint: a robot follows its own pose."""
+
     episode: str
     task: str
     order: str
@@ -396,6 +445,7 @@ class Episode:
 @message("ready", id=_str, episode=_str, version=_counter, instance=_str, error=_optional(_str))
 class Ready:
     """A robot has loaded an episode (or could not: ``error``)."""
+
     id: str
     episode: str
     version: int
@@ -403,13 +453,15 @@ class Ready:
     error: str | None = None
 
 
-@message("tick", episode=_str, tick=_counter, robots=_optional(_tuple_of(_str)), pos=_floats, vel=_floats,
-         env=_floats_map)
+@message(
+    "tick", episode=_str, tick=_counter, robots=_optional(_tuple_of(_str)), pos=_floats, vel=_floats, env=_floats_map
+)
 class Tick:
     """Lockstep tick: the robots asked to answer (None: all) and the snapshot they sense.
     pos, vel (N, 2) in the episode's id order; env: the task's environment state as named
     arrays (e.g. search-point ``counters`` (M,)), empty without an environment. Sent as arrays,
     received as Floats (a robot has no numpy)."""
+
     episode: str
     tick: int
     robots: tuple[str, ...] | None
@@ -418,13 +470,13 @@ class Tick:
     env: dict = field(default_factory=dict)
 
 
-@message("snapshot", tick=_counter, pos=_floats, vel=_floats, yaw=_floats, fresh=_tuple_of(_bool),
-         env=_floats_map)
+@message("snapshot", tick=_counter, pos=_floats, vel=_floats, yaw=_floats, fresh=_tuple_of(_bool), env=_floats_map)
 class Snapshot:
     """Real time with the world sensing: every robot's pose at world tick ``tick``, in the
     episode's id order: pos, vel (N, 2) [m, m/s], yaw (N,) [rad]; fresh (N,): whether a robot's
     pose may be used (motion capture: not stale, plausible); env: the environment's arrays.
     Sent as arrays, received as Floats."""
+
     tick: int
     pos: np.ndarray | Floats
     vel: np.ndarray | Floats
@@ -433,11 +485,19 @@ class Snapshot:
     env: dict = field(default_factory=dict)
 
 
-@message("run", task=_str, order=_str,  # type: ignore[literal-required]
-         seed=_counter, steps=_optional(_counter), controller=_optional(_dict),
-         timeout_s=_float, switches=_tuple_of(_tuple_of(lambda x: x)))
+@message(
+    "run",
+    task=_str,
+    order=_str,  # type: ignore[literal-required]
+    seed=_counter,
+    steps=_optional(_counter),
+    controller=_optional(_dict),
+    timeout_s=_float,
+    switches=_tuple_of(_tuple_of(lambda x: x)),
+)
 class RunRequest:
     """Ask the world to run one lockstep episode. switches: ((tick, params table), ...)."""
+
     task: str
     order: str
     seed: int
@@ -447,14 +507,25 @@ class RunRequest:
     switches: tuple = ()
 
 
-@message("run_reply", ok=_bool, error=_optional(_str), robot=_optional(_str), pos=_optional(_array),
-         vel=_optional(_array), env=_arrays, terms=_dict, wall_s=_float,
-         versions=_tuple_of(_tuple_of(_int)), clamped=_tuple_of(_int))
+@message(
+    "run_reply",
+    ok=_bool,
+    error=_optional(_str),
+    robot=_optional(_str),
+    pos=_optional(_array),
+    vel=_optional(_array),
+    env=_arrays,
+    terms=_dict,
+    wall_s=_float,
+    versions=_tuple_of(_tuple_of(_int)),
+    clamped=_tuple_of(_int),
+)
 class RunReply:
     """Result of a RunRequest. pos, vel (T+1, N, 2); env: name -> (T+1, ...) environment state;
     terms: name -> per-tick list. On failure: ok False, error says what, robot names the robot
     at fault. versions: ((tick, robot index, parameter version), ...) as applied.
     clamped: per robot, commands the world slowed to the task's top speed."""
+
     ok: bool
     error: str | None
     robot: str | None
@@ -475,16 +546,25 @@ class RunReply:
 class Env:
     """The task's environment state in real time, as named arrays (e.g. ``counters`` (M,)); sent
     as arrays, received as Floats."""
+
     stamp: float
     arrays: dict
 
 
-@message("params", version=_counter, controller=_dict, robots=_optional(_tuple_of(_str)),
-         group=_optional(_int), at_tick=_optional(_counter), at_time=_optional(_float))
+@message(
+    "params",
+    version=_counter,
+    controller=_dict,
+    robots=_optional(_tuple_of(_str)),
+    group=_optional(_int),
+    at_tick=_optional(_counter),
+    at_time=_optional(_float),
+)
 class ParamsUpdate:
     """A parameter update: a params table (P alone, or a whole controller), its target (all when
     robots and group are None) and when to apply it (at once when at_tick and at_time are None;
     at_time is wall-clock seconds since the epoch)."""
+
     version: int
     controller: dict
     robots: tuple[str, ...] | None = None
@@ -502,12 +582,21 @@ def _ack_state(x) -> str:
     return x
 
 
-@message("ack", id=_str, version=_counter, state=_ack_state, reason=_optional(_str), running=_counter,
-         digest=_str, tick=_optional(_tick))
+@message(
+    "ack",
+    id=_str,
+    version=_counter,
+    state=_ack_state,
+    reason=_optional(_str),
+    running=_counter,
+    digest=_str,
+    tick=_optional(_tick),
+)
 class Ack:
     """A robot's answer to parameter update ``version``: applied (at ``tick`` in lockstep),
     scheduled (for ``tick``), or rejected with ``reason`` (it keeps what it had). ``running``
     and ``digest``: the version and controller digest in force after the answer."""
+
     id: str
     version: int
     state: str
@@ -526,6 +615,7 @@ def _update(x) -> ParamsUpdate:
 @message("params_state", updates=_tuple_of(_update))
 class ParamsState:
     """The parameter updates in force, oldest first (the answer to a late joiner)."""
+
     updates: tuple = ()
 
 
@@ -535,12 +625,25 @@ def _counts(x) -> dict[str, int]:
     return {k: _counter(v) for k, v in x.items()}
 
 
-@message("status", id=_str, instance=_str, task=_str, group=_int, version=_counter, digest=_str,
-         episode=_optional(_str), estopped=_bool, interventions=_counts, controller=_dict, limits=_dict)
+@message(
+    "status",
+    id=_str,
+    instance=_str,
+    task=_str,
+    group=_int,
+    version=_counter,
+    digest=_str,
+    episode=_optional(_str),
+    estopped=_bool,
+    interventions=_counts,
+    controller=_dict,
+    limits=_dict,
+)
 class Status:
     """What a robot runs now (the answer to ``robot/<id>/state``). interventions: how often its
     safety envelope changed a command, by reason. controller: the params table in force (whole);
     limits: what it accepts (max_abs_P, max_speed_mps), so a tool can check an update first."""
+
     id: str
     instance: str
     task: str
@@ -554,11 +657,20 @@ class Status:
     limits: dict = field(default_factory=dict)
 
 
-@message("world_status", task=_str, tick=_counter, rate_hz=_float, elapsed_s=_float, overruns=_counter,
-         estop=_bool, robots=_dict)
+@message(
+    "world_status",
+    task=_str,
+    tick=_counter,
+    rate_hz=_float,
+    elapsed_s=_float,
+    overruns=_counter,
+    estop=_bool,
+    robots=_dict,
+)
 class WorldStatus:
     """The real-time world's health (the answer to ``world/state``). robots: id -> {"alive",
     "command_age_s" (-1: none yet), "speed_mps", "late", "stale", "rejected", "lost"}."""
+
     task: str
     tick: int
     rate_hz: float
@@ -573,6 +685,7 @@ class Estop:
     """Emergency stop: every robot commands zero velocity while engaged. Latching: a robot stays
     stopped until an explicit release, and one that starts while it is engaged starts stopped
     (it asks the world's ledger, ``estop/state``)."""
+
     engaged: bool
     reason: str
 
@@ -601,8 +714,10 @@ def decode(payload: bytes, key: str = "?", expect: type | tuple[type, ...] | Non
     if not isinstance(body, dict):
         raise WireError(f"{key}: expected a map, got {type(body).__name__}")
     if body.get("schema") != SCHEMA:
-        raise WireError(f"{key}: schema {body.get('schema')!r}; this build accepts schema {SCHEMA} only "
-                        f"(every participant of a swarm must run the same lcv-swarm)")
+        raise WireError(
+            f"{key}: schema {body.get('schema')!r}; this build accepts schema {SCHEMA} only "
+            f"(every participant of a swarm must run the same lcv-swarm)"
+        )
     cls = MESSAGES.get(str(body.get("type")))
     if cls is None:
         raise WireError(f"{key}: unknown message type {body.get('type')!r}")

@@ -47,8 +47,14 @@ def thread_cpus(pid) -> list[set[int]]:
 
 def run_cli(*args, timeout=120, **kw) -> subprocess.CompletedProcess:
     """Run ``lcv ARGS`` in a subprocess (its own process group), capture output."""
-    return subprocess.run([sys.executable, "-m", "lcv", *map(str, args)], capture_output=True,
-                          text=True, timeout=timeout, start_new_session=True, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "lcv", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        start_new_session=True,
+        **kw,
+    )
 
 
 def plain_episode(task: Task, controller, pos0, vel0, order: str, steps: int):
@@ -65,8 +71,16 @@ def plain_episode(task: Task, controller, pos0, vel0, order: str, steps: int):
         for i in range(N):
             src_X, src_V = (X, V) if order == "sequential" else (snapshot_X, snapshot_V)
             others = np.array([j for j in range(N) if j != i], dtype=int)
-            view = task.view(i, src_X[i].copy(), src_V[i].copy(), others, src_X[others], src_V[others],
-                             np.ones(N - 1, dtype=bool), env)
+            view = task.view(
+                i,
+                src_X[i].copy(),
+                src_V[i].copy(),
+                others,
+                src_X[others],
+                src_V[others],
+                np.ones(N - 1, dtype=bool),
+                env,
+            )
             v = task.command(controller, view)
             if order == "sequential":
                 X[i] = X[i] + v * task.dt_s
@@ -111,6 +125,5 @@ def batch_positions(task, order: str, seed: int, steps: int, controller=None, sw
     from lcv.world.batch import run, spawns
 
     controller = controller or task.preset
-    r = run(task, controller, *spawns(task, [seed]), order=order, steps=steps, record=True,
-            switches=switches)
+    r = run(task, controller, *spawns(task, [seed]), order=order, steps=steps, record=True, switches=switches)
     return r.pos[:, 0]

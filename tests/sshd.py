@@ -54,8 +54,14 @@ class LoopbackSSH:
         async def handle(process):
             env = dict(os.environ, HOME=str(home))
             proc = await asyncio.create_subprocess_shell(
-                process.command or "true", stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
-                stderr=asyncio.subprocess.PIPE, cwd=str(home), env=env, start_new_session=True)
+                process.command or "true",
+                stdin=asyncio.subprocess.PIPE,
+                stdout=asyncio.subprocess.PIPE,
+                stderr=asyncio.subprocess.PIPE,
+                cwd=str(home),
+                env=env,
+                start_new_session=True,
+            )
             self.procs.add(proc)
 
             async def feed():
@@ -77,9 +83,14 @@ class LoopbackSSH:
 
         async def start():
             return await asyncssh.listen(
-                "127.0.0.1", 0, server_host_keys=[host_key], authorized_client_keys=str(authorized),
-                process_factory=handle, encoding=None,
-                sftp_factory=lambda chan: asyncssh.SFTPServer(chan, chroot=str(home).encode()))
+                "127.0.0.1",
+                0,
+                server_host_keys=[host_key],
+                authorized_client_keys=str(authorized),
+                process_factory=handle,
+                encoding=None,
+                sftp_factory=lambda chan: asyncssh.SFTPServer(chan, chroot=str(home).encode()),
+            )
 
         server = asyncio.run_coroutine_threadsafe(start(), self.loop).result(10)
         self.servers.append(server)
@@ -97,6 +108,7 @@ class LoopbackSSH:
                 with contextlib.suppress(asyncio.TimeoutError):
                     await asyncio.wait_for(proc.wait(), 5)
                 proc._transport.close()  # private, but the only way to close pipes a grandchild holds
+
         asyncio.run_coroutine_threadsafe(stop(), self.loop).result(10)
         self.loop.call_soon_threadsafe(self.loop.stop)
         self.thread.join(timeout=5)
@@ -109,7 +121,9 @@ def sshd_config(folder: Path, address: str, port: int, authorized: Path) -> Path
     if not host_key.exists():
         subprocess.run(["ssh-keygen", "-q", "-t", "ed25519", "-N", "", "-f", str(host_key)], check=True)
     conf = folder / "sshd_config"
-    conf.write_text(f"ListenAddress {address}:{port}\nHostKey {host_key}\nPidFile {folder}/sshd.pid\n"
-                    f"AuthorizedKeysFile {authorized}\nPasswordAuthentication no\nKbdInteractiveAuthentication no\n"
-                    f"PermitRootLogin prohibit-password\nUsePAM no\nStrictModes no\nSubsystem sftp internal-sftp\n")
+    conf.write_text(
+        f"ListenAddress {address}:{port}\nHostKey {host_key}\nPidFile {folder}/sshd.pid\n"
+        f"AuthorizedKeysFile {authorized}\nPasswordAuthentication no\nKbdInteractiveAuthentication no\n"
+        f"PermitRootLogin prohibit-password\nUsePAM no\nStrictModes no\nSubsystem sftp internal-sftp\n"
+    )
     return conf

@@ -49,16 +49,32 @@ def test_subscribed_cells_cover_the_sensing_disc_along_a_path():
         need = {agent.keys.cell_poses(c) for c in cells_within(pos[0], pos[1], R, cell_m)}
         assert need <= bus.subscribed, f"step {step}: cells {need - bus.subscribed} not subscribed"
         assert set(agent._cells.values()) == bus.subscribed
-        assert agent._pose_key == agent.keys.robot_pose("r0", (int(np.floor(pos[0] / cell_m)),
-                                                                int(np.floor(pos[1] / cell_m))))
+        assert agent._pose_key == agent.keys.robot_pose(
+            "r0", (int(np.floor(pos[0] / cell_m)), int(np.floor(pos[1] / cell_m)))
+        )
     assert recomputed < 400 * 0.6  # the cell set is not recomputed on every step
 
 
 def _announce(world: MemoryBus, pos) -> None:
     T = tasks.get("pattern")
-    world.put(Keys("s").episode, wire.encode(wire.Episode(
-        episode="e1", task=T.id, order="realtime", steps=-1, ids=tuple(f"r{i}" for i in range(T.n_robots)),
-        controller=None, version=0, realtime=True, rate_hz=10.0, scenario=T.scenario.to_json(), pos=pos)))
+    world.put(
+        Keys("s").episode,
+        wire.encode(
+            wire.Episode(
+                episode="e1",
+                task=T.id,
+                order="realtime",
+                steps=-1,
+                ids=tuple(f"r{i}" for i in range(T.n_robots)),
+                controller=None,
+                version=0,
+                realtime=True,
+                rate_hz=10.0,
+                scenario=T.scenario.to_json(),
+                pos=pos,
+            )
+        ),
+    )
 
 
 class ReadyAfterCells(MemoryBus):
@@ -99,8 +115,9 @@ def test_a_robot_subscribes_around_the_announced_position_before_it_answers_then
     assert agent._cells == before
     agent.own_pose = (wire.Pose(id="r0", stamp=1.0, pos=(-40.0, 10.0), vel=(0.0, 0.0)), agent.clock.monotonic())
     agent._follow_cells()  # far from the hint: its own pose decides
-    assert {agent.keys.cell_poses(c) for c in cells_within(-40.0, 10.0, R, cell_m)} <= \
-        {agent.keys.cell_poses(c) for c in agent._cells}
+    assert {agent.keys.cell_poses(c) for c in cells_within(-40.0, 10.0, R, cell_m)} <= {
+        agent.keys.cell_poses(c) for c in agent._cells
+    }
 
 
 @pytest.mark.parametrize("pos", [np.zeros((3, 2)), np.full((100, 2), 1e9)], ids=["wrong shape", "beyond 1e7 m"])
@@ -130,9 +147,20 @@ def test_a_robot_drops_its_cell_subscriptions_for_an_episode_that_needs_none(mod
     agent.start()
 
     def run(**kw) -> None:
-        world.put(Keys("s").episode, wire.encode(wire.Episode(
-            task=T.id, ids=tuple(f"r{i}" for i in range(T.n_robots)), controller=None, version=0, rate_hz=10.0,
-            scenario=T.scenario.to_json(), **kw)))
+        world.put(
+            Keys("s").episode,
+            wire.encode(
+                wire.Episode(
+                    task=T.id,
+                    ids=tuple(f"r{i}" for i in range(T.n_robots)),
+                    controller=None,
+                    version=0,
+                    rate_hz=10.0,
+                    scenario=T.scenario.to_json(),
+                    **kw,
+                )
+            ),
+        )
         while not agent.inbox.empty():
             agent.step(agent.inbox.get_nowait())
 
@@ -153,8 +181,9 @@ def test_a_robot_drops_its_cell_subscriptions_for_an_episode_that_needs_none(mod
     pos[0] = (60.0, 60.0)
     run(episode="e3", order="realtime", steps=-1, realtime=True, pos=pos)
     R = T.sensing.range_m
-    assert {agent.keys.cell_poses(c) for c in cells_within(60.0, 60.0, R, R / CELLS_PER_RANGE)} <= \
-        {agent.keys.cell_poses(c) for c in agent._cells}
+    assert {agent.keys.cell_poses(c) for c in cells_within(60.0, 60.0, R, R / CELLS_PER_RANGE)} <= {
+        agent.keys.cell_poses(c) for c in agent._cells
+    }
 
 
 def test_a_robot_that_fell_behind_decodes_only_each_neighbours_newest_pose(monkeypatch):
@@ -176,8 +205,10 @@ def test_a_robot_that_fell_behind_decodes_only_each_neighbours_newest_pose(monke
     assert {k.cell_poses(a), k.cell_poses(b)} <= {k.cell_poses(c) for c in agent._cells}
 
     def pose(rid: str, stamp: float, cell) -> None:
-        world.put(k.robot_pose(rid, cell), wire.encode(wire.Pose(id=rid, stamp=stamp, pos=(-0.1, 0.5 + stamp / 100),
-                                                                 vel=(0.0, 0.0), group=0)))
+        world.put(
+            k.robot_pose(rid, cell),
+            wire.encode(wire.Pose(id=rid, stamp=stamp, pos=(-0.1, 0.5 + stamp / 100), vel=(0.0, 0.0), group=0)),
+        )
 
     for stamp in range(1, 31):  # 30 periods of r1 in cell a, unread
         pose("r1", float(stamp), a)

@@ -46,9 +46,23 @@ def realtime_agent(net, clock, stale_s=0.5) -> tuple[Agent, MemoryBus]:
     world = MemoryBus(net)
     agent = Agent(MemoryBus(net), SWARM, "r0", TASK, TASK.preset, AgentOptions(stale_s=stale_s), clock=clock)
     agent.start()
-    world.put(K.episode, wire.encode(wire.Episode(
-        episode="e1", task=TASK.id, order="realtime", steps=-1, ids=("r0", "r1", "r2", "r3"), controller=None,
-        version=0, realtime=True, rate_hz=10.0, scenario=TASK.scenario.to_json())))
+    world.put(
+        K.episode,
+        wire.encode(
+            wire.Episode(
+                episode="e1",
+                task=TASK.id,
+                order="realtime",
+                steps=-1,
+                ids=("r0", "r1", "r2", "r3"),
+                controller=None,
+                version=0,
+                realtime=True,
+                rate_hz=10.0,
+                scenario=TASK.scenario.to_json(),
+            )
+        ),
+    )
     pump(agent)
     return agent, world
 
@@ -74,8 +88,10 @@ STARTS = np.array([[-10.0, 0.0], [10.0, 0.0], [0.0, 10.0], [0.0, -10.0]])
 
 def snapshot(world: MemoryBus, tick: int, fresh=(True, True, True, True), pos=STARTS) -> None:
     n = len(pos)
-    world.put(K.world_snapshot, wire.encode(wire.Snapshot(tick=tick, pos=pos, vel=np.zeros((n, 2)), yaw=np.zeros(n),
-                                                          fresh=tuple(fresh))))
+    world.put(
+        K.world_snapshot,
+        wire.encode(wire.Snapshot(tick=tick, pos=pos, vel=np.zeros((n, 2)), yaw=np.zeros(n), fresh=tuple(fresh))),
+    )
 
 
 def test_with_the_world_sensing_a_robot_drives_from_its_row_of_the_snapshot(net):
@@ -88,9 +104,24 @@ def test_with_the_world_sensing_a_robot_drives_from_its_row_of_the_snapshot(net)
     world = MemoryBus(net)
     agent = Agent(MemoryBus(net), SWARM, "r0", TASK, TASK.preset, AgentOptions(stale_s=0.5), clock=clock)
     agent.start()
-    world.put(K.episode, wire.encode(wire.Episode(
-        episode="e1", task=TASK.id, order="realtime", steps=-1, ids=("r0", "r1", "r2", "r3"), controller=None,
-        version=0, realtime=True, rate_hz=10.0, scenario=TASK.scenario.to_json(), sensing="world")))
+    world.put(
+        K.episode,
+        wire.encode(
+            wire.Episode(
+                episode="e1",
+                task=TASK.id,
+                order="realtime",
+                steps=-1,
+                ids=("r0", "r1", "r2", "r3"),
+                controller=None,
+                version=0,
+                realtime=True,
+                rate_hz=10.0,
+                scenario=TASK.scenario.to_json(),
+                sensing="world",
+            )
+        ),
+    )
     pump(agent)
     pos = STARTS + [[0.5, 0.3], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]
     snapshot(world, 1, pos=pos)
@@ -155,12 +186,12 @@ def test_a_late_joiner_asks_the_ledger_and_runs_the_current_parameters(net):
 
 def test_a_silent_robot_fails_the_lockstep_episode_with_its_id(net):
     world_bus = MemoryBus(net)
-    world = LockstepWorld(world_bus, SWARM, TASK, ("r0", "r1", "r2", "r3"), tick_timeout_s=0.05,
-                          ready_timeout_s=0.05)
+    world = LockstepWorld(world_bus, SWARM, TASK, ("r0", "r1", "r2", "r3"), tick_timeout_s=0.05, ready_timeout_s=0.05)
     for rid in ("r0", "r1", "r2", "r3"):  # alive, but nobody answers
         MemoryBus(net).token(K.alive("robot", rid, "i0"))
-    reply = world.run(wire.RunRequest(task=TASK.id, order="sequential", seed=0, steps=5, controller=None,
-                                      timeout_s=5.0))
+    reply = world.run(
+        wire.RunRequest(task=TASK.id, order="sequential", seed=0, steps=5, controller=None, timeout_s=5.0)
+    )
     assert not reply.ok and reply.robot == "r0" and "did not answer" in (reply.error or "")
 
 
@@ -170,9 +201,23 @@ def test_a_robot_refuses_an_episode_of_another_scenario(net):
     agent = Agent(MemoryBus(net), SWARM, "r0", TASK, TASK.preset, clock=clock)
     agent.start()
     other = tasks.make("antipodal", {"start_radius_m": 5.0})
-    world.put(K.episode, wire.encode(wire.Episode(
-        episode="e2", task=TASK.id, order="sequential", steps=10, ids=("r0", "r1", "r2", "r3"), controller=None,
-        version=1, realtime=False, rate_hz=10.0, scenario=other.scenario.to_json())))
+    world.put(
+        K.episode,
+        wire.encode(
+            wire.Episode(
+                episode="e2",
+                task=TASK.id,
+                order="sequential",
+                steps=10,
+                ids=("r0", "r1", "r2", "r3"),
+                controller=None,
+                version=1,
+                realtime=False,
+                rate_hz=10.0,
+                scenario=other.scenario.to_json(),
+            )
+        ),
+    )
     pump(agent)
     ready = [wire.decode(p, k, wire.Ready) for k, p in net.puts if k == K.ready("r0")]
     assert ready and ready[-1].error and "start_radius_m" in ready[-1].error
@@ -194,8 +239,12 @@ def test_the_real_time_world_counts_a_robot_waiting_until_it_answers_a_pose_then
     robot = MemoryBus(net)
 
     def command(rid, tick, vel=(0.1, 0.0)):
-        robot.put(K.cmd_vel(rid), wire.encode(wire.Command(id=rid, episode=world.episode, tick=tick, vel=vel,
-                                                           version=0, stamp=0.0, realtime=True)))
+        robot.put(
+            K.cmd_vel(rid),
+            wire.encode(
+                wire.Command(id=rid, episode=world.episode, tick=tick, vel=vel, version=0, stamp=0.0, realtime=True)
+            ),
+        )
 
     command("r1", -1, (0.0, 0.0))  # no pose yet
     command("r2", 4)
@@ -220,8 +269,9 @@ def test_the_real_time_world_gives_each_pose_a_whole_period_and_announces_where_
     from lcv.world.tick import WorldState
 
     ids = ("r0", "r1", "r2", "r3")
-    world = RealtimeWorld(MemoryBus(net), SWARM, TASK, ids, WorldState(TASK, *spawns(TASK, [0])), rate_hz=20.0,
-                          sensing=sensing)
+    world = RealtimeWorld(
+        MemoryBus(net), SWARM, TASK, ids, WorldState(TASK, *spawns(TASK, [0])), rate_hz=20.0, sensing=sensing
+    )
     world.announce()
     episode = [wire.decode(p, k, wire.Episode) for k, p in net.puts if k == K.episode][-1]
     if sensing == "robots":
@@ -252,14 +302,29 @@ def test_a_lockstep_tick_answered_in_c_is_the_python_paths_answer_and_the_envelo
         worlds.append(MemoryBus(n))
         agents.append(Agent(MemoryBus(n), SWARM, "r0", TASK, TASK.preset, gentle, clock=ManualClock()))
         agents[-1].start()
-        worlds[-1].put(K.episode, wire.encode(wire.Episode(
-            episode="e1", task=TASK.id, order="synchronous", steps=10, ids=ids, controller=None, version=0,
-            realtime=False, rate_hz=10.0, scenario=TASK.scenario.to_json())))
+        worlds[-1].put(
+            K.episode,
+            wire.encode(
+                wire.Episode(
+                    episode="e1",
+                    task=TASK.id,
+                    order="synchronous",
+                    steps=10,
+                    ids=ids,
+                    controller=None,
+                    version=0,
+                    realtime=False,
+                    rate_hz=10.0,
+                    scenario=TASK.scenario.to_json(),
+                )
+            ),
+        )
         pump(agents[-1])
 
     def tick(k: int, who: int = 0, pos=STARTS * 0.5) -> wire.Command:
-        worlds[who].put(K.tick, wire.encode(wire.Tick(episode="e1", tick=k, robots=None, pos=pos,
-                                                      vel=np.zeros((4, 2)))))
+        worlds[who].put(
+            K.tick, wire.encode(wire.Tick(episode="e1", tick=k, robots=None, pos=pos, vel=np.zeros((4, 2))))
+        )
         pump(agents[who])
         return commands(nets[who])[-1]
 

@@ -129,8 +129,12 @@ def test_the_readmes_first_python_example_runs_as_written(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("page", sorted(p.relative_to(ROOT / "docs").as_posix()
-                                        for p in (ROOT / "docs").rglob("*.md") if python_blocks(p.read_text())))
+@pytest.mark.parametrize(
+    "page",
+    sorted(
+        p.relative_to(ROOT / "docs").as_posix() for p in (ROOT / "docs").rglob("*.md") if python_blocks(p.read_text())
+    ),
+)
 def test_the_docs_python_examples_run_as_written(page, tmp_path):
     run_blocks(python_blocks((ROOT / "docs" / page).read_text()), ROOT / "docs" / page, tmp_path)
 

@@ -37,8 +37,23 @@ def test_tasks_show_prints_a_params_file_that_reproduces_the_preset(tmp_path):
 
 
 def test_montecarlo_json_and_histogram(tmp_path):
-    r = run_cli("montecarlo", "antipodal", "--trials", 500, "--low", -1, "--high", 1, "--seed", 3,
-                "--mark", 253.4, "--json", "--out", tmp_path)
+    r = run_cli(
+        "montecarlo",
+        "antipodal",
+        "--trials",
+        500,
+        "--low",
+        -1,
+        "--high",
+        1,
+        "--seed",
+        3,
+        "--mark",
+        253.4,
+        "--json",
+        "--out",
+        tmp_path,
+    )
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert d["trials"] == 500 and d["seed"] == 3
@@ -68,8 +83,10 @@ BAD = {
     "malformed.toml": ("P = [[1, 2", "invalid TOML"),
     "shape.toml": ("P = [[1, 2], [3, 4]]", "has shape 2x2, expected 4 x 3"),
     "nan.toml": ("P = [[nan, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]]", "P[0][0]: nan is not a finite number"),
-    "measure.toml": ('scalars = [{ name = "d", of = "goal_distanse" }]\nP = [[1], [1], [1], [1]]',
-                     "unknown scalar measurement 'goal_distanse' (did you mean 'goal_distance'?)"),
+    "measure.toml": (
+        'scalars = [{ name = "d", of = "goal_distanse" }]\nP = [[1], [1], [1], [1]]',
+        "unknown scalar measurement 'goal_distanse' (did you mean 'goal_distance'?)",
+    ),
     "typo.toml": ("max_sped_mps = 3.0", "unknown key 'max_sped_mps' (did you mean 'max_speed_mps'?)"),
 }
 
@@ -87,12 +104,15 @@ def test_bad_params_file_is_one_line_exit_2(tmp_path, name):
     assert not (tmp_path / "o").exists()  # nothing half-written
 
 
-@pytest.mark.parametrize("args, fragment", [
-    (("run", "antipodel"), "unknown task 'antipodel' (did you mean 'antipodal'?)"),
-    (("montecarlo", "flocking", "--trials", 10), "has no cost"),
-    (("montecarlo", "antipodal", "--low", 1, "--high", -1), "must be below"),
-    (("run", "antipodal", "--steps", 0), "--steps 0: must be at least 1"),
-])
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (("run", "antipodel"), "unknown task 'antipodel' (did you mean 'antipodal'?)"),
+        (("montecarlo", "flocking", "--trials", 10), "has no cost"),
+        (("montecarlo", "antipodal", "--low", 1, "--high", -1), "must be below"),
+        (("run", "antipodal", "--steps", 0), "--steps 0: must be at least 1"),
+    ],
+)
 def test_bad_arguments_are_one_line_exit_2(tmp_path, args, fragment):
     r = run_cli(*args, "--out", tmp_path)
     assert r.returncode == 2
@@ -115,20 +135,23 @@ def test_an_earlier_run_is_never_overwritten(tmp_path):
     assert (tmp_path / "out" / "antipodal-batch-sequential-s0-2" / "result.json").exists()
 
 
-@pytest.mark.parametrize("args, fragment", [
-    (("run", "antipodal", "--seed", -1), "--seed -1: must be 0 or more"),
-    (("run", "antipodal", "--steps", "-3"), "--steps -3: must be at least 1"),
-    (("montecarlo", "antipodal", "--trials", 0), "--trials 0: must be at least 1"),
-    (("montecarlo", "antipodal", "--low", "nan"), "--low nan: must be a finite number"),
-    (("tune", "antipodal", "--calls", 0), "--calls 0: must be at least 1"),
-    (("tune", "antipodal", "--episodes", 0), "--episodes 0: must be at least 1"),
-    (("up", "antipodal", "--realtime", "--rate", 0), "--rate 0: must be greater than 0"),
-    (("up", "antipodal", "--realtime", "--duration", -3), "--duration -3: must be greater than 0"),
-    (("world", "--swarm", "x", "--task", "antipodal", "--tick-timeout", "inf"), "must be a finite number"),
-    (("agent", "--swarm", "x", "--id", "r0", "--task", "antipodal", "--stale", 0), "--stale 0: must be"),
-    (("agent", "--swarm", "x", "--id", "r0", "--task", "antipodal", "--cpu", 4096), "--cpu 4096: this process may"),
-    (("experiment", "foraging", "--calls", 5), "--calls must be at least 12"),
-])
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (("run", "antipodal", "--seed", -1), "--seed -1: must be 0 or more"),
+        (("run", "antipodal", "--steps", "-3"), "--steps -3: must be at least 1"),
+        (("montecarlo", "antipodal", "--trials", 0), "--trials 0: must be at least 1"),
+        (("montecarlo", "antipodal", "--low", "nan"), "--low nan: must be a finite number"),
+        (("tune", "antipodal", "--calls", 0), "--calls 0: must be at least 1"),
+        (("tune", "antipodal", "--episodes", 0), "--episodes 0: must be at least 1"),
+        (("up", "antipodal", "--realtime", "--rate", 0), "--rate 0: must be greater than 0"),
+        (("up", "antipodal", "--realtime", "--duration", -3), "--duration -3: must be greater than 0"),
+        (("world", "--swarm", "x", "--task", "antipodal", "--tick-timeout", "inf"), "must be a finite number"),
+        (("agent", "--swarm", "x", "--id", "r0", "--task", "antipodal", "--stale", 0), "--stale 0: must be"),
+        (("agent", "--swarm", "x", "--id", "r0", "--task", "antipodal", "--cpu", 4096), "--cpu 4096: this process may"),
+        (("experiment", "foraging", "--calls", 5), "--calls must be at least 12"),
+    ],
+)
 def test_bad_numbers_on_every_command_are_one_line_exit_2(tmp_path, args, fragment):
     code, out, err = cli(*args, cwd=tmp_path)
     assert code == 2, out + err
@@ -137,8 +160,15 @@ def test_bad_numbers_on_every_command_are_one_line_exit_2(tmp_path, args, fragme
     assert not (tmp_path / "out").exists()  # refused before any work
 
 
-@pytest.mark.parametrize("command", [("run", "antipodal"), ("montecarlo", "antipodal", "--trials", 5),
-                                     ("tune", "antipodal", "--calls", 12), ("up", "antipodal")])
+@pytest.mark.parametrize(
+    "command",
+    [
+        ("run", "antipodal"),
+        ("montecarlo", "antipodal", "--trials", 5),
+        ("tune", "antipodal", "--calls", 12),
+        ("up", "antipodal"),
+    ],
+)
 def test_an_unusable_out_is_one_line_exit_2(tmp_path, command):
     afile = tmp_path / "a-file"
     afile.write_text("x")

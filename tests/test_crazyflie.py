@@ -68,8 +68,9 @@ def command(vx, vy):
 
 def test_takeoff_stream_land():
     link = StubLink()
-    spec = DriverSpec(kind="crazyflie", uri="radio://0/80/2M/E7E7E7E7E7", rate_hz=100, height_m=0.4,
-                      takeoff_s=0.1, land_s=0.02)
+    spec = DriverSpec(
+        kind="crazyflie", uri="radio://0/80/2M/E7E7E7E7E7", rate_hz=100, height_m=0.4, takeoff_s=0.1, land_s=0.02
+    )
     d = CrazyflieDriver("cf1", spec, stale_s=0.3, cf=link)
     d.start()
     time.sleep(0.05)
@@ -83,8 +84,11 @@ def test_takeoff_stream_land():
     takeoff = next(data for port, _, data in link.packets if port == CRTPPort.SETPOINT_HL)
     _, group, height, yaw, use_yaw, duration = struct.unpack("<BBff?f", takeoff)
     assert (height, duration) == pytest.approx((0.4, 0.1))
-    vel = [struct.unpack("<Bffff", data) for port, ch, data in link.packets
-           if port == CRTPPort.COMMANDER_GENERIC and ch == 0]
+    vel = [
+        struct.unpack("<Bffff", data)
+        for port, ch, data in link.packets
+        if port == CRTPPort.COMMANDER_GENERIC and ch == 0
+    ]
     assert vel[-1][1:] == pytest.approx((0.2, -0.1, 0.0, 0.0))  # world-frame vx, vy; hold height, no yaw
     land = [data for port, _, data in link.packets if port == CRTPPort.SETPOINT_HL][-1]
     assert struct.unpack("<BBff?f", land)[2] == pytest.approx(0.0)
@@ -93,8 +97,9 @@ def test_takeoff_stream_land():
 
 def test_emergency_stop_cuts_the_motors_and_latches():
     link = StubLink()
-    d = CrazyflieDriver("cf1", DriverSpec(kind="crazyflie", uri="radio://x", rate_hz=100, takeoff_s=0.03),
-                        stale_s=0.3, cf=link)
+    d = CrazyflieDriver(
+        "cf1", DriverSpec(kind="crazyflie", uri="radio://x", rate_hz=100, takeoff_s=0.03), stale_s=0.3, cf=link
+    )
     d.start()
     for _ in range(10):
         d.send(command(0.1, 0.0), None)

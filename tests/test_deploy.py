@@ -32,13 +32,20 @@ def lab(tmp_path):
     known.write_text("".join(s.known_hosts_line() for s in servers.values()))
 
     def inventory(extra_hosts: str = "", hosts=("h1", "h2"), **override) -> Path:
-        text = EXAMPLE.read_text().split("# --- deploy")[0].replace('host = "omni1"', f'host = "{hosts[0]}"').replace(
-            'host = "omni2"', f'host = "{hosts[1]}"').replace('address = "192.168.10.5"', 'address = "127.0.0.1"')
+        text = (
+            EXAMPLE.read_text()
+            .split("# --- deploy")[0]
+            .replace('host = "omni1"', f'host = "{hosts[0]}"')
+            .replace('host = "omni2"', f'host = "{hosts[1]}"')
+            .replace('address = "192.168.10.5"', 'address = "127.0.0.1"')
+        )
         text += f'\n[deploy]\nswarm = "t{os.getpid()}"\npki = "pki"\nknown_hosts = "{known}"\n'
         for h, s in servers.items():
             port = override.get(h, s.port)
-            text += (f'\n[hosts.{h}]\naddress = "127.0.0.1"\nport = {port}\nkey = "{override.get(h + "_key", key)}"\n'
-                     f'dir = "lcv-{h}"\n')
+            text += (
+                f'\n[hosts.{h}]\naddress = "127.0.0.1"\nport = {port}\nkey = "{override.get(h + "_key", key)}"\n'
+                f'dir = "lcv-{h}"\n'
+            )
         f = tmp_path / "lab.toml"
         f.write_text(text + extra_hosts)
         return f
@@ -124,8 +131,10 @@ def test_check_names_an_install_from_before_the_single_import_package(lab):
     fake_install(tmp / "h2", "lcv-h2")
     code, out, err = cli("deploy", "check", "--inventory", inventory())
     assert code == 1, out + err
-    assert "h1: the install in lcv-h1/venv predates lcv's single import package (no lcv.agent): " \
-           "run 'lcv deploy install' again" in out
+    assert (
+        "h1: the install in lcv-h1/venv predates lcv's single import package (no lcv.agent): "
+        "run 'lcv deploy install' again" in out
+    )
     assert "predates" not in "".join(x for x in out.splitlines() if "h2" in x)
 
 
@@ -166,10 +175,16 @@ def test_supervised_agents_start_restart_and_stop_cleanly(lab):
 def test_the_supervisor_restarts_a_killed_agent_and_stops_it_with_sigterm(tmp_path):
     state, log = tmp_path / "s.json", tmp_path / "a.log"
     marks = tmp_path / "marks"  # one line per start, once the child's SIGTERM handler is in place
-    child = [sys.executable, "-c", "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(0)); "
-             f"open({str(marks)!r}, 'a').write('up\\n'); time.sleep(60)"]
-    sup = subprocess.Popen([sys.executable, "-m", "lcv.deploy.supervise", "--state", str(state), "--log", str(log),
-                            "--", *child], start_new_session=True)
+    child = [
+        sys.executable,
+        "-c",
+        "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(0)); "
+        f"open({str(marks)!r}, 'a').write('up\\n'); time.sleep(60)",
+    ]
+    sup = subprocess.Popen(
+        [sys.executable, "-m", "lcv.deploy.supervise", "--state", str(state), "--log", str(log), "--", *child],
+        start_new_session=True,
+    )
     try:
         deadline = time.monotonic() + 10
         while not state.exists() or not json.loads(state.read_text()).get("agent"):
@@ -217,8 +232,9 @@ def test_install_start_the_swap_a_killed_agent_and_stop(lab):
     assert "h1: installed lcv-swarm" in out and "h2: installed lcv-swarm" in out
     assert out.count("; C kernel: ") == 2, out  # built on each robot with its own compiler
     venv = tmp / "h1" / "lcv-h1" / "venv"
-    site = subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "list", "--format=json"], capture_output=True,
-                          text=True, check=True)
+    site = subprocess.run(
+        [str(venv / "bin" / "python"), "-m", "pip", "list", "--format=json"], capture_output=True, text=True, check=True
+    )
     names = {p["name"].lower() for p in json.loads(site.stdout)}
     assert {"lcv-swarm", "numpy", "eclipse-zenoh", "rosbags"} <= names
     assert not names & {"matplotlib", "scikit-optimize", "scipy", "asyncssh", "cma", "mcap", "cryptography"}, names
@@ -231,16 +247,32 @@ def test_install_start_the_swap_a_killed_agent_and_stop(lab):
     assert code == 0, out + err
     try:
         run = tmp / "up"
-        up = subprocess.Popen([sys.executable, "-m", "lcv", "up", "antipodal-lab", "--inventory", str(inv),
-                               "--deployed", "--lab-sim", "--out", str(run)], stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        up = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "lcv",
+                "up",
+                "antipodal-lab",
+                "--inventory",
+                str(inv),
+                "--deployed",
+                "--lab-sim",
+                "--out",
+                str(run),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+        )
         try:
             deadline = time.monotonic() + 90
             while not moved(run, "r1"):
                 assert up.poll() is None and time.monotonic() < deadline, up.stdout.read() if up.stdout else ""
                 time.sleep(0.2)
             params = tmp / "slower.toml"  # a hot-swap the restarted agent must pick up before it moves
-            params.write_text('max_speed_mps = 0.09\n')
+            params.write_text("max_speed_mps = 0.09\n")
             code, out, err = cli("params", "set", "--swarm", f"t{os.getpid()}", str(params), "--wait")
             assert code == 0, out + err
             st = json.loads((tmp / "h2" / "lcv-h2" / "run" / "r1.json").read_text())

@@ -34,8 +34,7 @@ def test_distributed_equals_batch_for_every_task_and_order(name, law, tmp_path, 
         for order in ("sequential", "synchronous"):
             reply = swarm.run_episode(order=order, seed=2, steps=STEPS[name])
             assert reply.ok, reply.error
-            np.testing.assert_allclose(reply.pos, batch_positions(task, order, 2, STEPS[name]),
-                                       rtol=0, atol=1e-9)
+            np.testing.assert_allclose(reply.pos, batch_positions(task, order, 2, STEPS[name]), rtol=0, atol=1e-9)
         assert_agents_pinned(swarm)
     for rid in swarm.ids:
         assert f"the law runs on {law}" in (tmp_path / "logs" / f"{rid}.log").read_text(), rid
@@ -67,8 +66,18 @@ def test_robots_held_by_their_geofence_move_as_the_batch_engine_says(tmp_path):
 
 def test_cli_distributed_prints_the_golden_figures(tmp_path):
     for order, golden in (("sequential", 265.381), ("synchronous", 291.107)):
-        r = run_cli("run", "antipodal", "--engine", "distributed", "--order", order, "--json",
-                    "--out", tmp_path / order, timeout=120)
+        r = run_cli(
+            "run",
+            "antipodal",
+            "--engine",
+            "distributed",
+            "--order",
+            order,
+            "--json",
+            "--out",
+            tmp_path / order,
+            timeout=120,
+        )
         assert r.returncode == 0, r.stderr
         d = json.loads(r.stdout)
         assert d["engine"] == "distributed" and d["cost"] == pytest.approx(golden, abs=1e-3)
@@ -137,14 +146,28 @@ def test_garbage_on_every_key_is_dropped_and_everyone_keeps_running(tmp_path):
     task = tasks.get("antipodal")
     with LocalSwarm(task, say=quiet, log_dir=tmp_path / "logs", secure=False) as swarm:
         k = Keys(swarm.swarm)
-        keys = [k.episode, k.tick, k.params, k.estop, k.env, k.all_cmd_vel().replace("*", "r1"),
-                k.ready("r1"), k.ack("r1"), k.robot_params("r1")]
+        keys = [
+            k.episode,
+            k.tick,
+            k.params,
+            k.estop,
+            k.env,
+            k.all_cmd_vel().replace("*", "r1"),
+            k.ready("r1"),
+            k.ack("r1"),
+            k.robot_params("r1"),
+        ]
         for rid in swarm.ids:
             keys += [k.world_pose(rid), k.robot_tick(rid), k.robot_pose(rid, (0, 0))]
-        garbage = [b"", b"\xff\xfe\x00", b"not msgpack at all", wire.msgpack.packb([1, 2, 3]),
-                   wire.msgpack.packb({"schema": 99, "type": "pose"}),
-                   wire.msgpack.packb({"schema": 1, "type": "pose", "id": 3}),
-                   wire.encode(wire.Estop(engaged=False, reason="wrong key"))]
+        garbage = [
+            b"",
+            b"\xff\xfe\x00",
+            b"not msgpack at all",
+            wire.msgpack.packb([1, 2, 3]),
+            wire.msgpack.packb({"schema": 99, "type": "pose"}),
+            wire.msgpack.packb({"schema": 1, "type": "pose", "id": 3}),
+            wire.encode(wire.Estop(engaged=False, reason="wrong key")),
+        ]
         for key in keys:
             for g in garbage:
                 swarm.bus.put(key, g)
@@ -162,9 +185,10 @@ def test_garbage_on_every_key_is_dropped_and_everyone_keeps_running(tmp_path):
 def test_bad_controller_in_a_run_request_is_refused_cleanly(tmp_path):
     task = tasks.get("antipodal")
     with LocalSwarm(task, say=quiet, log_dir=tmp_path / "logs") as swarm:
-        req = wire.RunRequest(task=task.id, order="sequential", seed=0, steps=5,
-                              controller={"P": [[1.0, 2.0]]}, timeout_s=10)
-        (key, payload, err), = swarm.bus.query(swarm.keys.run, wire.encode(req), timeout_s=10)
+        req = wire.RunRequest(
+            task=task.id, order="sequential", seed=0, steps=5, controller={"P": [[1.0, 2.0]]}, timeout_s=10
+        )
+        ((key, payload, err),) = swarm.bus.query(swarm.keys.run, wire.encode(req), timeout_s=10)
         reply = wire.decode(payload, key, wire.RunReply)
         assert not reply.ok and "expected 4 x 3" in reply.error
         assert swarm.run_episode(steps=5).ok
@@ -176,8 +200,13 @@ def test_realtime_episode_moves_robots_and_zeroes_on_estop(tmp_path, sensing):
     robot drives toward its goal, and the e-stop stops them all."""
     task = tasks.get("antipodal")
     out = tmp_path / "rt"
-    with LocalSwarm(task, say=quiet, realtime=True, log_dir=tmp_path / "logs",
-                    world_args=("--duration", "6", "--out", str(out), "--sensing", sensing)) as swarm:
+    with LocalSwarm(
+        task,
+        say=quiet,
+        realtime=True,
+        log_dir=tmp_path / "logs",
+        world_args=("--duration", "6", "--out", str(out), "--sensing", sensing),
+    ) as swarm:
         with Bus(swarm.options("operator")) as bus:
             time.sleep(3.0)
             bus.put(swarm.keys.estop, wire.encode(wire.Estop(engaged=True, reason="test")))

@@ -11,10 +11,12 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-TEST_COMMAND = ("python3 -m pip install -e '.[test]' && python3 -m ruff check . && python3 -m mypy "
-                "&& python3 -m pytest")
-HISTORY = re.compile(r"\bsessions? \d+|\bphases? \d+|\bsittings?\b|\bhost was (slow|fast)|\bturn ago\b"
-                     r"|\bprevious revision\b|\bbefore this (session|change)\b", re.I)
+TEST_COMMAND = "python3 -m pip install -e '.[test]' && python3 -m ruff check . && python3 -m mypy && python3 -m pytest"
+HISTORY = re.compile(
+    r"\bsessions? \d+|\bphases? \d+|\bsittings?\b|\bhost was (slow|fast)|\bturn ago\b"
+    r"|\bprevious revision\b|\bbefore this (session|change)\b",
+    re.I,
+)
 
 
 def user_documents() -> list[Path]:
@@ -70,9 +72,14 @@ def test_the_cli_reference_is_generated_from_every_parser():
 
 
 def test_the_docs_site_builds_strictly(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
-                       cwd=ROOT, capture_output=True, text=True, timeout=300,
-                       env={**__import__("os").environ, "NO_MKDOCS_2_WARNING": "1"})
+    r = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**__import__("os").environ, "NO_MKDOCS_2_WARNING": "1"},
+    )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     api = (tmp_path / "site" / "reference" / "api" / "index.html").read_text()
     assert "run_episode" in api and "Swarm" in api and "set_params" in api  # from the docstrings

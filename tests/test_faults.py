@@ -37,7 +37,7 @@ def swarm_pids(name: str) -> dict[str, int]:
         except OSError:
             continue
         argv = [a.decode(errors="replace") for a in argv]
-        if "--swarm" in argv and argv[argv.index("--swarm") + 1:argv.index("--swarm") + 2] == [name]:
+        if "--swarm" in argv and argv[argv.index("--swarm") + 1 : argv.index("--swarm") + 2] == [name]:
             if "lcv.world" in argv:
                 out["world"] = int(d.name)
             elif "--id" in argv:
@@ -56,9 +56,14 @@ def wait_for(cond, timeout_s: float, step: float = 0.05) -> bool:
 
 def lcv_up(*args, out: Path) -> subprocess.Popen:
     log = open(out.parent / f"{out.name}.launcher.log", "wb")
-    return subprocess.Popen([sys.executable, "-m", "lcv", "up", *map(str, args), "--out", str(out)],
-                            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
-                            cwd=ROOT)
+    return subprocess.Popen(
+        [sys.executable, "-m", "lcv", "up", *map(str, args), "--out", str(out)],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        start_new_session=True,
+        cwd=ROOT,
+    )
 
 
 def wait_for_swarm(name: str, up: subprocess.Popen, out: Path, n: int = 5, timeout_s: float = 30.0) -> dict:
@@ -68,9 +73,11 @@ def wait_for_swarm(name: str, up: subprocess.Popen, out: Path, n: int = 5, timeo
         return swarm_pids(name)
     log = out.parent / f"{out.name}.launcher.log"
     tail = log.read_text(errors="replace").splitlines()[-15:] if log.exists() else ["(no launcher log)"]
-    pytest.fail(f"swarm {name}: {sorted(swarm_pids(name))} running after {timeout_s:g} s, launcher "
-                f"{'exited with ' + str(up.returncode) if up.poll() is not None else 'running'}; its log ends:\n"
-                + "\n".join(tail))
+    pytest.fail(
+        f"swarm {name}: {sorted(swarm_pids(name))} running after {timeout_s:g} s, launcher "
+        f"{'exited with ' + str(up.returncode) if up.poll() is not None else 'running'}; its log ends:\n"
+        + "\n".join(tail)
+    )
 
 
 def stop_group(p: subprocess.Popen) -> None:
@@ -90,13 +97,32 @@ def test_single_messages_that_used_to_kill_an_agent_are_dropped(tmp_path):
     with LocalSwarm(task, say=quiet, log_dir=tmp_path / "logs", secure=False) as swarm:
         k = swarm.keys
         assert swarm.run_episode(steps=5).ok
-        bad_pose = wire.msgpack.packb({"schema": wire.SCHEMA, "type": "pose", "id": "r0", "stamp": 1e308,
-                                       "pos": [0.0, 0.0], "vel": [0.0, 0.0], "group": 0})
-        tick = wire.Tick(episode="x", tick=0, robots=None, pos=np.zeros((5, 2)), vel=np.zeros((3, 2)),
-                         env={"counters": np.zeros(36)})
-        past = wire.Episode(episode="past", task=task.id, order="sequential", steps=5,
-                            ids=("a", "b", "c", "d", "e", "f", "r4"), controller=None, version=99, realtime=False,
-                            rate_hz=20.0, scenario=task.scenario.to_json())
+        bad_pose = wire.msgpack.packb(
+            {
+                "schema": wire.SCHEMA,
+                "type": "pose",
+                "id": "r0",
+                "stamp": 1e308,
+                "pos": [0.0, 0.0],
+                "vel": [0.0, 0.0],
+                "group": 0,
+            }
+        )
+        tick = wire.Tick(
+            episode="x", tick=0, robots=None, pos=np.zeros((5, 2)), vel=np.zeros((3, 2)), env={"counters": np.zeros(36)}
+        )
+        past = wire.Episode(
+            episode="past",
+            task=task.id,
+            order="sequential",
+            steps=5,
+            ids=("a", "b", "c", "d", "e", "f", "r4"),
+            controller=None,
+            version=99,
+            realtime=False,
+            rate_hz=20.0,
+            scenario=task.scenario.to_json(),
+        )
         env = wire.Env(stamp=1.0, arrays={"counters": np.zeros(7)})
         for _ in range(3):
             swarm.client.put(k.world_pose("r0"), bad_pose)
@@ -126,7 +152,7 @@ def test_a_killed_agent_is_reported_by_id_and_time_and_lcv_up_exits_non_zero(tmp
     assert up.returncode == 1, text
     assert "ROBOT LOST: r2 at" in text
     data = json.loads((out / "result.json").read_text())
-    (t_s, tick), = data["robots_lost"]["r2"]
+    ((t_s, tick),) = data["robots_lost"]["r2"]
     assert 0.0 < t_s < 5.0 and tick > 0  # killed 2 s after the processes were up (the run starts once all are ready)
     assert "robot r2 LOST at" in (out / "logs" / "world.log").read_text()
 
@@ -201,8 +227,9 @@ def test_what_a_killed_launcher_left_under_a_swarm_name_does_not_stop_the_next_l
     d = swarm_dir("leftover")
     (d / "pki").mkdir(parents=True)
     (d / "pki" / "ca.pem").write_text("half of an authority")
-    (d / "swarm.json").write_text(json.dumps({"swarm": "leftover", "endpoint": "tls/127.0.0.1:1", "pki": None,
-                                              "pid": 2**22 + 1}))  # above pid_max: never a live process
+    (d / "swarm.json").write_text(
+        json.dumps({"swarm": "leftover", "endpoint": "tls/127.0.0.1:1", "pki": None, "pid": 2**22 + 1})
+    )  # above pid_max: never a live process
     aside = state_dir() / ".removed-0123"  # renamed aside by a launcher killed before it removed it
     (aside / "pki").mkdir(parents=True)
     other = swarm_dir("otherdead")  # another killed launcher's throwaway keys
@@ -272,9 +299,11 @@ def test_a_flood_of_huge_parameter_updates_leaves_the_world_small(tmp_path):
         def rss_mb() -> float:
             line = next(x for x in Path(f"/proc/{world}/status").read_text().splitlines() if x.startswith("VmRSS"))
             return int(line.split()[1]) / 1024
+
         before = rss_mb()
-        huge = wire.encode(wire.ParamsUpdate(version=1, controller={"P": np.ones((1000, 1000)).tolist()},
-                                             robots=("r99",)))  # 9 MB
+        huge = wire.encode(
+            wire.ParamsUpdate(version=1, controller={"P": np.ones((1000, 1000)).tolist()}, robots=("r99",))
+        )  # 9 MB
         growth = []
         for _ in range(3):  # three floods of 20, on the swarm's key, which the world and every robot hear
             for _ in range(20):
@@ -283,11 +312,13 @@ def test_a_flood_of_huge_parameter_updates_leaves_the_world_small(tmp_path):
             growth.append(rss_mb() - before)
         small = {"P": np.zeros((4, 3)).tolist()}
         for v in range(21, 221):  # 200 well-formed updates for a robot that does not exist
-            swarm.client.put(swarm.keys.robot_params("nobody"), wire.encode(wire.ParamsUpdate(
-                version=v, controller=small, robots=("nobody",))))
+            swarm.client.put(
+                swarm.keys.robot_params("nobody"),
+                wire.encode(wire.ParamsUpdate(version=v, controller=small, robots=("nobody",))),
+            )
         time.sleep(1.0)
         t0 = time.monotonic()
-        (key, payload, _), = swarm.client.query(swarm.keys.params_state, timeout_s=5)
+        ((key, payload, _),) = swarm.client.query(swarm.keys.params_state, timeout_s=5)
         took = time.monotonic() - t0
         state = wire.decode(payload, key, wire.ParamsState)
         assert state.updates == () and len(payload) < 1000 and took < 1.0
@@ -302,9 +333,11 @@ def test_a_flood_of_huge_parameter_updates_leaves_the_world_small(tmp_path):
 
 def test_a_bad_params_file_is_refused_locally_before_anything_is_sent(tmp_path):
     task = tasks.get("antipodal")
-    bad = {"shape.toml": ("P = [[1.0, 2.0]]\n", "expected 4 x 3"),
-           "nan.toml": ("P = [[nan, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]]\n", "not a finite number"),
-           "fast.toml": ("max_speed_mps = 50.0\n", "exceeds this robot's limit")}
+    bad = {
+        "shape.toml": ("P = [[1.0, 2.0]]\n", "expected 4 x 3"),
+        "nan.toml": ("P = [[nan, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]]\n", "not a finite number"),
+        "fast.toml": ("max_speed_mps = 50.0\n", "exceeds this robot's limit"),
+    }
     with LocalSwarm(task, say=quiet, swarm="localcheck", log_dir=tmp_path / "logs") as swarm:
         for name, (text, fragment) in bad.items():
             f = tmp_path / name
@@ -328,8 +361,23 @@ def mutated_messages(rng: np.random.Generator, keys: list[str], episode: str):
         wire.Ready(id="r2", episode=episode, version=0, instance="x"),
         wire.Ack(id="r3", version=1, state="applied", reason=None, running=1, digest="d"),
     ]
-    extremes = [float("nan"), float("inf"), 1e308, -1e308, 2**63, 2**64 - 1, -1, "", "x" * 10_000, None, [],
-                {}, [1.0] * 5, {"shape": [1000000000], "f8": b""}, True]
+    extremes = [
+        float("nan"),
+        float("inf"),
+        1e308,
+        -1e308,
+        2**63,
+        2**64 - 1,
+        -1,
+        "",
+        "x" * 10_000,
+        None,
+        [],
+        {},
+        [1.0] * 5,
+        {"shape": [1000000000], "f8": b""},
+        True,
+    ]
     while True:
         kind = rng.integers(5)
         key = keys[rng.integers(len(keys))]
@@ -355,13 +403,27 @@ def test_a_60_s_fuzz_of_every_key_kills_nothing_leaks_nothing_and_keeps_the_enve
     task = tasks.get("antipodal")
     out = tmp_path / "rt"
     seconds, rate_per_s = 60.0, 400
-    with LocalSwarm(task, say=quiet, realtime=True, secure=False, log_dir=tmp_path / "logs",
-                    world_args=("--duration", str(seconds + 15), "--out", str(out))) as swarm:
+    with LocalSwarm(
+        task,
+        say=quiet,
+        realtime=True,
+        secure=False,
+        log_dir=tmp_path / "logs",
+        world_args=("--duration", str(seconds + 15), "--out", str(out)),
+    ) as swarm:
         k = swarm.keys
         keys = [k.episode, k.tick, k.params, k.estop, k.env, k.params_state, k.estop_state]
         for rid in swarm.ids:
-            keys += [k.world_pose(rid), k.robot_tick(rid), k.robot_pose(rid, (0, 0)), k.robot_pose(rid, (-1, 0)),
-                     k.cmd_vel(rid), k.ready(rid), k.ack(rid), k.robot_params(rid)]
+            keys += [
+                k.world_pose(rid),
+                k.robot_tick(rid),
+                k.robot_pose(rid, (0, 0)),
+                k.robot_pose(rid, (-1, 0)),
+                k.cmd_vel(rid),
+                k.ready(rid),
+                k.ack(rid),
+                k.robot_params(rid),
+            ]
         time.sleep(4.0)  # every robot in the episode
         pids = {name: p.pid for name, p in swarm.procs.items()}
 
@@ -371,6 +433,7 @@ def test_a_60_s_fuzz_of_every_key_kills_nothing_leaks_nothing_and_keeps_the_enve
                 line = next(x for x in Path(f"/proc/{pid}/status").read_text().splitlines() if x.startswith("VmRSS"))
                 out[name] = int(line.split()[1]) / 1024
             return out
+
         rng = np.random.default_rng(13)
         stream = mutated_messages(rng, keys, "unknown")
         sent = 0
@@ -384,6 +447,7 @@ def test_a_60_s_fuzz_of_every_key_kills_nothing_leaks_nothing_and_keeps_the_enve
                     swarm.client.put(key, payload, reliable=False)
                     sent += 1
                 time.sleep(0.05)
+
         start = rss()
         # Zenoh takes ~20-40 MB of buffers once, the first time messages of several kB arrive (valid
         # ones too: measured); growth from then on is what a leak would show.
@@ -398,8 +462,10 @@ def test_a_60_s_fuzz_of_every_key_kills_nothing_leaks_nothing_and_keeps_the_enve
         swarm.procs["world"].wait(timeout=30)
     growth = {n: round(after[n] - before[n], 1) for n in pids}
     warm = {n: round(before[n] - start[n], 1) for n in pids}
-    print(f"fuzz: {sent} messages in {seconds + 5:g} s; RSS growth MB over {seconds:g} s {growth}; "
-          f"zenoh's one-off buffers in the first 5 s {warm}; at start {start}")
+    print(
+        f"fuzz: {sent} messages in {seconds + 5:g} s; RSS growth MB over {seconds:g} s {growth}; "
+        f"zenoh's one-off buffers in the first 5 s {warm}; at start {start}"
+    )
     assert not dead, dead
     assert sorted(states) == list(swarm.ids)
     assert max(growth.values()) < 20, growth

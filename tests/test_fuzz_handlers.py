@@ -25,15 +25,20 @@ IDS = tuple(f"r{i}" for i in range(TASK.n_robots))
 K = Keys("fz")
 
 ids = st.sampled_from(list(IDS) + ["r99", "world", "x" * 64])
-finite = st.one_of(st.sampled_from([0.0, -1.0, 1.0, 5.0, 1e6, -1e6, 1e300, -1e300, 2.0**53]),
-                   st.floats(allow_nan=False, allow_infinity=False))
+finite = st.one_of(
+    st.sampled_from([0.0, -1.0, 1.0, 5.0, 1e6, -1e6, 1e300, -1e300, 2.0**53]),
+    st.floats(allow_nan=False, allow_infinity=False),
+)
 
 
 def array(max_dims: int = 3):
     shape = st.lists(st.integers(0, 6), min_size=0, max_size=max_dims)
-    return shape.flatmap(lambda s: st.builds(
-        lambda vals: {"shape": s, "f8": np.array(vals, dtype="<f8").reshape(s).tobytes()},
-        st.lists(finite, min_size=int(np.prod(s)), max_size=int(np.prod(s)))))
+    return shape.flatmap(
+        lambda s: st.builds(
+            lambda vals: {"shape": s, "f8": np.array(vals, dtype="<f8").reshape(s).tobytes()},
+            st.lists(finite, min_size=int(np.prod(s)), max_size=int(np.prod(s))),
+        )
+    )
 
 
 def P():
@@ -45,12 +50,28 @@ controller = st.one_of(
     st.fixed_dictionaries({"P": P()}),
     st.fixed_dictionaries({"max_speed_mps": finite, "P": P()}),
     st.fixed_dictionaries({"gain": finite, "speed_rule": st.sampled_from(["clip", "renormalise", "fast"])}),
-    st.fixed_dictionaries({"scalars": st.lists(st.fixed_dictionaries(
-        {"name": st.sampled_from(["a", "b"]), "of": st.sampled_from(["one", "goal_distance", "nn_distance", "zz"])}),
-        max_size=2), "vectors": st.lists(st.fixed_dictionaries(
-            {"name": st.sampled_from(["u", "v"]), "of": st.sampled_from(["nn_unit", "closest_point_unit", "q"])}),
-            max_size=2), "P": P()}),
-    st.dictionaries(st.text(max_size=5), finite, max_size=2))
+    st.fixed_dictionaries(
+        {
+            "scalars": st.lists(
+                st.fixed_dictionaries(
+                    {
+                        "name": st.sampled_from(["a", "b"]),
+                        "of": st.sampled_from(["one", "goal_distance", "nn_distance", "zz"]),
+                    }
+                ),
+                max_size=2,
+            ),
+            "vectors": st.lists(
+                st.fixed_dictionaries(
+                    {"name": st.sampled_from(["u", "v"]), "of": st.sampled_from(["nn_unit", "closest_point_unit", "q"])}
+                ),
+                max_size=2,
+            ),
+            "P": P(),
+        }
+    ),
+    st.dictionaries(st.text(max_size=5), finite, max_size=2),
+)
 
 BY_CONVERTER = {
     wire._str: st.one_of(ids, st.sampled_from(["foraging-v0", "foraging", "antipodal", "nope", "", "e1"])),
@@ -85,8 +106,11 @@ def strategy(conv):
     if conv.__name__.startswith("tuple_of_"):
         return st.lists(strategy(inner), max_size=6)
     if conv is wire._update:
-        return st.builds(lambda v, c: {"schema": wire.SCHEMA, "type": "params", "version": v, "controller": c},
-                         BY_CONVERTER[wire._counter], controller)
+        return st.builds(
+            lambda v, c: {"schema": wire.SCHEMA, "type": "params", "version": v, "controller": c},
+            BY_CONVERTER[wire._counter],
+            controller,
+        )
     return st.lists(st.one_of(st.integers(0, 5), controller), max_size=2)  # RunRequest.switches
 
 
@@ -97,19 +121,32 @@ def body_of(cls):
 
 
 #: Each key a robot, the world or the ledger listens to, with the message type it expects.
-KEYS = {K.episode: wire.Episode, K.tick: wire.Tick, K.robot_tick("r0"): wire.Tick, K.params: wire.ParamsUpdate,
-        K.robot_params("r0"): wire.ParamsUpdate, K.robot_params("r99"): wire.ParamsUpdate, K.estop: wire.Estop,
-        K.world_pose("r0"): wire.Pose, K.env: wire.Env, K.robot_pose("r1", (0, 0)): wire.Pose,
-        K.robot_pose("r0", (0, 0)): wire.Pose, K.cmd_vel("r1"): wire.Command, K.ready("r1"): wire.Ready,
-        K.world_snapshot: wire.Snapshot}
+KEYS = {
+    K.episode: wire.Episode,
+    K.tick: wire.Tick,
+    K.robot_tick("r0"): wire.Tick,
+    K.params: wire.ParamsUpdate,
+    K.robot_params("r0"): wire.ParamsUpdate,
+    K.robot_params("r99"): wire.ParamsUpdate,
+    K.estop: wire.Estop,
+    K.world_pose("r0"): wire.Pose,
+    K.env: wire.Env,
+    K.robot_pose("r1", (0, 0)): wire.Pose,
+    K.robot_pose("r0", (0, 0)): wire.Pose,
+    K.cmd_vel("r1"): wire.Command,
+    K.ready("r1"): wire.Ready,
+    K.world_snapshot: wire.Snapshot,
+}
 ANY_TYPE = sorted(wire.MESSAGES.values(), key=lambda c: c.TYPE)
 
 
 def keyed_message():
     """(key, body): mostly the type the key carries, sometimes any other."""
+
     def for_key(key):
         cls = st.one_of(st.just(KEYS[key]), st.just(KEYS[key]), st.just(KEYS[key]), st.sampled_from(ANY_TYPE))
         return cls.flatmap(body_of).map(lambda b: (key, b))
+
     return st.sampled_from(sorted(KEYS)).flatmap(for_key)
 
 

@@ -52,13 +52,13 @@ def _world_pose(bus, swarm, rid: str) -> wire.Pose:
 @pytest.fixture
 def realtime_swarm(tmp_path):
     out = tmp_path / "rt"
-    swarm = LocalSwarm(TASK, say=quiet, realtime=True, log_dir=tmp_path / "logs",
-                       world_args=("--duration", "60", "--out", str(out)))
+    swarm = LocalSwarm(
+        TASK, say=quiet, realtime=True, log_dir=tmp_path / "logs", world_args=("--duration", "60", "--out", str(out))
+    )
     with swarm:
         with Bus(swarm.options("operator")) as bus:
             deadline = time.monotonic() + 20
-            while time.monotonic() < deadline and not all(
-                    st.episode for st in robot_states(bus, swarm.keys).values()):
+            while time.monotonic() < deadline and not all(st.episode for st in robot_states(bus, swarm.keys).values()):
                 time.sleep(0.1)
             yield swarm, bus, out
             swarm.kill("world", signal.SIGTERM)
@@ -91,12 +91,15 @@ def test_params_set_wait_switches_every_robot_within_two_periods(realtime_swarm,
     assert sorted(at_k) == [(k, i) for i in range(4)]  # recorded: all four on tick k
 
 
-@pytest.mark.parametrize("bad, fragment", [
-    ({"P": [[1.0, 2.0]]}, "expected 4 x 3"),
-    ({"P": [[float("nan"), 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]]}, "not a finite number"),
-    ({"P": [[5000.0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]]}, "outside this robot's bound"),
-    ({"Q": 1}, "unknown key 'Q'"),
-])
+@pytest.mark.parametrize(
+    "bad, fragment",
+    [
+        ({"P": [[1.0, 2.0]]}, "expected 4 x 3"),
+        ({"P": [[float("nan"), 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]]}, "not a finite number"),
+        ({"P": [[5000.0, 0, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]]}, "outside this robot's bound"),
+        ({"Q": 1}, "unknown key 'Q'"),
+    ],
+)
 def test_bad_update_is_rejected_by_every_robot_and_they_keep_moving(realtime_swarm, bad, fragment):
     swarm, bus, out = realtime_swarm
     before = robot_states(bus, swarm.keys)
@@ -156,13 +159,16 @@ def test_up_with_a_schedule_switches_at_the_tick_and_matches_batch(tmp_path):
     assert d["cost"] == pytest.approx(expected, abs=1e-9)
 
 
-@pytest.mark.parametrize("text, fragment", [
-    ("[[switch]]\nat_s = 1\nat_tick = 3\nP = [[0]]", "exactly one of at_s or at_tick"),
-    ("[[switch]]\nat_tick = -1\nP = [[0]]", "whole number >= 0"),
-    ("[[switch]]\nat_tick = 1", "no params"),
-    ("[[swich]]\nat_tick = 1", "unknown key 'swich' (did you mean 'switch'?)"),
-    ("[[switch]]\nat_tick = 1\nparams = \"missing.toml\"", "cannot read"),
-])
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("[[switch]]\nat_s = 1\nat_tick = 3\nP = [[0]]", "exactly one of at_s or at_tick"),
+        ("[[switch]]\nat_tick = -1\nP = [[0]]", "whole number >= 0"),
+        ("[[switch]]\nat_tick = 1", "no params"),
+        ("[[swich]]\nat_tick = 1", "unknown key 'swich' (did you mean 'switch'?)"),
+        ('[[switch]]\nat_tick = 1\nparams = "missing.toml"', "cannot read"),
+    ],
+)
 def test_bad_schedule_is_one_line_exit_2(tmp_path, text, fragment):
     sched = tmp_path / "s.toml"
     sched.write_text(text + "\n")

@@ -28,25 +28,33 @@ def test_the_example_inventory_is_the_papers_lab():
     assert {h: [r.id for r in rs] for h, rs in inv.robots_on().items()} == {"omni1": ["r0"], "omni2": ["r1"]}
 
 
-@pytest.mark.parametrize("text,error", [
-    ('task = "antipodal-lab"\n[[robots]]\nid = "r0"\nmax_sped_mps = 1\n', "unknown key 'max_sped_mps'.*max_speed_mps"),
-    ('[[robots]]\nid = "r0"\n[robots.driver]\nkind = "ros"\n', r"robots\[0\].driver.kind: 'ros' is not one of"),
-    ('[[robots]]\nid = "r0"\n[robots.driver]\nkind = "ros2"\ntopic = "cmd_vel"\n', "absolute ROS topic"),
-    ('[[robots]]\nid = "r0"\n[[robots]]\nid = "r0"\n', "share the id 'r0'"),
-    ('[[robots]]\nid = "a"\nbody = "x"\n[[robots]]\nid = "b"\nbody = "x"\n', "share the body 'x'"),
-    ('[[robots]]\nid = "r0"\nmax_speed_mps = -1\n', r"max_speed_mps: must be > 0"),
-    ('[mocap]\nflip = "z"\n[[robots]]\nid = "r0"\n', "flip"),
-    ('[[robots]]\nid = "r0"\n[lab_sim]\nevents = [{ at_s = 1, robot = "r9", kind = "occlude" }]\n',
-     "'r9' is not a robot"),
-    ('task = "antipodal-lab"\n', r"no \[\[robots\]\]"),
-    ('[[robots]]\nid = "r 0"\n', "r 0"),
-    ('[[robots]]\nid = "r0"\n[robots.driver]\nkind = "crazyflie"\n', "needs its radio uri"),
-    ('[[robots]]\nid = "r0"\n[hosts.h1]\nadress = "10.0.0.2"\n', "hosts.h1: unknown key 'adress'.*address"),
-    ('[[robots]]\nid = "r0"\n[hosts.h1]\nport = 70000\n', "70000 is not a TCP port"),
-    ('[world]\nlisten = "tls/0.0.0.0"\n[[robots]]\nid = "r0"\n', r"world.listen .*tls/HOST:PORT"),
-    ('[[robots]]\nid = "r0"\n[hosts.h1]\ndir = "lcv; rm -rf ~"\n', r"hosts.h1.dir: .*plain path"),
-    ('[[robots]]\nid = "r0"\n[deploy]\nswarm = "my lab"\n', "my lab"),
-])
+@pytest.mark.parametrize(
+    "text,error",
+    [
+        (
+            'task = "antipodal-lab"\n[[robots]]\nid = "r0"\nmax_sped_mps = 1\n',
+            "unknown key 'max_sped_mps'.*max_speed_mps",
+        ),
+        ('[[robots]]\nid = "r0"\n[robots.driver]\nkind = "ros"\n', r"robots\[0\].driver.kind: 'ros' is not one of"),
+        ('[[robots]]\nid = "r0"\n[robots.driver]\nkind = "ros2"\ntopic = "cmd_vel"\n', "absolute ROS topic"),
+        ('[[robots]]\nid = "r0"\n[[robots]]\nid = "r0"\n', "share the id 'r0'"),
+        ('[[robots]]\nid = "a"\nbody = "x"\n[[robots]]\nid = "b"\nbody = "x"\n', "share the body 'x'"),
+        ('[[robots]]\nid = "r0"\nmax_speed_mps = -1\n', r"max_speed_mps: must be > 0"),
+        ('[mocap]\nflip = "z"\n[[robots]]\nid = "r0"\n', "flip"),
+        (
+            '[[robots]]\nid = "r0"\n[lab_sim]\nevents = [{ at_s = 1, robot = "r9", kind = "occlude" }]\n',
+            "'r9' is not a robot",
+        ),
+        ('task = "antipodal-lab"\n', r"no \[\[robots\]\]"),
+        ('[[robots]]\nid = "r 0"\n', "r 0"),
+        ('[[robots]]\nid = "r0"\n[robots.driver]\nkind = "crazyflie"\n', "needs its radio uri"),
+        ('[[robots]]\nid = "r0"\n[hosts.h1]\nadress = "10.0.0.2"\n', "hosts.h1: unknown key 'adress'.*address"),
+        ('[[robots]]\nid = "r0"\n[hosts.h1]\nport = 70000\n', "70000 is not a TCP port"),
+        ('[world]\nlisten = "tls/0.0.0.0"\n[[robots]]\nid = "r0"\n', r"world.listen .*tls/HOST:PORT"),
+        ('[[robots]]\nid = "r0"\n[hosts.h1]\ndir = "lcv; rm -rf ~"\n', r"hosts.h1.dir: .*plain path"),
+        ('[[robots]]\nid = "r0"\n[deploy]\nswarm = "my lab"\n', "my lab"),
+    ],
+)
 def test_mistakes_name_the_file_and_key(tmp_path, text, error):
     f = tmp_path / "lab.toml"
     f.write_text(text)

@@ -60,9 +60,13 @@ def test_the_kernel_is_the_numpy_law_in_degenerate_states(lib, name):
 def _partial(view: lean.View, keep: list[int], g: tuple[int, ...]) -> lean.View:
     """The view a robot builds from its neighbour table (or a world snapshot with stale rows):
     candidates ``keep`` only, as lists, nobody to skip."""
-    return dataclasses.replace(view, nb_pos=[view.nb_pos[k] for j in keep for k in (2 * j, 2 * j + 1)],
-                               nb_vel=[view.nb_vel[k] for j in keep for k in (2 * j, 2 * j + 1)],
-                               nb_group=[g[j] for j in keep], skip=-1)
+    return dataclasses.replace(
+        view,
+        nb_pos=[view.nb_pos[k] for j in keep for k in (2 * j, 2 * j + 1)],
+        nb_vel=[view.nb_vel[k] for j in keep for k in (2 * j, 2 * j + 1)],
+        nb_group=[g[j] for j in keep],
+        skip=-1,
+    )
 
 
 @pytest.mark.parametrize("name", TASKS)
@@ -72,8 +76,10 @@ def test_a_robots_c_law_is_the_lean_law_on_every_view_it_builds(lib, name):
     task = _small(name)
     rng = np.random.default_rng(abs(hash(name)) % 2**32 + 1)
     g = task.group_ids
-    cases = [("random", c, *random_states(task, rng, B=2)) for c in
-             [task.preset, *(random_controller(task, rng) for _ in range(6))]]
+    cases = [
+        ("random", c, *random_states(task, rng, B=2))
+        for c in [task.preset, *(random_controller(task, rng) for _ in range(6))]
+    ]
     cases += list(degenerate_cases(task, 2))
     for label, c, pos, vel, env in cases:
         one, ref = kernel.view_law(task, c, lib), lean.Law.of(c, task.goal_tolerance_m)
@@ -82,8 +88,11 @@ def test_a_robots_c_law_is_the_lean_law_on_every_view_it_builds(lib, name):
             for i in range(task.n_robots):
                 whole = lean_view(task, b, i, pos, vel, env)
                 others = [j for j in range(task.n_robots) if j != i]
-                for view in (whole, _partial(whole, [j for j in others if rng.random() < 0.6], g),
-                             _partial(whole, [], g)):
+                for view in (
+                    whole,
+                    _partial(whole, [j for j in others if rng.random() < 0.6], g),
+                    _partial(whole, [], g),
+                ):
                     got, want = np.array(one.command(view)), np.array(ref.command(view))
                     assert got.tobytes() == want.tobytes(), (label, b, i, view.skip, got, want)
 
@@ -95,8 +104,11 @@ def test_a_view_whose_sequences_disagree_is_refused_before_the_c_reads_them(lib)
     pos, vel, env = random_states(task, np.random.default_rng(2), B=1)
     view = lean_view(task, 0, 1, pos, vel, env)
     assert np.isfinite(one.command(view)).all()
-    for bad, what in [(dict(nb_pos=view.nb_pos[:-2]), "position"), (dict(nb_vel=view.nb_vel[:-1]), "velocity"),
-                      (dict(counters=list(view.counters)[:-1]), "counters")]:
+    for bad, what in [
+        (dict(nb_pos=view.nb_pos[:-2]), "position"),
+        (dict(nb_vel=view.nb_vel[:-1]), "velocity"),
+        (dict(counters=list(view.counters)[:-1]), "counters"),
+    ]:
         with pytest.raises(ValueError, match=what):
             one.command(dataclasses.replace(view, **bad))
 
@@ -195,9 +207,9 @@ def test_the_c_tick_reader_reads_less_than_the_wire_never_more(lib):
     base = wire.encode(wire.Tick(episode=episode, tick=300, robots=None, pos=pos[0], vel=vel[0]))
     variants = [base[:k] for k in range(len(base))] + [base + b"\x00", base + b"\xc0"]
     for k in range(len(base)):
-        for b in {0x00, 0x01, 0x7f, 0x80, 0xc0, 0xff, base[k] ^ 0x01, base[k] ^ 0x10, base[k] ^ 0x80}:
+        for b in {0x00, 0x01, 0x7F, 0x80, 0xC0, 0xFF, base[k] ^ 0x01, base[k] ^ 0x10, base[k] ^ 0x80}:
             if b != base[k]:
-                variants.append(base[:k] + bytes([b]) + base[k + 1:])
+                variants.append(base[:k] + bytes([b]) + base[k + 1 :])
     answered = agreed = 0
     for payload in variants:
         for i in (0, N - 1):
@@ -210,11 +222,11 @@ def test_the_c_tick_reader_reads_less_than_the_wire_never_more(lib):
     refused = {
         "another episode": wire.Tick(episode="e2", tick=1, robots=None, pos=pos[0], vel=vel[0]),
         "another robot count": wire.Tick(episode=episode, tick=1, robots=None, pos=pos[0, :-1], vel=vel[0, :-1]),
-        "a NaN": wire.Tick(episode=episode, tick=1, robots=None, pos=np.where(pos[0] > 0, np.nan, pos[0]),
-                           vel=vel[0]),
+        "a NaN": wire.Tick(episode=episode, tick=1, robots=None, pos=np.where(pos[0] > 0, np.nan, pos[0]), vel=vel[0]),
         "robots listed": wire.Tick(episode=episode, tick=1, robots=("r0",), pos=pos[0], vel=vel[0]),
-        "an environment": wire.Tick(episode=episode, tick=1, robots=None, pos=pos[0], vel=vel[0],
-                                    env={"counters": np.zeros(3)}),
+        "an environment": wire.Tick(
+            episode=episode, tick=1, robots=None, pos=pos[0], vel=vel[0], env={"counters": np.zeros(3)}
+        ),
     }
     for what, t in refused.items():
         assert _answer(one, wire.encode(t), episode, N, 0) is None, what
@@ -284,8 +296,12 @@ def test_what_the_kernel_cannot_serve_goes_to_numpy(lib, monkeypatch):
 
     for library in (lean, measures):  # a measurement added by a plugin, in both Python paths
         monkeypatch.setitem(library.SCALARS, "brand_new", lambda m: m.scalar("one"))
-    unknown = Controller(scalars=(ScalarSpec("x", ("brand_new",)),), vectors=(VectorSpec("u", "goal_unit"),),
-                         P=[[1.0]], max_speed_mps=1.0)
+    unknown = Controller(
+        scalars=(ScalarSpec("x", ("brand_new",)),),
+        vectors=(VectorSpec("u", "goal_unit"),),
+        P=[[1.0]],
+        max_speed_mps=1.0,
+    )
     assert kernel.for_task(task, unknown, lib) is None
     monkeypatch.setenv(kernel.ENV, "numpy")
     kernel.library.cache_clear()
@@ -311,9 +327,26 @@ def test_without_a_compiler_the_monte_carlo_says_so_and_gives_the_same_costs(tmp
     out: dict[str, dict] = {}
     for label, extra in [("compiled", {}), ("numpy", {"CC": str(tmp_path / "no-such-cc")})]:
         env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / f"cache-{label}"), **extra)
-        r = subprocess.run([sys.executable, "-m", "lcv", "montecarlo", "antipodal", "--trials", "300",
-                            "--out", str(tmp_path / label), "--json"], cwd=ROOT, env=env, capture_output=True,
-                           text=True, timeout=120, stdin=subprocess.DEVNULL)
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "lcv",
+                "montecarlo",
+                "antipodal",
+                "--trials",
+                "300",
+                "--out",
+                str(tmp_path / label),
+                "--json",
+            ],
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            stdin=subprocess.DEVNULL,
+        )
         assert r.returncode == 0, r.stderr
         warned = "the C kernel could not be built" in r.stderr
         assert warned == (label == "numpy"), r.stderr
@@ -352,9 +385,13 @@ def test_arrays_of_the_wrong_shape_are_refused_before_the_c_reads_them(lib):
     J = np.arange(task.n_robots)
     assert compiled(pos, vel, env, J, P).shape == (3, task.n_robots, 2)
     short = {k: v[:, :-1] for k, v in env.items()}
-    for args, what in [((pos[:, :-1], vel[:, :-1], env, J[:-1], P), "pos"), ((pos, vel[:2], env, J, P), "vel"),
-                       ((pos, vel, env, J, P[:, :, :-1]), "P"), ((pos, vel, short, J, P), "counters"),
-                       ((pos, vel, env, J + 1, P), "robot indices")]:
+    for args, what in [
+        ((pos[:, :-1], vel[:, :-1], env, J[:-1], P), "pos"),
+        ((pos, vel[:2], env, J, P), "vel"),
+        ((pos, vel, env, J, P[:, :, :-1]), "P"),
+        ((pos, vel, short, J, P), "counters"),
+        ((pos, vel, env, J + 1, P), "robot indices"),
+    ]:
         with pytest.raises(ValueError, match=what):
             compiled(*args)
 
@@ -362,9 +399,15 @@ def test_arrays_of_the_wrong_shape_are_refused_before_the_c_reads_them(lib):
 def test_ctrl_c_stops_a_large_monte_carlo_split_over_threads_at_once(tmp_path):
     """The rows' threads end within a tick of a Ctrl-C, not when their shares are done (400k
     trials take about 16 s here; before the stop flag, the command exited 15.7 s after SIGINT)."""
-    p = subprocess.Popen([sys.executable, "-m", "lcv", "montecarlo", "antipodal", "--trials", "400000",
-                          "--out", str(tmp_path / "mc")], cwd=ROOT, stdin=subprocess.DEVNULL,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "lcv", "montecarlo", "antipodal", "--trials", "400000", "--out", str(tmp_path / "mc")],
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         time.sleep(2.5)  # started (0.4 s) and computing
         assert p.poll() is None

@@ -64,18 +64,25 @@ def test_occlusion_freeze_jump_estop_and_a_killed_agent(tmp_path):
     r1 frozen and r0 jumping (caught, reported), the e-stop (both bases receive only zeros within
     one control period), and r1's agent killed (its base stops by its own timeout)."""
     inv = inventory.load(EXAMPLE)
-    events = (LabEvent(at_s=2.0, robot="r0", kind="occlude", for_s=1.5),
-              LabEvent(at_s=5.0, robot="r1", kind="freeze", for_s=2.0),
-              LabEvent(at_s=8.0, robot="r0", kind="jump", for_s=0.3, jump_m=0.4))
+    events = (
+        LabEvent(at_s=2.0, robot="r0", kind="occlude", for_s=1.5),
+        LabEvent(at_s=5.0, robot="r1", kind="freeze", for_s=2.0),
+        LabEvent(at_s=8.0, robot="r0", kind="jump", for_s=0.3, jump_m=0.4),
+    )
     inv = lab.resolve(replace(inv, lab_sim=replace(inv.lab_sim, events=events)), lab_sim=True)
     out = tmp_path / "run"
     resolved = lab.write_resolved(inv, out)
     task = tasks.make("antipodal-lab", {})
-    swarm = LocalSwarm(task, ids=inv.ids, realtime=True, log_dir=out / "logs",
-                       world_args=("--inventory", str(resolved), "--duration", "30", "--out", str(out)),
-                       agent_args=("--inventory", str(resolved)), say=lambda *a, **k: None,
-                       sidecars=(("lab", ["lcv.world.lab", "--inventory", str(resolved), "--out", str(out)],
-                                  out / "lab.ready"),))
+    swarm = LocalSwarm(
+        task,
+        ids=inv.ids,
+        realtime=True,
+        log_dir=out / "logs",
+        world_args=("--inventory", str(resolved), "--duration", "30", "--out", str(out)),
+        agent_args=("--inventory", str(resolved)),
+        say=lambda *a, **k: None,
+        sidecars=(("lab", ["lcv.world.lab", "--inventory", str(resolved), "--out", str(out)], out / "lab.ready"),),
+    )
     with swarm:
         deadline = time.monotonic() + 30
         while not commands(out) or not any(moving(c) for c in commands(out)):
@@ -121,11 +128,27 @@ def test_occlusion_freeze_jump_estop_and_a_killed_agent(tmp_path):
 @pytest.mark.slow
 def test_an_absent_mocap_server_is_a_clear_error_not_a_hang(tmp_path):
     inv = inventory.load(EXAMPLE)
-    inv = replace(lab.resolve(inv, lab_sim=True), mocap=replace(inv.mocap, system="optitrack", hostname="127.0.0.1",
-                                                                 settings={"port_command": "9"}, timeout_s=1.5))
+    inv = replace(
+        lab.resolve(inv, lab_sim=True),
+        mocap=replace(
+            inv.mocap, system="optitrack", hostname="127.0.0.1", settings={"port_command": "9"}, timeout_s=1.5
+        ),
+    )
     path = lab.write_resolved(inv, tmp_path)
     t = time.monotonic()
-    r = run_cli("world", "--swarm", "absent", "--task", "antipodal-lab", "--realtime", "--inventory", path,
-                "--insecure", "--listen", "tcp/127.0.0.1:0", timeout=60)
+    r = run_cli(
+        "world",
+        "--swarm",
+        "absent",
+        "--task",
+        "antipodal-lab",
+        "--realtime",
+        "--inventory",
+        path,
+        "--insecure",
+        "--listen",
+        "tcp/127.0.0.1:0",
+        timeout=60,
+    )
     assert r.returncode != 0 and "motion capture optitrack at 127.0.0.1: no answer within 1.5 s" in r.stderr
     assert time.monotonic() - t < 20

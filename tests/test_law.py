@@ -27,17 +27,27 @@ def test_speed_rules():
 
 def _view(pos, others, rng=16.0, goal=(10.0, 0.0)):
     others = np.asarray(others, dtype=float).reshape(-1, 2)
-    return LocalView(pos=np.asarray(pos, float), vel=np.zeros(2), group=np.asarray(0),
-                     nb_pos=others, nb_vel=np.zeros_like(others), nb_group=np.zeros(len(others), int),
-                     nb_valid=np.ones(len(others), bool), sensing=Sensing(range_m=rng),
-                     goal=np.asarray(goal, float))
+    return LocalView(
+        pos=np.asarray(pos, float),
+        vel=np.zeros(2),
+        group=np.asarray(0),
+        nb_pos=others,
+        nb_vel=np.zeros_like(others),
+        nb_group=np.zeros(len(others), int),
+        nb_valid=np.ones(len(others), bool),
+        sensing=Sensing(range_m=rng),
+        goal=np.asarray(goal, float),
+    )
 
 
 def test_worked_example_is_linear_combination():
     """The paper's worked example: v = (p11 S_n + p12 S_g) V_n + (p21 S_n + p22 S_g) V_g."""
-    c = Controller(scalars=(ScalarSpec("s_n", ("nn_distance",)), ScalarSpec("s_g", ("goal_distance",))),
-                   vectors=(VectorSpec("v_n", "nn_unit"), VectorSpec("v_g", "goal_unit")),
-                   P=np.array([[0.1, 0.2], [0.3, 0.4]]), max_speed_mps=100.0)
+    c = Controller(
+        scalars=(ScalarSpec("s_n", ("nn_distance",)), ScalarSpec("s_g", ("goal_distance",))),
+        vectors=(VectorSpec("v_n", "nn_unit"), VectorSpec("v_g", "goal_unit")),
+        P=np.array([[0.1, 0.2], [0.3, 0.4]]),
+        max_speed_mps=100.0,
+    )
     v = velocity(c, _view([0, 0], [[0, 2]]))
     s_n, s_g = 2.0, 10.0
     expected = (0.1 * s_n + 0.2 * s_g) * np.array([0, 1]) + (0.3 * s_n + 0.4 * s_g) * np.array([1, 0])
@@ -55,9 +65,10 @@ def test_cohesion_preset_has_the_row_the_paper_dropped():
     assert c.shape == (6, 6)
     assert np.array_equal(c.P[3], [-0.1, 0.1, 0, 0, 0, 1.2])
     # the paper prints 3 x P with the 10/d^3 gain folded in for the other rows
-    assert np.allclose(3 * c.P_array[[0, 1, 2, 4, 5]][:, [0, 1, 4, 5]],
-                       [[-0.3, -0.3, 0, 5.4], [0.3, 0, 0, -2.4], [0, -0.3, 0, 0.9],
-                        [0, 0, 0, 1.2], [0, 0, 0.03, 0.03]])
+    assert np.allclose(
+        3 * c.P_array[[0, 1, 2, 4, 5]][:, [0, 1, 4, 5]],
+        [[-0.3, -0.3, 0, 5.4], [0.3, 0, 0, -2.4], [0, -0.3, 0, 0.9], [0, 0, 0, 1.2], [0, 0, 0.03, 0.03]],
+    )
 
 
 @pytest.mark.parametrize("task", tasks.names())
@@ -80,19 +91,22 @@ def test_params_by_named_rows_and_columns():
     assert np.array_equal(c.P, expected)
 
 
-@pytest.mark.parametrize("text, fragment", [
-    ("P = [[1, 2], [3, 4]]", "has shape 2x2, expected 4 x 3"),
-    ("P = [[1, 2, 3], [4, 5, 6], [7, 8, 9], [1, 2, nan]]", "P[3][2]: nan is not a finite number"),
-    ("P = [[1, 2, 3], [4, 5, 6], [7, 8, 9], [1, 2, \"x\"]]", "must be a 4 x 3 matrix"),
-    ("gian = 3.0", "unknown key 'gian' (did you mean 'gain'?)"),
-    ("[P]\nto_gaol = { bias = 1 }", "unknown row (vector) 'to_gaol' (did you mean 'to_goal'?)"),
-    ("[P]\nto_goal = { bais = 1 }", "unknown column (scalar) 'bais' (did you mean 'bias'?)"),
-    ("speed_rule = \"clamp\"", "unknown speed_rule 'clamp'"),
-    ("scalars = [{ name = \"a\", of = \"nn_distanse\" }]\nP = [[1]]", "did you mean 'nn_distance'?"),
-    ("scalars = [{ name = \"a\", of = \"one\" }]", "give 'P' too"),
-    ("P = [[1, 2, 3]", "invalid TOML"),
-    ("max_speed_mps = -1.0", "max_speed_mps > 0"),
-])
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("P = [[1, 2], [3, 4]]", "has shape 2x2, expected 4 x 3"),
+        ("P = [[1, 2, 3], [4, 5, 6], [7, 8, 9], [1, 2, nan]]", "P[3][2]: nan is not a finite number"),
+        ('P = [[1, 2, 3], [4, 5, 6], [7, 8, 9], [1, 2, "x"]]', "must be a 4 x 3 matrix"),
+        ("gian = 3.0", "unknown key 'gian' (did you mean 'gain'?)"),
+        ("[P]\nto_gaol = { bias = 1 }", "unknown row (vector) 'to_gaol' (did you mean 'to_goal'?)"),
+        ("[P]\nto_goal = { bais = 1 }", "unknown column (scalar) 'bais' (did you mean 'bias'?)"),
+        ('speed_rule = "clamp"', "unknown speed_rule 'clamp'"),
+        ('scalars = [{ name = "a", of = "nn_distanse" }]\nP = [[1]]', "did you mean 'nn_distance'?"),
+        ('scalars = [{ name = "a", of = "one" }]', "give 'P' too"),
+        ("P = [[1, 2, 3]", "invalid TOML"),
+        ("max_speed_mps = -1.0", "max_speed_mps > 0"),
+    ],
+)
 def test_bad_params_name_the_problem(text, fragment):
     base = tasks.get("antipodal").preset
     with pytest.raises(ConfigError) as e:
@@ -103,8 +117,7 @@ def test_bad_params_name_the_problem(text, fragment):
 
 def test_unknown_measurement_is_an_unknown_name_error():
     with pytest.raises(UnknownNameError, match="did you mean 'goal_unit'"):
-        Controller(scalars=(ScalarSpec("b", ("one",)),), vectors=(VectorSpec("g", "goal_unti"),),
-                   P=np.ones((1, 1)))
+        Controller(scalars=(ScalarSpec("b", ("one",)),), vectors=(VectorSpec("g", "goal_unti"),), P=np.ones((1, 1)))
 
 
 def test_missing_file_is_a_config_error(tmp_path):

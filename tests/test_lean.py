@@ -56,15 +56,23 @@ def degenerate_states(task: tasks.Task) -> list[tuple[str, np.ndarray, np.ndarra
     # robot 0 at the origin, the others a hair inside the range along x (alternating sides) and
     # ever further off the axis: some sensed, some (|dx| < range, distance >= range) not
     k = np.arange(N)
-    just_inside = np.stack([np.where(k == 0, 0.0, np.nextafter(R, 0.0) * np.where(k % 2, 1.0, -1.0)),
-                            k * 1e-8 * R], -1)[None]
-    out = [("all at the origin", zeros, zeros), ("all at one point", zeros + 3.25, zeros + 0.5),
-           ("alone: others beyond range", line * 1.5, zeros), ("exactly at the range", line, zeros),
-           ("equal distances (ties)", ring * (R / 4), -ring), ("negative zeros", -zeros, -zeros),
-           ("far away", zeros + 1e6 + line, zeros), ("tiny separations", line * 1e-9, zeros),
-           # one axis a hair inside the range, the other nearly zero: the range rule's own cases
-           # behind the scan's |dx| < range shortcut
-           ("just inside the range", just_inside, zeros), ("just inside, leftwards", -just_inside, zeros)]
+    just_inside = np.stack(
+        [np.where(k == 0, 0.0, np.nextafter(R, 0.0) * np.where(k % 2, 1.0, -1.0)), k * 1e-8 * R], -1
+    )[None]
+    out = [
+        ("all at the origin", zeros, zeros),
+        ("all at one point", zeros + 3.25, zeros + 0.5),
+        ("alone: others beyond range", line * 1.5, zeros),
+        ("exactly at the range", line, zeros),
+        ("equal distances (ties)", ring * (R / 4), -ring),
+        ("negative zeros", -zeros, -zeros),
+        ("far away", zeros + 1e6 + line, zeros),
+        ("tiny separations", line * 1e-9, zeros),
+        # one axis a hair inside the range, the other nearly zero: the range rule's own cases
+        # behind the scan's |dx| < range shortcut
+        ("just inside the range", just_inside, zeros),
+        ("just inside, leftwards", -just_inside, zeros),
+    ]
     if task.goals is not None:
         out.append(("everyone at the goal", task.goals[None].copy(), zeros))
     return out
@@ -77,14 +85,25 @@ def random_controller(task: tasks.Task, rng: np.random.Generator) -> Controller:
     scalars = []
     for k, name in enumerate(sc):
         of = (name,) if rng.random() < 0.7 else (name, str(rng.choice(sc)))
-        scalars.append(ScalarSpec(name=f"s{k}", of=of, gain=float(rng.choice([1.0, rng.normal(0, 3)])),
-                                  scale=float(rng.choice([1.0, rng.uniform(0.01, 2)])),
-                                  power=float(rng.choice(POWERS))))
+        scalars.append(
+            ScalarSpec(
+                name=f"s{k}",
+                of=of,
+                gain=float(rng.choice([1.0, rng.normal(0, 3)])),
+                scale=float(rng.choice([1.0, rng.uniform(0.01, 2)])),
+                power=float(rng.choice(POWERS)),
+            )
+        )
     vectors = [VectorSpec(name=f"v{j}", of=name, perp=bool(rng.random() < 0.4)) for j, name in enumerate(vc)]
     P = rng.normal(0, 1, (len(vectors), len(scalars))) * (rng.random((len(vectors), len(scalars))) < 0.6)
-    return Controller(scalars=tuple(scalars), vectors=tuple(vectors), P=P, gain=float(rng.choice([1.0, 10.0])),
-                      speed_rule=str(rng.choice(["clip", "renormalise"])),  # type: ignore[arg-type]
-                      max_speed_mps=task.max_speed_mps)
+    return Controller(
+        scalars=tuple(scalars),
+        vectors=tuple(vectors),
+        P=P,
+        gain=float(rng.choice([1.0, 10.0])),
+        speed_rule=str(rng.choice(["clip", "renormalise"])),  # type: ignore[arg-type]
+        max_speed_mps=task.max_speed_mps,
+    )
 
 
 @pytest.mark.parametrize("name", TASKS)
@@ -163,8 +182,11 @@ def _nudged(fn, vector: bool):
 def test_a_measure_changed_in_one_path_only_is_caught(monkeypatch, path, name):
     """Nudge one measurement in one path by 1e-9: the conformance check names it."""
     task = _task_for(name)
-    registry = (lean if path == "lean" else measures).SCALARS if name in measures.SCALARS else \
-        (lean if path == "lean" else measures).VECTORS
+    registry = (
+        (lean if path == "lean" else measures).SCALARS
+        if name in measures.SCALARS
+        else (lean if path == "lean" else measures).VECTORS
+    )
     vector = name in measures.VECTORS
     if path == "batch" and vector:
         fn = registry[name]
@@ -183,10 +205,17 @@ def test_a_changed_transform_or_speed_rule_is_caught(monkeypatch):
     assert any("scalar repulsion" in line for line in lean_mismatches(task, task.preset, pos, vel, env))
     monkeypatch.undo()
     of = lean.Law.of
-    monkeypatch.setattr(lean.Law, "of", classmethod(
-        lambda cls, c, tol=None: replace(of(c, tol), max_speed_mps=c.max_speed_mps * (1 + 2**-50))))
-    fast = Controller(scalars=task.preset.scalars, vectors=task.preset.vectors, P=np.asarray(task.preset.P) * 50,
-                      max_speed_mps=task.max_speed_mps)
+    monkeypatch.setattr(
+        lean.Law,
+        "of",
+        classmethod(lambda cls, c, tol=None: replace(of(c, tol), max_speed_mps=c.max_speed_mps * (1 + 2**-50))),
+    )
+    fast = Controller(
+        scalars=task.preset.scalars,
+        vectors=task.preset.vectors,
+        P=np.asarray(task.preset.P) * 50,
+        max_speed_mps=task.max_speed_mps,
+    )
     found = lean_mismatches(task, fast, pos, vel, env)
     assert found and all("command" in line for line in found)
 
@@ -207,7 +236,7 @@ def test_atan2_is_the_same_for_floats_and_arrays_and_within_an_ulp_of_libm():
     assert np.array_equal(nan, np.isnan(flt))
     assert np.array_equal(arr[~nan].view(np.int64), flt[~nan].view(np.int64))  # signed zeros too
     small = exact.FLOATS_UP_TO  # small arrays go element by element: the same bits as large ones
-    pieces = np.concatenate([exact.atan2_array(y[i:i + small], x[i:i + small]) for i in range(0, len(y), small)])
+    pieces = np.concatenate([exact.atan2_array(y[i : i + small], x[i : i + small]) for i in range(0, len(y), small)])
     assert len(y) > small and np.array_equal(np.isnan(pieces), nan)
     assert np.array_equal(pieces[~nan].view(np.int64), arr[~nan].view(np.int64))
     assert exact.atan2_array(y[:6].reshape(2, 3), 1.0).shape == (2, 3)  # broadcast, shaped as numpy's
@@ -239,8 +268,7 @@ def test_powers_are_products_the_same_for_floats_and_arrays(p):
 @pytest.mark.parametrize("bad", [0.0, 1.3, 1 / 3, 16.5, -17.0])
 def test_a_power_that_is_not_a_half_multiple_is_refused_by_name(bad):
     with pytest.raises(ConfigError, match=r"scalars\[0\] 's'\.power: .* multiple of 1/2"):
-        Controller(scalars=(ScalarSpec("s", ("speed",), power=bad),), vectors=(VectorSpec("v", "velocity"),),
-                   P=[[1.0]])
+        Controller(scalars=(ScalarSpec("s", ("speed",), power=bad),), vectors=(VectorSpec("v", "velocity"),), P=[[1.0]])
 
 
 def _mapped(pid: int, library: str) -> bool:
@@ -293,12 +321,14 @@ def test_an_agent_process_does_not_load_shutil_for_its_command_line():
     a robot's wheel has none; the packages come from this interpreter's path, a venv's and the
     system's): none of them. argparse's own formatter there does, so the check can see it."""
     paths = [str(Path(__file__).resolve().parents[1])] + [p for p in sys.path if p and os.path.isdir(p)]
-    code = ("import sys\nfrom lcv.agent.cli import main\n"
-            "for argv in (['--help'], ['--swarm', 's']):\n"
-            "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
-            "print('AGENT', sorted({'shutil', 'zlib', 'bz2', 'lzma'} & set(sys.modules)))\n"
-            "import argparse\nargparse.ArgumentParser().add_argument('--x')\n"
-            "print('ARGPARSE', 'shutil' in sys.modules)\n")
+    code = (
+        "import sys\nfrom lcv.agent.cli import main\n"
+        "for argv in (['--help'], ['--swarm', 's']):\n"
+        "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
+        "print('AGENT', sorted({'shutil', 'zlib', 'bz2', 'lzma'} & set(sys.modules)))\n"
+        "import argparse\nargparse.ArgumentParser().add_argument('--x')\n"
+        "print('ARGPARSE', 'shutil' in sys.modules)\n"
+    )
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(paths))
     r = subprocess.run([sys.executable, "-S", "-c", code], env=env, capture_output=True, text=True, timeout=60)
     assert "usage: python -m lcv.agent" in r.stdout and "the following arguments are required" in r.stderr, r.stderr

@@ -8,17 +8,34 @@ import pytest
 from lcv.measures import SCALARS, VECTORS, LocalView, Measurements, Sensing
 
 
-def view(pos, others, groups=None, own_group=0, rng=10.0, vel=(0.0, 0.0), nb_vel=None,
-         goal=(5.0, 0.0), points=None, counters=None, **sensing):
+def view(
+    pos,
+    others,
+    groups=None,
+    own_group=0,
+    rng=10.0,
+    vel=(0.0, 0.0),
+    nb_vel=None,
+    goal=(5.0, 0.0),
+    points=None,
+    counters=None,
+    **sensing,
+):
     others = np.asarray(others, dtype=float).reshape(-1, 2)
     K = len(others)
-    return LocalView(pos=np.asarray(pos, float), vel=np.asarray(vel, float), group=np.asarray(own_group),
-                     nb_pos=others, nb_vel=np.zeros((K, 2)) if nb_vel is None else np.asarray(nb_vel, float),
-                     nb_group=np.zeros(K, int) if groups is None else np.asarray(groups),
-                     nb_valid=np.ones(K, bool), sensing=Sensing(range_m=rng, **sensing),
-                     goal=np.asarray(goal, float),
-                     points=None if points is None else np.asarray(points, float),
-                     counters=None if counters is None else np.asarray(counters, float))
+    return LocalView(
+        pos=np.asarray(pos, float),
+        vel=np.asarray(vel, float),
+        group=np.asarray(own_group),
+        nb_pos=others,
+        nb_vel=np.zeros((K, 2)) if nb_vel is None else np.asarray(nb_vel, float),
+        nb_group=np.zeros(K, int) if groups is None else np.asarray(groups),
+        nb_valid=np.ones(K, bool),
+        sensing=Sensing(range_m=rng, **sensing),
+        goal=np.asarray(goal, float),
+        points=None if points is None else np.asarray(points, float),
+        counters=None if counters is None else np.asarray(counters, float),
+    )
 
 
 def S(name, v):
@@ -117,17 +134,41 @@ def test_batched_views_equal_single_views():
     vel, nbv = rng.normal(size=(L, 2)), rng.normal(size=(L, K, 2))
     groups, own = rng.integers(0, 3, (L, K)), rng.integers(0, 3, L)
     pts, cnt = rng.uniform(-5, 5, (4, 2)), rng.uniform(1, 200, (L, 4))
-    batched = LocalView(pos=pos, vel=vel, group=own, nb_pos=nb, nb_vel=nbv, nb_group=groups,
-                        nb_valid=np.ones((L, K), bool), sensing=Sensing(6.0), goal=pos[::-1],
-                        points=pts, counters=cnt)
+    batched = LocalView(
+        pos=pos,
+        vel=vel,
+        group=own,
+        nb_pos=nb,
+        nb_vel=nbv,
+        nb_group=groups,
+        nb_valid=np.ones((L, K), bool),
+        sensing=Sensing(6.0),
+        goal=pos[::-1],
+        points=pts,
+        counters=cnt,
+    )
     mb = Measurements(batched)
     for b in range(L):
-        single = LocalView(pos=pos[b], vel=vel[b], group=own[b], nb_pos=nb[b], nb_vel=nbv[b],
-                           nb_group=groups[b], nb_valid=np.ones(K, bool), sensing=Sensing(6.0),
-                           goal=pos[::-1][b], points=pts, counters=cnt[b])
+        single = LocalView(
+            pos=pos[b],
+            vel=vel[b],
+            group=own[b],
+            nb_pos=nb[b],
+            nb_vel=nbv[b],
+            nb_group=groups[b],
+            nb_valid=np.ones(K, bool),
+            sensing=Sensing(6.0),
+            goal=pos[::-1][b],
+            points=pts,
+            counters=cnt[b],
+        )
         ms = Measurements(single)
         for name in SCALARS:
-            assert np.allclose(mb.scalar(name)[b] if np.ndim(mb.scalar(name)) else mb.scalar(name),
-                               ms.scalar(name), rtol=1e-12, atol=1e-12), name
+            assert np.allclose(
+                mb.scalar(name)[b] if np.ndim(mb.scalar(name)) else mb.scalar(name),
+                ms.scalar(name),
+                rtol=1e-12,
+                atol=1e-12,
+            ), name
         for name in VECTORS:
             assert np.allclose(mb.vector(name)[b], ms.vector(name), rtol=1e-12, atol=1e-12), name

@@ -36,8 +36,14 @@ def test_the_papers_flip_turns_lab_poses_and_headings_half_round():
     assert mirror.pose((0.0, 0.0, 0.0), quat(0.3))[1] == pytest.approx(-0.3)
 
 
-@pytest.mark.parametrize("t", [FrameTransform(flip_x=True, flip_y=True), FrameTransform(flip_y=True),
-                               FrameTransform(rotation_rad=0.7, origin_m=(1.5, -0.2), flip_x=True)])
+@pytest.mark.parametrize(
+    "t",
+    [
+        FrameTransform(flip_x=True, flip_y=True),
+        FrameTransform(flip_y=True),
+        FrameTransform(rotation_rad=0.7, origin_m=(1.5, -0.2), flip_x=True),
+    ],
+)
 def test_to_lab_is_the_inverse_of_pose(t):
     """What the lab in a box shows the mocap is what the world turns back into the task frame."""
     for pos, yaw in (((0.3, -1.2), 0.4), ((-2.0, 0.5), -2.9)):
@@ -62,10 +68,14 @@ class FakeReader:
 
 
 def source(reader, now):
-    return MocapSource(reader, {"r0": "cf0", "r1": "cf1"}, ("r0", "r1"), FrameTransform(),
-                       Plausibility(stale_s=0.2, freeze_s=0.05, settle_s=0.015, max_speed_mps=1.0,
-                                    max_yaw_rate_rps=10.0),
-                       clock=lambda: now[0])
+    return MocapSource(
+        reader,
+        {"r0": "cf0", "r1": "cf1"},
+        ("r0", "r1"),
+        FrameTransform(),
+        Plausibility(stale_s=0.2, freeze_s=0.05, settle_s=0.015, max_speed_mps=1.0, max_yaw_rate_rps=10.0),
+        clock=lambda: now[0],
+    )
 
 
 def test_lost_frozen_jumping_and_flipped_bodies_are_caught_and_recover():
@@ -113,8 +123,9 @@ def test_the_world_publishes_only_robots_with_a_plausible_pose():
     s = source(r, now)
     task = tasks.make("antipodal-lab", {})
     net = MemoryNetwork()
-    world = RealtimeWorld(MemoryBus(net), "m", task, ("r0", "r1"), WorldState(task, *spawns(task, [0])),
-                          rate_hz=10.0, source=s)
+    world = RealtimeWorld(
+        MemoryBus(net), "m", task, ("r0", "r1"), WorldState(task, *spawns(task, [0])), rate_hz=10.0, source=s
+    )
     r.show(10.0, cf0=((-1.0, 0.0, 0.0), quat(0.5)))  # cf1 not tracked
     s.step(world.state, np.zeros((2, 2)), 0.1)
     world._publish(1)
@@ -146,8 +157,13 @@ def test_vrpn_without_a_server_gives_empty_frames_and_every_robot_reads_as_unsee
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("system, fragment", [("vrpn", "no fresh, plausible pose after 2 s for r0, r1"),
-                                              ("vicon", "motion capture vicon at 127.0.0.1: no answer within 2 s")])
+@pytest.mark.parametrize(
+    "system, fragment",
+    [
+        ("vrpn", "no fresh, plausible pose after 2 s for r0, r1"),
+        ("vicon", "motion capture vicon at 127.0.0.1: no answer within 2 s"),
+    ],
+)
 def test_a_world_on_motion_capture_without_its_bodies_refuses_to_start(system, fragment):
     """A real world process: no episode starts until every robot has a fresh, plausible pose,
     and an absent server is a clear error within the timeout, not a hang."""
@@ -155,8 +171,24 @@ def test_a_world_on_motion_capture_without_its_bodies_refuses_to_start(system, f
     from tests.helpers import run_cli
 
     t0 = time.monotonic()
-    r = run_cli("world", "--swarm", "mc", "--task", "antipodal-lab", "--realtime", "--insecure",
-                "--listen", free_endpoint(), "--mocap", system, "--mocap-timeout", 2, "--wait", 2, timeout=60)
+    r = run_cli(
+        "world",
+        "--swarm",
+        "mc",
+        "--task",
+        "antipodal-lab",
+        "--realtime",
+        "--insecure",
+        "--listen",
+        free_endpoint(),
+        "--mocap",
+        system,
+        "--mocap-timeout",
+        2,
+        "--wait",
+        2,
+        timeout=60,
+    )
     assert r.returncode == 1, r.stderr
     assert fragment in r.stderr and "Traceback" not in r.stderr
     assert time.monotonic() - t0 < 20
@@ -174,10 +206,27 @@ def test_a_world_without_the_motioncapture_package_says_how_to_install_it(tmp_pa
 
     (tmp_path / "motioncapture").mkdir()
     (tmp_path / "motioncapture" / "__init__.py").write_text(
-        "raise ImportError(\"No module named 'motioncapture'\", name='motioncapture')\n")
-    r = run_cli("world", "--swarm", "mc", "--task", "antipodal-lab", "--realtime", "--insecure",
-                "--listen", free_endpoint(), "--mocap", "optitrack", "--mocap-timeout", 2, "--wait", 2,
-                timeout=60, env=dict(os.environ, PYTHONPATH=str(tmp_path)))
+        "raise ImportError(\"No module named 'motioncapture'\", name='motioncapture')\n"
+    )
+    r = run_cli(
+        "world",
+        "--swarm",
+        "mc",
+        "--task",
+        "antipodal-lab",
+        "--realtime",
+        "--insecure",
+        "--listen",
+        free_endpoint(),
+        "--mocap",
+        "optitrack",
+        "--mocap-timeout",
+        2,
+        "--wait",
+        2,
+        timeout=60,
+        env=dict(os.environ, PYTHONPATH=str(tmp_path)),
+    )
     assert r.returncode == 1, r.stderr
     assert "motioncapture package is not installed" in r.stderr, r.stderr
     assert "pip install 'lcv-swarm[mocap]'" in r.stderr and "Traceback" not in r.stderr

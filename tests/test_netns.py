@@ -38,8 +38,7 @@ def hosts():
         addr = {}
         for i, h in enumerate(("h1", "h2"), start=1):
             a, b = f"v{tag}w{i}", f"v{tag}h{i}"
-            sh("ip", "link", "add", a, "netns", names["world"], "type", "veth", "peer", "name", b,
-               "netns", names[h])
+            sh("ip", "link", "add", a, "netns", names["world"], "type", "veth", "peer", "name", b, "netns", names[h])
             sh("ip", "-n", names["world"], "addr", "add", f"10.213.{i}.1/24", "dev", a)
             sh("ip", "-n", names[h], "addr", "add", f"10.213.{i}.2/24", "dev", b)
             sh("ip", "-n", names["world"], "link", "set", a, "up")
@@ -52,9 +51,13 @@ def hosts():
 
 
 def spawn(ns, argv, log):
-    return subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", *argv],
-                            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                            start_new_session=True)
+    return subprocess.Popen(
+        ["ip", "netns", "exec", ns, sys.executable, "-m", *argv],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        start_new_session=True,
+    )
 
 
 def stop(procs):
@@ -82,16 +85,53 @@ def test_agents_on_two_hosts_find_the_world_and_each_other(hosts, tmp_path):
     logs = {k: open(tmp_path / f"{k}.log", "wb") for k in ("world", "r0", "r1", "r2", "r3")}
     procs = []
     try:
-        procs.append(spawn(names["world"], [
-            "lcv.world", "--swarm", swarm, "--task", "antipodal", "--realtime", "--duration", "14",
-            "--out", str(out), "--listen", f"tls/{addr['h1']}:7447", "--listen", f"tls/{addr['h2']}:7447",
-            "--identity", str(tmp_path / "pki" / "world"), "-v"], logs["world"]))
+        procs.append(
+            spawn(
+                names["world"],
+                [
+                    "lcv.world",
+                    "--swarm",
+                    swarm,
+                    "--task",
+                    "antipodal",
+                    "--realtime",
+                    "--duration",
+                    "14",
+                    "--out",
+                    str(out),
+                    "--listen",
+                    f"tls/{addr['h1']}:7447",
+                    "--listen",
+                    f"tls/{addr['h2']}:7447",
+                    "--identity",
+                    str(tmp_path / "pki" / "world"),
+                    "-v",
+                ],
+                logs["world"],
+            )
+        )
         time.sleep(1.0)
         for rid, host in (("r0", "h1"), ("r1", "h1"), ("r2", "h2"), ("r3", "h2")):
-            procs.append(spawn(names[host], [
-                "lcv.agent", "--swarm", swarm, "--id", rid, "--task", "antipodal",
-                "--connect", f"tls/{addr[host]}:7447", "--identity", str(tmp_path / "pki" / f"robot-{rid}"),
-                "-v"], logs[rid]))
+            procs.append(
+                spawn(
+                    names[host],
+                    [
+                        "lcv.agent",
+                        "--swarm",
+                        swarm,
+                        "--id",
+                        rid,
+                        "--task",
+                        "antipodal",
+                        "--connect",
+                        f"tls/{addr[host]}:7447",
+                        "--identity",
+                        str(tmp_path / "pki" / f"robot-{rid}"),
+                        "-v",
+                    ],
+                    logs[rid],
+                )
+            )
         procs[0].wait(timeout=40)
     finally:
         stop(procs)
@@ -135,23 +175,70 @@ def test_the_hardware_swap_with_agents_on_two_robot_hosts(hosts, tmp_path):
     logs = {k: open(tmp_path / f"{k}.log", "wb") for k in ("lab", "world", "r0", "r1")}
     procs = []
     try:
-        procs.append(spawn(names["world"], ["lcv.world.lab", "--inventory", str(resolved), "--out", str(out),
-                                            "--ready", str(out / "lab.ready")], logs["lab"]))
+        procs.append(
+            spawn(
+                names["world"],
+                ["lcv.world.lab", "--inventory", str(resolved), "--out", str(out), "--ready", str(out / "lab.ready")],
+                logs["lab"],
+            )
+        )
         deadline = time.monotonic() + 20
         while not (out / "lab.ready").exists():
             assert procs[0].poll() is None and time.monotonic() < deadline, (tmp_path / "lab.log").read_text()
             time.sleep(0.1)
-        procs.append(spawn(names["world"], [
-            "lcv.world", "--swarm", swarm, "--task", "antipodal-lab", "--realtime", "--duration", "22",
-            "--out", str(out), "--inventory", str(resolved), "--ids", "r0,r1",
-            "--listen", f"tls/{addr['h1']}:7448", "--listen", f"tls/{addr['h2']}:7448",
-            "--identity", str(tmp_path / "pki" / "world"), "-v"], logs["world"]))
+        procs.append(
+            spawn(
+                names["world"],
+                [
+                    "lcv.world",
+                    "--swarm",
+                    swarm,
+                    "--task",
+                    "antipodal-lab",
+                    "--realtime",
+                    "--duration",
+                    "22",
+                    "--out",
+                    str(out),
+                    "--inventory",
+                    str(resolved),
+                    "--ids",
+                    "r0,r1",
+                    "--listen",
+                    f"tls/{addr['h1']}:7448",
+                    "--listen",
+                    f"tls/{addr['h2']}:7448",
+                    "--identity",
+                    str(tmp_path / "pki" / "world"),
+                    "-v",
+                ],
+                logs["world"],
+            )
+        )
         time.sleep(1.0)
         for rid, host in host_of.items():
-            procs.append(spawn(names[host], [
-                "lcv.agent", "--swarm", swarm, "--id", rid, "--task", "antipodal-lab", "--inventory", str(resolved),
-                "--connect", f"tls/{addr[host]}:7448", "--identity", str(tmp_path / "pki" / f"robot-{rid}"),
-                "-v"], logs[rid]))
+            procs.append(
+                spawn(
+                    names[host],
+                    [
+                        "lcv.agent",
+                        "--swarm",
+                        swarm,
+                        "--id",
+                        rid,
+                        "--task",
+                        "antipodal-lab",
+                        "--inventory",
+                        str(resolved),
+                        "--connect",
+                        f"tls/{addr[host]}:7448",
+                        "--identity",
+                        str(tmp_path / "pki" / f"robot-{rid}"),
+                        "-v",
+                    ],
+                    logs[rid],
+                )
+            )
         procs[1].wait(timeout=60)
     finally:
         stop(procs[1:])
@@ -161,7 +248,9 @@ def test_the_hardware_swap_with_agents_on_two_robot_hosts(hosts, tmp_path):
     data = json.loads((out / "result.json").read_text())
     m = data["metrics"]
     assert m["final_goal_error_max_m"] <= 0.05 and m["min_separation_m"] >= 0.16, (
-        m, (tmp_path / "world.log").read_text()[-1500:])
+        m,
+        (tmp_path / "world.log").read_text()[-1500:],
+    )
     report = json.loads((out / "lab.json").read_text())["robots"]
     for rid in ("r0", "r1"):  # the Twist samples crossed from the robot hosts and were accepted
         assert report[rid]["received"] > 100 and report[rid]["rejected"] == {}, report[rid]
@@ -197,8 +286,23 @@ def test_deploy_to_two_robot_computers_running_sshd(hosts, tmp_path):
     try:
         for h in ("h1", "h2"):
             conf = sshd_config(tmp_path / f"sshd-{h}", robot_addr[h], 22, authorized)
-            sshds.append(subprocess.Popen(["ip", "netns", "exec", names[h], "/usr/sbin/sshd", "-D", "-f", str(conf),
-                                           "-E", str(tmp_path / f"sshd-{h}.log")], start_new_session=True))
+            sshds.append(
+                subprocess.Popen(
+                    [
+                        "ip",
+                        "netns",
+                        "exec",
+                        names[h],
+                        "/usr/sbin/sshd",
+                        "-D",
+                        "-f",
+                        str(conf),
+                        "-E",
+                        str(tmp_path / f"sshd-{h}.log"),
+                    ],
+                    start_new_session=True,
+                )
+            )
             pub = (tmp_path / f"sshd-{h}" / "ssh_host_ed25519_key.pub").read_text().split()
             known += f"{robot_addr[h]} {pub[0]} {pub[1]}\n"
         (tmp_path / "known_hosts").write_text(known)
@@ -216,8 +320,24 @@ def test_deploy_to_two_robot_computers_running_sshd(hosts, tmp_path):
         remote.dependency_wheels(plat, remote.robot_requirements(inv, "h1"), print)  # the base's cache, online
 
         def deploy(*args, timeout=300):
-            r = subprocess.run(["ip", "netns", "exec", names["world"], sys.executable, "-m", "lcv", "deploy",
-                                *args, "--inventory", str(inv_file)], capture_output=True, text=True, timeout=timeout)
+            r = subprocess.run(
+                [
+                    "ip",
+                    "netns",
+                    "exec",
+                    names["world"],
+                    sys.executable,
+                    "-m",
+                    "lcv",
+                    "deploy",
+                    *args,
+                    "--inventory",
+                    str(inv_file),
+                ],
+                capture_output=True,
+                text=True,
+                timeout=timeout,
+            )
             return r.returncode, r.stdout + r.stderr
 
         code, out = deploy("check")
@@ -230,14 +350,35 @@ def test_deploy_to_two_robot_computers_running_sshd(hosts, tmp_path):
         code, out = deploy("start")
         start_s = time.monotonic() - t
         assert code == 0 and "h1/r0: started" in out and "h2/r1: started" in out, out
-        print(f"\ndeploy to 2 netns hosts: install {install_s:.1f} s, start {start_s:.1f} s; "
-              f"{[ln for ln in out.splitlines() if 'started' in ln]}")
+        print(
+            f"\ndeploy to 2 netns hosts: install {install_s:.1f} s, start {start_s:.1f} s; "
+            f"{[ln for ln in out.splitlines() if 'started' in ln]}"
+        )
         code, out = deploy("check")
         assert "r0: driver ros2: not reachable" in out  # no lab yet: the check names it
         run = tmp_path / "up"
-        up = subprocess.run(["ip", "netns", "exec", names["world"], sys.executable, "-m", "lcv", "up",
-                             "antipodal-lab", "--inventory", str(inv_file), "--deployed", "--lab-sim", "--out",
-                             str(run)], capture_output=True, text=True, timeout=150)
+        up = subprocess.run(
+            [
+                "ip",
+                "netns",
+                "exec",
+                names["world"],
+                sys.executable,
+                "-m",
+                "lcv",
+                "up",
+                "antipodal-lab",
+                "--inventory",
+                str(inv_file),
+                "--deployed",
+                "--lab-sim",
+                "--out",
+                str(run),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=150,
+        )
         assert up.returncode == 0, up.stdout + up.stderr
         assert "SWAPPED" in up.stdout and "NOT SWAPPED" not in up.stdout, up.stdout
         code, out = deploy("status")

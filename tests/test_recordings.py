@@ -23,10 +23,30 @@ pytestmark = pytest.mark.slow
 def test_record_a_swarm_then_replay_its_poses(tmp_path):
     task = tasks.get("antipodal")
     first, second = tmp_path / "first", tmp_path / "second"
-    with LocalSwarm(task, realtime=True, world_args=("--duration", "5", "--out", str(first)),
-                    log_dir=tmp_path / "logs1", say=lambda *a, **k: None) as swarm:
-        r = subprocess.run([sys.executable, "-m", "lcv", "record", "--swarm", swarm.swarm, "--duration", "3",
-                            "--out", str(tmp_path / "wire.mcap")], capture_output=True, text=True, timeout=60)
+    with LocalSwarm(
+        task,
+        realtime=True,
+        world_args=("--duration", "5", "--out", str(first)),
+        log_dir=tmp_path / "logs1",
+        say=lambda *a, **k: None,
+    ) as swarm:
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "lcv",
+                "record",
+                "--swarm",
+                swarm.swarm,
+                "--duration",
+                "3",
+                "--out",
+                str(tmp_path / "wire.mcap"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert r.returncode == 0 and "none dropped" in r.stdout, r.stdout + r.stderr
         swarm.procs["world"].wait(timeout=30)
     messages, meta = wire_messages(tmp_path / "wire.mcap")
@@ -38,10 +58,30 @@ def test_record_a_swarm_then_replay_its_poses(tmp_path):
     assert wire.decode(cmd, "cmd_vel", wire.Command).id == "r3"  # as it was on the wire
     original = read(first / "recording.mcap")
     # the recording as the pose source of a new run: the world puts the recorded poses on the wire
-    with LocalSwarm(task, realtime=True, world_args=("--replay", str(first / "recording.mcap"), "--out", str(second)),
-                    log_dir=tmp_path / "logs2", say=lambda *a, **k: None) as swarm2:
-        r = subprocess.run([sys.executable, "-m", "lcv", "record", "--swarm", swarm2.swarm, "--duration", "3",
-                            "--out", str(tmp_path / "replayed.mcap")], capture_output=True, text=True, timeout=60)
+    with LocalSwarm(
+        task,
+        realtime=True,
+        world_args=("--replay", str(first / "recording.mcap"), "--out", str(second)),
+        log_dir=tmp_path / "logs2",
+        say=lambda *a, **k: None,
+    ) as swarm2:
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "lcv",
+                "record",
+                "--swarm",
+                swarm2.swarm,
+                "--duration",
+                "3",
+                "--out",
+                str(tmp_path / "replayed.mcap"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert r.returncode == 0, r.stdout + r.stderr
         swarm2.procs["world"].wait(timeout=30)
     replayed, _ = wire_messages(tmp_path / "replayed.mcap")
@@ -52,12 +92,42 @@ def test_record_a_swarm_then_replay_its_poses(tmp_path):
         k = int(pose.stamp)
         assert pose.pos == tuple(original.pos[k][ids.index(pose.id)]), (pose, k)
     # the wire recording played back onto a wire of its own, 4x faster, recorded again
-    replay = subprocess.Popen([sys.executable, "-m", "lcv", "replay", str(tmp_path / "wire.mcap"),
-                               "--speed", "4", "--swarm", "again", "--wait", "2"], stdout=subprocess.PIPE, text=True)
+    replay = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "lcv",
+            "replay",
+            str(tmp_path / "wire.mcap"),
+            "--speed",
+            "4",
+            "--swarm",
+            "again",
+            "--wait",
+            "2",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert "as swarm again" in replay.stdout.readline()
-        r = subprocess.run([sys.executable, "-m", "lcv", "record", "--swarm", "again", "--duration", "2.5",
-                            "--out", str(tmp_path / "again.mcap")], capture_output=True, text=True, timeout=60)
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "lcv",
+                "record",
+                "--swarm",
+                "again",
+                "--duration",
+                "2.5",
+                "--out",
+                str(tmp_path / "again.mcap"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert r.returncode == 0, r.stdout + r.stderr
         assert replay.wait(timeout=30) == 0
         assert not swarm_dir("again").exists()  # its registry entry and folder went with it

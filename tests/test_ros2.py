@@ -32,8 +32,9 @@ def reference_twist(linear, angular, stamped=False, sec=0, nanosec=0, frame_id="
     if not stamped:
         return ts.serialize_cdr(tw, "geometry_msgs/msg/Twist")
     H, T = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
-    msg = ts.types["geometry_msgs/msg/TwistStamped"](header=H(stamp=T(sec=sec, nanosec=nanosec), frame_id=frame_id),
-                                                     twist=tw)
+    msg = ts.types["geometry_msgs/msg/TwistStamped"](
+        header=H(stamp=T(sec=sec, nanosec=nanosec), frame_id=frame_id), twist=tw
+    )
     return ts.serialize_cdr(msg, "geometry_msgs/msg/TwistStamped")
 
 
@@ -74,8 +75,11 @@ def test_keys_and_liveliness_tokens_have_rmw_zenohs_format():
     assert ep.token() == token and ep.key == f"3/omni1/cmd_vel/{dds}/{TWIST_HASH}"
     node = ros2.Endpoint.parse("@ros2_lv/0/aa11bb22/7/7/NN/%/%robots/omni1_base")
     assert node.kind == "NN" and node.namespace == "/robots" and node.token().endswith("/NN/%/%robots/omni1_base")
-    for bad in ("@ros2_lv/0/q1w2e3r4t5y6/MP/_/talker/dds_::std_msgs::msg::String/2:1:2,10",  # pre-Zenoh-1.0
-                f"@ros2_lv/0/z/7/16/MS/%/%/n/%t/{dds}", "lcv/s/alive/robot/r0/x"):
+    for bad in (
+        "@ros2_lv/0/q1w2e3r4t5y6/MP/_/talker/dds_::std_msgs::msg::String/2:1:2,10",  # pre-Zenoh-1.0
+        f"@ros2_lv/0/z/7/16/MS/%/%/n/%t/{dds}",
+        "lcv/s/alive/robot/r0/x",
+    ):
         with pytest.raises(WireError):
             ros2.Endpoint.parse(bad)
 
@@ -112,10 +116,18 @@ def test_body_frame_and_unicycle_maps():
 
 
 def lab_robot(distro: str, message: str, drive: str) -> tuple[RobotEndpoint, DriverSpec]:
-    spec = DriverSpec(kind="ros2", router=free_endpoint(), topic="/omni1/cmd_vel", message=message, drive=drive,
-                      distro=distro, rate_hz=50.0)
-    base = SimBase(spec=RobotSpec(id="r0", body="omni1", driver=spec), lab=LabSimSpec(latency_s=0.0),
-                   pos=np.zeros(2), yaw=0.0)
+    spec = DriverSpec(
+        kind="ros2",
+        router=free_endpoint(),
+        topic="/omni1/cmd_vel",
+        message=message,
+        drive=drive,
+        distro=distro,
+        rate_hz=50.0,
+    )
+    base = SimBase(
+        spec=RobotSpec(id="r0", body="omni1", driver=spec), lab=LabSimSpec(latency_s=0.0), pos=np.zeros(2), yaw=0.0
+    )
     return RobotEndpoint(base, deque()), spec
 
 
@@ -134,9 +146,19 @@ def test_a_stray_token_does_not_stop_the_driver_finding_the_robot():
     try:
         stray = router.liveliness().declare_token(STRAY)
         assert driver.discover() is None  # skipped, with a warning; not an error
-        real = ros2.Endpoint(domain=0, zid="cd", nid="0", id="10", kind="MS", enclave="/", namespace="/",
-                             node="omni1_base", topic="/omni1/cmd_vel", dds_type=ros2.dds_type(ros2.TWIST),
-                             type_hash=TWIST_HASH)
+        real = ros2.Endpoint(
+            domain=0,
+            zid="cd",
+            nid="0",
+            id="10",
+            kind="MS",
+            enclave="/",
+            namespace="/",
+            node="omni1_base",
+            topic="/omni1/cmd_vel",
+            dds_type=ros2.dds_type(ros2.TWIST),
+            type_hash=TWIST_HASH,
+        )
         token = router.liveliness().declare_token(real.token())
         found = driver.discover()
         assert found is not None and found.key == real.key
@@ -171,15 +193,20 @@ def test_the_driver_finds_the_robots_subscriber_and_drives_it_byte_exact(distro,
     tap = zenoh.open(ZenohOptions(mode="client", connect=(spec.router,)).config())
     # a stray token on the robot's graph, for the same topic but not an rmw_zenoh type: ignored
     stray = tap.liveliness().declare_token(STRAY)
-    tap_sub = tap.declare_subscriber(robot.key, lambda s: captured.append(
-        (s.payload.to_bytes(), s.attachment.to_bytes() if s.attachment is not None else None)))
+    tap_sub = tap.declare_subscriber(
+        robot.key,
+        lambda s: captured.append(
+            (s.payload.to_bytes(), s.attachment.to_bytes() if s.attachment is not None else None)
+        ),
+    )
     driver = Ros2Twist("r0", spec, stale_s=0.3)
     try:
         driver.start()
         yaw = math.pi / 2
         for _ in range(20):
-            driver.send(wire.Command(id="r0", episode="e", tick=1, vel=(0.1, 0.0), version=0, stamp=0.0,
-                                     realtime=True), yaw)
+            driver.send(
+                wire.Command(id="r0", episode="e", tick=1, vel=(0.1, 0.0), version=0, stamp=0.0, realtime=True), yaw
+            )
             time.sleep(0.02)
         assert wait_for(lambda: robot.count > 5), f"the robot received {robot.count} samples, rejected {robot.rejected}"
         assert driver.key == robot.key and (distro == "humble") == ("TypeHashNotSupported" in robot.key)
@@ -189,8 +216,12 @@ def test_the_driver_finds_the_robots_subscriber_and_drives_it_byte_exact(distro,
         linear, angular = omni if drive == "omni" else diff
         assert robot.last["linear"] == pytest.approx(linear, abs=1e-12)
         assert robot.last["angular"] == pytest.approx(angular, abs=1e-12)
-        payload, att = next(c for c in captured if any(ros2.twist_from_cdr(c[0], message == "TwistStamped")[0])
-                            or any(ros2.twist_from_cdr(c[0], message == "TwistStamped")[1]))
+        payload, att = next(
+            c
+            for c in captured
+            if any(ros2.twist_from_cdr(c[0], message == "TwistStamped")[0])
+            or any(ros2.twist_from_cdr(c[0], message == "TwistStamped")[1])
+        )
         seq, stamp_ns, gid = ros2.parse_attachment(att, 24 if distro == "humble" else 16)
         want = ros2.twist_from_cdr(payload, message == "TwistStamped")
         if message == "Twist":
@@ -202,8 +233,9 @@ def test_the_driver_finds_the_robots_subscriber_and_drives_it_byte_exact(distro,
         assert wait_for(lambda: robot.zeros > n + 3, 2.0), "no zeros once the commands went stale"
         assert robot.last["linear"] == (0.0, 0.0, 0.0)
         sent = robot.count
-        driver.send(wire.Command(id="r0", episode="e", tick=2, vel=(0.1, 0.1), version=0, stamp=0.0,
-                                 realtime=True), yaw)
+        driver.send(
+            wire.Command(id="r0", episode="e", tick=2, vel=(0.1, 0.1), version=0, stamp=0.0, realtime=True), yaw
+        )
         driver.close()
         assert wait_for(lambda: robot.count >= sent + 3)
         assert robot.last["linear"] == (0.0, 0.0, 0.0) and robot.last["angular"] == (0.0, 0.0, 0.0)

@@ -127,9 +127,23 @@ def test_the_estop_latches_and_a_robot_that_starts_while_engaged_starts_stopped(
         agent = Agent(MemoryBus(net), SWARM, "r0", TASK, TASK.preset, AgentOptions(), clock=clock)
         agent.start()
         assert agent.estopped
-        world.put(K.episode, wire.encode(wire.Episode(
-            episode="e1", task=TASK.id, order="realtime", steps=-1, ids=("r0", "r1", "r2", "r3"),
-            controller=None, version=0, realtime=True, rate_hz=10.0, scenario=TASK.scenario.to_json())))
+        world.put(
+            K.episode,
+            wire.encode(
+                wire.Episode(
+                    episode="e1",
+                    task=TASK.id,
+                    order="realtime",
+                    steps=-1,
+                    ids=("r0", "r1", "r2", "r3"),
+                    controller=None,
+                    version=0,
+                    realtime=True,
+                    rate_hz=10.0,
+                    scenario=TASK.scenario.to_json(),
+                )
+            ),
+        )
         for stamp in (1.0, 2.0, 3.0):
             clock.advance(0.1)
             pose(world, stamp)
@@ -151,10 +165,10 @@ def test_forged_poses_are_dropped_by_the_agent():
     pose(world, 1.0)
     pump(agent)
     # r1's cell key, but the body says r2; and a pose for r0 published on r1's world key
-    world.put(K.robot_pose("r1", (0, 0)), wire.encode(wire.Pose(id="r2", stamp=1.0, pos=(-9.5, 0.0),
-                                                                  vel=(0.0, 0.0), group=0)))
-    world.put(K.world_pose("r1"), wire.encode(wire.Pose(id="r0", stamp=2.0, pos=(50.0, 50.0),
-                                                          vel=(0.0, 0.0), group=0)))
+    world.put(
+        K.robot_pose("r1", (0, 0)), wire.encode(wire.Pose(id="r2", stamp=1.0, pos=(-9.5, 0.0), vel=(0.0, 0.0), group=0))
+    )
+    world.put(K.world_pose("r1"), wire.encode(wire.Pose(id="r0", stamp=2.0, pos=(50.0, 50.0), vel=(0.0, 0.0), group=0)))
     clock.advance(0.05)
     pump(agent)
     agent._pull_neighbours(clock.monotonic())
@@ -170,8 +184,10 @@ def test_the_world_drops_forged_and_too_fast_commands():
     rogue = MemoryBus(net)
 
     def cmd(rid, vel):
-        return wire.encode(wire.Command(id=rid, episode=world.episode, tick=1, vel=vel, version=0, stamp=0.0,
-                                        realtime=True))
+        return wire.encode(
+            wire.Command(id=rid, episode=world.episode, tick=1, vel=vel, version=0, stamp=0.0, realtime=True)
+        )
+
     rogue.put(K.cmd_vel("r1"), cmd("r0", (1.0, 0.0)))  # speaks for r0 on r1's key
     rogue.put(K.cmd_vel("r2"), cmd("r2", (400.0, 0.0)))  # 400 m/s
     rogue.put(K.cmd_vel("r3"), cmd("r3", (3.0, 4.0)))  # within the top speed: taken
@@ -187,16 +203,24 @@ def _spawn():
 
 @pytest.mark.parametrize("field, value", [("version", 2**63), ("version", 2**64 - 1), ("version", -1)])
 def test_versions_beyond_63_bits_or_negative_do_not_decode(field, value):
-    body = wire.msgpack.packb({"schema": wire.SCHEMA, "type": "params", "version": value,
-                               "controller": {"P": [[0.0]]}})
+    body = wire.msgpack.packb({"schema": wire.SCHEMA, "type": "params", "version": value, "controller": {"P": [[0.0]]}})
     with pytest.raises(WireError, match="non-negative 63-bit"):
         wire.decode(body, "k", wire.ParamsUpdate)
 
 
 def test_poses_far_away_or_stamped_1e308_do_not_decode():
     for stamp, pos in ((1e308, (0.0, 0.0)), (1.0, (1e9, 0.0))):
-        body = wire.msgpack.packb({"schema": wire.SCHEMA, "type": "pose", "id": "r0", "stamp": stamp,
-                                   "pos": list(pos), "vel": [0.0, 0.0], "group": 0})
+        body = wire.msgpack.packb(
+            {
+                "schema": wire.SCHEMA,
+                "type": "pose",
+                "id": "r0",
+                "stamp": stamp,
+                "pos": list(pos),
+                "vel": [0.0, 0.0],
+                "group": 0,
+            }
+        )
         with pytest.raises(WireError):
             wire.decode(body, "k", wire.Pose)
 
@@ -237,9 +261,22 @@ def test_keys_name_the_robot_they_speak_for():
     assert k.speaks_for(k.cmd_vel("r1"), "r1") and k.speaks_for(k.robot_pose("r2", (1, -3)), "r2")
     assert k.speaks_for(k.world_pose("r3"), "r3") and not k.speaks_for(k.params, "params")
     assert not Keys("t").speaks_for(k.cmd_vel("r1"), "r1")
-    keys = [k.cmd_vel("r1"), k.robot_pose("r1", (0, 0)), k.world_pose("r1"), k.params, k.tick, "lcv/s/robot/r1",
-            "lcv/s/robot/r1/", "lcv/s/robot//pose", "lcv/s/world/r1/pose", "lcv/t/robot/r1/cmd_vel",
-            "lcv/s/robotx/r1/a", "lcv/ss/robot/r1/a", "x/s/robot/r1/a", "lcv/s/robot/r10/cmd_vel"]
+    keys = [
+        k.cmd_vel("r1"),
+        k.robot_pose("r1", (0, 0)),
+        k.world_pose("r1"),
+        k.params,
+        k.tick,
+        "lcv/s/robot/r1",
+        "lcv/s/robot/r1/",
+        "lcv/s/robot//pose",
+        "lcv/s/world/r1/pose",
+        "lcv/t/robot/r1/cmd_vel",
+        "lcv/s/robotx/r1/a",
+        "lcv/ss/robot/r1/a",
+        "x/s/robot/r1/a",
+        "lcv/s/robot/r10/cmd_vel",
+    ]
     for key in keys:  # the fast check answers as the parse does, for ids that would fool a prefix test
         assert k.speaker(key) == robot_of(k, key), key
         assert not k.speaks_for(key, None)  # type: ignore[arg-type]  # a key naming no robot speaks for no one

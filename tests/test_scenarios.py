@@ -29,9 +29,18 @@ STEPS = {"flocking": 25, "pattern": 15, "antipodal": 100, "cohesion": 60, "forag
 def test_defaults_are_the_papers_values():
     a = tasks.get("antipodal")
     assert a.scenario.to_json() == {
-        "robots": 4, "dt_s": 0.1, "steps": 100, "max_speed_mps": 5.0, "sensing_m": 16.0,
-        "start_radius_m": 10.0, "goal_radius_m": 10.0, "goal_tolerance_m": 0.25, "arena_m": 12.0,
-        "robot_radius_m": 0.0, "geofence": False}
+        "robots": 4,
+        "dt_s": 0.1,
+        "steps": 100,
+        "max_speed_mps": 5.0,
+        "sensing_m": 16.0,
+        "start_radius_m": 10.0,
+        "goal_radius_m": 10.0,
+        "goal_tolerance_m": 0.25,
+        "arena_m": 12.0,
+        "robot_radius_m": 0.0,
+        "geofence": False,
+    }
     starts, _ = a.spawn(np.random.default_rng(0))
     assert np.array_equal(starts, [[-10.0, 0.0], [10.0, 0.0], [0.0, 10.0], [0.0, -10.0]])
     assert np.array_equal(a.goals, -starts)
@@ -58,13 +67,16 @@ def test_derived_spawn_area_grows_with_the_robot_count_and_an_explicit_value_win
     assert tasks.make("flocking", {"robots": 8}).scenario.explicit == {"robots": 8}
 
 
-@pytest.mark.parametrize("settings, fragment", [
-    ({"robts": 3}, "task antipodal-v0 has no parameter 'robts' (did you mean 'robots'?)"),
-    ({"dt_s": -0.1}, "dt_s = -0.1: must be greater than 0"),
-    ({"robots": "many"}, "'many' is not an integer"),
-    ({"robots": 0}, "robots = 0: must be at least 1"),
-    ({"sensing_m": "nan"}, "is not a finite number"),
-])
+@pytest.mark.parametrize(
+    "settings, fragment",
+    [
+        ({"robts": 3}, "task antipodal-v0 has no parameter 'robts' (did you mean 'robots'?)"),
+        ({"dt_s": -0.1}, "dt_s = -0.1: must be greater than 0"),
+        ({"robots": "many"}, "'many' is not an integer"),
+        ({"robots": 0}, "robots = 0: must be at least 1"),
+        ({"sensing_m": "nan"}, "is not a finite number"),
+    ],
+)
 def test_unknown_names_and_out_of_range_values_are_config_errors(settings, fragment):
     with pytest.raises(ConfigError) as e:
         tasks.make("antipodal", settings, {k: f"--set {k}" for k in settings})
@@ -142,8 +154,19 @@ def test_antipodal_lab_is_the_papers_controller():
 
 
 def test_cli_robots_and_set_reach_the_result(tmp_path):
-    r = run_cli("run", "antipodal", "--robots", 6, "--set", "start_radius_m=8", "--set", "steps=80",
-                "--json", "--out", tmp_path / "o")
+    r = run_cli(
+        "run",
+        "antipodal",
+        "--robots",
+        6,
+        "--set",
+        "start_radius_m=8",
+        "--set",
+        "steps=80",
+        "--json",
+        "--out",
+        tmp_path / "o",
+    )
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     assert d["steps"] == 80 and d["scenario"]["robots"] == 6 and d["scenario"]["start_radius_m"] == 8.0
@@ -163,14 +186,17 @@ def test_scenario_file_then_robots_then_set(tmp_path):
     assert r.returncode == 2 and "is a scenario of task pattern" in r.stderr
 
 
-@pytest.mark.parametrize("args, fragment", [
-    (("run", "antipodal", "--set", "robts=3"), "has no parameter 'robts' (did you mean 'robots'?)"),
-    (("run", "antipodal", "--set", "dt_s=0"), "--set dt_s: dt_s = 0.0: must be greater than 0"),
-    (("run", "antipodal", "--set", "novalue"), "expected name=value"),
-    (("montecarlo", "antipodal", "--robots", "0", "--trials", 5), "--robots: robots = 0: must be at least 1"),
-    (("tune", "antipodal", "--robots", "-2", "--calls", 5), "must be at least 1"),
-    (("up", "antipodal", "--set", "spawn=grid"), "has no parameter 'spawn'"),
-])
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (("run", "antipodal", "--set", "robts=3"), "has no parameter 'robts' (did you mean 'robots'?)"),
+        (("run", "antipodal", "--set", "dt_s=0"), "--set dt_s: dt_s = 0.0: must be greater than 0"),
+        (("run", "antipodal", "--set", "novalue"), "expected name=value"),
+        (("montecarlo", "antipodal", "--robots", "0", "--trials", 5), "--robots: robots = 0: must be at least 1"),
+        (("tune", "antipodal", "--robots", "-2", "--calls", 5), "must be at least 1"),
+        (("up", "antipodal", "--set", "spawn=grid"), "has no parameter 'spawn'"),
+    ],
+)
 def test_bad_scenario_arguments_are_one_line_exit_2(tmp_path, args, fragment):
     code, out, err = cli(*args, "--out", tmp_path / "o")
     assert code == 2, out + err
@@ -181,19 +207,23 @@ def test_bad_scenario_arguments_are_one_line_exit_2(tmp_path, args, fragment):
 
 def test_controller_that_measures_what_the_task_lacks_is_refused_naming_file_and_measure(tmp_path):
     f = tmp_path / "goal.toml"
-    f.write_text(textwrap.dedent("""
+    f.write_text(
+        textwrap.dedent("""
         scalars = [{ name = "bias", of = "one" }]
         vectors = [{ name = "to_goal", of = "goal_unit" }]
         P = [[1.0]]
-    """))
+    """)
+    )
     r = run_cli("run", "flocking", "--params", f, "--out", tmp_path / "o")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
     assert str(f) in r.stderr and "'goal_unit'" in r.stderr and "a goal per robot" in r.stderr
     assert "flocking-v0 has none" in r.stderr
     f2 = tmp_path / "points.toml"
-    f2.write_text('scalars = [{ name = "c", of = "closest_point_counter" }]\n'
-                  'vectors = [{ name = "o", of = "origin_unit" }]\nP = [[1.0]]\n')
+    f2.write_text(
+        'scalars = [{ name = "c", of = "closest_point_counter" }]\n'
+        'vectors = [{ name = "o", of = "origin_unit" }]\nP = [[1.0]]\n'
+    )
     r = run_cli("up", "antipodal", "--params", f2, "--out", tmp_path / "u")
     assert r.returncode == 2 and "search points" in r.stderr and "closest_point_counter" in r.stderr
 
@@ -258,9 +288,11 @@ def test_a_task_from_outside_runs_through_lcv_run_and_passes_conformance(tmp_pat
     d = json.loads(r.stdout)
     assert d["task"] == "gather-v0" and d["scenario"]["robots"] == 4 and d["cost"] > 0
     assert d["metrics"]["final_spread_m"] < 8.0
-    code = ("from lcv import tasks; from lcv.tasks.conformance import check; "
-            + ("tasks.load_modules(['gathertask']); " if how == "task-module" else "")
-            + "check(tasks.make('gather', {'robots': 5})); print('conforms')")
+    code = (
+        "from lcv import tasks; from lcv.tasks.conformance import check; "
+        + ("tasks.load_modules(['gathertask']); " if how == "task-module" else "")
+        + "check(tasks.make('gather', {'robots': 5})); print('conforms')"
+    )
     import subprocess
     import sys
 
@@ -268,8 +300,9 @@ def test_a_task_from_outside_runs_through_lcv_run_and_passes_conformance(tmp_pat
     assert out.stdout.strip() == "conforms", out.stderr
     if how == "task-module":  # its child processes see the task too (LCV_TASK_MODULES)
         batch = json.loads(run_cli(*pre, "run", "gather", "--json", "--out", tmp_path / "b", env=env).stdout)
-        r = run_cli(*pre, "run", "gather", "--engine", "distributed", "--json", "--out", tmp_path / "d",
-                    env=env, timeout=120)
+        r = run_cli(
+            *pre, "run", "gather", "--engine", "distributed", "--json", "--out", tmp_path / "d", env=env, timeout=120
+        )
         assert r.returncode == 0, r.stderr
         assert json.loads(r.stdout)["cost"] == pytest.approx(batch["cost"], abs=1e-9)
 

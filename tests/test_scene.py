@@ -32,8 +32,9 @@ def test_a_scene_draws_each_robot_its_trail_and_the_tasks_fixed_marks():
         fresh[1] = False
         for k, pos in enumerate(path):
             yaw = rng.uniform(-3, 3, task.n_robots)
-            scene = Scene.FromString(builder.update(0.1 * k, pos, yaw, None, estop=k == len(path) - 1,
-                                                    fresh=fresh).encode())
+            scene = Scene.FromString(
+                builder.update(0.1 * k, pos, yaw, None, estop=k == len(path) - 1, fresh=fresh).encode()
+            )
         entities = {e.id: e for e in scene.entities}
         for i, rid in enumerate(ids):
             robot = entities[f"robot/{rid}"]
@@ -49,8 +50,9 @@ def test_a_scene_draws_each_robot_its_trail_and_the_tasks_fixed_marks():
         assert (grey.r, grey.g, grey.b) == (0.6, 0.6, 0.6)
         assert entities["robot/r0"].cylinders[0].color.r != 0.6
         if task.goals is not None:
-            assert [(c.pose.position.x, c.pose.position.y) for c in entities["goals"].cubes] == \
-                [tuple(map(float, g)) for g in task.goals]
+            assert [(c.pose.position.x, c.pose.position.y) for c in entities["goals"].cubes] == [
+                tuple(map(float, g)) for g in task.goals
+            ]
         points = getattr(task.environment, "points", None)
         assert (points is not None) == ("search_points" in entities)
         if points is not None:

@@ -18,8 +18,14 @@ pytestmark = pytest.mark.slow
 
 def test_status_shows_every_robot_the_world_and_the_estop(tmp_path):
     task = tasks.get("antipodal")
-    with LocalSwarm(task, say=quiet, realtime=True, swarm="statust", log_dir=tmp_path / "logs",
-                    world_args=("--duration", "30", "--out", str(tmp_path / "rt"))) as swarm:
+    with LocalSwarm(
+        task,
+        say=quiet,
+        realtime=True,
+        swarm="statust",
+        log_dir=tmp_path / "logs",
+        world_args=("--duration", "30", "--out", str(tmp_path / "rt")),
+    ) as swarm:
         time.sleep(3.0)
         r = run_cli("status", "--swarm", "statust", "--json")
         assert r.returncode == 0, r.stderr

@@ -115,8 +115,7 @@ def test_foraging_visits_most_points(order):
         assert m["mean_idleness"] < 0.6 * 200  # far below never-visited points (200)
 
 
-EQUIV_STEPS = {"flocking": 25, "cohesion": 60, "pattern": 15, "antipodal": 100, "foraging": 100,
-               "antipodal-lab": 200}
+EQUIV_STEPS = {"flocking": 25, "cohesion": 60, "pattern": 15, "antipodal": 100, "foraging": 100, "antipodal-lab": 200}
 
 
 @pytest.mark.parametrize("order", ORDERS)
@@ -148,10 +147,12 @@ def test_a_tick_scored_later_is_the_tick_scored_at_once(name, order):
     def episode(deferred: bool) -> WorldState:
         state = WorldState(T, pos0, vel0, record=True)
         for tick in range(12):
+
             def command(J, tick=tick):
                 if deferred and tick % 3:  # sometimes scored before the robots answer, else by move()
                     state.score()
                 return T.command(T.preset, state.view(J), P)
+
             run_levels(state, order, command, defer_score=deferred)
         return state
 
@@ -209,9 +210,15 @@ def test_batch_workers_exit_when_their_parent_is_killed(tmp_path):
         "if __name__ == '__main__':\n"
         "    worker_pool(2)[0].submit(int).result(timeout=60)\n"
         "    print(*[p.pid for p in multiprocessing.active_children()], flush=True)\n"
-        "    time.sleep(120)\n")
-    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
-                              start_new_session=True, cwd=Path(__file__).resolve().parents[1])
+        "    time.sleep(120)\n"
+    )
+    parent = subprocess.Popen(
+        [sys.executable, str(script)],
+        stdout=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     workers = []
     try:
         workers = [int(w) for w in parent.stdout.readline().split()]

@@ -35,16 +35,31 @@ def forged_messages(k, episode: str = "e") -> list[tuple[str, bytes]]:
     flee = {"max_speed_mps": 50.0, "P": (-TASK.preset.P_array).tolist()}
     return [
         (k.cmd_vel("r0"), wire.encode(fast)),
-        (k.world_pose("r0"), wire.encode(wire.Pose(id="r0", stamp=1.0, pos=(100.0, 100.0), vel=(0.0, 0.0),
-                                                   group=0))),
-        (k.robot_pose("r0", (0, 0)), wire.encode(wire.Pose(id="r0", stamp=1.0, pos=(0.1, 0.0), vel=(0.0, 0.0),
-                                                            group=0))),
+        (k.world_pose("r0"), wire.encode(wire.Pose(id="r0", stamp=1.0, pos=(100.0, 100.0), vel=(0.0, 0.0), group=0))),
+        (
+            k.robot_pose("r0", (0, 0)),
+            wire.encode(wire.Pose(id="r0", stamp=1.0, pos=(0.1, 0.0), vel=(0.0, 0.0), group=0)),
+        ),
         (k.params, wire.encode(wire.ParamsUpdate(version=2**62, controller=flee))),
         (k.robot_params("r0"), wire.encode(wire.ParamsUpdate(version=2**62 + 1, controller={"P": flee["P"]}))),
         (k.estop, wire.encode(wire.Estop(engaged=True, reason=MARK))),
-        (k.episode, wire.encode(wire.Episode(episode=MARK, task=TASK.id, order="sequential", steps=5,
-                                             ids=("r0", "r1", "r2", "r3"), controller=flee, version=2**62,
-                                             realtime=False, rate_hz=10.0, scenario=TASK.scenario.to_json()))),
+        (
+            k.episode,
+            wire.encode(
+                wire.Episode(
+                    episode=MARK,
+                    task=TASK.id,
+                    order="sequential",
+                    steps=5,
+                    ids=("r0", "r1", "r2", "r3"),
+                    controller=flee,
+                    version=2**62,
+                    realtime=False,
+                    rate_hz=10.0,
+                    scenario=TASK.scenario.to_json(),
+                )
+            ),
+        ),
         (k.ready("r0"), wire.encode(wire.Ready(id="r0", episode=MARK, version=0, instance="x", error=MARK))),
     ]
 
@@ -55,11 +70,13 @@ def is_forged(key: str, payload: bytes) -> bool:
         m = wire.decode(payload, key)
     except Exception:
         return False
-    return ((isinstance(m, wire.Command) and m.vel == (400.0, 0.0))
-            or (isinstance(m, wire.Pose) and m.pos in ((100.0, 100.0), (0.1, 0.0)))
-            or (isinstance(m, wire.ParamsUpdate) and m.version >= 2**62)
-            or (isinstance(m, wire.Estop) and m.reason == MARK)
-            or (isinstance(m, (wire.Episode, wire.Ready)) and m.episode == MARK))
+    return (
+        (isinstance(m, wire.Command) and m.vel == (400.0, 0.0))
+        or (isinstance(m, wire.Pose) and m.pos in ((100.0, 100.0), (0.1, 0.0)))
+        or (isinstance(m, wire.ParamsUpdate) and m.version >= 2**62)
+        or (isinstance(m, wire.Estop) and m.reason == MARK)
+        or (isinstance(m, (wire.Episode, wire.Ready)) and m.episode == MARK)
+    )
 
 
 def flood(bus: Bus, messages, stop: threading.Event, sent: list) -> None:
@@ -108,8 +125,9 @@ def test_without_a_certificate_or_with_another_authoritys_nobody_gets_in(tmp_pat
 
 def test_with_tls_only_the_operator_releases_a_latched_estop(tmp_path):
     out = tmp_path / "rt"
-    with LocalSwarm(TASK, say=quiet, realtime=True, log_dir=tmp_path / "logs",
-                    world_args=("--duration", "30", "--out", str(out))) as swarm:
+    with LocalSwarm(
+        TASK, say=quiet, realtime=True, log_dir=tmp_path / "logs", world_args=("--duration", "30", "--out", str(out))
+    ) as swarm:
         with Bus(swarm.options("operator")) as op, Bus(swarm.options("robot-r2")) as rogue:
             deadline = time.monotonic() + 20
             while time.monotonic() < deadline and not all(s.episode for s in robot_states(op, swarm.keys).values()):
@@ -136,21 +154,29 @@ def test_with_tls_only_the_operator_releases_a_latched_estop(tmp_path):
 
 def test_insecure_the_application_checks_still_stop_forgeries(tmp_path):
     out = tmp_path / "rt"
-    with LocalSwarm(TASK, say=quiet, realtime=True, secure=False, log_dir=tmp_path / "logs",
-                    world_args=("--duration", "6", "--out", str(out))) as swarm:
+    with LocalSwarm(
+        TASK,
+        say=quiet,
+        realtime=True,
+        secure=False,
+        log_dir=tmp_path / "logs",
+        world_args=("--duration", "6", "--out", str(out)),
+    ) as swarm:
         with Bus(swarm.options("operator")) as rogue:
             time.sleep(1.5)
             k = swarm.keys
             episode = [wire.decode(p, key, wire.Episode) for key, p in _next_on(rogue, k.episode)][0].episode
-            fast = wire.Command(id="r0", episode=episode, tick=1, vel=(400.0, 0.0), version=0, stamp=0.0,
-                                realtime=True)
-            other = wire.Command(id="r1", episode=episode, tick=1, vel=(3.0, 4.0), version=0, stamp=0.0,
-                                 realtime=True)
+            fast = wire.Command(id="r0", episode=episode, tick=1, vel=(400.0, 0.0), version=0, stamp=0.0, realtime=True)
+            other = wire.Command(id="r1", episode=episode, tick=1, vel=(3.0, 4.0), version=0, stamp=0.0, realtime=True)
             for _ in range(30):
                 rogue.put(k.cmd_vel("r0"), wire.encode(fast))  # out of range
                 rogue.put(k.cmd_vel("r0"), wire.encode(other))  # speaks for r1 on r0's key
-                rogue.put(k.params, wire.msgpack.packb({"schema": wire.SCHEMA, "type": "params", "version": 2**64 - 1,
-                                                        "controller": {"P": [[1.0]]}}))
+                rogue.put(
+                    k.params,
+                    wire.msgpack.packb(
+                        {"schema": wire.SCHEMA, "type": "params", "version": 2**64 - 1, "controller": {"P": [[1.0]]}}
+                    ),
+                )
                 rogue.put(k.episode, dict(forged_messages(k, episode))[k.episode])  # a 50 m/s controller
                 time.sleep(0.05)
             assert sorted(robot_states(rogue, k)) == list(swarm.ids)  # every robot outlived the forgeries
@@ -195,6 +221,7 @@ def test_a_second_process_advertising_a_live_swarms_name_is_refused(tmp_path):
     """Two worlds (or a world and a replay) of one name on one machine: the second is refused,
     and the first stays found."""
     from lcv.transport.trust import find_swarm, register_swarm, swarm_dir, unregister_swarm
+
     first = register_swarm("advertised", "tcp/127.0.0.1:1", None, os.getpid())
     try:
         with pytest.raises(UserError, match="swarm 'advertised' is already running on this machine"):
@@ -294,21 +321,53 @@ def test_a_pose_stream_that_stops_zeroes_the_robot_within_stale_s(tmp_path):
         got: list[tuple[float, wire.Command]] = []
         world.subscribe(k.cmd_vel("r0"), lambda key, p: got.append((time.monotonic(), wire.decode(p, key))))
         log = open(tmp_path / "agent.log", "wb")
-        agent = subprocess.Popen([sys.executable, "-m", "lcv.agent", "--swarm", "wd", "--id", "r0",
-                                  "--task", "antipodal",
-                                  "--connect", endpoint, "--insecure", "--stale", str(stale), "-v"],
-                                 stdout=log, stderr=log, stdin=subprocess.DEVNULL, start_new_session=True)
+        agent = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "lcv.agent",
+                "--swarm",
+                "wd",
+                "--id",
+                "r0",
+                "--task",
+                "antipodal",
+                "--connect",
+                endpoint,
+                "--insecure",
+                "--stale",
+                str(stale),
+                "-v",
+            ],
+            stdout=log,
+            stderr=log,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
         try:
             deadline = time.monotonic() + 30
             while not alive and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert alive, (tmp_path / "agent.log").read_text()
-            ep = wire.Episode(episode="wd1", task=TASK.id, order="realtime", steps=-1, ids=("r0", "r1", "r2", "r3"),
-                              controller=None, version=0, realtime=True, rate_hz=10.0, scenario=TASK.scenario.to_json())
+            ep = wire.Episode(
+                episode="wd1",
+                task=TASK.id,
+                order="realtime",
+                steps=-1,
+                ids=("r0", "r1", "r2", "r3"),
+                controller=None,
+                version=0,
+                realtime=True,
+                rate_hz=10.0,
+                scenario=TASK.scenario.to_json(),
+            )
             world.put(k.episode, wire.encode(ep))
             for tick in range(20):  # 2 s of poses at 10 Hz
-                world.put(k.world_pose("r0"), wire.encode(wire.Pose(id="r0", stamp=float(tick), pos=(-10.0, 0.0),
-                                                                    vel=(0.0, 0.0), group=0)), reliable=False)
+                world.put(
+                    k.world_pose("r0"),
+                    wire.encode(wire.Pose(id="r0", stamp=float(tick), pos=(-10.0, 0.0), vel=(0.0, 0.0), group=0)),
+                    reliable=False,
+                )
                 last_pose = time.monotonic()
                 time.sleep(0.1)
             time.sleep(1.0)

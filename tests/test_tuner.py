@@ -23,16 +23,36 @@ from tests.helpers import quiet, run_cli
 @pytest.mark.slow
 def test_tune_json_and_best_params_reproduce_with_lcv_run(tmp_path):
     out = tmp_path / "t"
-    r = run_cli("tune", "antipodal", "--calls", 14, "--initial", 6, "--bounds", -0.8, 0.8, "--seed", 3,
-                "--out", out, "--json", "--report-mc-trials", 200, timeout=300)
+    r = run_cli(
+        "tune",
+        "antipodal",
+        "--calls",
+        14,
+        "--initial",
+        6,
+        "--bounds",
+        -0.8,
+        0.8,
+        "--seed",
+        3,
+        "--out",
+        out,
+        "--json",
+        "--report-mc-trials",
+        200,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     s = json.loads(r.stdout)
     assert s["evaluations"] == 14 and s["task"] == "antipodal-v0"
     trials = read_trials(out / "trials.jsonl")
     assert len(trials) == 14 and s["best_cost"] == min(t["cost"] for t in trials)
     for t in trials:
-        assert set(t["x"]) == {f"P[{v},{c}]" for v in ("to_goal", "to_goal_perp", "to_nearest", "to_nearest_perp")
-                               for c in ("goal_distance", "proximity", "bias")}
+        assert set(t["x"]) == {
+            f"P[{v},{c}]"
+            for v in ("to_goal", "to_goal_perp", "to_nearest", "to_nearest_perp")
+            for c in ("goal_distance", "proximity", "bias")
+        }
         assert all(-0.8 <= v <= 0.8 for v in t["x"].values())
     again = run_cli("run", "antipodal", "--params", s["best_params"], "--json", "--out", tmp_path / "run")
     assert json.loads(again.stdout)["cost"] == pytest.approx(s["best_cost"], rel=1e-12)
@@ -42,8 +62,9 @@ def test_tune_json_and_best_params_reproduce_with_lcv_run(tmp_path):
 
 def test_the_suggested_run_of_a_tune_is_the_scenario_it_was_tuned_for(tmp_path):
     fenced = ("--set", "geofence=true", "--set", "arena_m=6")  # the batch engine holds the robots in
-    r = run_cli("tune", "antipodal", *fenced, "--optimizer", "random", "--calls", 6, "--no-report",
-                "--out", tmp_path / "t")
+    r = run_cli(
+        "tune", "antipodal", *fenced, "--optimizer", "random", "--calls", 6, "--no-report", "--out", tmp_path / "t"
+    )
     assert r.returncode == 0, r.stderr
     best = json.loads((tmp_path / "t" / "summary.json").read_text())["best_cost"]
     suggested = shlex.split(r.stdout.rsplit("(", 1)[1].rstrip().rstrip(")"))
@@ -58,8 +79,18 @@ def test_every_optimizer_spends_the_budget_inside_the_bounds(optimizer, tmp_path
 
     T = tasks.get("antipodal")
     space = full_space(T.preset, -0.5, 0.5)
-    s = tune(T, space, optimizer, BatchEvaluator(T, T.preset, "sequential", [0]), tmp_path, calls=17,
-             initial=5, seed=1, order="sequential", show_progress=False)
+    s = tune(
+        T,
+        space,
+        optimizer,
+        BatchEvaluator(T, T.preset, "sequential", [0]),
+        tmp_path,
+        calls=17,
+        initial=5,
+        seed=1,
+        order="sequential",
+        show_progress=False,
+    )
     trials = read_trials(tmp_path / "trials.jsonl")
     assert s["evaluations"] == len(trials) == 17
     xs = np.array([[t["x"][n] for n in space.names] for t in trials])
@@ -70,10 +101,26 @@ def test_every_optimizer_spends_the_budget_inside_the_bounds(optimizer, tmp_path
 @pytest.mark.slow
 def test_a_killed_tune_resumes_with_every_evaluation_exactly_once(tmp_path):
     out = tmp_path / "t"
-    cmd = [sys.executable, "-m", "lcv", "tune", "antipodal", "--calls", 40, "--initial", 5,
-           "--seed", 2, "--out", out, "--json", "--no-report"]
-    proc = subprocess.Popen(list(map(str, cmd)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "lcv",
+        "tune",
+        "antipodal",
+        "--calls",
+        40,
+        "--initial",
+        5,
+        "--seed",
+        2,
+        "--out",
+        out,
+        "--json",
+        "--no-report",
+    ]
+    proc = subprocess.Popen(
+        list(map(str, cmd)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
@@ -91,7 +138,7 @@ def test_a_killed_tune_resumes_with_every_evaluation_exactly_once(tmp_path):
     assert r.returncode == 0, r.stderr
     after = read_trials(out / "trials.jsonl")
     assert [t["trial"] for t in after] == list(range(40))
-    assert after[:len(before)] == before  # nothing rewritten
+    assert after[: len(before)] == before  # nothing rewritten
     xs = {tuple(t["x"].values()) for t in after}
     assert len(xs) == 40  # no evaluation repeated
     assert json.loads(r.stdout)["evaluations"] == 40
@@ -115,8 +162,13 @@ def test_distributed_evaluation_keeps_the_processes_up_and_matches_batch(tmp_pat
 
     T = tasks.get("antipodal")
     rng = np.random.default_rng(5)
-    Ps = np.stack([T.preset.P_array, T.preset.P_array + rng.normal(0, 0.05, T.preset.shape),
-                   rng.uniform(-0.5, 0.5, T.preset.shape)])
+    Ps = np.stack(
+        [
+            T.preset.P_array,
+            T.preset.P_array + rng.normal(0, 0.05, T.preset.shape),
+            rng.uniform(-0.5, 0.5, T.preset.shape),
+        ]
+    )
     batch = BatchEvaluator(T, T.preset, "sequential", [0]).evaluate(Ps)
     with LocalSwarm(T, say=quiet, log_dir=tmp_path / "logs") as swarm:
         pids = {n: p.pid for n, p in swarm.procs.items()}
@@ -142,14 +194,17 @@ def test_bounds_file_tunes_only_the_listed_entries(tmp_path):
         space_from_file(T.preset, f)
 
 
-@pytest.mark.parametrize("args, fragment", [
-    (("antipodal", "--bounds", 1, -1), "low (1) must be below high (-1)"),
-    (("antipodal", "--bounds", 0.5, 0.5), "must be below"),
-    (("antipodal", "--calls", 5, "--initial", 10), "below the initial design"),
-    (("antipodal", "--optimizer", "cmaess"), "unknown optimizer 'cmaess' (did you mean 'cmaes'?)"),
-    (("flocking",), "has no cost"),
-    (("antipodal", "--episodes", 3), "fixed spawn"),
-])
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (("antipodal", "--bounds", 1, -1), "low (1) must be below high (-1)"),
+        (("antipodal", "--bounds", 0.5, 0.5), "must be below"),
+        (("antipodal", "--calls", 5, "--initial", 10), "below the initial design"),
+        (("antipodal", "--optimizer", "cmaess"), "unknown optimizer 'cmaess' (did you mean 'cmaes'?)"),
+        (("flocking",), "has no cost"),
+        (("antipodal", "--episodes", 3), "fixed spawn"),
+    ],
+)
 def test_bad_tune_arguments_are_one_line_exit_2(args, fragment, tmp_path):
     r = run_cli("tune", *args, "--out", tmp_path / "t")
     assert r.returncode == 2, r.stderr
@@ -172,8 +227,7 @@ def test_report_over_several_tunes(tmp_path):
     space = full_space(T.preset, -1, 1)
     ev = BatchEvaluator(T, T.preset, "sequential", [0])
     for opt in ("random", "cmaes"):
-        tune(T, space, opt, ev, tmp_path / opt, calls=12, initial=3, seed=0, order="sequential",
-             show_progress=False)
+        tune(T, space, opt, ev, tmp_path / opt, calls=12, initial=3, seed=0, order="sequential", show_progress=False)
     rep = report([tmp_path / "random", tmp_path / "cmaes"], tmp_path / "rep", mc_trials=300)
     assert len(rep["runs"]) == 2 and rep["montecarlo"]["trials"] == 300
     assert rep["best_cost"] == min(r["best_cost"] for r in rep["runs"])
@@ -183,8 +237,21 @@ def test_report_over_several_tunes(tmp_path):
 @pytest.mark.slow
 def test_cli_tune_with_the_distributed_engine(tmp_path):
     out = tmp_path / "t"
-    r = run_cli("tune", "antipodal", "--engine", "distributed", "--optimizer", "random", "--calls", 3,
-                "--out", out, "--json", "--no-report", timeout=300)
+    r = run_cli(
+        "tune",
+        "antipodal",
+        "--engine",
+        "distributed",
+        "--optimizer",
+        "random",
+        "--calls",
+        3,
+        "--out",
+        out,
+        "--json",
+        "--no-report",
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     s = json.loads(r.stdout)
     assert s["engine"] == "distributed" and s["evaluations"] == 3
@@ -208,8 +275,19 @@ def test_foraging_bo_beats_the_hand_tuned_P_on_held_out_spawns(tmp_path):
     space = space_from_file(T.preset, FORAGING_BOUNDS)
     assert space.dims == 20
     ev = BatchEvaluator(T, T.preset, "sequential", range(5))
-    tune(T, space, "bo", ev, tmp_path, calls=60, initial=10, seed=0, order="sequential",
-         show_progress=False, warm_start=True)
+    tune(
+        T,
+        space,
+        "bo",
+        ev,
+        tmp_path,
+        calls=60,
+        initial=10,
+        seed=0,
+        order="sequential",
+        show_progress=False,
+        warm_start=True,
+    )
     tuned = load_controller(tmp_path / "best.toml", base=T.preset)
     fresh = list(range(1000, 1020))
     cmp = held_out(T, {"hand": T.preset, "tuned": tuned}, fresh, "sequential")
@@ -224,8 +302,19 @@ def test_warm_started_bo_improves_on_the_hand_tuned_antipodal_P_within_the_autho
 
     T = tasks.get("antipodal")
     ev = BatchEvaluator(T, T.preset, "sequential", [0])
-    s = tune(T, full_space(T.preset, -0.8, 0.8), "bo", ev, tmp_path, calls=30, initial=10, seed=0,
-             order="sequential", show_progress=False, warm_start=True)
+    s = tune(
+        T,
+        full_space(T.preset, -0.8, 0.8),
+        "bo",
+        ev,
+        tmp_path,
+        calls=30,
+        initial=10,
+        seed=0,
+        order="sequential",
+        show_progress=False,
+        warm_start=True,
+    )
     trials = read_trials(tmp_path / "trials.jsonl")
     assert trials[0]["P"] == T.preset.P_array.tolist() and trials[0]["cost"] == pytest.approx(265.381, abs=5e-4)
     assert len(trials) == 30 and s["best_cost"] < 255.0, s["best_cost"]
@@ -234,9 +323,13 @@ def test_warm_started_bo_improves_on_the_hand_tuned_antipodal_P_within_the_autho
 def _bowl_space(d: int):
     from lcv.tuner.space import Space
 
-    return Space(base=tasks.get("antipodal").preset, names=tuple(f"x{i}" for i in range(d)),
-                 low=np.full(d, -1.0), high=np.full(d, 1.0),
-                 index=np.array([(i // 3, i % 3) for i in range(d)]))
+    return Space(
+        base=tasks.get("antipodal").preset,
+        names=tuple(f"x{i}" for i in range(d)),
+        low=np.full(d, -1.0),
+        high=np.full(d, 1.0),
+        index=np.array([(i // 3, i % 3) for i in range(d)]),
+    )
 
 
 @pytest.mark.slow

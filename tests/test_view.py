@@ -35,11 +35,16 @@ def decoder(channel: dict):
 
 def test_a_foxglove_client_receives_the_running_swarms_poses(tmp_path):
     task = tasks.get("antipodal")
-    with LocalSwarm(task, realtime=True, world_args=("--duration", "40"), log_dir=tmp_path / "logs",
-                    say=lambda *a, **k: None) as swarm:
-        view = subprocess.Popen([sys.executable, "-m", "lcv", "view", "--swarm", swarm.swarm, "--port", "0",
-                                 "--duration", "30"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                start_new_session=True)
+    with LocalSwarm(
+        task, realtime=True, world_args=("--duration", "40"), log_dir=tmp_path / "logs", say=lambda *a, **k: None
+    ) as swarm:
+        view = subprocess.Popen(
+            [sys.executable, "-m", "lcv", "view", "--swarm", swarm.swarm, "--port", "0", "--duration", "30"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+        )
         try:
             line = view.stdout.readline()
             assert "Foxglove: open ws://127.0.0.1:" in line, line + view.stdout.read()
@@ -71,7 +76,7 @@ def test_a_foxglove_client_receives_the_running_swarms_poses(tmp_path):
             assert all(a[0] <= b[0] for a, b in zip(got, got[1:]))
             last = got[-1][1]
             assert last.frame_id == "task" and len(last.poses) == 4
-            radii = [(p.position.x ** 2 + p.position.y ** 2) ** 0.5 for p in last.poses]
+            radii = [(p.position.x**2 + p.position.y**2) ** 0.5 for p in last.poses]
             assert all(r <= 10.5 for r in radii) and max(radii) > 1.0  # on the swap, from the circle of 10 m
         finally:
             if view.poll() is None:

@@ -63,18 +63,27 @@ def test_every_message_decodes_as_the_plain_field_loop_does_and_round_trips(case
     name = data.draw(st.sampled_from([f.name for f in wire.FIELDS[cls]]))
     dropped = {k: v for k, v in body.items() if k != name}
     assert outcome(lambda b: wire.BUILDERS[cls](b, key), dropped) == outcome(
-        lambda b: reference_build(cls, b, key), dropped)
+        lambda b: reference_build(cls, b, key), dropped
+    )
     spoilt = {**body, name: data.draw(BAD)}
     assert outcome(lambda b: wire.BUILDERS[cls](b, key), spoilt) == outcome(
-        lambda b: reference_build(cls, b, key), spoilt)
+        lambda b: reference_build(cls, b, key), spoilt
+    )
     other = data.draw(st.sampled_from([f.name for f in wire.FIELDS[cls]]))  # spoilt and another dropped:
     both = {k: v for k, v in spoilt.items() if k != other}  # the first field in order decides
     assert outcome(lambda b: wire.BUILDERS[cls](b, key), both) == outcome(lambda b: reference_build(cls, b, key), both)
 
 
 def test_a_missing_or_bad_field_is_named_with_its_key():
-    body = {"schema": wire.SCHEMA, "type": "command", "id": "r1", "episode": "e", "tick": 3, "vel": [0.0, 1.0],
-            "version": 1}
+    body = {
+        "schema": wire.SCHEMA,
+        "type": "command",
+        "id": "r1",
+        "episode": "e",
+        "tick": 3,
+        "vel": [0.0, 1.0],
+        "version": 1,
+    }
     with pytest.raises(WireError, match=r"^k/cmd: command is missing field 'stamp'$"):
         wire.decode(msgpack.packb(body), "k/cmd")
     with pytest.raises(WireError, match=r"^k/cmd: command field 'vel': nan is not finite$"):
@@ -84,8 +93,19 @@ def test_a_missing_or_bad_field_is_named_with_its_key():
 
 
 def test_absent_fields_take_their_defaults_and_each_message_its_own_dict():
-    body = {"schema": wire.SCHEMA, "type": "episode", "episode": "e", "task": "antipodal", "order": "synchronous",
-            "steps": 1, "ids": ["r0"], "controller": None, "version": 1, "realtime": False, "rate_hz": 10.0}
+    body = {
+        "schema": wire.SCHEMA,
+        "type": "episode",
+        "episode": "e",
+        "task": "antipodal",
+        "order": "synchronous",
+        "steps": 1,
+        "ids": ["r0"],
+        "controller": None,
+        "version": 1,
+        "realtime": False,
+        "rate_hz": 10.0,
+    }
     a, b = (wire.decode(msgpack.packb(body)) for _ in range(2))
     assert a.sensing == "robots" and a.scenario == {} and a.scenario is not b.scenario
 
@@ -93,14 +113,38 @@ def test_absent_fields_take_their_defaults_and_each_message_its_own_dict():
 def test_the_bytes_keep_their_form_numpy_values_included():
     """A payload is the map {schema, type, fields in declared order}; numpy scalars travel as plain
     numbers and arrays as {shape, f8}; nested messages as their own maps."""
-    cmd = wire.Command(id="r1", episode="e", tick=np.int64(7), vel=(np.float64(0.5), 1.0), version=2,
-                       stamp=3.0, realtime=np.bool_(True))
-    raw = msgpack.packb({"schema": wire.SCHEMA, "type": "command", "id": "r1", "episode": "e", "tick": 7,
-                         "vel": [0.5, 1.0], "version": 2, "stamp": 3.0, "realtime": True}, use_bin_type=True)
+    cmd = wire.Command(
+        id="r1",
+        episode="e",
+        tick=np.int64(7),
+        vel=(np.float64(0.5), 1.0),
+        version=2,
+        stamp=3.0,
+        realtime=np.bool_(True),
+    )
+    raw = msgpack.packb(
+        {
+            "schema": wire.SCHEMA,
+            "type": "command",
+            "id": "r1",
+            "episode": "e",
+            "tick": 7,
+            "vel": [0.5, 1.0],
+            "version": 2,
+            "stamp": 3.0,
+            "realtime": True,
+        },
+        use_bin_type=True,
+    )
     assert wire.encode(cmd) == raw
     pos = np.arange(4.0).reshape(2, 2)
-    tick = wire.decode(wire.encode(wire.Tick(episode="e", tick=1, robots=None, pos=np.asfortranarray(pos), vel=pos,
-                                             env={"counters": np.zeros(3)})))
+    tick = wire.decode(
+        wire.encode(
+            wire.Tick(
+                episode="e", tick=1, robots=None, pos=np.asfortranarray(pos), vel=pos, env={"counters": np.zeros(3)}
+            )
+        )
+    )
     assert np.asarray(tick.pos).tolist() == pos.tolist() and tick.env["counters"].shape == (3,)
     assert msgpack.unpackb(wire.encode(tick))["pos"] == {"shape": [2, 2], "f8": pos.astype("<f8").tobytes()}
     state = wire.ParamsState(updates=(wire.ParamsUpdate(version=1, controller={"P": [[1.0]]}),))
@@ -111,6 +155,7 @@ def test_the_bytes_keep_their_form_numpy_values_included():
 
 def test_a_message_with_a_post_init_is_refused_at_registration():
     with pytest.raises(TypeError, match="no __post_init__"):
+
         @wire.message("bad_message", x=wire._int)
         class Bad:
             x: int
@@ -119,23 +164,74 @@ def test_a_message_with_a_post_init_is_refused_at_registration():
                 pass
 
 
-FAST = sorted({c for cls in wire.MESSAGES.values() for c in wire.CONVERTERS[cls].values() if hasattr(c, "fast")},
-              key=lambda c: c.__name__)
-NUMBERS = [0.0, -0.0, 1.5, -1.0, -1.0000001, 4.0, 4.0000001, -4.0, 1e7, 1e7 + 2, -1e7, 2.0**53, 2.0**53 * 2,
-           float("inf"), float("-inf"), float("nan"), 0, 1, -1, -2, 2**63 - 1, 2**63, True, False]
+FAST = sorted(
+    {c for cls in wire.MESSAGES.values() for c in wire.CONVERTERS[cls].values() if hasattr(c, "fast")},
+    key=lambda c: c.__name__,
+)
+NUMBERS = [
+    0.0,
+    -0.0,
+    1.5,
+    -1.0,
+    -1.0000001,
+    4.0,
+    4.0000001,
+    -4.0,
+    1e7,
+    1e7 + 2,
+    -1e7,
+    2.0**53,
+    2.0**53 * 2,
+    float("inf"),
+    float("-inf"),
+    float("nan"),
+    0,
+    1,
+    -1,
+    -2,
+    2**63 - 1,
+    2**63,
+    True,
+    False,
+]
+
 
 def _arr(shape, values, **extra) -> dict:
     return {"shape": shape, "f8": np.asarray(values, dtype="<f8").tobytes(), **extra}
 
 
-ARRAYS = [_arr([2, 2], [0.5, -1.0, 2.0, 3.0]), _arr([0, 2], []), _arr([3, 2], np.arange(6.0)), _arr([2], [1.0, 2.0]),
-          _arr([2, 2], [1.0, float("nan"), 0.0, 0.0]), _arr([1, 2], [float("inf"), 0.0]),
-          _arr([1, 2], [1e308, 1e308]),  # finite, but the sum overflows: the converter decides
-          _arr([2, 2], [1.0, 2.0]), _arr([True, 2], [1.0, 2.0]), _arr([-1, -2], [1.0, 2.0]), _arr([1.0, 2], [0.0, 0.0]),
-          _arr([1, 2], [0.0, 0.0], extra=1), {"shape": [1, 2], "f8": [0.0, 0.0]}, {"shape": (1, 2), "f8": bytes(16)},
-          {"f8": bytes(16), "shape": [1, 2]}, {"shape": [1, 2]}]
-VALUES = [*NUMBERS, "r1", "", None, b"x", [1.0, 2.0], (1.0, 2.0), [1.0], [1.0, 2.0, 3.0], [1, 2.0],
-          *([a, b] for a in NUMBERS[:16] for b in (0.5, float("nan"), 1e7 + 2)), *ARRAYS]
+ARRAYS = [
+    _arr([2, 2], [0.5, -1.0, 2.0, 3.0]),
+    _arr([0, 2], []),
+    _arr([3, 2], np.arange(6.0)),
+    _arr([2], [1.0, 2.0]),
+    _arr([2, 2], [1.0, float("nan"), 0.0, 0.0]),
+    _arr([1, 2], [float("inf"), 0.0]),
+    _arr([1, 2], [1e308, 1e308]),  # finite, but the sum overflows: the converter decides
+    _arr([2, 2], [1.0, 2.0]),
+    _arr([True, 2], [1.0, 2.0]),
+    _arr([-1, -2], [1.0, 2.0]),
+    _arr([1.0, 2], [0.0, 0.0]),
+    _arr([1, 2], [0.0, 0.0], extra=1),
+    {"shape": [1, 2], "f8": [0.0, 0.0]},
+    {"shape": (1, 2), "f8": bytes(16)},
+    {"f8": bytes(16), "shape": [1, 2]},
+    {"shape": [1, 2]},
+]
+VALUES = [
+    *NUMBERS,
+    "r1",
+    "",
+    None,
+    b"x",
+    [1.0, 2.0],
+    (1.0, 2.0),
+    [1.0],
+    [1.0, 2.0, 3.0],
+    [1, 2.0],
+    *([a, b] for a in NUMBERS[:16] for b in (0.5, float("nan"), 1e7 + 2)),
+    *ARRAYS,
+]
 
 
 @pytest.mark.parametrize("conv", FAST, ids=lambda c: c.__name__)

@@ -10,6 +10,22 @@ from .clock import Clock, ManualClock, SystemClock
 from .config import DEFAULT_ENDPOINT, MODES, ZenohOptions, add_zenoh_arguments, free_endpoint, options_from_args
 from .process import StopFlag, instance_id, setup_logging, watch_parent
 
-__all__ = ["DEFAULT_ENDPOINT", "MODES", "Bus", "Clock", "ManualClock", "StopFlag", "SystemClock", "WarnOnce",
-           "ZenohOptions", "add_zenoh_arguments", "answers", "decode_or_warn", "free_endpoint", "instance_id",
-           "options_from_args", "setup_logging", "watch_parent"]
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "MODES",
+    "Bus",
+    "Clock",
+    "ManualClock",
+    "StopFlag",
+    "SystemClock",
+    "WarnOnce",
+    "ZenohOptions",
+    "add_zenoh_arguments",
+    "answers",
+    "decode_or_warn",
+    "free_endpoint",
+    "instance_id",
+    "options_from_args",
+    "setup_logging",
+    "watch_parent",
+]

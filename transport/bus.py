@@ -28,8 +28,9 @@ class Bus:
             self.session = zenoh.open(conf)
         except zenoh.ZError as e:
             where = ", ".join(options.listen or options.connect) or "the configured endpoints"
-            raise TransportError(f"cannot open a Zenoh {options.mode} session on {where}: "
-                                 f"{str(e).split(' at /')[0]}") from None
+            raise TransportError(
+                f"cannot open a Zenoh {options.mode} session on {where}: {str(e).split(' at /')[0]}"
+            ) from None
         self.faults = Faults()
         self._handles: list = []
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -43,8 +44,7 @@ class Bus:
             if pub is None:
                 cc = zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP
                 prio = zenoh.Priority.INTERACTIVE_HIGH if reliable else zenoh.Priority.DATA
-                pub = self.session.declare_publisher(key, congestion_control=cc, priority=prio,
-                                                     express=False)
+                pub = self.session.declare_publisher(key, congestion_control=cc, priority=prio, express=False)
                 self._publishers[key] = pub
             return pub
 
@@ -111,14 +111,16 @@ class Bus:
     def watch_alive(self, keyexpr: str, callback: Callable[[str, bool], None]):
         """callback(key, alive) for every liveliness token matching keyexpr, present ones first."""
         sub = self.session.liveliness().declare_subscriber(
-            keyexpr, lambda s: callback(str(s.key_expr), s.kind == zenoh.SampleKind.PUT), history=True)
+            keyexpr, lambda s: callback(str(s.key_expr), s.kind == zenoh.SampleKind.PUT), history=True
+        )
         self._handles.append(sub)
         return sub
 
     def alive_now(self, keyexpr: str, timeout_s: float = 1.0) -> list[str]:
         """The liveliness tokens matching keyexpr right now."""
-        return [str(r.ok.key_expr) for r in self.session.liveliness().get(keyexpr, timeout=timeout_s)
-                if r.ok is not None]
+        return [
+            str(r.ok.key_expr) for r in self.session.liveliness().get(keyexpr, timeout=timeout_s) if r.ok is not None
+        ]
 
     def serve(self, keyexpr: str, q: queue.SimpleQueue | queue.Queue):
         """Declare a queryable that hands each zenoh.Query to a queue (reply from the main loop,
@@ -127,8 +129,9 @@ class Bus:
         self._handles.append(qab)
         return qab
 
-    def query(self, selector: str, payload: bytes | None = None,
-              timeout_s: float = 10.0) -> list[tuple[str, bytes | None, str | None]]:
+    def query(
+        self, selector: str, payload: bytes | None = None, timeout_s: float = 10.0
+    ) -> list[tuple[str, bytes | None, str | None]]:
         """Send a query; [(key, payload, error)] of the replies received within timeout_s."""
         out: list[tuple[str, bytes | None, str | None]] = []
         for reply in self.session.get(selector, payload=payload, timeout=timeout_s):
@@ -189,8 +192,11 @@ def answers(bus, selector: str, expect, warn: WarnOnce, timeout_s: float = 2.0) 
 def robot_states(bus, keys, warn: WarnOnce, timeout_s: float = 2.0) -> dict:
     """{id: wire.Status} of every live robot of a swarm (``keys``); a reply that speaks for
     another robot than its key names is dropped."""
-    return {st.id: st for key, st in answers(bus, keys.all_states(), wire.Status, warn, timeout_s)
-            if keys.speaks_for(key, st.id)}
+    return {
+        st.id: st
+        for key, st in answers(bus, keys.all_states(), wire.Status, warn, timeout_s)
+        if keys.speaks_for(key, st.id)
+    }
 
 
 def decode_or_warn(payload: bytes, key: str, expect, warn: WarnOnce):

@@ -72,8 +72,13 @@ class ZenohOptions:
             if plain:
                 raise UserError(f"endpoint {plain[0]}: with an identity every endpoint is tls/HOST:PORT")
             i = self.identity
-            tls = {"root_ca_certificate": str(i.ca), "enable_mtls": True, "verify_name_on_connect": True,
-                   "connect_private_key": str(i.key), "connect_certificate": str(i.cert)}
+            tls = {
+                "root_ca_certificate": str(i.ca),
+                "enable_mtls": True,
+                "verify_name_on_connect": True,
+                "connect_private_key": str(i.key),
+                "connect_certificate": str(i.cert),
+            }
             if self.mode == "router":
                 tls.update({"listen_private_key": str(i.key), "listen_certificate": str(i.cert)})
             conf.insert_json5("transport/link/tls", json.dumps(tls))
@@ -85,23 +90,40 @@ class ZenohOptions:
 def add_zenoh_arguments(p, mode: str = "client") -> None:
     """The Zenoh flags every role accepts."""
     g = p.add_argument_group("zenoh")
-    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help=f"endpoint to connect to (default for clients: {DEFAULT_ENDPOINT})")
-    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help=f"endpoint to listen on (default for the world/router: {DEFAULT_ENDPOINT})")
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help=f"endpoint to connect to (default for clients: {DEFAULT_ENDPOINT})",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on (default for the world/router: {DEFAULT_ENDPOINT})",
+    )
     g.add_argument("--zenoh-mode", choices=MODES, default=mode, help=f"zenoh mode (default {mode})")
     g.add_argument("--zenoh-config", metavar="FILE.json5", help="Zenoh config file (TLS, ACL, ...)")
-    g.add_argument("--scouting", action="store_true",
-                   help="enable multicast scouting and gossip (off by default)")
-    g.add_argument("--identity", metavar="DIR", default=os.environ.get(IDENTITY_ENV),
-                   help=f"this participant's identity folder from 'lcv pki init' (mutual TLS; also ${IDENTITY_ENV}). "
-                        "Tools find a swarm started on this machine, and their identity, by --swarm alone")
-    g.add_argument("--insecure", action="store_true",
-                   help="plain TCP without identities: anyone who reaches the port can command the robots")
+    g.add_argument("--scouting", action="store_true", help="enable multicast scouting and gossip (off by default)")
+    g.add_argument(
+        "--identity",
+        metavar="DIR",
+        default=os.environ.get(IDENTITY_ENV),
+        help=f"this participant's identity folder from 'lcv pki init' (mutual TLS; also ${IDENTITY_ENV}). "
+        "Tools find a swarm started on this machine, and their identity, by --swarm alone",
+    )
+    g.add_argument(
+        "--insecure",
+        action="store_true",
+        help="plain TCP without identities: anyone who reaches the port can command the robots",
+    )
 
 
-def options_from_args(args, role: str | None = None, acl: dict | None = None,
-                      require_trust: bool = False) -> ZenohOptions:
+def options_from_args(
+    args, role: str | None = None, acl: dict | None = None, require_trust: bool = False
+) -> ZenohOptions:
     """The Zenoh options of a command. Without --connect, --identity or --insecure, a tool
     (``role``: operator, observer, tuner) finds a swarm running on this machine by its name and
     joins it with that swarm's identity for its role. ``require_trust`` (the world, an agent):
@@ -109,8 +131,10 @@ def options_from_args(args, role: str | None = None, acl: dict | None = None,
     listen, connect = tuple(args.listen), tuple(args.connect)
     identity = None
     if require_trust and not (args.identity or getattr(args, "insecure", False)):
-        raise UserError("no --identity: give this process its identity (lcv pki init DIR --robots ...; "
-                        "--identity DIR/NAME), or pass --insecure to run on plain TCP")
+        raise UserError(
+            "no --identity: give this process its identity (lcv pki init DIR --robots ...; "
+            "--identity DIR/NAME), or pass --insecure to run on plain TCP"
+        )
     if getattr(args, "insecure", False):
         if args.identity:
             raise UserError("--insecure and --identity exclude each other")
@@ -123,9 +147,11 @@ def options_from_args(args, role: str | None = None, acl: dict | None = None,
         entry = find_swarm(args.swarm)
         if entry is None:
             others = running_swarms()
-            raise EpisodeError(f"no swarm '{args.swarm}' is running on this machine"
-                               + (f" (running: {', '.join(others)})" if others else "")
-                               + "; for a swarm elsewhere pass --connect ENDPOINT (and --identity DIR)")
+            raise EpisodeError(
+                f"no swarm '{args.swarm}' is running on this machine"
+                + (f" (running: {', '.join(others)})" if others else "")
+                + "; for a swarm elsewhere pass --connect ENDPOINT (and --identity DIR)"
+            )
         connect = (entry["endpoint"],)
         if entry.get("pki"):
             identity = Identity.load(Path(entry["pki"]) / role)
@@ -134,9 +160,15 @@ def options_from_args(args, role: str | None = None, acl: dict | None = None,
         listen = (default,)
     if args.zenoh_mode != "router" and not connect and not args.zenoh_config and not args.scouting:
         connect = (default,)
-    return ZenohOptions(mode=args.zenoh_mode, listen=listen, connect=connect, scouting=args.scouting,
-                        config_file=args.zenoh_config, identity=identity,
-                        acl=acl if identity is not None and args.zenoh_mode == "router" else None)
+    return ZenohOptions(
+        mode=args.zenoh_mode,
+        listen=listen,
+        connect=connect,
+        scouting=args.scouting,
+        config_file=args.zenoh_config,
+        identity=identity,
+        acl=acl if identity is not None and args.zenoh_mode == "router" else None,
+    )
 
 
 def free_endpoint(host: str = "127.0.0.1", scheme: str = "tcp") -> str:

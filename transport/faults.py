@@ -34,8 +34,7 @@ class Faults:
             first = key not in self.oversized
             self.oversized[key] = self.oversized.get(key, 0) + 1
         if first:
-            log.warning("%s: dropped a message of %d bytes (limit %d) before decoding", key, size,
-                        MAX_MESSAGE_BYTES)
+            log.warning("%s: dropped a message of %d bytes (limit %d) before decoding", key, size, MAX_MESSAGE_BYTES)
         return False
 
     def error(self, key: str, e: BaseException) -> None:
@@ -43,12 +42,18 @@ class Faults:
             first = key not in self.errors
             self.errors[key] = self.errors.get(key, 0) + 1
         if first:
-            log.error("%s: a handler failed (%s: %s); the message is dropped, the process goes on", key,
-                      type(e).__name__, e, exc_info=e)
+            log.error(
+                "%s: a handler failed (%s: %s); the message is dropped, the process goes on",
+                key,
+                type(e).__name__,
+                e,
+                exc_info=e,
+            )
 
 
 def guard(callback: Callable[[str, bytes], None], faults: Faults) -> Callable[[str, bytes], None]:
     """callback(key, payload) that drops oversized payloads and survives its own exceptions."""
+
     def guarded(key: str, payload: bytes) -> None:
         if not faults.fits(key, payload):
             return
@@ -56,4 +61,5 @@ def guard(callback: Callable[[str, bytes], None], faults: Faults) -> Callable[[s
             callback(key, payload)
         except Exception as e:  # a handler bug must not kill the process or a zenoh thread
             faults.error(key, e)
+
     return guarded

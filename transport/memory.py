@@ -98,8 +98,7 @@ class MemoryBus:
     def put(self, key: str, payload: bytes, reliable: bool = True) -> None:
         with self.network.lock:
             self.network.puts.append((key, payload))
-            subs = [h for h in self.network.handles("sub") + self.network.handles("pull")
-                    if _matches(h.keyexpr, key)]
+            subs = [h for h in self.network.handles("sub") + self.network.handles("pull") if _matches(h.keyexpr, key)]
         for h in subs:
             if h.kind == "pull" and h.ring is not None:
                 h.ring.append(_Sample(key, payload))
@@ -159,8 +158,9 @@ class MemoryBus:
     def serve(self, keyexpr: str, q: queue.SimpleQueue | queue.Queue):
         return self._add(_Handle(self, "queryable", keyexpr, target=q))
 
-    def query(self, selector: str, payload: bytes | None = None,
-              timeout_s: float = 10.0) -> list[tuple[str, bytes | None, str | None]]:
+    def query(
+        self, selector: str, payload: bytes | None = None, timeout_s: float = 10.0
+    ) -> list[tuple[str, bytes | None, str | None]]:
         """Hand a query to every matching queryable; the replies of those that answer (reply,
         then drop) within timeout_s."""
         deadline = time.monotonic() + timeout_s

@@ -34,7 +34,7 @@ def robot_identity(rid: str) -> str:
 def role_of(name: str) -> tuple[str, str | None]:
     """(role, robot id or None) of an identity name."""
     if name.startswith(ROBOT_PREFIX):
-        return "robot", name[len(ROBOT_PREFIX):]
+        return "robot", name[len(ROBOT_PREFIX) :]
     if name in ROLES:
         return name, None
     raise ConfigError(f"identity {name!r}: not a role of lcv ({', '.join(ROLES)}, robot-<id>)")
@@ -59,8 +59,9 @@ class Identity:
             raise UserError(f"--identity {folder}: missing {', '.join(missing)} (make one with lcv pki init)")
         if files["key.pem"].stat().st_mode & 0o077:
             raise UserError(f"--identity {folder}: key.pem is readable by others; chmod 600 it")
-        return cls(name=common_name(files["cert.pem"]), cert=files["cert.pem"], key=files["key.pem"],
-                   ca=files["ca.pem"])
+        return cls(
+            name=common_name(files["cert.pem"]), cert=files["cert.pem"], key=files["key.pem"], ca=files["ca.pem"]
+        )
 
 
 def common_name(cert_file: Path) -> str:
@@ -85,7 +86,7 @@ def _der(data: bytes, at: int) -> tuple[int, int, int]:
     at += 2
     if n & 0x80:  # long form: the next n & 0x7f bytes are the length
         k = n & 0x7F
-        n = int.from_bytes(data[at:at + k], "big")
+        n = int.from_bytes(data[at : at + k], "big")
         at += k
     if at + n > len(data):
         raise ValueError("truncated DER")
@@ -110,7 +111,7 @@ def der_common_name(der: bytes) -> str:
     while at < subject_end:  # RDN sets of (OID, value) sequences
         _, set_start, set_end = _der(der, at)
         _, seq, _ = _der(der, set_start)
-        if der[seq:seq + len(_CN_OID)] == _CN_OID:
+        if der[seq : seq + len(_CN_OID)] == _CN_OID:
             _, value, value_end = _der(der, seq + len(_CN_OID))
             return der[value:value_end].decode("utf-8")
         at = set_end
@@ -123,8 +124,12 @@ def _private_dir(path: Path) -> Path:
     return path
 
 
-def init(folder: str | Path, robots: list[str] | tuple[str, ...], days: int = 365,
-         hosts: tuple[str, ...] = ("localhost", "127.0.0.1")) -> list[str]:
+def init(
+    folder: str | Path,
+    robots: list[str] | tuple[str, ...],
+    days: int = 365,
+    hosts: tuple[str, ...] = ("localhost", "127.0.0.1"),
+) -> list[str]:
     """Make (or complete) a PKI in ``folder``: the authority if there is none, then every missing
     identity of the roles and robots. Idempotent: existing identities are kept. ``hosts``: the
     names and addresses the world's (the router's) certificate is valid for; clients check it,
@@ -143,21 +148,38 @@ def init(folder: str | Path, robots: list[str] | tuple[str, ...], days: int = 36
     ca_cert_file, ca_key_file = folder / "ca.pem", folder / "ca.key"
     made = []
     if ca_cert_file.exists() != ca_key_file.exists():
-        raise UserError(f"{folder}: has one of ca.pem and ca.key but not the other (removed by hand?); if no "
-                        "robot holds an identity from it, remove the folder and run lcv pki init again")
+        raise UserError(
+            f"{folder}: has one of ca.pem and ca.key but not the other (removed by hand?); if no "
+            "robot holds an identity from it, remove the folder and run lcv pki init again"
+        )
     if not ca_cert_file.exists():
         new_key = ec.generate_private_key(ec.SECP256R1())
         authority = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "lcv-swarm authority")])
-        ca = (x509.CertificateBuilder().subject_name(authority).issuer_name(authority)
-              .public_key(new_key.public_key())
-              .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(minutes=5))
-              .not_valid_after(now + datetime.timedelta(days=days))
-              .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-              .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
-                                           content_commitment=False, key_encipherment=False,
-                                           data_encipherment=False, key_agreement=False, encipher_only=False,
-                                           decipher_only=False), critical=True)
-              .sign(new_key, hashes.SHA256()))
+        ca = (
+            x509.CertificateBuilder()
+            .subject_name(authority)
+            .issuer_name(authority)
+            .public_key(new_key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(
+                x509.KeyUsage(
+                    digital_signature=True,
+                    key_cert_sign=True,
+                    crl_sign=True,
+                    content_commitment=False,
+                    key_encipherment=False,
+                    data_encipherment=False,
+                    key_agreement=False,
+                    encipher_only=False,
+                    decipher_only=False,
+                ),
+                critical=True,
+            )
+            .sign(new_key, hashes.SHA256())
+        )
         key_pem = new_key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
         key_tmp = files.stage_file(ca_key_file, key_pem, 0o600)
         try:
@@ -185,21 +207,31 @@ def init(folder: str | Path, robots: list[str] | tuple[str, ...], days: int = 36
             continue
         _private_dir(d)
         key = ec.generate_private_key(ec.SECP256R1())
-        builder = (x509.CertificateBuilder()
-                   .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
-                   .issuer_name(ca.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
-                   .not_valid_before(now - datetime.timedelta(minutes=5))
-                   .not_valid_after(now + datetime.timedelta(days=days))
-                   .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-                   .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
-                                                         ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False))
+        builder = (
+            x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+            .issuer_name(ca.subject)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(
+                x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                critical=False,
+            )
+        )
         own_name = [x509.DNSName(f"{name}.lcv.invalid")]  # never a host: only the world can be the router
-        builder = builder.add_extension(x509.SubjectAlternativeName(sans if name == "world" else own_name),
-                                        critical=False)
+        builder = builder.add_extension(
+            x509.SubjectAlternativeName(sans if name == "world" else own_name), critical=False
+        )
         cert = builder.sign(ca_key, hashes.SHA256())
         # each file whole (a killed init tears none); the certificate last: an identity is whole once it has one
-        files.write_text_atomic(d / "key.pem", key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
-                                                                serialization.NoEncryption()), 0o600)
+        files.write_text_atomic(
+            d / "key.pem",
+            key.private_bytes(pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()),
+            0o600,
+        )
         files.write_text_atomic(d / "ca.pem", ca_cert_file.read_bytes(), 0o644)
         files.write_text_atomic(d / "cert.pem", cert.public_bytes(pem), 0o644)
         made.append(name)

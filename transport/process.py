@@ -20,6 +20,7 @@ class StopFlag:
     def install(self) -> StopFlag:
         def handler(signum, frame):
             self.event.set()
+
         signal.signal(signal.SIGTERM, handler)
         signal.signal(signal.SIGINT, handler)
         signal.signal(signal.SIGHUP, handler)
@@ -42,8 +43,12 @@ def instance_id() -> str:
 
 def setup_logging(name: str, verbose: bool) -> None:
     """One-line log records on stderr, tagged with the process role (``agent[r3]``, ``world``)."""
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, stream=sys.stderr,
-                        format=f"%(asctime)s {name} %(levelname)s %(message)s", datefmt="%H:%M:%S")
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING,
+        stream=sys.stderr,
+        format=f"%(asctime)s {name} %(levelname)s %(message)s",
+        datefmt="%H:%M:%S",
+    )
 
 
 def watch_parent(parent_pid: int | None, stop: StopFlag, what: str, log: logging.Logger) -> None:

@@ -92,8 +92,17 @@ class Endpoint:
     qos: str = DEFAULT_QOS
 
     def token(self) -> str:
-        parts = [ADMIN_SPACE, str(self.domain), self.zid, self.nid, self.id, self.kind,
-                 mangle(self.enclave), mangle(self.namespace), mangle(self.node)]
+        parts = [
+            ADMIN_SPACE,
+            str(self.domain),
+            self.zid,
+            self.nid,
+            self.id,
+            self.kind,
+            mangle(self.enclave),
+            mangle(self.namespace),
+            mangle(self.node),
+        ]
         if self.kind != "NN":
             parts += [mangle(self.topic), mangle(self.dds_type), mangle(self.type_hash), self.qos]
         return "/".join(parts)
@@ -108,25 +117,49 @@ class Endpoint:
         rmw_zenoh older than its Zenoh 1.x generation, or not rmw_zenoh at all)."""
         parts = token.split("/")
         if parts[0] != ADMIN_SPACE or len(parts) < 9 or parts[5] not in ENTITY_KINDS or not parts[1].isdigit():
-            raise WireError(f"liveliness token {token!r} is not an rmw_zenoh entity of the Zenoh 1.x "
-                            f"generation (@ros2_lv/<domain>/<zid>/<nid>/<id>/<kind>/...)")
+            raise WireError(
+                f"liveliness token {token!r} is not an rmw_zenoh entity of the Zenoh 1.x "
+                f"generation (@ros2_lv/<domain>/<zid>/<nid>/<id>/<kind>/...)"
+            )
         kind = parts[5]
         if kind != "NN" and len(parts) != TOKEN_PARTS:
             raise WireError(f"liveliness token {token!r}: {len(parts)} parts, rmw_zenoh's have {TOKEN_PARTS}")
         topic = parts[9:12] if kind != "NN" else ["", "", ""]
-        return cls(domain=int(parts[1]), zid=parts[2], nid=parts[3], id=parts[4], kind=kind,
-                   enclave=demangle(parts[6]), namespace=demangle(parts[7]), node=demangle(parts[8]),
-                   topic=demangle(topic[0]), dds_type=demangle(topic[1]), type_hash=demangle(topic[2]),
-                   qos=parts[12] if kind != "NN" else DEFAULT_QOS)
+        return cls(
+            domain=int(parts[1]),
+            zid=parts[2],
+            nid=parts[3],
+            id=parts[4],
+            kind=kind,
+            enclave=demangle(parts[6]),
+            namespace=demangle(parts[7]),
+            node=demangle(parts[8]),
+            topic=demangle(topic[0]),
+            dds_type=demangle(topic[1]),
+            type_hash=demangle(topic[2]),
+            qos=parts[12] if kind != "NN" else DEFAULT_QOS,
+        )
 
 
-def node_with(kind: str, domain: int, zid: str, node: str, topic: str, dds: str, type_hash: str
-              ) -> tuple[Endpoint, Endpoint]:
+def node_with(
+    kind: str, domain: int, zid: str, node: str, topic: str, dds: str, type_hash: str
+) -> tuple[Endpoint, Endpoint]:
     """A node in the root namespace and one publisher (kind MP) or subscription (MS) of it, as
     rmw_zenoh declares them: declare both tokens so the ROS graph shows the entity."""
     n = Endpoint(domain=domain, zid=zid, nid="0", id="0", kind="NN", enclave="/", namespace="/", node=node)
-    entity = Endpoint(domain=domain, zid=zid, nid="0", id="1", kind=kind, enclave="/", namespace="/", node=node,
-                      topic=topic, dds_type=dds, type_hash=type_hash)
+    entity = Endpoint(
+        domain=domain,
+        zid=zid,
+        nid="0",
+        id="1",
+        kind=kind,
+        enclave="/",
+        namespace="/",
+        node=node,
+        topic=topic,
+        dds_type=dds,
+        type_hash=type_hash,
+    )
     return n, entity
 
 
@@ -155,7 +188,7 @@ def parse_attachment(data: bytes | None, size: int) -> tuple[int, int, bytes]:
     n, at = _leb128(data, 16)
     if n != size or len(data) < at + n:
         raise WireError(f"attachment GID of {n} bytes ({len(data) - at} present); this distribution's is {size}")
-    return seq, stamp, data[at:at + n]
+    return seq, stamp, data[at : at + n]
 
 
 def _leb128(data: bytes, at: int) -> tuple[int, int]:
@@ -194,8 +227,13 @@ def type_hash(ros: str, distro: str) -> str:
     return NO_TYPE_HASH if distro == "humble" else _typestore().hash_rihs01(ros)
 
 
-def twist_cdr(linear: tuple[float, float, float], angular: tuple[float, float, float], stamped: bool = False,
-              stamp_ns: int = 0, frame_id: str = "") -> bytes:
+def twist_cdr(
+    linear: tuple[float, float, float],
+    angular: tuple[float, float, float],
+    stamped: bool = False,
+    stamp_ns: int = 0,
+    frame_id: str = "",
+) -> bytes:
     """A geometry_msgs Twist (or TwistStamped) as CDR bytes with the encapsulation header."""
     ts = _typestore()
     V, T = ts.types["geometry_msgs/msg/Vector3"], ts.types[TWIST]
@@ -203,8 +241,9 @@ def twist_cdr(linear: tuple[float, float, float], angular: tuple[float, float, f
     if not stamped:
         return bytes(ts.serialize_cdr(twist, TWIST))
     Header, Time = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
-    msg = ts.types[TWIST_STAMPED](header=Header(stamp=Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9),
-                                                frame_id=frame_id), twist=twist)
+    msg = ts.types[TWIST_STAMPED](
+        header=Header(stamp=Time(sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9), frame_id=frame_id), twist=twist
+    )
     return bytes(ts.serialize_cdr(msg, TWIST_STAMPED))
 
 

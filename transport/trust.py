@@ -45,31 +45,50 @@ def acl(swarm: str, robots: tuple[str, ...] | list[str]) -> dict:
     P = k.prefix
     rules: list[dict] = [
         # everyone may subscribe, and receive what is published, replied or declared in the swarm
-        {"id": "read", "permission": "allow", "flows": ["ingress"],
-         "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
-         "key_exprs": [f"{P}/**"]},
-        {"id": "receive", "permission": "allow", "flows": ["egress"], "messages": READ,
-         "key_exprs": [f"{P}/**"]},
-        {"id": "ask-state", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
-         "key_exprs": [k.params_state, k.estop_state, k.all_states(), k.world_state]},
-        {"id": "operator-act", "permission": "allow", "flows": ["ingress"], "messages": ["put", "query"],
-         "key_exprs": [k.params, f"{P}/robot/*/params", k.estop, k.run]},
-        {"id": "tuner-run", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
-         "key_exprs": [k.run]},
+        {
+            "id": "read",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+            "key_exprs": [f"{P}/**"],
+        },
+        {"id": "receive", "permission": "allow", "flows": ["egress"], "messages": READ, "key_exprs": [f"{P}/**"]},
+        {
+            "id": "ask-state",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["query"],
+            "key_exprs": [k.params_state, k.estop_state, k.all_states(), k.world_state],
+        },
+        {
+            "id": "operator-act",
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["put", "query"],
+            "key_exprs": [k.params, f"{P}/robot/*/params", k.estop, k.run],
+        },
+        {"id": "tuner-run", "permission": "allow", "flows": ["ingress"], "messages": ["query"], "key_exprs": [k.run]},
     ]
     subjects = [{"id": name, "cert_common_names": [name]} for name in ("operator", "tuner", "observer")]
-    policies = [{"rules": ["read", "receive", "ask-state", "operator-act"], "subjects": ["operator"]},
-                {"rules": ["read", "receive", "ask-state", "tuner-run"], "subjects": ["tuner"]},
-                {"rules": ["read", "receive", "ask-state"], "subjects": ["observer"]}]
+    policies = [
+        {"rules": ["read", "receive", "ask-state", "operator-act"], "subjects": ["operator"]},
+        {"rules": ["read", "receive", "ask-state", "tuner-run"], "subjects": ["tuner"]},
+        {"rules": ["read", "receive", "ask-state"], "subjects": ["observer"]},
+    ]
     for rid in robots:
         name = robot_identity(rid)
-        rules.append({"id": f"{name}-act", "permission": "allow", "flows": ["ingress"],
-                      "messages": ["put", "liveliness_token", "declare_queryable", "reply"],
-                      "key_exprs": [f"{P}/robot/{rid}/**", f"{P}/alive/robot/{rid}/**"]})
+        rules.append(
+            {
+                "id": f"{name}-act",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["put", "liveliness_token", "declare_queryable", "reply"],
+                "key_exprs": [f"{P}/robot/{rid}/**", f"{P}/alive/robot/{rid}/**"],
+            }
+        )
         subjects.append({"id": name, "cert_common_names": [name]})
         policies.append({"rules": ["read", "receive", "ask-state", f"{name}-act"], "subjects": [name]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
 # --- the registry of swarms running on this machine -----------------------------------------------
@@ -87,8 +106,10 @@ def swarm_dir(swarm: str) -> Path:
 
 def already_running(swarm: str, by: str) -> UserError:
     """The error for a second swarm of a name on one machine; ``by``: what runs the first."""
-    return UserError(f"swarm {swarm!r} is already running on this machine ({by}); stop it first (lcv status "
-                     f"--swarm {swarm} shows it), or pick another name with --swarm")
+    return UserError(
+        f"swarm {swarm!r} is already running on this machine ({by}); stop it first (lcv status "
+        f"--swarm {swarm} shows it), or pick another name with --swarm"
+    )
 
 
 def claim_swarm(swarm: str) -> int:
@@ -129,8 +150,10 @@ def claim_swarm(swarm: str) -> int:
                     leftover.unlink()
             return fd
         os.close(fd)
-    raise UserError(f"swarm {swarm!r}: its state folder {swarm_dir(swarm)} keeps changing; is another launcher "
-                    "starting and stopping it?")
+    raise UserError(
+        f"swarm {swarm!r}: its state folder {swarm_dir(swarm)} keeps changing; is another launcher "
+        "starting and stopping it?"
+    )
 
 
 def release_swarm(swarm: str, claim: int) -> None:
@@ -186,8 +209,9 @@ def register_swarm(swarm: str, endpoint: str, pki: Path | None, pid: int) -> Pat
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)
     f = d / "swarm.json"
-    write_text_atomic(f, json.dumps({"swarm": swarm, "endpoint": endpoint, "pki": None if pki is None else str(pki),
-                                     "pid": pid}))
+    write_text_atomic(
+        f, json.dumps({"swarm": swarm, "endpoint": endpoint, "pki": None if pki is None else str(pki), "pid": pid})
+    )
     return f
 
 
@@ -218,5 +242,6 @@ def find_swarm(swarm: str) -> dict | None:
 
 def running_swarms() -> list[str]:
     """Names of the swarms whose launchers are alive on this machine."""
-    return sorted(d.name for d in state_dir().iterdir()
-                  if d.is_dir() and NAME_RE.match(d.name) and find_swarm(d.name) is not None)
+    return sorted(
+        d.name for d in state_dir().iterdir() if d.is_dir() and NAME_RE.match(d.name) and find_swarm(d.name) is not None
+    )

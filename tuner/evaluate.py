@@ -44,10 +44,14 @@ class Evaluator(Protocol):
 
 
 def _summarise(task: Task, costs: np.ndarray, terms: dict[str, np.ndarray], traj0, eval_s: float) -> Evaluation:
-    return Evaluation(cost=float(costs.mean()), cost_std=float(costs.std()),
-                      costs=[float(c) for c in costs],
-                      terms={k: float(np.mean(v)) for k, v in terms.items()},
-                      metrics=task.metrics(traj0) if traj0 is not None else {}, eval_s=eval_s)
+    return Evaluation(
+        cost=float(costs.mean()),
+        cost_std=float(costs.std()),
+        costs=[float(c) for c in costs],
+        terms={k: float(np.mean(v)) for k, v in terms.items()},
+        metrics=task.metrics(traj0) if traj0 is not None else {},
+        eval_s=eval_s,
+    )
 
 
 class BatchEvaluator:
@@ -63,14 +67,22 @@ class BatchEvaluator:
         K, E = len(Ps), len(self.seeds)
         P = np.repeat(Ps, E, axis=0)  # row k * E + e: candidate k, spawn e
         pos0, vel0 = np.tile(self._pos0, (K, 1, 1)), np.tile(self._vel0, (K, 1, 1))
-        res = batch.run_parallel(self.task, self.base, pos0, vel0, P=P, order=self.order,
-                                 workers=self.workers, record=True)
+        res = batch.run_parallel(
+            self.task, self.base, pos0, vel0, P=P, order=self.order, workers=self.workers, record=True
+        )
         each = (time.perf_counter() - t0) / K
         out = []
         for k in range(K):
             rows = slice(k * E, (k + 1) * E)
-            out.append(_summarise(self.task, res.costs[rows], {t: v[rows] for t, v in res.cost_terms.items()},
-                                  res.trajectory(self.task, k * E), each))
+            out.append(
+                _summarise(
+                    self.task,
+                    res.costs[rows],
+                    {t: v[rows] for t, v in res.cost_terms.items()},
+                    res.trajectory(self.task, k * E),
+                    each,
+                )
+            )
         return out
 
 
@@ -87,8 +99,12 @@ class DistributedEvaluator:
         for P in Ps:
             t0 = time.perf_counter()
             c = self.base.with_P(P)
-            results = [result_from_reply(self.task, c, self.swarm.run_episode(
-                order=self.order, seed=s, controller=c), self.order, s) for s in self.seeds]
+            results = [
+                result_from_reply(
+                    self.task, c, self.swarm.run_episode(order=self.order, seed=s, controller=c), self.order, s
+                )
+                for s in self.seeds
+            ]
             costs = np.array([r.cost for r in results])
             terms = {t: np.array([r.cost_terms[t] for r in results]) for t in results[0].cost_terms}
             out.append(_summarise(self.task, costs, terms, results[0].trajectory, time.perf_counter() - t0))

@@ -51,22 +51,45 @@ def antipodal(out: Path, seeds=range(5), budgets=(30, 100), initial: int = 10) -
         for s in seeds:
             d = out / f"{label}-s{s}"
             t0 = time.perf_counter()
-            r = tune(task, space, opt, ev, d, calls=calls, initial=initial, seed=s, order="sequential",
-                     show_progress=False, warm_start=warm)
+            r = tune(
+                task,
+                space,
+                opt,
+                ev,
+                d,
+                calls=calls,
+                initial=initial,
+                seed=s,
+                order="sequential",
+                show_progress=False,
+                warm_start=warm,
+            )
             runs.setdefault(label, []).append(r["best_cost"])
             dirs.append(d)
             _say(f"  {label:12s} seed {s}: best {r['best_cost']:.3f} ({time.perf_counter() - t0:.1f} s)")
     # The report scores the hand-tuned P and runs the 10,000-trial Monte Carlo in [-1, 1].
-    rep = report([d for d in dirs if d.name.startswith(f"bo{max(budgets)}-")]
-                 + [d for d in dirs if d.name.startswith(("random", "cmaes"))],
-                 out / "report", mc_trials=10000)
+    rep = report(
+        [d for d in dirs if d.name.startswith(f"bo{max(budgets)}-")]
+        + [d for d in dirs if d.name.startswith(("random", "cmaes"))],
+        out / "report",
+        mc_trials=10000,
+    )
     hand, mc = rep["hand_tuned_cost"], rep["montecarlo"]
-    summary = {"task": task.id, "hand_tuned": hand, "montecarlo_10000_min": mc["min"],
-               "montecarlo_10000_median": mc["median"], "runs": {}, "report": rep["pictures"]}
+    summary = {
+        "task": task.id,
+        "hand_tuned": hand,
+        "montecarlo_10000_min": mc["min"],
+        "montecarlo_10000_median": mc["median"],
+        "runs": {},
+        "report": rep["pictures"],
+    }
     for label, best in runs.items():
-        summary["runs"][label] = {"best": best, "median": sorted(best)[len(best) // 2],
-                                  "seeds_below_hand_tuned": sum(b < hand for b in best),
-                                  "seeds_below_montecarlo_min": sum(b < mc["min"] for b in best)}
+        summary["runs"][label] = {
+            "best": best,
+            "median": sorted(best)[len(best) // 2],
+            "seeds_below_hand_tuned": sum(b < hand for b in best),
+            "seeds_below_montecarlo_min": sum(b < mc["min"] for b in best),
+        }
     return summary
 
 
@@ -86,12 +109,25 @@ def foraging(out: Path, seeds=range(3), calls: int = 60, episodes: int = 5, held
     for s in seeds:
         d = out / f"bo{calls}-warm-s{s}"
         t0 = time.perf_counter()
-        r = tune(task, space, "bo", ev, d, calls=calls, initial=10, seed=s, order="sequential",
-                 show_progress=False, warm_start=True)
+        r = tune(
+            task,
+            space,
+            "bo",
+            ev,
+            d,
+            calls=calls,
+            initial=10,
+            seed=s,
+            order="sequential",
+            show_progress=False,
+            warm_start=True,
+        )
         dirs.append(d)
         results.append(r)
-        _say(f"  foraging BO seed {s}: best mean {r['best_cost']:.0f} on the tuning spawns "
-             f"({time.perf_counter() - t0:.1f} s)")
+        _say(
+            f"  foraging BO seed {s}: best mean {r['best_cost']:.0f} on the tuning spawns "
+            f"({time.perf_counter() - t0:.1f} s)"
+        )
     fresh = list(range(1000, 1000 + held_out_n))
     controllers = {"hand_tuned": task.preset}
     for s, d in zip(seeds, dirs):
@@ -99,11 +135,17 @@ def foraging(out: Path, seeds=range(3), calls: int = 60, episodes: int = 5, held
     comparison = held_out(task, controllers, fresh, "sequential")
     for v in comparison.values():
         v.pop("costs")
-    summary = {"task": task.id, "tuning_spawns": tune_seeds, "held_out_spawns": fresh,
-               "tuned_on_tuning_spawns": [r["best_cost"] for r in results], "held_out": comparison,
-               "report": report(dirs, out / "report", mc_trials=0)["pictures"]}
+    summary = {
+        "task": task.id,
+        "tuning_spawns": tune_seeds,
+        "held_out_spawns": fresh,
+        "tuned_on_tuning_spawns": [r["best_cost"] for r in results],
+        "held_out": comparison,
+        "report": report(dirs, out / "report", mc_trials=0)["pictures"],
+    }
     summary["tuned_beats_hand_tuned_on_held_out"] = {
-        k: v["mean"] < comparison["hand_tuned"]["mean"] for k, v in comparison.items() if k != "hand_tuned"}
+        k: v["mean"] < comparison["hand_tuned"]["mean"] for k, v in comparison.items() if k != "hand_tuned"
+    }
     return summary
 
 
@@ -111,14 +153,18 @@ def summary_text(summary: dict) -> str:
     """The experiment's outcome for a person: one line per run (antipodal) or controller (foraging)."""
     lines = [f"{summary['task']}:"]
     if "runs" in summary:
-        lines.append(f"  hand-tuned {summary['hand_tuned']:.3f}; Monte Carlo (10,000) best "
-                     f"{summary['montecarlo_10000_min']:.3f}, median {summary['montecarlo_10000_median']:.3f}")
+        lines.append(
+            f"  hand-tuned {summary['hand_tuned']:.3f}; Monte Carlo (10,000) best "
+            f"{summary['montecarlo_10000_min']:.3f}, median {summary['montecarlo_10000_median']:.3f}"
+        )
         for label, r in summary["runs"].items():
             best = ", ".join(f"{b:.1f}" for b in r["best"])
             n = len(r["best"])
-            lines.append(f"  {label:12s} best per seed {best}; median {r['median']:.1f}; below hand-tuned "
-                         f"{r['seeds_below_hand_tuned']}/{n}, below the Monte Carlo's best "
-                         f"{r['seeds_below_montecarlo_min']}/{n}")
+            lines.append(
+                f"  {label:12s} best per seed {best}; median {r['median']:.1f}; below hand-tuned "
+                f"{r['seeds_below_hand_tuned']}/{n}, below the Monte Carlo's best "
+                f"{r['seeds_below_montecarlo_min']}/{n}"
+            )
     else:
         for label, r in summary["held_out"].items():
             lines.append(f"  {label:12s} held-out mean {r['mean']:,.0f} (std {r['std']:,.0f})")
@@ -153,9 +199,17 @@ def register(sub) -> None:
     p.add_argument("name", choices=["antipodal", "foraging"])
     p.add_argument("--out", metavar="DIR", help="output folder (default out/experiment-<name>, fresh per run)")
     p.add_argument("--force", action="store_true", help="write into --out even if it holds an earlier run")
-    p.add_argument("--seeds", type=int, metavar="N",
-                   help="optimizer seeds 0..N-1 for every tune (default 5 for antipodal, 3 for foraging)")
-    p.add_argument("--calls", type=int, metavar="N",
-                   help="foraging: evaluations per tune (default 60); antipodal runs its fixed budgets")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        metavar="N",
+        help="optimizer seeds 0..N-1 for every tune (default 5 for antipodal, 3 for foraging)",
+    )
+    p.add_argument(
+        "--calls",
+        type=int,
+        metavar="N",
+        help="foraging: evaluations per tune (default 60); antipodal runs its fixed budgets",
+    )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=cmd_experiment, needs=("tune", "viz"))

@@ -25,9 +25,11 @@ GRID = (225, 225, 225)
 def nice_ticks(lo: float, hi: float, most: int = 7) -> list[float]:
     """Round tick values (1, 2, 2.5 or 5 x 10^k apart) covering [lo, hi], at most ``most``."""
     span = hi - lo if hi > lo else abs(hi) or 1.0
-    for step in sorted(m * 10.0 ** e for e in range(math.floor(math.log10(span / most)) - 1,
-                                                     math.floor(math.log10(span)) + 2)
-                       for m in (1.0, 2.0, 2.5, 5.0)):
+    for step in sorted(
+        m * 10.0**e
+        for e in range(math.floor(math.log10(span / most)) - 1, math.floor(math.log10(span)) + 2)
+        for m in (1.0, 2.0, 2.5, 5.0)
+    ):
         first = math.ceil(lo / step - 1e-9) * step
         ticks = [first + k * step for k in range(int((hi - first) / step + 1e-9) + 1)]
         if len(ticks) <= most:
@@ -39,8 +41,9 @@ def _label(v: float) -> str:
     return f"{v:,.0f}" if abs(v) >= 100 or v == int(v) else f"{v:.3g}"
 
 
-def histogram_png(costs: np.ndarray, path: str | Path, title: str = "",
-                  marks: dict[str, float] | None = None, bins: int = 80) -> Path:
+def histogram_png(
+    costs: np.ndarray, path: str | Path, title: str = "", marks: dict[str, float] | None = None, bins: int = 80
+) -> Path:
     """Histogram of episode costs with vertical markers (e.g. {"hand-tuned": 265.4}). The axis
     ends at three times the median or the 99th percentile, whichever is lower (near-collisions
     reach 10^8); the trials beyond are counted in the axis label."""
@@ -111,6 +114,11 @@ def histogram_png(costs: np.ndarray, path: str | Path, title: str = "",
 
 def _star(d: ImageDraw.ImageDraw, x: float, y: float, r: float, colour) -> None:
     """A five-pointed star of outer radius r centred at (x, y) [pixels]."""
-    pts = [(x + (r if k % 2 == 0 else 0.45 * r) * math.sin(k * math.pi / 5),
-            y - (r if k % 2 == 0 else 0.45 * r) * math.cos(k * math.pi / 5)) for k in range(10)]
+    pts = [
+        (
+            x + (r if k % 2 == 0 else 0.45 * r) * math.sin(k * math.pi / 5),
+            y - (r if k % 2 == 0 else 0.45 * r) * math.cos(k * math.pi / 5),
+        )
+        for k in range(10)
+    ]
     d.polygon(pts, fill=colour)

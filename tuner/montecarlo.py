@@ -14,15 +14,22 @@ from lcv.world import batch
 PERCENTILES = (1, 5, 25, 50, 75, 95, 99)
 
 
-def random_P(rng: np.random.Generator, trials: int, shape: tuple[int, int], low: float,
-             high: float) -> np.ndarray:
+def random_P(rng: np.random.Generator, trials: int, shape: tuple[int, int], low: float, high: float) -> np.ndarray:
     """(trials, m, n) parameter sets, each entry uniform in [low, high]."""
     return rng.uniform(low, high, size=(trials,) + shape)
 
 
-def montecarlo(task: Task, controller: Controller, trials: int, low: float, high: float,
-               seed: int = 0, order: str = "sequential", threshold: float | None = None,
-               workers: int | None = None) -> tuple[dict, np.ndarray]:
+def montecarlo(
+    task: Task,
+    controller: Controller,
+    trials: int,
+    low: float,
+    high: float,
+    seed: int = 0,
+    order: str = "sequential",
+    threshold: float | None = None,
+    workers: int | None = None,
+) -> tuple[dict, np.ndarray]:
     """Evaluate ``trials`` random P on one spawn (from ``seed``). Returns (summary, costs)."""
     if task.cost is None:
         raise UserError(f"task '{task.id}' has no cost, so random parameter sets cannot be scored")
@@ -44,11 +51,22 @@ def montecarlo(task: Task, controller: Controller, trials: int, low: float, high
     threshold = float(preset) if threshold is None else threshold
     best = int(np.argmin(costs))
     summary = {
-        "task": task.id, "engine": "batch", "order": order, "seed": seed, "trials": trials,
-        "low": low, "high": high, "min": float(costs.min()), "median": float(np.median(costs)),
-        "mean": float(costs.mean()), "max": float(costs.max()),
+        "task": task.id,
+        "engine": "batch",
+        "order": order,
+        "seed": seed,
+        "trials": trials,
+        "low": low,
+        "high": high,
+        "min": float(costs.min()),
+        "median": float(np.median(costs)),
+        "mean": float(costs.mean()),
+        "max": float(costs.max()),
         "percentiles": {str(p): float(v) for p, v in zip(PERCENTILES, np.percentile(costs, PERCENTILES))},
-        "threshold": threshold, "fraction_below_threshold": float(np.mean(costs < threshold)),
-        "preset_cost": float(preset), "best_P": P[best].tolist(), "wall_s": round(wall, 4),
+        "threshold": threshold,
+        "fraction_below_threshold": float(np.mean(costs < threshold)),
+        "preset_cost": float(preset),
+        "best_P": P[best].tolist(),
+        "wall_s": round(wall, 4),
     }
     return summary, costs

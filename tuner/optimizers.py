@@ -27,14 +27,25 @@ from .space import Space
 #:   best points so far (see ``BayesOpt._ask_local``); from 60 % of the budget on, local
 #:   refinement of the best point instead of the GP (see ``BayesOpt._ask_refine``).
 BO_PROFILES: dict[str, dict[str, Any]] = {
-    "default": {"gp_restarts": 2, "acq_optimizer": "lbfgs",
-                "acq_optimizer_kwargs": {"n_points": 10000, "n_restarts_optimizer": 5}},
-    "fast": {"gp_restarts": 2, "acq_optimizer": "lbfgs",
-             "acq_optimizer_kwargs": {"n_points": 2000, "n_restarts_optimizer": 2}},
+    "default": {
+        "gp_restarts": 2,
+        "acq_optimizer": "lbfgs",
+        "acq_optimizer_kwargs": {"n_points": 10000, "n_restarts_optimizer": 5},
+    },
+    "fast": {
+        "gp_restarts": 2,
+        "acq_optimizer": "lbfgs",
+        "acq_optimizer_kwargs": {"n_points": 2000, "n_restarts_optimizer": 2},
+    },
     "lean": {"gp_restarts": 0, "acq_optimizer": "sampling", "acq_optimizer_kwargs": {"n_points": 10000}},
     # n_points 1: scikit-optimize's own search after each tell is not used by this profile
-    "local": {"gp_restarts": 0, "acq_optimizer": "sampling", "acq_optimizer_kwargs": {"n_points": 1},
-              "local_candidates": 2000, "refine_from": 0.6},
+    "local": {
+        "gp_restarts": 0,
+        "acq_optimizer": "sampling",
+        "acq_optimizer_kwargs": {"n_points": 1},
+        "local_candidates": 2000,
+        "refine_from": 0.6,
+    },
 }
 DEFAULT_BO_PROFILE = "local"
 #: Local candidates: Gaussian steps of these sizes (fractions of each bound's width) from each
@@ -54,8 +65,16 @@ class BayesOpt:
 
     name = "bo"
 
-    def __init__(self, space: Space, seed: int, initial: int, profile: str = DEFAULT_BO_PROFILE,
-                 x0=None, reference_cost: float | None = None, calls: int | None = None):
+    def __init__(
+        self,
+        space: Space,
+        seed: int,
+        initial: int,
+        profile: str = DEFAULT_BO_PROFILE,
+        x0=None,
+        reference_cost: float | None = None,
+        calls: int | None = None,
+    ):
         from skopt import Optimizer
         from skopt.space import Real
         from skopt.space import Space as SkSpace
@@ -67,14 +86,23 @@ class BayesOpt:
         self.local_candidates = settings.pop("local_candidates", 0)
         refine_from = settings.pop("refine_from", None)
         #: refinement may start once this many points are told (None: never; needs the budget)
-        self.refine_after = (max(initial, round(refine_from * calls))
-                             if refine_from is not None and calls is not None else None)
+        self.refine_after = (
+            max(initial, round(refine_from * calls)) if refine_from is not None and calls is not None else None
+        )
         self.seed = seed
         dims = [Real(float(lo), float(hi), name=n) for n, lo, hi in zip(space.names, space.low, space.high)]
-        gp = cook_estimator("GP", space=SkSpace(dims), random_state=seed,
-                            n_restarts_optimizer=settings.pop("gp_restarts"))  # Matern 5/2, ARD
-        self.opt = Optimizer(dims, base_estimator=gp, acq_func="EI", n_initial_points=initial,
-                             initial_point_generator="random", random_state=seed, **settings)
+        gp = cook_estimator(
+            "GP", space=SkSpace(dims), random_state=seed, n_restarts_optimizer=settings.pop("gp_restarts")
+        )  # Matern 5/2, ARD
+        self.opt = Optimizer(
+            dims,
+            base_estimator=gp,
+            acq_func="EI",
+            n_initial_points=initial,
+            initial_point_generator="random",
+            random_state=seed,
+            **settings,
+        )
         self.initial = initial
         self._x0 = None if x0 is None else np.asarray(x0, dtype=float)
         #: the GP sees costs capped here (see ``tell``); refinement needs a P at least as good
@@ -125,8 +153,9 @@ class BayesOpt:
         cands = np.vstack([rng.uniform(size=(k, d))] + local)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            neg_ei = _gaussian_acquisition(cands, o.models[-1], y_opt=np.min(o.yi), acq_func="EI",
-                                           acq_func_kwargs=o.acq_func_kwargs)
+            neg_ei = _gaussian_acquisition(
+                cands, o.models[-1], y_opt=np.min(o.yi), acq_func="EI", acq_func_kwargs=o.acq_func_kwargs
+            )
         best = cands[np.argsort(neg_ei)[:n]]
         return [np.array(p, dtype=float) for p in o.space.inverse_transform(best)]
 
@@ -152,7 +181,7 @@ class BayesOpt:
         y = o.yi
         best, step = min(y[:start]), REFINE_STEP0
         for v in y[start:]:
-            best, factor = (v, 1.5) if v < best else (best, 1.5 ** -0.25)
+            best, factor = (v, 1.5) if v < best else (best, 1.5**-0.25)
             step = float(np.clip(step * factor, *REFINE_STEP_LIMITS))
         rng = np.random.default_rng([self.seed, 2, len(o.Xi)])
         X = o.space.transform(o.Xi)
@@ -166,8 +195,7 @@ class BayesOpt:
         logs = [self._gp_value(y) for y in ys]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            self.opt.tell([[float(v) for v in x] for x in xs], logs,
-                          fit=self._refine_start(self.opt.yi + logs) is None)
+            self.opt.tell([[float(v) for v in x] for x in xs], logs, fit=self._refine_start(self.opt.yi + logs) is None)
 
     def _gp_value(self, cost: float) -> float:
         """What the GP models for a cost: log(min(cost, cost_cap))."""
@@ -211,8 +239,9 @@ class CMAES:
         self.space = space
         x0 = (space.low + space.high) / 2 if x0 is None else np.asarray(x0, dtype=float)
         sigma0 = float(np.mean(space.high - space.low)) / 4
-        self.es = cma.CMAEvolutionStrategy(x0, sigma0, {
-            "bounds": [list(space.low), list(space.high)], "seed": seed + 1, "verbose": -9})
+        self.es = cma.CMAEvolutionStrategy(
+            x0, sigma0, {"bounds": [list(space.low), list(space.high)], "seed": seed + 1, "verbose": -9}
+        )
         self.batch = self.es.popsize
         self._asked: list[np.ndarray] = []  # the rest of the current generation, not yet handed out
         self._gen_x: list[np.ndarray] = []  # evaluated members of the current generation
@@ -229,12 +258,12 @@ class CMAES:
         self._gen_x += [np.asarray(x) for x in xs]
         self._gen_y += [float(y) for y in ys]
         if len(self._gen_x) >= self.batch:
-            self.es.tell(self._gen_x[:self.batch], self._gen_y[:self.batch])
+            self.es.tell(self._gen_x[: self.batch], self._gen_y[: self.batch])
             self._gen_x, self._gen_y = [], []
 
     def replay(self, xs, ys) -> None:
         for i in range(0, len(xs), self.batch):
-            chunk_x, chunk_y = xs[i:i + self.batch], ys[i:i + self.batch]
+            chunk_x, chunk_y = xs[i : i + self.batch], ys[i : i + self.batch]
             self.ask(len(chunk_x))
             self.tell(chunk_x, chunk_y)
 
@@ -247,8 +276,16 @@ class CMAES:
 COST_CAP_FACTOR = 1.5
 
 
-def make(name: str, space: Space, seed: int, initial: int, bo_profile: str = DEFAULT_BO_PROFILE, x0=None,
-         reference_cost: float | None = None, calls: int | None = None):
+def make(
+    name: str,
+    space: Space,
+    seed: int,
+    initial: int,
+    bo_profile: str = DEFAULT_BO_PROFILE,
+    x0=None,
+    reference_cost: float | None = None,
+    calls: int | None = None,
+):
     """An optimizer by name; ``calls`` (the budget) lets BO's "local" profile start refining."""
     if name not in OPTIMIZERS:
         raise unknown("optimizer", name, OPTIMIZERS)
@@ -265,7 +302,9 @@ def check_budget(name: str, calls: int, initial: int) -> None:
     if calls < 1:
         raise UserError(f"--calls must be at least 1, got {calls}")
     if name == "bo" and calls < initial:
-        raise UserError(f"--calls {calls} is below the initial design (--initial {initial}): "
-                        f"Bayesian optimization would never use its model")
+        raise UserError(
+            f"--calls {calls} is below the initial design (--initial {initial}): "
+            f"Bayesian optimization would never use its model"
+        )
     if initial < 1:
         raise UserError(f"--initial must be at least 1, got {initial}")

@@ -30,8 +30,10 @@ def output_dir(out: str | Path | None, default: str | Path, force: bool = False,
             raise UserError(f"{flag} {path}: is a file, not a folder")
         found = holds_results(path)
         if found and not force:
-            raise UserError(f"{flag} {path}: holds the results of an earlier run ({', '.join(found)}); "
-                            f"choose another folder or pass --force")
+            raise UserError(
+                f"{flag} {path}: holds the results of an earlier run ({', '.join(found)}); "
+                f"choose another folder or pass --force"
+            )
     else:
         base = path = Path(default)
         n = 2

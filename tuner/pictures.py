@@ -20,8 +20,7 @@ from lcv.tasks.base import Trajectory
 GROUP_COLOURS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"]
 
 
-def trajectory_png(traj: Trajectory, path: str | Path, title: str = "",
-                   switches: Sequence[int] = ()) -> Path:
+def trajectory_png(traj: Trajectory, path: str | Path, title: str = "", switches: Sequence[int] = ()) -> Path:
     """Robot paths (thin lines), spawns (hollow circles), final poses (dots with heading), goals
     (x) and search points (black squares). ``switches``: ticks where parameters changed, marked
     on every path."""
@@ -78,8 +77,7 @@ def arena(ax, traj: Trajectory, goal_ms: float, point_ms: float) -> None:
     ax.grid(True, lw=0.3)
 
 
-def trajectory_animation(traj: Trajectory, path: str | Path, title: str = "", frames: int = 80,
-                         fps: int = 10) -> Path:
+def trajectory_animation(traj: Trajectory, path: str | Path, title: str = "", frames: int = 80, fps: int = 10) -> Path:
     """The run as an animation: robots (dots) with their recent trails, goals and search points.
     An MP4 if ``path`` ends in .mp4 and ffmpeg is there, else a GIF (Pillow, which matplotlib
     brings). At most ``frames`` frames, evenly over the run."""
@@ -103,7 +101,7 @@ def trajectory_animation(traj: Trajectory, path: str | Path, title: str = "", fr
 
     def draw(k):
         for i, line in enumerate(trails):
-            line.set_data(traj.pos[max(0, k - tail):k + 1, i, 0], traj.pos[max(0, k - tail):k + 1, i, 1])
+            line.set_data(traj.pos[max(0, k - tail) : k + 1, i, 0], traj.pos[max(0, k - tail) : k + 1, i, 1])
         dots.set_offsets(traj.pos[k])
         label.set_text(f"{title}  t = {k * task.dt_s:.1f} s")
         return [*trails, dots, label]
@@ -114,8 +112,9 @@ def trajectory_animation(traj: Trajectory, path: str | Path, title: str = "", fr
     return path
 
 
-def convergence_png(runs: dict[str, Sequence[float]], path: str | Path, title: str = "",
-                    marks: dict[str, float] | None = None) -> Path:
+def convergence_png(
+    runs: dict[str, Sequence[float]], path: str | Path, title: str = "", marks: dict[str, float] | None = None
+) -> Path:
     """Best cost so far against evaluation, one line per run (label -> costs in order); runs of
     one optimizer (the label's first word) share a colour. The axis starts where most runs have
     left the first wild guesses behind."""
@@ -131,8 +130,7 @@ def convergence_png(runs: dict[str, Sequence[float]], path: str | Path, title: s
         family = label.split()[0]
         first = family not in colours
         colour = colours.setdefault(family, palette[len(colours) % len(palette)])
-        ax.plot(np.arange(1, len(best) + 1), best, lw=1.0, color=colour, alpha=0.8,
-                label=family if first else None)
+        ax.plot(np.arange(1, len(best) + 1), best, lw=1.0, color=colour, alpha=0.8, label=family if first else None)
     for (label, value), colour in zip((marks or {}).items(), ["tab:red", "tab:blue", "tab:green"]):
         ax.axhline(value, color=colour, lw=1.0, ls="--", label=f"{label}: {value:.1f}")
     low = min(b.min() for b in bests.values())

@@ -33,8 +33,7 @@ def load_run(d: Path) -> dict:
     trials = read_trials(d / TRIALS)
     if not trials:
         raise UserError(f"{d}: the tune has no trials yet")
-    return {"dir": d, "conf": conf, "costs": [t["cost"] for t in trials],
-            "best": min(trials, key=lambda t: t["cost"])}
+    return {"dir": d, "conf": conf, "costs": [t["cost"] for t in trials], "best": min(trials, key=lambda t: t["cost"])}
 
 
 def report(dirs: list[Path], out: Path, mc_trials: int = 2000, mc_low: float = -1.0, mc_high: float = 1.0) -> dict:
@@ -58,35 +57,66 @@ def report(dirs: list[Path], out: Path, mc_trials: int = 2000, mc_low: float = -
     base = load_controller(overall["dir"] / "best.toml", base=task.preset)
     preset_ep = batch_episode(task, task.preset, order=order, seed=overall["conf"]["episode_seeds"][0])
     marks = {"hand-tuned": preset_ep.cost} if preset_ep.cost is not None else {}
-    pictures = {"convergence": str(convergence_png({k: r["costs"] for k, r in labels.items()},
-                                                   out / "convergence.png", f"{task.id}: best cost so far", marks))}
+    pictures = {
+        "convergence": str(
+            convergence_png(
+                {k: r["costs"] for k, r in labels.items()},
+                out / "convergence.png",
+                f"{task.id}: best cost so far",
+                marks,
+            )
+        )
+    }
     best_ep = batch_episode(task, base, order=order, seed=overall["conf"]["episode_seeds"][0])
-    pictures["best_trajectory"] = str(trajectory_png(best_ep.trajectory, out / "best_trajectory.png",
-                                                     f"{task.id}: best tuned P, cost {best_ep.cost:.3f}"))
-    summary = {"task": task.id, "runs": [{"dir": str(r["dir"]), "optimizer": r["conf"]["optimizer"],
-                                          "seed": r["conf"]["seed"], "evaluations": len(r["costs"]),
-                                          "best_cost": r["best"]["cost"]} for r in runs],
-               "best_cost": overall["best"]["cost"], "best_dir": str(overall["dir"]),
-               "hand_tuned_cost": preset_ep.cost}
+    pictures["best_trajectory"] = str(
+        trajectory_png(
+            best_ep.trajectory, out / "best_trajectory.png", f"{task.id}: best tuned P, cost {best_ep.cost:.3f}"
+        )
+    )
+    summary = {
+        "task": task.id,
+        "runs": [
+            {
+                "dir": str(r["dir"]),
+                "optimizer": r["conf"]["optimizer"],
+                "seed": r["conf"]["seed"],
+                "evaluations": len(r["costs"]),
+                "best_cost": r["best"]["cost"],
+            }
+            for r in runs
+        ],
+        "best_cost": overall["best"]["cost"],
+        "best_dir": str(overall["dir"]),
+        "hand_tuned_cost": preset_ep.cost,
+    }
     if mc_trials > 0:
-        mc, costs = montecarlo(task, task.preset, mc_trials, mc_low, mc_high, order=order,
-                               seed=overall["conf"]["episode_seeds"][0])
+        mc, costs = montecarlo(
+            task, task.preset, mc_trials, mc_low, mc_high, order=order, seed=overall["conf"]["episode_seeds"][0]
+        )
         marks = dict(marks, tuned=overall["best"]["cost"])
-        pictures["histogram"] = str(histogram_png(
-            costs, out / "histogram.png", f"{task.id}: {mc_trials} random P in [{mc_low:g}, {mc_high:g}]", marks))
+        pictures["histogram"] = str(
+            histogram_png(
+                costs, out / "histogram.png", f"{task.id}: {mc_trials} random P in [{mc_low:g}, {mc_high:g}]", marks
+            )
+        )
         summary["montecarlo"] = {k: mc[k] for k in ("trials", "low", "high", "min", "median", "percentiles")}
         summary["tuned_beats_all_random"] = bool(overall["best"]["cost"] < mc["min"])
     summary["pictures"] = pictures
     write_json(out / "report.json", summary)
-    lines = [f"{task.id}: {len(runs)} tune(s); best {summary['best_cost']:.3f} ({summary['best_dir']}); "
-             f"hand-tuned {preset_ep.cost:.3f}"]
+    lines = [
+        f"{task.id}: {len(runs)} tune(s); best {summary['best_cost']:.3f} ({summary['best_dir']}); "
+        f"hand-tuned {preset_ep.cost:.3f}"
+    ]
     for r in summary["runs"]:
-        lines.append(f"  {r['optimizer']:7s} seed {r['seed']:<4d} {r['evaluations']:4d} evaluations  "
-                     f"best {r['best_cost']:.3f}")
+        lines.append(
+            f"  {r['optimizer']:7s} seed {r['seed']:<4d} {r['evaluations']:4d} evaluations  best {r['best_cost']:.3f}"
+        )
     if "montecarlo" in summary:
         m = summary["montecarlo"]
-        lines.append(f"  Monte Carlo {m['trials']} in [{m['low']:g}, {m['high']:g}]: min {m['min']:.3f}, "
-                     f"median {m['median']:.3f}")
+        lines.append(
+            f"  Monte Carlo {m['trials']} in [{m['low']:g}, {m['high']:g}]: min {m['min']:.3f}, "
+            f"median {m['median']:.3f}"
+        )
     write_text_atomic(out / "report.txt", "\n".join(lines) + "\n")
     summary["text"] = lines
     return summary
@@ -100,8 +130,13 @@ def held_out(task, controllers: dict, seeds, order: str) -> dict:
     out = {}
     for name, c in controllers.items():
         costs = batch.run(task, c, pos0, vel0, order=order).costs
-        out[name] = {"mean": float(np.mean(costs)), "std": float(np.std(costs)),
-                     "min": float(np.min(costs)), "max": float(np.max(costs)), "costs": costs.tolist()}
+        out[name] = {
+            "mean": float(np.mean(costs)),
+            "std": float(np.std(costs)),
+            "min": float(np.min(costs)),
+            "max": float(np.max(costs)),
+            "costs": costs.tolist(),
+        }
     return out
 
 
@@ -145,12 +180,22 @@ def report_recording(path: Path, out: Path, animate: str | None = None) -> dict:
     title = meta.get("title") or realtime_title(task.id, len(rec.tick) - 1, cost)
     title += "" if rec.complete else " (partial)"
     out.mkdir(parents=True, exist_ok=True)
-    summary = {"recording": str(path), "complete": rec.complete, "task": task.id, "scenario": task.scenario.to_json(),
-               "ticks": int(len(rec.tick) - 1), "span_s": round(span, 3), "cost": cost, "cost_terms": terms,
-               "metrics": task.metrics(traj) if len(rec.tick) > 1 else {},
-               "picture": str(trajectory_png(traj, out / "trajectory.png", title, recording_switches(rec)))}
-    summary["text"] = [f"{path}: {state}", f"  {summary['ticks']} ticks over {span:.1f} s" +
-                       ("" if cost is None else f", cost {cost:.3f}")]
+    summary = {
+        "recording": str(path),
+        "complete": rec.complete,
+        "task": task.id,
+        "scenario": task.scenario.to_json(),
+        "ticks": int(len(rec.tick) - 1),
+        "span_s": round(span, 3),
+        "cost": cost,
+        "cost_terms": terms,
+        "metrics": task.metrics(traj) if len(rec.tick) > 1 else {},
+        "picture": str(trajectory_png(traj, out / "trajectory.png", title, recording_switches(rec))),
+    }
+    summary["text"] = [
+        f"{path}: {state}",
+        f"  {summary['ticks']} ticks over {span:.1f} s" + ("" if cost is None else f", cost {cost:.3f}"),
+    ]
     if animate and len(rec.tick) > 1:
         from .pictures import trajectory_animation
 

@@ -65,42 +65,46 @@ def full_space(base: Controller, low: float, high: float) -> Space:
     rows, cols = np.meshgrid(np.arange(m), np.arange(n), indexing="ij")
     index = np.stack([rows.ravel(), cols.ravel()], axis=1)
     names = tuple(dim_name(base.vector_names[r], base.scalar_names[c]) for r, c in index)
-    return Space(base=base, names=names, low=np.full(len(names), float(low)),
-                 high=np.full(len(names), float(high)), index=index)
+    return Space(
+        base=base, names=names, low=np.full(len(names), float(low)), high=np.full(len(names), float(high)), index=index
+    )
 
 
 def space_from_file(base: Controller, path: str | Path) -> Space:
     """Per-entry bounds from TOML::
 
-        [bounds]                      # only the listed entries are tuned
-        "P[to_goal,bias]" = [0.0, 1.5]
-        "P[to_nearest,proximity]" = [-1.0, 0.0]
+    [bounds]                      # only the listed entries are tuned
+    "P[to_goal,bias]" = [0.0, 1.5]
+    "P[to_nearest,proximity]" = [-1.0, 0.0]
     """
     d = read_toml(path)
     check_keys(d, ("bounds",), str(path))
     table = d.get("bounds")
     if not isinstance(table, dict) or not table:
-        raise ConfigError(f"{path}: needs a [bounds] table of \"P[vector,scalar]\" = [low, high]")
+        raise ConfigError(f'{path}: needs a [bounds] table of "P[vector,scalar]" = [low, high]')
     return space_from_bounds(base, table, f"{path}: bounds")
 
 
 def space_from_bounds(base: Controller, bounds: dict, where: str = "bounds") -> Space:
     """A space from {"P[vector,scalar]": [low, high], ...} (a bounds file, or a tune's tune.json)."""
-    every = {dim_name(v, s): (r, c) for r, v in enumerate(base.vector_names)
-             for c, s in enumerate(base.scalar_names)}
+    every = {dim_name(v, s): (r, c) for r, v in enumerate(base.vector_names) for c, s in enumerate(base.scalar_names)}
     names, low, high, index = [], [], [], []
     for name, pair in bounds.items():
         if name not in every:
             raise ConfigError(f"{where}: unknown entry '{name}'{did_you_mean(name, every)}")
-        if (not isinstance(pair, (list, tuple)) or len(pair) != 2
-                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pair)):
-            raise ConfigError(f"{where}.\"{name}\": must be [low, high]")
+        if (
+            not isinstance(pair, (list, tuple))
+            or len(pair) != 2
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pair)
+        ):
+            raise ConfigError(f'{where}."{name}": must be [low, high]')
         lo, hi = float(pair[0]), float(pair[1])
         if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
-            raise ConfigError(f"{where}.\"{name}\": low ({lo:g}) must be below high ({hi:g})")
+            raise ConfigError(f'{where}."{name}": low ({lo:g}) must be below high ({hi:g})')
         names.append(name)
         low.append(lo)
         high.append(hi)
         index.append(every[name])
-    return Space(base=base, names=tuple(names), low=np.array(low), high=np.array(high),
-                 index=np.array(index, dtype=int))
+    return Space(
+        base=base, names=tuple(names), low=np.array(low), high=np.array(high), index=np.array(index, dtype=int)
+    )

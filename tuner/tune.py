@@ -108,19 +108,50 @@ def progress_bar(done: int, total: int, best: float | None, elapsed: float) -> N
     sys.stderr.flush()
 
 
-def settings(task: Task, space: Space, optimizer: str, evaluator: Evaluator, order: str, calls: int,
-             initial: int, seed: int, bo_profile: str, warm_start: bool) -> dict:
-    return {"task": task.id, "optimizer": optimizer, "bo_profile": bo_profile, "warm_start": warm_start,
-            "engine": evaluator.engine,
-            "order": order, "calls": calls, "initial": initial, "seed": seed,
-            "episode_seeds": list(evaluator.seeds), "base_controller": controller_to_dict(space.base),
-            "dimensions": {n: [float(lo), float(hi)] for n, lo, hi in zip(space.names, space.low, space.high)},
-            **({"scenario": dict(task.scenario.explicit)} if task.scenario.explicit else {})}
+def settings(
+    task: Task,
+    space: Space,
+    optimizer: str,
+    evaluator: Evaluator,
+    order: str,
+    calls: int,
+    initial: int,
+    seed: int,
+    bo_profile: str,
+    warm_start: bool,
+) -> dict:
+    return {
+        "task": task.id,
+        "optimizer": optimizer,
+        "bo_profile": bo_profile,
+        "warm_start": warm_start,
+        "engine": evaluator.engine,
+        "order": order,
+        "calls": calls,
+        "initial": initial,
+        "seed": seed,
+        "episode_seeds": list(evaluator.seeds),
+        "base_controller": controller_to_dict(space.base),
+        "dimensions": {n: [float(lo), float(hi)] for n, lo, hi in zip(space.names, space.low, space.high)},
+        **({"scenario": dict(task.scenario.explicit)} if task.scenario.explicit else {}),
+    }
 
 
-def tune(task: Task, space: Space, optimizer: str, evaluator: Evaluator, out: Path, calls: int,
-         initial: int, seed: int, order: str, bo_profile: str = optimizers.DEFAULT_BO_PROFILE, resume: bool = False,
-         show_progress: bool = True, warm_start: bool = False) -> dict:
+def tune(
+    task: Task,
+    space: Space,
+    optimizer: str,
+    evaluator: Evaluator,
+    out: Path,
+    calls: int,
+    initial: int,
+    seed: int,
+    order: str,
+    bo_profile: str = optimizers.DEFAULT_BO_PROFILE,
+    resume: bool = False,
+    show_progress: bool = True,
+    warm_start: bool = False,
+) -> dict:
     """Run (or resume) a tune; returns the summary dict (also written to summary.json)."""
     if task.cost is None:
         raise UserError(f"task '{task.id}' has no cost to tune")
@@ -137,8 +168,11 @@ def tune(task: Task, space: Space, optimizer: str, evaluator: Evaluator, out: Pa
             raise UserError(f"{out}: --resume with other settings ({', '.join(diff)}) than the tune there")
         torn = heal_trials(trials_path)
         if torn is not None:
-            print(f"{trials_path}: its last line was torn ({len(torn)} characters, kept in "
-                  f"{trials_path.name}.torn); that evaluation is done again", file=sys.stderr)
+            print(
+                f"{trials_path}: its last line was torn ({len(torn)} characters, kept in "
+                f"{trials_path.name}.torn); that evaluation is done again",
+                file=sys.stderr,
+            )
     elif trials_path.exists() and read_trials(trials_path):
         raise UserError(f"{out} already holds a tune: use --resume, or another --out")
     write_json(conf_path, conf)
@@ -147,9 +181,16 @@ def tune(task: Task, space: Space, optimizer: str, evaluator: Evaluator, out: Pa
     t = time.perf_counter()
     reference = evaluator.evaluate(space.base.P_array[None])[0].cost if optimizer == "bo" else None
     state.episode_s += time.perf_counter() - t
-    opt = optimizers.make(optimizer, space, seed, initial, bo_profile,
-                          x0=space.from_P(space.base.P) if warm_start else None, reference_cost=reference,
-                          calls=calls)
+    opt = optimizers.make(
+        optimizer,
+        space,
+        seed,
+        initial,
+        bo_profile,
+        x0=space.from_P(space.base.P) if warm_start else None,
+        reference_cost=reference,
+        calls=calls,
+    )
     t0 = time.perf_counter()
     if state.trials:
         xs = [np.array([t["x"][n] for n in space.names]) for t in state.trials]
@@ -165,11 +206,22 @@ def tune(task: Task, space: Space, optimizer: str, evaluator: Evaluator, out: Pa
         evals = evaluator.evaluate(space.to_Ps(xs))
         state.episode_s += time.perf_counter() - t
         for x, ev in zip(xs, evals):
-            record = {"trial": len(state.trials), "x": dict(zip(space.names, map(float, x))),
-                      "P": space.to_P(x).tolist(), "cost": ev.cost, "cost_std": ev.cost_std,
-                      "episode_costs": ev.costs, "cost_terms": ev.terms, "metrics": ev.metrics,
-                      "seeds": list(evaluator.seeds), "engine": evaluator.engine, "order": order,
-                      "optimizer": optimizer, "eval_s": round(ev.eval_s, 4), "time": time.time()}
+            record = {
+                "trial": len(state.trials),
+                "x": dict(zip(space.names, map(float, x))),
+                "P": space.to_P(x).tolist(),
+                "cost": ev.cost,
+                "cost_std": ev.cost_std,
+                "episode_costs": ev.costs,
+                "cost_terms": ev.terms,
+                "metrics": ev.metrics,
+                "seeds": list(evaluator.seeds),
+                "engine": evaluator.engine,
+                "order": order,
+                "optimizer": optimizer,
+                "eval_s": round(ev.eval_s, 4),
+                "time": time.time(),
+            }
             _append(trials_path, record)  # durable before the optimizer hears of it
             state.trials.append(record)
         t = time.perf_counter()
@@ -184,15 +236,37 @@ def finish(task: Task, space: Space, out: Path, state: TuneState, conf: dict) ->
     best = state.best
     controller = space.base.with_P(best["P"])
     best_path = out / "best.toml"
-    write_text_atomic(best_path, dumps_controller(controller, meta={
-        "task": task.id, "cost": best["cost"], "trial": best["trial"], "optimizer": conf["optimizer"],
-        "seed": conf["seed"], "episode_seeds": conf["episode_seeds"], "order": conf["order"]}))
+    write_text_atomic(
+        best_path,
+        dumps_controller(
+            controller,
+            meta={
+                "task": task.id,
+                "cost": best["cost"],
+                "trial": best["trial"],
+                "optimizer": conf["optimizer"],
+                "seed": conf["seed"],
+                "episode_seeds": conf["episode_seeds"],
+                "order": conf["order"],
+            },
+        ),
+    )
     summary = {
-        "task": task.id, "optimizer": conf["optimizer"], "engine": conf["engine"], "order": conf["order"],
-        "seed": conf["seed"], "evaluations": len(state.trials), "best_cost": best["cost"],
-        "best_cost_std": best["cost_std"], "best_trial": best["trial"], "best_params": str(best_path),
-        "best_P": best["P"], "optimizer_s": round(state.optimizer_s, 3), "episode_s": round(state.episode_s, 3),
-        "episode_seeds": conf["episode_seeds"], "trials": str(out / TRIALS),
+        "task": task.id,
+        "optimizer": conf["optimizer"],
+        "engine": conf["engine"],
+        "order": conf["order"],
+        "seed": conf["seed"],
+        "evaluations": len(state.trials),
+        "best_cost": best["cost"],
+        "best_cost_std": best["cost_std"],
+        "best_trial": best["trial"],
+        "best_params": str(best_path),
+        "best_P": best["P"],
+        "optimizer_s": round(state.optimizer_s, 3),
+        "episode_s": round(state.episode_s, 3),
+        "episode_seeds": conf["episode_seeds"],
+        "trials": str(out / TRIALS),
     }
     write_json(out / "summary.json", summary)
     return summary

@@ -119,10 +119,18 @@ class Stopped(Exception):
     """A run ended early because its ``stop`` event was set."""
 
 
-def run(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
-        P: np.ndarray | None = None, order: str = "sequential", steps: int | None = None,
-        record: bool = False, switches: Mapping[int, np.ndarray] | None = None,
-        stop: threading.Event | None = None) -> BatchResult:
+def run(
+    task: Task,
+    controller: Controller,
+    pos0: np.ndarray,
+    vel0: np.ndarray,
+    P: np.ndarray | None = None,
+    order: str = "sequential",
+    steps: int | None = None,
+    record: bool = False,
+    switches: Mapping[int, np.ndarray] | None = None,
+    stop: threading.Event | None = None,
+) -> BatchResult:
     """Run B episodes in lockstep.
 
     pos0, vel0 (B, N, 2): initial states. P: None (the controller's), (m, n) shared, or (B, m, n)
@@ -180,8 +188,12 @@ def worker_pool(workers: int) -> tuple[ProcessPoolExecutor, bool]:
         if cold:
             if _POOL is not None:
                 _POOL.shutdown(cancel_futures=True)
-            _POOL = ProcessPoolExecutor(size, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=_exit_with_parent, initargs=(os.getpid(),))
+            _POOL = ProcessPoolExecutor(
+                size,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_exit_with_parent,
+                initargs=(os.getpid(),),
+            )
             _POOL_SIZE = size
         assert _POOL is not None
         return _POOL, cold
@@ -190,6 +202,7 @@ def worker_pool(workers: int) -> tuple[ProcessPoolExecutor, bool]:
 def _exit_with_parent(parent_pid: int) -> None:
     """In each worker: exit once the process that started the pool is gone, even when it was
     SIGKILLed (an orphaned worker would otherwise wait on its queue forever)."""
+
     def watch():
         while os.getppid() == parent_pid:
             time.sleep(0.5)
@@ -207,9 +220,16 @@ def shutdown_workers() -> None:
             _POOL = None
 
 
-def run_parallel(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.ndarray,
-                 P: np.ndarray | None = None, workers: int | None = None,
-                 min_rows_per_worker: int = 1000, **kw) -> BatchResult:
+def run_parallel(
+    task: Task,
+    controller: Controller,
+    pos0: np.ndarray,
+    vel0: np.ndarray,
+    P: np.ndarray | None = None,
+    workers: int | None = None,
+    min_rows_per_worker: int = 1000,
+    **kw,
+) -> BatchResult:
     """``run`` with the rows split over ``workers`` (default: one per core); rows are independent,
     so the result is bitwise that of one ``run`` call. Small batches run in the calling thread.
 
@@ -245,7 +265,8 @@ def run_parallel(task: Task, controller: Controller, pos0: np.ndarray, vel0: np.
     share = max(1.0 / chunks, COLD_SHARE) if cold else 1.0 / chunks
     here = round(B * share)
     (pos_here, vel_here, P_here), *theirs = shares(
-        [0, here] + [here + round(k * (B - here) / (chunks - 1)) for k in range(1, chunks)])
+        [0, here] + [here + round(k * (B - here) / (chunks - 1)) for k in range(1, chunks)]
+    )
     futures: list = []
     try:
         futures = [pool.submit(run, task, controller, a, v, P=p, **kw) for a, v, p in theirs]
@@ -276,4 +297,5 @@ def _concat(results: list[BatchResult]) -> BatchResult:
     first = results[0]
     return BatchResult(
         cost=None if first.cost is None else np.concatenate([r.cost for r in results]),
-        cost_terms={k: np.concatenate([r.cost_terms[k] for r in results]) for k in first.cost_terms})
+        cost_terms={k: np.concatenate([r.cost_terms[k] for r in results]) for k in first.cost_terms},
+    )

@@ -50,37 +50,64 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", required=True, help="task name or id")
     p.add_argument("--ids", help="comma-separated robot ids, in update order (default r0..r{N-1})")
     tasks.add_scenario_arguments(p)
-    p.add_argument("--realtime", action="store_true",
-                   help="stream poses at a fixed rate instead of serving lockstep episodes")
+    p.add_argument(
+        "--realtime", action="store_true", help="stream poses at a fixed rate instead of serving lockstep episodes"
+    )
     p.add_argument("--rate", type=float, metavar="HZ", help="real-time rate (default 1/dt of the task)")
-    p.add_argument("--sensing", choices=wire.SENSING, default="robots",
-                   help="real time: robots (each robot is sent its own pose and hears its neighbours', "
-                        "the default) or world (the world sends every pose in one snapshot per tick: for a "
-                        "motion-capture lab, where every pose comes from one place anyway, and large "
-                        "simulated swarms)")
+    p.add_argument(
+        "--sensing",
+        choices=wire.SENSING,
+        default="robots",
+        help="real time: robots (each robot is sent its own pose and hears its neighbours', "
+        "the default) or world (the world sends every pose in one snapshot per tick: for a "
+        "motion-capture lab, where every pose comes from one place anyway, and large "
+        "simulated swarms)",
+    )
     p.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")
     p.add_argument("--seed", type=int, default=0, help="real time: spawn seed (default 0)")
     p.add_argument("--out", metavar="DIR", help="real time: write recording.npz and result.json here")
-    p.add_argument("--wait", type=float, default=30.0, metavar="S",
-                   help="real time: wait this long for every robot before starting (default 30 s)")
-    p.add_argument("--cmd-timeout", type=float, default=0.5, metavar="S",
-                   help="real time: a command older than this is replaced by zero (default 0.5 s)")
-    p.add_argument("--tick-timeout", type=float, default=2.0, metavar="S",
-                   help="lockstep: a robot silent this long fails the episode (default 2 s)")
+    p.add_argument(
+        "--wait",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="real time: wait this long for every robot before starting (default 30 s)",
+    )
+    p.add_argument(
+        "--cmd-timeout",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="real time: a command older than this is replaced by zero (default 0.5 s)",
+    )
+    p.add_argument(
+        "--tick-timeout",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="lockstep: a robot silent this long fails the episode (default 2 s)",
+    )
     m = p.add_argument_group("motion capture (real time: poses measured instead of simulated)")
-    m.add_argument("--mocap", metavar="SYSTEM",
-                   help="vicon, optitrack, qualisys, vrpn, ... (the motioncapture package)")
+    m.add_argument(
+        "--mocap", metavar="SYSTEM", help="vicon, optitrack, qualisys, vrpn, ... (the motioncapture package)"
+    )
     m.add_argument("--mocap-host", default="127.0.0.1", help="the mocap server (default 127.0.0.1)")
     m.add_argument("--mocap-timeout", type=float, default=5.0, metavar="S", help="connect timeout (default 5 s)")
     m.add_argument("--bodies", metavar="ID=BODY,...", help="each robot's rigid body name (default: its id)")
     m.add_argument("--lab-flip", default="", metavar="AXES", help="flip these lab axes: x, y or xy (the paper's: xy)")
     m.add_argument("--lab-rotation", type=float, default=0.0, metavar="DEG", help="then rotate by this [deg]")
     m.add_argument("--lab-origin", default="0,0", metavar="X,Y", help="then subtract this point [m]")
-    m.add_argument("--replay", metavar="FILE.mcap",
-                   help="real time: take the poses of a recording, tick by tick (its rate and length by default)")
-    m.add_argument("--inventory", metavar="LAB.toml",
-                   help="take the mocap system, its settings, the frame transform and the rigid bodies from "
-                        "a lab inventory (instead of the flags above)")
+    m.add_argument(
+        "--replay",
+        metavar="FILE.mcap",
+        help="real time: take the poses of a recording, tick by tick (its rate and length by default)",
+    )
+    m.add_argument(
+        "--inventory",
+        metavar="LAB.toml",
+        help="take the mocap system, its settings, the frame transform and the rigid bodies from "
+        "a lab inventory (instead of the flags above)",
+    )
     p.add_argument("--parent-pid", type=int, help=argparse.SUPPRESS)
     p.add_argument("-v", "--verbose", action="store_true")
     add_zenoh_arguments(p, mode="router")
@@ -102,8 +129,9 @@ def ids_from_args(args, task) -> tuple[str, ...]:
     else:
         ids = robot_ids(task.n_robots)
     if len(ids) != task.n_robots:
-        raise UserError(f"--ids names {len(ids)} robots; the scenario has robots = {task.n_robots} "
-                        f"(set --robots {len(ids)})")
+        raise UserError(
+            f"--ids names {len(ids)} robots; the scenario has robots = {task.n_robots} (set --robots {len(ids)})"
+        )
     return ids
 
 
@@ -160,30 +188,64 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag, secured: bool = Fals
         source = inventory_mocap_source(args.inventory, ids)
     elif args.mocap:
         source = flags_mocap_source(args, ids)
-    world = RealtimeWorld(bus, args.swarm, task, ids, state, rate_hz=rate, cmd_timeout_s=args.cmd_timeout,
-                          source=source, sensing=args.sensing)
+    world = RealtimeWorld(
+        bus,
+        args.swarm,
+        task,
+        ids,
+        state,
+        rate_hz=rate,
+        cmd_timeout_s=args.cmd_timeout,
+        source=source,
+        sensing=args.sensing,
+    )
     announce_ready(bus, args.swarm)
     world.wait_for_robots(stop, args.wait)
     log.info("world streaming %s at %.1f Hz for %s", task.id, rate, ", ".join(ids))
     recorder = None
     if args.out:
-        recorder = Recorder(Path(args.out) / "recording.mcap", {
-            "task": task.id, "scenario": task.scenario.to_json(), "seed": args.seed, "ids": list(ids),
-            "rate_hz": rate, "engine": "realtime", "swarm": args.swarm, "lcv": lcv_version(),
-            "identities": {"world": "world", **{rid: f"robot-{rid}" for rid in ids}} if secured else "insecure",
-            "poses": f"replayed from {args.replay}" if args.replay else (
-                "motion capture" if source is not None else "simulated")}, task=task, ids=ids)
+        recorder = Recorder(
+            Path(args.out) / "recording.mcap",
+            {
+                "task": task.id,
+                "scenario": task.scenario.to_json(),
+                "seed": args.seed,
+                "ids": list(ids),
+                "rate_hz": rate,
+                "engine": "realtime",
+                "swarm": args.swarm,
+                "lcv": lcv_version(),
+                "identities": {"world": "world", **{rid: f"robot-{rid}" for rid in ids}} if secured else "insecure",
+                "poses": f"replayed from {args.replay}"
+                if args.replay
+                else ("motion capture" if source is not None else "simulated"),
+            },
+            task=task,
+            ids=ids,
+        )
 
     def record(tick, t, s, terms):
         assert recorder is not None
-        recorder.tick(tick, t, s.pos[0], s.vel[0], {k: v[0] for k, v in s.env.items()},
-                      {k: float(v[0]) for k, v in terms.items()}, yaw=s.yaw[0], estop=world.estop,
-                      fresh=getattr(source, "fresh", None))
+        recorder.tick(
+            tick,
+            t,
+            s.pos[0],
+            s.vel[0],
+            {k: v[0] for k, v in s.env.items()},
+            {k: float(v[0]) for k, v in terms.items()},
+            yaw=s.yaw[0],
+            estop=world.estop,
+            fresh=getattr(source, "fresh", None),
+        )
 
     rec = None
     try:  # events go to disk as they happen (a killed world loses at most the last second of them)
-        rec = world.run(stop, args.duration, record=None if recorder is None else record,
-                        event=None if recorder is None else recorder.event)
+        rec = world.run(
+            stop,
+            args.duration,
+            record=None if recorder is None else record,
+            event=None if recorder is None else recorder.event,
+        )
     finally:
         if recorder is not None:
             recorder.close()
@@ -216,8 +278,14 @@ def flags_mocap_source(args, ids):
         origin = ()
     if len(origin) != 2:
         raise UserError(f"--lab-origin {args.lab_origin!r}: expected X,Y in metres")
-    spec = MocapSpec(system=args.mocap, hostname=args.mocap_host, flip=args.lab_flip, rotation_deg=args.lab_rotation,
-                     origin_m=(origin[0], origin[1]), timeout_s=args.mocap_timeout)
+    spec = MocapSpec(
+        system=args.mocap,
+        hostname=args.mocap_host,
+        flip=args.lab_flip,
+        rotation_deg=args.lab_rotation,
+        origin_m=(origin[0], origin[1]),
+        timeout_s=args.mocap_timeout,
+    )
     return mocap_source(spec, bodies, ids)
 
 
@@ -256,17 +324,28 @@ def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
     ticks = traj.steps
     clamped = rec.state.clamped[0]
     result = {
-        "task": task.id, "scenario": task.scenario.to_json(), "engine": "realtime", "order": "realtime",
-        "seed": seed, "steps": ticks, "rate_hz": rate, "ids": list(ids), "cost": total_cost(terms),
-        "cost_terms": terms, "metrics": task.metrics(traj) if ticks else {},
-        "wall_s": round(rec.wall_s, 3), "world_overruns": rec.overruns,
+        "task": task.id,
+        "scenario": task.scenario.to_json(),
+        "engine": "realtime",
+        "order": "realtime",
+        "seed": seed,
+        "steps": ticks,
+        "rate_hz": rate,
+        "ids": list(ids),
+        "cost": total_cost(terms),
+        "cost_terms": terms,
+        "metrics": task.metrics(traj) if ticks else {},
+        "wall_s": round(rec.wall_s, 3),
+        "world_overruns": rec.overruns,
         "late_commands": dict(zip(ids, rec.late.tolist())),
         "stale_ticks": dict(zip(ids, rec.stale.tolist())),
         "waiting_ticks": dict(zip(ids, rec.waiting.tolist())),
         "speed_clamped_ticks": dict(zip(ids, clamped.tolist())),
         "rejected_commands": dict(sorted(rec.rejected.items())),
         "safety_interventions": rec.interventions,
-        "robots_lost": rec.lost, "robots_rejoined": rec.rejoined, "pose_rejected": rec.pose_rejected,
+        "robots_lost": rec.lost,
+        "robots_rejoined": rec.rejoined,
+        "pose_rejected": rec.pose_rejected,
         "missed_deadline_fraction": float(rec.late.sum() / max(1, ticks * len(ids))),
         "versions": [list(map(int, v)) for v in versions],
     }

@@ -37,6 +37,7 @@ def supersedes(new: wire.ParamsUpdate, old: wire.ParamsUpdate) -> bool:
         return old.robots is not None and set(old.robots) <= set(new.robots)
     return old.robots is None and old.group == new.group
 
+
 class ParamsLedger:
     def __init__(self, bus: Bus, swarm: str, ids: tuple[str, ...] | None = None):
         self.bus, self.keys = bus, Keys(swarm)
@@ -48,8 +49,9 @@ class ParamsLedger:
         self.queries: queue.Queue = queue.Queue()
         bus.subscribe(self.keys.params, self._on_update)
         for rid in ids if ids is not None else ("*",):  # the swarm's robots only: others never reach us
-            bus.subscribe(self.keys.robot_params(rid) if rid != "*" else f"{self.keys.prefix}/robot/*/params",
-                          self._on_update)
+            bus.subscribe(
+                self.keys.robot_params(rid) if rid != "*" else f"{self.keys.prefix}/robot/*/params", self._on_update
+            )
         bus.subscribe(self.keys.estop, self._on_estop)
         bus.serve(self.keys.params_state, self.queries)
         bus.serve(self.keys.estop_state, self.queries)
@@ -67,8 +69,11 @@ class ParamsLedger:
         if u is None:
             return
         if self.ids is not None and u.robots is not None and not set(u.robots) <= self.ids:
-            self._warn_once(f"{key}:unknown", f"{key}: dropped update v{u.version} for robots outside the swarm "
-                                              f"({', '.join(sorted(set(u.robots) - self.ids))})")
+            self._warn_once(
+                f"{key}:unknown",
+                f"{key}: dropped update v{u.version} for robots outside the swarm "
+                f"({', '.join(sorted(set(u.robots) - self.ids))})",
+            )
             return
         with self._lock:
             if any(old.version == u.version for old in self._updates):
@@ -77,8 +82,11 @@ class ParamsLedger:
             kept.append(u)
             kept.sort(key=lambda x: x.version)
             if len(kept) > MAX_UPDATES:
-                self._warn_once("ledger-full", f"parameter ledger holds more than {MAX_UPDATES} updates that "
-                                               "supersede none of each other: dropping the oldest")
+                self._warn_once(
+                    "ledger-full",
+                    f"parameter ledger holds more than {MAX_UPDATES} updates that "
+                    "supersede none of each other: dropping the oldest",
+                )
                 kept = kept[-MAX_UPDATES:]
             self._updates = kept
 

@@ -40,8 +40,15 @@ class RobotFailure(EpisodeError):
 class LockstepWorld:
     """Runs lockstep episodes of ``task`` with the robots ``ids`` over ``bus``."""
 
-    def __init__(self, bus: Bus, swarm: str, task: Task, ids: tuple[str, ...],
-                 tick_timeout_s: float = 2.0, ready_timeout_s: float = 10.0):
+    def __init__(
+        self,
+        bus: Bus,
+        swarm: str,
+        task: Task,
+        ids: tuple[str, ...],
+        tick_timeout_s: float = 2.0,
+        ready_timeout_s: float = 10.0,
+    ):
         if len(ids) != task.n_robots:
             raise LcvError(f"task {task.id} has {task.n_robots} robots, got {len(ids)} ids")
         self.bus, self.keys, self.task, self.ids = bus, Keys(swarm), task, tuple(ids)
@@ -76,8 +83,9 @@ class LockstepWorld:
             timeout = deadline - time.monotonic()
             if timeout <= 0:
                 rid = min(waiting_for, key=lambda r: self.index[r])
-                raise RobotFailure(rid, f"robot {rid} did not answer {what} within "
-                                        f"{self.tick_timeout_s:g} s (silent or too slow)")
+                raise RobotFailure(
+                    rid, f"robot {rid} did not answer {what} within {self.tick_timeout_s:g} s (silent or too slow)"
+                )
             try:
                 kind, a, b = self.inbox.get(timeout=timeout)
             except queue.Empty:
@@ -105,11 +113,24 @@ class LockstepWorld:
         except LcvError as e:
             return wire.RunReply.failed(str(e), None, time.perf_counter() - t0)
         for j in np.flatnonzero(clamped):
-            log.warning("robot %s: %d commands above the top speed %g m/s were slowed to it",
-                        self.ids[j], clamped[j], self.task.max_speed_mps)
-        return wire.RunReply(ok=True, error=None, robot=None, pos=pos, vel=vel, env=env,
-                             terms=terms, wall_s=time.perf_counter() - t0, versions=versions,
-                             clamped=tuple(int(c) for c in clamped))
+            log.warning(
+                "robot %s: %d commands above the top speed %g m/s were slowed to it",
+                self.ids[j],
+                clamped[j],
+                self.task.max_speed_mps,
+            )
+        return wire.RunReply(
+            ok=True,
+            error=None,
+            robot=None,
+            pos=pos,
+            vel=vel,
+            env=env,
+            terms=terms,
+            wall_s=time.perf_counter() - t0,
+            versions=versions,
+            clamped=tuple(int(c) for c in clamped),
+        )
 
     def _run(self, req: wire.RunRequest):
         task = self.task
@@ -117,22 +138,44 @@ class LockstepWorld:
             raise LcvError(f"this world runs {task.id}, not {req.task}")
         if req.order not in ("sequential", "synchronous"):
             raise LcvError(f"unknown order {req.order!r}")
-        controller = (controller_from_dict(req.controller, base=task.preset, where="run request")
-                      if req.controller is not None else task.preset)
+        controller = (
+            controller_from_dict(req.controller, base=task.preset, where="run request")
+            if req.controller is not None
+            else task.preset
+        )
         task.check_controller(controller, "run request")
-        switches = [(int(k), task.check_controller(
-            controller_from_dict(d, base=controller, where=f"switch at tick {k}"), f"switch at tick {k}"))
-            for k, d in req.switches]
+        switches = [
+            (
+                int(k),
+                task.check_controller(
+                    controller_from_dict(d, base=controller, where=f"switch at tick {k}"), f"switch at tick {k}"
+                ),
+            )
+            for k, d in req.switches
+        ]
         dead = self.missing()
         if dead:
             raise RobotFailure(dead[0], f"robot {dead[0]} is not alive (no liveliness token)")
         self.version += 1
         episode = uuid.uuid4().hex[:12]
         steps = task.steps if req.steps is None else req.steps
-        self.bus.put(self.keys.episode, wire.encode(wire.Episode(
-            episode=episode, task=task.id, order=req.order, steps=steps, ids=self.ids,
-            controller=req.controller, version=self.version, realtime=False, rate_hz=1.0 / task.dt_s,
-            scenario=task.scenario.to_json())))
+        self.bus.put(
+            self.keys.episode,
+            wire.encode(
+                wire.Episode(
+                    episode=episode,
+                    task=task.id,
+                    order=req.order,
+                    steps=steps,
+                    ids=self.ids,
+                    controller=req.controller,
+                    version=self.version,
+                    realtime=False,
+                    rate_hz=1.0 / task.dt_s,
+                    scenario=task.scenario.to_json(),
+                )
+            ),
+        )
         self._await_ready(episode)
         for k, c in switches:
             self.version += 1
@@ -174,8 +217,16 @@ class LockstepWorld:
 
             def command(J, tick=tick):
                 robots = None if len(J) == N else tuple(ids[j] for j in J)
-                tick_msg = wire.encode(wire.Tick(episode=episode, tick=tick, robots=robots, pos=state.pos[0],
-                                                 vel=state.vel[0], env={k: v[0] for k, v in state.env.items()}))
+                tick_msg = wire.encode(
+                    wire.Tick(
+                        episode=episode,
+                        tick=tick,
+                        robots=robots,
+                        pos=state.pos[0],
+                        vel=state.vel[0],
+                        env={k: v[0] for k, v in state.env.items()},
+                    )
+                )
                 if robots is None:
                     self.bus.put(self.keys.tick, tick_msg)
                 else:
@@ -191,9 +242,14 @@ class LockstepWorld:
 
             run_levels(state, req.order, command, defer_score=True)
         rec = state.recorded()
-        return (rec["pos"][:, 0], rec["vel"][:, 0], {k: v[:, 0] for k, v in rec["env"].items()},
-                {k: [float(x) for x in v[:, 0]] for k, v in rec["terms"].items()}, tuple(versions),
-                state.clamped[0])
+        return (
+            rec["pos"][:, 0],
+            rec["vel"][:, 0],
+            {k: v[:, 0] for k, v in rec["env"].items()},
+            {k: [float(x) for x in v[:, 0]] for k, v in rec["terms"].items()},
+            tuple(versions),
+            state.clamped[0],
+        )
 
     def _collect(self, episode: str, tick: int, J: np.ndarray) -> np.ndarray:
         """Commands (len(J), 2) of robots J for this tick, in J's order."""
@@ -202,8 +258,7 @@ class LockstepWorld:
         deadline = time.monotonic() + self.tick_timeout_s
         while want:
             msg = self._next(deadline, want, f"tick {tick}")
-            if isinstance(msg, wire.Command) and msg.episode == episode and msg.tick == tick \
-                    and msg.id in want:
+            if isinstance(msg, wire.Command) and msg.episode == episode and msg.tick == tick and msg.id in want:
                 got[msg.id] = msg
                 want.discard(msg.id)
         for rid, msg in got.items():

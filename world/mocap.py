@@ -70,8 +70,9 @@ class FrameTransform:
     @classmethod
     def from_spec(cls, m) -> FrameTransform:
         """The transform of an inventory's ``[mocap]`` (an ``lcv.inventory.MocapSpec``)."""
-        return cls(origin_m=m.origin_m, rotation_rad=math.radians(m.rotation_deg), flip_x="x" in m.flip,
-                   flip_y="y" in m.flip)
+        return cls(
+            origin_m=m.origin_m, rotation_rad=math.radians(m.rotation_deg), flip_x="x" in m.flip, flip_y="y" in m.flip
+        )
 
 
 def mocap_source(m, bodies: dict[str, str], ids: tuple[str, ...]) -> MocapSource:
@@ -122,8 +123,11 @@ class BodyTrack:
                 self.same_since = None
             jump = step / dt > rules.max_speed_mps
             if jump or dyaw / dt > rules.max_yaw_rate_rps:
-                self.verdict = (f"jumped {step:.3f} m in {dt:.3f} s" if jump
-                                else f"flipped: the heading turned {math.degrees(dyaw):.0f} deg")
+                self.verdict = (
+                    f"jumped {step:.3f} m in {dt:.3f} s"
+                    if jump
+                    else f"flipped: the heading turned {math.degrees(dyaw):.0f} deg"
+                )
                 # re-anchor: the next frames must agree with this one for settle_s
                 self.pos, self.yaw, self.t = pos, yaw, t
                 self.settling_until = t + rules.settle_s
@@ -171,8 +175,10 @@ class MocapReader:
         where = self.config.get("hostname", "?")
         if not mine.poll(timeout_s):  # connect() to an absent server blocks forever: give up on it, loudly
             self.close()
-            raise EpisodeError(f"motion capture {system} at {where}: no answer within {timeout_s:g} s "
-                               f"(is the server running and reachable?)")
+            raise EpisodeError(
+                f"motion capture {system} at {where}: no answer within {timeout_s:g} s "
+                f"(is the server running and reachable?)"
+            )
         first = mine.recv()
         if first[0] == "error":
             self.close()
@@ -213,8 +219,12 @@ def _client(system: str, config: dict[str, str], pipe) -> None:
     try:
         import motioncapture
     except ImportError:
-        pipe.send(("error", "the motioncapture package is not installed on the world's computer "
-                            "(pip install 'lcv-swarm[mocap]')"))
+        pipe.send(
+            (
+                "error",
+                "the motioncapture package is not installed on the world's computer (pip install 'lcv-swarm[mocap]')",
+            )
+        )
         return
     try:
         mc = motioncapture.connect(system, config)
@@ -224,8 +234,15 @@ def _client(system: str, config: dict[str, str], pipe) -> None:
     pipe.send(("connected", None))
     while True:
         mc.waitForNextFrame()
-        pipe.send(("frame", {name: (list(b.position), (b.rotation.w, b.rotation.x, b.rotation.y, b.rotation.z))
-                             for name, b in mc.rigidBodies.items()}))
+        pipe.send(
+            (
+                "frame",
+                {
+                    name: (list(b.position), (b.rotation.w, b.rotation.x, b.rotation.y, b.rotation.z))
+                    for name, b in mc.rigidBodies.items()
+                },
+            )
+        )
 
 
 class MocapSource:
@@ -235,8 +252,15 @@ class MocapSource:
     agents' watchdogs send zero). ``rejected``: robot -> {kind: ticks}, the kinds: lost, unseen,
     frozen, jumped, flipped, settling."""
 
-    def __init__(self, reader, bodies: dict[str, str], ids: tuple[str, ...], transform: FrameTransform,
-                 rules: Plausibility = Plausibility(), clock=time.monotonic):
+    def __init__(
+        self,
+        reader,
+        bodies: dict[str, str],
+        ids: tuple[str, ...],
+        transform: FrameTransform,
+        rules: Plausibility = Plausibility(),
+        clock=time.monotonic,
+    ):
         self.reader, self.transform, self.rules, self.clock = reader, transform, rules, clock
         missing = [rid for rid in ids if rid not in bodies]
         if missing:

@@ -69,9 +69,18 @@ class RealtimeRecord:
 
 
 class RealtimeWorld:
-    def __init__(self, bus: Bus, swarm: str, task: Task, ids: tuple[str, ...], state: WorldState,
-                 rate_hz: float, source: PoseSource | None = None, cmd_timeout_s: float = 0.5,
-                 sensing: str = "robots"):
+    def __init__(
+        self,
+        bus: Bus,
+        swarm: str,
+        task: Task,
+        ids: tuple[str, ...],
+        state: WorldState,
+        rate_hz: float,
+        source: PoseSource | None = None,
+        cmd_timeout_s: float = 0.5,
+        sensing: str = "robots",
+    ):
         if sensing not in wire.SENSING:
             raise ValueError(f"sensing {sensing!r}: choose one of {wire.SENSING}")
         #: "robots": each robot is sent its own pose and hears its neighbours' (the default);
@@ -140,8 +149,9 @@ class RealtimeWorld:
                 return []
             stop.wait(0.3)
         if unposed:  # real robots: no episode starts until every robot has a fresh, plausible pose
-            raise EpisodeError(f"no fresh, plausible pose after {timeout_s:g} s for {', '.join(unposed)} "
-                               f"(is each rigid body tracked?)")
+            raise EpisodeError(
+                f"no fresh, plausible pose after {timeout_s:g} s for {', '.join(unposed)} (is each rigid body tracked?)"
+            )
         missing = [r for r in self.ids if r not in self.ready]
         if missing:
             log.warning("starting without %s (not ready after %.0f s)", ", ".join(missing), timeout_s)
@@ -197,21 +207,44 @@ class RealtimeWorld:
         for i, rid in enumerate(self.ids):
             cmd = latest.get(rid)
             robots[rid] = {
-                "alive": alive[rid], "command_age_s": round(now - cmd[1], 3) if cmd else -1.0,
+                "alive": alive[rid],
+                "command_age_s": round(now - cmd[1], 3) if cmd else -1.0,
                 "speed_mps": round(float(np.hypot(*self.state.vel[0, i])), 4),
                 "late": int(rec.late[i]) if rec is not None else 0,
                 "stale": int(rec.stale[i]) if rec is not None else 0,
-                "rejected": int(rejected.get(self.keys.cmd_vel(rid), 0)), "lost": lost.get(rid, 0)}
-        return wire.WorldStatus(task=self.task.id, tick=self._tick, rate_hz=self.rate_hz,
-                                elapsed_s=round(now - self._t0, 3) if self._t0 is not None else 0.0,
-                                overruns=rec.overruns if rec is not None else 0, estop=self.estop, robots=robots)
+                "rejected": int(rejected.get(self.keys.cmd_vel(rid), 0)),
+                "lost": lost.get(rid, 0),
+            }
+        return wire.WorldStatus(
+            task=self.task.id,
+            tick=self._tick,
+            rate_hz=self.rate_hz,
+            elapsed_s=round(now - self._t0, 3) if self._t0 is not None else 0.0,
+            overruns=rec.overruns if rec is not None else 0,
+            estop=self.estop,
+            robots=robots,
+        )
 
     def announce(self) -> None:
-        self.bus.put(self.keys.episode, wire.encode(wire.Episode(
-            episode=self.episode, task=self.task.id, order="realtime", steps=-1, ids=self.ids,
-            controller=None, version=0, realtime=True, rate_hz=self.rate_hz,
-            scenario=self.task.scenario.to_json(), sensing=self.sensing,
-            pos=self.state.pos[0] if self.sensing == "robots" else None)))
+        self.bus.put(
+            self.keys.episode,
+            wire.encode(
+                wire.Episode(
+                    episode=self.episode,
+                    task=self.task.id,
+                    order="realtime",
+                    steps=-1,
+                    ids=self.ids,
+                    controller=None,
+                    version=0,
+                    realtime=True,
+                    rate_hz=self.rate_hz,
+                    scenario=self.task.scenario.to_json(),
+                    sensing=self.sensing,
+                    pos=self.state.pos[0] if self.sensing == "robots" else None,
+                )
+            ),
+        )
 
     def run(self, stop: StopFlag, duration_s: float | None, progress=None, record=None, event=None) -> RealtimeRecord:
         """Until stopped or ``duration_s``. record(tick, t_s, state, terms): called after every tick
@@ -242,8 +275,11 @@ class RealtimeWorld:
                 continue
             if now - next_tick > dt:
                 rec.overruns += 1
-                self._warn_once("overrun", f"tick {tick + 1} started {1e3 * (now - next_tick):.0f} ms late: the world "
-                                           f"skips to now (an overrun; later ones are counted in the result)")
+                self._warn_once(
+                    "overrun",
+                    f"tick {tick + 1} started {1e3 * (now - next_tick):.0f} ms late: the world "
+                    f"skips to now (an overrun; later ones are counted in the result)",
+                )
                 next_tick = now
             next_tick += dt
             tick += 1
@@ -304,8 +340,9 @@ class RealtimeWorld:
                 running[i] = cmd.version
                 rec.versions.append((cmd.tick, i, cmd.version))
                 with self._lock:
-                    self._events.append(("version", cmd.tick / self.rate_hz,
-                                         {"tick": cmd.tick, "robot": rid, "version": cmd.version}))
+                    self._events.append(
+                        ("version", cmd.tick / self.rate_hz, {"tick": cmd.tick, "robot": rid, "version": cmd.version})
+                    )
         return commands
 
     def _publish(self, tick: int) -> None:
@@ -316,17 +353,41 @@ class RealtimeWorld:
         yaw = [math.remainder(y, 2 * math.pi) for y in self.state.yaw[0].tolist()]  # (-pi, pi]
         fresh = getattr(self.source, "fresh", None)
         if self.sensing == "world":  # one message for everyone, instead of N poses and N (N-1) forwards
-            self.bus.put(self.keys.world_snapshot, wire.encode(wire.Snapshot(
-                tick=tick, pos=pos, vel=vel, yaw=np.array(yaw),
-                fresh=(True,) * len(self.ids) if fresh is None else tuple(bool(f) for f in fresh),
-                env={k: v[0] for k, v in self.state.env.items()})), reliable=False)
+            self.bus.put(
+                self.keys.world_snapshot,
+                wire.encode(
+                    wire.Snapshot(
+                        tick=tick,
+                        pos=pos,
+                        vel=vel,
+                        yaw=np.array(yaw),
+                        fresh=(True,) * len(self.ids) if fresh is None else tuple(bool(f) for f in fresh),
+                        env={k: v[0] for k, v in self.state.env.items()},
+                    )
+                ),
+                reliable=False,
+            )
             return
         for i, rid in enumerate(self.ids):
             if fresh is not None and not fresh[i]:
                 continue
-            self.bus.put(self.keys.world_pose(rid), wire.encode(wire.Pose(
-                id=rid, stamp=float(tick), pos=(float(pos[i, 0]), float(pos[i, 1])),
-                vel=(float(vel[i, 0]), float(vel[i, 1])), group=groups[i], yaw=yaw[i])), reliable=False)
+            self.bus.put(
+                self.keys.world_pose(rid),
+                wire.encode(
+                    wire.Pose(
+                        id=rid,
+                        stamp=float(tick),
+                        pos=(float(pos[i, 0]), float(pos[i, 1])),
+                        vel=(float(vel[i, 0]), float(vel[i, 1])),
+                        group=groups[i],
+                        yaw=yaw[i],
+                    )
+                ),
+                reliable=False,
+            )
         if self.state.env:
-            self.bus.put(self.keys.env, wire.encode(wire.Env(
-                stamp=float(tick), arrays={k: v[0] for k, v in self.state.env.items()})), reliable=False)
+            self.bus.put(
+                self.keys.env,
+                wire.encode(wire.Env(stamp=float(tick), arrays={k: v[0] for k, v in self.state.env.items()})),
+                reliable=False,
+            )

@@ -62,7 +62,8 @@ class Recorder:
             name, encoding, data = scene_schema()
             schema = self._writer.register_schema(name=name, encoding=encoding, data=data)
             self._channels[SCENE_TOPIC] = self._writer.register_channel(
-                topic=SCENE_TOPIC, message_encoding=encoding, schema_id=schema)
+                topic=SCENE_TOPIC, message_encoding=encoding, schema_id=schema
+            )
             self._scene = SceneBuilder(task, ids if ids is not None else [f"r{i}" for i in range(task.n_robots)])
         self.flush_s = flush_s
         self._last_flush = time.monotonic()
@@ -77,34 +78,53 @@ class Recorder:
         channel = self._channels.get(topic)
         if channel is None:
             channel = self._channels[topic] = self._writer.register_channel(
-                topic=topic, message_encoding="msgpack", schema_id=0)
+                topic=topic, message_encoding="msgpack", schema_id=0
+            )
         self._writer.add_message(channel, log_time=log_ns, publish_time=log_ns, sequence=self._sequence, data=data)
         self._sequence += 1
         self.flush_if_due()
 
-    def tick(self, tick: int, t_s: float, pos: np.ndarray, vel: np.ndarray, env: dict, terms: dict,
-             yaw: np.ndarray | None = None, estop: bool = False, fresh: np.ndarray | None = None,
-             log_ns: int | None = None) -> None:
+    def tick(
+        self,
+        tick: int,
+        t_s: float,
+        pos: np.ndarray,
+        vel: np.ndarray,
+        env: dict,
+        terms: dict,
+        yaw: np.ndarray | None = None,
+        estop: bool = False,
+        fresh: np.ndarray | None = None,
+        log_ns: int | None = None,
+    ) -> None:
         """One tick: pos, vel (N, 2); yaw (N,) [rad]; env {name: array}; terms {name: float};
         t_s: run time [s]; log_ns: its log time [ns] (default: now; a batch run: t_s)."""
-        body = {"tick": int(tick), "t": float(t_s), "pos": np.asarray(pos, dtype=float).tolist(),
-                "vel": np.asarray(vel, dtype=float).tolist(),
-                "yaw": (np.zeros(len(pos)) if yaw is None else np.asarray(yaw, dtype=float)).tolist(),
-                "env": {k: np.asarray(v, dtype=float).tolist() for k, v in env.items()},
-                "terms": {k: float(v) for k, v in terms.items()}}
+        body = {
+            "tick": int(tick),
+            "t": float(t_s),
+            "pos": np.asarray(pos, dtype=float).tolist(),
+            "vel": np.asarray(vel, dtype=float).tolist(),
+            "yaw": (np.zeros(len(pos)) if yaw is None else np.asarray(yaw, dtype=float)).tolist(),
+            "env": {k: np.asarray(v, dtype=float).tolist() for k, v in env.items()},
+            "terms": {k: float(v) for k, v in terms.items()},
+        }
         now_ns = time.time_ns() if log_ns is None else log_ns
         self._put(TICK_TOPIC, msgpack.packb(body, use_bin_type=True), now_ns)
         if self._scene is not None:
             from .scene import SCENE_TOPIC
 
-            scene = self._scene.update(t_s, np.asarray(pos), None if yaw is None else np.asarray(yaw), env, estop,
-                                       fresh)
+            scene = self._scene.update(
+                t_s, np.asarray(pos), None if yaw is None else np.asarray(yaw), env, estop, fresh
+            )
             self._put(SCENE_TOPIC, scene.encode(), now_ns)
 
     def event(self, kind: str, t_s: float, log_ns: int | None = None, **fields) -> None:
         """Something that happened at run time t_s [s]: a parameter version, the e-stop, a loss."""
-        self._put(EVENT_TOPIC, msgpack.packb({"kind": kind, "t": float(t_s), **fields}, use_bin_type=True),
-                  time.time_ns() if log_ns is None else log_ns)
+        self._put(
+            EVENT_TOPIC,
+            msgpack.packb({"kind": kind, "t": float(t_s), **fields}, use_bin_type=True),
+            time.time_ns() if log_ns is None else log_ns,
+        )
 
     def wire(self, key: str, payload: bytes, log_ns: int) -> None:
         """A sample as it was on the wire (lcv record), on the channel of its key."""
@@ -133,8 +153,11 @@ class Recorder:
                 os.fsync(fd)
             except OSError as e:
                 if not self._sync_failed:
-                    log.warning("recording %s: fsync failed (%s): the file may lose its last chunks on a power "
-                                "loss", self.path, e)
+                    log.warning(
+                        "recording %s: fsync failed (%s): the file may lose its last chunks on a power loss",
+                        self.path,
+                        e,
+                    )
                 self._sync_failed = True
 
     def close(self, summary: dict | None = None) -> None:
@@ -161,8 +184,13 @@ def write_trajectory(path: Path, traj, metadata: dict, ids=None, versions=()) ->
             env = {name: v[k] for name, v in traj.env.items()}
             rec.tick(k, k * task.dt_s, traj.pos[k], traj.vel[k], env, terms, log_ns=int(round(k * task.dt_s * 1e9)))
         for tick, version in versions:
-            rec.event("version", tick * task.dt_s, log_ns=int(round(tick * task.dt_s * 1e9)), tick=int(tick),
-                      version=int(version))
+            rec.event(
+                "version",
+                tick * task.dt_s,
+                log_ns=int(round(tick * task.dt_s * 1e9)),
+                tick=int(tick),
+                version=int(version),
+            )
     finally:
         rec.close({"ticks": int(traj.pos.shape[0])})
     return Path(path)
@@ -224,14 +252,17 @@ def read(path: str | Path) -> Recording:
     env_names = ticks[0]["env"].keys() if ticks else ()
     term_names = ticks[1]["terms"].keys() if len(ticks) > 1 else ()  # tick 0 is the start: no cost yet
     return Recording(
-        metadata=meta, tick=np.array([t["tick"] for t in ticks], dtype=int),
+        metadata=meta,
+        tick=np.array([t["tick"] for t in ticks], dtype=int),
         t=np.array([t["t"] for t in ticks], dtype=float),
         pos=np.array([t["pos"] for t in ticks], dtype=float).reshape(-1, n, 2),
         vel=np.array([t["vel"] for t in ticks], dtype=float).reshape(-1, n, 2),
-        yaw=np.array([t.get("yaw") or [0.0] * n for t in ticks], dtype=float).reshape(-1, n), events=events,
+        yaw=np.array([t.get("yaw") or [0.0] * n for t in ticks], dtype=float).reshape(-1, n),
+        events=events,
         env={k: np.array([t["env"][k] for t in ticks], dtype=float) for k in env_names},
         terms={k: np.array([t["terms"][k] for t in ticks[1:]], dtype=float) for k in term_names},
-        complete=complete)
+        complete=complete,
+    )
 
 
 def _decode(v: str):

@@ -32,9 +32,10 @@ def pose_msg(x: float, y: float, yaw: float = 0.0, z: float = 0.0):
     """A Foxglove Pose at (x, y, z) [m] with heading yaw [rad] about z."""
     m = _fx()
     level = yaw == 0.0 and math.copysign(1.0, yaw) > 0  # -0.0 turns z to -0.0, which protobuf keeps
-    return m.Pose(position=m.Vector3(x=float(x), y=float(y), z=z),
-                  orientation=_level() if level else m.Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2),
-                                                                   w=math.cos(yaw / 2)))
+    return m.Pose(
+        position=m.Vector3(x=float(x), y=float(y), z=z),
+        orientation=_level() if level else m.Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2)),
+    )
 
 
 @functools.cache
@@ -73,16 +74,39 @@ class SceneBuilder:
         self._body = m.Vector3(x=2 * r, y=2 * r, z=0.02)
         self._range = m.Vector3(x=2 * R, y=2 * R, z=0.001)
         tol = task.goal_tolerance_m or r
-        self._goals = None if task.goals is None else [
-            m.CubePrimitive(pose=pose_msg(g[0], g[1]), size=m.Vector3(x=2 * tol, y=2 * tol, z=0.005),
-                            color=self._colors[i][1]) for i, g in enumerate(task.goals)]
+        self._goals = (
+            None
+            if task.goals is None
+            else [
+                m.CubePrimitive(
+                    pose=pose_msg(g[0], g[1]), size=m.Vector3(x=2 * tol, y=2 * tol, z=0.005), color=self._colors[i][1]
+                )
+                for i, g in enumerate(task.goals)
+            ]
+        )
         points = getattr(task.environment, "points", None)
-        self._points = None if points is None else [
-            m.SpherePrimitive(pose=pose_msg(p[0], p[1]), size=m.Vector3(x=0.5 * r, y=0.5 * r, z=0.5 * r),
-                              color=m.Color(r=0.9, g=0.4, b=0.1, a=0.8)) for p in np.asarray(points)]
+        self._points = (
+            None
+            if points is None
+            else [
+                m.SpherePrimitive(
+                    pose=pose_msg(p[0], p[1]),
+                    size=m.Vector3(x=0.5 * r, y=0.5 * r, z=0.5 * r),
+                    color=m.Color(r=0.9, g=0.4, b=0.1, a=0.8),
+                )
+                for p in np.asarray(points)
+            ]
+        )
 
-    def update(self, t_s: float, pos: np.ndarray, yaw: np.ndarray | None = None, env: dict | None = None,
-               estop: bool = False, fresh: np.ndarray | None = None):
+    def update(
+        self,
+        t_s: float,
+        pos: np.ndarray,
+        yaw: np.ndarray | None = None,
+        env: dict | None = None,
+        estop: bool = False,
+        fresh: np.ndarray | None = None,
+    ):
         """The scene at run time t_s [s]: pos (N, 2) [m], yaw (N,) [rad]; env: the task's
         environment arrays; fresh (N,) False: a robot without a current pose (drawn grey)."""
         m = _fx()
@@ -97,28 +121,73 @@ class SceneBuilder:
             solid, faint = self._colors[i]
             if fresh is not None and not fresh[i]:
                 solid = self._grey
-            entities.append(m.SceneEntity(
-                timestamp=stamp, frame_id=FRAME, id=f"robot/{rid}",
-                cylinders=[m.CylinderPrimitive(pose=pose_msg(x, y, z=0.01), size=self._body,
-                                               bottom_scale=1.0, top_scale=1.0, color=solid),
-                           m.CylinderPrimitive(pose=pose_msg(x, y), size=self._range,
-                                               bottom_scale=1.0, top_scale=1.0, color=faint)],
-                arrows=[m.ArrowPrimitive(pose=pose_msg(x, y, yaws[i], 0.03), shaft_length=1.5 * r,
-                                         shaft_diameter=0.3 * r, head_length=0.6 * r, head_diameter=0.6 * r,
-                                         color=solid)],
-                lines=[m.LinePrimitive(type=m.LinePrimitiveLineType.LineStrip, pose=self._origin, thickness=2.0,
-                                       scale_invariant=True, color=solid, points=list(trail))],
-                texts=[m.TextPrimitive(pose=pose_msg(x, y + 1.5 * r, z=0.05), billboard=True, font_size=12.0,
-                                       scale_invariant=True, color=solid, text=rid)]))
+            entities.append(
+                m.SceneEntity(
+                    timestamp=stamp,
+                    frame_id=FRAME,
+                    id=f"robot/{rid}",
+                    cylinders=[
+                        m.CylinderPrimitive(
+                            pose=pose_msg(x, y, z=0.01), size=self._body, bottom_scale=1.0, top_scale=1.0, color=solid
+                        ),
+                        m.CylinderPrimitive(
+                            pose=pose_msg(x, y), size=self._range, bottom_scale=1.0, top_scale=1.0, color=faint
+                        ),
+                    ],
+                    arrows=[
+                        m.ArrowPrimitive(
+                            pose=pose_msg(x, y, yaws[i], 0.03),
+                            shaft_length=1.5 * r,
+                            shaft_diameter=0.3 * r,
+                            head_length=0.6 * r,
+                            head_diameter=0.6 * r,
+                            color=solid,
+                        )
+                    ],
+                    lines=[
+                        m.LinePrimitive(
+                            type=m.LinePrimitiveLineType.LineStrip,
+                            pose=self._origin,
+                            thickness=2.0,
+                            scale_invariant=True,
+                            color=solid,
+                            points=list(trail),
+                        )
+                    ],
+                    texts=[
+                        m.TextPrimitive(
+                            pose=pose_msg(x, y + 1.5 * r, z=0.05),
+                            billboard=True,
+                            font_size=12.0,
+                            scale_invariant=True,
+                            color=solid,
+                            text=rid,
+                        )
+                    ],
+                )
+            )
         if self._goals is not None:
             entities.append(m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="goals", cubes=self._goals))
         if self._points is not None:
             entities.append(m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="search_points", spheres=self._points))
         a = self.task.arena_m
-        entities.append(m.SceneEntity(timestamp=stamp, frame_id=FRAME, id="status", texts=[
-            m.TextPrimitive(pose=pose_msg(-a, a, z=0.1), billboard=True, font_size=16.0, scale_invariant=True,
-                            color=m.Color(r=0.9, g=0.1, b=0.1, a=1.0) if estop else m.Color(r=0.2, g=0.2, b=0.2, a=1),
-                            text=("E-STOP ENGAGED  " if estop else "") + f"{self.task.id}  t = {t_s:.1f} s")]))
+        entities.append(
+            m.SceneEntity(
+                timestamp=stamp,
+                frame_id=FRAME,
+                id="status",
+                texts=[
+                    m.TextPrimitive(
+                        pose=pose_msg(-a, a, z=0.1),
+                        billboard=True,
+                        font_size=16.0,
+                        scale_invariant=True,
+                        color=m.Color(r=0.9, g=0.1, b=0.1, a=1.0) if estop else m.Color(r=0.2, g=0.2, b=0.2, a=1),
+                        text=("E-STOP ENGAGED  " if estop else "") + f"{self.task.id}  t = {t_s:.1f} s",
+                    )
+                ],
+            )
+        )
         return m.SceneUpdate(entities=entities)
 
 

@@ -91,8 +91,12 @@ class WorldState:
         self._not_self = ~np.eye(N, dtype=bool)
         self._all = np.arange(N)
         if self.record:
-            self._rec = {"pos": [self.pos.copy()], "vel": [self.vel.copy()], "terms": {},
-                         "env": {k: [v.copy()] for k, v in self.env.items()}}
+            self._rec = {
+                "pos": [self.pos.copy()],
+                "vel": [self.vel.copy()],
+                "terms": {},
+                "env": {k: [v.copy()] for k, v in self.env.items()},
+            }
 
     @classmethod
     def single(cls, task: Task, pos: np.ndarray, vel: np.ndarray, record: bool = False) -> WorldState:
@@ -106,8 +110,17 @@ class WorldState:
 
     def view(self, J: np.ndarray) -> LocalView:
         """What robots J sense in every row: leading shape (L, |J|); every robot is a candidate."""
-        return self.task.view(J, self.pos[:, J], self.vel[:, J], self._all, self.pos[:, None],
-                              self.vel[:, None], self._not_self[J], self.env or None, robot_axis=True)
+        return self.task.view(
+            J,
+            self.pos[:, J],
+            self.vel[:, J],
+            self._all,
+            self.pos[:, None],
+            self.vel[:, None],
+            self._not_self[J],
+            self.env or None,
+            robot_axis=True,
+        )
 
     def move(self, J: np.ndarray, v: np.ndarray) -> None:
         """Robots J (distinct indices in increasing order, as ``levels`` gives them) take commands
@@ -177,18 +190,25 @@ class WorldState:
         """pos, vel (T+1, L, N, 2); env {name: (T+1, L, ...)}; terms {term: (T, L)}."""
         self.score()
         rec = self._rec
-        return {"pos": np.stack(rec["pos"]), "vel": np.stack(rec["vel"]),
-                "env": {k: np.stack(v) for k, v in rec["env"].items()},
-                "terms": {k: np.stack(v) for k, v in rec["terms"].items()}}
+        return {
+            "pos": np.stack(rec["pos"]),
+            "vel": np.stack(rec["vel"]),
+            "env": {k: np.stack(v) for k, v in rec["env"].items()},
+            "terms": {k: np.stack(v) for k, v in rec["terms"].items()},
+        }
 
     def trajectory(self, b: int = 0) -> Trajectory:
         """The recorded episode of row b."""
         if not self.record:
             raise ValueError("create the WorldState with record=True to get trajectories")
         r = self.recorded()
-        return Trajectory(task=self.task, pos=r["pos"][:, b], vel=r["vel"][:, b],
-                          env={k: v[:, b] for k, v in r["env"].items()},
-                          cost_terms={k: v[:, b] for k, v in r["terms"].items()})
+        return Trajectory(
+            task=self.task,
+            pos=r["pos"][:, b],
+            vel=r["vel"][:, b],
+            env={k: v[:, b] for k, v in r["env"].items()},
+            cost_terms={k: v[:, b] for k, v in r["terms"].items()},
+        )
 
 
 def update_levels(X: np.ndarray, order: str, range_m: float, step_m: float) -> list[np.ndarray]:

@@ -74,8 +74,10 @@ def _load_outside() -> None:
         try:
             defn = ep.load()
         except Exception as e:  # a broken plug-in must not take the built-in tasks with it
-            raise UserError(f"entry point {ep.name} = {ep.value} (group {ENTRY_POINT_GROUP}): "
-                            f"cannot load it ({type(e).__name__}: {e})") from None
+            raise UserError(
+                f"entry point {ep.name} = {ep.value} (group {ENTRY_POINT_GROUP}): "
+                f"cannot load it ({type(e).__name__}: {e})"
+            ) from None
         if not isinstance(defn, TaskDef):
             raise UserError(f"entry point {ep.name} = {ep.value}: expected a TaskDef, got {type(defn).__name__}")
         register(defn)
@@ -120,13 +122,20 @@ def add_scenario_arguments(p) -> None:
     """``--robots``, ``--set`` and ``--scenario`` (every command that builds a task)."""
     g = p.add_argument_group("scenario (see 'lcv tasks show TASK' for the parameters)")
     g.add_argument("--robots", type=int, metavar="N", help="number of robots (default: the task's)")
-    g.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="settings",
-                   help="set a scenario parameter (repeatable)")
+    g.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        dest="settings",
+        help="set a scenario parameter (repeatable)",
+    )
     g.add_argument("--scenario", metavar="FILE.toml", help="scenario parameters from a TOML file")
 
 
-def task_from_args(args, name: str | None = None, defaults: Mapping[str, Any] | None = None,
-                   defaults_from: str = "") -> Task:
+def task_from_args(
+    args, name: str | None = None, defaults: Mapping[str, Any] | None = None, defaults_from: str = ""
+) -> Task:
     """The task named by ``args.task`` (or ``name``) with the scenario of ``args``: ``defaults``
     (e.g. a lab inventory's, read from ``defaults_from``), the file, then --robots, then --set
     (later wins)."""
@@ -158,5 +167,19 @@ def load_task_controller(task: Task, path: str | None) -> Controller:
     return task.check_controller(load_controller(path, base=task.preset), str(path))
 
 
-__all__ = ["MODULES_ENV", "REGISTRY", "Task", "TaskDef", "add_scenario_arguments", "definition", "definitions", "get",
-           "load_modules", "load_task_controller", "make", "names", "register", "task_from_args"]
+__all__ = [
+    "MODULES_ENV",
+    "REGISTRY",
+    "Task",
+    "TaskDef",
+    "add_scenario_arguments",
+    "definition",
+    "definitions",
+    "get",
+    "load_modules",
+    "load_task_controller",
+    "make",
+    "names",
+    "register",
+    "task_from_args",
+]

@@ -53,8 +53,7 @@ def cost(task: Task, pos: np.ndarray, env) -> dict[str, np.ndarray]:
     """Per-tick cost terms (L,): robots not yet at their goal, and the proximity penalty."""
     away = norm(task.goals - pos) > task.goal_tolerance_m
     d_nn = nearest_sensed(pos, task.sensing.range_m, NO_NEIGHBOUR_M)
-    return {"not_at_goal": away.sum(axis=-1).astype(float),
-            "proximity": (PROXIMITY_WEIGHT / d_nn**2).sum(axis=-1)}
+    return {"not_at_goal": away.sum(axis=-1).astype(float), "proximity": (PROXIMITY_WEIGHT / d_nn**2).sum(axis=-1)}
 
 
 def metrics(traj: Trajectory) -> dict:
@@ -76,23 +75,46 @@ def metrics(traj: Trajectory) -> dict:
     return out
 
 
-def antipodal_params(robots: int, dt_s: float, steps: int, max_speed_mps: float, sensing_m: float,
-                     start_radius_m: float, goal_tolerance_m: float, robot_radius_m: float,
-                     goal_radius_m: float | None = None, geofence: bool = False) -> tuple[Param, ...]:
+def antipodal_params(
+    robots: int,
+    dt_s: float,
+    steps: int,
+    max_speed_mps: float,
+    sensing_m: float,
+    start_radius_m: float,
+    goal_tolerance_m: float,
+    robot_radius_m: float,
+    goal_radius_m: float | None = None,
+    geofence: bool = False,
+) -> tuple[Param, ...]:
     """The antipodal swap's parameters; the arena is 1.2 x the start circle unless set."""
     own = (
-        Param("start_radius_m", float, start_radius_m, "robots start on a circle of this radius [m]",
-              above=0.0, high=1e5),
-        Param("goal_radius_m", float,
-              derived("start_radius_m", lambda v: v["start_radius_m"]) if goal_radius_m is None else goal_radius_m,
-              "each goal lies opposite its start at this radius [m]",
-              low=0.0, high=1e5),
-        Param("goal_tolerance_m", float, goal_tolerance_m, "a robot this close to its goal stops [m]",
-              above=0.0, high=1e5),
+        Param(
+            "start_radius_m", float, start_radius_m, "robots start on a circle of this radius [m]", above=0.0, high=1e5
+        ),
+        Param(
+            "goal_radius_m",
+            float,
+            derived("start_radius_m", lambda v: v["start_radius_m"]) if goal_radius_m is None else goal_radius_m,
+            "each goal lies opposite its start at this radius [m]",
+            low=0.0,
+            high=1e5,
+        ),
+        Param(
+            "goal_tolerance_m", float, goal_tolerance_m, "a robot this close to its goal stops [m]", above=0.0, high=1e5
+        ),
     )
-    return common_params(robots, dt_s, steps, max_speed_mps, sensing_m, own=own,
-                         arena_m=derived("1.2 x start_radius_m", lambda v: 1.2 * float(v["start_radius_m"])),
-                         robot_radius_m=robot_radius_m, geofence=geofence)
+    return common_params(
+        robots,
+        dt_s,
+        steps,
+        max_speed_mps,
+        sensing_m,
+        own=own,
+        arena_m=derived("1.2 x start_radius_m", lambda v: 1.2 * float(v["start_radius_m"])),
+        robot_radius_m=robot_radius_m,
+        geofence=geofence,
+    )
 
 
 def build(defn: TaskDef, s: Scenario, preset_file: str = "antipodal.toml") -> Task:
@@ -101,12 +123,18 @@ def build(defn: TaskDef, s: Scenario, preset_file: str = "antipodal.toml") -> Ta
     goals = tuple((-x * f + 0.0, -y * f + 0.0) for x, y in starts)
     tol = float(s["goal_tolerance_m"])
     return Task(
-        **common_fields(defn, s), sensing=Sensing(range_m=float(s["sensing_m"])),
-        preset=scenario_preset(preset(__file__, preset_file), s), spawn_rule=spawn, metrics=metrics,
-        goal_points=goals, goal_tolerance_m=tol,
-        cost=cost, cost_note=f"sum over {s['steps']} ticks of robots farther than {tol:g} m from their goal "
-                             f"+ 20/d_nn^2 (no dt factor)",
-        fixed_spawn=True)
+        **common_fields(defn, s),
+        sensing=Sensing(range_m=float(s["sensing_m"])),
+        preset=scenario_preset(preset(__file__, preset_file), s),
+        spawn_rule=spawn,
+        metrics=metrics,
+        goal_points=goals,
+        goal_tolerance_m=tol,
+        cost=cost,
+        cost_note=f"sum over {s['steps']} ticks of robots farther than {tol:g} m from their goal "
+        f"+ 20/d_nn^2 (no dt factor)",
+        fixed_spawn=True,
+    )
 
 
 def build_lab(defn: TaskDef, s: Scenario) -> Task:
@@ -116,16 +144,35 @@ def build_lab(defn: TaskDef, s: Scenario) -> Task:
 TASK = TaskDef(
     id="antipodal-v0",
     summary="robots on a circle swap to the antipodal points, avoiding each other (tuned by Bayesian optimization)",
-    params=antipodal_params(robots=4, dt_s=0.1, steps=100, max_speed_mps=5.0, sensing_m=16.0,
-                            start_radius_m=10.0, goal_tolerance_m=0.25, robot_radius_m=0.0),
-    build=build)
+    params=antipodal_params(
+        robots=4,
+        dt_s=0.1,
+        steps=100,
+        max_speed_mps=5.0,
+        sensing_m=16.0,
+        start_radius_m=10.0,
+        goal_tolerance_m=0.25,
+        robot_radius_m=0.0,
+    ),
+    build=build,
+)
 
 #: The paper's real-robot run (EXPERIMENTS.md): 2 omni-wheel robots, Vicon; starts (-1, 0), (1, 0),
 #: goals (0.5, 0), (-0.5, 0); the hand-tuned P x 0.2 with the proximity scalar 0.5 / d^2.
 LAB = TaskDef(
     id="antipodal-lab-v0",
     summary="the paper's hardware run: 2 robots swap sides at 0.1 m/s (radius 0.08 m)",
-    params=antipodal_params(robots=2, dt_s=0.1, steps=300, max_speed_mps=0.1, sensing_m=0.25,
-                            start_radius_m=1.0, goal_radius_m=0.5, goal_tolerance_m=0.05,
-                            robot_radius_m=0.08, geofence=True),
-    build=build_lab)
+    params=antipodal_params(
+        robots=2,
+        dt_s=0.1,
+        steps=300,
+        max_speed_mps=0.1,
+        sensing_m=0.25,
+        start_radius_m=1.0,
+        goal_radius_m=0.5,
+        goal_tolerance_m=0.05,
+        robot_radius_m=0.08,
+        geofence=True,
+    ),
+    build=build_lab,
+)

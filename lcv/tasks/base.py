@@ -206,8 +206,10 @@ class Task:
     def measurements(self) -> tuple[list[str], list[str]]:
         """The scalar and vector measurements this task provides what they need for."""
         ok = self.provides | {""}
-        return ([n for n in lean.SCALARS if NEEDS.get(n, "") in ok],
-                [n for n in lean.VECTORS if NEEDS.get(n, "") in ok])
+        return (
+            [n for n in lean.SCALARS if NEEDS.get(n, "") in ok],
+            [n for n in lean.VECTORS if NEEDS.get(n, "") in ok],
+        )
 
     def spawn(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Initial pos (N, 2) [m] and vel (N, 2) [m/s] for one seed's generator."""
@@ -221,21 +223,41 @@ class Task:
         for kind, i, name, of in uses:
             need = NEEDS.get(of)
             if need is not None and need not in self.provides:
-                raise ConfigError(f"{where}: {kind}[{i}] '{name}' measures '{of}', which needs "
-                                  f"{NEED_TEXT[need]}; task {self.id} has none")
+                raise ConfigError(
+                    f"{where}: {kind}[{i}] '{name}' measures '{of}', which needs "
+                    f"{NEED_TEXT[need]}; task {self.id} has none"
+                )
         return c
 
-    def view(self, robots, pos: np.ndarray, vel: np.ndarray, nb_robots, nb_pos: np.ndarray,
-             nb_vel: np.ndarray, nb_valid: np.ndarray, env: dict[str, np.ndarray] | None = None,
-             robot_axis: bool = False) -> LocalView:
+    def view(
+        self,
+        robots,
+        pos: np.ndarray,
+        vel: np.ndarray,
+        nb_robots,
+        nb_pos: np.ndarray,
+        nb_vel: np.ndarray,
+        nb_valid: np.ndarray,
+        env: dict[str, np.ndarray] | None = None,
+        robot_axis: bool = False,
+    ) -> LocalView:
         """The one builder of what robots sense: robots (index or (J,) indices) at pos, vel;
         candidate neighbours nb_robots (K,) indices at nb_pos, nb_vel, nb_valid (may include
         self, masked out by nb_valid); env: the environment state (None: initial)."""
         g = self.group_of
         fields = {} if self.environment is None else self.environment.view_fields(env, robot_axis)
-        return LocalView(pos=pos, vel=vel, group=np.asarray(g[robots]), nb_pos=nb_pos, nb_vel=nb_vel,
-                         nb_group=g[nb_robots], nb_valid=nb_valid, sensing=self.sensing,
-                         goal=None if self.goals is None else self.goals[robots], **fields)
+        return LocalView(
+            pos=pos,
+            vel=vel,
+            group=np.asarray(g[robots]),
+            nb_pos=nb_pos,
+            nb_vel=nb_vel,
+            nb_group=g[nb_robots],
+            nb_valid=nb_valid,
+            sensing=self.sensing,
+            goal=None if self.goals is None else self.goals[robots],
+            **fields,
+        )
 
     def command(self, controller: Controller, view: LocalView, P: np.ndarray | None = None) -> np.ndarray:
         """Commanded velocity (L, 2) [m/s]: the law, then the goal stop rule (on the same goal
@@ -277,9 +299,17 @@ class TaskDef:
         return self.build(self, resolve(self.params, {}, {}, self.id))
 
 
-def common_params(robots: int, dt_s: float, steps: int, max_speed_mps: float, sensing_m: float,
-                  arena_m: float | Callable, robot_radius_m: float = 0.0,
-                  own: tuple[Param, ...] = (), geofence: bool = False) -> tuple[Param, ...]:
+def common_params(
+    robots: int,
+    dt_s: float,
+    steps: int,
+    max_speed_mps: float,
+    sensing_m: float,
+    arena_m: float | Callable,
+    robot_radius_m: float = 0.0,
+    own: tuple[Param, ...] = (),
+    geofence: bool = False,
+) -> tuple[Param, ...]:
     """The parameters every task has, with its defaults, and the task's ``own`` ones (declared
     before the arena, so that the arena's derived default may read them)."""
     return (
@@ -289,27 +319,46 @@ def common_params(robots: int, dt_s: float, steps: int, max_speed_mps: float, se
         Param("max_speed_mps", float, max_speed_mps, "top speed of every robot [m/s]", above=0.0, high=1e3),
         Param("sensing_m", float, sensing_m, "sensing range [m]", above=0.0, high=1e6),
         *own,
-        Param("arena_m", float, arena_m, "half-width of the square arena [m] (pictures, geofence)",
-              above=0.0, high=1e6),
+        Param(
+            "arena_m", float, arena_m, "half-width of the square arena [m] (pictures, geofence)", above=0.0, high=1e6
+        ),
         Param("robot_radius_m", float, robot_radius_m, "robot radius [m] (0: points)", low=0.0, high=100.0),
-        Param("geofence", bool, geofence, "robots stop at the arena's edge (the safety envelope's geofence; "
-              "off in the paper's simulations, whose robots roam beyond the pictured arena)"),
+        Param(
+            "geofence",
+            bool,
+            geofence,
+            "robots stop at the arena's edge (the safety envelope's geofence; "
+            "off in the paper's simulations, whose robots roam beyond the pictured arena)",
+        ),
     )
 
 
 def common_fields(defn: TaskDef, s: Scenario) -> dict[str, Any]:
     """The Task fields every task takes from its common parameters."""
-    return dict(id=defn.id, summary=defn.summary, n_robots=int(s["robots"]), dt_s=float(s["dt_s"]),
-                steps=int(s["steps"]), arena_m=float(s["arena_m"]), max_speed_mps=float(s["max_speed_mps"]),
-                scenario=s, robot_radius_m=float(s["robot_radius_m"]),
-                geofence_m=float(s["arena_m"]) if s["geofence"] else None)
+    return dict(
+        id=defn.id,
+        summary=defn.summary,
+        n_robots=int(s["robots"]),
+        dt_s=float(s["dt_s"]),
+        steps=int(s["steps"]),
+        arena_m=float(s["arena_m"]),
+        max_speed_mps=float(s["max_speed_mps"]),
+        scenario=s,
+        robot_radius_m=float(s["robot_radius_m"]),
+        geofence_m=float(s["arena_m"]) if s["geofence"] else None,
+    )
 
 
 def spawn_params(half_width: int | Callable, rule: str = "integer") -> tuple[Param, ...]:
     """The spawn rule and area of tasks that spawn in a square."""
     return (
-        Param("spawn", str, rule, "spawn rule: integer (distinct random integer points, the paper's) "
-              "or grid (a regular grid, deterministic)", choices=("integer", "grid")),
+        Param(
+            "spawn",
+            str,
+            rule,
+            "spawn rule: integer (distinct random integer points, the paper's) or grid (a regular grid, deterministic)",
+            choices=("integer", "grid"),
+        ),
         Param("spawn_m", int, half_width, "robots spawn in [-spawn_m, spawn_m]^2 [m]", low=1, high=100_000),
     )
 
@@ -326,8 +375,9 @@ def check_spawn_room(scenario: Scenario, task_id: str) -> None:
     """A ConfigError if spawn_m leaves fewer integer points than robots."""
     n, m = int(scenario["robots"]), int(scenario["spawn_m"])
     if (2 * m + 1) ** 2 - 1 < n:
-        raise ConfigError(f"task {task_id}: spawn_m = {m} leaves {(2 * m + 1) ** 2 - 1} spawn points "
-                          f"for {n} robots; raise spawn_m")
+        raise ConfigError(
+            f"task {task_id}: spawn_m = {m} leaves {(2 * m + 1) ** 2 - 1} spawn points for {n} robots; raise spawn_m"
+        )
 
 
 def grid_spawn(n: int, m: int) -> np.ndarray:

@@ -47,8 +47,12 @@ def group_stats(pos: np.ndarray, groups: np.ndarray, link_m: float) -> dict:
     intra = float(d[same & off].mean()) if (same & off).any() else 0.0
     inter = float(d[~same].mean()) if (~same).any() else 0.0
     clusters = sum(components(pos[groups == g], link_m) for g in np.unique(groups))
-    return {"same_group_clusters": int(clusters), "intra_group_distance_m": intra,
-            "inter_group_distance_m": inter, "inter_intra_ratio": inter / max(intra, 1e-9)}
+    return {
+        "same_group_clusters": int(clusters),
+        "intra_group_distance_m": intra,
+        "inter_group_distance_m": inter,
+        "inter_intra_ratio": inter / max(intra, 1e-9),
+    }
 
 
 def metrics(traj: Trajectory) -> dict:
@@ -65,19 +69,40 @@ def build(defn: TaskDef, s: Scenario) -> Task:
     if int(s["groups"]) > int(s["robots"]):
         raise ConfigError(f"task {defn.id}: groups = {s['groups']} is more than robots = {s['robots']}")
     return Task(
-        **common_fields(defn, s), sensing=Sensing(range_m=float(s["sensing_m"]), no_other_group_distance_m=1000.0),
-        preset=scenario_preset(preset(__file__, "cohesion.toml"), s), spawn_rule=spawn, metrics=metrics,
-        groups=group_ids(int(s["robots"]), int(s["groups"])))
+        **common_fields(defn, s),
+        sensing=Sensing(range_m=float(s["sensing_m"]), no_other_group_distance_m=1000.0),
+        preset=scenario_preset(preset(__file__, "cohesion.toml"), s),
+        spawn_rule=spawn,
+        metrics=metrics,
+        groups=group_ids(int(s["robots"]), int(s["groups"])),
+    )
 
 
 TASK = TaskDef(
     id="cohesion-v0",
     summary="robots in groups gather with their own group, keep apart from others (hand-tuned)",
     params=common_params(
-        15, 0.05, 300, 5.0, 25.0, arena_m=derived("2.5 x spawn_m", lambda v: 2.5 * int(v["spawn_m"])),
-        own=(Param("groups", int, 3, "number of groups (robot i, from 1, is in group (i mod G) + 1)",
-                   low=1, high=10_000),)
+        15,
+        0.05,
+        300,
+        5.0,
+        25.0,
+        arena_m=derived("2.5 x spawn_m", lambda v: 2.5 * int(v["spawn_m"])),
+        own=(
+            Param(
+                "groups", int, 3, "number of groups (robot i, from 1, is in group (i mod G) + 1)", low=1, high=10_000
+            ),
+        )
         + spawn_params(scaled_half_width(10, 15))
-        + (Param("cluster_link_m", float, 5.0, "metrics: two same-group robots closer than this are "
-                 "one cluster [m]", above=0.0),)),
-    build=build)
+        + (
+            Param(
+                "cluster_link_m",
+                float,
+                5.0,
+                "metrics: two same-group robots closer than this are one cluster [m]",
+                above=0.0,
+            ),
+        ),
+    ),
+    build=build,
+)

@@ -41,8 +41,7 @@ def check(task: Task | TaskDef, seeds=(0, 1, 2)) -> None:
     _require(np.shape(task.preset.P) == task.preset.shape, task, "preset P has the wrong shape")
     _require(task.dt_s > 0 and task.steps > 0 and N >= 1, task, "dt, steps and robots must be positive")
     _require(task.group_of.shape == (N,), task, "groups must have one entry per robot")
-    _require(task.preset.max_speed_mps <= task.max_speed_mps, task,
-             "the preset is faster than the task's top speed")
+    _require(task.preset.max_speed_mps <= task.max_speed_mps, task, "the preset is faster than the task's top speed")
     task.check_controller(task.preset, f"task {task.id}: preset")
     if task.goals is not None:
         _require(task.goals.shape == (N, 2), task, "goals must be (N, 2)")
@@ -62,36 +61,61 @@ def check(task: Task | TaskDef, seeds=(0, 1, 2)) -> None:
     for label, others in cases.items():
         v = task.command(task.preset, lone_view(task, 0, pos[0], vel[0], others))
         _require(v.shape == (2,) and bool(np.isfinite(v).all()), task, f"command with {label} is {v}")
-        _require(float(np.hypot(*v)) <= task.preset.max_speed_mps * (1 + 1e-12), task,
-                 f"command with {label} exceeds the speed limit")
+        _require(
+            float(np.hypot(*v)) <= task.preset.max_speed_mps * (1 + 1e-12),
+            task,
+            f"command with {label} exceeds the speed limit",
+        )
     environment = task.environment
     env = None if environment is None else environment.initial((1,))
     if environment is not None and env is not None:
         after = environment.update(env, pos[None])
-        _require(set(after) == set(env) and all(after[k].shape == env[k].shape for k in env), task,
-                 "the environment's update must keep its arrays' names and shapes")
+        _require(
+            set(after) == set(env) and all(after[k].shape == env[k].shape for k in env),
+            task,
+            "the environment's update must keep its arrays' names and shapes",
+        )
     if task.cost is not None:
         terms = task.cost(task, pos[None], env)
-        _require(bool(terms) and all(np.shape(t) == (1,) and np.isfinite(t).all() for t in terms.values()),
-                 task, "cost terms must be finite (L,) arrays")
-    traj = Trajectory(task=task, pos=np.stack([pos, pos + 0.1]), vel=np.stack([vel, vel]),
-                      env={} if env is None else {k: np.repeat(v, 2, axis=0) for k, v in env.items()})
+        _require(
+            bool(terms) and all(np.shape(t) == (1,) and np.isfinite(t).all() for t in terms.values()),
+            task,
+            "cost terms must be finite (L,) arrays",
+        )
+    traj = Trajectory(
+        task=task,
+        pos=np.stack([pos, pos + 0.1]),
+        vel=np.stack([vel, vel]),
+        env={} if env is None else {k: np.repeat(v, 2, axis=0) for k, v in env.items()},
+    )
     metrics = task.metrics(traj)
     _require(isinstance(metrics, dict) and bool(metrics), task, "metrics must be a non-empty dict")
 
 
 # --- the lean single-robot law against the batch engine's rows ------------------------------------
-def lean_view(task: Task, b: int, i: int, pos: np.ndarray, vel: np.ndarray,
-              env: dict[str, np.ndarray] | None) -> lean.View:
+def lean_view(
+    task: Task, b: int, i: int, pos: np.ndarray, vel: np.ndarray, env: dict[str, np.ndarray] | None
+) -> lean.View:
     """Robot i's view of row b of a state pos, vel (B, N, 2), env {name: (B, ...)}: every other
     robot a candidate, in robot order, as the batch engine's view has them."""
     g = task.group_ids
-    fields = {} if task.environment is None else task.environment.robot_fields(
-        None if env is None else {k: v[b].tolist() for k, v in env.items()})
-    return lean.View(pos=(float(pos[b, i, 0]), float(pos[b, i, 1])), vel=(float(vel[b, i, 0]), float(vel[b, i, 1])),
-                     group=g[i], nb_pos=pos[b].ravel().tolist(), nb_vel=vel[b].ravel().tolist(), nb_group=g,
-                     skip=i, sensing=task.sensing, goal=None if task.goal_points is None else task.goal_points[i],
-                     **fields)
+    fields = (
+        {}
+        if task.environment is None
+        else task.environment.robot_fields(None if env is None else {k: v[b].tolist() for k, v in env.items()})
+    )
+    return lean.View(
+        pos=(float(pos[b, i, 0]), float(pos[b, i, 1])),
+        vel=(float(vel[b, i, 0]), float(vel[b, i, 1])),
+        group=g[i],
+        nb_pos=pos[b].ravel().tolist(),
+        nb_vel=vel[b].ravel().tolist(),
+        nb_group=g,
+        skip=i,
+        sensing=task.sensing,
+        goal=None if task.goal_points is None else task.goal_points[i],
+        **fields,
+    )
 
 
 def _layouts(task: Task, pos: np.ndarray, vel: np.ndarray, env: dict[str, np.ndarray] | None):
@@ -100,16 +124,25 @@ def _layouts(task: Task, pos: np.ndarray, vel: np.ndarray, env: dict[str, np.nda
     N = pos.shape[1]
     everyone, not_self = np.arange(N), ~np.eye(N, dtype=bool)
     for layout, J in [("synchronous", everyone)] + [("sequential", np.array([i])) for i in range(N)]:
-        yield layout, J, task.view(J, pos[:, J], vel[:, J], everyone, pos[:, None], vel[:, None], not_self[J],
-                                   env, robot_axis=True)
+        yield (
+            layout,
+            J,
+            task.view(J, pos[:, J], vel[:, J], everyone, pos[:, None], vel[:, None], not_self[J], env, robot_axis=True),
+        )
 
 
 def _differs(a: float, b: float) -> bool:
     return not (a == b or (a != a and b != b))
 
 
-def lean_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: np.ndarray,
-                    env: dict[str, np.ndarray] | None = None, limit: int = 10) -> list[str]:
+def lean_mismatches(
+    task: Task,
+    controller: Controller,
+    pos: np.ndarray,
+    vel: np.ndarray,
+    env: dict[str, np.ndarray] | None = None,
+    limit: int = 10,
+) -> list[str]:
     """Where the lean single-robot law (lcv.lean) differs from the batch engine's rows, for the
     state pos, vel (B, N, 2) (env: {name: (B, ...)}): every measurement the task provides (by
     value), the controller's S and V (by value), and the command (bit for bit), both in the
@@ -133,8 +166,9 @@ def lean_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: np
                     else:
                         pairs = list(zip(m.vector(name)[b, col].tolist(), row.vector(name)))
                     if any(_differs(a, c) for a, c in pairs):
-                        out.append(f"{where}: measure {name}: batch {[a for a, _ in pairs]}, "
-                                   f"lean {[c for _, c in pairs]}")
+                        out.append(
+                            f"{where}: measure {name}: batch {[a for a, _ in pairs]}, lean {[c for _, c in pairs]}"
+                        )
                 lS, lV = law.measure(row)
                 for k, s in enumerate(controller.scalars):
                     if _differs(float(S[b, col, k]), lS[k]):
@@ -151,8 +185,15 @@ def lean_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: np
 
 
 # --- the compiled law (lcv.kernel) against the batch engine's rows --------------------------------
-def kernel_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: np.ndarray,
-                      env: dict[str, np.ndarray] | None = None, lib=None, limit: int = 10) -> list[str]:
+def kernel_mismatches(
+    task: Task,
+    controller: Controller,
+    pos: np.ndarray,
+    vel: np.ndarray,
+    env: dict[str, np.ndarray] | None = None,
+    lib=None,
+    limit: int = 10,
+) -> list[str]:
     """Where the C kernel's commands differ (bit for bit) from the numpy law's, for the state
     pos, vel (B, N, 2) (env: {name: (B, ...)}), in the synchronous layout and the sequential one:
     the batch engine's entry (``for_task``) on the whole state, and a robot's (``view_law``) on
@@ -177,8 +218,9 @@ def kernel_mismatches(task: Task, controller: Controller, pos: np.ndarray, vel: 
                 robot = np.array(one.command(lean_view(task, b, int(i), pos, vel, env)))
                 for entry, v in (("C", got[b, col]), ("C for one robot", robot)):
                     if v.tobytes() != expected:
-                        out.append(f"{layout} row {b} robot {i}: command: numpy {want[b, col].tolist()}, "
-                                   f"{entry} {v.tolist()}")
+                        out.append(
+                            f"{layout} row {b} robot {i}: command: numpy {want[b, col].tolist()}, {entry} {v.tolist()}"
+                        )
                 if len(out) >= limit:
                     return out
     return out

@@ -50,7 +50,7 @@ def metrics(traj: Trajectory) -> dict:
     statistics, connected components at the sensing range; minimum separation over the run."""
     final = traj.pos[-1]
     nn = pairwise(final).min(axis=-1) if len(final) > 1 else np.array([np.inf])
-    tail = traj.vel[-max(1, traj.steps // 10):]
+    tail = traj.vel[-max(1, traj.steps // 10) :]
     return {
         "polarization": polarization(traj.vel[-1]),
         "polarization_last10pct_mean": float(np.mean([polarization(v) for v in tail])),
@@ -66,16 +66,28 @@ def metrics(traj: Trajectory) -> dict:
 def build(defn: TaskDef, s: Scenario) -> Task:
     check_spawn_room(s, defn.id)
     return Task(
-        **common_fields(defn, s), sensing=Sensing(range_m=float(s["sensing_m"])),
-        preset=scenario_preset(preset(__file__, "flocking.toml"), s), spawn_rule=spawn, metrics=metrics)
+        **common_fields(defn, s),
+        sensing=Sensing(range_m=float(s["sensing_m"])),
+        preset=scenario_preset(preset(__file__, "flocking.toml"), s),
+        spawn_rule=spawn,
+        metrics=metrics,
+    )
 
 
 TASK = TaskDef(
     id="flocking-v0",
     summary="robots flock: align headings, keep together, stay near the origin (hand-tuned)",
     params=common_params(
-        40, 0.05, 1500, 10.0, 4.0, arena_m=derived("55 m x spawn_m / 30", lambda v: 55.0 * int(v["spawn_m"]) / 30.0),
-        own=spawn_params(scaled_half_width(30, 40)) + (
-            Param("initial_speed_mps", float, 10.0, "initial velocities uniform in [-v, v]^2 [m/s]",
-                  low=0.0, high=1e3),)),
-    build=build)
+        40,
+        0.05,
+        1500,
+        10.0,
+        4.0,
+        arena_m=derived("55 m x spawn_m / 30", lambda v: 55.0 * int(v["spawn_m"]) / 30.0),
+        own=spawn_params(scaled_half_width(30, 40))
+        + (
+            Param("initial_speed_mps", float, 10.0, "initial velocities uniform in [-v, v]^2 [m/s]", low=0.0, high=1e3),
+        ),
+    ),
+    build=build,
+)

@@ -65,25 +65,41 @@ def build(defn: TaskDef, s: Scenario) -> Task:
     points = grid_points(int(s["points_per_side"]), float(s["point_spacing_m"]))
     cap = float(s["counter_cap"])
     return Task(
-        **common_fields(defn, s), sensing=Sensing(range_m=float(s["sensing_m"])),
-        preset=scenario_preset(preset(__file__, "foraging.toml"), s), spawn_rule=spawn, metrics=metrics,
+        **common_fields(defn, s),
+        sensing=Sensing(range_m=float(s["sensing_m"])),
+        preset=scenario_preset(preset(__file__, "foraging.toml"), s),
+        spawn_rule=spawn,
+        metrics=metrics,
         environment=SearchPoints(points=points, start=cap, cap=cap, visit_radius_m=float(s["visit_radius_m"])),
-        cost=cost, cost_note=f"sum over {s['steps']} ticks of all {len(points)} counters (capped idleness)")
+        cost=cost,
+        cost_note=f"sum over {s['steps']} ticks of all {len(points)} counters (capped idleness)",
+    )
 
 
 TASK = TaskDef(
     id="foraging-v0",
     summary="searchers patrol a grid of search points, minimising summed idleness",
     params=common_params(
-        5, 0.05, 300, 5.0, 8.0,
-        arena_m=derived("3.5 m beyond the spawn square or the point grid, whichever is wider",
-                        lambda v: max(float(v["spawn_m"]), 0.5 * (int(v["points_per_side"]) - 1)
-                                      * float(v["point_spacing_m"])) + 3.5),
-        own=spawn_params(10) + (
-            Param("points_per_side", int, 6, "search points form a square grid of this many per side",
-                  low=1, high=1000),
+        5,
+        0.05,
+        300,
+        5.0,
+        8.0,
+        arena_m=derived(
+            "3.5 m beyond the spawn square or the point grid, whichever is wider",
+            lambda v: (
+                max(float(v["spawn_m"]), 0.5 * (int(v["points_per_side"]) - 1) * float(v["point_spacing_m"])) + 3.5
+            ),
+        ),
+        own=spawn_params(10)
+        + (
+            Param(
+                "points_per_side", int, 6, "search points form a square grid of this many per side", low=1, high=1000
+            ),
             Param("point_spacing_m", float, 5.0, "spacing of the search-point grid [m]", above=0.0),
             Param("visit_radius_m", float, 2.0, "a searcher closer than this visits a point [m]", above=0.0),
-            Param("counter_cap", float, 200.0, "idleness counters start at and are capped at this [ticks]",
-                  above=0.0))),
-    build=build)
+            Param("counter_cap", float, 200.0, "idleness counters start at and are capped at this [ticks]", above=0.0),
+        ),
+    ),
+    build=build,
+)

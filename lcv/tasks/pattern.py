@@ -77,14 +77,25 @@ def metrics(traj: Trajectory) -> dict:
 def build(defn: TaskDef, s: Scenario) -> Task:
     check_spawn_room(s, defn.id)
     return Task(
-        **common_fields(defn, s), sensing=Sensing(range_m=float(s["sensing_m"]), no_neighbour_distance_m=5000.0),
-        preset=scenario_preset(preset(__file__, "pattern.toml"), s), spawn_rule=spawn, metrics=metrics)
+        **common_fields(defn, s),
+        sensing=Sensing(range_m=float(s["sensing_m"]), no_neighbour_distance_m=5000.0),
+        preset=scenario_preset(preset(__file__, "pattern.toml"), s),
+        spawn_rule=spawn,
+        metrics=metrics,
+    )
 
 
 TASK = TaskDef(
     id="pattern-v0",
     summary="robots form radial spokes around the origin (hand-tuned)",
-    params=common_params(100, 0.05, 500, 5.0, 15.0,
-                         arena_m=derived("1.25 x spawn_m", lambda v: 1.25 * int(v["spawn_m"])),
-                         own=spawn_params(scaled_half_width(40, 100))),
-    build=build)
+    params=common_params(
+        100,
+        0.05,
+        500,
+        5.0,
+        15.0,
+        arena_m=derived("1.25 x spawn_m", lambda v: 1.25 * int(v["spawn_m"])),
+        own=spawn_params(scaled_half_width(40, 100)),
+    ),
+    build=build,
+)

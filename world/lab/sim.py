@@ -101,16 +101,19 @@ class RobotEndpoint:
         self.type_hash = ros2.type_hash(ros, self.distro)
         self.session = zenoh.open(ZenohOptions(mode="router", listen=(spec.router,)).config())
         zid = str(self.session.info.zid())
-        node, sub = ros2.node_with("MS", spec.domain, zid, f"{base.spec.body}_base", spec.topic, ros2.dds_type(ros),
-                                   self.type_hash)
+        node, sub = ros2.node_with(
+            "MS", spec.domain, zid, f"{base.spec.body}_base", spec.topic, ros2.dds_type(ros), self.type_hash
+        )
         self.key = sub.key
         self.count = 0
         self.zeros = 0
         self.rejected: dict[str, int] = {}
         self.last: dict | None = None
-        self._handles: list = [self.session.liveliness().declare_token(node.token()),
-                         self.session.liveliness().declare_token(sub.token()),
-                         self.session.declare_subscriber(self.key, self._on_sample)]
+        self._handles: list = [
+            self.session.liveliness().declare_token(node.token()),
+            self.session.liveliness().declare_token(sub.token()),
+            self.session.declare_subscriber(self.key, self._on_sample),
+        ]
 
     def _on_sample(self, sample) -> None:
         now = time.monotonic()
@@ -126,8 +129,14 @@ class RobotEndpoint:
         self.count += 1
         zero = not any(linear) and not any(angular)
         self.zeros += zero
-        self.last = {"t": now, "robot": self.base.spec.id, "seq": seq, "stamp_ns": stamp_ns, "linear": linear,
-                     "angular": angular}
+        self.last = {
+            "t": now,
+            "robot": self.base.spec.id,
+            "seq": seq,
+            "stamp_ns": stamp_ns,
+            "linear": linear,
+            "angular": angular,
+        }
         self.received.append(self.last)
 
     def close(self) -> None:
@@ -152,8 +161,9 @@ class LabSim:
         self.received: deque = deque()  # commands not yet written to lab-commands.jsonl
         self.endpoints = [RobotEndpoint(b, self.received) for b in self.bases if b.spec.driver.kind == "ros2"]
         port = int(inv.mocap.settings.get("port_command", "1510"))
-        self.natnet = NatNetServer({i + 1: r.body for i, r in enumerate(inv.robots)}, host=inv.mocap.hostname,
-                                   command_port=port)
+        self.natnet = NatNetServer(
+            {i + 1: r.body for i, r in enumerate(inv.robots)}, host=inv.mocap.hostname, command_port=port
+        )
         self.frozen: dict[int, BodyFrame] = {}
         self.first_command_at: float | None = None
         self.events_done: list[dict] = []
@@ -169,8 +179,12 @@ class LabSim:
             kinds = {e.kind: e for e in active.get(b.spec.id, [])}
             if "jump" in kinds:
                 lab_xy = lab_xy + np.array([kinds["jump"].jump_m, 0.0])
-            body = BodyFrame(i + 1, (float(lab_xy[0]), float(lab_xy[1]), BODY_HEIGHT_M),
-                             (0.0, 0.0, math.sin(lab_yaw / 2), math.cos(lab_yaw / 2)), tracked="occlude" not in kinds)
+            body = BodyFrame(
+                i + 1,
+                (float(lab_xy[0]), float(lab_xy[1]), BODY_HEIGHT_M),
+                (0.0, 0.0, math.sin(lab_yaw / 2), math.cos(lab_yaw / 2)),
+                tracked="occlude" not in kinds,
+            )
             if "freeze" in kinds:
                 body = self.frozen.setdefault(i, body)
             else:
@@ -195,10 +209,19 @@ class LabSim:
     def run(self, stop: StopFlag, ready: Path | None = None) -> None:
         dt = 1.0 / self.spec.mocap_rate_hz
         if ready is not None:
-            write_json(ready, {"natnet_port": self.natnet.command_port,
-                               "routers": {b.spec.id: b.spec.driver.router for b in self.bases}})
-        log.info("lab in a box: %d robots, NatNet on %s:%d", len(self.bases), self.inv.mocap.hostname,
-                 self.natnet.command_port)
+            write_json(
+                ready,
+                {
+                    "natnet_port": self.natnet.command_port,
+                    "routers": {b.spec.id: b.spec.driver.router for b in self.bases},
+                },
+            )
+        log.info(
+            "lab in a box: %d robots, NatNet on %s:%d",
+            len(self.bases),
+            self.inv.mocap.hostname,
+            self.natnet.command_port,
+        )
         next_t, last_summary = time.monotonic(), 0.0
         log_file = open(self.out / "lab-commands.jsonl", "a") if self.out else None
         try:
@@ -235,11 +258,15 @@ class LabSim:
         for b in self.bases:
             ep = eps.get(b.spec.id)
             robots[b.spec.id] = {
-                "pos": [round(float(v), 4) for v in b.pos], "yaw": round(b.yaw, 4),
+                "pos": [round(float(v), 4) for v in b.pos],
+                "yaw": round(b.yaw, 4),
                 "speed_mps": round(float(np.hypot(*b.vel)), 4),
-                "received": ep.count if ep else 0, "zeros": ep.zeros if ep else 0,
-                "rejected": dict(ep.rejected) if ep else {}, "last": ep.last if ep else None,
-                "topic_key": ep.key if ep else None}
+                "received": ep.count if ep else 0,
+                "zeros": ep.zeros if ep else 0,
+                "rejected": dict(ep.rejected) if ep else {},
+                "last": ep.last if ep else None,
+                "topic_key": ep.key if ep else None,
+            }
         return {"t": time.monotonic(), "robots": robots, "events": self.events_done}
 
     def close(self) -> None:
