@@ -87,3 +87,10 @@ def test_the_docs_site_builds_strictly(tmp_path):
     assert "lcv montecarlo" in cli and "lcv-swarm" in cli
     scenarios = (tmp_path / "site" / "reference" / "scenarios" / "index.html").read_text()
     assert "goal_tolerance_m" in scenarios
+
+
+def test_the_tree_is_formatted_as_ruff_formats_it():
+    r = subprocess.run(
+        [sys.executable, "-m", "ruff", "format", "--check", "."], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]

@@ -67,7 +67,7 @@ class SceneBuilder:
         self.task, self.ids = task, tuple(ids)
         self.radius = r = task.robot_radius_m or 0.02 * task.arena_m
         R = task.sensing.range_m
-        self.trails = [deque(maxlen=TRAIL_TICKS) for _ in self.ids]  # of Point3
+        self.trails: list[deque] = [deque(maxlen=TRAIL_TICKS) for _ in self.ids]  # of Point3
         self._colors = [(_color(i, len(self.ids)), _color(i, len(self.ids), 0.08)) for i in range(len(self.ids))]
         self._grey = m.Color(r=0.6, g=0.6, b=0.6, a=1.0)
         self._origin = pose_msg(0, 0)
