@@ -2,8 +2,10 @@
 
 The e-stop latches: every robot commands zero from the moment it hears ``engage`` until an
 explicit ``release``; the world's ledger remembers it, so a robot that starts or restarts while it
-is engaged starts stopped. ``engage`` waits until every live robot reports that it is stopped and
-says how long that took; ``status`` shows the ledger's state and every robot's.
+is engaged starts stopped. ``engage`` sends the stop first, to every robot at once, then waits
+until every robot alive reports that it is stopped and says how long that took; one alive that
+did not confirm is named and the exit code is 1. ``status`` shows the ledger's state and every
+robot's, a robot alive but not answering included.
 """
 
 from __future__ import annotations
@@ -26,20 +28,34 @@ def ledger_estop(bus: Bus, keys: Keys) -> wire.Estop | None:
     return found[0][1] if found else None
 
 
+def alive_robots(bus: Bus, keys: Keys, timeout_s: float = 0.5) -> set[str]:
+    """The robots whose liveliness token is up: alive to the router, whether or not they answer."""
+    found = (keys.parse_alive(k) for k in bus.alive_now(keys.all_alive("robot"), timeout_s=timeout_s))
+    return {p[1] for p in found if p is not None}
+
+
 def set_estop(bus: Bus, swarm: str, engaged: bool, reason: str, timeout_s: float = 5.0) -> dict:
-    """Engage or release; wait until every live robot reports the new state.
-    Returns {"robots": [ids], "confirmed": {id: seconds}, "silent": [ids]}."""
+    """Engage or release: the e-stop goes out first, to every robot at once, whatever else is
+    down; then every robot that is alive (its liveliness token) or answers is asked until each
+    reports the new state or ``timeout_s`` passes.
+
+    Returns {"robots": [ids], "confirmed": {id: seconds after the send}, "unconfirmed": [ids]}:
+    unconfirmed are the robots alive that did not report the new state (hung, or cut off)."""
     keys = Keys(swarm)
-    robots = robot_states(bus, keys)
     sent = time.monotonic()
     bus.put(keys.estop, wire.encode(wire.Estop(engaged=engaged, reason=reason)))
+    robots = alive_robots(bus, keys)
     confirmed: dict[str, float] = {}
     deadline = sent + timeout_s
-    while len(confirmed) < len(robots) and time.monotonic() < deadline:
-        for rid, st in robot_states(bus, keys, timeout_s=0.5).items():
+    while time.monotonic() < deadline:
+        states = robot_states(bus, keys, timeout_s=max(0.05, min(0.5, deadline - time.monotonic())))
+        robots |= set(states)
+        for rid, st in states.items():
             if st.estopped == engaged and rid not in confirmed:
                 confirmed[rid] = round(time.monotonic() - sent, 3)
-    return {"robots": sorted(robots), "confirmed": confirmed, "silent": sorted(set(robots) - set(confirmed))}
+        if robots and robots <= set(confirmed):
+            break
+    return {"robots": sorted(robots), "confirmed": confirmed, "unconfirmed": sorted(robots - set(confirmed))}
 
 
 def cmd_estop(args) -> int:
@@ -47,10 +63,15 @@ def cmd_estop(args) -> int:
     options = options_from_args(args, role="observer" if args.action == "status" else "operator")
     with Bus(options) as bus:
         keys = Keys(args.swarm)
-        require_swarm(bus, keys, ", ".join(options.connect))
         if args.action == "status":
+            require_swarm(bus, keys, ", ".join(options.connect))
             ledger = ledger_estop(bus, keys)
-            stopped = {rid: st.estopped for rid, st in sorted(robot_states(bus, keys).items())}
+            states = robot_states(bus, keys)
+            # a robot alive but silent is named too: its state is unknown, not "running"
+            stopped = {
+                rid: (states[rid].estopped if rid in states else None)
+                for rid in sorted(alive_robots(bus, keys) | set(states))
+            }
             if args.json:
                 print(
                     json.dumps(
@@ -70,13 +91,14 @@ def cmd_estop(args) -> int:
                     )
                 )
                 for rid, s in stopped.items():
-                    print(f"  {rid:10s} {'STOPPED' if s else 'running'}")
-            return 0
+                    print(f"  {rid:10s} {'alive, not answering' if s is None else 'STOPPED' if s else 'running'}")
+            return 0 if None not in stopped.values() else 1
         engaged = args.action == "engage"
         reason = args.reason or f"lcv estop {args.action}"
-        r = set_estop(bus, args.swarm, engaged, reason, timeout_s=args.timeout)
-    if not r["robots"]:
-        raise EpisodeError(f"no robot of swarm '{args.swarm}' answered (is it running? right --connect?)")
+        r = set_estop(bus, args.swarm, engaged, reason, timeout_s=args.timeout)  # the stop first, then checks
+        if not r["robots"]:
+            require_swarm(bus, keys, ", ".join(options.connect))
+            raise EpisodeError(f"no robot of swarm '{args.swarm}' is alive or answered")
     if args.json:
         print(json.dumps(r))
     else:
@@ -84,9 +106,9 @@ def cmd_estop(args) -> int:
         print(f"e-stop {'ENGAGED' if engaged else 'released'}: {len(r['confirmed'])}/{len(r['robots'])} robots {word}")
         for rid, s in sorted(r["confirmed"].items()):
             print(f"  {rid}: {word} within {1000 * s:.0f} ms")
-        for rid in r["silent"]:
-            print(f"  {rid}: did not confirm within {args.timeout:g} s", file=sys.stderr)
-    return 0 if not r["silent"] else 1
+        for rid in r["unconfirmed"]:
+            print(f"  {rid}: alive, did NOT confirm within {args.timeout:g} s", file=sys.stderr)
+    return 0 if not r["unconfirmed"] else 1
 
 
 def register(sub) -> None:

@@ -26,15 +26,15 @@ _warn_once = WarnOnce(log)  # a bad answer is logged once per key, then dropped
 
 
 def require_swarm(bus: Bus, keys: Keys, where: str) -> None:
-    """An EpisodeError unless the swarm's world is reachable through ``bus`` (a tool that reaches a
-    router without that swarm says so, rather than that no robot answered)."""
+    """A UserError (exit 2) unless the swarm's world is reachable through ``bus``: a tool that
+    reaches a router without that swarm says so, rather than that no robot answered."""
     if bus.alive_now(keys.all_alive("world")):
         return
     from lcv.transport.trust import running_swarms
 
     others = [s for s in running_swarms() if s != keys.swarm]
-    raise EpisodeError(
-        f"no swarm '{keys.swarm}' at {where}: its world is not there"
+    raise UserError(
+        f"--swarm {keys.swarm}: no such swarm at {where}: its world is not there"
         + (
             f" (swarms running on this machine: {', '.join(others)})"
             if others

@@ -445,7 +445,8 @@ class Swarm:
 
     def estop(self, reason: str = "lcv.Swarm.estop") -> dict:
         """Engage the latching e-stop: every robot commands zero until ``release``. Returns
-        {"robots": [ids], "confirmed": {id: seconds}, "silent": [ids]}."""
+        {"robots": [ids], "confirmed": {id: seconds}, "unconfirmed": [ids]}: unconfirmed, the robots
+        alive that did not report the stop (hung, cut off)."""
         from .deploy.estop import set_estop
 
         return set_estop(self._swarm.client, self.name, True, reason)

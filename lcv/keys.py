@@ -94,6 +94,10 @@ class Keys:
     def robot_pose(self, rid: str, cell: tuple[int, int]) -> str:
         return self._robot(rid, f"pose/{cell[0]}/{cell[1]}")
 
+    def robot_poses(self, rid: str) -> str:
+        """Every cell key robot ``rid`` may publish its pose on."""
+        return self._robot(rid, "pose/*/*")
+
     def cell_poses(self, cell: tuple[int, int]) -> str:
         """Subscription: every robot pose in one cell."""
         return f"{self.prefix}/robot/*/pose/{cell[0]}/{cell[1]}"

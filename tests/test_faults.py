@@ -270,8 +270,11 @@ def test_a_swarm_is_found_by_name_and_a_missing_one_is_named(tmp_path):
         assert r.returncode == 0, r.stderr
         assert sorted(json.loads(r.stdout)) == ["r0", "r1", "r2", "r3"]
         other = run_cli("params", "get", "--swarm", "notthere")
-        assert other.returncode == 1
-        assert "no swarm 'notthere'" in other.stderr and "findme" in other.stderr
+        assert other.returncode == 2  # the user's mistake: one line, no class name
+        assert other.stderr.strip() == (
+            "lcv: error: --swarm notthere: no swarm of that name is running on this machine (running: findme); "
+            "for a swarm elsewhere pass --connect ENDPOINT (and --identity DIR)"
+        ), other.stderr
 
 
 def test_a_torn_trial_log_is_set_aside_and_the_evaluation_redone(tmp_path):

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import zenoh
 
-from lcv.errors import EpisodeError, UserError
+from lcv.errors import UserError
 
 from .pki import Identity
 
@@ -147,8 +147,8 @@ def options_from_args(
         entry = find_swarm(args.swarm)
         if entry is None:
             others = running_swarms()
-            raise EpisodeError(
-                f"no swarm '{args.swarm}' is running on this machine"
+            raise UserError(
+                f"--swarm {args.swarm}: no swarm of that name is running on this machine"
                 + (f" (running: {', '.join(others)})" if others else "")
                 + "; for a swarm elsewhere pass --connect ENDPOINT (and --identity DIR)"
             )

@@ -7,9 +7,9 @@ against its certificate's common name; everyone may receive what is published in
 
 | identity        | may put                                        | may query                     |
 | --------------- | ---------------------------------------------- | ----------------------------- |
-| ``robot-<id>``  | ``robot/<id>/**`` (pose, cmd_vel, ready, ack), | the states: ``params/state``, |
-|                 | its liveliness token, replies on its state     | ``estop/state``, robots',     |
-|                 |                                                | ``world/state``               |
+| ``robot-<id>``  | its pose, ``cmd_vel``, ``ready`` and ``ack``   | the states: ``params/state``, |
+|                 | under ``robot/<id>/``, its liveliness token,   | ``estop/state``, robots',     |
+|                 | replies on its state; never parameters         | ``world/state``               |
 | ``operator``    | ``params``, ``robot/*/params``, ``estop``      | the states, ``world/run``     |
 | ``tuner``       | nothing                                        | the states, ``world/run``     |
 | ``observer``    | nothing                                        | the states                    |
@@ -82,12 +82,35 @@ def acl(swarm: str, robots: tuple[str, ...] | list[str]) -> dict:
                 "id": f"{name}-act",
                 "permission": "allow",
                 "flows": ["ingress"],
-                "messages": ["put", "liveliness_token", "declare_queryable", "reply"],
-                "key_exprs": [f"{P}/robot/{rid}/**", f"{P}/alive/robot/{rid}/**"],
+                "messages": ["put"],
+                "key_exprs": [k.robot_poses(rid), k.cmd_vel(rid), k.ready(rid), k.ack(rid)],
+            }
+        )
+        rules.append(
+            {
+                "id": f"{name}-answer",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["declare_queryable", "reply"],
+                "key_exprs": [k.state(rid)],
+            }
+        )
+        rules.append(
+            {
+                "id": f"{name}-alive",
+                "permission": "allow",
+                "flows": ["ingress"],
+                "messages": ["liveliness_token"],
+                "key_exprs": [f"{P}/alive/robot/{rid}/**"],
             }
         )
         subjects.append({"id": name, "cert_common_names": [name]})
-        policies.append({"rules": ["read", "receive", "ask-state", f"{name}-act"], "subjects": [name]})
+        policies.append(
+            {
+                "rules": ["read", "receive", "ask-state", f"{name}-act", f"{name}-answer", f"{name}-alive"],
+                "subjects": [name],
+            }
+        )
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 

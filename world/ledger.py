@@ -3,10 +3,15 @@ the parameter updates (``params/state``) and the e-stop (``estop/state``).
 
 The world hears every update (``params`` and ``robot/<id>/params``) and answers queries with the
 updates in force, oldest first; a robot that starts or restarts mid-run asks before it moves and
-applies those addressed to it exactly as if it had heard them live. The ledger is bounded: an
-update addressed to robots outside the swarm is dropped; a later update that addresses at least
-the same robots and sets at least the same fields supersedes an earlier one (so a tune's
-thousand P-only updates leave one); at most ``MAX_UPDATES`` remain (the oldest go, logged).
+applies those addressed to it exactly as if it had heard them live. Who may put an update is the
+router's to check (the world is the router: with mutual TLS only the operator's certificate may
+put on these keys); what each key may carry is the ledger's: an update on ``robot/<id>/params``
+addresses robot ``<id>`` and no other (one that names other robots is dropped), and one that every
+robot answering it refused is dropped too, so a late joiner is never served what the swarm
+refused. The ledger is bounded: an update addressed to robots outside the swarm is dropped; a
+later update that addresses at least the same robots and sets at least the same fields
+supersedes an earlier one (so a tune's thousand P-only updates leave one); at most
+``MAX_UPDATES`` remain (the oldest go, logged).
 
 The e-stop latches: once engaged it stays engaged until an explicit release, and a robot that
 starts while it is engaged starts stopped.
@@ -14,6 +19,7 @@ starts while it is engaged starts stopped.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import queue
 import threading
@@ -43,6 +49,8 @@ class ParamsLedger:
         self.bus, self.keys = bus, Keys(swarm)
         self.ids = None if ids is None else frozenset(ids)
         self._updates: list[wire.ParamsUpdate] = []  # oldest first
+        #: version -> (robots that accepted it, robots that refused it), from their acks
+        self._answers: dict[int, tuple[set[str], set[str]]] = {}
         self.estop = wire.Estop(engaged=False, reason="never engaged")
         self._lock = threading.Lock()
         self._warn_once = WarnOnce(log)
@@ -53,6 +61,7 @@ class ParamsLedger:
                 self.keys.robot_params(rid) if rid != "*" else f"{self.keys.prefix}/robot/*/params", self._on_update
             )
         bus.subscribe(self.keys.estop, self._on_estop)
+        bus.subscribe(self.keys.all_acks(), self._on_ack)
         bus.serve(self.keys.params_state, self.queries)
         bus.serve(self.keys.estop_state, self.queries)
         self._thread = threading.Thread(target=self._serve, name="ledger", daemon=True)
@@ -68,6 +77,14 @@ class ParamsLedger:
         u = decode_or_warn(payload, key, wire.ParamsUpdate, self._warn_once)
         if u is None:
             return
+        rid = self.keys.speaker(key)  # robot/<id>/params: this robot's alone
+        if rid is not None:
+            if (u.robots is not None and u.robots != (rid,)) or u.group is not None:
+                self._warn_once(
+                    f"{key}:others", f"{key}: dropped update v{u.version}, which addresses robots other than {rid}"
+                )
+                return
+            u = dataclasses.replace(u, robots=(rid,))
         if self.ids is not None and u.robots is not None and not set(u.robots) <= self.ids:
             self._warn_once(
                 f"{key}:unknown",
@@ -78,17 +95,39 @@ class ParamsLedger:
         with self._lock:
             if any(old.version == u.version for old in self._updates):
                 return
-            kept = [old for old in self._updates if old.version > u.version or not supersedes(u, old)]
-            kept.append(u)
-            kept.sort(key=lambda x: x.version)
-            if len(kept) > MAX_UPDATES:
-                self._warn_once(
-                    "ledger-full",
-                    f"parameter ledger holds more than {MAX_UPDATES} updates that "
-                    "supersede none of each other: dropping the oldest",
-                )
-                kept = kept[-MAX_UPDATES:]
-            self._updates = kept
+            # kept beside what it would supersede until a robot accepts it (see _on_ack)
+            self._keep(sorted([*self._updates, u], key=lambda x: x.version))
+
+    def _keep(self, kept: list[wire.ParamsUpdate]) -> None:
+        """Hold ``kept`` (oldest first), at most MAX_UPDATES of it; the lock is held."""
+        if len(kept) > MAX_UPDATES:
+            self._warn_once(
+                "ledger-full",
+                f"parameter ledger holds more than {MAX_UPDATES} updates that supersede none of each other: "
+                "dropping the oldest",
+            )
+            kept = kept[-MAX_UPDATES:]
+        self._updates = kept
+        versions = {u.version for u in kept}
+        self._answers = {v: a for v, a in self._answers.items() if v in versions}
+
+    def _on_ack(self, key: str, payload: bytes) -> None:
+        """Drop an update once every robot that answered it refused it (and none accepted it)."""
+        ack = decode_or_warn(payload, key, wire.Ack, self._warn_once)
+        if ack is None or not self.keys.speaks_for(key, ack.id):
+            return
+        with self._lock:
+            if not any(u.version == ack.version for u in self._updates):
+                return
+            accepted, refused = self._answers.setdefault(ack.version, (set(), set()))
+            first = not accepted and ack.state != "rejected"
+            (refused if ack.state == "rejected" else accepted).add(ack.id)
+            if refused and not accepted:
+                self._updates = [u for u in self._updates if u.version != ack.version]
+                log.warning("parameter update v%d dropped from the ledger: refused (%s)", ack.version, ack.reason)
+            elif first:  # in force now: what it leaves nothing of goes
+                (u,) = [u for u in self._updates if u.version == ack.version]
+                self._keep([old for old in self._updates if old.version >= u.version or not supersedes(u, old)])
 
     def _on_estop(self, key: str, payload: bytes) -> None:
         e = decode_or_warn(payload, key, wire.Estop, self._warn_once)

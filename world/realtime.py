@@ -105,6 +105,8 @@ class RealtimeWorld:
         self._alive: dict[str, set[str]] = {rid: set() for rid in self.ids}
         self._t0: float | None = None  # when the run started (monotonic)
         self._tick = 0
+        #: a command for a pose this many ticks old is dropped: its time is past (cmd_timeout_s)
+        self.max_age_ticks = max(1, math.ceil(cmd_timeout_s * rate_hz))
         self.lost: dict[str, list[tuple[float, int]]] = {}  # robot -> [(run time [s], tick)] of each loss
         self.rejoined: dict[str, list[tuple[float, int]]] = {}
         self._events: list[tuple[str, float, dict]] = []  # (kind, run time [s], fields) not yet handed on
@@ -168,6 +170,10 @@ class RealtimeWorld:
             why = f"speaks for robot {cmd.id!r}"
         elif math.hypot(*cmd.vel) > self.task.max_speed_mps * (1 + SPEED_SLACK):
             why = f"asks for {math.hypot(*cmd.vel):.3g} m/s, above the top speed {self.task.max_speed_mps:g} m/s"
+        elif cmd.tick >= 0 and cmd.tick < self._tick - self.max_age_ticks:
+            why = f"is for tick {cmd.tick}, older than the command timeout at tick {self._tick} (replayed or held up)"
+        elif cmd.tick >= 0 and cmd.tick < self._latest.get(cmd.id, (cmd, 0.0))[0].tick:
+            why = f"is for tick {cmd.tick}, older than the command already held (replayed)"
         if why is not None:
             self._warn_once(key + why[:12], f"{key}: dropped a command that {why}")
             with self._lock:
