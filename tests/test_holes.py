@@ -9,6 +9,7 @@ import json
 import logging
 import os
 import signal
+import threading
 import time
 
 import numpy as np
@@ -66,8 +67,27 @@ def test_a_robots_identity_puts_no_parameters_for_anyone(tmp_path):
             assert [u.version for u in ledger(op, swarm)] == [first["version"]]
             states = robot_states(op, swarm.keys)
             assert {st.version for st in states.values()} == {first["version"]}, states
-            second = send_update(op, swarm.swarm, {"P": TASK.preset.P_array.tolist()})
+            # r0 refuses the operator's next update, loudly and first: that removes it for r0 alone
+            refusal = wire.Ack(
+                id="r0", version=first["version"] + 1, state="rejected", reason="no", running=0, digest=""
+            )
+            stop = threading.Event()
+
+            def refuse() -> None:
+                while not stop.is_set():
+                    rogue.put(k.ack("r0"), wire.encode(refusal))
+                    time.sleep(0.001)
+
+            t = threading.Thread(target=refuse)
+            t.start()
+            try:
+                second = send_update(op, swarm.swarm, {"P": TASK.preset.P_array.tolist()})
+                time.sleep(0.3)
+            finally:
+                stop.set()
+                t.join(timeout=5)
             assert second["version"] == first["version"] + 1 and sorted(second["applied"]) == list(swarm.ids)
+            assert second["version"] in [u.version for u in ledger(op, swarm)]
             swarm.kill("r1")
             swarm.procs["r1"].wait(timeout=5)
             swarm.start_agent("r1")

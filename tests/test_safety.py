@@ -230,16 +230,29 @@ def test_the_ledger_is_bounded_and_ignores_robots_outside_the_swarm():
     world = MemoryBus(net)
     ledger = ParamsLedger(world, SWARM, ("r0", "r1"))
     try:
-        op = MemoryBus(net)
+        op, r0 = MemoryBus(net), MemoryBus(net)
+
+        def accepted(v: int) -> None:  # r0's answer: an update supersedes others once a robot runs it
+            ack = wire.Ack(id="r0", version=v, state="applied", reason=None, running=v, digest="d")
+            r0.put(K.ack("r0"), wire.encode(ack))
+
         for v in range(1, 1001):  # a tune's worth of P-only updates to everyone
             op.put(K.params, wire.encode(wire.ParamsUpdate(version=v, controller={"P": [[float(v)]]})))
+            accepted(v)
         assert [u.version for u in ledger.updates] == [1000]
         op.put(K.params, wire.encode(wire.ParamsUpdate(version=1001, controller={"P": [[0.0]]}, robots=("r9",))))
         assert [u.version for u in ledger.updates] == [1000]
         structure = {"scalars": [], "vectors": [], "P": []}
         op.put(K.params, wire.encode(wire.ParamsUpdate(version=1002, controller=structure, robots=("r0",))))
+        accepted(1002)
         op.put(K.params, wire.encode(wire.ParamsUpdate(version=1003, controller={"P": [[1.0]]}, robots=("r0",))))
+        accepted(1003)
         assert [u.version for u in ledger.updates] == [1000, 1002, 1003]  # P alone keeps the structure
+        # one that is not answered yet supersedes nothing: what is in force stays until a robot runs it
+        op.put(K.params, wire.encode(wire.ParamsUpdate(version=1004, controller={"P": [[2.0]]})))
+        assert [u.version for u in ledger.updates] == [1000, 1002, 1003, 1004]
+        accepted(1004)
+        assert [u.version for u in ledger.updates] == [1002, 1004]
         for v in range(2000, 2000 + 2 * MAX_UPDATES):  # updates that supersede nothing
             op.put(K.params, wire.encode(wire.ParamsUpdate(version=v, controller={"P": [[1.0]]}, group=v)))
         assert len(ledger.updates) == MAX_UPDATES

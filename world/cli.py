@@ -368,7 +368,7 @@ def run(args) -> int:
         raise UserError(f"--identity {args.identity}: is {zenoh_options.identity.name}, not world")
     with Bus(zenoh_options) as bus:
         registry = advertise(args.swarm, zenoh_options)
-        ledger = ParamsLedger(bus, args.swarm, ids)
+        ledger = ParamsLedger(bus, args.swarm, ids, task.group_ids)
         try:
             if args.realtime:
                 return run_realtime(bus, args, task, ids, stop, secured=zenoh_options.identity is not None)

@@ -7,10 +7,11 @@ applies those addressed to it exactly as if it had heard them live. Who may put 
 router's to check (the world is the router: with mutual TLS only the operator's certificate may
 put on these keys); what each key may carry is the ledger's: an update on ``robot/<id>/params``
 addresses robot ``<id>`` and no other (one that names other robots is dropped), and one that every
-robot answering it refused is dropped too, so a late joiner is never served what the swarm
-refused. The ledger is bounded: an update addressed to robots outside the swarm is dropped; a
-later update that addresses at least the same robots and sets at least the same fields
-supersedes an earlier one (so a tune's thousand P-only updates leave one); at most
+robot it addresses refused is dropped too, so a late joiner is never served what the swarm
+refused (a robot's answer speaks for itself only: it cannot remove what the others run). The
+ledger is bounded: an update addressed to robots outside the swarm is dropped; a later update
+that addresses at least the same robots and sets at least the same fields supersedes an earlier
+one once a robot accepted it (so a tune's thousand P-only updates leave one); at most
 ``MAX_UPDATES`` remain (the oldest go, logged).
 
 The e-stop latches: once engaged it stays engaged until an explicit release, and a robot that
@@ -45,9 +46,11 @@ def supersedes(new: wire.ParamsUpdate, old: wire.ParamsUpdate) -> bool:
 
 
 class ParamsLedger:
-    def __init__(self, bus: Bus, swarm: str, ids: tuple[str, ...] | None = None):
+    def __init__(self, bus: Bus, swarm: str, ids: tuple[str, ...] | None = None, groups: tuple[int, ...] | None = None):
+        """ids: the swarm's robots (None: any); groups: each one's group, in the order of ids."""
         self.bus, self.keys = bus, Keys(swarm)
         self.ids = None if ids is None else frozenset(ids)
+        self.group_of = {} if ids is None or groups is None else dict(zip(ids, groups))
         self._updates: list[wire.ParamsUpdate] = []  # oldest first
         #: version -> (robots that accepted it, robots that refused it), from their acks
         self._answers: dict[int, tuple[set[str], set[str]]] = {}
@@ -112,7 +115,8 @@ class ParamsLedger:
         self._answers = {v: a for v, a in self._answers.items() if v in versions}
 
     def _on_ack(self, key: str, payload: bytes) -> None:
-        """Drop an update once every robot that answered it refused it (and none accepted it)."""
+        """Record each robot's answer to an update: the first acceptance puts it in force; an update
+        every robot it addresses refused is dropped."""
         ack = decode_or_warn(payload, key, wire.Ack, self._warn_once)
         if ack is None or not self.keys.speaks_for(key, ack.id):
             return
@@ -120,14 +124,26 @@ class ParamsLedger:
             if not any(u.version == ack.version for u in self._updates):
                 return
             accepted, refused = self._answers.setdefault(ack.version, (set(), set()))
+            (u,) = [u for u in self._updates if u.version == ack.version]
             first = not accepted and ack.state != "rejected"
             (refused if ack.state == "rejected" else accepted).add(ack.id)
-            if refused and not accepted:
-                self._updates = [u for u in self._updates if u.version != ack.version]
-                log.warning("parameter update v%d dropped from the ledger: refused (%s)", ack.version, ack.reason)
+            targets = self._targets(u)
+            if not accepted and targets and targets <= refused:  # no robot of it runs it: a robot
+                # can refuse for itself only, so it never removes what the others run
+                self._updates = [x for x in self._updates if x.version != u.version]
+                log.warning(
+                    "parameter update v%d dropped from the ledger: refused by %s", u.version, ", ".join(sorted(refused))
+                )
             elif first:  # in force now: what it leaves nothing of goes
-                (u,) = [u for u in self._updates if u.version == ack.version]
                 self._keep([old for old in self._updates if old.version >= u.version or not supersedes(u, old)])
+
+    def _targets(self, u: wire.ParamsUpdate) -> set[str]:
+        """The robots of the swarm an update addresses (empty: not known here)."""
+        if u.robots is not None:
+            return set(u.robots)
+        if self.ids is None or (u.group is not None and not self.group_of):
+            return set()
+        return {r for r in self.ids if u.group is None or self.group_of.get(r) == u.group}
 
     def _on_estop(self, key: str, payload: bytes) -> None:
         e = decode_or_warn(payload, key, wire.Estop, self._warn_once)
