@@ -365,6 +365,24 @@ def run(inv: Inventory, hosts: list[str], work, args) -> list[rm.Outcome]:
     return asyncio.run(rm.on_hosts(inv, hosts, work, say, fail_fast=getattr(args, "fail_fast", False)))
 
 
+def check_ssh_files(inv: Inventory, hosts: list[str]) -> None:
+    """The SSH key of every host and the known-hosts file exist: a user's mistake, named before
+    any host is tried (exit 2)."""
+    for h in hosts:
+        key = Path(inv.host(h).key).expanduser()
+        if not key.is_file():
+            raise UserError(
+                f"{inv.source}: hosts.{h}.key: the SSH key {key} does not exist "
+                f"(make one: ssh-keygen -t ed25519 -f {key}, and add {key}.pub to the robot's authorized_keys)"
+            )
+    known = Path(inv.deploy.known_hosts).expanduser()
+    if not known.is_file():
+        raise UserError(
+            f"{inv.source}: deploy.known_hosts: {known} does not exist (host keys are always checked: "
+            f"ssh-keyscan -p PORT ADDRESS >> {known})"
+        )
+
+
 def cmd_deploy(args) -> int:
     inv = inventory.load(args.inventory)
     tasks.make(inv.task, inv.scenario, where={k: inv.source for k in inv.scenario})  # the task exists
@@ -372,6 +390,7 @@ def cmd_deploy(args) -> int:
     if args.robot and args.robot not in inv.ids:
         raise UserError(f"{args.robot}: not a robot of {inv.source} ({', '.join(inv.ids)})")
     hosts = [h for h, rs in on.items() if not args.robot or args.robot in {r.id for r in rs}]
+    check_ssh_files(inv, hosts)
     verbs = {"check": check, "install": install, "start": start, "stop": stop, "status": status, "logs": logs}
     if args.verb == "restart":
         outcomes = stop(inv, hosts, args)

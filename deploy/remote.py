@@ -117,7 +117,7 @@ def host_error(host: HostSpec, e: BaseException, known_hosts: str = "") -> str:
         return f"{where}: unreachable ({e.strerror or e})"
     if isinstance(e, asyncssh.Error):
         return f"{where}: SSH error: {e.reason}"
-    return f"{where}: {type(e).__name__}: {e}"
+    return f"{where}: failed: {e}"
 
 
 class Remote:

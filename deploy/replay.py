@@ -53,7 +53,8 @@ def ticks_as_wire(rec) -> list[tuple[str, bytes, int]]:
     ids = list(meta.get("ids") or [f"r{i}" for i in range(rec.pos.shape[1])])
     task = tasks.make(meta["task"], meta.get("scenario") or None)
     rate = float(meta.get("rate_hz") or 1.0 / task.dt_s)
-    keys = Keys("recorded")
+    keys = Keys(recorded_swarm(rec))
+    groups = task.group_ids
     episode = wire.encode(
         wire.Episode(
             episode="replay",
@@ -80,10 +81,19 @@ def ticks_as_wire(rec) -> list[tuple[str, bytes, int]]:
                 stamp=float(rec.tick[k]),
                 pos=(float(rec.pos[k][i][0]), float(rec.pos[k][i][1])),
                 vel=(float(rec.vel[k][i][0]), float(rec.vel[k][i][1])),
+                group=groups[i],
                 yaw=0.0 if yaw is None else float(yaw[k][i]),
             )
             out.append((keys.world_pose(rid), wire.encode(pose), t_ns))
     return out
+
+
+def recorded_swarm(rec) -> str:
+    """The name of the swarm a run's recording was made of (its task's name when it says none)."""
+    from lcv import tasks
+
+    name = rec.metadata.get("swarm") or tasks.definition(rec.metadata["task"]).name
+    return check_name(str(name), "recorded swarm")
 
 
 def plan(path: Path) -> tuple[list[tuple[str, bytes, int]], str]:
@@ -98,7 +108,7 @@ def plan(path: Path) -> tuple[list[tuple[str, bytes, int]], str]:
     rec = read(path)
     if len(rec.tick) == 0 or "task" not in rec.metadata:
         raise UserError(f"{path}: neither an lcv record file nor a run's recording")
-    return ticks_as_wire(rec), "recorded"
+    return ticks_as_wire(rec), recorded_swarm(rec)
 
 
 def cmd_replay(args) -> int:

@@ -40,7 +40,7 @@ def did_you_mean(name: str, choices: Iterable[str]) -> str:
     choices = sorted(set(choices))
     import difflib  # only when a name is wrong
 
-    close = difflib.get_close_matches(name, choices, n=1, cutoff=0.6)
+    close = difflib.get_close_matches(name, choices, n=1, cutoff=0.7)  # 0.6 took 'bayes' for 'cmaes'
     if close:
         return f" (did you mean '{close[0]}'?)"
     return f" (choices: {', '.join(choices)})" if choices else ""

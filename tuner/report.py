@@ -16,7 +16,7 @@ import numpy as np
 from lcv import tasks
 from lcv.config import load_controller
 from lcv.errors import UserError
-from lcv.files import write_json, write_text_atomic
+from lcv.files import human, write_json, write_text_atomic
 
 from .episodes import batch_episode
 from .histogram import histogram_png
@@ -194,7 +194,15 @@ def report_recording(path: Path, out: Path, animate: str | None = None) -> dict:
     }
     summary["text"] = [
         f"{path}: {state}",
-        f"  {summary['ticks']} ticks over {span:.1f} s" + ("" if cost is None else f", cost {cost:.3f}"),
+        f"  {summary['ticks']} ticks over {span:.1f} s"
+        + (
+            ", cost n/a (the wire carries no cost terms)"
+            if cost is None and meta.get("source") == "lcv record"
+            else ""
+            if cost is None
+            else f", cost {cost:.3f}"
+        ),
+        *(f"  {k:32s} {human(v)}" for k, v in summary["metrics"].items()),
     ]
     if animate and len(rec.tick) > 1:
         from .pictures import trajectory_animation

@@ -229,6 +229,7 @@ def read(path: str | Path) -> Recording:
     channels: dict[int, str] = {}
     ticks: list[dict] = []
     events: list[dict] = []
+    on_wire: list[tuple[str, bytes]] = []  # what lcv record wrote: (key, payload) as on the wire
     complete = False
     with open(path, "rb") as f:
         reader = StreamReader(f, emit_chunks=True)
@@ -244,10 +245,15 @@ def read(path: str | Path) -> Recording:
                         ticks.append(msgpack.unpackb(r.data, raw=False))
                     elif isinstance(r, Message) and channels.get(r.channel_id) == EVENT_TOPIC:
                         events.append(msgpack.unpackb(r.data, raw=False))
+                    elif isinstance(r, Message) and channels.get(r.channel_id, "").startswith("lcv/"):
+                        on_wire.append((channels[r.channel_id], r.data))
                 if isinstance(record, Footer):
                     complete = True
         except Exception:  # the torn tail of a killed writer: keep what came before it
             complete = False
+    if not ticks and on_wire:
+        ticks, wire_meta = ticks_from_wire(on_wire)
+        meta = {**wire_meta, **meta}
     n = len(ticks[0]["pos"]) if ticks else 0
     env_names = ticks[0]["env"].keys() if ticks else ()
     term_names = ticks[1]["terms"].keys() if len(ticks) > 1 else ()  # tick 0 is the start: no cost yet
@@ -263,6 +269,67 @@ def read(path: str | Path) -> Recording:
         terms={k: np.array([t["terms"][k] for t in ticks[1:]], dtype=float) for k in term_names},
         complete=complete,
     )
+
+
+def ticks_from_wire(samples: list[tuple[str, bytes]]) -> tuple[list[dict], dict]:
+    """The ticks of a swarm's wire as ``lcv record`` wrote it (key, payload), in the shape of the
+    world's own recording, and the metadata the wire tells (task, scenario, ids, rate, swarm):
+    each tick the world's poses of that tick (``world/<id>/pose``, stamped with the tick), a robot
+    without one that tick keeping its last; ticks before every robot has a pose are left out. The
+    wire has no cost terms."""
+    from lcv import wire
+
+    episode = None
+    poses: dict[int, dict[str, wire.Pose]] = {}
+    env: dict[int, dict] = {}
+    for key, payload in samples:
+        parts = key.split("/")
+        try:
+            if len(parts) == 4 and parts[2:] == ["world", "episode"]:
+                episode = wire.decode(payload, key, wire.Episode)
+            elif len(parts) == 5 and parts[2] == "world" and parts[4] == "pose":
+                p = wire.decode(payload, key, wire.Pose)
+                poses.setdefault(int(p.stamp), {})[p.id] = p
+            elif len(parts) == 4 and parts[2:] == ["world", "env"]:
+                e = wire.decode(payload, key, wire.Env)
+                env[int(e.stamp)] = {k: list(v) for k, v in e.arrays.items()}
+        except Exception:  # noqa: BLE001 - a message of another schema or torn: not part of the run
+            continue
+    if episode is None or not poses:
+        return [], {}
+    ids, rate = list(episode.ids), episode.rate_hz
+    last: dict[str, wire.Pose] = {}
+    last_env: dict = {}
+    ticks = []
+    for k in sorted(poses):
+        last.update(poses[k])
+        last_env = env.get(k, last_env)  # the environment as last sent (each tick in real time)
+        if not set(ids) <= set(last):
+            continue
+        ticks.append(
+            {
+                "tick": k,
+                "t": k / rate,
+                "pos": [list(last[r].pos) for r in ids],
+                "vel": [list(last[r].vel) for r in ids],
+                "yaw": [last[r].yaw for r in ids],
+                "env": last_env,
+                "terms": {},
+            }
+        )
+    first_env = next((t["env"] for t in ticks if t["env"]), {})
+    for t in ticks:  # ticks before the first environment message: its first state
+        t["env"] = t["env"] or first_env
+    meta = {
+        "task": episode.task,
+        "scenario": dict(episode.scenario),
+        "ids": ids,
+        "rate_hz": rate,
+        "swarm": samples[0][0].split("/")[1],
+        "engine": "realtime",
+        "source": "lcv record",
+    }
+    return ticks, meta
 
 
 def _decode(v: str):
