@@ -27,10 +27,13 @@ from pathlib import Path
 from typing import Any
 
 from .config import check_keys, read_toml
-from .errors import ConfigError
+from .errors import ConfigError, did_you_mean
 from .keys import check_name
 
 DRIVERS = ("ros2", "crazyflie", "none")
+#: the systems the motioncapture package (1.1, PyPI's wheel) connects to; any other name it
+#: refuses with "Unknown motion capture type!" only when the world starts (mock: its test source)
+MOCAP_SYSTEMS = ("optitrack", "vicon", "qualisys", "vrpn", "mock")
 PATH_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-/~")
 DRIVES = ("omni", "diff")
 EVENTS = ("occlude", "freeze", "jump")
@@ -62,7 +65,10 @@ def _positive(table: dict, key: str, default, where: str, allow_zero: bool = Fal
 def _choice(table: dict, key: str, choices, default, where: str) -> str:
     value = _get(table, key, str, default, where)
     if value not in choices:
-        raise ConfigError(f"{where}.{key}: {value!r} is not one of {', '.join(choices)}")
+        close = did_you_mean(value, choices)
+        raise ConfigError(
+            f"{where}.{key}: {value!r} is not one of {', '.join(choices)}" + (close if "did" in close else "")
+        )
     return value
 
 
@@ -204,7 +210,7 @@ class MocapSpec:
             raise ConfigError(f"{where}.origin_m: expected [x, y] in metres, got {origin!r}")
         settings = _get(t, "settings", dict, {}, where)
         return cls(
-            system=_get(t, "system", str, "optitrack", where),
+            system=_choice(t, "system", MOCAP_SYSTEMS, "optitrack", where),
             hostname=_get(t, "hostname", str, "127.0.0.1", where),
             settings={str(k): str(v) for k, v in settings.items()},
             flip=flip,

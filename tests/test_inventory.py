@@ -42,6 +42,10 @@ def test_the_example_inventory_is_the_papers_lab():
         ('[[robots]]\nid = "r0"\nmax_speed_mps = -1\n', r"max_speed_mps: must be > 0"),
         ('[mocap]\nflip = "z"\n[[robots]]\nid = "r0"\n', "flip"),
         (
+            '[mocap]\nsystem = "vicn"\n[[robots]]\nid = "r0"\n',
+            r"mocap.system: 'vicn' is not one of optitrack, vicon, qualisys, vrpn, mock \(did you mean 'vicon'\?\)",
+        ),
+        (
             '[[robots]]\nid = "r0"\n[lab_sim]\nevents = [{ at_s = 1, robot = "r9", kind = "occlude" }]\n',
             "'r9' is not a robot",
         ),

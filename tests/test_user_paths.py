@@ -4,6 +4,10 @@ and a user's mistake is one line with exit code 2, found before anything starts.
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -64,3 +68,27 @@ def test_a_run_that_cannot_start_says_why_without_an_exception_class():
     r = run_cli("params", "get", "--swarm", "nothere", "--connect", "tcp/127.0.0.1:9")
     assert r.returncode == 1 and r.stderr.startswith("lcv: cannot open a Zenoh client session on tcp/127.0.0.1:9")
     assert "Error" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_the_list_of_running_swarms_leaves_out_the_gone(tmp_path):
+    """A swarm whose world died is not listed: neither when its pid is a zombie nor when a later
+    process has been given its pid."""
+    from lcv.transport.trust import find_swarm, register_swarm, running_swarms, unregister_swarm
+
+    live = register_swarm("alive-one", "tcp/127.0.0.1:1", None, os.getpid())
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and Path(f"/proc/{dead.pid}/stat").read_text().split(") ")[1][0] != "Z":
+        time.sleep(0.01)
+    zombie = register_swarm("zombie-one", "tcp/127.0.0.1:2", None, dead.pid)
+    reused = register_swarm("reused-one", "tcp/127.0.0.1:3", None, os.getpid())
+    entry = json.loads(reused.read_text())
+    reused.write_text(json.dumps({**entry, "started": "1"}))  # its pid is now another process's
+    try:
+        assert find_swarm("alive-one") is not None
+        assert find_swarm("zombie-one") is None and find_swarm("reused-one") is None
+        assert "alive-one" in running_swarms() and not {"zombie-one", "reused-one"} & set(running_swarms())
+    finally:
+        dead.wait()
+        for e in (live, zombie, reused):
+            unregister_swarm(e)

@@ -232,10 +232,26 @@ def register_swarm(swarm: str, endpoint: str, pki: Path | None, pid: int) -> Pat
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)
     f = d / "swarm.json"
-    write_text_atomic(
-        f, json.dumps({"swarm": swarm, "endpoint": endpoint, "pki": None if pki is None else str(pki), "pid": pid})
-    )
+    entry = {
+        "swarm": swarm,
+        "endpoint": endpoint,
+        "pki": None if pki is None else str(pki),
+        "pid": pid,
+        "started": process_started(pid),
+    }
+    write_text_atomic(f, json.dumps(entry))
     return f
+
+
+def process_started(pid: int) -> str | None:
+    """When process ``pid`` started (clock ticks since boot, /proc/<pid>/stat), or None if it is
+    gone or a zombie: with the pid, it names one process, never a later one given the same pid."""
+    try:
+        stat = Path(f"/proc/{int(pid)}/stat").read_text()
+    except (OSError, ValueError):
+        return None
+    fields = stat[stat.rfind(")") + 2 :].split()  # after "pid (comm) ": state is field 3, starttime 22
+    return None if not fields or fields[0] in ("Z", "X") else fields[19]
 
 
 def unregister_swarm(entry: Path) -> None:
@@ -257,9 +273,11 @@ def find_swarm(swarm: str) -> dict | None:
     except (OSError, ValueError):
         return None
     try:
-        os.kill(int(entry["pid"]), 0)
-    except (OSError, KeyError, ValueError, TypeError):
-        return None  # a stale entry of a world that died
+        started = process_started(int(entry["pid"]))
+    except (KeyError, ValueError, TypeError):
+        return None
+    if started is None or started != entry.get("started", started):
+        return None  # a stale entry: its world died (or a later process has its pid)
     return entry
 
 

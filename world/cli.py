@@ -15,6 +15,7 @@ from lcv import tasks, wire
 from lcv.cliargs import exit_code
 from lcv.errors import UserError, WireError
 from lcv.files import write_json
+from lcv.inventory import MOCAP_SYSTEMS
 from lcv.keys import Keys, check_name
 from lcv.tasks.base import sum_over_ticks, total_cost
 from lcv.transport import (
@@ -89,7 +90,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     m = p.add_argument_group("motion capture (real time: poses measured instead of simulated)")
     m.add_argument(
-        "--mocap", metavar="SYSTEM", help="vicon, optitrack, qualisys, vrpn, ... (the motioncapture package)"
+        "--mocap",
+        choices=MOCAP_SYSTEMS,
+        metavar="SYSTEM",
+        help=f"{', '.join(MOCAP_SYSTEMS)} (the motioncapture package)",
     )
     m.add_argument("--mocap-host", default="127.0.0.1", help="the mocap server (default 127.0.0.1)")
     m.add_argument("--mocap-timeout", type=float, default=5.0, metavar="S", help="connect timeout (default 5 s)")
