@@ -110,9 +110,12 @@ def test_bad_update_is_rejected_by_every_robot_and_they_keep_moving(realtime_swa
     assert all(fragment in reason for reason in res["rejected"].values()), res["rejected"]
     after = robot_states(bus, swarm.keys)
     assert {r: s.digest for r, s in after.items()} == {r: s.digest for r, s in before.items()}
-    p0 = _world_pose(bus, swarm, "r0").pos
+    first = _world_pose(bus, swarm, "r0")
     time.sleep(0.6)
-    assert np.linalg.norm(np.subtract(_world_pose(bus, swarm, "r0").pos, p0)) > 0.5  # still driving to its goal
+    later = _world_pose(bus, swarm, "r0")
+    ticks = later.stamp - first.stamp  # a busy host delivers fewer in the same time: count ticks
+    moved = float(np.linalg.norm(np.subtract(later.pos, first.pos)))
+    assert ticks >= 2 and moved > 0.8 * ticks * TASK.dt_s * TASK.max_speed_mps, (ticks, moved)  # still driving
 
 
 def test_cli_wait_exits_non_zero_with_rejections(realtime_swarm, tmp_path):

@@ -17,7 +17,12 @@ pytestmark = pytest.mark.slow
 
 
 def test_status_shows_every_robot_the_world_and_the_estop(tmp_path):
-    task = tasks.get("antipodal")
+    # 80 m from its goal and driving straight at it (P: the goal term alone, above the top speed):
+    # every robot cruises at its top speed for 16 s, whenever the status is read (a busy host's
+    # slow start included)
+    task = tasks.make("antipodal", {"start_radius_m": 40.0})
+    params = tmp_path / "straight.toml"
+    params.write_text("P = [[0.0, 0.0, 0.8], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]\n")
     with LocalSwarm(
         task,
         say=quiet,
@@ -25,6 +30,7 @@ def test_status_shows_every_robot_the_world_and_the_estop(tmp_path):
         swarm="statust",
         log_dir=tmp_path / "logs",
         world_args=("--duration", "30", "--out", str(tmp_path / "rt")),
+        params=str(params),
     ) as swarm:
         time.sleep(3.0)
         r = run_cli("status", "--swarm", "statust", "--json")
