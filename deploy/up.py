@@ -63,7 +63,7 @@ def cmd_up(args) -> int:
         world_args += ["--out", str(out)] + (["--duration", str(args.duration)] if args.duration else [])
         if args.rate:
             world_args += ["--rate", str(args.rate)]
-        world_args += ["--sensing", args.sensing]
+        world_args += ["--sensing", args.sensing, "--on-record-error", args.on_record_error]
     agent_args: list[str] = []
     sidecars: list = []
     endpoint = None
@@ -158,6 +158,8 @@ def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
     result_file = out / "result.json"
     if not result_file.exists():
         return _world_died(swarm, out)
+    if world.returncode not in (0, -signal.SIGTERM):  # it ended the run itself, and said why
+        raise EpisodeError(f"the world ended the run: {_world_said(swarm)} (see {swarm.log_dir / 'world.log'})")
     data = json.loads(result_file.read_text())
     rec = np.load(out / "recording.npz")
     traj = Trajectory(
@@ -171,6 +173,16 @@ def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
     )
     write_json(result_file, data)
     return data
+
+
+def _world_said(swarm: LocalSwarm) -> str:
+    """The world process's last word: the one line an lcv process prints when it fails."""
+    try:
+        lines = (swarm.log_dir / "world.log").read_text(errors="replace").splitlines()
+    except OSError:
+        return "no log"
+    said = [line.split(": ", 1)[1] for line in lines if line.startswith("lcv: ") or line.startswith("lcv world: ")]
+    return said[-1] if said else (lines[-1] if lines else "nothing")
 
 
 def _world_died(swarm: LocalSwarm, out: Path) -> dict:
@@ -241,6 +253,13 @@ def register(sub) -> None:
     p.add_argument("--swarm", help="swarm name (default: a fresh unique one, printed)")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/up-<swarm>, a fresh one per run)")
     p.add_argument("--force", action="store_true", help="write into --out even if it holds an earlier run")
+    p.add_argument(
+        "--on-record-error",
+        choices=("stop", "continue"),
+        default="stop",
+        help="real time: when the recording cannot be written (a full disk): e-stop every robot and end the run "
+        "(stop, the default), or go on without a recording (continue)",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="verbose child logs")
     p.add_argument(
         "--inventory",

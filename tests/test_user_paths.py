@@ -92,3 +92,57 @@ def test_the_list_of_running_swarms_leaves_out_the_gone(tmp_path):
         dead.wait()
         for e in (live, zombie, reused):
             unregister_swarm(e)
+
+
+@pytest.fixture
+def small_files():
+    """Processes started inside the block may write no file beyond 16 KB (RLIMIT_FSIZE, inherited
+    by every child): a recording fills up after a few seconds, as on a full disk."""
+    import contextlib
+    import resource
+
+    @contextlib.contextmanager
+    def limit():
+        soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (16384, hard))
+        try:
+            yield
+        finally:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+
+    return limit
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["stop", "continue"])
+def test_a_recording_that_cannot_be_written_stops_the_robots_or_goes_on_as_asked(tmp_path, small_files, mode):
+    from lcv.world.recording import read
+
+    out = tmp_path / "rt"
+    swarm = LocalSwarm(
+        tasks.get("antipodal"),
+        realtime=True,
+        log_dir=tmp_path / "logs",
+        say=quiet,
+        world_args=("--duration", "8", "--out", str(out), "--on-record-error", mode),
+    )
+    with small_files():
+        swarm.start()
+    try:
+        swarm.procs["world"].wait(timeout=40)
+        log = (tmp_path / "logs" / "world.log").read_text()
+        assert "Traceback" not in log, log[-2000:]
+        assert "could not be written (File too large)" in log, log[-2000:]
+        if mode == "stop":
+            assert swarm.procs["world"].returncode == 1
+            assert "every robot e-stopped" in log.splitlines()[-1], log[-1000:]
+            for rid in swarm.ids:  # every robot heard the world's e-stop before the world went
+                assert "e-stop ENGAGED: world: the recording" in (tmp_path / "logs" / f"{rid}.log").read_text(), rid
+        else:
+            assert swarm.procs["world"].returncode == 0, log[-2000:]
+            result = json.loads((out / "result.json").read_text())
+            assert "could not be written" in result["recording_error"] and result["wall_s"] >= 7.5
+        rec = read(out / "recording.mcap")  # what reached the disk reads as a recovered recording
+        assert not rec.complete and len(rec.tick) > 5
+    finally:
+        swarm.stop()

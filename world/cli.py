@@ -13,7 +13,7 @@ import numpy as np
 
 from lcv import tasks, wire
 from lcv.cliargs import exit_code
-from lcv.errors import UserError, WireError
+from lcv.errors import EpisodeError, UserError, WireError
 from lcv.files import write_json
 from lcv.inventory import MOCAP_SYSTEMS
 from lcv.keys import Keys, check_name
@@ -67,6 +67,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")
     p.add_argument("--seed", type=int, default=0, help="real time: spawn seed (default 0)")
     p.add_argument("--out", metavar="DIR", help="real time: write recording.npz and result.json here")
+    p.add_argument(
+        "--on-record-error",
+        choices=("stop", "continue"),
+        default="stop",
+        help="real time: when the recording cannot be written (a full disk): e-stop every robot and end the run "
+        "(stop, the default), or go on without a recording (continue)",
+    )
     p.add_argument(
         "--wait",
         type=float,
@@ -228,6 +235,30 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag, secured: bool = Fals
             ids=ids,
         )
 
+    failed: list[str] = []  # what went wrong with the recording, once
+
+    def guarded(write):
+        """A recorder call that turns a full disk (or file-size limit) into a decision, once: end
+        the run with every robot stopped (the default), or go on without a recording."""
+
+        def call(*a, **kw):
+            if failed:
+                return
+            try:
+                write(*a, **kw)
+            except OSError as e:
+                assert recorder is not None
+                failed.append(f"the recording {recorder.path} could not be written ({e.strerror or e})")
+                if args.on_record_error == "continue":
+                    log.error("%s: the run goes on WITHOUT a recording (--on-record-error continue)", failed[0])
+                    return
+                log.error("%s: every robot is e-stopped and the run ends", failed[0])
+                world.estop = True  # zero to everyone from this tick on
+                bus.put(Keys(args.swarm).estop, wire.encode(wire.Estop(engaged=True, reason=f"world: {failed[0]}")))
+                stop.set()
+
+        return call
+
     def record(tick, t, s, terms):
         assert recorder is not None
         recorder.tick(
@@ -247,17 +278,30 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag, secured: bool = Fals
         rec = world.run(
             stop,
             args.duration,
-            record=None if recorder is None else record,
-            event=None if recorder is None else recorder.event,
+            record=None if recorder is None else guarded(record),
+            event=None if recorder is None else guarded(recorder.event),
         )
     finally:
         if recorder is not None:
-            recorder.close()
+            guarded(recorder.close)()
+            if failed:
+                recorder.abandon()
         if source is not None:
             source.close()
     rec.interventions = robot_interventions(bus, Keys(args.swarm))
     if args.out:
-        write_realtime(Path(args.out), task, ids, args.seed, rate, rec)
+        try:
+            write_realtime(
+                Path(args.out), task, ids, args.seed, rate, rec, recording_error=failed[0] if failed else None
+            )
+        except OSError as e:
+            failed.append(f"{args.out}: the result could not be written ({e.strerror or e})")
+    if failed and args.on_record_error != "continue":
+        raise EpisodeError(
+            f"{failed[0]}: the run was ended at {rec.wall_s:.1f} s with every robot e-stopped "
+            f"(lcv estop release --swarm {args.swarm} when the disk has room); lcv report {args.out} reads what was "
+            "recorded"
+        )
     return 0
 
 
@@ -311,9 +355,9 @@ def robot_interventions(bus: Bus, keys: Keys) -> dict[str, dict[str, int]]:
     return {rid: dict(st.interventions) for rid, st in sorted(states.items())}
 
 
-def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
+def write_realtime(out: Path, task, ids, seed, rate, rec, recording_error: str | None = None) -> dict:
     """From the run's recording.mcap: recording.npz (pos, vel, env_<name>, versions) and
-    result.json (cost, metrics, health)."""
+    result.json (cost, metrics, health; recording_error: why the recording stopped early)."""
     from lcv.tasks.base import Trajectory
 
     from .recording import read
@@ -352,6 +396,7 @@ def write_realtime(out: Path, task, ids, seed, rate, rec) -> dict:
         "pose_rejected": rec.pose_rejected,
         "missed_deadline_fraction": float(rec.late.sum() / max(1, ticks * len(ids))),
         "versions": [list(map(int, v)) for v in versions],
+        **({"recording_error": recording_error} if recording_error else {}),
     }
     write_json(out / "result.json", result)
     return result

@@ -160,6 +160,18 @@ class Recorder:
                     )
                 self._sync_failed = True
 
+    def abandon(self) -> None:
+        """Let go of a file that can no longer be written (its disk is full, its size limit
+        reached): no footer; what reached the disk reads as a recording recovered from a killed
+        writer."""
+        self._sync_stop = True
+        self._sync_due.set()
+        self._syncer.join()
+        try:
+            self._file.close()
+        except OSError:  # the buffered tail has nowhere to go
+            pass
+
     def close(self, summary: dict | None = None) -> None:
         if summary is not None:
             self._writer.add_metadata(SUMMARY_NAME, {k: _text(v) for k, v in summary.items()})
@@ -317,7 +329,7 @@ def ticks_from_wire(samples: list[tuple[str, bytes]]) -> tuple[list[dict], dict]
                 "terms": {},
             }
         )
-    first_env = next((t["env"] for t in ticks if t["env"]), {})
+    first_env: dict = next((t["env"] for t in ticks if t["env"]), {})
     for t in ticks:  # ticks before the first environment message: its first state
         t["env"] = t["env"] or first_env
     meta = {
