@@ -147,10 +147,12 @@ def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
 
     world = swarm.procs["world"]
     until = "Ctrl-C" if not args.duration else f"{args.duration:g} s"
-    print(f"real time at {args.rate or 1.0 / swarm.task.dt_s:g} Hz until {until}...")
+    print(f"real time at {args.rate or 1.0 / swarm.task.dt_s:g} Hz until {until}...", flush=True)
+    progress = Progress(swarm)
     try:
         while world.poll() is None:
             time.sleep(0.2)
+            progress.show()
     except KeyboardInterrupt:
         print("\nstopping: asking the world to write its recording...")
         swarm.kill("world", signal.SIGTERM)
@@ -173,6 +175,51 @@ def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
     )
     write_json(result_file, data)
     return data
+
+
+class Progress:
+    """What a real-time run is doing, printed as it goes: a line every PERIOD_S seconds (time,
+    tick, robots at their goals, late commands), and at once when a robot's commands stop coming
+    (held at zero by the world) or come again."""
+
+    PERIOD_S = 2.0
+    STALE_S = 0.5  # the world's command timeout
+
+    def __init__(self, swarm: LocalSwarm):
+        self.swarm, self.next_line = swarm, time.monotonic() + self.PERIOD_S
+        self.stale: set[str] = set()
+
+    def show(self) -> None:
+        from lcv.deploy.status import world_status
+
+        try:
+            st = world_status(self.swarm.client, self.swarm.keys)
+        except Exception:  # noqa: BLE001 - the world going away ends the run; the caller sees it
+            return
+        if st is None or st.tick == 0:
+            return
+        for rid, row in sorted(st.robots.items()):
+            age = row.get("command_age_s", -1.0)
+            if age > self.STALE_S and rid not in self.stale:
+                self.stale.add(rid)
+                print(
+                    f"  {st.elapsed_s:6.1f} s  {rid}: no command for {age:.1f} s: the world holds it at zero",
+                    flush=True,
+                )
+            elif 0 <= age <= self.STALE_S and rid in self.stale:
+                self.stale.discard(rid)
+                print(f"  {st.elapsed_s:6.1f} s  {rid}: commands again", flush=True)
+        if time.monotonic() >= self.next_line:
+            self.next_line += self.PERIOD_S
+            late = sum(r.get("late", 0) for r in st.robots.values()) / max(1, st.tick * len(st.robots))
+            goals = [r["at_goal"] for r in st.robots.values() if "at_goal" in r]
+            at_goal = f", {sum(goals)}/{len(goals)} at their goals" if goals else ""
+            print(
+                f"  {st.elapsed_s:6.1f} s  tick {st.tick}{at_goal}, late {100 * late:.1f} %"
+                + (f", held at zero: {', '.join(sorted(self.stale))}" if self.stale else "")
+                + (", E-STOP" if st.estop else ""),
+                flush=True,
+            )
 
 
 def _world_said(swarm: LocalSwarm) -> str:
@@ -213,6 +260,10 @@ def _print_summary(data: dict, out: Path) -> None:
         print(f"  {k:32s} {human(v)}")
     if "missed_deadline_fraction" in data:
         print(f"  {'missed_deadline_fraction':32s} {data['missed_deadline_fraction']:.4f}")
+    rate = data.get("rate_hz") or 1.0
+    for rid, n in sorted(data.get("stale_ticks", {}).items()):
+        if n:
+            print(f"  STALE: {rid} held at zero for {n} ticks ({n / rate:g} s): its commands stopped coming")
     for rid, losses in sorted(data.get("robots_lost", {}).items()):
         back = data.get("robots_rejoined", {}).get(rid, [])
         when = ", ".join(f"{t:g} s (tick {k})" for t, k in losses)

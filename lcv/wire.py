@@ -669,7 +669,8 @@ class Status:
 )
 class WorldStatus:
     """The real-time world's health (the answer to ``world/state``). robots: id -> {"alive",
-    "command_age_s" (-1: none yet), "speed_mps", "late", "stale", "rejected", "lost"}."""
+    "command_age_s" (-1: none yet), "speed_mps", "late", "stale", "rejected", "lost", and for a task with
+    goals "at_goal" (within its tolerance now)}."""
 
     task: str
     tick: int

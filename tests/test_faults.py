@@ -478,3 +478,25 @@ def test_a_60_s_fuzz_of_every_key_kills_nothing_leaks_nothing_and_keeps_the_enve
     logs = "".join((tmp_path / "logs" / f"{n}.log").read_text() for n in pids)
     assert "Traceback" not in logs, logs[-3000:]
     (tmp_path / "fuzz-figures.json").write_text(json.dumps({"sent": sent, "growth_mb": growth, "warm_mb": warm}))
+
+
+def test_a_paused_robot_is_reported_as_the_run_goes_and_in_the_verdict(tmp_path):
+    out = tmp_path / "up"
+    up = lcv_up("antipodal", "--realtime", "--duration", "14", "--swarm", "faultpause", out=out)
+    try:
+        wait_for_swarm("faultpause", up, out)
+        assert wait_for(lambda: "tick" in (tmp_path / "up.launcher.log").read_text(), 30)  # the run is going
+        r1 = swarm_pids("faultpause")["r1"]
+        os.kill(r1, signal.SIGSTOP)
+        time.sleep(3.0)
+        os.kill(r1, signal.SIGCONT)
+        up.wait(timeout=60)
+    finally:
+        stop_group(up)
+    text = (tmp_path / "up.launcher.log").read_text()
+    lines = text.splitlines()
+    held = next(i for i, x in enumerate(lines) if "r1: no command for" in x and "the world holds it at zero" in x)
+    again = next(i for i, x in enumerate(lines) if "r1: commands again" in x)
+    assert held < again < next(i for i, x in enumerate(lines) if "STALE: r1 held at zero for" in x), text
+    assert any("tick" in x and "at their goals" in x and "late" in x for x in lines), text  # progress lines
+    assert "STALE: r0" not in text

@@ -210,6 +210,7 @@ class RealtimeWorld:
             lost = {rid: len(v) for rid, v in self.lost.items()}
             rejected = dict(self.rejected)
         robots = {}
+        goals, tol = self.task.goals, self.task.goal_tolerance_m or 0.0
         for i, rid in enumerate(self.ids):
             cmd = latest.get(rid)
             robots[rid] = {
@@ -220,6 +221,7 @@ class RealtimeWorld:
                 "stale": int(rec.stale[i]) if rec is not None else 0,
                 "rejected": int(rejected.get(self.keys.cmd_vel(rid), 0)),
                 "lost": lost.get(rid, 0),
+                **({"at_goal": bool(np.hypot(*(self.state.pos[0, i] - goals[i])) <= tol)} if goals is not None else {}),
             }
         return wire.WorldStatus(
             task=self.task.id,
