@@ -22,7 +22,7 @@ from lcv.errors import EpisodeError, UserError
 from lcv.extras import require
 from lcv.files import human, write_json
 from lcv.tasks.base import Trajectory
-from lcv.tuner.episodes import result_from_reply
+from lcv.tuner.episodes import batch_episode, result_from_reply
 from lcv.tuner.outputs import output_dir
 from lcv.wire import SENSING
 
@@ -108,6 +108,13 @@ def cmd_up(args) -> int:
             _send_schedule(swarm, schedule)
             data = _wait_realtime(swarm, args, out)
     _print_summary(data, out)
+    if args.realtime and inv is None and data.get("cost") is not None and not switches:
+        lockstep = batch_episode(task, controller, seed=args.seed)
+        print(
+            f"  the same controller and spawn in lockstep (lcv run): cost {lockstep.cost:.3f}. Real time differs: "
+            "each robot acts on poses one control period old, its command waits for the world's next tick, and the "
+            "robots update in no fixed order (see the docs: robots as processes)"
+        )
     if inv is not None:
         ok, lines = lab.verdict(task, inv, data, lab.reference(task, controller), lab.read_lab(out))
         print(f"{task.id} with {', '.join(inv.ids)} ({'lab in a box' if args.lab_sim else inv.source}):")
