@@ -25,6 +25,7 @@ from lcv.tasks.base import Trajectory
 from lcv.tuner.episodes import batch_episode, result_from_reply
 from lcv.tuner.outputs import output_dir
 from lcv.wire import SENSING
+from lcv.world.cli import add_record_error_argument
 
 
 def cmd_up(args) -> int:
@@ -311,13 +312,7 @@ def register(sub) -> None:
     p.add_argument("--swarm", help="swarm name (default: a fresh unique one, printed)")
     p.add_argument("--out", metavar="DIR", help="output folder (default out/up-<swarm>, a fresh one per run)")
     p.add_argument("--force", action="store_true", help="write into --out even if it holds an earlier run")
-    p.add_argument(
-        "--on-record-error",
-        choices=("stop", "continue"),
-        default="stop",
-        help="real time: when the recording cannot be written (a full disk): e-stop every robot and end the run "
-        "(stop, the default), or go on without a recording (continue)",
-    )
+    add_record_error_argument(p)
     p.add_argument("-v", "--verbose", action="store_true", help="verbose child logs")
     p.add_argument(
         "--inventory",

@@ -46,6 +46,17 @@ def robot_ids(n: int) -> tuple[str, ...]:
     return tuple(f"r{i}" for i in range(n))
 
 
+def add_record_error_argument(p: argparse.ArgumentParser) -> None:
+    """What a real-time world does when its recording cannot be written (``lcv world``, ``lcv up``)."""
+    p.add_argument(
+        "--on-record-error",
+        choices=("stop", "continue"),
+        default="stop",
+        help="real time: when the recording cannot be written (a full disk): e-stop every robot and end the run "
+        "(stop, the default), or go on without a recording (continue)",
+    )
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--swarm", required=True, help="swarm name (keys live under lcv/<swarm>/)")
     p.add_argument("--task", required=True, help="task name or id")
@@ -67,13 +78,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="real time: stop after S seconds")
     p.add_argument("--seed", type=int, default=0, help="real time: spawn seed (default 0)")
     p.add_argument("--out", metavar="DIR", help="real time: write recording.npz and result.json here")
-    p.add_argument(
-        "--on-record-error",
-        choices=("stop", "continue"),
-        default="stop",
-        help="real time: when the recording cannot be written (a full disk): e-stop every robot and end the run "
-        "(stop, the default), or go on without a recording (continue)",
-    )
+    add_record_error_argument(p)
     p.add_argument(
         "--wait",
         type=float,
