@@ -27,6 +27,9 @@ from lcv.tuner.outputs import output_dir
 from lcv.wire import SENSING
 from lcv.world.cli import add_record_error_argument
 
+#: a lab episode ends once every robot has been at its goal and still this long [s]
+LAB_SETTLE_S = 1.0
+
 
 def cmd_up(args) -> int:
     from lcv.tuner.episodes import write_run
@@ -74,7 +77,7 @@ def cmd_up(args) -> int:
         endpoint = lab.world_endpoint(inv, deployed=args.deployed)
         if args.deployed:
             world_args += ["--wait", "300"]
-        world_args += ["--inventory", str(resolved)]
+        world_args += ["--inventory", str(resolved), "--until-done", str(LAB_SETTLE_S)]
         agent_args += ["--inventory", str(resolved)]
         if args.lab_sim:
             sidecars.append(

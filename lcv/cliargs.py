@@ -53,6 +53,7 @@ RULES: dict[str, Rule] = {
     "seconds": POSITIVE,
     "days": AT_LEAST_1,
     "watch": POSITIVE,
+    "until_done": POSITIVE,
     "wait_for_world": NON_NEGATIVE,
     "lines": AT_LEAST_1,
     "speed": POSITIVE,

@@ -482,7 +482,7 @@ def test_a_60_s_fuzz_of_every_key_kills_nothing_leaks_nothing_and_keeps_the_enve
 
 def test_a_paused_robot_is_reported_as_the_run_goes_and_in_the_verdict(tmp_path):
     out = tmp_path / "up"
-    up = lcv_up("antipodal", "--realtime", "--duration", "14", "--swarm", "faultpause", out=out)
+    up = lcv_up("antipodal", "--realtime", "--duration", "10", "--swarm", "faultpause", out=out)
     try:
         wait_for_swarm("faultpause", up, out)
         assert wait_for(lambda: "tick" in (tmp_path / "up.launcher.log").read_text(), 30)  # the run is going

@@ -86,8 +86,10 @@ def test_a_robots_identity_puts_no_parameters_for_anyone(tmp_path):
             finally:
                 stop.set()
                 t.join(timeout=5)
-            assert second["version"] == first["version"] + 1 and sorted(second["applied"]) == list(swarm.ids)
+            # r0's own forged refusal may reach the operator before r0's answer: the others applied it
+            assert second["version"] == first["version"] + 1 and {"r1", "r2", "r3"} <= set(second["applied"])
             assert second["version"] in [u.version for u in ledger(op, swarm)]
+            assert robot_states(op, swarm.keys)["r0"].version == second["version"]  # and r0 runs it
             swarm.kill("r1")
             swarm.procs["r1"].wait(timeout=5)
             swarm.start_agent("r1")

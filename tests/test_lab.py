@@ -37,6 +37,9 @@ def test_the_hardware_swap_against_the_lab_in_a_box(tmp_path):
     reference = lab.reference(tasks.make("antipodal-lab", {}), tasks.get("antipodal-lab").preset)
     assert abs(m["time_to_complete_s"] - reference["time_to_complete_s"]) <= 0.2 * reference["time_to_complete_s"]
     assert data["verdict"]["ok"] and (out / "trajectory.png").stat().st_size > 10_000
+    # the episode ends once the swap is done and the robots have stood still a second, not at 30 s
+    assert m["time_to_complete_s"] + 0.9 <= data["wall_s"] <= m["time_to_complete_s"] + 3.0, data["wall_s"]
+    assert "at their goals" in r.stdout  # progress while it ran
     report = json.loads((out / "lab.json").read_text())["robots"]
     for rid in ("r0", "r1"):  # every sample was a Twist the robot accepted; the last ones are zero
         assert report[rid]["received"] > 100 and report[rid]["rejected"] == {}

@@ -124,7 +124,7 @@ def test_a_recording_that_cannot_be_written_stops_the_robots_or_goes_on_as_asked
         realtime=True,
         log_dir=tmp_path / "logs",
         say=quiet,
-        world_args=("--duration", "8", "--out", str(out), "--on-record-error", mode),
+        world_args=("--duration", "6", "--out", str(out), "--on-record-error", mode),
     )
     with small_files():
         swarm.start()
@@ -141,7 +141,7 @@ def test_a_recording_that_cannot_be_written_stops_the_robots_or_goes_on_as_asked
         else:
             assert swarm.procs["world"].returncode == 0, log[-2000:]
             result = json.loads((out / "result.json").read_text())
-            assert "could not be written" in result["recording_error"] and result["wall_s"] >= 7.5
+            assert "could not be written" in result["recording_error"] and result["wall_s"] >= 5.5
         rec = read(out / "recording.mcap")  # what reached the disk reads as a recovered recording
         assert not rec.complete and len(rec.tick) > 5
     finally:

@@ -80,6 +80,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="DIR", help="real time: write recording.npz and result.json here")
     add_record_error_argument(p)
     p.add_argument(
+        "--until-done",
+        type=float,
+        metavar="S",
+        help="real time: end the run once every robot has been at its goal and still for S seconds "
+        "(a task with goals; a lab run ends so when the swap is done)",
+    )
+    p.add_argument(
         "--wait",
         type=float,
         default=30.0,
@@ -285,6 +292,7 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag, secured: bool = Fals
             args.duration,
             record=None if recorder is None else guarded(record),
             event=None if recorder is None else guarded(recorder.event),
+            until_done_s=args.until_done,
         )
     finally:
         if recorder is not None:

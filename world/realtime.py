@@ -202,6 +202,15 @@ class RealtimeWorld:
             finally:
                 q.drop()
 
+    def at_goals_and_still(self, commands: np.ndarray) -> bool:
+        """Every robot within the task's goal tolerance (its pose as the world has it: simulated or
+        measured) and commanded to rest this tick (commands (N, 2) [m/s]); a task without goals:
+        never."""
+        goals, tol = self.task.goals, self.task.goal_tolerance_m
+        if goals is None or tol is None:
+            return False
+        return bool(np.all(np.hypot(*(self.state.pos[0] - goals).T) <= tol) and not np.any(commands))
+
     def status(self, rec: RealtimeRecord | None) -> wire.WorldStatus:
         now = time.monotonic()
         with self._lock:
@@ -254,16 +263,27 @@ class RealtimeWorld:
             ),
         )
 
-    def run(self, stop: StopFlag, duration_s: float | None, progress=None, record=None, event=None) -> RealtimeRecord:
-        """Until stopped or ``duration_s``. record(tick, t_s, state, terms): called after every tick
-        (and once for the start), e.g. to stream the run to disk. event(kind, t_s, **fields): each
-        event as it happens, from this loop: "version" (robot, version, tick: a robot's first
-        command of a parameter version), "lost" and "rejoined" (robot, tick)."""
+    def run(
+        self,
+        stop: StopFlag,
+        duration_s: float | None,
+        progress=None,
+        record=None,
+        event=None,
+        until_done_s: float | None = None,
+    ) -> RealtimeRecord:
+        """Until stopped or ``duration_s``; with ``until_done_s``, also once every robot has been at
+        its goal (the task's tolerance) and still for that long [s] (a lab episode ends when the swap
+        is done). record(tick, t_s, state, terms): called after every tick (and once for the
+        start), e.g. to stream the run to disk. event(kind, t_s, **fields): each event as it
+        happens, from this loop: "version" (robot, version, tick: a robot's first command of a
+        parameter version), "lost" and "rejoined" (robot, tick), "done" (tick)."""
         N, dt = len(self.ids), 1.0 / self.rate_hz
         state = self.state
         rec = RealtimeRecord(state=state, late=np.zeros(N, int), stale=np.zeros(N, int), waiting=np.zeros(N, int))
         running = [-1] * N
         tick = 0
+        done_since: float | None = None  # since when every robot is at its goal and still
         self._publish(tick)
         if record is not None:
             record(tick, 0.0, state, {})
@@ -274,6 +294,13 @@ class RealtimeWorld:
         while not stop.is_set():
             now = time.monotonic()
             if duration_s is not None and now - t0 >= duration_s:
+                break
+            if until_done_s is not None and done_since is not None and now - done_since >= until_done_s:
+                log.info(
+                    "every robot at its goal and still for %g s: the episode is done at tick %d", until_done_s, tick
+                )
+                if event is not None:
+                    event("done", now - t0, tick=tick)
                 break
             if now >= next_announce:
                 self.announce()
@@ -297,6 +324,8 @@ class RealtimeWorld:
                 commands[:] = 0.0
             self.source.step(state, commands, dt)
             terms = state.end_tick()
+            if until_done_s is not None:
+                done_since = (done_since or now) if self.at_goals_and_still(commands) else None
             self._publish(tick)
             if record is not None:
                 record(tick, now - t0, state, terms)
