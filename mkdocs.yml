@@ -31,6 +31,7 @@ markdown_extensions:
   - pymdownx.highlight
 exclude_docs: |
   hooks.py
+  figures.py
 nav:
   - Home: index.md
   - Tutorials:

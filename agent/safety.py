@@ -22,10 +22,12 @@ import math
 from collections import Counter
 from dataclasses import dataclass, field
 
+from lcv.controller import SPEED_SLACK
+
 log = logging.getLogger("lcv.safety")
 
 #: Interventions smaller than this fraction of the top speed are round-off, not counted.
-SLACK = 1e-9
+SLACK = SPEED_SLACK
 
 
 def braking_speed(room_m: float, accel_mps2: float, dt_s: float) -> float:

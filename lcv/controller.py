@@ -26,6 +26,12 @@ SpeedRule = Literal["clip", "renormalise"]
 SPEED_RULES = ("clip", "renormalise")
 
 
+#: The round-off slack of every speed limit: a speed above a limit by less than this fraction is at
+#: the limit, not over it. The robots' safety envelope and the world's clamp both use it, so a
+#: command the law already limited passes both bit for bit.
+SPEED_SLACK = 1e-9
+
+
 @dataclass(frozen=True)
 class ScalarSpec:
     """One scalar: ``gain * (scale * prod(of)) ** power``.

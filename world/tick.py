@@ -24,13 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from lcv.agent.safety import SLACK as ENVELOPE_SLACK
+from lcv.controller import SPEED_SLACK
 from lcv.measures import LocalView, norm
 from lcv.tasks.base import Task, Trajectory
 
-#: The world clamps a command only when it exceeds the top speed by more than round-off, so a
-#: command the law already limited is integrated bit for bit.
-SPEED_SLACK = 1e-9
+# The world clamps a command only when it exceeds the top speed by more than round-off
+# (SPEED_SLACK), so a command the law already limited is integrated bit for bit.
 
 
 def clamp_speed(v: np.ndarray, top_mps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -51,7 +50,7 @@ def geofence(v: np.ndarray, pos: np.ndarray, half_m: float, dt_s: float) -> tupl
     by tests/test_safety.py). Returns (v, (...,) bool: which robots were held)."""
     room = np.maximum(np.where(v > 0, half_m - pos, half_m + pos), 0.0)  # to the edge ahead
     allowed = room / dt_s
-    held = (v != 0) & (np.abs(v) > allowed * (1 + ENVELOPE_SLACK) + 1e-12)
+    held = (v != 0) & (np.abs(v) > allowed * (1 + SPEED_SLACK) + 1e-12)
     robots = held.any(axis=-1)
     return (np.where(held, np.copysign(allowed, v), v) if robots.any() else v), robots
 
