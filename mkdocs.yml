@@ -47,6 +47,7 @@ nav:
       - Deploy to robot computers: how-to/deploy.md
       - Identities and trust: how-to/trust.md
       - Recordings and Foxglove: how-to/recordings.md
+      - Run on a Dask cluster: how-to/cluster.md
       - Add a task: how-to/new-task.md
       - Add a driver or pose source: how-to/new-driver.md
   - Reference:

@@ -6,6 +6,7 @@ User errors (bad files, names, arguments) print one line ``lcv: error: ...`` and
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from lcv.errors import UserError
 from lcv.files import human, json_text, write_json
 from lcv.tuner.outputs import output_dir
 from lcv.world.batch import ORDERS
+from lcv.world.cluster import add_arguments as cluster_arguments
 
 
 def _task_and_controller(args):
@@ -238,6 +240,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         "--threshold", type=float, help="report the fraction of trials below this cost (default: the preset's cost)"
     )
     p.add_argument("--mark", type=float, help="mark this cost on the histogram (e.g. a tuned result)")
+    cluster_arguments(p)
     p.set_defaults(func=cmd_montecarlo, needs=("viz",))
 
     _register_roles(sub, command)
@@ -293,7 +296,21 @@ def main(argv=None) -> int:
         if args.action == "show" and not args.show_id:
             parser.error("lcv tasks show: name a task")
         args.show = args.show_id if args.action == "show" else None
+    if hasattr(args, "cluster") and (args.cluster or os.environ.get("LCV_CLUSTER")):
+        args.func = _on_cluster(args.func)
     return exit_code(args.func, args)
+
+
+def _on_cluster(func):
+    """The command with its batch rows on the Dask cluster it names (--cluster, $LCV_CLUSTER)."""
+
+    def run(args):
+        from lcv.world import cluster
+
+        with cluster.use(getattr(args, "cluster", None), getattr(args, "cluster_identity", None)):
+            return func(args)
+
+    return run
 
 
 if __name__ == "__main__":

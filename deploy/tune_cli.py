@@ -10,7 +10,7 @@ from pathlib import Path
 
 from lcv import tasks
 from lcv.config import controller_from_dict
-from lcv.deploy.cli import add_pin_argument
+from lcv.deploy.cli import add_pin_argument, cluster_arguments
 from lcv.deploy.local import LocalSwarm
 from lcv.errors import UserError, unknown
 from lcv.files import json_text
@@ -184,6 +184,7 @@ def register(sub) -> None:
     p.add_argument("--no-report", action="store_true", help="skip the report at the end")
     p.add_argument("--report-mc-trials", type=int, default=2000, help="Monte Carlo trials in the report")
     p.add_argument("--json", action="store_true")
+    cluster_arguments(p)
     p.set_defaults(func=cmd_tune, needs=("tune", "viz"))
 
     r = sub.add_parser(

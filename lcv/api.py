@@ -169,14 +169,20 @@ def monte_carlo(
     controller: Controller | None = None,
     seed: int = 0,
     order: str = "sequential",
+    cluster=None,
 ) -> MonteCarlo:
     """``trials`` random P, every entry uniform in [low, high], each scored on the spawn of
-    ``seed`` (the paper's baseline: antipodal, 10000 trials in [-1, 1])."""
+    ``seed`` (the paper's baseline: antipodal, 10000 trials in [-1, 1]). cluster: a
+    ``distributed.Client`` or an address (``local:N``, ``tcp://...``, ``tls://...``) to run the
+    episodes on, with the same numbers (default: ``$LCV_CLUSTER``, else this machine)."""
     from .tuner.montecarlo import montecarlo
+    from .world import cluster as clusters
 
     _check_choice(order, ORDERS, "order")
     t = _resolve(task)
-    summary, costs = montecarlo(t, _with(t, controller), trials, low, high, seed=seed, order=order)
+    client, address = (None, cluster) if cluster is None or isinstance(cluster, str) else (cluster, None)
+    with clusters.use(address, client=client):
+        summary, costs = montecarlo(t, _with(t, controller), trials, low, high, seed=seed, order=order)
     return MonteCarlo(
         task=t,
         costs=costs,

@@ -23,6 +23,7 @@ EXTRAS: dict[str, tuple[str, tuple[str, ...]]] = {
     "deploy": ("deploying to robot computers over SSH", ("asyncssh",)),
     "mocap": ("motion capture (Vicon, OptiTrack, Qualisys, VRPN ...)", ("motioncapture",)),
     "crazyflie": ("the Crazyflie driver", ("cflib",)),
+    "cluster": ("episodes on a Dask cluster", ("distributed",)),
 }
 
 

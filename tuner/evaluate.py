@@ -18,7 +18,7 @@ import numpy as np
 
 from lcv.controller import Controller
 from lcv.tasks.base import Task
-from lcv.world import batch
+from lcv.world import batch, cluster
 
 from .episodes import result_from_reply
 
@@ -44,12 +44,16 @@ class Evaluator(Protocol):
 
 
 def _summarise(task: Task, costs: np.ndarray, terms: dict[str, np.ndarray], traj0, eval_s: float) -> Evaluation:
+    return _evaluation(costs, terms, task.metrics(traj0) if traj0 is not None else {}, eval_s)
+
+
+def _evaluation(costs: np.ndarray, terms: dict[str, np.ndarray], metrics: dict, eval_s: float) -> Evaluation:
     return Evaluation(
         cost=float(costs.mean()),
         cost_std=float(costs.std()),
         costs=[float(c) for c in costs],
         terms={k: float(np.mean(v)) for k, v in terms.items()},
-        metrics=task.metrics(traj0) if traj0 is not None else {},
+        metrics=metrics,
         eval_s=eval_s,
     )
 
@@ -64,6 +68,11 @@ class BatchEvaluator:
 
     def evaluate(self, Ps: np.ndarray) -> list[Evaluation]:
         t0 = time.perf_counter()
+        client = cluster.current()
+        if client is not None:  # a Dask cluster in use: one task per candidate
+            parts = cluster.score_candidates(client, self.task, self.base, self._pos0, self._vel0, Ps, self.order)
+            each = (time.perf_counter() - t0) / len(Ps)
+            return [_evaluation(costs, terms, metrics, each) for costs, terms, metrics in parts]
         K, E = len(Ps), len(self.seeds)
         P = np.repeat(Ps, E, axis=0)  # row k * E + e: candidate k, spawn e
         pos0, vel0 = np.tile(self._pos0, (K, 1, 1)), np.tile(self._vel0, (K, 1, 1))

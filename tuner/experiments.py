@@ -212,4 +212,7 @@ def register(sub) -> None:
         help="foraging: evaluations per tune (default 60); antipodal runs its fixed budgets",
     )
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    from lcv.world.cluster import add_arguments as cluster_arguments
+
+    cluster_arguments(p)
     p.set_defaults(func=cmd_experiment, needs=("tune", "viz"))

@@ -239,6 +239,11 @@ def run_parallel(
     reused; if those died (killed, out of memory), their rows are rerun here with a warning, and
     the next call starts new ones. Workers are spawned, so a script calling this needs the usual
     ``if __name__ == "__main__":`` guard."""
+    from . import cluster
+
+    client = cluster.current()
+    if client is not None and not kw.get("record"):  # a Dask cluster in use: the rows go there
+        return cluster.run_rows(client, task, controller, pos0, vel0, P, **kw)
     B = pos0.shape[0]
     workers = default_workers() if workers is None else workers
     chunks = min(workers, max(1, B // min_rows_per_worker))
