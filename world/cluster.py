@@ -3,8 +3,8 @@ Dask cluster (``distributed``: a scheduler on this machine, lab computers over S
 dask-jobqueue).
 
 One seam: ``batch.run_parallel`` hands its rows here when a cluster is in use (``use``, or
-``LCV_CLUSTER`` in the environment). The rows are split into chunks of at most ``CHUNK_ROWS``; the
-task and the controller go to every worker once (``scatter``), each chunk is one task whose result
+``LCV_CLUSTER`` in the environment). The rows are split into ``CHUNKS_PER_WORKER`` chunks per worker;
+the task and the controller go to every worker once (``scatter``), each chunk is one task whose result
 lands at its own place, so a chunk a lost worker had is run again and never counted twice, and
 the costs are the same, value for value, on any cluster (rows are independent; seeding belongs to
 the spawn, never to the placement).
@@ -27,8 +27,10 @@ import numpy as np
 
 from lcv.errors import EpisodeError, UserError
 
-#: rows per task sent to a worker: big enough that a task's overhead (a few ms) is small beside it
-CHUNK_ROWS = 500
+#: chunks per worker a run is split into: enough for a lost worker's share to spread over the
+#: others and for uneven chunks to even out, few enough that each chunk's fixed cost (the batch
+#: engine's per-tick work, the task's trip) stays small beside its rows
+CHUNKS_PER_WORKER = 4
 ENV = "LCV_CLUSTER"
 ENV_IDENTITY = "LCV_CLUSTER_IDENTITY"
 
@@ -124,7 +126,13 @@ def _run_chunk(task, controller, pos0, vel0, P, kw):
     return run(task, controller, pos0, vel0, P=P, **kw)
 
 
-def run_rows(client, task, controller, pos0: np.ndarray, vel0: np.ndarray, P, chunk_rows: int = CHUNK_ROWS, **kw):
+def chunk_bounds(rows: int, workers: int, chunk_rows: int | None = None) -> list[int]:
+    """Where a run of ``rows`` rows is cut for ``workers`` workers: [0, ..., rows]."""
+    size = chunk_rows or max(1, -(-rows // (CHUNKS_PER_WORKER * max(1, workers))))
+    return list(range(0, rows, size)) + [rows]
+
+
+def run_rows(client, task, controller, pos0: np.ndarray, vel0: np.ndarray, P, chunk_rows: int | None = None, **kw):
     """``batch.run`` of every row on the cluster, in chunks; the same BatchResult (costs and cost
     terms) as one run on this machine. A progress bar on a terminal, fed by the chunks' futures."""
     from distributed import as_completed
@@ -135,7 +143,7 @@ def run_rows(client, task, controller, pos0: np.ndarray, vel0: np.ndarray, P, ch
         raise ValueError("recorded runs stay on this machine")  # run_parallel never sends them
     B = pos0.shape[0]
     rows_P = np.asarray(P) if P is not None and np.ndim(P) == 3 else None
-    bounds = list(range(0, B, chunk_rows)) + [B]
+    bounds = chunk_bounds(B, len(client.scheduler_info()["workers"]), chunk_rows)
     task_f, controller_f = client.scatter([task, controller], broadcast=True, hash=False)
     futures = {}
     for i, (a, b) in enumerate(zip(bounds, bounds[1:])):
