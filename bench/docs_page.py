@@ -44,6 +44,14 @@ BENCHES = [
         ["bench_distributed.py", "--seconds", "2", "--sizes", "4", "15", "--rounds", "1", "--skip-realtime"],
     ),
     (
+        "Batch rows on a Dask cluster",
+        "The antipodal Monte Carlo and episodes of the 100-robot pattern through this machine's pool (the "
+        "baseline), a one-worker and a two-worker Dask cluster on this machine, the overhead per chunk, and a "
+        "simulated scale-up to more workers.",
+        ["bench_cluster.py", "--repeat", "3"],
+        ["bench_cluster.py", "--repeat", "1", "--pattern-rows", "100"],
+    ),
+    (
         "Memory of an agent process",
         "Resident memory of each agent of a real-time swarm in a robot's venv as `lcv deploy` installs it, "
         "beside a bare zenoh client session.",
