@@ -225,3 +225,21 @@ def test_a_lost_scheduler_is_named(tmp_path):
     )
     assert r.returncode == 1 and f"the Dask scheduler at tcp://127.0.0.1:{port} could not be reached" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_an_experiments_tunes_run_side_by_side_on_the_cluster_with_the_same_results(dask_cluster, tmp_path):
+    c = dask_cluster()
+    common = ["experiment", "foraging", "--seeds", 2, "--calls", 12, "--json"]
+    here = run_cli(*common, "--out", tmp_path / "here", timeout=300)
+    there = run_cli(*common, "--cluster", c.address, "--out", tmp_path / "there", timeout=300)
+    assert here.returncode == 0 and there.returncode == 0, here.stderr + there.stderr
+    a, b = json.loads(here.stdout), json.loads(there.stdout)
+    assert a["held_out"] == b["held_out"] and a["tuned_on_tuning_spawns"] == b["tuned_on_tuning_spawns"]
+    assert "(on the cluster)" in there.stderr
+    for s in (0, 1):  # each tune's log is the same, but for when and how long
+
+        def log(d: Path) -> list[dict]:
+            lines = (d / f"bo12-warm-s{s}" / "trials.jsonl").read_text().splitlines()
+            return [{k: v for k, v in json.loads(x).items() if k not in ("time", "eval_s")} for x in lines]
+
+        assert log(tmp_path / "here") == log(tmp_path / "there")

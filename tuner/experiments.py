@@ -32,12 +32,55 @@ def _say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+TUNE_FILES = ("tune.json", "trials.jsonl", "best.toml", "summary.json")
+
+
+def _tune_elsewhere(kw: dict) -> tuple[dict, dict[str, str]]:
+    """One tune on a cluster's worker, in a folder of its own: its summary and its files' text."""
+    import tempfile
+
+    from .tune import tune
+
+    with tempfile.TemporaryDirectory(prefix="lcv-tune-") as tmp:
+        summary = tune(out=Path(tmp), **kw)
+        return summary, {name: (Path(tmp) / name).read_text() for name in TUNE_FILES if (Path(tmp) / name).exists()}
+
+
+def run_tunes(jobs: list[tuple[str, Path, dict]]) -> list[dict]:
+    """The tunes of an experiment ((label, folder, tune's arguments)), their summaries in order:
+    one after another here, or all at once on the Dask cluster in use (each on a worker, its
+    files written here), with the same results."""
+    from lcv.files import write_text_atomic
+    from lcv.world import cluster
+
+    from .tune import tune
+
+    client = cluster.current()
+    if client is None:
+        out = []
+        for label, d, kw in jobs:
+            t0 = time.perf_counter()
+            out.append(tune(out=d, **kw))
+            _say(f"  {label}: best {out[-1]['best_cost']:.3f} ({time.perf_counter() - t0:.1f} s)")
+        return out
+    futures = [client.submit(_tune_elsewhere, kw, pure=False, retries=3) for _, _, kw in jobs]
+    out = []
+    for (label, d, _), fut in zip(jobs, futures):
+        summary, files = fut.result()
+        d.mkdir(parents=True, exist_ok=True)
+        for name, text in files.items():
+            write_text_atomic(d / name, text)
+        summary.update(best_params=str(d / "best.toml"), trials=str(d / "trials.jsonl"))
+        out.append(summary)
+        _say(f"  {label}: best {summary['best_cost']:.3f} (on the cluster)")
+    return out
+
+
 def antipodal(out: Path, seeds=range(5), budgets=(30, 100), initial: int = 10) -> dict:
 
     from .evaluate import BatchEvaluator
     from .report import report
     from .space import full_space
-    from .tune import tune
 
     task = tasks.get("antipodal")
     space = full_space(task.preset, -0.8, 0.8)
@@ -47,26 +90,29 @@ def antipodal(out: Path, seeds=range(5), budgets=(30, 100), initial: int = 10) -
     plan = [(f"bo{b}", "bo", b, False) for b in budgets] + [(f"bo{b}-warm", "bo", b, True) for b in budgets]
     top = max(budgets)
     plan += [(f"random{top}", "random", top, False), (f"cmaes{top}", "cmaes", top, False)]
-    for label, opt, calls, warm in plan:
-        for s in seeds:
-            d = out / f"{label}-s{s}"
-            t0 = time.perf_counter()
-            r = tune(
-                task,
-                space,
-                opt,
-                ev,
-                d,
+    jobs = [
+        (
+            f"{label:12s} seed {s}",
+            out / f"{label}-s{s}",
+            dict(
+                task=task,
+                space=space,
+                optimizer=opt,
+                evaluator=ev,
                 calls=calls,
                 initial=initial,
                 seed=s,
                 order="sequential",
                 show_progress=False,
                 warm_start=warm,
-            )
-            runs.setdefault(label, []).append(r["best_cost"])
-            dirs.append(d)
-            _say(f"  {label:12s} seed {s}: best {r['best_cost']:.3f} ({time.perf_counter() - t0:.1f} s)")
+            ),
+        )
+        for label, opt, calls, warm in plan
+        for s in seeds
+    ]
+    for (_, d, _), r in zip(jobs, run_tunes(jobs)):
+        runs.setdefault(d.name.rsplit("-s", 1)[0], []).append(r["best_cost"])
+        dirs.append(d)
     # The report scores the hand-tuned P and runs the 10,000-trial Monte Carlo in [-1, 1].
     rep = report(
         [d for d in dirs if d.name.startswith(f"bo{max(budgets)}-")]
@@ -99,35 +145,32 @@ def foraging(out: Path, seeds=range(3), calls: int = 60, episodes: int = 5, held
     from .evaluate import BatchEvaluator
     from .report import held_out, report
     from .space import space_from_file
-    from .tune import tune
 
     task = tasks.get("foraging")
     space = space_from_file(task.preset, FORAGING_BOUNDS)
     tune_seeds = list(range(episodes))
     ev = BatchEvaluator(task, task.preset, "sequential", tune_seeds)
-    dirs, results = [], []
-    for s in seeds:
-        d = out / f"bo{calls}-warm-s{s}"
-        t0 = time.perf_counter()
-        r = tune(
-            task,
-            space,
-            "bo",
-            ev,
-            d,
-            calls=calls,
-            initial=10,
-            seed=s,
-            order="sequential",
-            show_progress=False,
-            warm_start=True,
+    jobs = [
+        (
+            f"foraging BO seed {s}",
+            out / f"bo{calls}-warm-s{s}",
+            dict(
+                task=task,
+                space=space,
+                optimizer="bo",
+                evaluator=ev,
+                calls=calls,
+                initial=10,
+                seed=s,
+                order="sequential",
+                show_progress=False,
+                warm_start=True,
+            ),
         )
-        dirs.append(d)
-        results.append(r)
-        _say(
-            f"  foraging BO seed {s}: best mean {r['best_cost']:.0f} on the tuning spawns "
-            f"({time.perf_counter() - t0:.1f} s)"
-        )
+        for s in seeds
+    ]
+    results = run_tunes(jobs)
+    dirs = [d for _, d, _ in jobs]
     fresh = list(range(1000, 1000 + held_out_n))
     controllers = {"hand_tuned": task.preset}
     for s, d in zip(seeds, dirs):
