@@ -236,10 +236,10 @@ def test_an_experiments_tunes_run_side_by_side_on_the_cluster_with_the_same_resu
     a, b = json.loads(here.stdout), json.loads(there.stdout)
     assert a["held_out"] == b["held_out"] and a["tuned_on_tuning_spawns"] == b["tuned_on_tuning_spawns"]
     assert "(on the cluster)" in there.stderr
+
+    def log(d: Path, s: int) -> list[dict]:
+        lines = (d / f"bo12-warm-s{s}" / "trials.jsonl").read_text().splitlines()
+        return [{k: v for k, v in json.loads(x).items() if k not in ("time", "eval_s")} for x in lines]
+
     for s in (0, 1):  # each tune's log is the same, but for when and how long
-
-        def log(d: Path) -> list[dict]:
-            lines = (d / f"bo12-warm-s{s}" / "trials.jsonl").read_text().splitlines()
-            return [{k: v for k, v in json.loads(x).items() if k not in ("time", "eval_s")} for x in lines]
-
-        assert log(tmp_path / "here") == log(tmp_path / "there")
+        assert log(tmp_path / "here", s) == log(tmp_path / "there", s)
