@@ -243,3 +243,54 @@ def test_an_experiments_tunes_run_side_by_side_on_the_cluster_with_the_same_resu
 
     for s in (0, 1):  # each tune's log is the same, but for when and how long
         assert log(tmp_path / "here", s) == log(tmp_path / "there", s)
+
+
+def test_a_scheduler_lost_mid_tune_is_named_and_the_tune_resumes_losing_nothing(dask_cluster, tmp_path):
+    c = dask_cluster(workers=1)
+    d = tmp_path / "tune"
+    argv = [
+        sys.executable,
+        "-m",
+        "lcv",
+        "tune",
+        "antipodal",
+        "--calls",
+        "60",
+        "--seed",
+        "2",
+        "--no-report",
+        "--cluster",
+        c.address,
+        "--out",
+        str(d),
+    ]
+    with open(tmp_path / "tune.err", "wb") as err:
+        tune = subprocess.Popen(
+            argv, stdout=subprocess.DEVNULL, stderr=err, stdin=subprocess.DEVNULL, start_new_session=True
+        )
+        try:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and (
+                not (d / "trials.jsonl").exists() or len((d / "trials.jsonl").read_text().splitlines()) < 15
+            ):
+                time.sleep(0.05)
+            os.killpg(c.procs[0].pid, signal.SIGKILL)  # the scheduler
+            assert tune.wait(timeout=60) == 1
+        finally:
+            if tune.poll() is None:
+                os.killpg(tune.pid, signal.SIGKILL)
+    said = (tmp_path / "tune.err").read_text()
+    assert said.strip().splitlines()[-1].startswith(f"lcv: the Dask scheduler at {c.address} was lost mid-run")
+    assert "Traceback" not in said, said[-2000:]
+    done = len((d / "trials.jsonl").read_text().splitlines())
+    assert 15 <= done < 60
+    r = run_cli("tune", "--resume", d, "--no-report", "--json")  # here, on this machine
+    assert r.returncode == 0, r.stderr
+    whole = run_cli("tune", "antipodal", "--calls", 60, "--seed", 2, "--no-report", "--json", "--out", tmp_path / "w")
+    assert whole.returncode == 0, whole.stderr
+
+    def trials(folder: Path) -> list[tuple]:
+        rows = [json.loads(x) for x in (folder / "trials.jsonl").read_text().splitlines()]
+        return [(t["trial"], t["P"], t["cost"]) for t in rows]
+
+    assert trials(d) == trials(tmp_path / "w")  # every evaluation once, none lost, as if never stopped

@@ -66,7 +66,10 @@ def run_tunes(jobs: list[tuple[str, Path, dict]]) -> list[dict]:
     futures = [client.submit(_tune_elsewhere, kw, pure=False, retries=3) for _, _, kw in jobs]
     out = []
     for (label, d, _), fut in zip(jobs, futures):
-        summary, files = fut.result()
+        try:
+            summary, files = fut.result()
+        except cluster.LOST as e:
+            raise cluster.lost(client, e) from None
         d.mkdir(parents=True, exist_ok=True)
         for name, text in files.items():
             write_text_atomic(d / name, text)

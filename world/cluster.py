@@ -4,7 +4,7 @@ dask-jobqueue).
 
 One seam: ``batch.run_parallel`` hands its rows here when a cluster is in use (``use``, or
 ``LCV_CLUSTER`` in the environment). The rows are split into ``CHUNKS_PER_WORKER`` chunks per worker;
-the task and the controller go to every worker once (``scatter``), each chunk is one task whose result
+the task and the controller go to every worker once (``send_once``) (``scatter``), each chunk is one task whose result
 lands at its own place, so a chunk a lost worker had is run again and never counted twice, and
 the costs are the same, value for value, on any cluster (rows are independent; seeding belongs to
 the spawn, never to the placement).
@@ -17,7 +17,9 @@ scheduler reached over a network must use TLS, and refuses clients without a cer
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
+import logging
 import os
 import sys
 import time
@@ -35,6 +37,17 @@ ENV = "LCV_CLUSTER"
 ENV_IDENTITY = "LCV_CLUSTER_IDENTITY"
 
 _current: list = []  # the client in use (at most one), set by ``use``
+#: what a client raises when its scheduler goes away: connections closed, futures cancelled
+LOST = (OSError, TimeoutError, concurrent.futures.CancelledError)
+
+
+def lost(client, e: BaseException) -> EpisodeError:
+    """The one-line error for a scheduler that went away mid-run."""
+    why = (str(e).splitlines() or ["its connection closed"])[0]
+    return EpisodeError(
+        f"the Dask scheduler at {client.scheduler.address} was lost mid-run ({why}): what it had not finished "
+        "is not counted (lcv tune --resume DIR continues a tune)"
+    )
 
 
 def current():
@@ -107,17 +120,47 @@ def use(address: str | None = None, identity: str | Path | None = None, client=N
         yield None
         return
     _current.append(client)
+    # a lost scheduler is said once, by ``lost``: not by the client's retries, each with a traceback
+    names = [n for n in logging.root.manager.loggerDict if n.startswith("distributed")] + ["tornado", "asyncio"]
+    quiet = {name: logging.getLogger(name).level for name in ["distributed", *names]}
+    for name in quiet:
+        logging.getLogger(name).setLevel(logging.CRITICAL)
     try:
-        if own and "dashboard" in client.scheduler_info().get("services", {}):
-            print(f"Dask cluster {address}: dashboard {client.dashboard_link}", file=sys.stderr, flush=True)
+        if own and address is not None and address.startswith("local:"):  # its dashboard, on a free port
+            import importlib.util
+
+            needs = "" if importlib.util.find_spec("bokeh") else " (pip install bokeh to see it)"
+            print(f"Dask cluster {address}: dashboard {client.dashboard_link}{needs}", file=sys.stderr, flush=True)
         yield client
     finally:
         _current.pop()
+        for key in [k for k in _sent if k[0] == id(client)]:  # its futures go with it
+            del _sent[key]
         if own:
             cluster = client.cluster
             client.close()
             if cluster is not None:
                 cluster.close()
+        for name, level in quiet.items():
+            logging.getLogger(name).setLevel(level)
+
+
+_sent: dict[tuple[int, int], tuple[object, object]] = {}  # (client, object) ids -> (object, its future)
+
+
+def send_once(client, *objects) -> list:
+    """Futures of ``objects`` on every worker, each sent once per client (a tune's task, controller
+    and spawns go out with its first evaluation, not with every one)."""
+    out, todo = [], []
+    for obj in objects:
+        held = _sent.get((id(client), id(obj)))
+        out.append(held[1] if held is not None and held[0] is obj else None)
+        if out[-1] is None:
+            todo.append(obj)
+    if todo:
+        for obj, fut in zip(todo, client.scatter(todo, broadcast=True, hash=False)):
+            _sent[(id(client), id(obj))] = (obj, fut)
+    return [_sent[(id(client), id(obj))][1] for obj in objects]
 
 
 def _run_chunk(task, controller, pos0, vel0, P, kw):
@@ -143,13 +186,16 @@ def run_rows(client, task, controller, pos0: np.ndarray, vel0: np.ndarray, P, ch
         raise ValueError("recorded runs stay on this machine")  # run_parallel never sends them
     B = pos0.shape[0]
     rows_P = np.asarray(P) if P is not None and np.ndim(P) == 3 else None
-    bounds = chunk_bounds(B, len(client.scheduler_info()["workers"]), chunk_rows)
-    task_f, controller_f = client.scatter([task, controller], broadcast=True, hash=False)
-    futures = {}
-    for i, (a, b) in enumerate(zip(bounds, bounds[1:])):
-        p = P if rows_P is None else rows_P[a:b]
-        fut = client.submit(_run_chunk, task_f, controller_f, pos0[a:b], vel0[a:b], p, kw, pure=False, retries=3)
-        futures[fut] = i
+    try:
+        bounds = chunk_bounds(B, len(client.scheduler_info()["workers"]), chunk_rows)
+        task_f, controller_f = send_once(client, task, controller)
+        futures = {}
+        for i, (a, b) in enumerate(zip(bounds, bounds[1:])):
+            p = P if rows_P is None else rows_P[a:b]
+            fut = client.submit(_run_chunk, task_f, controller_f, pos0[a:b], vel0[a:b], p, kw, pure=False, retries=3)
+            futures[fut] = i
+    except LOST as e:
+        raise lost(client, e) from None
     results: list = [None] * len(futures)
     t0, done = time.monotonic(), 0
     show = sys.stderr.isatty()
@@ -164,8 +210,8 @@ def run_rows(client, task, controller, pos0: np.ndarray, vel0: np.ndarray, P, ch
                     end="",
                     file=sys.stderr,
                 )
-    except (OSError, TimeoutError) as e:
-        raise EpisodeError(f"the Dask scheduler at {client.scheduler.address} was lost: {e}") from None
+    except LOST as e:
+        raise lost(client, e) from None
     finally:
         if show:
             print(file=sys.stderr)
@@ -186,15 +232,17 @@ def score_candidates(client, task, controller, pos0: np.ndarray, vel0: np.ndarra
     """A tune's candidates Ps (K, m, n), each on the spawns pos0, vel0 (E, N, 2), one task per
     candidate, so the K asks of a batch keep K workers busy: [(costs, terms, metrics)] in order,
     the numbers ``BatchEvaluator`` computes on this machine."""
-    task_f, controller_f, pos_f, vel_f = client.scatter([task, controller, pos0, vel0], broadcast=True, hash=False)
-    futures = [
-        client.submit(_score_candidate, task_f, controller_f, pos_f, vel_f, np.asarray(P), order, pure=False, retries=3)
-        for P in Ps
-    ]
     try:
+        task_f, controller_f, pos_f, vel_f = send_once(client, task, controller, pos0, vel0)
+        futures = [
+            client.submit(
+                _score_candidate, task_f, controller_f, pos_f, vel_f, np.asarray(P), order, pure=False, retries=3
+            )
+            for P in Ps
+        ]
         return client.gather(futures)
-    except (OSError, TimeoutError) as e:
-        raise EpisodeError(f"the Dask scheduler at {client.scheduler.address} was lost: {e}") from None
+    except LOST as e:
+        raise lost(client, e) from None
 
 
 def add_arguments(p) -> None:
