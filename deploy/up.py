@@ -194,15 +194,20 @@ class Progress:
     (held at zero by the world) or come again."""
 
     PERIOD_S = 2.0
+    ASK_S = 0.5  # how often the world is asked
     STALE_S = 0.5  # the world's command timeout
 
     def __init__(self, swarm: LocalSwarm):
-        self.swarm, self.next_line = swarm, time.monotonic() + self.PERIOD_S
+        self.swarm, self.next_line, self.next_ask = swarm, time.monotonic() + self.PERIOD_S, 0.0
         self.stale: set[str] = set()
 
     def show(self) -> None:
+        """Ask the world how it goes (at most every ASK_S) and print what changed."""
         from lcv.deploy.status import world_status
 
+        if time.monotonic() < self.next_ask:
+            return
+        self.next_ask = time.monotonic() + self.ASK_S
         try:
             st = world_status(self.swarm.client, self.swarm.keys)
         except Exception:  # noqa: BLE001 - the world going away ends the run; the caller sees it

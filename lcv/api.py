@@ -138,6 +138,16 @@ def run_episode(
     return _episode(distributed_episode(t, c, order=order, seed=seed, steps=steps, quiet=True))
 
 
+def _on(cluster):
+    """The Dask cluster to run on: a ``distributed.Client``, an address, or None ($LCV_CLUSTER,
+    else this machine)."""
+    from .world import cluster as clusters
+
+    if cluster is None or isinstance(cluster, str):
+        return clusters.use(cluster)
+    return clusters.use(client=cluster)
+
+
 # --- Monte Carlo -----------------------------------------------------------------------------------
 @dataclass
 class MonteCarlo:
@@ -176,12 +186,10 @@ def monte_carlo(
     ``distributed.Client`` or an address (``local:N``, ``tcp://...``, ``tls://...``) to run the
     episodes on, with the same numbers (default: ``$LCV_CLUSTER``, else this machine)."""
     from .tuner.montecarlo import montecarlo
-    from .world import cluster as clusters
 
     _check_choice(order, ORDERS, "order")
     t = _resolve(task)
-    client, address = (None, cluster) if cluster is None or isinstance(cluster, str) else (cluster, None)
-    with clusters.use(address, client=client):
+    with _on(cluster):
         summary, costs = montecarlo(t, _with(t, controller), trials, low, high, seed=seed, order=order)
     return MonteCarlo(
         task=t,
@@ -284,10 +292,12 @@ def tune(
     warm_start: bool = False,
     out: str | Path | None = None,
     progress: bool = False,
+    cluster=None,
 ) -> Tuned:
     """Tune P to a budget of ``calls`` evaluations in the batch engine, each the mean cost over
     ``episodes`` spawns (seeds 0..episodes-1). Writes tune.json, trials.jsonl and best.toml into
-    ``out`` (default: a fresh folder under out/), as ``lcv tune`` does; resumable with the CLI."""
+    ``out`` (default: a fresh folder under out/), as ``lcv tune`` does; resumable with the CLI.
+    cluster: as for ``monte_carlo`` (the evaluations' episodes on a Dask cluster, same trials)."""
     require("tune", what="lcv.tune")
     from .deploy.tune_cli import episode_seeds
     from .tuner.evaluate import BatchEvaluator
@@ -301,19 +311,20 @@ def tune(
     base = _with(t, controller)
     folder = output_dir(None if out is None else str(out), Path(f"out/tune-{t.name}-{optimizer}-s{seed}"), False)
     evaluator = BatchEvaluator(t, base, order, episode_seeds(t, episodes, 0))
-    summary = run_tune(
-        t,
-        full_space(base, *bounds),
-        optimizer,
-        evaluator,
-        folder,
-        calls=calls,
-        initial=initial,
-        seed=seed,
-        order=order,
-        show_progress=progress,
-        warm_start=warm_start,
-    )
+    with _on(cluster):
+        summary = run_tune(
+            t,
+            full_space(base, *bounds),
+            optimizer,
+            evaluator,
+            folder,
+            calls=calls,
+            initial=initial,
+            seed=seed,
+            order=order,
+            show_progress=progress,
+            warm_start=warm_start,
+        )
     return Tuned(
         task=t,
         best=base.with_P(summary["best_P"]),

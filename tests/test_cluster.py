@@ -124,6 +124,9 @@ def test_the_monte_carlo_is_the_same_on_a_two_worker_cluster_and_on_this_machine
     with c.client() as client:
         remote = lcv.monte_carlo("antipodal", trials=3000, seed=2, cluster=client)
         assert len(client.scheduler_info()["workers"]) == 2
+        tuned = lcv.tune("antipodal", optimizer="bo", calls=12, seed=4, cluster=client, out=tmp_path / "t1")
+    alone = lcv.tune("antipodal", optimizer="bo", calls=12, seed=4, out=tmp_path / "t2")
+    assert [t["cost"] for t in tuned.trials] == [t["cost"] for t in alone.trials]
     here = lcv.monte_carlo("antipodal", trials=3000, seed=2)
     np.testing.assert_array_equal(remote.costs, here.costs)
     assert remote.percentiles == here.percentiles and np.array_equal(remote.best_P, here.best_P)

@@ -61,7 +61,9 @@ def test_record_a_swarm_then_replay_its_poses(tmp_path):
     with LocalSwarm(
         task,
         realtime=True,
-        world_args=("--replay", str(first / "recording.mcap"), "--out", str(second)),
+        # at half the recorded rate: 10 s of replay, so the recorder below, however late a busy host
+        # starts it, hears a good part of it (every pose is still checked against its tick)
+        world_args=("--replay", str(first / "recording.mcap"), "--out", str(second), "--rate", "5"),
         log_dir=tmp_path / "logs2",
         say=lambda *a, **k: None,
     ) as swarm2:

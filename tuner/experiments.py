@@ -63,13 +63,14 @@ def run_tunes(jobs: list[tuple[str, Path, dict]]) -> list[dict]:
             out.append(tune(out=d, **kw))
             _say(f"  {label}: best {out[-1]['best_cost']:.3f} ({time.perf_counter() - t0:.1f} s)")
         return out
+    where = cluster.address_of(client)
     futures = [client.submit(_tune_elsewhere, kw, pure=False, retries=3) for _, _, kw in jobs]
     out = []
     for (label, d, _), fut in zip(jobs, futures):
         try:
             summary, files = fut.result()
         except cluster.LOST as e:
-            raise cluster.lost(client, e) from None
+            raise cluster.lost(where, e) from None
         d.mkdir(parents=True, exist_ok=True)
         for name, text in files.items():
             write_text_atomic(d / name, text)

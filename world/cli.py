@@ -308,7 +308,7 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag, secured: bool = Fals
                 Path(args.out), task, ids, args.seed, rate, rec, recording_error=failed[0] if failed else None
             )
         except OSError as e:
-            failed.append(f"{args.out}: the result could not be written ({e.strerror or e})")
+            raise EpisodeError(f"{args.out}: the run's result could not be written ({e.strerror or e})") from None
     if failed and args.on_record_error != "continue":
         raise EpisodeError(
             f"{failed[0]}: the run was ended at {rec.wall_s:.1f} s with every robot e-stopped "

@@ -41,11 +41,16 @@ _current: list = []  # the client in use (at most one), set by ``use``
 LOST = (OSError, TimeoutError, concurrent.futures.CancelledError)
 
 
-def lost(client, e: BaseException) -> EpisodeError:
-    """The one-line error for a scheduler that went away mid-run."""
+def address_of(client) -> str:
+    """The scheduler's address (asked before a run: a client that lost it forgets it)."""
+    return str(getattr(client.scheduler, "address", None) or "its address")
+
+
+def lost(where: str, e: BaseException) -> EpisodeError:
+    """The one-line error for the scheduler at ``where`` that went away mid-run."""
     why = (str(e).splitlines() or ["its connection closed"])[0]
     return EpisodeError(
-        f"the Dask scheduler at {client.scheduler.address} was lost mid-run ({why}): what it had not finished "
+        f"the Dask scheduler at {where} was lost mid-run ({why}): what it had not finished "
         "is not counted (lcv tune --resume DIR continues a tune)"
     )
 
@@ -186,6 +191,7 @@ def run_rows(client, task, controller, pos0: np.ndarray, vel0: np.ndarray, P, ch
         raise ValueError("recorded runs stay on this machine")  # run_parallel never sends them
     B = pos0.shape[0]
     rows_P = np.asarray(P) if P is not None and np.ndim(P) == 3 else None
+    where = address_of(client)
     try:
         bounds = chunk_bounds(B, len(client.scheduler_info()["workers"]), chunk_rows)
         task_f, controller_f = send_once(client, task, controller)
@@ -195,7 +201,7 @@ def run_rows(client, task, controller, pos0: np.ndarray, vel0: np.ndarray, P, ch
             fut = client.submit(_run_chunk, task_f, controller_f, pos0[a:b], vel0[a:b], p, kw, pure=False, retries=3)
             futures[fut] = i
     except LOST as e:
-        raise lost(client, e) from None
+        raise lost(where, e) from None
     results: list = [None] * len(futures)
     t0, done = time.monotonic(), 0
     show = sys.stderr.isatty()
@@ -211,7 +217,7 @@ def run_rows(client, task, controller, pos0: np.ndarray, vel0: np.ndarray, P, ch
                     file=sys.stderr,
                 )
     except LOST as e:
-        raise lost(client, e) from None
+        raise lost(where, e) from None
     finally:
         if show:
             print(file=sys.stderr)
@@ -232,6 +238,7 @@ def score_candidates(client, task, controller, pos0: np.ndarray, vel0: np.ndarra
     """A tune's candidates Ps (K, m, n), each on the spawns pos0, vel0 (E, N, 2), one task per
     candidate, so the K asks of a batch keep K workers busy: [(costs, terms, metrics)] in order,
     the numbers ``BatchEvaluator`` computes on this machine."""
+    where = address_of(client)
     try:
         task_f, controller_f, pos_f, vel_f = send_once(client, task, controller, pos0, vel0)
         futures = [
@@ -242,7 +249,7 @@ def score_candidates(client, task, controller, pos0: np.ndarray, vel0: np.ndarra
         ]
         return client.gather(futures)
     except LOST as e:
-        raise lost(client, e) from None
+        raise lost(where, e) from None
 
 
 def add_arguments(p) -> None:
