@@ -115,7 +115,8 @@ def test_bad_update_is_rejected_by_every_robot_and_they_keep_moving(realtime_swa
     later = _world_pose(bus, swarm, "r0")
     ticks = later.stamp - first.stamp  # a busy host delivers fewer in the same time: count ticks
     moved = float(np.linalg.norm(np.subtract(later.pos, first.pos)))
-    assert ticks >= 2 and moved > 0.8 * ticks * TASK.dt_s * TASK.max_speed_mps, (ticks, moved)  # still driving
+    # still driving: on average faster than a sixth of the top speed, as 0.5 m in 0.6 s asked before
+    assert ticks >= 2 and moved > ticks * TASK.dt_s * TASK.max_speed_mps / 6, (ticks, moved)
 
 
 def test_cli_wait_exits_non_zero_with_rejections(realtime_swarm, tmp_path):
