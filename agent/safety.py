@@ -26,8 +26,7 @@ from lcv.controller import SPEED_SLACK
 
 log = logging.getLogger("lcv.safety")
 
-#: Interventions smaller than this fraction of the top speed are round-off, not counted.
-SLACK = SPEED_SLACK
+# Interventions smaller than SPEED_SLACK (a fraction of the top speed) are round-off, not counted.
 
 
 def braking_speed(room_m: float, accel_mps2: float, dt_s: float) -> float:
@@ -80,7 +79,7 @@ class SafetyState:
             self.count("non-finite command replaced by zero")
             vx = vy = 0.0
         speed = math.hypot(vx, vy)
-        if speed > e.top_speed_mps * (1 + SLACK):
+        if speed > e.top_speed_mps * (1 + SPEED_SLACK):
             self.count(f"speed limited to the top speed {e.top_speed_mps:g} m/s")
             f = e.top_speed_mps / speed
             vx, vy = vx * f, vy * f
@@ -89,7 +88,7 @@ class SafetyState:
             lx, ly = self.last
             dx, dy = vx - lx, vy - ly
             n = math.hypot(dx, dy)
-            if n > step * (1 + SLACK):
+            if n > step * (1 + SPEED_SLACK):
                 self.count(f"acceleration limited to {e.max_accel_mps2:g} m/s^2")
                 vx, vy = lx + dx * (step / n), ly + dy * (step / n)
         out = (vx, vy)
@@ -114,7 +113,7 @@ class SafetyState:
             allowed = room / e.dt_s
             if e.max_accel_mps2 is not None:
                 allowed = min(allowed, braking_speed(room, e.max_accel_mps2, e.dt_s))
-            if abs(v[k]) > allowed * (1 + SLACK) + 1e-12:
+            if abs(v[k]) > allowed * (1 + SPEED_SLACK) + 1e-12:
                 out[k] = math.copysign(allowed, v[k])
         if (out[0], out[1]) != v:
             self.count(f"geofence: held inside the {fence:g} m square")

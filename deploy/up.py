@@ -195,7 +195,6 @@ class Progress:
 
     PERIOD_S = 2.0
     ASK_S = 0.5  # how often the world is asked
-    STALE_S = 0.5  # the world's command timeout
 
     def __init__(self, swarm: LocalSwarm):
         self.swarm, self.next_line, self.next_ask = swarm, time.monotonic() + self.PERIOD_S, 0.0
@@ -215,14 +214,14 @@ class Progress:
         if st is None or st.tick == 0:
             return
         for rid, row in sorted(st.robots.items()):
-            age = row.get("command_age_s", -1.0)
-            if age > self.STALE_S and rid not in self.stale:
+            if row.get("held") and rid not in self.stale:
                 self.stale.add(rid)
                 print(
-                    f"  {st.elapsed_s:6.1f} s  {rid}: no command for {age:.1f} s: the world holds it at zero",
+                    f"  {st.elapsed_s:6.1f} s  {rid}: no command for {row['command_age_s']:.1f} s: "
+                    "the world holds it at zero",
                     flush=True,
                 )
-            elif 0 <= age <= self.STALE_S and rid in self.stale:
+            elif not row.get("held") and rid in self.stale:
                 self.stale.discard(rid)
                 print(f"  {st.elapsed_s:6.1f} s  {rid}: commands again", flush=True)
         if time.monotonic() >= self.next_line:

@@ -669,8 +669,9 @@ class Status:
 )
 class WorldStatus:
     """The real-time world's health (the answer to ``world/state``). robots: id -> {"alive",
-    "command_age_s" (-1: none yet), "speed_mps", "late", "stale", "rejected", "lost", and for a task with
-    goals "at_goal" (within its tolerance now)}."""
+    "command_age_s" (-1: none yet), "held" (its command is older than the world's command timeout:
+    held at zero now), "speed_mps", "late", "stale", "rejected", "lost", and for a task with goals
+    "at_goal" (within its tolerance now)}."""
 
     task: str
     tick: int

@@ -202,14 +202,18 @@ class RealtimeWorld:
             finally:
                 q.drop()
 
-    def at_goals_and_still(self, commands: np.ndarray) -> bool:
-        """Every robot within the task's goal tolerance (its pose as the world has it: simulated or
-        measured) and commanded to rest this tick (commands (N, 2) [m/s]); a task without goals:
-        never."""
+    def at_goals(self) -> np.ndarray | None:
+        """(N,) bool: each robot within the task's goal tolerance, its pose as the world has it
+        (simulated or measured); None for a task without goals."""
         goals, tol = self.task.goals, self.task.goal_tolerance_m
         if goals is None or tol is None:
-            return False
-        return bool(np.all(np.hypot(*(self.state.pos[0] - goals).T) <= tol) and not np.any(commands))
+            return None
+        return np.hypot(*(self.state.pos[0] - goals).T) <= tol
+
+    def at_goals_and_still(self, commands: np.ndarray) -> bool:
+        """Every robot at its goal and commanded to rest this tick (commands (N, 2) [m/s])."""
+        at = self.at_goals()
+        return at is not None and bool(at.all()) and not np.any(commands)
 
     def status(self, rec: RealtimeRecord | None) -> wire.WorldStatus:
         now = time.monotonic()
@@ -219,18 +223,19 @@ class RealtimeWorld:
             lost = {rid: len(v) for rid, v in self.lost.items()}
             rejected = dict(self.rejected)
         robots = {}
-        goals, tol = self.task.goals, self.task.goal_tolerance_m or 0.0
+        at_goal = self.at_goals()
         for i, rid in enumerate(self.ids):
             cmd = latest.get(rid)
             robots[rid] = {
                 "alive": alive[rid],
                 "command_age_s": round(now - cmd[1], 3) if cmd else -1.0,
+                "held": cmd is not None and now - cmd[1] > self.cmd_timeout_s,  # at zero: its command is stale
                 "speed_mps": round(float(np.hypot(*self.state.vel[0, i])), 4),
                 "late": int(rec.late[i]) if rec is not None else 0,
                 "stale": int(rec.stale[i]) if rec is not None else 0,
                 "rejected": int(rejected.get(self.keys.cmd_vel(rid), 0)),
                 "lost": lost.get(rid, 0),
-                **({"at_goal": bool(np.hypot(*(self.state.pos[0, i] - goals[i])) <= tol)} if goals is not None else {}),
+                **({"at_goal": bool(at_goal[i])} if at_goal is not None else {}),
             }
         return wire.WorldStatus(
             task=self.task.id,
