@@ -40,6 +40,15 @@ def unicycle(vx: float, vy: float, yaw: float, offset_m: float) -> tuple[float, 
     return c * vx + s * vy, (-s * vx + c * vy) / offset_m
 
 
+def twist(spec: DriverSpec, vx: float, vy: float, yaw: float) -> tuple[tuple, tuple]:
+    """A world-frame velocity as the robot's Twist: (linear (3,) [m/s], angular (3,) [rad/s])."""
+    if spec.drive == "diff":
+        v, w = unicycle(vx, vy, yaw, spec.offset_m)
+        return (v, 0.0, 0.0), (0.0, 0.0, w)
+    bx, by = body_velocity(vx, vy, yaw)
+    return (bx, by, 0.0), (0.0, 0.0, 0.0)
+
+
 class StreamingDriver:
     """Streams ``emit(vx, vy, yaw)`` at rate_hz: the latest fresh command, else zero."""
 
@@ -200,12 +209,7 @@ class Ros2Twist(StreamingDriver):
                     self._waiting_logged = True
                 raise WireError("no subscriber yet")
             self._use(ep.dds_type, ep.type_hash)
-        if self.spec.drive == "diff":
-            v, w = unicycle(vx, vy, yaw, self.spec.offset_m)
-            linear, angular = (v, 0.0, 0.0), (0.0, 0.0, w)
-        else:
-            bx, by = body_velocity(vx, vy, yaw)
-            linear, angular = (bx, by, 0.0), (0.0, 0.0, 0.0)
+        linear, angular = twist(self.spec, vx, vy, yaw)
         now_ns = time.time_ns()
         payload = ros2.twist_cdr(linear, angular, self.stamped, now_ns, self.spec.frame_id)
         self.sequence += 1
@@ -220,6 +224,50 @@ class Ros2Twist(StreamingDriver):
 
     def disconnect(self) -> None:
         self.bus.close()
+
+
+class RclpyTwist(StreamingDriver):
+    """A geometry_msgs Twist (or TwistStamped) on the robot's topic through real rclpy, on the
+    lab's ROS 2 middleware (DDS unless ``rmw`` says otherwise): a ROS 2 node named
+    ``lcv_agent_<id>`` in a child process (``transport.rclpy_node``), on the interpreter that has
+    rclpy. QoS "auto" is the robot's subscriber's, read from the ROS graph; until a subscriber is
+    seen nothing is sent and the wait is logged; a subscriber of another type, or QoS that cannot
+    match, is an error in the agent's log. Besides this stream's own zeros, the child sends zero
+    when this process dies (its pipe closes) and when no command came for ``stale_s``."""
+
+    name = "rclpy"
+
+    def __init__(self, rid: str, spec: DriverSpec, stale_s: float, clock=time.monotonic):
+        super().__init__(rid, spec.rate_hz, stale_s, clock)
+        from lcv.transport.rclpy_node import RosNode
+
+        self.spec = spec
+        self.node = RosNode(
+            f"lcv_agent_{rid}",
+            namespace=spec.namespace,
+            python=spec.python,
+            domain=spec.domain,
+            discovery=spec.discovery,
+            rmw=spec.rmw,
+        )
+        qos = {"reliability": spec.reliability, "durability": spec.durability, "depth": spec.depth or "auto"}
+        self.pub = self.node.publisher(spec.topic, spec.message, qos, zero_after_s=stale_s)
+
+    def emit(self, vx: float, vy: float, yaw: float) -> None:
+        if not self.node.publisher_ready(self.pub):
+            raise WireError("no subscriber yet")
+        linear, angular = twist(self.spec, vx, vy, yaw)
+        msg: dict = {"linear": list(linear), "angular": list(angular)}
+        if self.spec.message == "TwistStamped":
+            msg.update(stamp_ns=time.time_ns(), frame_id=self.spec.frame_id)
+        self.node.send(self.pub, msg)
+
+    def hand_back(self) -> None:
+        if self.node.publisher_ready(self.pub):  # a robot that was never reached has nothing to zero
+            super().hand_back()
+
+    def disconnect(self) -> None:
+        self.node.close()
 
 
 class CrazyflieDriver(StreamingDriver):
@@ -293,6 +341,8 @@ def make_driver(rid: str, spec: DriverSpec, stale_s: float) -> StreamingDriver |
         return None
     if spec.kind == "ros2":
         driver = Ros2Twist(rid, spec, stale_s)
+    elif spec.kind == "rclpy":
+        driver = RclpyTwist(rid, spec, stale_s)
     elif spec.kind == "crazyflie":
         driver = CrazyflieDriver(rid, spec, stale_s)
     else:  # the inventory checked the kind

@@ -10,7 +10,9 @@ robot's, a robot alive but not answering included.
 
 from __future__ import annotations
 
+import getpass
 import json
+import socket
 import sys
 import time
 
@@ -94,7 +96,7 @@ def cmd_estop(args) -> int:
                     print(f"  {rid:10s} {'alive, not answering' if s is None else 'STOPPED' if s else 'running'}")
             return 0 if None not in stopped.values() else 1
         engaged = args.action == "engage"
-        reason = args.reason or f"lcv estop {args.action}"
+        reason = args.reason or f"lcv estop {args.action} by {getpass.getuser()}@{socket.gethostname()}"
         r = set_estop(bus, args.swarm, engaged, reason, timeout_s=args.timeout)  # the stop first, then checks
         if not r["robots"]:
             require_swarm(bus, keys, ", ".join(options.connect))

@@ -37,16 +37,17 @@ def check_inventory(inv: Inventory, task: Task) -> None:
 
 
 #: a driver kind -> the extra its agent needs
-DRIVER_EXTRAS = {"ros2": "ros2", "crazyflie": "crazyflie"}
+DRIVER_EXTRAS = {"ros2": "ros2", "rclpy": "ros2", "crazyflie": "crazyflie"}
 
 
 def inventory_needs(inv: Inventory, deployed: bool) -> tuple[str, ...]:
     """The extras a lab run of ``inv`` needs on this computer: the motion capture client (the lab in
-    a box's stand-in speaks to it too), and the drivers of agents that run here (not deployed)."""
+    a box's stand-in speaks to it too) or, for ROS 2 poses, rclpy; and the drivers of agents that
+    run here (not deployed)."""
     drivers = (
         () if deployed else tuple(DRIVER_EXTRAS[r.driver.kind] for r in inv.robots if r.driver.kind in DRIVER_EXTRAS)
     )
-    return tuple(dict.fromkeys(("mocap", *drivers)))
+    return tuple(dict.fromkeys(("ros2" if inv.mocap.ros else "mocap", *drivers)))
 
 
 def resolve(inv: Inventory, lab_sim: bool, deployed: bool = False) -> Inventory:
@@ -54,7 +55,9 @@ def resolve(inv: Inventory, lab_sim: bool, deployed: bool = False) -> Inventory:
     OptiTrack stand-in on loopback), and so are the robots' ROS routers: with the agents here too,
     each on a free loopback port (they would all want 7447) and the NatNet server on a free one;
     with the agents deployed to the robot computers, on this machine's ``world.address`` at fixed
-    ports (7450, 7451, ...; NatNet 1510), so the copy the robots hold stays right between runs."""
+    ports (7450, 7451, ...; NatNet 1510), so the copy the robots hold stays right between runs.
+    DDS robots (rclpy) and ROS 2 poses of a rehearsal with the agents here stay on this machine
+    (discovery range localhost), unless the inventory sets a range itself."""
     if not lab_sim:
         return inv
     out = inv
@@ -62,6 +65,13 @@ def resolve(inv: Inventory, lab_sim: bool, deployed: bool = False) -> Inventory:
         if r.driver.kind == "ros2":
             where = f"{inv.world_address}:{7450 + i}" if deployed else f"127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
             out = out.with_robot(r.id, driver=replace(r.driver, router=f"tcp/{where}"))
+        elif r.driver.kind == "rclpy" and not deployed and not r.driver.discovery:
+            # a rehearsal must never reach a real robot on the lab's network with the same topic
+            out = out.with_robot(r.id, driver=replace(r.driver, discovery="localhost"))
+    if inv.mocap.ros:  # the lab in a box publishes the poses on ROS 2 itself
+        return replace(
+            out, mocap=replace(inv.mocap, discovery=inv.mocap.discovery or ("" if deployed else "localhost"))
+        )
     natnet = "1510" if deployed else str(_free_port(socket.SOCK_DGRAM))
     settings = {**inv.mocap.settings, "port_command": natnet}
     return replace(out, mocap=replace(inv.mocap, system="optitrack", hostname="127.0.0.1", settings=settings))
@@ -106,11 +116,14 @@ def verdict(task: Task, inv: Inventory, data: dict, batch: dict, lab: dict | Non
     sep = m.get("min_separation_m")
     clear = sep is None or sep >= touch
     t_run, t_ref = m.get("time_to_complete_s"), batch.get("time_to_complete_s")
-    in_time = t_run is not None and t_ref is not None and abs(t_run - t_ref) <= TIME_MARGIN * t_ref
+    stopped = estop_time(data.get("estops", []), t_run)
+    t_moving = None if t_run is None else t_run - stopped
+    in_time = t_moving is not None and t_ref is not None and abs(t_moving - t_ref) <= TIME_MARGIN * t_ref
+    done = f"done at {_s(t_run)}" + (f", {stopped:.1f} s of it under e-stop: {_s(t_moving)} moving" if stopped else "")
     lines = [
         f"  {'SWAPPED' if swapped else 'NOT SWAPPED'}: worst final distance to goal {_m(err)} (tolerance {_m(tol)})",
         f"  {'clear' if clear else 'TOUCHED'}: minimum separation {_m(sep)} (two radii {touch:.3f} m)",
-        f"  {'in time' if in_time else 'OFF TIME'}: done at {_s(t_run)}; the batch engine's episode at "
+        f"  {'in time' if in_time else 'OFF TIME'}: {done}; the batch engine's episode at "
         f"{_s(t_ref)} ({'within' if in_time else 'beyond'} {TIME_MARGIN:.0%})",
     ]
     interventions = _interventions(data, lab)
@@ -118,8 +131,21 @@ def verdict(task: Task, inv: Inventory, data: dict, batch: dict, lab: dict | Non
     return swapped and clear and in_time, lines
 
 
+def estop_time(estops: list[dict], until_s: float | None) -> float:
+    """Seconds of run time under e-stop before ``until_s`` (None: the whole run)."""
+    total = 0.0
+    for e in estops:
+        end = e["engaged_at_s"] + e["held_s"]
+        total += max(0.0, min(end, until_s if until_s is not None else end) - e["engaged_at_s"])
+    return round(total, 3)
+
+
 def _interventions(data: dict, lab: dict | None) -> list[str]:
-    out = []
+    out = [
+        f"e-stop at {e['engaged_at_s']:.1f} s for {e['held_s']:.1f} s ({e['reason']})"
+        + ("" if e.get("released_at_s") is not None else ", never released")
+        for e in data.get("estops", [])
+    ]
     for rid, reasons in sorted(data.get("safety_interventions", {}).items()):
         out += [f"{rid} {reason} x{n}" for reason, n in sorted(reasons.items())]
     for key, what in (("speed_clamped_ticks", "clamped by the world"), ("stale_ticks", "held at zero (stale)")):

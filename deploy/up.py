@@ -181,7 +181,11 @@ def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
     switches = sorted({int(v[0]) for v in rec["versions"] if v[2] > 0}) if len(rec["versions"]) else []
     data["picture"] = str(
         trajectory_png(
-            traj, out / "trajectory.png", realtime_title(swarm.task.id, data["steps"], data["cost"]), switches
+            traj,
+            out / "trajectory.png",
+            realtime_title(swarm.task.id, data["steps"], data["cost"]),
+            switches,
+            data.get("estops", ()),
         )
     )
     write_json(result_file, data)

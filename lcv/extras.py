@@ -19,7 +19,9 @@ EXTRAS: dict[str, tuple[str, tuple[str, ...]]] = {
     "tune": ("tuning and experiments", ("skopt", "cma")),
     "viz": ("pictures and reports", ("matplotlib", "PIL")),
     "record": ("recordings, replay and the live view", ("mcap", "lz4", "foxglove")),
-    "ros2": ("the ROS 2 driver over rmw_zenoh", ("rosbags",)),
+    # rclpy is not checked here: its wheels exist for x86_64 only, and a ROS install's rclpy on
+    # another interpreter serves as well (the driver's child process says which is missing)
+    "ros2": ("the ROS 2 drivers and pose sources", ("rosbags",)),
     "deploy": ("deploying to robot computers over SSH", ("asyncssh",)),
     "mocap": ("motion capture (Vicon, OptiTrack, Qualisys, VRPN ...)", ("motioncapture",)),
     "crazyflie": ("the Crazyflie driver", ("cflib",)),

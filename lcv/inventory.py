@@ -30,12 +30,21 @@ from .config import check_keys, read_toml
 from .errors import ConfigError, did_you_mean
 from .keys import check_name
 
-DRIVERS = ("ros2", "crazyflie", "none")
+DRIVERS = ("ros2", "rclpy", "crazyflie", "none")
+ROS_DRIVERS = ("ros2", "rclpy")  # a geometry_msgs Twist: through rmw_zenoh, or through rclpy (DDS)
 #: the systems the motioncapture package (1.1, PyPI's wheel) connects to; any other name it
 #: refuses with "Unknown motion capture type!" only when the world starts (mock: its test source)
-MOCAP_SYSTEMS = ("optitrack", "vicon", "qualisys", "vrpn", "mock")
+MOCAP_SYSTEMS = ("optitrack", "vicon", "qualisys", "vrpn", "mock", "ros2_pose", "ros2_odometry")
+#: ROS 2 pose sources (through rclpy) -> (message, the default topic of a body)
+ROS_POSE_SOURCES = {
+    "ros2_pose": ("PoseStamped", "/vrpn_mocap/{body}/pose"),
+    "ros2_odometry": ("Odometry", "/{body}/odom"),
+}
 PATH_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-/~")
 DRIVES = ("omni", "diff")
+RELIABILITY = ("auto", "reliable", "best_effort")  # ROS 2 QoS; auto: the other side's
+DURABILITY = ("auto", "volatile", "transient_local")
+DISCOVERY = ("", "localhost", "subnet", "off")  # ROS_AUTOMATIC_DISCOVERY_RANGE; "": the environment's
 EVENTS = ("occlude", "freeze", "jump")
 ROS_ROUTER = "tcp/127.0.0.1:7447"  # rmw_zenoh's router on the robot computer (Zenoh's default port)
 WORLD_LISTEN = "tls/0.0.0.0:7448"  # not 7447: a base station running ROS has rmw_zenoh's router there
@@ -75,7 +84,8 @@ def _choice(table: dict, key: str, choices, default, where: str) -> str:
 @dataclass(frozen=True)
 class DriverSpec:
     """How a robot is driven. kind: ros2 (a geometry_msgs Twist through the robot's rmw_zenoh
-    router), crazyflie (cflib) or none (the wire only). rate_hz: the driver streams at this rate."""
+    router), rclpy (a Twist through real rclpy on the lab's middleware, DDS by default), crazyflie
+    (cflib) or none (the wire only). rate_hz: the driver streams at this rate."""
 
     kind: str = "none"
     rate_hz: float = 20.0
@@ -88,6 +98,14 @@ class DriverSpec:
     offset_m: float = 0.05
     distro: str = "auto"  # auto: the type hash from the robot's subscriber's liveliness token
     frame_id: str = ""
+    # rclpy (topic, message, drive, offset_m, frame_id, domain as above)
+    namespace: str = ""  # the agent's node namespace
+    reliability: str = "auto"  # auto: the robot's subscriber's; reliable | best_effort
+    durability: str = "auto"  # auto: the subscriber's; volatile | transient_local
+    depth: int = 0  # 0: the subscriber's where the graph says, else 10
+    python: str = ""  # the interpreter with rclpy ("": the agent's own, with lcv-swarm[ros2])
+    rmw: str = ""  # RMW_IMPLEMENTATION ("": the install's default, Fast DDS)
+    discovery: str = ""  # ROS_AUTOMATIC_DISCOVERY_RANGE: localhost | subnet | off ("": the environment's)
     # crazyflie
     uri: str = ""
     height_m: float = 0.5
@@ -105,6 +123,13 @@ class DriverSpec:
         "offset_m",
         "distro",
         "frame_id",
+        "namespace",
+        "reliability",
+        "durability",
+        "depth",
+        "python",
+        "rmw",
+        "discovery",
         "uri",
         "height_m",
         "takeoff_s",
@@ -126,6 +151,13 @@ class DriverSpec:
             offset_m=_positive(t, "offset_m", 0.05, where),
             distro=_choice(t, "distro", ("auto", "humble", "jazzy", "kilted", "rolling"), "auto", where),
             frame_id=_get(t, "frame_id", str, "", where),
+            namespace=_get(t, "namespace", str, "", where),
+            reliability=_choice(t, "reliability", RELIABILITY, "auto", where),
+            durability=_choice(t, "durability", DURABILITY, "auto", where),
+            depth=_get(t, "depth", int, 0, where),
+            python=_get(t, "python", str, "", where),
+            rmw=_get(t, "rmw", str, "", where),
+            discovery=_choice(t, "discovery", DISCOVERY, "", where),
             uri=_get(t, "uri", str, "", where),
             height_m=_positive(t, "height_m", 0.5, where),
             takeoff_s=_positive(t, "takeoff_s", 2.0, where),
@@ -133,7 +165,9 @@ class DriverSpec:
         )
         if kind == "ros2" and not d.router.startswith(("tcp/", "udp/", "tls/", "quic/", "unixsock-stream/")):
             raise ConfigError(f"{where}.router: {d.router!r} is not a Zenoh endpoint (e.g. {ROS_ROUTER})")
-        if kind == "ros2" and not d.topic.startswith("/"):
+        if d.depth < 0:
+            raise ConfigError(f"{where}.depth: must be >= 0 (0: the subscriber's), got {d.depth}")
+        if kind in ROS_DRIVERS and not d.topic.startswith("/"):
             raise ConfigError(f"{where}.topic: {d.topic!r} must be an absolute ROS topic (/name/cmd_vel)")
         if kind == "crazyflie" and not d.uri:
             raise ConfigError(f"{where}.uri: a crazyflie driver needs its radio uri (radio://0/80/2M/E7E7E7E7E7)")
@@ -186,7 +220,10 @@ class RobotSpec:
 
 @dataclass(frozen=True)
 class MocapSpec:
-    """The motion-capture system (a motioncapture backend) and the lab-to-task frame transform."""
+    """The motion-capture system (a motioncapture backend, or a ROS 2 pose source: PoseStamped per
+    rigid body, ``ros2_pose``, or Odometry per robot, ``ros2_odometry``) and the transform from
+    its frame to the task's. ROS 2 sources: ``topic`` with ``{body}`` for the body's name, and
+    the domain, discovery range, middleware and interpreter as for the rclpy driver."""
 
     system: str = "optitrack"
     hostname: str = "127.0.0.1"
@@ -196,8 +233,29 @@ class MocapSpec:
     origin_m: tuple[float, float] = (0.0, 0.0)
     stale_s: float = 0.2
     timeout_s: float = 5.0
+    topic: str = ""  # ROS 2 sources ("": the convention of the system, ROS_POSE_SOURCES)
+    reliability: str = "best_effort"  # ROS 2 sources: best effort matches every publisher
+    domain: int = 0
+    discovery: str = ""
+    rmw: str = ""
+    python: str = ""
 
-    KEYS = ("system", "hostname", "settings", "flip", "rotation_deg", "origin_m", "stale_s", "timeout_s")
+    KEYS = (
+        "system",
+        "hostname",
+        "settings",
+        "flip",
+        "rotation_deg",
+        "origin_m",
+        "stale_s",
+        "timeout_s",
+        "topic",
+        "reliability",
+        "domain",
+        "discovery",
+        "rmw",
+        "python",
+    )
 
     @classmethod
     def parse(cls, t: dict, where: str) -> MocapSpec:
@@ -209,8 +267,15 @@ class MocapSpec:
         if len(origin) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in origin):
             raise ConfigError(f"{where}.origin_m: expected [x, y] in metres, got {origin!r}")
         settings = _get(t, "settings", dict, {}, where)
+        system = _choice(t, "system", MOCAP_SYSTEMS, "optitrack", where)
+        topic = _get(t, "topic", str, ROS_POSE_SOURCES.get(system, ("", ""))[1], where)
+        if system in ROS_POSE_SOURCES and (not topic.startswith("/") or "{body}" not in topic):
+            raise ConfigError(f"{where}.topic: {topic!r} must be an absolute ROS topic with {{body}} in it")
+        domain = _get(t, "domain", int, 0, where)
+        if not 0 <= domain <= 232:
+            raise ConfigError(f"{where}.domain: ROS domain ids are 0-232, got {domain}")
         return cls(
-            system=_choice(t, "system", MOCAP_SYSTEMS, "optitrack", where),
+            system=system,
             hostname=_get(t, "hostname", str, "127.0.0.1", where),
             settings={str(k): str(v) for k, v in settings.items()},
             flip=flip,
@@ -218,7 +283,18 @@ class MocapSpec:
             origin_m=(float(origin[0]), float(origin[1])),
             stale_s=_positive(t, "stale_s", 0.2, where),
             timeout_s=_positive(t, "timeout_s", 5.0, where),
+            topic=topic,
+            reliability=_choice(t, "reliability", RELIABILITY[1:], "best_effort", where),
+            domain=domain,
+            discovery=_choice(t, "discovery", DISCOVERY, "", where),
+            rmw=_get(t, "rmw", str, "", where),
+            python=_get(t, "python", str, "", where),
         )
+
+    @property
+    def ros(self) -> bool:
+        """A ROS 2 pose source (rclpy), not a motioncapture backend."""
+        return self.system in ROS_POSE_SOURCES
 
     def config(self) -> dict[str, str]:
         """The motioncapture.connect settings."""
@@ -250,8 +326,19 @@ class LabSimSpec:
     mocap_rate_hz: float = 100.0
     events: tuple[LabEvent, ...] = ()
     seed: int = 0
+    python: str = ""  # the interpreter of the ROS 2 robot nodes of rclpy robots ("": this one)
 
-    KEYS = ("latency_s", "noise_m", "noise_yaw_rad", "accel_mps2", "cmd_timeout_s", "mocap_rate_hz", "events", "seed")
+    KEYS = (
+        "latency_s",
+        "noise_m",
+        "noise_yaw_rad",
+        "accel_mps2",
+        "cmd_timeout_s",
+        "mocap_rate_hz",
+        "events",
+        "seed",
+        "python",
+    )
 
     @classmethod
     def parse(cls, t: dict, where: str, ids) -> LabSimSpec:
@@ -283,6 +370,7 @@ class LabSimSpec:
             mocap_rate_hz=_positive(t, "mocap_rate_hz", 100.0, where),
             events=tuple(events),
             seed=_get(t, "seed", int, 0, where),
+            python=_get(t, "python", str, "", where),
         )
 
 

@@ -64,7 +64,7 @@ class FakeReader:
         self.bodies, self.received = {k: (np.array(v[0], dtype=float), v[1]) for k, v in bodies.items()}, t
 
     def latest(self):
-        return dict(self.bodies), self.received
+        return {k: (p, q, self.received) for k, (p, q) in self.bodies.items()}
 
 
 def source(reader, now):
@@ -148,7 +148,7 @@ def test_vrpn_without_a_server_gives_empty_frames_and_every_robot_reads_as_unsee
     deadline = time.monotonic() + 5
     while reader.frames < 5 and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert reader.frames >= 5 and reader.latest()[0] == {}
+    assert reader.frames >= 5 and reader.latest() == {}
     try:
         s = MocapSource(reader, {"r0": "cf0", "r1": "cf1"}, ("r0", "r1"), FrameTransform())
         assert s.ready() == ["r0", "r1"]

@@ -20,10 +20,13 @@ from lcv.tasks.base import Trajectory
 GROUP_COLOURS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"]
 
 
-def trajectory_png(traj: Trajectory, path: str | Path, title: str = "", switches: Sequence[int] = ()) -> Path:
+def trajectory_png(
+    traj: Trajectory, path: str | Path, title: str = "", switches: Sequence[int] = (), estops: Sequence[dict] = ()
+) -> Path:
     """Robot paths (thin lines), spawns (hollow circles), final poses (dots with heading), goals
     (x) and search points (black squares). ``switches``: ticks where parameters changed, marked
-    on every path."""
+    on every path; ``estops``: the run's e-stops (``RealtimeRecord.estops``), each marked where
+    the robots stood when it was engaged, with its time and length in the legend."""
     path = Path(path)
     task = traj.task
     fig = Figure(figsize=(6.4, 6.4), dpi=110)
@@ -37,6 +40,9 @@ def trajectory_png(traj: Trajectory, path: str | Path, title: str = "", switches
         for k in switches:
             if 0 < k < len(p):
                 ax.plot(*p[k], "D", color="black", ms=3)
+        for e in estops:
+            if 0 <= e["first_tick"] < len(p):
+                ax.plot(*p[e["first_tick"]], "s", mfc="none", mec="red", ms=7, mew=1.2)
     arena(ax, traj, goal_ms=8, point_ms=3)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
@@ -48,6 +54,9 @@ def trajectory_png(traj: Trajectory, path: str | Path, title: str = "", switches
             ax.plot([], [], "-", color=GROUP_COLOURS[k % len(GROUP_COLOURS)], label=f"group {g}")
     for n, k in enumerate(k for k in switches if 0 < k <= traj.steps):
         ax.plot([], [], "D", color="black", ms=3, label=f"parameter switch {n + 1} (tick {k})")
+    for e in estops:
+        held = f"{e['held_s']:.1f} s" + ("" if e.get("released_at_s") is not None else ", not released")
+        ax.plot([], [], "s", mfc="none", mec="red", ms=7, label=f"e-stop at {e['engaged_at_s']:.1f} s ({held})")
     ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
     fig.tight_layout()
     fig.savefig(path)

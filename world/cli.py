@@ -139,7 +139,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def world_needs(args) -> tuple[str, ...]:
     """A real-time world records (--out) and may replay a recording or read motion capture."""
     needs = ("record",) if args.out or args.replay else ()
-    return (*needs, "mocap") if args.mocap or args.inventory else needs
+    if args.inventory:
+        from lcv import inventory
+
+        return (*needs, "ros2" if inventory.load(args.inventory).mocap.ros else "mocap")
+    return (*needs, "mocap") if args.mocap else needs
 
 
 def ids_from_args(args, task) -> tuple[str, ...]:
@@ -265,7 +269,7 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag, secured: bool = Fals
                     log.error("%s: the run goes on WITHOUT a recording (--on-record-error continue)", failed[0])
                     return
                 log.error("%s: every robot is e-stopped and the run ends", failed[0])
-                world.estop = True  # zero to everyone from this tick on
+                world.set_estop(True, f"world: {failed[0]}")  # zero to everyone from this tick on
                 bus.put(Keys(args.swarm).estop, wire.encode(wire.Estop(engaged=True, reason=f"world: {failed[0]}")))
                 stop.set()
 
@@ -409,6 +413,8 @@ def write_realtime(out: Path, task, ids, seed, rate, rec, recording_error: str |
         "pose_rejected": rec.pose_rejected,
         "missed_deadline_fraction": float(rec.late.sum() / max(1, ticks * len(ids))),
         "versions": [list(map(int, v)) for v in versions],
+        "estops": rec.estops,
+        "estop_held_s": round(sum(e["held_s"] for e in rec.estops), 3),
         **({"recording_error": recording_error} if recording_error else {}),
     }
     write_json(out / "result.json", result)

@@ -1,7 +1,8 @@
 """Motion capture in: the world's pose source for real robots.
 
 The pipeline (docs/DESIGN.md, "Real robots"): the ``motioncapture`` package (libmotioncapture:
-vicon, optitrack, qualisys, vrpn, ...) read on a thread of its own, latest frame only ->
+vicon, optitrack, qualisys, vrpn, ...) read in a process of its own, latest frame only, or ROS 2
+poses (PoseStamped per rigid body, Odometry per robot) through rclpy, latest per body ->
 lab-to-task frame transform (origin, rotation, axis flips; 3-D to 2-D; yaw from the quaternion)
 -> plausibility per rigid body (stale, lost, frozen, a jump the robot could not make, a yaw flip)
 -> ``MocapSource``, which the real-time world steps like the simulator: a robot without a fresh,
@@ -78,7 +79,13 @@ class FrameTransform:
 def mocap_source(m, bodies: dict[str, str], ids: tuple[str, ...]) -> MocapSource:
     """The world's pose source for a mocap described by an ``lcv.inventory.MocapSpec``: its client
     connected (under its timeout), the frame transform, the plausibility rules."""
-    reader = MocapReader(m.system, m.config(), timeout_s=m.timeout_s)
+    from lcv.inventory import ROS_POSE_SOURCES
+
+    reader: MocapReader | RosPoseReader
+    if m.ros:
+        reader = RosPoseReader(m, {b: m.topic.format(body=b) for b in bodies.values()}, ROS_POSE_SOURCES[m.system][0])
+    else:
+        reader = MocapReader(m.system, m.config(), timeout_s=m.timeout_s)
     return MocapSource(reader, bodies, ids, FrameTransform.from_spec(m), Plausibility(stale_s=m.stale_s))
 
 
@@ -199,9 +206,10 @@ class MocapReader:
                 self.bodies, self.received = bodies, time.monotonic()
                 self.frames += 1
 
-    def latest(self) -> tuple[dict, float]:
+    def latest(self) -> dict[str, tuple[np.ndarray, tuple, float]]:
+        """{body: (position (3,) [m], quaternion (w, x, y, z), receive time [s, monotonic])}."""
         with self._lock:
-            return dict(self.bodies), self.received
+            return {name: (p, q, self.received) for name, (p, q) in self.bodies.items()}
 
     def close(self) -> None:
         self._closing = True
@@ -245,6 +253,41 @@ def _client(system: str, config: dict[str, str], pipe) -> None:
         )
 
 
+class RosPoseReader:
+    """Poses from ROS 2 (``lcv.transport.rclpy_node``): a PoseStamped topic per rigid body (the
+    vrpn_mocap / mocap4r2 convention) or an Odometry topic per robot, through a node
+    ``lcv_world_poses``; each body keeps its latest pose with its own receive time, so a body whose
+    topic goes quiet turns stale on its own. ``topics``: {body: topic}; ``kind``: PoseStamped or
+    Odometry. Like ``MocapReader``, it fails with an EpisodeError if ROS 2 does not start."""
+
+    def __init__(self, m, topics: dict[str, str], kind: str):
+        from lcv.errors import ConfigError
+        from lcv.transport.rclpy_node import RosNode
+
+        try:
+            self.node = RosNode("lcv_world_poses", python=m.python, domain=m.domain, discovery=m.discovery, rmw=m.rmw)
+        except ConfigError as e:
+            raise EpisodeError(f"motion capture {m.system}: {e}") from None
+        self._lock = threading.Lock()
+        self.bodies: dict[str, tuple[np.ndarray, tuple, float]] = {}
+        self.frames = 0
+        qos = {"reliability": m.reliability, "durability": "volatile", "depth": 1}
+        for body, topic in topics.items():
+            self.node.subscribe(topic, kind, lambda msg, t, body=body: self._on_pose(body, msg, t), qos)
+
+    def _on_pose(self, body: str, msg: dict, t: float) -> None:
+        with self._lock:
+            self.bodies[body] = (np.array(msg["position"]), tuple(msg["orientation"]), t)
+            self.frames += 1
+
+    def latest(self) -> dict[str, tuple[np.ndarray, tuple, float]]:
+        with self._lock:
+            return dict(self.bodies)
+
+    def close(self) -> None:
+        self.node.close()
+
+
 class MocapSource:
     """The world's pose source for real robots: ``step`` observes the measured poses of every
     robot whose rigid body has a fresh, plausible pose; the others keep their last pose and are
@@ -273,15 +316,15 @@ class MocapSource:
 
     def verdicts(self) -> dict[str, str]:
         """Take the latest frame; every robot's verdict ("ok" or why not)."""
-        frame, t = self.reader.latest()
+        frame = self.reader.latest()
         now = self.clock()
         out = {}
         for rid in self.ids:
             track = self.tracks[rid]
             body = frame.get(self.bodies[rid])
-            if body is not None and t > track.t:
-                pos, yaw = self.transform.pose(*body)
-                track.update(pos, yaw, t, self.rules)
+            if body is not None and body[2] > track.t:
+                pos, yaw = self.transform.pose(body[0], body[1])
+                track.update(pos, yaw, body[2], self.rules)
             out[rid] = track.fresh(now, self.rules)
         return out
 

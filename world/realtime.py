@@ -66,6 +66,27 @@ class RealtimeRecord:
     lost: dict = field(default_factory=dict)  # robot -> [(run time [s], tick)] of each loss
     rejoined: dict = field(default_factory=dict)
     pose_rejected: dict = field(default_factory=dict)  # robot -> {reason: ticks} (motion capture)
+    #: every e-stop: engaged_at_s, released_at_s (None: held to the end), held_s [s of run time],
+    #: first_tick and last_tick held, reason (who, as the operator's command says), released_by
+    estops: list = field(default_factory=list)
+
+
+def estop_intervals(marks, end_s: float, end_tick: int) -> list[dict]:
+    """Each engage-to-release of the e-stop from the marks (run time [s], tick, engaged, reason)
+    in order; one still engaged at the end is held to ``end_s`` (released_at_s None)."""
+    out: list[dict] = []
+    for t_s, tick, engaged, reason in marks:
+        if engaged:
+            out.append({"engaged_at_s": round(max(t_s, 0.0), 3), "first_tick": tick + 1, "reason": reason})
+        elif out and "held_s" not in out[-1]:
+            out[-1].update(released_at_s=round(t_s, 3), last_tick=tick, released_by=reason)
+            out[-1]["held_s"] = round(t_s - out[-1]["engaged_at_s"], 3)
+    for e in out:
+        if "held_s" not in e:
+            e.update(
+                released_at_s=None, last_tick=end_tick, released_by=None, held_s=round(end_s - e["engaged_at_s"], 3)
+            )
+    return out
 
 
 class RealtimeWorld:
@@ -95,13 +116,9 @@ class RealtimeWorld:
         self._lock = threading.Lock()
         self._warn_once = WarnOnce(log)
         self.estop = False
+        self._estop_marks: list[tuple[float, int, bool, str]] = []  # (run time [s], tick, engaged, reason)
         self.episode = uuid.uuid4().hex[:12]
         self.ready: set[str] = set()
-        bus.subscribe(self.keys.all_cmd_vel(), self._on_command)
-        bus.subscribe(self.keys.estop, self._on_estop)
-        bus.subscribe(self.keys.all_ready(), self._on_ready)
-        self.status_queries: queue.SimpleQueue = queue.SimpleQueue()
-        bus.serve(self.keys.world_state, self.status_queries)
         self._alive: dict[str, set[str]] = {rid: set() for rid in self.ids}
         self._t0: float | None = None  # when the run started (monotonic)
         self._tick = 0
@@ -110,6 +127,12 @@ class RealtimeWorld:
         self.lost: dict[str, list[tuple[float, int]]] = {}  # robot -> [(run time [s], tick)] of each loss
         self.rejoined: dict[str, list[tuple[float, int]]] = {}
         self._events: list[tuple[str, float, dict]] = []  # (kind, run time [s], fields) not yet handed on
+        self.status_queries: queue.SimpleQueue = queue.SimpleQueue()
+        # callbacks last: they may fire at once
+        bus.subscribe(self.keys.all_cmd_vel(), self._on_command)
+        bus.subscribe(self.keys.estop, self._on_estop)
+        bus.subscribe(self.keys.all_ready(), self._on_ready)
+        bus.serve(self.keys.world_state, self.status_queries)
         bus.watch_alive(self.keys.all_alive("robot"), self._on_alive)
 
     def _on_alive(self, key: str, alive: bool) -> None:
@@ -186,9 +209,20 @@ class RealtimeWorld:
         e = decode_or_warn(payload, key, wire.Estop, self._warn_once)
         if e is None:
             return
-        if e.engaged != self.estop:
-            log.warning("e-stop %s: %s", "ENGAGED" if e.engaged else "released", e.reason)
-        self.estop = e.engaged
+        self.set_estop(e.engaged, e.reason)
+
+    def set_estop(self, engaged: bool, reason: str) -> None:
+        """Hold every robot at zero (engaged) or let them go; a change is logged, recorded as an
+        event and kept for the result (``RealtimeRecord.estops``)."""
+        with self._lock:
+            changed = engaged != self.estop
+            self.estop = engaged
+            if changed:
+                t_s = time.monotonic() - self._t0 if self._t0 is not None else 0.0
+                self._estop_marks.append((t_s, self._tick, engaged, reason))
+                self._events.append(("estop", t_s, {"engaged": engaged, "reason": reason, "tick": self._tick}))
+        if changed:
+            log.warning("e-stop %s: %s", "ENGAGED" if engaged else "released", reason)
 
     def _answer_status(self, rec: RealtimeRecord | None) -> None:
         """Reply to every waiting ``world/state`` query (from the main loop, never a callback)."""
@@ -345,6 +379,7 @@ class RealtimeWorld:
             rec.lost = {k: list(v) for k, v in self.lost.items()}
             rec.pose_rejected = {k: dict(v) for k, v in getattr(self.source, "rejected", {}).items() if v}
             rec.rejoined = {k: list(v) for k, v in self.rejoined.items()}
+            rec.estops = estop_intervals(self._estop_marks, rec.wall_s, tick)
         return rec
 
     def _hand_on_events(self, event) -> None:

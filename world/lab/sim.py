@@ -1,13 +1,16 @@
 """The lab in a box: a process that plays the physical lab for rehearsals and tests.
 
 It is what the robots and the motion-capture system would be, and nothing of the swarm: for each
-robot of an inventory it runs that robot's ROS 2 side (a Zenoh router on the robot's router
-endpoint, as rmw_zenoh's is, with a ``cmd_vel`` subscriber declared as an rmw_zenoh node
-declares it) and decodes the Twist bytes as the robot would (attachment and CDR checked; a
-malformed sample is dropped and counted, as rmw_zenoh drops it); it moves simulated omni-wheel or
-differential-drive bases with command latency, an acceleration limit and the base's own command
-timeout; and it serves their poses as an OptiTrack would (``natnet.NatNetServer``, in the lab
-frame of the inventory's transform, with noise), including scripted occlusions, freezes and jumps.
+robot of an inventory it runs that robot's ROS 2 side: for an rmw_zenoh robot (driver ``ros2``) a
+Zenoh router on the robot's router endpoint, as rmw_zenoh's is, with a ``cmd_vel`` subscriber
+declared as an rmw_zenoh node declares it, decoding the Twist bytes as the robot would (attachment
+and CDR checked; a malformed sample is dropped and counted, as rmw_zenoh drops it); for a DDS
+robot (driver ``rclpy``) a real rclpy node ``<body>_base`` subscribing to its topic. It moves
+simulated omni-wheel or differential-drive bases with command latency, an acceleration limit and
+the base's own command timeout; and it serves their poses as the inventory's motion capture would:
+as an OptiTrack (``natnet.NatNetServer``), or as ROS 2 messages (PoseStamped per body from a
+``lab_mocap`` node, or Odometry from each robot's node), in the lab frame of the inventory's
+transform, with noise, including scripted occlusions, freezes and jumps.
 
 It writes ``lab.json`` (every 0.5 s and at the end: per robot what it received) and
 ``lab-commands.jsonl`` (every command a robot received, with its receive time).
@@ -18,6 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -88,13 +92,48 @@ class SimBase:
             self.turn = angular[2]
 
 
-class RobotEndpoint:
-    """A robot's ROS 2 side: its router (listening where the inventory says) and its cmd_vel
-    subscription, declared with the liveliness tokens an rmw_zenoh node declares."""
+class Endpoint:
+    """A robot's ROS 2 side, whatever the route: what it received (count, zeros, rejected, the
+    last command), each command handed to its base and to the lab's command log."""
+
+    key: str | None = None
 
     def __init__(self, base: SimBase, received: deque):
-        spec = base.spec.driver
         self.base, self.received = base, received
+        self.count = 0
+        self.zeros = 0
+        self.rejected: dict[str, int] = {}
+        self.last: dict | None = None
+        self.graph: dict | None = None  # who publishes to the robot's topic (rclpy robots)
+
+    def take(self, linear, angular, now: float, seq: int | None = None, stamp_ns: int | None = None) -> None:
+        self.base.receive(linear, angular, now)
+        self.count += 1
+        self.zeros += not any(linear) and not any(angular)
+        self.last = {
+            "t": now,
+            "robot": self.base.spec.id,
+            "seq": seq,
+            "stamp_ns": stamp_ns,
+            "linear": list(linear),
+            "angular": list(angular),
+        }
+        self.received.append(self.last)
+
+    def publish_pose(self, frame: BodyFrame) -> None:
+        """Odometry sources: the robot's own node publishes its pose (others: nothing)."""
+
+    def close(self) -> None:
+        pass
+
+
+class RobotEndpoint(Endpoint):
+    """An rmw_zenoh robot's ROS 2 side: its router (listening where the inventory says) and its
+    cmd_vel subscription, declared with the liveliness tokens an rmw_zenoh node declares."""
+
+    def __init__(self, base: SimBase, received: deque):
+        super().__init__(base, received)
+        spec = base.spec.driver
         self.distro = LAB_DISTRO if spec.distro == "auto" else spec.distro
         self.stamped = spec.message == "TwistStamped"
         ros = ros2.TWIST_STAMPED if self.stamped else ros2.TWIST
@@ -105,10 +144,6 @@ class RobotEndpoint:
             "MS", spec.domain, zid, f"{base.spec.body}_base", spec.topic, ros2.dds_type(ros), self.type_hash
         )
         self.key = sub.key
-        self.count = 0
-        self.zeros = 0
-        self.rejected: dict[str, int] = {}
-        self.last: dict | None = None
         self._handles: list = [
             self.session.liveliness().declare_token(node.token()),
             self.session.liveliness().declare_token(sub.token()),
@@ -125,24 +160,85 @@ class RobotEndpoint:
             reason = str(e).split(":")[0]
             self.rejected[reason] = self.rejected.get(reason, 0) + 1
             return
-        self.base.receive(linear, angular, now)
-        self.count += 1
-        zero = not any(linear) and not any(angular)
-        self.zeros += zero
-        self.last = {
-            "t": now,
-            "robot": self.base.spec.id,
-            "seq": seq,
-            "stamp_ns": stamp_ns,
-            "linear": linear,
-            "angular": angular,
-        }
-        self.received.append(self.last)
+        self.take(linear, angular, now, seq, stamp_ns)
 
     def close(self) -> None:
         for h in reversed(self._handles):
             h.undeclare()
         self.session.close()
+
+
+def stamped_pose(frame: BodyFrame, **extra) -> dict:
+    """A BodyFrame as the ROS 2 pose message dict (position [m], orientation (w, x, y, z))."""
+    qx, qy, qz, qw = frame.quaternion
+    return {
+        "stamp_ns": time.time_ns(),
+        "frame_id": "world",
+        "position": list(frame.position),
+        "orientation": [qw, qx, qy, qz],
+        **extra,
+    }
+
+
+class RclpyRobotEndpoint(Endpoint):
+    """A DDS robot's ROS 2 side: a real rclpy node ``<body>_base`` subscribed to its command topic
+    (reliable, volatile, depth 10: what a ROS base controller asks for), the receive time taken
+    in the node's process. With an Odometry pose source it publishes the robot's odometry too."""
+
+    def __init__(self, base: SimBase, received: deque, lab: LabSimSpec, mocap):
+        super().__init__(base, received)
+        from lcv.transport.rclpy_node import RELIABLE, RosNode
+
+        spec = base.spec.driver
+        self.node = RosNode(
+            f"{base.spec.body}_base", python=lab.python, domain=spec.domain, discovery=spec.discovery, rmw=spec.rmw
+        )
+        self.key = spec.topic
+        self.node.subscribe(spec.topic, spec.message, self._on_command)
+        self.odom = None
+        if mocap.system == "ros2_odometry":
+            self.odom = self.node.publisher(
+                mocap.topic.format(body=base.spec.body),
+                "Odometry",
+                RELIABLE,
+            )
+
+    def _on_command(self, msg: dict, t: float) -> None:
+        if self.count == 0:  # the first command: who sends it, as the ROS graph shows
+            threading.Thread(target=self._look_at_graph, daemon=True).start()
+        self.take(msg["linear"], msg["angular"], t, stamp_ns=msg.get("stamp_ns"))
+
+    def _look_at_graph(self) -> None:
+        try:
+            self.graph = self.node.graph(self.base.spec.driver.topic)
+        except WireError as e:
+            log.warning("lab: %s", e)
+
+    def publish_pose(self, frame: BodyFrame) -> None:
+        if self.odom is not None and frame.tracked:
+            self.node.send(self.odom, stamped_pose(frame, child_frame_id=f"{self.base.spec.body}/base_link"))
+
+    def close(self) -> None:
+        self.node.close()
+
+
+class RosMocap:
+    """A ROS 2 motion capture (vrpn_mocap / mocap4r2 style): a node ``lab_mocap`` publishing one
+    PoseStamped topic per rigid body."""
+
+    def __init__(self, mocap, bodies: list[str], python: str):
+        from lcv.transport.rclpy_node import RELIABLE, RosNode
+
+        self.node = RosNode("lab_mocap", python=python, domain=mocap.domain, discovery=mocap.discovery, rmw=mocap.rmw)
+        self.pubs = [self.node.publisher(mocap.topic.format(body=b), "PoseStamped", RELIABLE) for b in bodies]
+
+    def send(self, frame: list[BodyFrame]) -> None:
+        for pub, body in zip(self.pubs, frame):
+            if body.tracked:
+                self.node.send(pub, stamped_pose(body))
+
+    def close(self) -> None:
+        self.node.close()
 
 
 class LabSim:
@@ -159,11 +255,21 @@ class LabSim:
             start = r.start or (float(starts[i][0]), float(starts[i][1]), 0.0)
             self.bases.append(SimBase(spec=r, lab=self.spec, pos=np.array(start[:2]), yaw=start[2]))
         self.received: deque = deque()  # commands not yet written to lab-commands.jsonl
-        self.endpoints = [RobotEndpoint(b, self.received) for b in self.bases if b.spec.driver.kind == "ros2"]
-        port = int(inv.mocap.settings.get("port_command", "1510"))
-        self.natnet = NatNetServer(
-            {i + 1: r.body for i, r in enumerate(inv.robots)}, host=inv.mocap.hostname, command_port=port
-        )
+        self.endpoints: list[Endpoint] = []
+        for b in self.bases:
+            if b.spec.driver.kind == "ros2":
+                self.endpoints.append(RobotEndpoint(b, self.received))
+            elif b.spec.driver.kind == "rclpy":
+                self.endpoints.append(RclpyRobotEndpoint(b, self.received, self.spec, inv.mocap))
+        self.natnet: NatNetServer | None = None
+        self.ros_mocap: RosMocap | None = None
+        if inv.mocap.system == "ros2_pose":
+            self.ros_mocap = RosMocap(inv.mocap, [r.body for r in inv.robots], self.spec.python)
+        elif not inv.mocap.ros:
+            port = int(inv.mocap.settings.get("port_command", "1510"))
+            self.natnet = NatNetServer(
+                {i + 1: r.body for i, r in enumerate(inv.robots)}, host=inv.mocap.hostname, command_port=port
+            )
         self.frozen: dict[int, BodyFrame] = {}
         self.first_command_at: float | None = None
         self.events_done: list[dict] = []
@@ -212,16 +318,16 @@ class LabSim:
             write_json(
                 ready,
                 {
-                    "natnet_port": self.natnet.command_port,
-                    "routers": {b.spec.id: b.spec.driver.router for b in self.bases},
+                    "natnet_port": self.natnet.command_port if self.natnet else None,
+                    "routers": {b.spec.id: b.spec.driver.router for b in self.bases if b.spec.driver.kind == "ros2"},
                 },
             )
-        log.info(
-            "lab in a box: %d robots, NatNet on %s:%d",
-            len(self.bases),
-            self.inv.mocap.hostname,
-            self.natnet.command_port,
+        where = (
+            f"NatNet on {self.inv.mocap.hostname}:{self.natnet.command_port}"
+            if self.natnet
+            else f"ROS 2 {self.inv.mocap.system} on {self.inv.mocap.topic}"
         )
+        log.info("lab in a box: %d robots, %s", len(self.bases), where)
         next_t, last_summary = time.monotonic(), 0.0
         log_file = open(self.out / "lab-commands.jsonl", "a") if self.out else None
         try:
@@ -231,7 +337,7 @@ class LabSim:
                     self.first_command_at = self.received[0]["t"]
                 for b in self.bases:
                     b.step(dt, now)
-                self.natnet.send(self.mocap_frame(now), int(now * 1e7))
+                self.serve_poses(self.mocap_frame(now), now)
                 wrote = False
                 while self.received and self.first_command_at is not None:
                     rec = self.received.popleft()  # the zenoh threads append, this loop takes
@@ -251,6 +357,18 @@ class LabSim:
             if self.out is not None:
                 write_json(self.out / "lab.json", self.summary())
 
+    def serve_poses(self, frame: list[BodyFrame], now: float) -> None:
+        """What the lab's motion capture sends of this frame (an occluded body: nothing)."""
+        if self.natnet is not None:
+            self.natnet.send(frame, int(now * 1e7))
+        elif self.ros_mocap is not None:
+            self.ros_mocap.send(frame)
+        else:  # odometry: each robot's node
+            eps = {ep.base.spec.id: ep for ep in self.endpoints}
+            for b, body in zip(self.bases, frame):
+                if b.spec.id in eps:
+                    eps[b.spec.id].publish_pose(body)
+
     def summary(self) -> dict:
         """Per robot: where it is, what it received (count, zeros, rejected, the last command)."""
         eps = {ep.base.spec.id: ep for ep in self.endpoints}
@@ -266,10 +384,14 @@ class LabSim:
                 "rejected": dict(ep.rejected) if ep else {},
                 "last": ep.last if ep else None,
                 "topic_key": ep.key if ep else None,
+                **({"graph": ep.graph} if ep and ep.graph else {}),
             }
         return {"t": time.monotonic(), "robots": robots, "events": self.events_done}
 
     def close(self) -> None:
-        self.natnet.close()
+        if self.natnet is not None:
+            self.natnet.close()
+        if self.ros_mocap is not None:
+            self.ros_mocap.close()
         for ep in self.endpoints:
             ep.close()
