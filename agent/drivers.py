@@ -246,6 +246,7 @@ class RclpyTwist(StreamingDriver):
             f"lcv_agent_{rid}",
             namespace=spec.namespace,
             python=spec.python,
+            setup=spec.ros_setup,
             domain=spec.domain,
             discovery=spec.discovery,
             rmw=spec.rmw,
@@ -263,7 +264,11 @@ class RclpyTwist(StreamingDriver):
         self.node.send(self.pub, msg)
 
     def hand_back(self) -> None:
-        if self.node.publisher_ready(self.pub):  # a robot that was never reached has nothing to zero
+        try:
+            reached = self.node.publisher_ready(self.pub)
+        except ConfigError:  # refused (the wrong type): logged when it happened
+            reached = False
+        if reached:  # a robot that was never reached has nothing to zero
             super().hand_back()
 
     def disconnect(self) -> None:

@@ -120,6 +120,14 @@ def check(inv: Inventory, hosts: list[str], args) -> list[rm.Outcome]:
         p = layout(inv, out.host)
         if plat.python < rm.MIN_PYTHON:
             raise rm.HostError(f"Python {plat.python[0]}.{plat.python[1]} at {r.host.python}; lcv-swarm needs 3.11+")
+        for robot in inv.robots_on().get(out.host, []):
+            if robot.driver.kind == "rclpy" and not robot.driver.python and not rm.rclpy_wheels_exist(plat):
+                raise rm.HostError(
+                    f"robot {robot.id}: rclpy's PyPI wheels exist for x86_64 Python 3.11 and 3.12 only, not "
+                    f"{plat.machine} Python {plat.python[0]}.{plat.python[1]}: set [robots.driver] python to the "
+                    "interpreter of the robot's ROS install (e.g. /usr/bin/python3) and ros_setup to its setup script "
+                    "(e.g. /opt/ros/humble/setup.bash)"
+                )
         free_mb = await free_space_mb(r, p["dir"])
         warn = "  WARNING: beyond 10 ms, sync the clocks (chrony)" if abs(offset) > CLOCK_WARN_S else ""
         out.lines.append(

@@ -30,17 +30,26 @@ from lcv.inventory import HostSpec, Inventory
 #: base station; the agent reads its certificate's name with the standard library); the ROS 2
 #: driver's rosbags brings numpy along.
 ROBOT_REQUIREMENTS = ("msgpack>=1.0", "eclipse-zenoh>=1.10,<1.11")
-DRIVER_REQUIREMENTS = {"ros2": ("rosbags>=0.10",), "crazyflie": ("cflib>=0.1.25",), "none": ()}
+DRIVER_REQUIREMENTS = {"ros2": ("rosbags>=0.10",), "crazyflie": ("cflib>=0.1.25",), "none": (), "rclpy": ()}
+#: the rclpy driver on the agent's own interpreter (``python = ""``) needs the PyPI wheels (x86_64
+#: only); with a ROS install's interpreter named, nothing is installed for it
+RCLPY_WHEELS = ("ros-rclpy[fastrtps]>=9.1", "ros-geometry-msgs>=5.5")
 MIN_PYTHON = (3, 11)
 MIN_INSTALL_MB = 300  # an install measured here: 211 MB (the venv 174, the wheels kept for re-installs 38)
 CONNECT_TIMEOUT_S = 10.0
 WHEEL_CACHE = Path(os.environ.get("LCV_WHEEL_CACHE", "~/.cache/lcv-swarm/wheels")).expanduser()
 
 
+def rclpy_wheels_exist(plat: Platform) -> bool:
+    """Whether PyPI has the rclpy wheels (Kilted) for this robot computer's Python."""
+    return plat.machine == "x86_64" and plat.python in ((3, 11), (3, 12))
+
+
 def robot_requirements(inv: Inventory, host: str) -> list[str]:
     reqs = list(ROBOT_REQUIREMENTS)
     for r in inv.robots_on().get(host, []):
-        reqs += [q for q in DRIVER_REQUIREMENTS[r.driver.kind] if q not in reqs]
+        wheels = RCLPY_WHEELS if r.driver.kind == "rclpy" and not r.driver.python else ()
+        reqs += [q for q in (*DRIVER_REQUIREMENTS[r.driver.kind], *wheels) if q not in reqs]
     return reqs
 
 

@@ -7,6 +7,7 @@ A page holds a marker line and the hook puts the text in its place:
 - ``<!-- lcv:scenarios -->``: every registered task's scenario parameters (name, kind, default,
   bounds, what it means), from the task definitions;
 - ``<!-- lcv:inventory -->``: ``examples/lab.toml``, the inventory with every key commented;
+- ``<!-- lcv:inventory-ros2 -->``: ``examples/lab-ros2.toml``, the DDS lab's;
 - ``<!-- lcv:extras -->``: the install's extras and what each is for (``lcv.extras``);
 - ``<!-- lcv:changelog -->``: ``CHANGELOG.md``.
 """
@@ -86,8 +87,8 @@ def scenario_reference() -> str:
     return "\n".join(out)
 
 
-def inventory_reference() -> str:
-    return "```toml\n" + (ROOT / "examples" / "lab.toml").read_text().rstrip() + "\n```"
+def inventory_reference(name: str = "lab.toml") -> str:
+    return "```toml\n" + (ROOT / "examples" / name).read_text().rstrip() + "\n```"
 
 
 def extras_reference() -> str:
@@ -107,6 +108,7 @@ MARKERS = {
     "<!-- lcv:cli -->": cli_reference,
     "<!-- lcv:scenarios -->": scenario_reference,
     "<!-- lcv:inventory -->": inventory_reference,
+    "<!-- lcv:inventory-ros2 -->": lambda: inventory_reference("lab-ros2.toml"),
     "<!-- lcv:extras -->": extras_reference,
 }
 

@@ -104,6 +104,7 @@ class DriverSpec:
     durability: str = "auto"  # auto: the subscriber's; volatile | transient_local
     depth: int = 0  # 0: the subscriber's where the graph says, else 10
     python: str = ""  # the interpreter with rclpy ("": the agent's own, with lcv-swarm[ros2])
+    ros_setup: str = ""  # a ROS install's setup script, sourced for the node (/opt/ros/humble/setup.bash)
     rmw: str = ""  # RMW_IMPLEMENTATION ("": the install's default, Fast DDS)
     discovery: str = ""  # ROS_AUTOMATIC_DISCOVERY_RANGE: localhost | subnet | off ("": the environment's)
     # crazyflie
@@ -128,6 +129,7 @@ class DriverSpec:
         "durability",
         "depth",
         "python",
+        "ros_setup",
         "rmw",
         "discovery",
         "uri",
@@ -156,6 +158,7 @@ class DriverSpec:
             durability=_choice(t, "durability", DURABILITY, "auto", where),
             depth=_get(t, "depth", int, 0, where),
             python=_get(t, "python", str, "", where),
+            ros_setup=_get(t, "ros_setup", str, "", where),
             rmw=_get(t, "rmw", str, "", where),
             discovery=_choice(t, "discovery", DISCOVERY, "", where),
             uri=_get(t, "uri", str, "", where),
@@ -239,6 +242,7 @@ class MocapSpec:
     discovery: str = ""
     rmw: str = ""
     python: str = ""
+    ros_setup: str = ""
 
     KEYS = (
         "system",
@@ -255,6 +259,7 @@ class MocapSpec:
         "discovery",
         "rmw",
         "python",
+        "ros_setup",
     )
 
     @classmethod
@@ -289,6 +294,7 @@ class MocapSpec:
             discovery=_choice(t, "discovery", DISCOVERY, "", where),
             rmw=_get(t, "rmw", str, "", where),
             python=_get(t, "python", str, "", where),
+            ros_setup=_get(t, "ros_setup", str, "", where),
         )
 
     @property
@@ -303,7 +309,7 @@ class MocapSpec:
 
 @dataclass(frozen=True)
 class LabEvent:
-    """A scripted fault of the lab in a box: at_s [s] after the first command, for_s long."""
+    """A scripted fault of the lab in a box: at_s [s] after the first command that moves a robot, for_s long."""
 
     at_s: float
     robot: str

@@ -43,7 +43,8 @@ def test_the_example_inventory_is_the_papers_lab():
         ('[mocap]\nflip = "z"\n[[robots]]\nid = "r0"\n', "flip"),
         (
             '[mocap]\nsystem = "vicn"\n[[robots]]\nid = "r0"\n',
-            r"mocap.system: 'vicn' is not one of optitrack, vicon, qualisys, vrpn, mock \(did you mean 'vicon'\?\)",
+            r"mocap.system: 'vicn' is not one of optitrack, vicon, qualisys, vrpn, mock, ros2_pose, "
+            r"ros2_odometry \(did you mean 'vicon'\?\)",
         ),
         (
             '[[robots]]\nid = "r0"\n[lab_sim]\nevents = [{ at_s = 1, robot = "r9", kind = "occlude" }]\n',

@@ -91,7 +91,7 @@ def test_occlusion_freeze_jump_estop_and_a_killed_agent(tmp_path):
         while not commands(out) or not any(moving(c) for c in commands(out)):
             assert time.monotonic() < deadline, "the robots never moved"
             time.sleep(0.1)
-        t0 = commands(out)[0]["t"]  # the lab times its events from its first command
+        t0 = next(c["t"] for c in commands(out) if moving(c))  # the lab times its events from here
         wait_until(t0 + 10.0)
         t_estop = time.monotonic()
         set_estop(swarm.client, swarm.swarm, True, "test")

@@ -231,14 +231,14 @@ def test_the_driver_finds_the_robots_subscriber_and_drives_it_byte_exact(distro,
         assert want[0] == pytest.approx(linear, abs=1e-12) and want[1] == pytest.approx(angular, abs=1e-12)
         n = robot.zeros
         assert wait_for(lambda: robot.zeros > n + 3, 2.0), "no zeros once the commands went stale"
-        assert robot.last["linear"] == (0.0, 0.0, 0.0)
+        assert robot.last["linear"] == [0.0, 0.0, 0.0]
         sent = robot.count
         driver.send(
             wire.Command(id="r0", episode="e", tick=2, vel=(0.1, 0.1), version=0, stamp=0.0, realtime=True), yaw
         )
         driver.close()
         assert wait_for(lambda: robot.count >= sent + 3)
-        assert robot.last["linear"] == (0.0, 0.0, 0.0) and robot.last["angular"] == (0.0, 0.0, 0.0)
+        assert robot.last["linear"] == [0.0, 0.0, 0.0] and robot.last["angular"] == [0.0, 0.0, 0.0]
     finally:
         driver.close()
         stray.undeclare()

@@ -49,6 +49,8 @@ TYPES = {
 VELOCITY = ("Twist", "TwistStamped")
 DEFAULT_QOS = {"reliability": "reliable", "durability": "volatile", "depth": 10}  # rclpy's usual depth-10 profile
 ZERO_REPEATS = 3
+UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"  # what the graph says of an endpoint whose node is not discovered yet
+NAME_WAIT_S = 2.0
 #: rclpy's major version -> the distribution it ships with (for the PyPI wheels, which set no ROS_DISTRO)
 RCLPY_DISTROS = {3: "humble", 4: "iron", 7: "jazzy", 9: "kilted", 10: "rolling"}
 
@@ -174,10 +176,13 @@ class Child:
         auto = [k for k in ("reliability", "durability", "depth") if q.get(k, "auto") == "auto"]
         want = f"{TYPES[kind][0].split('.')[0]}/msg/{kind}"
         subs: list = []
-        waited = False
+        waited, seen_at = False, None
         while True:  # wait for the robot's subscriber: its type, and its QoS where "auto"
             subs = self.endpoints(self.node.get_subscriptions_info_by_topic(self.node.resolve_topic_name(topic)))
-            if subs or not auto:
+            if subs and seen_at is None:
+                seen_at = time.monotonic()
+            named = all(s["node"] != UNKNOWN_NODE for s in subs)  # discovery names the node a moment later
+            if (subs and named) or (seen_at is not None and time.monotonic() - seen_at > NAME_WAIT_S) or not auto:
                 break
             if not waited:
                 emit({"ev": "waiting", "id": req["id"], "topic": topic})

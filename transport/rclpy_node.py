@@ -34,11 +34,31 @@ CHILD = Path(__file__).with_name("rclpy_child.py")
 TYPES = ("Twist", "TwistStamped", "PoseStamped", "Odometry")
 START_TIMEOUT_S = 20.0
 RELIABLE = {"reliability": "reliable", "durability": "volatile", "depth": 10}  # what a ROS base asks for
+SENSOR_DATA = {"reliability": "best_effort", "durability": "volatile", "depth": 5}  # rclcpp's SensorDataQoS
 
 
-def ros_env(domain: int | None, discovery: str = "", rmw: str = "") -> dict[str, str]:
-    """The environment of a ROS 2 child: the domain, the discovery range, the middleware."""
+#: set by the PyPI wheels' ros_wheels_bootstrapper (a .pth file), which re-executes every Python
+#: process once with LD_LIBRARY_PATH pointing into its own site-packages
+BOOTSTRAPPED = "_ROS_WHEELS_BOOTSTRAP_COMPLETE"
+
+
+def ros_env(domain: int | None, discovery: str = "", rmw: str = "", python: str = "") -> dict[str, str]:
+    """The environment of a ROS 2 child: the domain, the discovery range, the middleware. A child on
+    another interpreter gets none of this one's ROS library paths: its own wheels' bootstrapper
+    (or its sourced ROS install) sets them."""
     env = dict(os.environ)
+    if python and os.path.abspath(python) != os.path.abspath(sys.executable):  # a venv's python links to its base
+        env.pop(BOOTSTRAPPED, None)
+        mine = os.path.realpath(sys.prefix) + os.sep
+        kept = [
+            p
+            for p in env.get("LD_LIBRARY_PATH", "").split(os.pathsep)
+            if p and not (os.path.realpath(p) + os.sep).startswith(mine)
+        ]
+        if kept:
+            env["LD_LIBRARY_PATH"] = os.pathsep.join(kept)
+        else:
+            env.pop("LD_LIBRARY_PATH", None)
     if domain is not None:
         env["ROS_DOMAIN_ID"] = str(domain)
     if discovery:
@@ -79,7 +99,8 @@ def check_message(kind: str, msg) -> dict:
 
 class RosNode:
     """A ROS 2 node in a child process. ``python``: the interpreter that has rclpy ("" = this
-    one); ``domain``: ROS_DOMAIN_ID (None: the environment's); ``discovery``: the automatic
+    one); ``setup``: a ROS install's setup script (``/opt/ros/humble/setup.bash``) sourced first;
+    ``domain``: ROS_DOMAIN_ID (None: the environment's); ``discovery``: the automatic
     discovery range ("": the environment's); ``rmw``: RMW_IMPLEMENTATION ("": the install's
     default). Raises ConfigError if the node does not come up within ``timeout_s``."""
 
@@ -91,18 +112,24 @@ class RosNode:
         domain: int | None = None,
         discovery: str = "",
         rmw: str = "",
+        setup: str = "",
         timeout_s: float = START_TIMEOUT_S,
     ):
         self.name = name
         self.python = python or sys.executable
         conf = json.dumps({"node": name, "namespace": namespace})
+        argv = [self.python, str(CHILD), conf]
+        if setup:  # a ROS install's environment, as `source /opt/ros/<distro>/setup.bash` makes it
+            if not os.path.isfile(os.path.expanduser(setup)):
+                raise ConfigError(f"ROS 2 node {name}: ros_setup {setup}: no such file")
+            argv = ["bash", "-c", 'source "$0" && exec "$@"', os.path.expanduser(setup), *argv]
         try:
             self.proc = subprocess.Popen(
-                [self.python, str(CHILD), conf],
+                argv,
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 text=True,
-                env=ros_env(domain, discovery, rmw),
+                env=ros_env(domain, discovery, rmw, self.python),
                 start_new_session=True,  # a signal to our group is ours to handle: we zero, then close it
             )
         except OSError as e:

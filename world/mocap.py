@@ -16,6 +16,7 @@ frames without error (every body then reads as lost).
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import threading
@@ -265,7 +266,9 @@ class RosPoseReader:
         from lcv.transport.rclpy_node import RosNode
 
         try:
-            self.node = RosNode("lcv_world_poses", python=m.python, domain=m.domain, discovery=m.discovery, rmw=m.rmw)
+            self.node = RosNode(
+                "lcv_world_poses", python=m.python, setup=m.ros_setup, domain=m.domain, discovery=m.discovery, rmw=m.rmw
+            )
         except ConfigError as e:
             raise EpisodeError(f"motion capture {m.system}: {e}") from None
         self._lock = threading.Lock()
@@ -273,7 +276,7 @@ class RosPoseReader:
         self.frames = 0
         qos = {"reliability": m.reliability, "durability": "volatile", "depth": 1}
         for body, topic in topics.items():
-            self.node.subscribe(topic, kind, lambda msg, t, body=body: self._on_pose(body, msg, t), qos)
+            self.node.subscribe(topic, kind, functools.partial(self._on_pose, body), qos)
 
     def _on_pose(self, body: str, msg: dict, t: float) -> None:
         with self._lock:

@@ -92,6 +92,11 @@ class SimBase:
             self.turn = angular[2]
 
 
+def moving(command: dict) -> bool:
+    """A command that is not zero."""
+    return any(command["linear"]) or any(command["angular"])
+
+
 class Endpoint:
     """A robot's ROS 2 side, whatever the route: what it received (count, zeros, rejected, the
     last command), each command handed to its base and to the lab's command log."""
@@ -224,13 +229,14 @@ class RclpyRobotEndpoint(Endpoint):
 
 class RosMocap:
     """A ROS 2 motion capture (vrpn_mocap / mocap4r2 style): a node ``lab_mocap`` publishing one
-    PoseStamped topic per rigid body."""
+    PoseStamped topic per rigid body, best effort with depth 5 (SensorDataQoS, vrpn_mocap's
+    default, which a reliable subscriber would never hear)."""
 
     def __init__(self, mocap, bodies: list[str], python: str):
-        from lcv.transport.rclpy_node import RELIABLE, RosNode
+        from lcv.transport.rclpy_node import SENSOR_DATA, RosNode
 
         self.node = RosNode("lab_mocap", python=python, domain=mocap.domain, discovery=mocap.discovery, rmw=mocap.rmw)
-        self.pubs = [self.node.publisher(mocap.topic.format(body=b), "PoseStamped", RELIABLE) for b in bodies]
+        self.pubs = [self.node.publisher(mocap.topic.format(body=b), "PoseStamped", SENSOR_DATA) for b in bodies]
 
     def send(self, frame: list[BodyFrame]) -> None:
         for pub, body in zip(self.pubs, frame):
@@ -333,8 +339,8 @@ class LabSim:
         try:
             while not stop.is_set():
                 now = time.monotonic()
-                if self.first_command_at is None and self.received:
-                    self.first_command_at = self.received[0]["t"]
+                if self.first_command_at is None:  # the episode's start: the first command that moves a robot
+                    self.first_command_at = next((c["t"] for c in list(self.received) if moving(c)), None)
                 for b in self.bases:
                     b.step(dt, now)
                 self.serve_poses(self.mocap_frame(now), now)
