@@ -37,3 +37,40 @@ def test_a_slow_fsync_holds_up_no_tick_and_close_syncs_everything(tmp_path, monk
     assert callers[-1] == threading.current_thread().name  # close syncs the end itself
     got = read(path)
     assert got.complete and got.tick.tolist() == [0, 1, 2, 3] and got.pos[-1].tolist() == (pos + 3).tolist()
+
+
+def test_each_robots_pose_is_a_ros2_pose_stamped_that_ros_tools_decode(tmp_path):
+    """The recording's /lcv/<id>/pose channels: geometry_msgs/msg/PoseStamped in CDR with the
+    ros2msg schema, decoded by Foxglove's ROS 2 decoder (mcap-ros2-support) from the schema in the
+    file and by rosbags' typestore from its own message definitions, to the recorded poses."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.typesys import Stores, get_typestore
+
+    from lcv import tasks
+
+    task = tasks.make("antipodal-lab", {})
+    path = tmp_path / "rec.mcap"
+    rec = Recorder(path, {"task": task.id}, task=task, ids=["r0", "r1"])
+    poses = [np.array([[0.1 * k, 0.0], [1.0, -0.2 * k]]) for k in range(5)]
+    yaws = np.array([0.3, -2.5])
+    for k, pos in enumerate(poses):
+        rec.tick(k, 0.1 * k, pos, np.zeros((2, 2)), {}, {}, yaw=yaws, log_ns=1_000_000_000 + k)
+    rec.close()
+    typestore = get_typestore(Stores.ROS2_JAZZY)
+    seen = {"r0": [], "r1": []}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages(topics=["/lcv/r0/pose", "/lcv/r1/pose"]):
+            assert schema.name == "geometry_msgs/msg/PoseStamped" and channel.message_encoding == "cdr"
+            theirs = typestore.deserialize_cdr(message.data, "geometry_msgs/msg/PoseStamped")
+            for m in (decoded, theirs):
+                assert m.header.frame_id == "world" and m.header.stamp.sec == 1
+            rid = channel.topic.split("/")[2]
+            p, q = theirs.pose.position, theirs.pose.orientation
+            assert (decoded.pose.position.x, decoded.pose.orientation.z) == (p.x, q.z)
+            seen[rid].append((p.x, p.y, p.z, 2 * np.arctan2(q.z, q.w)))
+    for i, rid in enumerate(("r0", "r1")):
+        got = np.array(seen[rid])
+        assert np.allclose(got[:, :2], [pos[i] for pos in poses]) and np.allclose(got[:, 2], 0.0)
+        assert np.allclose(got[:, 3], yaws[i])

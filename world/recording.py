@@ -3,7 +3,9 @@
 Channels: ``/lcv/world/tick`` (msgpack, one per tick: tick, time, pos, vel, yaw, environment,
 cost terms); ``/lcv/scene`` (Foxglove's ``SceneUpdate``, protobuf: what Foxglove draws, the same
 scene as ``lcv view``); ``/lcv/world/events`` (msgpack: parameter versions with their ticks, the
-e-stop, losses); and, for ``lcv record``, one channel per wire key with the samples as they were
+e-stop, losses); ``/lcv/<id>/pose`` per robot as ROS 2 ``geometry_msgs/msg/PoseStamped`` (CDR,
+``ros2msg`` schema: rosbags' reader and Foxglove open them as any ROS 2 bag's; frame ``world`` is
+the task frame); and, for ``lcv record``, one channel per wire key with the samples as they were
 on the wire. The writer flushes a chunk to the file with the first record after ``flush_s``
 (0.5 s), and a thread of its own fsyncs it (a slow disk holds up no tick), so a killed process
 loses at most the last second, a late tick included: MCAP's stream reader recovers every chunk
@@ -16,7 +18,9 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -26,10 +30,50 @@ import msgpack
 import numpy as np
 
 TICK_TOPIC = "/lcv/world/tick"
+POSE_TOPIC = "/lcv/{id}/pose"  # geometry_msgs/msg/PoseStamped per robot
+POSE_SCHEMA = "\n".join(
+    (
+        "std_msgs/Header header",
+        "geometry_msgs/Pose pose",
+        "=" * 80,
+        "MSG: std_msgs/Header",
+        "builtin_interfaces/Time stamp",
+        "string frame_id",
+        "=" * 80,
+        "MSG: builtin_interfaces/Time",
+        "int32 sec",
+        "uint32 nanosec",
+        "=" * 80,
+        "MSG: geometry_msgs/Pose",
+        "Point position",
+        "Quaternion orientation",
+        "=" * 80,
+        "MSG: geometry_msgs/Point",
+        "float64 x",
+        "float64 y",
+        "float64 z",
+        "=" * 80,
+        "MSG: geometry_msgs/Quaternion",
+        "float64 x 0",
+        "float64 y 0",
+        "float64 z 0",
+        "float64 w 1",
+    )
+)
 EVENT_TOPIC = "/lcv/world/events"
 log = logging.getLogger("lcv.world")
 METADATA_NAME = "lcv.run"
 SUMMARY_NAME = "lcv.summary"
+
+
+def pose_stamped_cdr(stamp_ns: int, frame_id: str, x: float, y: float, yaw: float) -> bytes:
+    """A planar pose as a ROS 2 PoseStamped in CDR (little endian, with its encapsulation header):
+    position (x, y, 0) [m], orientation the rotation by yaw [rad] about z."""
+    frame = frame_id.encode() + b"\0"
+    head = struct.pack("<iII", stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000, len(frame)) + frame
+    head += b"\0" * (-len(head) % 8)  # float64 aligned on 8 from the end of the encapsulation header
+    pose = struct.pack("<7d", x, y, 0.0, 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+    return b"\x00\x01\x00\x00" + head + pose
 
 
 def lcv_version() -> str:
@@ -56,6 +100,7 @@ class Recorder:
         self._writer.add_metadata(METADATA_NAME, {k: _text(v) for k, v in metadata.items()})
         self._channels: dict[str, int] = {}
         self._scene = None
+        self._pose_channels: list[int] = []
         if task is not None:
             from .scene import SCENE_TOPIC, SceneBuilder, scene_schema
 
@@ -65,6 +110,15 @@ class Recorder:
                 topic=SCENE_TOPIC, message_encoding=encoding, schema_id=schema
             )
             self._scene = SceneBuilder(task, ids if ids is not None else [f"r{i}" for i in range(task.n_robots)])
+            pose_schema = self._writer.register_schema(
+                name="geometry_msgs/msg/PoseStamped", encoding="ros2msg", data=POSE_SCHEMA.encode()
+            )
+            self._pose_channels = [
+                self._writer.register_channel(
+                    topic=POSE_TOPIC.format(id=rid), message_encoding="cdr", schema_id=pose_schema
+                )
+                for rid in self._scene.ids
+            ]
         self.flush_s = flush_s
         self._last_flush = time.monotonic()
         self._sequence = 0
@@ -117,6 +171,13 @@ class Recorder:
                 t_s, np.asarray(pos), None if yaw is None else np.asarray(yaw), env, estop, fresh
             )
             self._put(SCENE_TOPIC, scene.encode(), now_ns)
+            yaws = np.zeros(len(pos)) if yaw is None else np.asarray(yaw, dtype=float)
+            for channel, (x, y), th in zip(self._pose_channels, np.asarray(pos, dtype=float), yaws):
+                data = pose_stamped_cdr(now_ns, "world", float(x), float(y), float(th))
+                self._writer.add_message(
+                    channel, log_time=now_ns, publish_time=now_ns, sequence=self._sequence, data=data
+                )
+                self._sequence += 1
 
     def event(self, kind: str, t_s: float, log_ns: int | None = None, **fields) -> None:
         """Something that happened at run time t_s [s]: a parameter version, the e-stop, a loss."""
