@@ -103,7 +103,7 @@ class DriverSpec:
     reliability: str = "auto"  # auto: the robot's subscriber's; reliable | best_effort
     durability: str = "auto"  # auto: the subscriber's; volatile | transient_local
     depth: int = 0  # 0: the subscriber's where the graph says, else 10
-    python: str = ""  # the interpreter with rclpy ("": the agent's own, with lcv-swarm[ros2])
+    python: str = ""  # the interpreter with rclpy ("": /usr/bin/python3 in a sourced ROS install, else the agent's)
     ros_setup: str = ""  # a ROS install's setup script, sourced for the node (/opt/ros/humble/setup.bash)
     rmw: str = ""  # RMW_IMPLEMENTATION ("": the install's default, Fast DDS)
     discovery: str = ""  # ROS_AUTOMATIC_DISCOVERY_RANGE: localhost | subnet | off ("": the environment's)

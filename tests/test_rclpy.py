@@ -167,6 +167,15 @@ def test_a_ros_install_is_used_through_its_setup_script(tmp_path):
         RosNode("sourced", setup="/no/such/setup.bash", **local())
 
 
+def test_a_sourced_ros_install_is_used_when_no_interpreter_is_named():
+    from lcv.transport.rclpy_node import SYSTEM_PYTHON, ros_python
+
+    assert ros_python("/opt/my/python", {"ROS_DISTRO": "humble"}) == "/opt/my/python"
+    assert ros_python("", {}) == sys.executable
+    sourced = ros_python("", {"ROS_DISTRO": "humble"})
+    assert sourced == (SYSTEM_PYTHON if os.path.exists(SYSTEM_PYTHON) else sys.executable)
+
+
 def test_a_robot_computer_gets_the_rclpy_wheels_only_when_its_ros_install_is_not_named():
     from lcv.deploy import remote
 
@@ -255,6 +264,7 @@ def test_a_killed_agent_process_leaves_its_robot_node_a_zero_within_milliseconds
         robot.close()
     after = [(t, m) for t, m in robot.got if t > t_kill]
     first_zero = next(t for t, m in after if not moving(m))
+    print(f"the node process's zero reached the robot node {1e3 * (first_zero - t_kill):.1f} ms after the SIGKILL")
     assert first_zero - t_kill < 0.1, first_zero - t_kill
     assert not any(moving(m) for t, m in after if t >= first_zero)  # nothing but zeros from then on
     assert sum(not moving(m) for _, m in after) >= 3  # the node process's repeated zeros
@@ -348,6 +358,7 @@ def test_odometry_poses_an_occlusion_the_estop_and_a_killed_agent_over_dds(tmp_p
         mine = [c for c in log if c["robot"] == rid]
         after = [c for c in mine if t_estop <= c["t"] < t_release]
         first_zero = next(c["t"] for c in after if not moving(c))
+        print(f"{rid}: the e-stop's zero reached the robot node {1e3 * (first_zero - t_estop):.1f} ms after its send")
         assert first_zero - t_estop <= 0.020, (rid, first_zero - t_estop)
         assert not any(moving(c) for c in after if c["t"] >= first_zero), rid  # only zeros until release
         assert any(moving(c) for c in mine if t_release <= c["t"] < t_kill), f"{rid} did not resume"

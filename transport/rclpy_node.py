@@ -69,6 +69,20 @@ def ros_env(domain: int | None, discovery: str = "", rmw: str = "", python: str 
     return env
 
 
+SYSTEM_PYTHON = "/usr/bin/python3"  # what a ROS install's Debian packages are built for
+
+
+def ros_python(python: str, environ=os.environ) -> str:
+    """The interpreter of a ROS 2 node: the one named; else, in a sourced ROS install's environment
+    (ROS_DISTRO set), the system Python its packages are built for; else this one (with the PyPI
+    wheels of ``[ros2]``)."""
+    if python:
+        return os.path.expanduser(python)
+    if environ.get("ROS_DISTRO") and os.path.exists(SYSTEM_PYTHON):
+        return SYSTEM_PYTHON
+    return sys.executable
+
+
 def _vec(d: dict, key: str, n: int) -> list[float]:
     v = d.get(key)
     if not isinstance(v, list) or len(v) != n or not all(isinstance(x, (int, float)) for x in v):
@@ -116,7 +130,7 @@ class RosNode:
         timeout_s: float = START_TIMEOUT_S,
     ):
         self.name = name
-        self.python = python or sys.executable
+        self.python = ros_python(python)
         conf = json.dumps({"node": name, "namespace": namespace})
         argv = [self.python, str(CHILD), conf]
         if setup:  # a ROS install's environment, as `source /opt/ros/<distro>/setup.bash` makes it
