@@ -106,7 +106,7 @@ def test_record_a_swarm_then_replay_its_poses(tmp_path):
             "--swarm",
             "again",
             "--wait",
-            "2",
+            "6",  # the recorder below must be up before the first sample, however busy the host
         ],
         stdout=subprocess.PIPE,
         text=True,
@@ -122,7 +122,7 @@ def test_record_a_swarm_then_replay_its_poses(tmp_path):
                 "--swarm",
                 "again",
                 "--duration",
-                "2.5",
+                "9",  # past the replay's end (6 s of wait, 0.75 s of samples) if it starts within 6 s
                 "--out",
                 str(tmp_path / "again.mcap"),
             ],
