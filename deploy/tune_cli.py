@@ -44,6 +44,7 @@ def cmd_tune(args) -> int:
         args.task, args.optimizer, args.seed = conf["task"], conf["optimizer"], conf["seed"]
         args.order, args.initial, args.engine = conf["order"], conf["initial"], conf["engine"]
         args.bo_profile, args.warm_start = conf["bo_profile"], conf["warm_start"]
+        args.parallel = conf.get("parallel", 1)
         args.calls = args.calls or conf["calls"]
         seeds = conf["episode_seeds"]
     task = tasks.make(args.task, conf.get("scenario")) if args.resume else tasks.task_from_args(args)
@@ -56,6 +57,14 @@ def cmd_tune(args) -> int:
         raise unknown("optimizer", args.optimizer, optimizers.OPTIMIZERS)
     args.calls = args.calls or 30
     optimizers.check_budget(args.optimizer, args.calls, args.initial)
+    if args.parallel < 1:
+        raise UserError(f"--parallel must be at least 1, got {args.parallel}")
+    profile = optimizers.bo_profile_for(args.bo_profile, args.warm_start)
+    if args.optimizer == "bo" and args.parallel > 1 and profile != optimizers.COLD_BO_PROFILE:
+        raise UserError(
+            f"--parallel {args.parallel}: BO profile {profile} proposes one point at a time; "
+            f"use --bo-profile {optimizers.COLD_BO_PROFILE}"
+        )
     if args.resume:
         base = controller_from_dict(conf["base_controller"], where=f"{out}/tune.json: base_controller")
         space = space_from_bounds(base, conf["dimensions"], f"{out}/tune.json: dimensions")
@@ -90,6 +99,7 @@ def cmd_tune(args) -> int:
             resume=bool(args.resume),
             show_progress=not args.json,
             warm_start=args.warm_start,
+            parallel=args.parallel,
         )
     finally:
         if swarm is not None:
@@ -172,9 +182,18 @@ def register(sub) -> None:
     )
     p.add_argument(
         "--bo-profile",
-        default=optimizers.DEFAULT_BO_PROFILE,
-        choices=sorted(optimizers.BO_PROFILES),
-        help=f"scikit-optimize settings (default {optimizers.DEFAULT_BO_PROFILE}; see tuner/optimizers.py)",
+        default=optimizers.AUTO,
+        choices=[optimizers.AUTO, *sorted(optimizers.BO_PROFILES)],
+        help=f"BO settings (default auto: {optimizers.COLD_BO_PROFILE}, a trust region, from scratch; "
+        f"{optimizers.DEFAULT_BO_PROFILE} with --warm-start; see tuner/optimizers.py)",
+    )
+    p.add_argument(
+        "--parallel",
+        type=int,
+        default=1,
+        metavar="K",
+        help="propose K points per round and evaluate them together, K workers busy (default 1; "
+        "BO: Thompson samples of one posterior)",
     )
     p.add_argument(
         "--out", metavar="DIR", help="output folder (default out/tune-<task>-<optimizer>-s<seed>, a fresh one per tune)"

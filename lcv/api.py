@@ -224,10 +224,11 @@ class Tuner:
             tuner.tell([c], [lcv.run_episode("antipodal", c).cost])
         tuner.best  # (controller, cost)
 
-    optimizer: "bo" (GP with expected improvement), "random" or "cmaes"; bounds: (low, high) of
-    every entry; calls: the budget (BO's late refinement plans on it); initial: BO's random
-    initial design; controller: the base (default the task's preset), whose P starts the search
-    when ``warm_start``."""
+    optimizer: "bo" (a GP: from scratch, Thompson samples in a trust region around the best point;
+    warm-started, expected improvement and a late refinement of the best), "random" or "cmaes";
+    bounds: (low, high) of every entry; calls: the budget (BO's late refinement plans on it);
+    initial: BO's space-filling initial design; controller: the base (default the task's preset),
+    whose P starts the search when ``warm_start``."""
 
     def __init__(
         self,
@@ -253,6 +254,7 @@ class Tuner:
             self.space,
             seed,
             initial,
+            bo_profile=optimizers.bo_profile_for(optimizers.AUTO, warm_start),
             x0=self.space.from_P(self.space.base.P) if warm_start else None,
             calls=calls,
         )
@@ -293,9 +295,11 @@ def tune(
     out: str | Path | None = None,
     progress: bool = False,
     cluster=None,
+    parallel: int = 1,
 ) -> Tuned:
     """Tune P to a budget of ``calls`` evaluations in the batch engine, each the mean cost over
-    ``episodes`` spawns (seeds 0..episodes-1). Writes tune.json, trials.jsonl and best.toml into
+    ``episodes`` spawns (seeds 0..episodes-1); ``parallel``: points proposed per round and
+    evaluated together. Writes tune.json, trials.jsonl and best.toml into
     ``out`` (default: a fresh folder under out/), as ``lcv tune`` does; resumable with the CLI.
     cluster: as for ``monte_carlo`` (the evaluations' episodes on a Dask cluster, same trials)."""
     require("tune", what="lcv.tune")
@@ -324,6 +328,7 @@ def tune(
             order=order,
             show_progress=progress,
             warm_start=warm_start,
+            parallel=parallel,
         )
     return Tuned(
         task=t,

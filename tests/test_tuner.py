@@ -412,3 +412,122 @@ def test_late_in_the_budget_bo_refines_the_best_point():
     assert move < 5 * REFINE_STEP0, move  # one step of 0.005 per coordinate, not a GP proposal
     never, _ = run(reference_cost=0.999)  # the bowl's minimum is 1: no point is that good
     assert len(never.opt.models) == 16  # the GP is fitted after every point from the 5th
+
+
+class CountingEvaluator(BatchEvaluator):
+    """The batch evaluator, remembering every P it was asked to score."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.scored: list[np.ndarray] = []
+
+    def evaluate(self, Ps):
+        self.scored += [np.array(P) for P in Ps]
+        return super().evaluate(Ps)
+
+
+@pytest.mark.parametrize("profile", ["auto", "local"])
+def test_a_cold_tune_evaluates_only_what_its_optimizer_proposes(profile, tmp_path):
+    from lcv.tuner.tune import tune
+
+    T = tasks.get("antipodal")
+    hand = T.preset.P_array
+    for warm in (False, True):
+        ev = CountingEvaluator(T, T.preset, "sequential", [0])
+        out = tmp_path / f"{profile}-{warm}"
+        s = tune(
+            T,
+            full_space(T.preset, -0.8, 0.8),
+            "bo",
+            ev,
+            out,
+            calls=12,
+            initial=5,
+            seed=0,
+            order="sequential",
+            bo_profile=profile,
+            show_progress=False,
+            warm_start=warm,
+        )
+        trials = read_trials(out / "trials.jsonl")
+        hand_scored = sum(np.array_equal(P, hand) for P in ev.scored)
+        if warm:  # the hand-tuned P is trial 0 (and scikit-optimize's profiles score it once more for their cap)
+            assert np.array_equal(trials[0]["P"], hand) and hand_scored == 2  # warm: "auto" is "local"
+        else:
+            assert hand_scored == 0 and len(ev.scored) == 12 == s["evaluations"], (profile, len(ev.scored))
+        assert json.loads((out / "tune.json").read_text())["bo_profile"] == (
+            "trust" if profile == "auto" and not warm else "local"
+        )
+
+
+def test_the_trust_region_bo_resumes_asks_batches_and_restarts_by_the_costs_told():
+    """TuRBO's state is a function of the costs told, in rounds: a resumed tune asks what the
+    uninterrupted one would have; q points per round are distinct; failing rounds halve the
+    region and an exhausted region samples the whole box once, then starts again. Pure logic."""
+    from lcv.tuner import trust
+
+    space = _bowl_space(4)
+
+    def f(x):
+        return float(np.sum((x - 0.3) ** 2)) + 1.0
+
+    for q in (1, 3):
+        whole, xs, ys = trust.TrustRegionBO(space, 3, initial=5, q=q), [], []
+        while len(ys) < 14:
+            batch = whole.ask(whole.batch)
+            assert len({tuple(x) for x in batch}) == len(batch) and all(space.contains(x) for x in batch)
+            xs += batch
+            ys += [f(x) for x in batch]
+            whole.tell(batch, ys[-len(batch) :])
+        resumed = trust.TrustRegionBO(space, 3, initial=5, q=q)
+        resumed.replay(xs[:11], ys[:11])  # 5 design points, then rounds of q: 11 ends a round for q = 1 and 3
+        np.testing.assert_array_equal(resumed.ask(q), xs[11 : 11 + q])
+    opt = trust.TrustRegionBO(space, 0, initial=2, q=1)
+    opt.tell([space.low, space.high], [5.0, 6.0])
+    assert opt.region() == trust.LENGTH_INIT
+    for k in range(1, 40):  # rounds that never improve on 5.0
+        opt.tell([space.low], [7.0])
+        halvings = k // trust.FAILURE_TOL
+        expected = trust.LENGTH_INIT / 2**halvings
+        if expected < trust.LENGTH_MIN:
+            break
+        assert opt.region() == pytest.approx(expected), k
+    assert opt.region() == trust.RESTART_LENGTH  # exhausted: one round over the whole box
+    opt.tell([space.low], [7.0])
+    assert opt.region() == trust.LENGTH_INIT  # then a fresh region around the best
+
+
+@pytest.mark.slow
+def test_parallel_tunes_propose_k_points_a_round_and_resume_with_them(tmp_path):
+    out = tmp_path / "p"
+    r = run_cli(
+        "tune",
+        "antipodal",
+        "--calls",
+        16,
+        "--initial",
+        6,
+        "--parallel",
+        2,
+        "--bounds",
+        -0.8,
+        0.8,
+        "--out",
+        out,
+        "--json",
+        "--no-report",
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    conf = json.loads((out / "tune.json").read_text())
+    assert conf["parallel"] == 2 and conf["bo_profile"] == "trust"
+    trials = read_trials(out / "trials.jsonl")
+    assert len(trials) == 16 and len({tuple(t["x"].values()) for t in trials}) == 16
+    # trials after the design come in pairs scored in one batch run: the same eval_s each
+    pairs = [trials[i : i + 2] for i in range(6, 16, 2)]
+    assert all(a["eval_s"] == b["eval_s"] for a, b in pairs)
+    r = run_cli("tune", "--resume", out, "--calls", 20, "--json", "--no-report", timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert len(read_trials(out / "trials.jsonl")) == 20
+    bad = run_cli("tune", "antipodal", "--parallel", 2, "--bo-profile", "local", "--out", tmp_path / "b")
+    assert bad.returncode == 2 and "--parallel 2: BO profile local proposes one point at a time" in bad.stderr

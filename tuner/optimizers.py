@@ -46,8 +46,12 @@ BO_PROFILES: dict[str, dict[str, Any]] = {
         "local_candidates": 2000,
         "refine_from": 0.6,
     },
+    # not scikit-optimize's loop: TuRBO-1 on scikit-learn's GP (tuner/trust.py), for cold starts
+    "trust": {},
 }
-DEFAULT_BO_PROFILE = "local"
+DEFAULT_BO_PROFILE = "local"  # a warm start refines the hand-tuned basin
+COLD_BO_PROFILE = "trust"  # from scratch: a trust region around the best design point
+AUTO = "auto"  # --bo-profile auto: COLD_BO_PROFILE cold, DEFAULT_BO_PROFILE warm
 #: Local candidates: Gaussian steps of these sizes (fractions of each bound's width) from each
 #: of the best few points, in a random subset of about 20 coordinates (all, in 20 dimensions or fewer).
 LOCAL_STEPS = (0.02, 0.05, 0.1, 0.2)
@@ -107,14 +111,17 @@ class BayesOpt:
         self._x0 = None if x0 is None else np.asarray(x0, dtype=float)
         #: the GP sees costs capped here (see ``tell``); refinement needs a P at least as good
         #: as the base controller (log cost at most this)
+        #: cold (no reference_cost): both from the initial design's best cost, at its tell
         self.cost_cap = COST_CAP_FACTOR * reference_cost if reference_cost else float("inf")
         self.refine_below = self._gp_value(reference_cost) if reference_cost else float("inf")
+        self._cold = not reference_cost
+        self._pending: list[tuple[list, float]] = []  # cold: the design's points told before it is complete
 
     @property
     def batch(self) -> int:
         """The rest of the initial design in one ask (one vectorised batch run), then one point
         at a time: each later point needs the GP fitted on every cost before it."""
-        return max(1, self.initial - len(self.opt.Xi))
+        return max(1, self.initial - len(self.opt.Xi) - len(self._pending))
 
     def ask(self, n: int) -> list[np.ndarray]:
         if self._x0 is not None:
@@ -192,6 +199,14 @@ class BayesOpt:
         """The GP models log(min(cost, cost_cap)): the antipodal costs span 250 to 10^8
         (near-collisions), which a GP fits badly raw; the transform is monotone below the cap,
         so the argmin is unchanged. Once every later ask refines, the GP is no longer fitted."""
+        if self._cold and not self.opt.yi:  # cold: the initial design sets the cap and the refinement bar
+            self._pending += [(list(x), float(y)) for x, y in zip(xs, ys)]
+            if len(self._pending) < self.initial:
+                return  # kept until the design is complete (scikit-optimize fits nothing before)
+            best = min(y for _, y in self._pending[: self.initial])
+            self.cost_cap = COST_CAP_FACTOR * best
+            self.refine_below = self._gp_value(best)
+            xs, ys, self._pending = [x for x, _ in self._pending], [y for _, y in self._pending], []
         logs = [self._gp_value(y) for y in ys]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -276,6 +291,13 @@ class CMAES:
 COST_CAP_FACTOR = 1.5
 
 
+def bo_profile_for(profile: str, warm_start: bool) -> str:
+    """The BO profile a tune uses: "auto" is COLD_BO_PROFILE from scratch, DEFAULT_BO_PROFILE warm."""
+    if profile == AUTO:
+        return DEFAULT_BO_PROFILE if warm_start else COLD_BO_PROFILE
+    return profile
+
+
 def make(
     name: str,
     space: Space,
@@ -285,16 +307,28 @@ def make(
     x0=None,
     reference_cost: float | None = None,
     calls: int | None = None,
+    parallel: int = 1,
 ):
-    """An optimizer by name; ``calls`` (the budget) lets BO's "local" profile start refining."""
+    """An optimizer by name; ``calls`` (the budget) lets BO's "local" profile start refining;
+    ``parallel``: points per round after the initial design (BO "trust": Thompson samples of one
+    posterior; random search: independent points; CMA-ES asks its population regardless)."""
     if name not in OPTIMIZERS:
         raise unknown("optimizer", name, OPTIMIZERS)
     if x0 is not None and not space.contains(x0):
         raise UserError("--warm-start: the base controller's P lies outside the bounds; widen them")
+    if name == "bo" and bo_profile == "trust":
+        from .trust import TrustRegionBO
+
+        return TrustRegionBO(space, seed, initial, q=parallel, x0=x0)
     if name == "bo":
+        if parallel > 1:
+            raise UserError(
+                f"--parallel {parallel}: BO profile {bo_profile} proposes one point at a time; "
+                f"use --bo-profile {COLD_BO_PROFILE}"
+            )
         return BayesOpt(space, seed, initial, bo_profile, x0, reference_cost=reference_cost, calls=calls)
     if name == "random":
-        return RandomSearch(space, seed, x0=x0)
+        return RandomSearch(space, seed, batch=max(10, parallel), x0=x0)
     return CMAES(space, seed, x0)
 
 

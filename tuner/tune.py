@@ -9,7 +9,8 @@ Files in the output folder:
 - ``best.toml``: the best controller so far, a params file ``lcv run`` / ``lcv up`` accept as is.
 - ``summary.json``: best cost, timing split (optimizer vs episodes), where things are.
 
-BO also scores the base controller once (not a trial): its cost sets the GP's cost cap.
+A warm-started BO also scores the base controller once (not a trial): its cost sets the GP's
+cost cap. A cold tune evaluates only what its optimizer proposes; its cap comes from its own costs.
 """
 
 from __future__ import annotations
@@ -119,8 +120,10 @@ def settings(
     seed: int,
     bo_profile: str,
     warm_start: bool,
+    parallel: int = 1,
 ) -> dict:
     return {
+        **({"parallel": parallel} if parallel > 1 else {}),
         "task": task.id,
         "optimizer": optimizer,
         "bo_profile": bo_profile,
@@ -147,17 +150,22 @@ def tune(
     initial: int,
     seed: int,
     order: str,
-    bo_profile: str = optimizers.DEFAULT_BO_PROFILE,
+    bo_profile: str = optimizers.AUTO,
     resume: bool = False,
     show_progress: bool = True,
     warm_start: bool = False,
+    parallel: int = 1,
 ) -> dict:
-    """Run (or resume) a tune; returns the summary dict (also written to summary.json)."""
+    """Run (or resume) a tune; returns the summary dict (also written to summary.json).
+    ``parallel``: points proposed per round after the initial design, evaluated together."""
     if task.cost is None:
         raise UserError(f"task '{task.id}' has no cost to tune")
     optimizers.check_budget(optimizer, calls, initial)
+    if parallel < 1:
+        raise UserError(f"--parallel must be at least 1, got {parallel}")
+    bo_profile = optimizers.bo_profile_for(bo_profile, warm_start)
     out.mkdir(parents=True, exist_ok=True)
-    conf = settings(task, space, optimizer, evaluator, order, calls, initial, seed, bo_profile, warm_start)
+    conf = settings(task, space, optimizer, evaluator, order, calls, initial, seed, bo_profile, warm_start, parallel)
     conf_path, trials_path = out / "tune.json", out / TRIALS
     if resume:
         if not conf_path.exists():
@@ -179,7 +187,8 @@ def tune(
 
     state = TuneState(trials=read_trials(trials_path))
     t = time.perf_counter()
-    reference = evaluator.evaluate(space.base.P_array[None])[0].cost if optimizer == "bo" else None
+    warm_bo = optimizer == "bo" and warm_start and bo_profile != "trust"
+    reference = evaluator.evaluate(space.base.P_array[None])[0].cost if warm_bo else None
     state.episode_s += time.perf_counter() - t
     opt = optimizers.make(
         optimizer,
@@ -190,6 +199,7 @@ def tune(
         x0=space.from_P(space.base.P) if warm_start else None,
         reference_cost=reference,
         calls=calls,
+        parallel=parallel,
     )
     t0 = time.perf_counter()
     if state.trials:
