@@ -366,7 +366,9 @@ def test_odometry_poses_an_occlusion_the_estop_and_a_killed_agent_over_dds(tmp_p
     occluded = [c for c in r0 if t0 + 1.0 + 0.2 + 0.5 + 0.2 <= c["t"] < t0 + 2.0]  # mocap + agent stale
     assert occluded and not any(moving(c) for c in occluded)
     r1_after = [c for c in log if c["robot"] == "r1" and c["t"] > t_kill]
-    assert r1_after and not any(moving(c) for c in r1_after), r1_after[:3]  # the node process's zeros
+    in_flight = [c for c in r1_after if moving(c)]  # sent before the kill, still in the pipe or on DDS
+    assert not [c for c in in_flight if c["t"] > t_kill + 0.1], in_flight
+    assert r1_after and not moving(r1_after[-1])  # the node process's zeros last
     result = json.loads((out / "result.json").read_text())
     assert result["pose_rejected"]["r0"].get("lost", 0) > 0, result["pose_rejected"]
     (e,) = result["estops"]

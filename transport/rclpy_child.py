@@ -10,7 +10,9 @@ Protocol: one JSON object per line. In (stdin):
   Q's ``reliability`` / ``durability`` / ``depth`` may be "auto": taken from the topic's
   subscriber, which is waited for (the publisher is made once one is seen); a subscriber of
   another type, or QoS that cannot match, is an ``error``.
-- ``{"op": "send", "id": k, "msg": M}``: publish M on publisher k.
+- ``{"op": "send", "id": k, "msg": M, "t": s}``: publish M on publisher k; a velocity sent at
+  monotonic time ``t`` (this machine's clock, the parent's) older than the publisher's
+  ``zero_after_s`` when read is dropped, so a backlog is never replayed to a robot.
 - ``{"op": "sub", "id": k, "topic": t, "type": T, "qos": Q}``: a subscription (no "auto").
 - ``{"op": "graph", "topic": t}``: who publishes and subscribes to t, with their QoS.
 - ``{"op": "close"}``: zero every velocity publisher, then exit.
@@ -242,9 +244,12 @@ class Child:
         if entry is None:
             return
         pub, kind = entry[0], entry[1]
-        msg = self.to_ros(kind, req["msg"])
         zero = kind in VELOCITY and not any(req["msg"].get("linear", ())) and not any(req["msg"].get("angular", ()))
-        pub.publish(msg)
+        sent_at = req.get("t")
+        if kind in VELOCITY and not zero and isinstance(sent_at, (int, float)) and entry[2] > 0:
+            if time.monotonic() - sent_at > entry[2]:  # queued behind a slow read: its time is past
+                return
+        pub.publish(self.to_ros(kind, req["msg"]))
         with self.lock:
             entry[3], entry[4] = time.monotonic(), zero
 

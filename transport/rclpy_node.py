@@ -253,7 +253,8 @@ class RosNode:
         return pid in self.publishers
 
     def send(self, pid: int, msg: dict) -> None:
-        self._send({"op": "send", "id": pid, "msg": msg})
+        """Publish msg; stamped with this moment (monotonic) so the child drops it if it reads it late."""
+        self._send({"op": "send", "id": pid, "msg": msg, "t": time.monotonic()})
 
     def subscribe(self, topic: str, kind: str, callback: Callable[[dict, float], None], qos: dict | None = None) -> int:
         """``callback(message, receive time [s, monotonic])`` on the reader thread, for checked messages."""

@@ -114,7 +114,6 @@ class Endpoint:
     def take(self, linear, angular, now: float, seq: int | None = None, stamp_ns: int | None = None) -> None:
         self.base.receive(linear, angular, now)
         self.count += 1
-        self.zeros += not any(linear) and not any(angular)
         self.last = {
             "t": now,
             "robot": self.base.spec.id,
@@ -123,6 +122,7 @@ class Endpoint:
             "linear": list(linear),
             "angular": list(angular),
         }
+        self.zeros += not moving(self.last)
         self.received.append(self.last)
 
     def publish_pose(self, frame: BodyFrame) -> None:
