@@ -127,3 +127,24 @@ def batch_positions(task, order: str, seed: int, steps: int, controller=None, sw
     controller = controller or task.preset
     r = run(task, controller, *spawns(task, [seed]), order=order, steps=steps, record=True, switches=switches)
     return r.pos[:, 0]
+
+
+def lab_swarm(inv, out: Path, duration_s: float = 30.0):
+    """A real-time swarm of ``inv``'s robots against the lab in a box (world, agents and the lab
+    process), with the inventory resolved into ``out``; the world runs ``duration_s`` at most.
+    Use it as a context manager; the lab writes lab.json and lab-commands.jsonl into ``out``."""
+    from lcv import tasks
+    from lcv.deploy import lab
+    from lcv.deploy.local import LocalSwarm
+
+    resolved = str(lab.write_resolved(inv, out))
+    return LocalSwarm(
+        tasks.make(inv.task, inv.scenario),
+        ids=inv.ids,
+        realtime=True,
+        log_dir=out / "logs",
+        world_args=("--inventory", resolved, "--duration", str(duration_s), "--out", str(out)),
+        agent_args=("--inventory", resolved),
+        say=lambda *a, **k: None,
+        sidecars=(("lab", ["lcv.world.lab", "--inventory", resolved, "--out", str(out)], out / "lab.ready"),),
+    )

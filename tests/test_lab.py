@@ -16,9 +16,8 @@ import pytest
 from lcv import inventory, tasks
 from lcv.deploy import lab
 from lcv.deploy.estop import set_estop
-from lcv.deploy.local import LocalSwarm
 from lcv.inventory import LabEvent
-from tests.helpers import run_cli
+from tests.helpers import lab_swarm, run_cli
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "lab.toml"
 STALE_S = 0.5  # the agents' stale_s (their default) = the lab bases' own command timeout
@@ -74,19 +73,7 @@ def test_occlusion_freeze_jump_estop_and_a_killed_agent(tmp_path):
     )
     inv = lab.resolve(replace(inv, lab_sim=replace(inv.lab_sim, events=events)), lab_sim=True)
     out = tmp_path / "run"
-    resolved = lab.write_resolved(inv, out)
-    task = tasks.make("antipodal-lab", {})
-    swarm = LocalSwarm(
-        task,
-        ids=inv.ids,
-        realtime=True,
-        log_dir=out / "logs",
-        world_args=("--inventory", str(resolved), "--duration", "30", "--out", str(out)),
-        agent_args=("--inventory", str(resolved)),
-        say=lambda *a, **k: None,
-        sidecars=(("lab", ["lcv.world.lab", "--inventory", str(resolved), "--out", str(out)], out / "lab.ready"),),
-    )
-    with swarm:
+    with lab_swarm(inv, out) as swarm:
         deadline = time.monotonic() + 30
         while not commands(out) or not any(moving(c) for c in commands(out)):
             assert time.monotonic() < deadline, "the robots never moved"

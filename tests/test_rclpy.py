@@ -24,12 +24,11 @@ import pytest
 from lcv import inventory, tasks, wire
 from lcv.deploy import lab
 from lcv.deploy.estop import set_estop
-from lcv.deploy.local import LocalSwarm
 from lcv.errors import ConfigError, WireError
 from lcv.inventory import DriverSpec, LabEvent
 from lcv.transport.rclpy_node import RosNode, check_message
 from lcv.world.realtime import estop_intervals
-from tests.helpers import run_cli
+from tests.helpers import lab_swarm, run_cli
 
 WHEELS = platform.machine() == "x86_64" and sys.version_info[:2] in ((3, 11), (3, 12))
 rclpy_here = pytest.mark.skipif(not WHEELS, reason="rclpy's PyPI wheels exist for x86_64 CPython 3.11 and 3.12 only")
@@ -327,18 +326,7 @@ def test_odometry_poses_an_occlusion_the_estop_and_a_killed_agent_over_dds(tmp_p
     events = (LabEvent(at_s=1.0, robot="r0", kind="occlude", for_s=1.0),)
     inv = lab.resolve(replace(inv, lab_sim=replace(inv.lab_sim, events=events)), lab_sim=True)
     out = tmp_path / "run"
-    resolved = lab.write_resolved(inv, out)
-    swarm = LocalSwarm(
-        tasks.make("antipodal-lab", {}),
-        ids=inv.ids,
-        realtime=True,
-        log_dir=out / "logs",
-        world_args=("--inventory", str(resolved), "--duration", "30", "--out", str(out)),
-        agent_args=("--inventory", str(resolved)),
-        say=lambda *a, **k: None,
-        sidecars=(("lab", ["lcv.world.lab", "--inventory", str(resolved), "--out", str(out)], out / "lab.ready"),),
-    )
-    with swarm:
+    with lab_swarm(inv, out) as swarm:
         wait_for(lambda: any(moving(c) for c in lab_commands(out)), 40, "the robots moving")
         t0 = next(c["t"] for c in lab_commands(out) if moving(c))  # the lab times its events from here
         wait_for(lambda: time.monotonic() >= t0 + 4.0, 10, "4 s into the swap")
