@@ -26,3 +26,26 @@ def _stop_batch_workers():
     """The batch engine's worker processes are started on first use; stop them at the end."""
     yield
     shutdown_workers()
+
+
+@pytest.fixture(autouse=True)
+def _share_the_machine(request, tmp_path_factory):
+    """A test marked ``alone`` (it asserts a latency of real processes) runs with no other test of
+    this run beside it: it holds ``machine.lock`` exclusively, which every other test holds
+    shared, in the folder the run's workers share. ``gate.lock`` keeps the others from taking the
+    machine again while an ``alone`` test waits for it."""
+    import fcntl
+
+    base = tmp_path_factory.getbasetemp()
+    folder = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    alone = request.node.get_closest_marker("alone") is not None
+    with open(folder / "gate.lock", "a") as gate, open(folder / "machine.lock", "a") as machine:
+        fcntl.flock(gate, fcntl.LOCK_EX)
+        fcntl.flock(machine, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
+        if not alone:
+            fcntl.flock(gate, fcntl.LOCK_UN)
+        try:
+            yield
+        finally:
+            fcntl.flock(machine, fcntl.LOCK_UN)
+            fcntl.flock(gate, fcntl.LOCK_UN)

@@ -230,6 +230,7 @@ def test_the_driver_takes_the_subscribers_qos_says_when_it_cannot_match_and_chec
 
 @rclpy_here
 @pytest.mark.slow
+@pytest.mark.alone
 def test_a_killed_agent_process_leaves_its_robot_node_a_zero_within_milliseconds(tmp_path):
     """The driver's node process zeroes the robot when its parent dies (the pipe closes), so a
     SIGKILLed agent leaves its robot stopped without waiting for the robot's own timeout."""
@@ -318,6 +319,7 @@ def test_the_hardware_swap_over_dds_with_rclpy_robot_nodes(tmp_path):
 
 @rclpy_here
 @pytest.mark.slow
+@pytest.mark.alone
 def test_odometry_poses_an_occlusion_the_estop_and_a_killed_agent_over_dds(tmp_path):
     """Odometry per robot as the pose source; r0's odometry stops for a second (its robot stops,
     then resumes); the e-stop mid-swap reaches both robot nodes as zero within 20 ms of its send
@@ -396,6 +398,7 @@ def jazzy_python() -> str:
 @rclpy_here
 @pytest.mark.parametrize("driver_on", ["jazzy", "kilted"])
 @pytest.mark.slow
+@pytest.mark.alone
 def test_the_driver_on_one_distribution_drives_a_robot_node_on_the_other(jazzy_python, driver_on):
     from lcv.agent.drivers import RclpyTwist
 
