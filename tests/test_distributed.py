@@ -194,6 +194,7 @@ def test_bad_controller_in_a_run_request_is_refused_cleanly(tmp_path):
         assert swarm.run_episode(steps=5).ok
 
 
+@pytest.mark.alone  # robots must cover a distance in a window of wall time
 @pytest.mark.parametrize("sensing", ["robots", "world"])
 def test_realtime_episode_moves_robots_and_zeroes_on_estop(tmp_path, sensing):
     """Robots hearing each other (the default) or the world sending one snapshot per tick: every

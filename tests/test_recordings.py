@@ -20,6 +20,7 @@ from tests.helpers import run_cli
 pytestmark = pytest.mark.slow
 
 
+@pytest.mark.alone  # a recorder must hear a replay in a window of wall time
 def test_record_a_swarm_then_replay_its_poses(tmp_path):
     task = tasks.get("antipodal")
     first, second = tmp_path / "first", tmp_path / "second"
