@@ -216,9 +216,11 @@ class RosNode:
             log.warning("ROS 2 node %s: %s", self.name, ev.get("message"))
         elif kind == "waiting":
             log.warning("ROS 2 node %s: no subscriber on %s yet: waiting for one", self.name, ev.get("topic"))
-        elif kind in ("graph", "sub"):
+        elif kind == "graph":
             with self._lock:
                 self._replies.setdefault(kind, []).append(ev)
+        elif kind == "sub":
+            pass  # the subscription exists: nothing waits for it
         else:
             raise WireError(f"unknown event {kind!r}")
 

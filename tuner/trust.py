@@ -32,7 +32,6 @@ SUCCESS_TOL = 3
 FAILURE_TOL = 4  # rounds without improvement before the box halves (TuRBO's max(4, d) / q is for longer budgets)
 CAP_FACTOR = 1.5
 CANDIDATES = 1024  # a power of 2: Sobol points balanced; 2048 were no better on seeds 100-109
-ACQUISITION = "thompson"
 EXTRA_DESIGNS = 2
 FLAT_TOL, FLAT_COUNT = 0.01, 3  # a plateau: this many costs within 1 % of the best
 KERNEL_ITERATIONS = 50
@@ -176,13 +175,6 @@ class TrustRegionBO:
         mask = rng.uniform(size=cands.shape) <= min(1.0, 20.0 / self.d)  # perturb ~20 dimensions
         mask[np.arange(len(mask)), rng.integers(self.d, size=len(mask))] = True
         cands = np.where(mask, cands, centre)
-        if ACQUISITION == "ei" and n == 1:
-            from scipy.stats import norm
-
-            mu, sd = gp.predict(cands, return_std=True)
-            z = (v.min() - mu) / np.maximum(sd, 1e-12)
-            ei = (v.min() - mu) * norm.cdf(z) + sd * norm.pdf(z)
-            return cands[[int(np.argmax(ei))]]
         samples = posterior_samples(gp, cands, n, rng)  # (CANDIDATES, n)
         chosen: list[int] = []
         for j in range(n):
