@@ -58,6 +58,57 @@ def pick_endpoint() -> str:
             return free_endpoint(host)
 
 
+def spawn_logged(name: str, argv: list[str], log_dir: Path, python: str = sys.executable) -> subprocess.Popen:
+    """``python -m ARGV`` in a process group of its own, its output appended to LOG_DIR/NAME.log."""
+    log_dir.mkdir(parents=True, exist_ok=True)
+    log = open(log_dir / f"{name}.log", "ab")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [python, "-m", *argv], stdin=subprocess.DEVNULL, stdout=log, stderr=log, start_new_session=True, env=env
+    )
+    log.close()
+    return proc
+
+
+def start_serving(name: str, argv: list[str], ready: Path, log_dir: Path, deadline: float) -> subprocess.Popen:
+    """Start a process that writes ``ready`` once it serves (the lab in a box) and wait for that
+    file; an EpisodeError with its last words if it exits first or ``deadline`` passes."""
+    ready.unlink(missing_ok=True)
+    proc = spawn_logged(name, [*argv, "--ready", str(ready), "--parent-pid", str(os.getpid())], log_dir)
+    while not ready.exists():
+        if proc.poll() is not None:
+            tail = (log_dir / f"{name}.log").read_text(errors="replace").strip().splitlines()[-3:]
+            raise EpisodeError(f"{name} exited with code {proc.returncode} while starting: " + " | ".join(tail))
+        if time.monotonic() > deadline:
+            stop_groups([proc])
+            raise EpisodeError(f"{name} did not start in time; see {log_dir / (name + '.log')}")
+        time.sleep(0.05)
+    return proc
+
+
+def stop_groups(procs: list[subprocess.Popen]) -> None:
+    """SIGTERM each process's group, then SIGKILL the groups still there after GRACE_S."""
+    for proc in procs:
+        _signal_group(proc, signal.SIGTERM)
+    deadline = time.monotonic() + GRACE_S
+    for proc in procs:
+        try:
+            proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            pass
+    for proc in procs:
+        if proc.poll() is None:
+            _signal_group(proc, signal.SIGKILL)
+            proc.wait(timeout=5)
+
+
+def _signal_group(proc: subprocess.Popen, sig) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        pass
+
+
 class LocalSwarm:
     """A world and its agents as processes on this machine (a context manager)."""
 
@@ -118,13 +169,7 @@ class LocalSwarm:
 
     # --- processes --------------------------------------------------------------------------------
     def _spawn(self, name: str, argv: list[str], python: str = sys.executable) -> subprocess.Popen:
-        self.log_dir.mkdir(parents=True, exist_ok=True)
-        log = open(self.log_dir / f"{name}.log", "ab")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        proc = subprocess.Popen(
-            [python, "-m", *argv], stdin=subprocess.DEVNULL, stdout=log, stderr=log, start_new_session=True, env=env
-        )
-        log.close()
+        proc = spawn_logged(name, argv, self.log_dir, python)
         self.procs[name] = proc
         return proc
 
@@ -189,11 +234,7 @@ class LocalSwarm:
 
     def kill(self, name: str, sig=signal.SIGKILL) -> None:
         """Send a signal to one process's group (tests use this to kill a robot)."""
-        proc = self.procs[name]
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            pass
+        _signal_group(self.procs[name], sig)
 
     def start(self, timeout_s: float = 60.0) -> LocalSwarm:
         t0 = time.monotonic()
@@ -236,15 +277,7 @@ class LocalSwarm:
         return self
 
     def _start_sidecar(self, name: str, argv: list[str], ready: Path, deadline: float) -> None:
-        ready.unlink(missing_ok=True)
-        proc = self._spawn(name, [*argv, "--ready", str(ready), "--parent-pid", str(os.getpid())])
-        while not ready.exists():
-            if proc.poll() is not None:
-                tail = (self.log_dir / f"{name}.log").read_text(errors="replace").strip().splitlines()[-3:]
-                raise EpisodeError(f"{name} exited with code {proc.returncode} while starting: " + " | ".join(tail))
-            if time.monotonic() > deadline:
-                raise EpisodeError(f"{name} did not start in time; see {self.log_dir / (name + '.log')}")
-            time.sleep(0.05)
+        self.procs[name] = start_serving(name, argv, ready, self.log_dir, deadline)
         self.say(f"swarm {self.swarm}: {name} up")
 
     def _connect(self, deadline: float) -> Bus:
@@ -317,19 +350,8 @@ class LocalSwarm:
                 self.bus = None
         sidecars = {name for name, _, _ in self.sidecars}
         # the swarm first (its drivers send zero on the way out), then what plays the lab
-        for group in ([n for n in self.procs if n not in sidecars], [n for n in self.procs if n in sidecars]):
-            for name in group:
-                self.kill(name, signal.SIGTERM)
-            deadline = time.monotonic() + GRACE_S
-            for name in group:
-                try:
-                    self.procs[name].wait(timeout=max(0.0, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    pass
-            for name in group:
-                if self.procs[name].poll() is None:
-                    self.kill(name, signal.SIGKILL)
-                    self.procs[name].wait(timeout=5)
+        stop_groups([p for n, p in self.procs.items() if n not in sidecars])
+        stop_groups([p for n, p in self.procs.items() if n in sidecars])
         if self._claim is not None:  # never another launcher's: only the folder this one holds
             release_swarm(self.swarm, self._claim)  # the registry entry, throwaway keys
             self._claim = None

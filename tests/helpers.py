@@ -129,10 +129,11 @@ def batch_positions(task, order: str, seed: int, steps: int, controller=None, sw
     return r.pos[:, 0]
 
 
-def lab_swarm(inv, out: Path, duration_s: float = 30.0):
+def lab_swarm(inv, out: Path, duration_s: float = 30.0, world_args: tuple = ()):
     """A real-time swarm of ``inv``'s robots against the lab in a box (world, agents and the lab
-    process), with the inventory resolved into ``out``; the world runs ``duration_s`` at most.
-    Use it as a context manager; the lab writes lab.json and lab-commands.jsonl into ``out``."""
+    process), with the inventory resolved into ``out``; the world runs ``duration_s`` at most
+    (``world_args``: more of the world's flags). Use it as a context manager; the lab writes
+    lab.json and lab-commands.jsonl into ``out``."""
     from lcv import tasks
     from lcv.deploy import lab
     from lcv.deploy.local import LocalSwarm
@@ -143,7 +144,7 @@ def lab_swarm(inv, out: Path, duration_s: float = 30.0):
         ids=inv.ids,
         realtime=True,
         log_dir=out / "logs",
-        world_args=("--inventory", resolved, "--duration", str(duration_s), "--out", str(out)),
+        world_args=("--inventory", resolved, "--duration", str(duration_s), "--out", str(out), *world_args),
         agent_args=("--inventory", resolved),
         say=lambda *a, **k: None,
         sidecars=(("lab", ["lcv.world.lab", "--inventory", resolved, "--out", str(out)], out / "lab.ready"),),

@@ -37,6 +37,7 @@ def test_defaults_are_the_papers_values():
         "start_radius_m": 10.0,
         "goal_radius_m": 10.0,
         "goal_tolerance_m": 0.25,
+        "leg": "out",
         "arena_m": 12.0,
         "robot_radius_m": 0.0,
         "geofence": False,
@@ -320,3 +321,11 @@ def test_up_flocking_with_8_robots_runs_through_8_processes(tmp_path):
     assert d["scenario"]["robots"] == 8 and d["steps"] == 40 and d["engine"] == "distributed"
     assert len(list((tmp_path / "up" / "logs").glob("r*.log"))) == 8
     assert "flocking-v0: lockstep through robot processes, sequential order, 40 ticks" in r.stdout
+
+
+def test_the_back_leg_of_the_swap_leads_every_robot_to_its_start():
+    out, back = tasks.make("antipodal-lab", {}), tasks.make("antipodal-lab", {"leg": "back"})
+    starts, _ = back.spawn(np.random.default_rng(0))
+    assert np.array_equal(back.goals, starts) and np.array_equal(out.goals, [[0.5, 0.0], [-0.5, 0.0]])
+    with pytest.raises(ConfigError, match="leg = 'sideways': choose one of out, back"):
+        tasks.make("antipodal-lab", {"leg": "sideways"})

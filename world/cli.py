@@ -87,6 +87,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "(a task with goals; a lab run ends so when the swap is done)",
     )
     p.add_argument(
+        "--start-within",
+        type=float,
+        metavar="M",
+        help="real time, motion capture: start only once every robot is within M metres of its start "
+        "and still (a lab tune's episodes); else fail after --wait",
+    )
+    p.add_argument(
         "--wait",
         type=float,
         default=30.0,
@@ -227,7 +234,7 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag, secured: bool = Fals
         sensing=args.sensing,
     )
     announce_ready(bus, args.swarm)
-    world.wait_for_robots(stop, args.wait)
+    world.wait_for_robots(stop, args.wait, start_within_m=args.start_within)
     log.info("world streaming %s at %.1f Hz for %s", task.id, rate, ", ".join(ids))
     recorder = None
     if args.out:

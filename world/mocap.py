@@ -334,6 +334,11 @@ class MocapSource:
     def close(self) -> None:
         self.reader.close()
 
+    def position(self, rid: str) -> np.ndarray | None:
+        """Robot ``rid``'s last measured position (2,) [m] in the task frame (None: none yet)."""
+        pos = self.tracks[rid].pos
+        return None if pos is None else pos.copy()
+
     def ready(self) -> list[str]:
         """Robots without a fresh, plausible pose (an episode starts only when this is empty)."""
         return [rid for rid, v in self.verdicts().items() if v != "ok"]

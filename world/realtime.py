@@ -31,6 +31,8 @@ from lcv.transport import Bus, StopFlag, WarnOnce, decode_or_warn
 from .tick import SPEED_SLACK, WorldState
 
 log = logging.getLogger("lcv.world")
+#: a robot that moved less than this between two checks (0.3 s apart) is still [m]
+STILL_M = 0.005
 
 
 class PoseSource(Protocol):
@@ -161,26 +163,57 @@ class RealtimeWorld:
         if r is not None and r.episode == self.episode and r.error is None and self.keys.speaks_for(key, r.id):
             self.ready.add(r.id)
 
-    def wait_for_robots(self, stop: StopFlag, timeout_s: float) -> list[str]:
+    def wait_for_robots(self, stop: StopFlag, timeout_s: float, start_within_m: float | None = None) -> list[str]:
         """Announce the episode until every robot is ready (or timeout); the ids still missing.
-        Robots that join later are welcome: real time does not need everyone."""
+        Robots that join later are welcome: real time does not need everyone. With
+        ``start_within_m`` (measured poses), every robot must also be that close to its start (the
+        world's initial pose) and still: moved less than STILL_M since the check before."""
         deadline = time.monotonic() + timeout_s
         unposed: list[str] = []
+        away: list[str] = []
+        before: dict[str, np.ndarray] = {}
         while not stop.is_set() and time.monotonic() < deadline:
             self.announce()
             self._answer_status(None)
             unposed = self.source.ready() if hasattr(self.source, "ready") else []
-            if self.ready >= set(self.ids) and not unposed:
+            if not unposed and start_within_m is not None:
+                away, before = self._away_from_start(start_within_m, before)
+            if self.ready >= set(self.ids) and not unposed and not away:
                 return []
             stop.wait(0.3)
         if unposed:  # real robots: no episode starts until every robot has a fresh, plausible pose
             raise EpisodeError(
                 f"no fresh, plausible pose after {timeout_s:g} s for {', '.join(unposed)} (is each rigid body tracked?)"
             )
+        if away:
+            raise EpisodeError(f"not at the start after {timeout_s:g} s: {'; '.join(away)}")
         missing = [r for r in self.ids if r not in self.ready]
         if missing:
             log.warning("starting without %s (not ready after %.0f s)", ", ".join(missing), timeout_s)
         return missing
+
+    def _away_from_start(
+        self, within_m: float, before: dict[str, np.ndarray]
+    ) -> tuple[list[str], dict[str, np.ndarray]]:
+        """Robots whose measured pose is farther than ``within_m`` from their start or that moved
+        STILL_M or more since ``before`` (the poses of the last check), each with why; and the
+        poses now. A pose source without measured poses has every robot where it starts."""
+        where = getattr(self.source, "position", None)
+        if where is None:
+            return [], before
+        away, now = [], {}
+        for i, rid in enumerate(self.ids):
+            pos, start = where(rid), self.state.pos[0, i]
+            if pos is None:
+                away.append(f"{rid} has no pose")
+                continue
+            now[rid] = pos
+            off = float(np.hypot(*(pos - start)))
+            if off > within_m:
+                away.append(f"{rid} is {off:.3f} m from its start ({start[0]:g}, {start[1]:g}), allowed {within_m:g} m")
+            elif rid not in before or float(np.hypot(*(pos - before[rid]))) >= STILL_M:
+                away.append(f"{rid} is moving")
+        return away, now
 
     def _on_command(self, key: str, payload: bytes) -> None:
         """A robot's latest command, if it is one: from the robot its key names, of this episode,

@@ -103,6 +103,14 @@ def antipodal_params(
         Param(
             "goal_tolerance_m", float, goal_tolerance_m, "a robot this close to its goal stops [m]", above=0.0, high=1e5
         ),
+        Param(
+            "leg",
+            str,
+            "out",
+            "out: to the antipodal goals; back: every goal is its robot's start (how a lab tune "
+            "brings the robots home between episodes)",
+            choices=("out", "back"),
+        ),
     )
     return common_params(
         robots,
@@ -120,7 +128,7 @@ def antipodal_params(
 def build(defn: TaskDef, s: Scenario, preset_file: str = "antipodal.toml") -> Task:
     starts = circle_starts(int(s["robots"]), float(s["start_radius_m"]))
     f = float(s["goal_radius_m"]) / float(s["start_radius_m"])
-    goals = tuple((-x * f + 0.0, -y * f + 0.0) for x, y in starts)
+    goals = tuple(starts) if s["leg"] == "back" else tuple((-x * f + 0.0, -y * f + 0.0) for x, y in starts)
     tol = float(s["goal_tolerance_m"])
     return Task(
         **common_fields(defn, s),
