@@ -11,7 +11,7 @@ differences of P, not of luck. Two engines behind one interface:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -26,7 +26,9 @@ from .episodes import result_from_reply
 @dataclass
 class Evaluation:
     """cost: mean over episodes; cost_std; costs (E,); terms: mean per term; metrics of the
-    first episode; eval_s: wall time spent on this candidate's episodes."""
+    first episode; eval_s: wall time spent on this candidate's episodes. failed: why the
+    candidate could not be scored (its cost is then NaN and no optimizer hears of it); extra:
+    what the trial log keeps beside (a lab's sim cost, its folders, robot time)."""
 
     cost: float
     cost_std: float
@@ -34,6 +36,8 @@ class Evaluation:
     terms: dict[str, float]
     metrics: dict
     eval_s: float
+    failed: str | None = None
+    extra: dict = field(default_factory=dict)
 
 
 class Evaluator(Protocol):

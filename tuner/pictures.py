@@ -156,3 +156,32 @@ def convergence_png(
     fig.tight_layout()
     fig.savefig(path)
     return path
+
+
+def sim_to_real_png(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
+    """Each evaluated P of a lab tune: its cost on the lab (y) against its cost in the batch engine
+    (x), numbered by trial, with the line lab = sim; failed trials sit on the x axis as red
+    crosses (they have no lab cost). rows: {"trial", "sim_cost", "lab_cost" (None: failed)}."""
+    path = Path(path)
+    fig = Figure(figsize=(5.6, 5.0), dpi=110)
+    ax = fig.subplots()
+    scored = [r for r in rows if r["lab_cost"] is not None]
+    failed = [r for r in rows if r["lab_cost"] is None]
+    values = [r["sim_cost"] for r in rows] + [r["lab_cost"] for r in scored]
+    lo, hi = min(values), max(values)
+    ax.plot([lo, hi], [lo, hi], "--", color="grey", lw=0.8, label="lab = sim")
+    ax.plot([r["sim_cost"] for r in scored], [r["lab_cost"] for r in scored], "o", color="tab:blue", label="trial")
+    for r in scored:
+        ax.annotate(
+            str(r["trial"]), (r["sim_cost"], r["lab_cost"]), fontsize=7, xytext=(3, 3), textcoords="offset points"
+        )
+    if failed:
+        ax.plot([r["sim_cost"] for r in failed], [lo] * len(failed), "x", color="tab:red", label="failed on the lab")
+    ax.set_xlabel("cost in the batch engine (sim)")
+    ax.set_ylabel("cost on the lab (motion capture)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, lw=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path

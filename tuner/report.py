@@ -21,7 +21,7 @@ from lcv.files import human, write_json, write_text_atomic
 from .episodes import batch_episode
 from .histogram import histogram_png
 from .montecarlo import montecarlo
-from .pictures import convergence_png, trajectory_png
+from .pictures import convergence_png, sim_to_real_png, trajectory_png
 from .tune import TRIALS, read_trials
 
 
@@ -31,9 +31,25 @@ def load_run(d: Path) -> dict:
         raise UserError(f"{d}: not a tune folder (no tune.json)")
     conf = json.loads(conf_path.read_text())
     trials = read_trials(d / TRIALS)
-    if not trials:
-        raise UserError(f"{d}: the tune has no trials yet")
-    return {"dir": d, "conf": conf, "costs": [t["cost"] for t in trials], "best": min(trials, key=lambda t: t["cost"])}
+    scored = [t for t in trials if not t.get("failed")]
+    if not scored:
+        raise UserError(f"{d}: the tune has no trial with a cost yet")
+    return {
+        "dir": d,
+        "conf": conf,
+        "trials": trials,
+        "costs": [t["cost"] for t in scored],
+        "best": min(scored, key=lambda t: t["cost"]),
+    }
+
+
+def sim_to_real(run: dict) -> list[dict]:
+    """A lab tune's trials: the cost on the lab (None: failed, with why) beside the batch engine's."""
+    return [
+        {"trial": t["trial"], "lab_cost": t["cost"], "sim_cost": t["sim_cost"], "failed": t.get("failed")}
+        for t in run["trials"]
+        if "sim_cost" in t
+    ]
 
 
 def report(dirs: list[Path], out: Path, mc_trials: int = 2000, mc_low: float = -1.0, mc_high: float = 1.0) -> dict:
@@ -101,6 +117,11 @@ def report(dirs: list[Path], out: Path, mc_trials: int = 2000, mc_low: float = -
         )
         summary["montecarlo"] = {k: mc[k] for k in ("trials", "low", "high", "min", "median", "percentiles")}
         summary["tuned_beats_all_random"] = bool(overall["best"]["cost"] < mc["min"])
+    labs = [(r, sim_to_real(r)) for r in runs if r["conf"]["engine"] == "lab"]
+    for k, (r, rows) in enumerate(labs):
+        name = "sim_to_real" if len(labs) == 1 else f"sim_to_real_{k}"
+        pictures[name] = str(sim_to_real_png(rows, out / f"{name}.png", f"{task.id}: lab against sim ({r['dir']})"))
+        summary.setdefault("sim_to_real", {})[str(r["dir"])] = rows
     summary["pictures"] = pictures
     write_json(out / "report.json", summary)
     lines = [
@@ -117,6 +138,11 @@ def report(dirs: list[Path], out: Path, mc_trials: int = 2000, mc_low: float = -
             f"  Monte Carlo {m['trials']} in [{m['low']:g}, {m['high']:g}]: min {m['min']:.3f}, "
             f"median {m['median']:.3f}"
         )
+    for d, rows in summary.get("sim_to_real", {}).items():
+        lines.append(f"  sim to real ({d}): trial, cost in the batch engine, cost on the lab")
+        for row in rows:
+            lab_cost = f"{row['lab_cost']:10.3f}" if row["lab_cost"] is not None else f"FAILED: {row['failed']}"
+            lines.append(f"    {row['trial']:4d} {row['sim_cost']:10.3f}  {lab_cost}")
     write_text_atomic(out / "report.txt", "\n".join(lines) + "\n")
     summary["text"] = lines
     return summary

@@ -70,6 +70,20 @@ def full_space(base: Controller, low: float, high: float) -> Space:
     )
 
 
+def relative_space(base: Controller, fraction: float) -> Space:
+    """Every nonzero entry p of the base controller's P, within p -/+ fraction |p| (the zeros stay
+    zero): a tune around a P that is known to work, e.g. on robots."""
+    if not (np.isfinite(fraction) and 0 < fraction):
+        raise UserError(f"--bounds-relative must be a positive number, got {fraction:g}")
+    P = np.asarray(base.P, dtype=float)
+    index = np.argwhere(P != 0)
+    if not len(index):
+        raise UserError("--bounds-relative: the base controller's P is all zeros; give --bounds")
+    p = P[index[:, 0], index[:, 1]]
+    names = tuple(dim_name(base.vector_names[r], base.scalar_names[c]) for r, c in index)
+    return Space(base=base, names=names, low=p - fraction * np.abs(p), high=p + fraction * np.abs(p), index=index)
+
+
 def space_from_file(base: Controller, path: str | Path) -> Space:
     """Per-entry bounds from TOML::
 

@@ -39,15 +39,22 @@ IMPROVEMENT = 1e-3  # a round improves when its best is below best - IMPROVEMENT
 
 
 class TrustRegionBO:
-    """TuRBO-1 over the space's box; ``q``: points per round after the initial design."""
+    """TuRBO-1 over the space's box; ``q``: points per round after the initial design.
+
+    Failed evaluations (a lab's e-stop, geofence, lost robot: no cost) are told as cost None: the
+    GP never sees them, a round of failures is a round without improvement, and the next samples
+    keep away from them (a candidate nearer a failed point than the best point is dropped)."""
 
     name = "bo"
+    takes_failures = True
 
     def __init__(self, space: Space, seed: int, initial: int, q: int = 1, x0=None):
         self.space, self.seed, self.initial, self.q = space, seed, initial, max(1, q)
         self.d = space.dims
         self.X: list[np.ndarray] = []  # told points in the unit cube (d,)
         self.y: list[float] = []  # their costs
+        self.failed: list[np.ndarray] = []  # points told without a cost, in the unit cube
+        self.outcomes: list[float | None] = []  # every cost told, in order; None: failed
         self._x0 = None if x0 is None else self._unit(np.asarray(x0, dtype=float))
         from scipy.stats import qmc
 
@@ -94,13 +101,19 @@ class TrustRegionBO:
         return [self._box(u) for u in out]
 
     def tell(self, xs, ys) -> None:
+        """Costs of the points asked; a cost None: that evaluation failed."""
         for x, y in zip(xs, ys):
-            self.X.append(self._unit(np.asarray(x, dtype=float)))
-            self.y.append(float(y))
+            u = self._unit(np.asarray(x, dtype=float))
+            if y is None:
+                self.failed.append(u)
+            else:
+                self.X.append(u)
+                self.y.append(float(y))
+            self.outcomes.append(None if y is None else float(y))
 
     def replay(self, xs, ys) -> None:
         self.tell(xs, ys)
-        self._designed = min(self.design_size(), len(self.y))
+        self._designed = min(self.design_size(), len(self.outcomes))
 
     # --- the trust region
     def region(self) -> float:
@@ -108,19 +121,22 @@ class TrustRegionBO:
         SUCCESS_TOL improving rounds, halves after FAILURE_TOL others; once below LENGTH_MIN (the
         region is exhausted, or the best point sits on a plateau) one round samples the whole box
         (RESTART_LENGTH), then the region starts again at LENGTH_INIT around the best point."""
-        y, first = self.y, self.design_size()
-        if len(y) <= first:
+        first = self.design_size()
+        if len(self.y) <= first:
             return LENGTH_INIT
-        length, succ, fail, best = LENGTH_INIT, 0, 0, min(y[:first])
-        for start in range(first, len(y), self.q):
-            chunk = y[start : start + self.q]
+        scored = np.cumsum([v is not None for v in self.outcomes])
+        after = int(np.searchsorted(scored, first)) + 1  # the outcomes after the design's last cost
+        rounds = self.outcomes[after:]
+        length, succ, fail, best = LENGTH_INIT, 0, 0, min(self.y[:first])
+        for start in range(0, len(rounds), self.q):
+            chunk = [v for v in rounds[start : start + self.q] if v is not None]  # failures improve nothing
             if length >= RESTART_LENGTH:  # the global round is over: a fresh region around the best
                 length = LENGTH_INIT
-            if min(chunk) < best - IMPROVEMENT * abs(best):
+            if chunk and min(chunk) < best - IMPROVEMENT * abs(best):
                 succ, fail = succ + 1, 0
             else:
                 succ, fail = 0, fail + 1
-            best = min(best, min(chunk))
+            best = min([best, *chunk])
             if succ == SUCCESS_TOL:
                 length, succ = min(2.0 * length, LENGTH_MAX), 0
             elif fail == FAILURE_TOL:
@@ -159,7 +175,7 @@ class TrustRegionBO:
             return self._thompson_here(n)
 
     def _thompson_here(self, n: int) -> np.ndarray:
-        rng = np.random.default_rng([self.seed, 3, len(self.y)])
+        rng = np.random.default_rng([self.seed, 3, len(self.y), *([len(self.failed)] if self.failed else [])])
         gp = self._gp()
         X, v = np.array(self.X), self.model_values()
         centre = X[int(np.argmin(v))]
@@ -175,7 +191,13 @@ class TrustRegionBO:
         mask = rng.uniform(size=cands.shape) <= min(1.0, 20.0 / self.d)  # perturb ~20 dimensions
         mask[np.arange(len(mask)), rng.integers(self.d, size=len(mask))] = True
         cands = np.where(mask, cands, centre)
-        samples = posterior_samples(gp, cands, n, rng)  # (CANDIDATES, n)
+        if self.failed:  # away from what failed: keep the candidates nearer the best point than any failure
+            to_best = np.linalg.norm(cands - centre, axis=1)
+            to_failed = np.min(np.linalg.norm(cands[:, None, :] - np.array(self.failed)[None], axis=2), axis=1)
+            keep = to_best < to_failed
+            if keep.sum() >= n:
+                cands = cands[keep]
+        samples = posterior_samples(gp, cands, n, rng)  # (candidates, n)
         chosen: list[int] = []
         for j in range(n):
             order = np.argsort(samples[:, j])

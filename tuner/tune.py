@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from lcv.config import controller_to_dict, dumps_controller
-from lcv.errors import UserError
+from lcv.errors import EpisodeError, UserError
 from lcv.files import json_text, write_json, write_text_atomic
 from lcv.tasks.base import Task
 
@@ -38,16 +38,35 @@ TRIALS = "trials.jsonl"
 
 @dataclass
 class TuneState:
-    trials: list[dict] = field(default_factory=list)
+    trials: list[dict] = field(default_factory=list)  # every trial, failed ones included
     optimizer_s: float = 0.0
     episode_s: float = 0.0
 
     @property
+    def scored(self) -> list[dict]:
+        """The trials with a cost (a failed one has its reason instead)."""
+        return [t for t in self.trials if not t.get("failed")]
+
+    @property
     def best(self) -> dict:
-        """The best trial so far (a ValueError before the first)."""
-        if not self.trials:
-            raise ValueError("no trial yet")
-        return min(self.trials, key=lambda t: t["cost"])
+        """The best trial so far (a ValueError before the first with a cost)."""
+        if not self.scored:
+            raise ValueError("no trial with a cost yet")
+        return min(self.scored, key=lambda t: t["cost"])
+
+    @property
+    def failures_in_a_row(self) -> int:
+        n = 0
+        for t in reversed(self.trials):
+            if not t.get("failed"):
+                break
+            n += 1
+        return n
+
+    @property
+    def spent_s(self) -> float:
+        """What the evaluations took [s] (a lab's: robot time, resets included)."""
+        return sum(t.get("robot_s", t["eval_s"]) for t in self.trials)
 
 
 def read_trials(path: Path) -> list[dict]:
@@ -137,6 +156,7 @@ def settings(
         "base_controller": controller_to_dict(space.base),
         "dimensions": {n: [float(lo), float(hi)] for n, lo, hi in zip(space.names, space.low, space.high)},
         **({"scenario": dict(task.scenario.explicit)} if task.scenario.explicit else {}),
+        **getattr(evaluator, "settings", {}),  # a lab tune's inventory and swarm
     }
 
 
@@ -155,9 +175,15 @@ def tune(
     show_progress: bool = True,
     warm_start: bool = False,
     parallel: int = 1,
+    budget_s: float | None = None,
+    max_failures: int = 3,
 ) -> dict:
     """Run (or resume) a tune; returns the summary dict (also written to summary.json).
-    ``parallel``: points proposed per round after the initial design, evaluated together."""
+    ``parallel``: points proposed per round after the initial design, evaluated together.
+    ``calls`` counts evaluations with a cost; a failed one (its reasons logged) is told to an
+    optimizer that ``takes_failures`` as cost None (the trust-region BO keeps away from it), to
+    the others not at all. The tune stops early after ``max_failures`` failures in a row or once the
+    evaluations have taken ``budget_s`` [s]."""
     if task.cost is None:
         raise UserError(f"task '{task.id}' has no cost to tune")
     optimizers.check_budget(optimizer, calls, initial)
@@ -202,47 +228,88 @@ def tune(
         parallel=parallel,
     )
     t0 = time.perf_counter()
-    if state.trials:
-        xs = [np.array([t["x"][n] for n in space.names]) for t in state.trials]
-        opt.replay(xs, [t["cost"] for t in state.trials])
+    failures = getattr(opt, "takes_failures", False)  # told as cost None; other optimizers never hear of them
+    told = state.trials if failures else state.scored
+    if told:
+        opt.replay([np.array([t["x"][n] for n in space.names]) for t in told], [t["cost"] for t in told])
         state.optimizer_s += time.perf_counter() - t0
+    one_at_a_time = getattr(evaluator, "one_at_a_time", False)
     wall0 = time.perf_counter()
-    while len(state.trials) < calls:
-        n = min(opt.batch, calls - len(state.trials))
+    stopped = None
+    while len(state.scored) < calls and stopped is None:
+        n = min(opt.batch, calls - len(state.scored))
         t = time.perf_counter()
         xs = opt.ask(n)
         state.optimizer_s += time.perf_counter() - t
+        evals = []
+        for chunk in [[x] for x in xs] if one_at_a_time else [xs]:  # one at a time: each logged at once
+            t = time.perf_counter()
+            done = evaluator.evaluate(space.to_Ps(chunk))
+            state.episode_s += time.perf_counter() - t
+            for x, ev in zip(chunk, done):
+                record = _record(len(state.trials), space, x, ev, evaluator, order, optimizer)
+                _append(trials_path, record)  # durable before the optimizer hears of it
+                state.trials.append(record)
+                if one_at_a_time and show_progress:
+                    print(trial_line(record, state, calls), file=sys.stderr, flush=True)
+            evals += done
+            stopped = _stop_reason(state, budget_s, max_failures)
+            if stopped is not None:
+                break
+        outcomes = [(x, None if ev.failed else ev.cost) for x, ev in zip(xs, evals) if failures or not ev.failed]
         t = time.perf_counter()
-        evals = evaluator.evaluate(space.to_Ps(xs))
-        state.episode_s += time.perf_counter() - t
-        for x, ev in zip(xs, evals):
-            record = {
-                "trial": len(state.trials),
-                "x": dict(zip(space.names, map(float, x))),
-                "P": space.to_P(x).tolist(),
-                "cost": ev.cost,
-                "cost_std": ev.cost_std,
-                "episode_costs": ev.costs,
-                "cost_terms": ev.terms,
-                "metrics": ev.metrics,
-                "seeds": list(evaluator.seeds),
-                "engine": evaluator.engine,
-                "order": order,
-                "optimizer": optimizer,
-                "eval_s": round(ev.eval_s, 4),
-                "time": time.time(),
-            }
-            _append(trials_path, record)  # durable before the optimizer hears of it
-            state.trials.append(record)
-        t = time.perf_counter()
-        opt.tell(xs, [ev.cost for ev in evals])
+        if outcomes:
+            opt.tell([x for x, _ in outcomes], [c for _, c in outcomes])
         state.optimizer_s += time.perf_counter() - t
-        if show_progress:
-            progress_bar(len(state.trials), calls, state.best["cost"], time.perf_counter() - wall0)
-    return finish(task, space, out, state, conf)
+        if show_progress and not one_at_a_time:
+            progress_bar(
+                len(state.scored), calls, state.best["cost"] if state.scored else None, time.perf_counter() - wall0
+            )
+    if stopped is not None and show_progress:
+        print(f"the tune stops: {stopped} (lcv tune --resume {out} goes on)", file=sys.stderr)
+    if not state.scored:
+        raise EpisodeError(f"no evaluation could be scored ({stopped or 'every one failed'}); see {trials_path}")
+    return finish(task, space, out, state, conf, stopped)
 
 
-def finish(task: Task, space: Space, out: Path, state: TuneState, conf: dict) -> dict:
+def _record(index: int, space: Space, x, ev, evaluator: Evaluator, order: str, optimizer: str) -> dict:
+    """One line of the trial log: a failed evaluation has ``failed`` (its reasons) and no cost."""
+    return {
+        "trial": index,
+        "x": dict(zip(space.names, map(float, x))),
+        "P": space.to_P(x).tolist(),
+        **({"failed": ev.failed, "cost": None} if ev.failed else {"cost": ev.cost, "cost_std": ev.cost_std}),
+        "episode_costs": ev.costs,
+        "cost_terms": ev.terms,
+        "metrics": ev.metrics,
+        **ev.extra,
+        "seeds": list(evaluator.seeds),
+        "engine": evaluator.engine,
+        "order": order,
+        "optimizer": optimizer,
+        "eval_s": round(ev.eval_s, 4),
+        "time": time.time(),
+    }
+
+
+def _stop_reason(state: TuneState, budget_s: float | None, max_failures: int) -> str | None:
+    if state.failures_in_a_row >= max_failures:
+        return f"{state.failures_in_a_row} evaluations in a row failed (--max-failures {max_failures})"
+    if budget_s is not None and state.spent_s >= budget_s:
+        return f"the budget of {budget_s / 60:g} min is spent ({state.spent_s / 60:.1f} min)"
+    return None
+
+
+def trial_line(record: dict, state: TuneState, calls: int) -> str:
+    """One line of progress per evaluation (a lab tune's, each of which takes a while)."""
+    head = f"trial {record['trial']} ({len(state.scored)}/{calls} scored, {state.spent_s / 60:.1f} min)"
+    sim = f", sim {record['sim_cost']:.3f}" if record.get("sim_cost") is not None else ""
+    if record.get("failed"):
+        return f"{head}: FAILED: {record['failed']}{sim}"
+    return f"{head}: cost {record['cost']:.3f}{sim}; best {state.best['cost']:.3f}"
+
+
+def finish(task: Task, space: Space, out: Path, state: TuneState, conf: dict, stopped: str | None = None) -> dict:
     best = state.best
     controller = space.base.with_P(best["P"])
     best_path = out / "best.toml"
@@ -267,7 +334,9 @@ def finish(task: Task, space: Space, out: Path, state: TuneState, conf: dict) ->
         "engine": conf["engine"],
         "order": conf["order"],
         "seed": conf["seed"],
-        "evaluations": len(state.trials),
+        "evaluations": len(state.scored),
+        "failed": len(state.trials) - len(state.scored),
+        **({"stopped": stopped} if stopped else {}),
         "best_cost": best["cost"],
         "best_cost_std": best["cost_std"],
         "best_trial": best["trial"],
