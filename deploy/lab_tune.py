@@ -70,6 +70,11 @@ def failure(result: dict) -> str | None:
     return "; ".join(why) or None
 
 
+def held_at_the_end(result: dict) -> bool:
+    """Whether a run ended with the e-stop still engaged (its result.json)."""
+    return any(e.get("released_at_s") is None for e in result.get("estops", []))
+
+
 class LabEvaluator:
     """Evaluations on the robots of ``inv`` (see the module docstring); a context manager that
     starts the lab in a box (``lab_sim``) and stops it. ``out``: the tune's folder; each
@@ -185,9 +190,10 @@ class LabEvaluator:
         m = result.get("metrics", {})
         err, sep, tol = m.get("final_goal_error_max_m"), m.get("min_separation_m"), self.task.goal_tolerance_m
         if err is None or err > tol:
+            off = "no robot pose" if err is None else f"a robot {err:.3f} m from its start (tolerance {tol:g} m)"
             raise EpisodeError(
-                f"the reset left a robot {err:.3f} m from its start (tolerance {tol:g} m): place the robots "
-                f"at their starts by hand, then --resume (the reset's run: {where})"
+                f"the reset left {off}: place the robots at their starts by hand, then --resume "
+                f"(the reset's run: {where})"
             )
         if sep is not None and sep < self.touch_m:
             raise EpisodeError(
@@ -230,7 +236,13 @@ class LabEvaluator:
         path = out / "result.json"
         if not path.exists():
             raise EpisodeError(f"{out}: the world ended without a result: {world_said(out / 'logs' / 'world.log')}")
-        return json.loads(path.read_text())
+        result = json.loads(path.read_text())
+        if held_at_the_end(result):  # the next launch would start unlatched: nothing moves again without a person
+            raise EpisodeError(
+                f"the e-stop was still engaged when the run in {out} ended: the tune stops; once the robots "
+                f"are safe, lcv tune --resume {self.out} goes on"
+            )
+        return result
 
     def _watch(self, swarm: LocalSwarm, duration_s: float) -> None:
         """Until the world ends the run (done), or the task's duration has passed; while the e-stop

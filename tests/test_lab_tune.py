@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from lcv import tasks
-from lcv.deploy.lab_tune import failure
+from lcv.deploy.lab_tune import failure, held_at_the_end
 from lcv.tuner.evaluate import Evaluation
 from lcv.tuner.space import full_space
 from lcv.tuner.tune import read_trials, tune
@@ -65,6 +65,10 @@ def test_a_lab_episode_fails_for_an_estop_a_loss_the_geofence_or_a_bad_pose():
         "e-stop engaged at 2.0 s (test by me), never released; r1 lost at 3.5 s; "
         "r0 held at the geofence x4; r1 pose frozen x3 (motion capture)"
     )
+    # a run that ended with the e-stop engaged stops the tune (the next launch would start unlatched)
+    released = {"engaged_at_s": 2.0, "reason": "x", "released_at_s": 4.0}
+    assert not held_at_the_end({"estops": [released]}) and not held_at_the_end({})
+    assert held_at_the_end({"estops": [released, {**released, "released_at_s": None}]})
 
 
 class Scripted:
