@@ -86,6 +86,8 @@ def cmd_tune(args) -> int:
     if args.max_failures < 1:
         raise UserError(f"--max-failures must be at least 1, got {args.max_failures}")
     if inv is not None and args.warm_start_from and not args.resume:
+        if args.params:
+            raise UserError("--params and --warm-start-from exclude each other (each names the first P)")
         args.params, args.warm_start = warm_start_params(Path(args.warm_start_from), task), True
     if inv is not None and args.bo_profile not in (optimizers.AUTO, optimizers.COLD_BO_PROFILE):
         raise UserError(

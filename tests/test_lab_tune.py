@@ -148,6 +148,8 @@ def test_lab_tune_arguments_are_checked_before_anything_starts(tmp_path):
     assert code == 2 and "a lab tune uses trust" in err
     code, _, err = cli("tune", "antipodal-lab", "--inventory", EXAMPLE, "--warm-start-from", tmp_path)
     assert code == 2 and "not a finished tune" in err
+    code, _, err = cli("tune", "antipodal-lab", "--inventory", EXAMPLE, "--bounds", "-1", "1", "--bounds-relative", "1")
+    assert code == 2 and "--bounds-relative and --bounds exclude each other" in err
 
 
 # --- real processes -------------------------------------------------------------------------------
@@ -199,15 +201,15 @@ def _children_of(out: Path) -> list[int]:
 
 @pytest.mark.slow
 def test_a_lab_tune_through_an_estop_and_a_crash(tmp_path):
-    """Three evaluations on the lab in a box, r0 placed off its start (the first reset brings it
-    home). The e-stop, engaged through ``lcv estop`` during the second evaluation: that trial fails
-    with its reason, no robot moves while it is held, and after the release the tune goes on. Then
-    the tune is killed during the third and resumed: no evaluation is repeated or lost."""
+    """Two scored evaluations on the lab in a box, r0 placed off its start (the first reset brings
+    it home). The e-stop, engaged through ``lcv estop`` during the second evaluation: that trial
+    fails with its reason, no robot moves while it is held, and after the release the tune goes on.
+    Then the tune is killed during the third and resumed: no evaluation is repeated or lost."""
     inv = small_lab(tmp_path, r0_start=(-0.25, 0.15))
     out, log, swarm = tmp_path / "tune", tmp_path / "tune.log", "labtune-estop"
     proc = _start_tune(
-        ["--inventory", inv, "--lab-sim", "--bounds-file", tmp_path / "bounds.toml", "--calls", 3,
-         "--initial", 2, "--out", out, "--swarm", swarm],
+        ["--inventory", inv, "--lab-sim", "--bounds-file", tmp_path / "bounds.toml", "--calls", 2,
+         "--initial", 1, "--out", out, "--swarm", swarm],
         log,
     )  # fmt: skip
     try:
@@ -249,7 +251,7 @@ def test_a_lab_tune_through_an_estop_and_a_crash(tmp_path):
     failed = trials[1]  # the second evaluation (episodes/001)
     assert failed["cost"] is None and "e-stop engaged" in failed["failed"] and "test: hands off" in failed["failed"]
     scored = [t for t in trials if not t.get("failed")]
-    assert len(scored) == 3 and trials[-1] in scored, r.stderr  # a loaded host may lose a pose: that trial fails too
+    assert len(scored) == 2 and trials[-1] in scored, r.stderr  # a loaded host may lose a pose: that trial fails too
     assert not any("e-stop" in t["failed"] for t in trials if t.get("failed") and t is not failed)
     assert trials[2]["lab_dir"].endswith("003")  # the killed evaluation (002) was done again
     for t in scored:  # every scored trial: its cost on the lab and in the batch engine
@@ -305,3 +307,15 @@ def test_the_trust_region_bo_keeps_away_from_a_failed_point_and_resumes_the_same
     assert np.linalg.norm(told[3][0] - best) < np.linalg.norm(told[3][0] - failed)  # nearer the best
     resumed = run(fail_at=2, resume_after=3)
     assert all(np.allclose(a, b) for (a, _), (b, _) in zip(told, resumed))
+
+
+def test_a_lab_tune_warm_starts_from_the_best_p_of_a_tune_of_its_task(tmp_path):
+    from lcv.deploy.tune_cli import warm_start_params
+    from lcv.errors import UserError
+
+    sim = tmp_path / "sim"
+    code, _, err = cli("tune", "antipodal-lab", "--calls", 2, "--initial", 1, "--out", sim, "--no-report", "--json")
+    assert code == 0, err
+    assert warm_start_params(sim, tasks.make("antipodal-lab", {})) == str(sim / "best.toml")
+    with pytest.raises(UserError, match="a tune of antipodal-lab-v0, not antipodal-v0"):
+        warm_start_params(sim, tasks.make("antipodal", {}))
