@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -149,3 +150,14 @@ def lab_swarm(inv, out: Path, duration_s: float = 30.0, world_args: tuple = ()):
         say=lambda *a, **k: None,
         sidecars=(("lab", ["lcv.world.lab", "--inventory", resolved, "--out", str(out)], out / "lab.ready"),),
     )
+
+
+def stop_group(p: subprocess.Popen, grace_s: float = 10.0) -> None:
+    """SIGTERM a process started in a session of its own (its whole group), SIGKILL after grace_s."""
+    if p.poll() is None:
+        os.killpg(p.pid, signal.SIGTERM)
+        try:
+            p.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=5)

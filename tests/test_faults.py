@@ -20,7 +20,7 @@ from lcv.deploy.local import LocalSwarm
 from lcv.deploy.params import robot_states
 from lcv.transport.trust import register_swarm, state_dir, swarm_dir, unregister_swarm
 from lcv.world.recording import read
-from tests.helpers import process_running, quiet, run_cli
+from tests.helpers import process_running, quiet, run_cli, stop_group
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,16 +78,6 @@ def wait_for_swarm(name: str, up: subprocess.Popen, out: Path, n: int = 5, timeo
         f"{'exited with ' + str(up.returncode) if up.poll() is not None else 'running'}; its log ends:\n"
         + "\n".join(tail)
     )
-
-
-def stop_group(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        os.killpg(p.pid, signal.SIGTERM)
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(timeout=5)
 
 
 def test_single_messages_that_used_to_kill_an_agent_are_dropped(tmp_path):

@@ -22,7 +22,7 @@ from lcv.deploy.lab_tune import failure, held_at_the_end
 from lcv.tuner.evaluate import Evaluation
 from lcv.tuner.space import full_space
 from lcv.tuner.tune import read_trials, tune
-from tests.helpers import cli, lab_swarm, run_cli
+from tests.helpers import cli, lab_swarm, run_cli, stop_group
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "lab.toml"
 BOUNDS = """[bounds]  # around the hand-tuned P: every candidate is a safe one
@@ -172,16 +172,6 @@ def _wait_for(path: Path, proc: subprocess.Popen, log: Path, timeout_s: float) -
         time.sleep(0.1)
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=5)
-
-
 def _lab_positions(out: Path) -> dict:
     return {rid: r["pos"] for rid, r in json.loads((out / "lab" / "lab.json").read_text())["robots"].items()}
 
@@ -229,7 +219,7 @@ def test_a_lab_tune_through_an_estop_and_a_crash(tmp_path):
         os.kill(proc.pid, signal.SIGKILL)  # the tune only: its children see it go and stop
         proc.wait(timeout=10)
     finally:
-        _stop(proc)
+        stop_group(proc, grace_s=20)
     for rid in before:  # nothing moved while the e-stop was held
         assert np.allclose(before[rid], after[rid], atol=1e-4), (rid, before[rid], after[rid])
     sent = [json.loads(line) for line in (out / "lab" / "lab-commands.jsonl").read_text().splitlines()]

@@ -148,14 +148,7 @@ def convergence_png(
         top, low = max(top, *marks.values()), min(low, *marks.values())
     ax.set_ylim(low - 0.05 * (top - low) - 1e-9, top + 0.1 * (top - low) + 1e-9)
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_xlabel("evaluation")
-    ax.set_ylabel("best cost so far")
-    ax.set_title(title, fontsize=10)
-    ax.grid(True, lw=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    return path
+    return _save(fig, ax, path, "evaluation", "best cost so far", title)
 
 
 def sim_to_real_png(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
@@ -177,8 +170,13 @@ def sim_to_real_png(rows: Sequence[dict], path: str | Path, title: str = "") -> 
         )
     if failed:
         ax.plot([r["sim_cost"] for r in failed], [lo] * len(failed), "x", color="tab:red", label="failed on the lab")
-    ax.set_xlabel("cost in the batch engine (sim)")
-    ax.set_ylabel("cost on the lab (motion capture)")
+    return _save(fig, ax, path, "cost in the batch engine (sim)", "cost on the lab (motion capture)", title)
+
+
+def _save(fig: Figure, ax, path: Path, xlabel: str, ylabel: str, title: str) -> Path:
+    """A chart's labels, grid and legend, written to ``path``."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
     ax.grid(True, lw=0.3)
     ax.legend(fontsize=8)
