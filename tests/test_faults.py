@@ -147,13 +147,24 @@ def test_a_killed_agent_is_reported_by_id_and_time_and_lcv_up_exits_non_zero(tmp
     assert "robot r2 LOST at" in (out / "logs" / "world.log").read_text()
 
 
+def recorded_since(path: Path, t_s: float) -> set[str]:
+    """The robots whose first command (a "version" event) a recording, whole or torn, holds, once
+    it holds a tick at or after ``t_s`` [s] on the run's clock; else nothing."""
+    rec = read(path)
+    if not len(rec.t) or rec.t[-1] < t_s:
+        return set()
+    return {e["robot"] for e in rec.events if e["kind"] == "version"}
+
+
 def test_a_killed_world_leaves_a_recording_of_all_but_its_last_second_and_its_events_that_lcv_report_reads(tmp_path):
     out = tmp_path / "up"
     up = lcv_up("antipodal", "--realtime", "--duration", "60", "--swarm", "faultworld", out=out)
     try:
         wait_for_swarm("faultworld", up, out)
         assert wait_for(lambda: (out / "recording.mcap").exists(), 30)
-        time.sleep(3.0)
+        # r2 dies 2 s into the run, on the run's clock as the file tells it (a loaded host starts the
+        # run later than the file), after every robot's first command is in the file
+        assert wait_for(lambda: recorded_since(out / "recording.mcap", 2.0) == {"r0", "r1", "r2", "r3"}, 30)
         os.kill(swarm_pids("faultworld")["r2"], signal.SIGKILL)  # an event the run's end never writes
         time.sleep(7.0)
         os.kill(swarm_pids("faultworld")["world"], signal.SIGKILL)
@@ -168,7 +179,7 @@ def test_a_killed_world_leaves_a_recording_of_all_but_its_last_second_and_its_ev
     events = read(out / "recording.mcap").events  # written as they happened, not at the end
     assert {e["robot"] for e in events if e["kind"] == "version"} == {"r0", "r1", "r2", "r3"}, events
     (lost,) = [e for e in events if e["kind"] == "lost"]
-    assert lost["robot"] == "r2" and 1.0 < lost["t"] < 9.0 and lost["tick"] > 0, lost
+    assert lost["robot"] == "r2" and 2.0 < lost["t"] < 9.0 and lost["tick"] > 0, lost
     # the world died 7 s after r2, on the run's own clock (lost["t"]): at most its last second is lost
     # (measured from the run's start, not from the file's creation: a slower host starts later)
     min_span = lost["t"] + 7.0 - 1.0

@@ -8,8 +8,10 @@ import threading
 
 import numpy as np
 
+from lcv import tasks
 from lcv.world import recording
 from lcv.world.recording import Recorder, read
+from tests.helpers import run_cli
 
 
 def test_a_slow_fsync_holds_up_no_tick_and_close_syncs_everything(tmp_path, monkeypatch):
@@ -74,3 +76,18 @@ def test_each_robots_pose_is_a_ros2_pose_stamped_that_ros_tools_decode(tmp_path)
         got = np.array(seen[rid])
         assert np.allclose(got[:, :2], [pos[i] for pos in poses]) and np.allclose(got[:, 2], 0.0)
         assert np.allclose(got[:, 3], yaws[i])
+
+
+def test_a_recording_torn_before_its_first_tick_reads_as_empty_and_lcv_report_says_so(tmp_path):
+    """A world killed before its first tick leaves metadata and events: read() keeps them, with no
+    tick (it used to fail reshaping nothing), and lcv report names the file."""
+    task = tasks.get("antipodal")
+    path = tmp_path / "torn.mcap"
+    rec = Recorder(path, {"task": task.id}, flush_s=0.0, task=task, ids=["r0", "r1", "r2", "r3"])
+    rec.event("estop", 0.0, engaged=True, reason="test")  # flushed at once (flush_s 0)
+    rec.abandon()  # killed: no footer
+    got = read(path)
+    assert not got.complete and len(got.t) == 0 and got.pos.shape[0] == 0
+    assert [e["kind"] for e in got.events] == ["estop"]
+    r = run_cli("report", path, "--out", tmp_path / "rep")
+    assert r.returncode == 2 and r.stderr.strip() == f"lcv: error: {path}: not an lcv recording, or it holds no tick"
