@@ -6,6 +6,10 @@ is engaged starts stopped. ``engage`` sends the stop first, to every robot at on
 until every robot alive reports that it is stopped and says how long that took; one alive that
 did not confirm is named and the exit code is 1. ``status`` shows the ledger's state and every
 robot's, a robot alive but not answering included.
+
+Between two launches of a swarm whose name a launcher holds on this machine (a lab tune), no world
+runs to hear it: ``engage`` then latches the e-stop in the swarm's state folder and the next
+launch starts with every robot stopped; ``release`` takes the latch back.
 """
 
 from __future__ import annotations
@@ -60,8 +64,41 @@ def set_estop(bus: Bus, swarm: str, engaged: bool, reason: str, timeout_s: float
     return {"robots": sorted(robots), "confirmed": confirmed, "unconfirmed": sorted(robots - set(confirmed))}
 
 
+def latch_between_launches(args, reason: str) -> bool:
+    """When no swarm of the name runs on this machine but a launcher holds its name (a lab tune
+    between two launches), engage or release the e-stop it keeps for the next launch; whether it
+    did. Only for a swarm found by its name (no --connect, --identity or --insecure)."""
+    from lcv.transport.trust import find_swarm, keep_estop, name_held
+
+    by_name = not (args.connect or args.identity or args.insecure or args.zenoh_config)
+    if not by_name or find_swarm(args.swarm) is not None or not name_held(args.swarm):
+        return False
+    engaged = args.action == "engage"
+    keep_estop(args.swarm, engaged, reason)
+    return True
+
+
 def cmd_estop(args) -> int:
     check_name(args.swarm, "swarm")
+    reason = args.reason or f"lcv estop {args.action} by {getpass.getuser()}@{socket.gethostname()}"
+    if args.action != "status" and latch_between_launches(args, reason):
+        from lcv.transport.trust import find_swarm
+
+        if find_swarm(args.swarm) is None:  # else a launch came up meanwhile: tell it on the wire too
+            engaged = args.action == "engage"
+            if args.json:
+                print(json.dumps({"robots": [], "confirmed": {}, "unconfirmed": [], "latched": engaged}))
+            else:
+                print(
+                    f"swarm {args.swarm} is between two launches (no world runs now; its robots get no command): "
+                    + (
+                        "the e-stop is LATCHED: its next launch starts with every robot stopped "
+                        f"(lcv estop release --swarm {args.swarm} lets them move)"
+                        if engaged
+                        else "the latched e-stop is released: its next launch lets the robots move"
+                    )
+                )
+            return 0
     options = options_from_args(args, role="observer" if args.action == "status" else "operator")
     with Bus(options) as bus:
         keys = Keys(args.swarm)
@@ -96,7 +133,6 @@ def cmd_estop(args) -> int:
                     print(f"  {rid:10s} {'alive, not answering' if s is None else 'STOPPED' if s else 'running'}")
             return 0 if None not in stopped.values() else 1
         engaged = args.action == "engage"
-        reason = args.reason or f"lcv estop {args.action} by {getpass.getuser()}@{socket.gethostname()}"
         r = set_estop(bus, args.swarm, engaged, reason, timeout_s=args.timeout)  # the stop first, then checks
         if not r["robots"]:
             require_swarm(bus, keys, ", ".join(options.connect))

@@ -2,9 +2,10 @@
 episode on the robots, between two resets.
 
 An evaluation is two launches of the swarm (the world and one agent per robot on this machine,
-mutual TLS with throwaway identities, the swarm's name the same for the whole tune, so
-``lcv estop engage --swarm NAME`` always reaches it) against the lab, which stays up for the
-whole tune (for ``--lab-sim`` the lab in a box, started once):
+mutual TLS with throwaway identities made once for the tune, the swarm's name held on this machine
+for the whole tune, so ``lcv estop engage --swarm NAME`` always reaches it: between two launches it
+latches the e-stop, and the next launch starts with every robot stopped) against the lab, which
+stays up for the whole tune (for ``--lab-sim`` the lab in a box, started once):
 
 1. **the reset**: the task's back leg (every goal is the robot's start) under the reset controller
    (the task's hand-tuned preset: it swaps the robots without a touch; ``--reset-params`` for
@@ -39,6 +40,8 @@ from lcv.controller import Controller
 from lcv.errors import EpisodeError, UserError
 from lcv.inventory import Inventory
 from lcv.tasks.base import Task
+from lcv.transport import pki
+from lcv.transport.trust import claim_swarm, release_swarm, swarm_dir
 from lcv.tuner.evaluate import BatchEvaluator, Evaluation
 
 from . import lab
@@ -115,6 +118,8 @@ class LabEvaluator:
         self.seeds: tuple[int, ...] = (0,)
         self.sim = BatchEvaluator(task, base, "synchronous", self.seeds)
         self.lab_proc: subprocess.Popen | None = None
+        self._claim: int | None = None  # the hold on the swarm's name (claim_swarm), while the tune runs
+        self.pki: Path | None = None
         self.episodes = out / "episodes"
         #: what tune.json keeps of this lab tune (a resume rebuilds it from there)
         self.settings = {
@@ -129,18 +134,30 @@ class LabEvaluator:
 
     # --- the lab
     def __enter__(self) -> LabEvaluator:
-        if self.lab_sim:
-            argv = ["lcv.world.lab", "--inventory", str(self.inventory_file), "--out", str(self.out / "lab")]
-            self.lab_proc = start_serving(
-                "lab", argv, self.out / "lab.ready", self.out / "logs", deadline=time.monotonic() + 60
-            )
-            self.say(f"lab in a box up (its log: {self.out / 'logs' / 'lab.log'})")
+        # the swarm's name held for the whole tune: between two launches ``lcv estop engage``
+        # latches the e-stop for the next one, and one set of identities serves every launch
+        self._claim = claim_swarm(self.swarm)
+        try:
+            self.pki = swarm_dir(self.swarm) / "pki"
+            pki.init(self.pki, self.inv.ids)
+            if self.lab_sim:
+                argv = ["lcv.world.lab", "--inventory", str(self.inventory_file), "--out", str(self.out / "lab")]
+                self.lab_proc = start_serving(
+                    "lab", argv, self.out / "lab.ready", self.out / "logs", deadline=time.monotonic() + 60
+                )
+                self.say(f"lab in a box up (its log: {self.out / 'logs' / 'lab.log'})")
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
         return self
 
     def __exit__(self, *exc) -> None:
         if self.lab_proc is not None:
             stop_groups([self.lab_proc])
             self.lab_proc = None
+        if self._claim is not None:
+            release_swarm(self.swarm, self._claim)
+            self._claim = None
 
     # --- evaluations
     def evaluate(self, Ps: np.ndarray) -> list[Evaluation]:
@@ -230,6 +247,8 @@ class LabEvaluator:
             log_dir=out / "logs",
             endpoint=self.endpoint,
             say=lambda *a, **k: None,
+            pki_dir=self.pki,
+            claim=self._claim,
         )
         with swarm:
             self._watch(swarm, task.steps * task.dt_s)

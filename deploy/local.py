@@ -131,6 +131,7 @@ class LocalSwarm:
         start_agents: bool = True,
         agent_python: str | None = None,
         pin_agents: bool | None = None,
+        claim: int | None = None,
     ):
         self.task = task
         self.swarm = check_name(swarm or f"s{uuid.uuid4().hex[:8]}", "swarm")
@@ -166,6 +167,9 @@ class LocalSwarm:
         self._alive: dict[str, set[str]] = {}
         #: this launcher's hold on the swarm's name on this machine (claim_swarm), while it runs
         self._claim: int | None = None
+        #: a hold its caller took for several launches (a lab tune: its name, its identities and
+        #: an e-stop latched between two launches stay): this launch neither takes nor returns it
+        self._held = claim
 
     # --- processes --------------------------------------------------------------------------------
     def _spawn(self, name: str, argv: list[str], python: str = sys.executable) -> subprocess.Popen:
@@ -238,7 +242,8 @@ class LocalSwarm:
 
     def start(self, timeout_s: float = 60.0) -> LocalSwarm:
         t0 = time.monotonic()
-        self._claim = claim_swarm(self.swarm)  # empties what a dead launcher of this name left
+        if self._held is None:
+            self._claim = claim_swarm(self.swarm)  # empties what a dead launcher of this name left
         if self.pki is not None and not self.own_pki:
             pki.init(self.pki, self.ids)  # throwaway identities, made afresh for every launch
         for name, argv, ready in self.sidecars:

@@ -309,3 +309,64 @@ def test_a_lab_tune_warm_starts_from_the_best_p_of_a_tune_of_its_task(tmp_path):
     assert warm_start_params(sim, tasks.make("antipodal-lab", {})) == str(sim / "best.toml")
     with pytest.raises(UserError, match="a tune of antipodal-lab-v0, not antipodal-v0"):
         warm_start_params(sim, tasks.make("antipodal", {}))
+
+
+def test_an_estop_between_two_launches_is_latched_and_the_next_launch_starts_stopped(tmp_path):
+    """A lab tune holds its swarm's name across launches; between two of them no world runs to hear
+    an e-stop. ``lcv estop engage`` then latches it in the swarm's state folder, the next launch's
+    world starts with it engaged (no robot moves), and a release over the wire takes it back."""
+    from lcv.deploy.local import LocalSwarm
+    from lcv.transport import pki
+    from lcv.transport.trust import ESTOP_LATCH, claim_swarm, release_swarm, swarm_dir
+    from lcv.world.recording import read
+    from tests.helpers import quiet
+
+    name, task = "latchgap", tasks.get("antipodal")
+    claim = claim_swarm(name)  # as LabEvaluator holds it for a whole tune
+    try:
+        ids = [f"r{i}" for i in range(task.n_robots)]
+        identities = swarm_dir(name) / "pki"
+        pki.init(identities, ids)
+        r = run_cli("estop", "engage", "--swarm", name, "--reason", "hands on r1")
+        assert r.returncode == 0 and "LATCHED" in r.stdout, r.stdout + r.stderr
+        out = tmp_path / "run"
+        with LocalSwarm(
+            task,
+            swarm=name,
+            realtime=True,
+            pki_dir=identities,
+            claim=claim,
+            world_args=("--duration", "30", "--out", str(out)),
+            log_dir=tmp_path / "logs",
+            say=quiet,
+        ) as swarm:
+            time.sleep(1.5)
+            r = run_cli("estop", "status", "--swarm", name, "--json")
+            status = json.loads(r.stdout)
+            assert status["ledger"] == {"engaged": True, "reason": "hands on r1"}, status
+            assert status["robots"] == {rid: True for rid in ids}, status
+            r = run_cli("estop", "release", "--swarm", name)  # a world runs now: over the wire
+            assert r.returncode == 0 and "released" in r.stdout, r.stdout + r.stderr
+            deadline = time.monotonic() + 5
+            while (swarm_dir(name) / ESTOP_LATCH).exists() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert not (swarm_dir(name) / ESTOP_LATCH).exists()  # the world let go of the latch
+            time.sleep(2.0)
+            swarm.kill("world", signal.SIGTERM)
+            swarm.procs["world"].wait(timeout=30)
+        result = json.loads((out / "result.json").read_text())
+        (held,) = result["estops"]
+        assert held["reason"] == "hands on r1" and held["first_tick"] <= 1 and held["released_at_s"] is not None
+        rec = read(out / "recording.mcap")
+        before = rec.t <= held["released_at_s"]
+        assert before.sum() >= 5 and np.all(rec.pos[before] == rec.pos[0])  # nobody moved while it held
+        assert np.max(np.linalg.norm(rec.pos[-1] - rec.pos[0], axis=1)) > 0.05  # and they moved after
+        assert (swarm_dir(name) / "pki").is_dir()  # the holder's identities outlive the launch
+        r = run_cli("estop", "engage", "--swarm", name)
+        assert r.returncode == 0 and (swarm_dir(name) / ESTOP_LATCH).exists()
+        r = run_cli("estop", "release", "--swarm", name)
+        assert r.returncode == 0 and "released" in r.stdout and not (swarm_dir(name) / ESTOP_LATCH).exists()
+    finally:
+        release_swarm(name, claim)
+    r = run_cli("estop", "engage", "--swarm", name)  # nobody holds the name: nothing to latch it for
+    assert r.returncode == 2 and "no swarm of that name is running" in r.stderr, r.stderr

@@ -179,6 +179,51 @@ def claim_swarm(swarm: str) -> int:
     )
 
 
+ESTOP_LATCH = "estop.json"  # in a swarm's state folder: its e-stop, kept between launches
+
+
+def name_held(swarm: str) -> bool:
+    """Whether a launcher on this machine holds ``swarm``'s name now (``claim_swarm``), without
+    taking it: a shared lock that cannot be had means an exclusive one is held."""
+    try:
+        fd = os.open(swarm_dir(swarm), os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)  # and with it the shared lock, if it was had
+
+
+def latched_estop(swarm: str) -> str | None:
+    """The reason of the e-stop kept engaged for ``swarm`` in its state folder, or None."""
+    try:
+        entry = json.loads((swarm_dir(swarm) / ESTOP_LATCH).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(entry, dict) or entry.get("engaged") is not True:
+        return None
+    return str(entry.get("reason", "engaged"))[:200]
+
+
+def keep_estop(swarm: str, engaged: bool, reason: str) -> None:
+    """Keep ``swarm``'s e-stop in its state folder, for as long as the folder lasts (the holder of
+    its name: a launch, or a lab tune across its launches): engaged writes it, a release removes
+    it. Nothing when the folder is not there (a world that does not advertise on this machine)."""
+    d = state_dir() / Keys(swarm).swarm
+    if not d.is_dir():
+        return
+    if engaged:
+        write_text_atomic(d / ESTOP_LATCH, json.dumps({"engaged": True, "reason": reason}))
+    else:
+        (d / ESTOP_LATCH).unlink(missing_ok=True)
+
+
 def release_swarm(swarm: str, claim: int) -> None:
     """Remove a claimed swarm's state folder (its registry entry, throwaway keys), then let go of
     its name (``_remove``: a launcher killed while removing it leaves no half of it)."""

@@ -29,7 +29,7 @@ from lcv.transport import (
     watch_parent,
 )
 from lcv.transport.bus import robot_states
-from lcv.transport.trust import acl, register_swarm, unregister_swarm
+from lcv.transport.trust import acl, name_held, register_swarm, unregister_swarm
 
 from .batch import spawns
 from .ledger import ParamsLedger
@@ -203,8 +203,11 @@ def serve_lockstep(bus: Bus, args, task, ids, stop: StopFlag) -> int:
     return 0
 
 
-def run_realtime(bus: Bus, args, task, ids, stop: StopFlag, secured: bool = False) -> int:
-    """A real-time run (``secured``: the world has an identity, so every participant has one)."""
+def run_realtime(
+    bus: Bus, args, task, ids, stop: StopFlag, secured: bool = False, estop: wire.Estop | None = None
+) -> int:
+    """A real-time run (``secured``: the world has an identity, so every participant has one;
+    ``estop``: the e-stop it starts with, engaged when one was kept from before this launch)."""
     rate = args.rate or 1.0 / task.dt_s
     # Nothing is kept in memory tick by tick: the run goes to disk as it is made (recording.mcap),
     # and the result is computed from that file, so an hours-long run does not grow the world.
@@ -233,6 +236,15 @@ def run_realtime(bus: Bus, args, task, ids, stop: StopFlag, secured: bool = Fals
         source=source,
         sensing=args.sensing,
     )
+    if estop is not None and estop.engaged:
+        log.warning(
+            "the e-stop is ENGAGED from before this launch (%s): every robot starts stopped; "
+            "lcv estop release --swarm %s lets them move",
+            estop.reason,
+            args.swarm,
+        )
+        world.set_estop(True, estop.reason)
+        bus.put(Keys(args.swarm).estop, wire.encode(estop))  # for an agent that is up already
     announce_ready(bus, args.swarm)
     world.wait_for_robots(stop, args.wait, start_within_m=args.start_within)
     log.info("world streaming %s at %.1f Hz for %s", task.id, rate, ", ".join(ids))
@@ -443,10 +455,15 @@ def run(args) -> int:
         raise UserError(f"--identity {args.identity}: is {zenoh_options.identity.name}, not world")
     with Bus(zenoh_options) as bus:
         registry = advertise(args.swarm, zenoh_options)
-        ledger = ParamsLedger(bus, args.swarm, ids, task.group_ids)
+        # the e-stop is kept between launches while a launcher holds the name (a lab tune); read
+        # after advertising, so that one latched meanwhile is either read here or sent to us
+        keep = registry is not None and name_held(args.swarm)
+        ledger = ParamsLedger(bus, args.swarm, ids, task.group_ids, keep_estop=keep)
         try:
             if args.realtime:
-                return run_realtime(bus, args, task, ids, stop, secured=zenoh_options.identity is not None)
+                return run_realtime(
+                    bus, args, task, ids, stop, secured=zenoh_options.identity is not None, estop=ledger.estop
+                )
             return serve_lockstep(bus, args, task, ids, stop)
         finally:
             ledger.close()

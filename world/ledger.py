@@ -27,7 +27,7 @@ import threading
 
 from lcv import wire
 from lcv.keys import Keys
-from lcv.transport import Bus, WarnOnce, decode_or_warn
+from lcv.transport import Bus, WarnOnce, decode_or_warn, trust
 
 log = logging.getLogger("lcv.world")
 MAX_UPDATES = 64
@@ -46,15 +46,29 @@ def supersedes(new: wire.ParamsUpdate, old: wire.ParamsUpdate) -> bool:
 
 
 class ParamsLedger:
-    def __init__(self, bus: Bus, swarm: str, ids: tuple[str, ...] | None = None, groups: tuple[int, ...] | None = None):
-        """ids: the swarm's robots (None: any); groups: each one's group, in the order of ids."""
+    def __init__(
+        self,
+        bus: Bus,
+        swarm: str,
+        ids: tuple[str, ...] | None = None,
+        groups: tuple[int, ...] | None = None,
+        keep_estop: bool = False,
+    ):
+        """ids: the swarm's robots (None: any); groups: each one's group, in the order of ids.
+        keep_estop: the e-stop is kept in the swarm's state folder on this machine (a launcher
+        holds the name for several launches): a launch starts with the e-stop an earlier launch of
+        the same holder left engaged, or that ``lcv estop engage`` latched between two launches."""
         self.bus, self.keys = bus, Keys(swarm)
+        self._keeps_estop = keep_estop
         self.ids = None if ids is None else frozenset(ids)
         self.group_of = {} if ids is None or groups is None else dict(zip(ids, groups))
         self._updates: list[wire.ParamsUpdate] = []  # oldest first
         #: version -> (robots that accepted it, robots that refused it), from their acks
         self._answers: dict[int, tuple[set[str], set[str]]] = {}
         self.estop = wire.Estop(engaged=False, reason="never engaged")
+        latched = trust.latched_estop(swarm) if keep_estop else None
+        if latched is not None:
+            self.estop = wire.Estop(engaged=True, reason=latched)
         self._lock = threading.Lock()
         self._warn_once = WarnOnce(log)
         self.queries: queue.Queue = queue.Queue()
@@ -149,7 +163,9 @@ class ParamsLedger:
         e = decode_or_warn(payload, key, wire.Estop, self._warn_once)
         if e is not None:
             with self._lock:
-                self.estop = e
+                changed, self.estop = e.engaged != self.estop.engaged, e
+            if changed and self._keeps_estop:
+                trust.keep_estop(self.keys.swarm, e.engaged, e.reason)
 
     def _serve(self) -> None:
         """Answer state queries on a thread of our own (not a zenoh callback)."""
