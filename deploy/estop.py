@@ -64,28 +64,43 @@ def set_estop(bus: Bus, swarm: str, engaged: bool, reason: str, timeout_s: float
     return {"robots": sorted(robots), "confirmed": confirmed, "unconfirmed": sorted(robots - set(confirmed))}
 
 
-def latch_between_launches(args, reason: str) -> bool:
-    """When no swarm of the name runs on this machine but a launcher holds its name (a lab tune
-    between two launches), engage or release the e-stop it keeps for the next launch; whether it
-    did. Only for a swarm found by its name (no --connect, --identity or --insecure)."""
-    from lcv.transport.trust import find_swarm, keep_estop, name_held
+def between_launches(args) -> bool:
+    """Whether no swarm of the name runs on this machine now but a launcher holds its name (a lab
+    tune between two launches). Only for a swarm found by its name (no --connect, --identity,
+    --insecure or --zenoh-config)."""
+    from lcv.transport.trust import find_swarm, name_held
 
     by_name = not (args.connect or args.identity or args.insecure or args.zenoh_config)
-    if not by_name or find_swarm(args.swarm) is not None or not name_held(args.swarm):
-        return False
-    engaged = args.action == "engage"
-    keep_estop(args.swarm, engaged, reason)
-    return True
+    return by_name and find_swarm(args.swarm) is None and name_held(args.swarm)
+
+
+def latch_status(args) -> int:
+    """``lcv estop status`` between two launches: the e-stop kept for the next one."""
+    from lcv.transport.trust import latched_estop
+
+    reason = latched_estop(args.swarm)
+    if args.json:
+        print(json.dumps({"ledger": None, "robots": {}, "latched": None if reason is None else {"reason": reason}}))
+    else:
+        print(
+            f"swarm {args.swarm} is between two launches (no world runs now): "
+            + ("the e-stop is not latched" if reason is None else f"the e-stop is LATCHED ({reason})")
+        )
+    return 0
 
 
 def cmd_estop(args) -> int:
     check_name(args.swarm, "swarm")
     reason = args.reason or f"lcv estop {args.action} by {getpass.getuser()}@{socket.gethostname()}"
-    if args.action != "status" and latch_between_launches(args, reason):
-        from lcv.transport.trust import find_swarm
+    if between_launches(args):
+        from lcv.transport.trust import find_swarm, keep_estop
 
+        if args.action == "status":
+            return latch_status(args)
+
+        engaged = args.action == "engage"
+        keep_estop(args.swarm, engaged, reason)
         if find_swarm(args.swarm) is None:  # else a launch came up meanwhile: tell it on the wire too
-            engaged = args.action == "engage"
             if args.json:
                 print(json.dumps({"robots": [], "confirmed": {}, "unconfirmed": [], "latched": engaged}))
             else:

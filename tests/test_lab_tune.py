@@ -364,6 +364,8 @@ def test_an_estop_between_two_launches_is_latched_and_the_next_launch_starts_sto
         assert (swarm_dir(name) / "pki").is_dir()  # the holder's identities outlive the launch
         r = run_cli("estop", "engage", "--swarm", name)
         assert r.returncode == 0 and (swarm_dir(name) / ESTOP_LATCH).exists()
+        r = run_cli("estop", "status", "--swarm", name)
+        assert r.returncode == 0 and "between two launches" in r.stdout and "LATCHED (lcv estop engage by" in r.stdout
         r = run_cli("estop", "release", "--swarm", name)
         assert r.returncode == 0 and "released" in r.stdout and not (swarm_dir(name) / ESTOP_LATCH).exists()
     finally:
