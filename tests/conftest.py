@@ -28,24 +28,55 @@ def _stop_batch_workers():
     shutdown_workers()
 
 
+def _is_alone(item) -> bool:
+    return item.get_closest_marker("alone") is not None
+
+
+def pytest_collection_modifyitems(items):
+    """The ``alone`` tests first, in the order collected: the worker that gets them (xdist's
+    worksteal hands each worker a contiguous share) runs them back to back, holding the machine
+    from the first to the last, so it waits once for the other worker's test, not once each."""
+    items.sort(key=lambda item: not _is_alone(item))
+
+
+NEXT_IS_ALONE = pytest.StashKey[bool]()
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_protocol(item, nextitem):
+    item.stash[NEXT_IS_ALONE] = nextitem is not None and _is_alone(nextitem)
+
+
+#: the locks this worker holds while it runs ``alone`` tests in a row: (gate, machine) files
+_held: list = []
+
+
 @pytest.fixture(autouse=True)
 def _share_the_machine(request, tmp_path_factory):
     """A test marked ``alone`` (it asserts a latency of real processes) runs with no other test of
     this run beside it: it holds ``machine.lock`` exclusively, which every other test holds
     shared, in the folder the run's workers share. ``gate.lock`` keeps the others from taking the
-    machine again while an ``alone`` test waits for it."""
+    machine again while an ``alone`` test waits for it. When the next test of this worker is
+    ``alone`` too, the machine is kept for it."""
     import fcntl
 
-    base = tmp_path_factory.getbasetemp()
-    folder = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-    alone = request.node.get_closest_marker("alone") is not None
-    with open(folder / "gate.lock", "a") as gate, open(folder / "machine.lock", "a") as machine:
+    alone = _is_alone(request.node)
+    if not _held:
+        base = tmp_path_factory.getbasetemp()
+        folder = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+        gate, machine = open(folder / "gate.lock", "a"), open(folder / "machine.lock", "a")
         fcntl.flock(gate, fcntl.LOCK_EX)
         fcntl.flock(machine, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
         if not alone:
             fcntl.flock(gate, fcntl.LOCK_UN)
-        try:
-            yield
-        finally:
+        _held.extend((gate, machine))
+    try:
+        yield
+    finally:
+        if not (alone and request.node.stash.get(NEXT_IS_ALONE, False)):
+            gate, machine = _held
+            _held.clear()
             fcntl.flock(machine, fcntl.LOCK_UN)
             fcntl.flock(gate, fcntl.LOCK_UN)
+            gate.close()
+            machine.close()
