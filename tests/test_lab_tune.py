@@ -205,6 +205,7 @@ def test_a_lab_tune_through_an_estop_and_a_crash(tmp_path):
     try:
         _wait_for(out / "episodes" / "001" / "episode" / "recording.mcap", proc, log, 120)
         time.sleep(1.0)  # the robots are on their way
+        engaged_at = time.monotonic()
         r = run_cli("estop", "engage", "--swarm", swarm, "--reason", "test: hands off", timeout=30)
         assert r.returncode == 0, r.stdout + r.stderr
         held_from = time.monotonic() + 0.1
@@ -223,8 +224,13 @@ def test_a_lab_tune_through_an_estop_and_a_crash(tmp_path):
     for rid in before:  # nothing moved while the e-stop was held
         assert np.allclose(before[rid], after[rid], atol=1e-4), (rid, before[rid], after[rid])
     sent = [json.loads(line) for line in (out / "lab" / "lab-commands.jsonl").read_text().splitlines()]
-    held = [c for c in sent if held_from <= c["t"] <= held_to]
-    assert held and not any(any(c["linear"]) or any(c["angular"]) for c in held)
+
+    def moves(c: dict) -> bool:
+        return any(c["linear"]) or any(c["angular"])
+
+    assert any(moves(c) for c in sent if engaged_at - 1.0 <= c["t"] <= engaged_at)  # driven until then
+    # from every robot's confirmation on, zeros (until the tune stops the agents) or nothing at all
+    assert not any(moves(c) for c in sent if held_from <= c["t"] <= held_to)
     text = log.read_text()
     assert "FAILED: e-stop engaged" in text and "E-STOP engaged" in text and "e-stop released" in text
     deadline = time.monotonic() + 20
