@@ -86,11 +86,11 @@ def start_serving(name: str, argv: list[str], ready: Path, log_dir: Path, deadli
     return proc
 
 
-def stop_groups(procs: list[subprocess.Popen]) -> None:
-    """SIGTERM each process's group, then SIGKILL the groups still there after GRACE_S."""
+def stop_groups(procs: list[subprocess.Popen], grace_s: float = GRACE_S) -> None:
+    """SIGTERM each process's group, then SIGKILL the groups still there after ``grace_s`` [s]."""
     for proc in procs:
         _signal_group(proc, signal.SIGTERM)
-    deadline = time.monotonic() + GRACE_S
+    deadline = time.monotonic() + grace_s
     for proc in procs:
         try:
             proc.wait(timeout=max(0.0, deadline - time.monotonic()))

@@ -3,6 +3,7 @@ distributed tune launches a swarm)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shlex
 import sys
@@ -115,34 +116,30 @@ def cmd_tune(args) -> int:
         space = tune_space(base, args, lab_tune=inv is not None)
         seeds = episode_seeds(task, args.episodes, args.episode_seed)
         out = output_dir(args.out, Path(f"out/tune-{task.name}-{args.optimizer}-s{args.seed}"), args.force)
-    swarm = None
-    lab_run = None
-    try:
+    with contextlib.ExitStack() as running:  # the lab or the swarm stopped however the tune ends
         if inv is not None:
             name = args.swarm or f"tune-{task.name}-{uuid.uuid4().hex[:6]}"
-            lab_run = lab_tune.LabEvaluator(
-                task,
-                inv,
-                base,
-                out,
-                args.lab_sim,
-                name,
-                reset_params=args.reset_params,
-                say=_say_err,
-                warm_start_from=args.warm_start_from,
-            ).__enter__()
+            evaluator: Evaluator = running.enter_context(
+                lab_tune.LabEvaluator(
+                    task,
+                    inv,
+                    base,
+                    out,
+                    args.lab_sim,
+                    name,
+                    reset_params=args.reset_params,
+                    say=_say_err,
+                    warm_start_from=args.warm_start_from,
+                )
+            )
             _say_err(
                 f"lab tune of {task.id} on {inv.source}{' (lab in a box)' if args.lab_sim else ''}: swarm {name} "
                 f"(lcv estop engage --swarm {name}); each evaluation a reset and an episode, in {out / 'episodes'}"
             )
-            evaluator: Evaluator = lab_run
         elif args.engine == "distributed":
-            swarm = LocalSwarm(
-                task,
-                say=lambda *a, **k: print(*a, file=sys.stderr, **k),
-                log_dir=out / "logs",
-                pin_agents=args.pin_agents,
-            ).start()
+            swarm = running.enter_context(
+                LocalSwarm(task, say=_say_err, log_dir=out / "logs", pin_agents=args.pin_agents)
+            )
             evaluator = DistributedEvaluator(swarm, base, args.order, seeds)
         else:
             evaluator = BatchEvaluator(task, base, args.order, seeds)
@@ -164,11 +161,6 @@ def cmd_tune(args) -> int:
             budget_s=None if args.budget_min is None else 60.0 * args.budget_min,
             max_failures=args.max_failures,
         )
-    finally:
-        if swarm is not None:
-            swarm.stop()
-        if lab_run is not None:
-            lab_run.__exit__(None, None, None)
     if not args.no_report:
         rep = report([out], out / "report", mc_trials=args.report_mc_trials)
         summary["report"] = rep["pictures"]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -154,10 +153,6 @@ def lab_swarm(inv, out: Path, duration_s: float = 30.0, world_args: tuple = ()):
 
 def stop_group(p: subprocess.Popen, grace_s: float = 10.0) -> None:
     """SIGTERM a process started in a session of its own (its whole group), SIGKILL after grace_s."""
-    if p.poll() is None:
-        os.killpg(p.pid, signal.SIGTERM)
-        try:
-            p.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(timeout=5)
+    from lcv.deploy.local import stop_groups
+
+    stop_groups([p], grace_s)
