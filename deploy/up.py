@@ -168,6 +168,7 @@ def _wait_realtime(swarm: LocalSwarm, args, out: Path) -> dict:
         print("\nstopping: asking the world to write its recording...")
         swarm.kill("world", signal.SIGTERM)
         world.wait(timeout=10)
+    swarm.stop()  # the run is over: every process stopped before the picture is drawn
     result_file = out / "result.json"
     if not result_file.exists():
         return _world_died(swarm, out)
